@@ -1,0 +1,1 @@
+"""I/O: capture manifests, JSON with schemas, EXR/PNG images."""

@@ -1,0 +1,102 @@
+"""PNG and OpenEXR reading/writing.
+
+Float maps are single- or multi-channel OpenEXR (float32, ZIP compression,
+deterministic bytes); images are PNG (8 or 16 bit). Every reader raises
+:class:`~rigdata.errors.InputError` naming the file on a missing or corrupt file.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import OpenEXR
+
+from rigdata.errors import InputError
+
+__all__ = ["read_png", "write_png", "read_exr", "write_exr", "png_size"]
+
+
+def _atomic_target(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path.with_name(f".{path.stem}.tmp{path.suffix}")
+
+
+def write_png(path: str | Path, img: np.ndarray) -> None:
+    """Write uint8/uint16 image (H, W) or (H, W, 3) RGB. Written atomically."""
+    path = Path(path)
+    if img.dtype not in (np.uint8, np.uint16):
+        raise TypeError(f"PNG needs uint8 or uint16, got {img.dtype}")
+    out = img[..., ::-1] if img.ndim == 3 else img
+    tmp = _atomic_target(path)
+    if not cv2.imwrite(str(tmp), np.ascontiguousarray(out), [cv2.IMWRITE_PNG_COMPRESSION, 3]):
+        raise OSError(f"{path}: cannot write PNG")
+    os.replace(tmp, path)
+
+
+def read_png(path: str | Path) -> np.ndarray:
+    """Read a PNG as RGB (H, W, 3) or gray (H, W), keeping its bit depth."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found", path)
+    data = np.fromfile(str(path), dtype=np.uint8)
+    if data.size < 8 or bytes(data[:8]) != b"\x89PNG\r\n\x1a\n":
+        raise InputError("not a PNG file (bad signature)", path)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError("corrupt PNG (cannot decode)", path)
+    if not _png_complete(data):
+        raise InputError("corrupt PNG (truncated: no IEND chunk)", path)
+    if img.ndim == 3:
+        img = img[..., 2::-1] if img.shape[2] >= 3 else img[..., 0]
+    return np.ascontiguousarray(img)
+
+
+def _png_complete(data: np.ndarray) -> bool:
+    return bytes(data[-12:])[4:8] == b"IEND"
+
+
+def png_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) from the PNG header, without decoding."""
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n":
+        raise InputError("not a PNG file (bad signature)", path)
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+_HEADER = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+
+
+def write_exr(path: str | Path, arr: np.ndarray, channels: tuple[str, ...] | None = None) -> None:
+    """Write float32 map (H, W) [channel 'Z'] or (H, W, C) [channels given, default X, Y, ...]."""
+    path = Path(path)
+    arr = np.asarray(arr, dtype=np.float32)
+    if arr.ndim == 2:
+        chans = {(channels or ("Z",))[0]: np.ascontiguousarray(arr)}
+    else:
+        names = channels or ("X", "Y", "Z", "W")[: arr.shape[2]]
+        chans = {n: np.ascontiguousarray(arr[..., i]) for i, n in enumerate(names)}
+    tmp = _atomic_target(path)
+    OpenEXR.File(dict(_HEADER), chans).write(str(tmp))
+    os.replace(tmp, path)
+
+
+def read_exr(path: str | Path) -> np.ndarray:
+    """Read an EXR written by :func:`write_exr`: (H, W) for one channel, else (H, W, C)
+    with channels in the order X, Y, Z, W (or alphabetical for other names)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found", path)
+    try:
+        f = OpenEXR.File(str(path), separate_channels=True)
+        chans = f.channels()
+    except Exception as e:  # OpenEXR raises plain RuntimeError on corrupt files
+        raise InputError(f"corrupt EXR ({e})", path) from None
+    order = ["X", "Y", "Z", "W"]
+    names = sorted(chans, key=lambda n: (order.index(n) if n in order else 9, n))
+    if len(names) == 1:
+        return np.asarray(chans[names[0]].pixels, dtype=np.float32)
+    return np.stack([np.asarray(chans[n].pixels, dtype=np.float32) for n in names], axis=-1)

@@ -1,0 +1,93 @@
+"""JSON files checked against the versioned schemas in ``schemas/``."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+from referencing import Registry, Resource
+
+from rigdata.errors import InputError
+
+__all__ = ["schema_dir", "load_schema", "schema_errors", "read_json", "write_json", "validate_or_raise"]
+
+
+def schema_dir() -> Path:
+    """The ``schemas/`` folder: ``$RIGDATA_SCHEMAS`` or the one next to the package."""
+    env = os.environ.get("RIGDATA_SCHEMAS")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "schemas"
+
+
+@lru_cache(maxsize=None)
+def _registry() -> Registry:
+    resources = []
+    for p in sorted(schema_dir().glob("*.schema.json")):
+        contents = json.loads(p.read_text())
+        res = Resource.from_contents(contents)
+        resources.append((p.name, res))
+        resources.append((contents["$id"], res))
+    return Registry().with_resources(resources)
+
+
+@lru_cache(maxsize=None)
+def load_schema(name: str) -> dict:
+    """Schema by short name, e.g. ``"capture"`` -> ``schemas/capture.schema.json``."""
+    path = schema_dir() / f"{name}.schema.json"
+    return json.loads(path.read_text())
+
+
+def schema_errors(doc: Any, name: str) -> list[str]:
+    """Every schema violation of ``doc`` as ``"<json path>: <message>"``, sorted by path."""
+    validator = jsonschema.Draft202012Validator(load_schema(name), registry=_registry())
+    errors = []
+    for err in validator.iter_errors(doc):
+        where = "/".join(str(p) for p in err.absolute_path) or "(top level)"
+        errors.append(f"{where}: {err.message}")
+    errors += [f"{where}: non-finite number ({v})" for where, v in _non_finite(doc, "")]
+    return sorted(errors)
+
+
+def _non_finite(doc: Any, where: str):
+    if isinstance(doc, float) and not math.isfinite(doc):
+        yield where or "(top level)", doc
+    elif isinstance(doc, dict):
+        for k, v in doc.items():
+            yield from _non_finite(v, f"{where}/{k}" if where else str(k))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            yield from _non_finite(v, f"{where}/{i}" if where else str(i))
+
+
+def read_json(path: str | Path) -> Any:
+    """Parse a JSON file; a missing or malformed file raises :class:`InputError` naming it."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError("file not found", path) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read: {e}", path) from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}", path) from None
+
+
+def validate_or_raise(doc: Any, name: str, path: str | Path) -> None:
+    """Raise :class:`InputError` listing every violation of schema ``name``."""
+    errs = schema_errors(doc, name)
+    if errs:
+        raise InputError(f"does not match {name}.schema.json:\n  " + "\n  ".join(errs), path)
+
+
+def write_json(path: str | Path, doc: Any) -> None:
+    """Deterministic JSON (sorted keys, 2-space indent, trailing newline), written atomically."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n")
+    os.replace(tmp, path)

@@ -1,0 +1,151 @@
+"""Camera rendering for the simulator: pinhole and thin-lens dual-pixel cameras.
+
+Thin-lens model (as in pbrt): a pixel at (x, y) (pixel-centre coordinates)
+looks along the chief ray d = K^-1 [x, y, 1]; its in-focus point is
+P_f = focus_m * d (z = focus_m). A ray through lens point L = (lx, ly, 0) of
+the aperture disc (diameter ``aperture_m``) goes from L towards P_f. A point at
+depth z is blurred into a disc of diameter ``f_px * aperture_m * |1/z - 1/focus_m|``
+pixels.
+
+Dual pixels: each pixel is split along ``split_axis``; half image ``a``
+integrates the rays through the aperture half with negative coordinate along
+that axis (camera frame), ``b`` the positive half. Each half is the mean of its
+rays times 1/2, so ``a + b`` is exactly the full-aperture (defocused) image.
+The DP disparity (shift of b relative to a along the split axis) is zero at the
+focus distance and changes sign across it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.sim.scene import Scene
+
+__all__ = ["half_aperture_samples", "render_pinhole", "render_thin_lens", "DPRender"]
+
+_CHUNK_RAYS = 2_000_000
+
+
+def half_aperture_samples(n: int, radius: float, split_axis: str) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic, well spread lens points in the two aperture halves.
+
+    Returns (n, 2) arrays ``(lx, ly)`` in metres for half ``a`` (negative along
+    ``split_axis``) and half ``b`` (its mirror image).
+    """
+    k = np.arange(n) + 0.5
+    r = radius * np.sqrt(k / n)
+    golden = (np.sqrt(5.0) - 1.0) / 2.0
+    th = np.pi * ((np.arange(n) * golden + 0.5 / n) % 1.0)
+    along = -r * np.sin(th)  # negative half along the split axis
+    across = r * np.cos(th)
+    a = np.stack([across, along], -1) if split_axis == "y" else np.stack([along, across], -1)
+    b = a.copy()
+    b[:, 1 if split_axis == "y" else 0] *= -1
+    return a, b
+
+
+def _chief_dirs(cam: PinholeCamera, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Camera-frame directions with z = 1 for pixel coordinates (N,) -> (N, 3)."""
+    return np.stack([(xs - cam.cx) / cam.fx, (ys - cam.cy) / cam.fy, np.ones_like(xs)], -1)
+
+
+def _to_world(pose: Pose, origins_c: np.ndarray, dirs_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    Rt = pose.R.T
+    o = (origins_c - pose.t) @ Rt.T
+    d = dirs_c @ Rt.T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return o, d
+
+
+def _row_chunks(height: int, width: int, rays_per_px: int):
+    rows = max(1, _CHUNK_RAYS // max(1, width * rays_per_px))
+    for r0 in range(0, height, rows):
+        yield r0, min(height, r0 + rows)
+
+
+def _depth_rows(scene: Scene, cam: PinholeCamera, pose: Pose, r0: int, r1: int) -> np.ndarray:
+    ys, xs = np.mgrid[r0:r1, 0 : cam.width]
+    d = _chief_dirs(cam, xs.ravel().astype(np.float64), ys.ravel().astype(np.float64))
+    o, dw = _to_world(pose, np.zeros_like(d), d)
+    t, _ = scene.trace(o, dw)
+    z = t / np.linalg.norm(d, axis=1)  # z-depth = range * cos = t / |d| for d with z = 1
+    z[~np.isfinite(z)] = 0.0
+    return z.reshape(r1 - r0, cam.width).astype(np.float32)
+
+
+def render_pinhole(
+    scene: Scene, cam: PinholeCamera, pose: Pose, supersample: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole render with ``supersample`` jittered rays a pixel.
+
+    Returns linear RGB (H, W, 3) float32 and z-depth (H, W) float32 metres
+    (0 where the ray escapes) at pixel centres.
+    """
+    H, W = cam.height, cam.width
+    rgb = np.empty((H, W, 3), np.float32)
+    depth = np.empty((H, W), np.float32)
+    n = supersample
+    for r0, r1 in _row_chunks(H, W, n + 1):
+        ys, xs = np.mgrid[r0:r1, 0:W]
+        npx = xs.size
+        jit = rng.uniform(-0.5, 0.5, size=(npx, n, 2))
+        px = xs.ravel()[:, None] + jit[..., 0]
+        py = ys.ravel()[:, None] + jit[..., 1]
+        d = _chief_dirs(cam, px.ravel(), py.ravel())
+        o, dw = _to_world(pose, np.zeros_like(d), d)
+        _, col = scene.trace(o, dw)
+        rgb[r0:r1] = col.reshape(r1 - r0, W, n, 3).mean(axis=2)
+        depth[r0:r1] = _depth_rows(scene, cam, pose, r0, r1)
+    return rgb, depth
+
+
+@dataclass(frozen=True)
+class DPRender:
+    """A thin-lens render: half images a, b (H, W, 3) linear RGB, z-depth (H, W) m."""
+
+    a: np.ndarray
+    b: np.ndarray
+    depth: np.ndarray
+
+    @property
+    def full(self) -> np.ndarray:
+        return self.a + self.b
+
+
+def render_thin_lens(
+    scene: Scene,
+    cam: PinholeCamera,
+    pose: Pose,
+    aperture_m: float,
+    focus_m: float,
+    samples_per_half: int,
+    split_axis: str,
+    rng: np.random.Generator,
+) -> DPRender:
+    """Thin-lens dual-pixel render (see module doc) at the camera's pixel grid."""
+    H, W = cam.height, cam.width
+    la, lb = half_aperture_samples(samples_per_half, aperture_m / 2, split_axis)
+    lens = np.concatenate([la, lb])  # (2n, 2)
+    n2 = len(lens)
+    a = np.empty((H, W, 3), np.float32)
+    b = np.empty((H, W, 3), np.float32)
+    depth = np.empty((H, W), np.float32)
+    for r0, r1 in _row_chunks(H, W, n2 + 1):
+        ys, xs = np.mgrid[r0:r1, 0:W]
+        npx = xs.size
+        jit = rng.uniform(-0.5, 0.5, size=(npx, n2, 2))
+        px = (xs.ravel()[:, None] + jit[..., 0]).ravel()
+        py = (ys.ravel()[:, None] + jit[..., 1]).ravel()
+        pf = _chief_dirs(cam, px, py) * focus_m
+        L = np.zeros((npx * n2, 3))
+        L[:, :2] = np.tile(lens, (npx, 1))
+        o, dw = _to_world(pose, L, pf - L)
+        _, col = scene.trace(o, dw)
+        col = col.reshape(r1 - r0, W, n2, 3)
+        a[r0:r1] = 0.5 * col[:, :, : samples_per_half].mean(axis=2)
+        b[r0:r1] = 0.5 * col[:, :, samples_per_half:].mean(axis=2)
+        depth[r0:r1] = _depth_rows(scene, cam, pose, r0, r1)
+    return DPRender(a, b, depth)

@@ -1,0 +1,108 @@
+"""Procedural, tileable textures for the rig simulator (pure numpy).
+
+All tiles are periodic (they wrap seamlessly), so a surface can repeat a
+tile by using texture coordinates beyond 1. Tiles are linear RGB in [0, 1].
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+import numpy as np
+
+__all__ = ["TextureKind", "make_tile", "make_atlas", "sample_atlas"]
+
+
+class TextureKind(StrEnum):
+    NOISE = "noise"  # fractal 1/f noise: well textured
+    CHECKER = "checker"  # repeated texture
+    DOTS = "dots"  # repeated texture
+    HSTRIPES = "hstripes"  # lines parallel to the texture's u axis (aperture problem)
+    VSTRIPES = "vstripes"  # lines parallel to the texture's v axis
+    FLAT = "flat"  # textureless
+
+
+def _fractal_noise(rng: np.random.Generator, size: int, beta: float) -> np.ndarray:
+    """Periodic 1/f^beta noise (size, size) normalised to [0, 1]."""
+    white = rng.standard_normal((size, size))
+    fy = np.fft.fftfreq(size)[:, None]
+    fx = np.fft.rfftfreq(size)[None, :]
+    f = np.sqrt(fx**2 + fy**2)
+    f[0, 0] = 1.0
+    spec = np.fft.rfft2(white) / f**beta
+    spec[0, 0] = 0.0
+    n = np.fft.irfft2(spec, s=(size, size))
+    n -= n.min()
+    return n / max(n.max(), 1e-12)
+
+
+def _colors(rng: np.random.Generator, n: int) -> np.ndarray:
+    """n random, fairly saturated linear RGB colours (n, 3)."""
+    return rng.uniform(0.08, 0.9, size=(n, 3))
+
+
+def make_tile(kind: TextureKind, size: int, rng: np.random.Generator) -> np.ndarray:
+    """One tileable texture (size, size, 3) float32, linear RGB in [0, 1]."""
+    c0, c1 = _colors(rng, 2)
+    yy, xx = np.mgrid[0:size, 0:size]
+    if kind == TextureKind.NOISE:
+        m = _fractal_noise(rng, size, beta=rng.uniform(0.8, 1.2))
+        m = np.clip((m - m.mean()) * 2.5 + 0.5, 0, 1)  # contrast stretch
+        m2 = _fractal_noise(rng, size, beta=1.5)
+        tile = c0 * m[..., None] + c1 * (1 - m[..., None])
+        tile *= (0.6 + 0.8 * m2)[..., None]
+    elif kind == TextureKind.CHECKER:
+        cells = int(rng.choice([4, 8, 16]))
+        c = size // cells
+        m = ((xx // c + yy // c) % 2).astype(np.float64)
+        tile = c0 * m[..., None] + c1 * (1 - m[..., None])
+    elif kind == TextureKind.DOTS:
+        cells = int(rng.choice([8, 16]))
+        c = size / cells
+        dx = (xx % c) - c / 2 + 0.5
+        dy = (yy % c) - c / 2 + 0.5
+        m = (dx**2 + dy**2 < (0.3 * c) ** 2).astype(np.float64)
+        tile = c0 * m[..., None] + c1 * (1 - m[..., None])
+    elif kind in (TextureKind.HSTRIPES, TextureKind.VSTRIPES):
+        periods = int(rng.choice([8, 16, 32]))
+        coord = yy if kind == TextureKind.HSTRIPES else xx
+        m = 0.5 + 0.5 * np.sin(2 * np.pi * periods * coord / size)
+        tile = c0 * m[..., None] + c1 * (1 - m[..., None])
+    elif kind == TextureKind.FLAT:
+        tile = np.broadcast_to(c0, (size, size, 3)).copy()
+    else:  # pragma: no cover - StrEnum is closed
+        raise ValueError(kind)
+    return np.clip(tile, 0.0, 1.0).astype(np.float32)
+
+
+def make_atlas(kinds: list[TextureKind], size: int, rng: np.random.Generator) -> np.ndarray:
+    """Stack of tiles (K, size, size, 3) float32; ``size`` must be a power of two."""
+    if size & (size - 1):
+        raise ValueError(f"texture size must be a power of two, got {size}")
+    return np.stack([make_tile(k, size, rng) for k in kinds])
+
+
+def sample_atlas(atlas: np.ndarray, tile: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear, wrapping lookup.
+
+    atlas (K, T, T, 3); tile (N,) int tile index; uv (N, 2) texture coordinates
+    in tile units (1.0 = one tile; values wrap). Returns (N, 3) float32.
+    """
+    K, T = atlas.shape[0], atlas.shape[1]
+    flat = atlas.reshape(K * T * T, 3)
+    x = uv[:, 0].astype(np.float32) * T - 0.5
+    y = uv[:, 1].astype(np.float32) * T - 0.5
+    x0 = np.floor(x)
+    y0 = np.floor(y)
+    fx = (x - x0)[:, None]
+    fy = (y - y0)[:, None]
+    x0 = x0.astype(np.int64) & (T - 1)
+    y0 = y0.astype(np.int64) & (T - 1)
+    x1 = (x0 + 1) & (T - 1)
+    y1 = (y0 + 1) & (T - 1)
+    base = tile.astype(np.int64) * (T * T)
+    r0 = base + y0 * T
+    r1 = base + y1 * T
+    top = flat[r0 + x0] * (1 - fx) + flat[r0 + x1] * fx
+    bot = flat[r1 + x0] * (1 - fx) + flat[r1 + x1] * fx
+    return top * (1 - fy) + bot * fy
