@@ -63,8 +63,8 @@ class SimConfig:
     tele_ratio: float = 2.0
     aperture_mm: tuple[float, float] = (2.2, 3.2)  # lens aperture diameter range
     focus_m: tuple[float, float] = (0.6, 3.0)  # focus distance range (log-uniform)
-    read_noise: float = 0.002  # std of additive noise, linear [0, 1] units
-    shot_noise: float = 0.0015  # variance per unit signal
+    read_noise: float = 0.0015  # std of additive noise, linear [0, 1] units
+    shot_noise: float = 0.0004  # variance per unit signal
 
     @property
     def dp_offset(self) -> tuple[float, float]:

@@ -1,0 +1,104 @@
+"""The ``rigdata`` command line. Thin wrappers: every command calls a stage's ``run``."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from rigdata import __version__
+from rigdata.errors import RigdataError
+
+log = logging.getLogger("rigdata")
+
+
+class _Group(click.Group):
+    """Turns rigdata errors into a clear message and exit code, never a traceback."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except RigdataError as e:
+            click.echo(f"error: {e}", err=True)
+            sys.exit(e.exit_code)
+        except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException, SystemExit):
+            raise
+        except KeyboardInterrupt:
+            click.echo("interrupted", err=True)
+            sys.exit(130)
+        except Exception as e:  # a bug, not bad input: still no traceback unless asked
+            if ctx.obj and ctx.obj.get("debug"):
+                raise
+            click.echo(f"internal error: {type(e).__name__}: {e} (rerun with --debug for a traceback)", err=True)
+            sys.exit(1)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="rigdata")
+@click.option("-v", "--verbose", count=True, help="More logging (-v info, -vv debug).")
+@click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
+@click.option("--debug", is_flag=True, help="Show tracebacks of internal errors.")
+@click.pass_context
+def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
+    """rigdata: ground-truth depth datasets from five-phone rig captures (the Du²Net pipeline).
+
+    \b
+    Stages:  simulate -> validate -> sfm -> build-gt -> rectify -> occlusion-mask -> pack
+    Conventions: OpenCV camera frame (x right, y down, z forward), poses cam_from_world,
+    metres, quaternions (w, x, y, z), pixel centres at integer coordinates, z-depth.
+    """
+    level = logging.WARNING if quiet else (logging.INFO if verbose <= 1 else logging.DEBUG)
+    if verbose == 0 and not quiet:
+        level = logging.INFO
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    ctx.obj = {"debug": debug, "progress": not quiet and sys.stderr.isatty()}
+
+
+@main.command()
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--count", "-n", default=1, show_default=True, type=click.IntRange(1), help="Captures to render.")
+@click.option("--seed", "-s", default=0, show_default=True, type=int, help="Base seed; capture i uses (seed, i).")
+@click.option("--preset", "-p", default="small", show_default=True, type=click.Choice(["paper", "small", "tiny"]),
+              help="paper: 1344x1008 views, 1250x1000 DP (W x H); small: 448x336; tiny: 160x120.")
+@click.pass_obj
+def simulate(obj, out: Path, count: int, seed: int, preset: str) -> None:
+    """Render synthetic rig captures with exact truth into OUT/<capture_id>/.
+
+    Each capture is a directory exactly as a rig writes it (capture.json, images/, dp/) plus
+    truth/ (per-view z-depth EXR, calibration.json, optics.json, preview.png) that no
+    pipeline stage reads. The same seed gives byte-identical output.
+    """
+    from rigdata.sim import simulate as sim
+
+    for p in sim.run(out, count=count, seed=seed, preset=preset, progress=obj["progress"]):
+        click.echo(str(p))
+
+
+@main.command()
+@click.argument("captures", nargs=-1, required=True, type=click.Path(path_type=Path))
+def validate(captures: tuple[Path, ...]) -> None:
+    """Check CAPTURE directories against the capture contract (schemas/capture.schema.json).
+
+    Lists every problem (the file and what is wrong). Exit 0 when all are valid, 2 otherwise.
+    """
+    from rigdata.stages import validate as stage
+
+    bad = 0
+    for c in captures:
+        rep = stage.run(c)
+        for p in rep.problems:
+            click.echo(str(p), err=True)
+        if rep.ok:
+            n = len(rep.capture.views)
+            click.echo(f"ok: {c} ({rep.capture.capture_id}, {n} views)")
+        else:
+            bad += 1
+            click.echo(f"invalid: {c} ({len(rep.errors) or 1} problem(s))", err=True)
+    if bad:
+        sys.exit(2)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,223 @@
+"""Capture directories: the manifest (``capture.json``) and its files.
+
+See ``schemas/capture.schema.json`` for the manifest. :func:`load_capture`
+gives a typed :class:`Capture`; :func:`check_capture` lists every problem of a
+capture directory (used by ``rigdata validate`` and by every stage before it
+starts).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rigdata.errors import InputError
+from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.io.images import read_png
+from rigdata.io.jsonio import read_json, schema_errors
+
+__all__ = ["DualPixel", "View", "Capture", "Problem", "load_capture", "check_capture", "MANIFEST"]
+
+MANIFEST = "capture.json"
+
+
+@dataclass(frozen=True)
+class DualPixel:
+    """Dual-pixel half images of a wide view on their own grid.
+
+    ``image_xy = scale * dp_xy + offset`` maps DP pixel-centre coordinates to
+    the wide image's pixel-centre coordinates.
+    """
+
+    a: Path
+    b: Path
+    split_axis: str
+    width: int
+    height: int
+    scale: tuple[float, float]
+    offset: tuple[float, float]
+
+    def to_image(self, xy: np.ndarray) -> np.ndarray:
+        """DP coords (..., 2) -> wide image coords (..., 2)."""
+        return xy * np.asarray(self.scale) + np.asarray(self.offset)
+
+    def from_image(self, xy: np.ndarray) -> np.ndarray:
+        """Wide image coords (..., 2) -> DP coords (..., 2)."""
+        return (xy - np.asarray(self.offset)) / np.asarray(self.scale)
+
+
+@dataclass(frozen=True)
+class View:
+    id: str
+    phone: str
+    camera: str  # "wide" | "tele"
+    image: Path
+    width: int
+    height: int
+    bit_depth: int | None = None
+    dual_pixel: DualPixel | None = None
+    prior: PinholeCamera | None = None
+
+
+@dataclass(frozen=True)
+class Capture:
+    root: Path
+    capture_id: str
+    views: tuple[View, ...]
+    center_phone: str
+    cam_from_rig: dict[str, dict[str, Pose]] = field(default_factory=dict)
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / MANIFEST
+
+    def view(self, view_id: str) -> View:
+        for v in self.views:
+            if v.id == view_id:
+                return v
+        raise KeyError(view_id)
+
+    def phone_view(self, phone: str, role: str) -> View | None:
+        return next((v for v in self.views if v.phone == phone and v.camera == role), None)
+
+    @property
+    def view_ids(self) -> list[str]:
+        return [v.id for v in self.views]
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One thing wrong with a capture: the file and what is wrong."""
+
+    path: str
+    message: str
+    severity: str = "error"  # "error" | "warning"
+
+    def __str__(self) -> str:
+        return f"{self.severity}: {self.path}: {self.message}"
+
+
+def _parse(root: Path, doc: dict) -> Capture:
+    views = []
+    for v in doc["views"]:
+        dp = None
+        if "dual_pixel" in v:
+            d = v["dual_pixel"]
+            dp = DualPixel(
+                a=root / d["a"], b=root / d["b"], split_axis=d["split_axis"], width=d["width"], height=d["height"],
+                scale=tuple(d["to_image"]["scale"]), offset=tuple(d["to_image"]["offset"]),
+            )
+        prior = PinholeCamera.from_json(v["prior_intrinsics"]) if "prior_intrinsics" in v else None
+        views.append(View(v["id"], v["phone"], v["camera"], root / v["image"], v["width"], v["height"],
+                          v.get("bit_depth"), dp, prior))
+    cfr = {
+        p["id"]: {role: Pose.from_json(pose) for role, pose in p.get("cam_from_rig", {}).items()}
+        for p in doc["rig"]["phones"]
+    }
+    return Capture(root, doc["capture_id"], tuple(views), doc["rig"]["center_phone"], cfr, doc.get("metadata", {}))
+
+
+def _structure_problems(root: Path, doc: dict) -> list[Problem]:
+    """Cross-field checks the schema cannot express."""
+    m = str(root / MANIFEST)
+    out: list[Problem] = []
+    ids = [v["id"] for v in doc["views"]]
+    for dup in sorted({i for i in ids if ids.count(i) > 1}):
+        out.append(Problem(m, f"view id {dup!r} is listed more than once"))
+    phones = [p["id"] for p in doc["rig"]["phones"]]
+    for v in doc["views"]:
+        if v["phone"] not in phones:
+            out.append(Problem(m, f"view {v['id']!r} names phone {v['phone']!r}, which rig.phones does not list"))
+        pr = v.get("prior_intrinsics")
+        if pr and (pr["width"], pr["height"]) != (v["width"], v["height"]):
+            out.append(Problem(m, f"view {v['id']!r}: prior_intrinsics are for {pr['width']}x{pr['height']}, "
+                                  f"the image is {v['width']}x{v['height']}"))
+        if pr and pr["params"][0] <= 0:
+            out.append(Problem(m, f"view {v['id']!r}: prior focal length must be positive"))
+        if "dual_pixel" in v:
+            d = v["dual_pixel"]
+            if v["camera"] != "wide":
+                out.append(Problem(m, f"view {v['id']!r}: dual pixels are declared on a {v['camera']} camera", "warning"))
+            sx, sy = d["to_image"]["scale"]
+            ox, oy = d["to_image"]["offset"]
+            if sx <= 0 or sy <= 0:
+                out.append(Problem(m, f"view {v['id']!r}: dual_pixel.to_image.scale must be positive"))
+            else:
+                x1, y1 = sx * (d["width"] - 1) + ox, sy * (d["height"] - 1) + oy
+                if ox < -0.5 or oy < -0.5 or x1 > v["width"] - 0.5 or y1 > v["height"] - 0.5:
+                    out.append(Problem(m, f"view {v['id']!r}: the dual-pixel grid maps outside the "
+                                          f"{v['width']}x{v['height']} image ({ox:.1f},{oy:.1f})..({x1:.1f},{y1:.1f})"))
+    if doc["rig"]["center_phone"] not in phones:
+        out.append(Problem(m, f"rig.center_phone {doc['rig']['center_phone']!r} is not in rig.phones"))
+    else:
+        roles = {v["camera"] for v in doc["views"] if v["phone"] == doc["rig"]["center_phone"]}
+        if roles != {"wide", "tele"}:
+            out.append(Problem(m, "the centre phone lacks a wide and a tele view: `rigdata rectify` will not run", "warning"))
+    for p in doc["rig"]["phones"]:
+        for role, pose in p.get("cam_from_rig", {}).items():
+            n = float(np.linalg.norm(pose["rotation"]))
+            if abs(n - 1) > 1e-3:
+                out.append(Problem(m, f"rig phone {p['id']!r} cam_from_rig.{role}: rotation quaternion has norm {n:.4f}, not 1"))
+    return out
+
+
+def _file_problems(cap: Capture) -> list[Problem]:
+    out: list[Problem] = []
+
+    def check_png(path: Path, w: int, h: int, what: str, bits: int | None, gray: bool | None):
+        try:
+            img = read_png(path)
+        except InputError as e:
+            out.append(Problem(str(path), str(e).removeprefix(f"{path}: ")))
+            return
+        if (img.shape[1], img.shape[0]) != (w, h):
+            out.append(Problem(str(path), f"{what} is {img.shape[1]}x{img.shape[0]}, the manifest says {w}x{h}"))
+        if bits is not None and img.dtype != (np.uint16 if bits == 16 else np.uint8):
+            out.append(Problem(str(path), f"{what} is {8 * img.itemsize}-bit, the manifest says {bits}-bit"))
+        if gray is True and img.ndim != 2:
+            out.append(Problem(str(path), f"{what} must be single-channel"))
+        if gray is False and img.ndim != 3:
+            out.append(Problem(str(path), f"{what} must be RGB"))
+
+    for v in cap.views:
+        check_png(v.image, v.width, v.height, f"image of view {v.id}", v.bit_depth, False)
+        if v.dual_pixel:
+            dp = v.dual_pixel
+            for half, p in (("a", dp.a), ("b", dp.b)):
+                if not p.is_file():
+                    out.append(Problem(str(p), f"dual-pixel half {half} of view {v.id} is declared but missing"))
+                else:
+                    check_png(p, dp.width, dp.height, f"dual-pixel half {half} of view {v.id}", 16, True)
+    return out
+
+
+def check_capture(root: str | Path, check_files: bool = True) -> tuple[Capture | None, list[Problem]]:
+    """Every problem of a capture directory; the parsed capture when the manifest is usable."""
+    root = Path(root)
+    mpath = root / MANIFEST
+    if not root.is_dir():
+        return None, [Problem(str(root), "not a directory")]
+    try:
+        doc = read_json(mpath)
+    except InputError as e:
+        return None, [Problem(str(mpath), str(e).removeprefix(f"{mpath}: "))]
+    errs = schema_errors(doc, "capture")
+    if errs:
+        return None, [Problem(str(mpath), f"schema: {e}") for e in errs]
+    problems = _structure_problems(root, doc)
+    cap = _parse(root, doc)
+    if check_files:
+        problems += _file_problems(cap)
+    return cap, problems
+
+
+def load_capture(root: str | Path, check_files: bool = True) -> Capture:
+    """Parse and check a capture; raise :class:`InputError` listing every error."""
+    cap, problems = check_capture(root, check_files)
+    errors = [p for p in problems if p.severity == "error"]
+    if errors or cap is None:
+        raise InputError("invalid capture:\n  " + "\n  ".join(str(p) for p in errors), Path(root))
+    return cap

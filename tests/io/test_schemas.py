@@ -1,0 +1,42 @@
+"""schemas/examples/{valid,invalid}: each valid example passes, each invalid one fails."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from rigdata.io.jsonio import schema_dir, schema_errors
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "schemas" / "examples"
+SCHEMAS = ["capture", "calibration", "stage-record"]
+
+
+def _schema_of(path: Path) -> str:
+    return next(s for s in sorted(SCHEMAS, key=len, reverse=True) if path.name.startswith(s + "-"))
+
+
+@pytest.mark.parametrize("path", sorted((EXAMPLES / "valid").glob("*.json")), ids=lambda p: p.name)
+def test_valid_examples(path):
+    assert schema_errors(json.loads(path.read_text()), _schema_of(path)) == []
+
+
+@pytest.mark.parametrize("path", sorted((EXAMPLES / "invalid").glob("*.json")), ids=lambda p: p.name)
+def test_invalid_examples(path):
+    assert schema_errors(json.loads(path.read_text()), _schema_of(path)), f"{path.name} should be rejected"
+
+
+def test_every_schema_has_examples_and_a_version():
+    for s in SCHEMAS:
+        doc = json.loads((schema_dir() / f"{s}.schema.json").read_text())
+        assert doc["$schema"].endswith("2020-12/schema")
+        assert doc["properties"]["schema_version"] == {"const": "1.0"}
+        assert list((EXAMPLES / "valid").glob(f"{s}-*.json")), s
+        assert list((EXAMPLES / "invalid").glob(f"{s}-*.json")), s
+
+
+def test_errors_name_the_place():
+    doc = json.loads((EXAMPLES / "invalid" / "capture-bad-camera-role.json").read_text())
+    errs = schema_errors(doc, "capture")
+    assert any(e.startswith("views/0/camera:") for e in errs)
