@@ -100,5 +100,57 @@ def validate(captures: tuple[Path, ...]) -> None:
         sys.exit(2)
 
 
+_pipeline_opt = click.option(
+    "--pipeline", type=click.Path(dir_okay=False, path_type=Path), default=None,
+    help="Pipeline TOML (e.g. pipelines/du2net.toml); defaults in code otherwise.")
+_set_opt = click.option("--set", "overrides", multiple=True, metavar="STAGE.KEY=VALUE",
+                        help="Override a pipeline value, e.g. --set sfm.attempts=2 (repeatable).")
+
+
+@main.command()
+@click.argument("capture", type=click.Path(path_type=Path))
+@click.option("-o", "--out", "work", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Work directory; results go to WORK/sfm/.")
+@click.option("--calibration", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="A calibration file (schemas/calibration.schema.json) of a rig calibrated beforehand: skips SfM.")
+@click.option("--force", is_flag=True, help="Redo even if WORK/sfm matches config and inputs.")
+@_pipeline_opt
+@_set_opt
+def sfm(capture: Path, work: Path, calibration: Path | None, force: bool, pipeline, overrides) -> None:
+    """Metric rig poses and intrinsics for CAPTURE with pycolmap (SIFT, exhaustive matching,
+    incremental mapping with each phone as a two-sensor rig).
+
+    Writes WORK/sfm/: model/ (COLMAP), calibration.json, preview.png, stage.json. Exit 2 when SfM
+    registers too few views, falls apart or finds degenerate poses; nothing is written then.
+    """
+    from rigdata import config
+    from rigdata.stages import sfm as stage
+
+    cfg = config.build(pipeline, overrides)["sfm"]
+    r = stage.run(cfg, capture, work, calibration=calibration, force=force)
+    st = r.stats
+    err = st.get("mean_reprojection_error_px")
+    click.echo(f"sfm: {st.get('registered_views')}/{st.get('views')} views registered"
+               + (f", mean reprojection error {err:.3f} px, {st.get('num_tracks')} tracks" if err is not None else "")
+               + (" (reused)" if r.reused else ""))
+    click.echo(str(r.calibration))
+
+
+@main.command()
+@click.argument("work", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--truth", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="The simulated capture's truth/ folder.")
+def audit(work: Path, truth: Path) -> None:
+    """Compare every finished stage in WORK with the simulator's exact truth.
+
+    Prints one table and writes WORK/audit.json.
+    """
+    from rigdata.stages import audit as stage
+
+    rep = stage.run(work, truth)
+    click.echo(stage.format_table(rep))
+    click.echo(f"written: {work / 'audit.json'}")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

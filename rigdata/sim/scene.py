@@ -213,7 +213,17 @@ def random_scene(rng: np.random.Generator, tile_size: int, half_fov: float, n_ob
     w = 3.0 * z_bg
     objs.append(quad([-w / 2, -w / 2, z_bg], [w, 0, 0], [0, w, 0], texel_m=z_bg * 0.25, tile=noise_tiles[0], name="background"))
     y_ground = float(rng.uniform(1.2, 2.0))
-    objs.append(quad([-60, y_ground, 0.3], [120, 0, 0], [0, 0, z_bg - 0.5], texel_m=1.5, tile=noise_tiles[1], name="ground"))
+    objs.append(quad([-60, y_ground, 0.3], [120, 0, 0], [0, 0, z_bg - 0.5], texel_m=4.0, tile=noise_tiles[1], name="ground"))
+    # a textured mid-distance wall covering one side of the view (a building, a hedge),
+    # leaving the far background visible on the other: gives SfM parallax at all ranges
+    z_mid = float(rng.uniform(4.0, 10.0))
+    side = float(rng.choice([-1.0, 1.0]))
+    x_edge = side * np.tan(half_fov) * z_mid * rng.uniform(-0.1, 0.3)
+    span = 3 * z_mid
+    x0 = x_edge if side < 0 else x_edge - span
+    x0, x1 = (x_edge - span, x_edge) if side < 0 else (x_edge, x_edge + span)
+    objs.append(quad([x0, -span / 2, z_mid], [x1 - x0, 0, 0], [0, span / 2 + y_ground, 0], texel_m=z_mid * 0.3,
+                     tile=noise_tiles[2], name="mid_wall"))
 
     # a near object (0.3 - 0.5 m) in the centre phone's view
     zn = float(rng.uniform(0.3, 0.45))
@@ -226,7 +236,7 @@ def random_scene(rng: np.random.Generator, tile_size: int, half_fov: float, n_ob
         z = float(np.exp(rng.uniform(np.log(0.7), np.log(20.0))))
         p = _in_view(rng, z, half_fov)
         s = z * rng.uniform(0.08, 0.3)
-        tile = specials[i % len(specials)] if i < len(specials) else int(rng.choice(noise_tiles))
+        tile = specials[i] if i < len(specials) else int(rng.choice(noise_tiles))
         if rng.uniform() < 0.65:
             size = s * rng.uniform(0.5, 1.5, size=3)
             objs.append(box(p, size, rng.uniform(-0.7, 0.7), texel_m=s * 1.2, tile=tile, name=f"box{i}"))

@@ -65,6 +65,8 @@ class SimConfig:
     focus_m: tuple[float, float] = (0.6, 3.0)  # focus distance range (log-uniform)
     read_noise: float = 0.0015  # std of additive noise, linear [0, 1] units
     shot_noise: float = 0.0004  # variance per unit signal
+    prior_focal_sigma: float = 0.002  # relative error of the manifest's prior focal lengths
+    prior_pp_sigma: float = 0.001  # error of the prior principal point, fraction of the width
 
     @property
     def dp_offset(self) -> tuple[float, float]:
@@ -166,12 +168,13 @@ def simulate_capture(out: Path, capture_id: str, cfg: SimConfig, seed: int, pres
         write_png(tmp / view["image"], img)
         write_exr(tmp / f"truth/depth/{rc.view_id}.exr", depth)
         images[rc.view_id], depths[rc.view_id] = img, depth
-        # prior intrinsics as a rig's factory data would give them: nominal focal
-        # length within ~1%, principal point at the image centre
-        f_prior = rc.cam.fx * (1 + rng_optics.normal(0, 0.007))
+        # prior intrinsics as a per-unit factory calibration gives them: focal length
+        # within ~0.2 %, principal point within ~0.1 % of the width
+        f_prior = rc.cam.fx * (1 + rng_optics.normal(0, cfg.prior_focal_sigma))
+        pp_sigma = cfg.prior_pp_sigma * cfg.width
         view["prior_intrinsics"] = {
             "model": "PINHOLE", "width": cfg.width, "height": cfg.height,
-            "params": [f_prior, f_prior, (cfg.width - 1) / 2, (cfg.height - 1) / 2],
+            "params": [f_prior, f_prior, rc.cam.cx + rng_optics.normal(0, pp_sigma), rc.cam.cy + rng_optics.normal(0, pp_sigma)],
         }
         views_json.append(view)
         optics["views"][rc.view_id] = vopt

@@ -1,0 +1,125 @@
+"""Pipeline configuration: defaults in code -> pipeline TOML -> ``--set`` overrides.
+
+A pipeline file (``pipelines/*.toml``) has one table per stage (``[sfm]``,
+``[mvs]``, ...) whose keys are the fields of that stage's frozen config
+dataclass. Unknown stages or keys, and values of the wrong type, are errors
+that name the file and key. The resolved configuration is stored in each
+stage's ``stage.json`` and compared before a result is reused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from pathlib import Path
+from typing import Any
+
+from rigdata.errors import InputError
+
+__all__ = ["stage_configs", "load_pipeline", "parse_overrides", "build"]
+
+
+def stage_configs() -> dict[str, type]:
+    """Stage name -> config dataclass, for every stage a pipeline can configure."""
+    from rigdata.stages.sfm import SfmConfig
+
+    out: dict[str, type] = {"sfm": SfmConfig}
+    try:
+        from rigdata.stages.mvs import MvsConfig
+
+        out["mvs"] = MvsConfig
+    except ImportError:  # pragma: no cover - stage not built yet
+        pass
+    try:
+        from rigdata.stages.confidence import ConfidenceConfig
+
+        out["confidence"] = ConfidenceConfig
+    except ImportError:  # pragma: no cover
+        pass
+    return out
+
+
+def load_pipeline(path: str | Path | None) -> dict[str, dict]:
+    if path is None:
+        return {}
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("pipeline file not found", path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(f"invalid TOML: {e}", path) from None
+    doc.pop("pipeline", None)  # [pipeline] holds name/description only
+    return doc
+
+
+def _coerce(value: Any, typ: Any, where: str) -> Any:
+    origin = typing.get_origin(typ)
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+    elif typ is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, str):
+            try:
+                return int(value)
+            except ValueError:
+                pass
+    elif typ is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                pass
+    elif typ is str or (isinstance(typ, type) and issubclass(typ, str)):
+        if isinstance(value, str):
+            try:
+                return typ(value)
+            except ValueError:
+                choices = ", ".join(getattr(typ, "__members__", {}).values()) if hasattr(typ, "__members__") else ""
+                raise InputError(f"{where}: {value!r} is not one of {choices}") from None
+    elif origin is tuple:
+        if isinstance(value, str):
+            value = [v.strip() for v in value.strip("()[]").split(",")]
+        args = typing.get_args(typ)
+        if isinstance(value, (list, tuple)) and len(value) == len(args):
+            return tuple(_coerce(v, a, where) for v, a in zip(value, args))
+    raise InputError(f"{where}: {value!r} is not a valid {getattr(typ, '__name__', typ)}")
+
+
+def parse_overrides(items: tuple[str, ...] | list[str]) -> dict[str, dict]:
+    """``["mvs.num_planes=64", ...]`` -> ``{"mvs": {"num_planes": "64"}}`` (strings; typed later)."""
+    out: dict[str, dict] = {}
+    for it in items:
+        if "=" not in it or "." not in it.split("=", 1)[0]:
+            raise InputError(f"--set {it!r}: expected STAGE.KEY=VALUE, e.g. mvs.num_planes=64")
+        key, value = it.split("=", 1)
+        stage, field = key.split(".", 1)
+        out.setdefault(stage.strip(), {})[field.strip()] = value.strip()
+    return out
+
+
+def build(pipeline: str | Path | None = None, overrides: tuple[str, ...] | list[str] = ()) -> dict[str, Any]:
+    """Resolved config objects ``{stage: Config}`` for every known stage."""
+    classes = stage_configs()
+    layers = [(str(pipeline), load_pipeline(pipeline)), ("--set", parse_overrides(overrides))]
+    values: dict[str, dict] = {s: {} for s in classes}
+    for src, layer in layers:
+        for stage, table in layer.items():
+            if stage not in classes:
+                raise InputError(f"{src}: unknown stage [{stage}] (known: {', '.join(classes)})")
+            if not isinstance(table, dict):
+                raise InputError(f"{src}: [{stage}] must be a table")
+            fields = {f.name: f for f in dataclasses.fields(classes[stage])}
+            hints = typing.get_type_hints(classes[stage])
+            for k, v in table.items():
+                if k not in fields:
+                    raise InputError(f"{src}: unknown key {stage}.{k} (known: {', '.join(fields)})")
+                values[stage][k] = _coerce(v, hints[k], f"{src}: {stage}.{k}")
+    return {s: classes[s](**values[s]) for s in classes}
