@@ -63,9 +63,9 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle of a rotation matrix (3, 3), degrees, in ``[0, 180]``."""
-    c = (np.trace(R) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    """Angle of a rotation matrix (3, 3), degrees, in ``[0, 180]`` (accurate near 0, unlike arccos)."""
+    q = rotmat_to_quat(R)
+    return float(np.degrees(2.0 * np.arctan2(np.linalg.norm(q[1:]), abs(q[0]))))
 
 
 def look_at_rotation(forward: np.ndarray, up_hint: np.ndarray = np.array([0.0, -1.0, 0.0])) -> np.ndarray:

@@ -1,0 +1,154 @@
+"""SfM: accuracy on a simulated capture, the --calibration path, clear failures, the audit."""
+
+from __future__ import annotations
+
+import copy
+import json
+import shutil
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from rigdata.cli import main
+from rigdata.errors import InputError, StageError
+from rigdata.geometry.camera import Pose, quat_to_rotmat
+from rigdata.io.images import read_png, write_png
+from rigdata.io.jsonio import read_json, schema_errors
+from rigdata.sim import simulate as sim
+from rigdata.stages import audit, sfm
+
+
+@pytest.fixture(scope="module")
+def sfm_capture(tmp_path_factory):
+    """A `small` capture (seed 2) and its SfM work folder."""
+    out = tmp_path_factory.mktemp("sfm")
+    cap = sim.run(out / "caps", count=1, seed=2, preset="small", progress=False)[0]
+    res = sfm.run(sfm.SfmConfig(), cap, out / "work")
+    return cap, res
+
+
+def test_sfm_small_capture_is_accurate(sfm_capture):
+    cap, res = sfm_capture
+    doc = read_json(res.calibration)
+    assert schema_errors(doc, "calibration") == []
+    assert res.stats["registered_views"] == 10 and res.stats["metric"]
+    assert res.stats["mean_reprojection_error_px"] < 1.0
+    assert res.stats["num_tracks"] > 300
+    rep = audit.run(res.work, cap / "truth")
+    s = rep.sections["sfm"]["summary"]
+    # small (448x336) images: looser than the paper-preset targets (0.1 deg, 2 mm, 0.5 %),
+    # which `pytest -m slow` checks on paper captures
+    assert s["max_rotation_deg"] < 0.3, s
+    assert s["max_centre_mm"] < 15, s
+    assert s["max_abs_focal_pct"] < 0.5, s
+    assert (res.work / "sfm/preview.png").is_file() and (res.work / "audit.json").is_file()
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(res.model_dir))
+    assert rec.num_reg_images() == 10 and rec.num_points3D() == res.stats["num_tracks"]
+
+
+def test_sfm_rerun_is_skipped(sfm_capture):
+    cap, res = sfm_capture
+    again = sfm.run(sfm.SfmConfig(), cap, res.work)
+    assert again.reused
+
+
+def test_calibration_path(tiny_capture, tmp_path):
+    r = CliRunner().invoke(main, ["-q", "sfm", str(tiny_capture), "-o", str(tmp_path / "w"),
+                                  "--calibration", str(tiny_capture / "truth/calibration.json")])
+    assert r.exit_code == 0, r.output
+    rep = audit.run(tmp_path / "w", tiny_capture / "truth")
+    s = rep.sections["sfm"]["summary"]
+    assert s["max_rotation_deg"] < 1e-6 and s["max_centre_mm"] < 1e-6 and s["max_abs_focal_pct"] < 1e-9
+    rec = read_json(tmp_path / "w/sfm/stage.json")
+    assert rec["stats"]["source"] == "given calibration"
+    import pycolmap
+
+    assert pycolmap.Reconstruction(str(tmp_path / "w/sfm/model")).num_images() == 10
+
+
+def test_bad_calibration_file_is_rejected(tiny_capture, tmp_path):
+    doc = read_json(tiny_capture / "truth/calibration.json")
+    bad = copy.deepcopy(doc)
+    bad["views"]["p1_tele"]["cam_from_world"]["translation"][2] = float("nan")
+    (tmp_path / "nan.json").write_text(json.dumps(bad))
+    with pytest.raises(InputError, match="non-finite"):
+        sfm.run(sfm.SfmConfig(), tiny_capture, tmp_path / "w", calibration=tmp_path / "nan.json")
+    partial = copy.deepcopy(doc)
+    del partial["views"]["p3_wide"]
+    (tmp_path / "partial.json").write_text(json.dumps(partial))
+    r = CliRunner().invoke(main, ["-q", "sfm", str(tiny_capture), "-o", str(tmp_path / "w"),
+                                  "--calibration", str(tmp_path / "partial.json")])
+    assert r.exit_code == 2 and "p3_wide" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "w/sfm").exists()
+
+
+def test_textureless_capture_fails_clearly(tiny_copy, tmp_path):
+    for p in (tiny_copy / "images").glob("*.png"):
+        img = read_png(p)
+        write_png(p, np.full_like(img, 128))
+    r = CliRunner().invoke(main, ["-q", "sfm", str(tiny_copy), "-o", str(tmp_path / "w")])
+    assert r.exit_code == 2, r.output
+    assert "SfM failed" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "w/sfm").exists()
+    assert not list((tmp_path / "w").glob(".sfm*"))
+
+
+def test_shuffled_manifest_fails_naming_views(sfm_capture, tmp_path):
+    cap, _ = sfm_capture
+    bad = tmp_path / cap.name
+    shutil.copytree(cap, bad)
+    m = json.loads((bad / "capture.json").read_text())
+    ims = {v["id"]: v for v in m["views"]}
+    ims["p0_wide"]["image"], ims["p4_tele"]["image"] = ims["p4_tele"]["image"], ims["p0_wide"]["image"]
+    ims["p1_wide"]["image"], ims["p3_tele"]["image"] = ims["p3_tele"]["image"], ims["p1_wide"]["image"]
+    (bad / "capture.json").write_text(json.dumps(m))
+    with pytest.raises(StageError) as ei:
+        sfm.run(sfm.SfmConfig(attempts=2), bad, tmp_path / "w")
+    msg = str(ei.value)
+    assert any(v in msg for v in ("p0_wide", "p4_tele", "p1_wide", "p3_tele", "degenerate")), msg
+    assert not (tmp_path / "w/sfm").exists()
+
+
+def _rot(axis, deg):
+    a = np.radians(deg) / 2
+    return quat_to_rotmat([np.cos(a), *(np.sin(a) * np.asarray(axis, float))])
+
+
+def test_audit_reports_a_known_perturbation(tiny_capture):
+    truth = read_json(tiny_capture / "truth/calibration.json")
+    est = copy.deepcopy(truth)
+    # rotate p3_tele by 0.5 deg about its own y axis, move p0_wide 3 mm along x, +1 % focal on p1_wide
+    p = Pose.from_json(est["views"]["p3_tele"]["cam_from_world"])
+    est["views"]["p3_tele"]["cam_from_world"] = Pose(_rot([0, 1, 0], 0.5) @ p.R, _rot([0, 1, 0], 0.5) @ p.t).to_json()
+    p = Pose.from_json(est["views"]["p0_wide"]["cam_from_world"])
+    c = p.center + p.R.T @ np.array([0.003, 0, 0])
+    est["views"]["p0_wide"]["cam_from_world"] = Pose(p.R, -p.R @ c).to_json()
+    est["views"]["p1_wide"]["intrinsics"]["params"][0] *= 1.01
+    est["views"]["p1_wide"]["intrinsics"]["params"][1] *= 1.01
+    # the estimate lives in another frame: apply one similarity-free rigid change to every view
+    G = Pose(_rot([0.3, 0.5, 0.8] / np.linalg.norm([0.3, 0.5, 0.8]), 20), np.array([1.0, -2.0, 0.5]))
+    for v in est["views"].values():
+        v["cam_from_world"] = (Pose.from_json(v["cam_from_world"]) @ G.inverse()).to_json()
+    res = audit.sfm_errors(est, truth, "p2_wide")["views"]
+    assert abs(res["p3_tele"]["rotation_deg"] - 0.5) < 1e-6
+    assert res["p3_tele"]["centre_mm"] < 1e-6
+    assert abs(res["p0_wide"]["centre_mm"] - 3.0) < 1e-6 and res["p0_wide"]["rotation_deg"] < 1e-6
+    assert abs(res["p1_wide"]["focal_pct"] - 1.0) < 1e-9
+    assert res["p4_wide"]["rotation_deg"] < 1e-6 and res["p4_wide"]["centre_mm"] < 1e-6
+
+
+def test_audit_without_stages_fails(tmp_path, tiny_capture):
+    r = CliRunner().invoke(main, ["-q", "audit", str(tmp_path), "--truth", str(tiny_capture / "truth")])
+    assert r.exit_code == 2 and "no finished stage" in r.output
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_sfm_paper_targets(tmp_path, seed):
+    cap = sim.run(tmp_path / "caps", count=1, seed=seed, preset="paper", progress=False)[0]
+    res = sfm.run(sfm.SfmConfig(), cap, tmp_path / "work")
+    s = audit.run(res.work, cap / "truth").sections["sfm"]["summary"]
+    assert s["max_rotation_deg"] <= 0.1 and s["max_centre_mm"] <= 2.0 and s["max_abs_focal_pct"] <= 0.5, s
