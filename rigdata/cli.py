@@ -136,6 +136,37 @@ def sfm(capture: Path, work: Path, calibration: Path | None, force: bool, pipeli
     click.echo(str(r.calibration))
 
 
+@main.command("build-gt")
+@click.argument("capture", type=click.Path(path_type=Path))
+@click.option("-o", "--out", "work", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Work directory (sfm/, mvs/, confidence/ go there).")
+@click.option("--calibration", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Use this calibration instead of running SfM.")
+@click.option("--force", is_flag=True, help="Redo every stage even if its record matches.")
+@_pipeline_opt
+@_set_opt
+@click.pass_obj
+def build_gt(obj, capture: Path, work: Path, calibration, force: bool, pipeline, overrides) -> None:
+    """Ground truth for every view of CAPTURE: sfm -> plane-sweep MVS -> multi-view confidence.
+
+    \b
+    WORK/sfm/         COLMAP model, calibration.json
+    WORK/mvs/         depth_<view>.exr (metres, z-depth, 0 = unknown) at the MVS size
+    WORK/confidence/  conf_<view>.exr (0..1)
+    Each stage folder has stage.json and preview.png. A rerun skips stages whose config
+    and inputs are unchanged. Paper settings: --pipeline pipelines/du2net.toml.
+    """
+    from rigdata import config
+    from rigdata.stages import build_gt as stage
+
+    cfgs = config.build(pipeline, overrides)
+    r = stage.run(cfgs, capture, work, calibration=calibration, force=force, progress=obj["progress"])
+    cov = r.confidence.stats.get("mean_coverage_0.5")
+    click.echo(f"build-gt: {len(r.mvs.depth)} depth maps, mean coverage (conf >= 0.5) {cov:.1%}; "
+               + ", ".join(f"{k} {v:.1f} s" for k, v in r.seconds.items()))
+    click.echo(str(Path(work)))
+
+
 @main.command()
 @click.argument("work", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--truth", required=True, type=click.Path(file_okay=False, path_type=Path),

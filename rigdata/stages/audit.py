@@ -97,8 +97,59 @@ def run(work: str | Path, truth_dir: str | Path) -> AuditReport:
         rep.sections["sfm"] = sfm_errors(est, truth, _ref_view(truth, manifest))
         rep.sections["sfm"]["stats"] = {k: v for k, v in est.get("stats", {}).items() if k in
                                         ("mean_reprojection_error_px", "num_tracks", "registered_views", "metric")}
+    if "mvs" in done and "confidence" in done:
+        rep.sections["mvs"] = mvs_errors(work, truth_dir)
     write_json(work / "audit.json", rep.to_json())
     return rep
+
+
+def _truth_at(truth_depth: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Truth z-depth sampled (nearest) at the pixel centres of a (H, W) grid covering the same image."""
+    H, W = shape
+    h, w = truth_depth.shape
+    ys = np.clip(np.rint((np.arange(H) + 0.5) * h / H - 0.5), 0, h - 1).astype(int)
+    xs = np.clip(np.rint((np.arange(W) + 0.5) * w / W - 0.5), 0, w - 1).astype(int)
+    return truth_depth[np.ix_(ys, xs)]
+
+
+def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict:
+    """MVS + confidence against truth depth, per view and averaged.
+
+    coverage: fraction of pixels with confidence >= 0.5; within_plane: of those, the
+    fraction with |1/z - 1/z_true| <= one plane spacing; absrel: mean |z - z_true| / z_true
+    over confident pixels; informativeness: mean absrel of the more confident half of the
+    pixels with depth against that of the less confident half (ratio < 0.5 is the target).
+    """
+    from rigdata.io.images import read_exr
+
+    rec = read_json(work / "mvs" / "stage.json")
+    c = rec["config"]
+    spacing = (1 / c["near_m"] - 1 / c["far_m"]) / (c["num_planes"] - 1)
+    rows = {}
+    for v in rec["stats"]["views"]:
+        d = read_exr(work / "mvs" / f"depth_{v}.exr")
+        conf = read_exr(work / "confidence" / f"conf_{v}.exr")
+        t = _truth_at(read_exr(truth_dir / "depth" / f"{v}.exr"), d.shape)
+        valid = (t > 0) & (d > 0)
+        rel = np.where(valid, np.abs(d - t) / np.where(t > 0, t, 1), np.nan)
+        inv_err = np.where(valid, np.abs(1 / np.where(d > 0, d, 1) - 1 / np.where(t > 0, t, 1)), np.nan)
+        m = valid & (conf >= conf_threshold)
+        order = np.argsort(-conf[valid], kind="stable")
+        rv = rel[valid][order]
+        half = len(rv) // 2
+        top, rest = float(np.mean(rv[:half])) if half else float("nan"), float(np.mean(rv[half:])) if half else float("nan")
+        rows[v] = {
+            "coverage": float(m.mean()),
+            "within_plane": float(np.mean(inv_err[m] <= spacing)) if m.any() else 0.0,
+            "absrel": float(np.mean(rel[m])) if m.any() else float("nan"),
+            "absrel_all": float(np.nanmean(rel)),
+            "absrel_confident_half": top,
+            "absrel_other_half": rest,
+            "informativeness_ratio": top / rest if rest else float("nan"),
+        }
+    keys = ["coverage", "within_plane", "absrel", "absrel_all", "informativeness_ratio"]
+    summary = {k: float(np.nanmean([r[k] for r in rows.values()])) for k in keys}
+    return {"plane_spacing_inv_m": spacing, "views": rows, "summary": summary}
 
 
 def format_table(rep: AuditReport) -> str:
@@ -118,4 +169,12 @@ def format_table(rep: AuditReport) -> str:
         st = s.get("stats", {})
         if st:
             lines.append("   ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in st.items()))
+    if "mvs" in rep.sections:
+        s = rep.sections["mvs"]
+        lines.append("")
+        lines.append(f"MVS + confidence vs truth (confident = conf >= 0.5; plane spacing {s['plane_spacing_inv_m']:.4f} 1/m)")
+        lines.append(f"{'view':<10} {'coverage':>9} {'in 1 plane':>10} {'absrel':>8} {'absrel all':>10} {'top/rest':>9}")
+        for v, r in list(s["views"].items()) + [("mean", s["summary"])]:
+            lines.append(f"{v:<10} {r['coverage']:>9.3f} {r['within_plane']:>10.3f} {r['absrel']:>8.4f} "
+                         f"{r['absrel_all']:>10.4f} {r['informativeness_ratio']:>9.3f}")
     return "\n".join(lines)

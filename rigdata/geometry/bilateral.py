@@ -1,0 +1,179 @@
+"""Joint bilateral filtering of cost slices: the exact reference and a fast bilateral grid.
+
+Both filter a cost slice ``c`` (H, W) guided by a grayscale image ``I`` (H, W),
+intensities 0..255, with a Gaussian spatial kernel (``sigma_s`` pixels) and a
+Gaussian range kernel on ``|I(x) - I(y)|`` (``sigma_r`` intensity levels):
+
+* :func:`exact_joint_bilateral` calls ``cv2.ximgproc.jointBilateralFilter``
+  (window diameter ``2 ceil(3 sigma_s) + 1``). About 0.7-1.6 s per 1008x756 slice
+  on this machine: the reference, far too slow for 2,560 slices a capture.
+* :class:`BilateralGrid` is the bilateral grid (Chen et al. 2007, as used for
+  cost-volume filtering by Richardt et al. 2010): values are splatted into a
+  coarse 3D grid (cell = ``sigma_s / oversample`` pixels by ``sigma_r / oversample``
+  levels), blurred there with a separable binomial kernel whose standard
+  deviation is ``oversample`` cells (= ``sigma`` in image units), and sliced back
+  by trilinear interpolation, normalised by the filtered weights. The guide is
+  fixed for every slice of one reference view, so everything that depends on it
+  (cell indices, interpolation weights, the normalisation) is computed once.
+  Written with numba because the splat/slice loops are per-pixel scatter and
+  gather operations that no array library does without large temporaries.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+from numba import njit, prange
+
+__all__ = ["exact_joint_bilateral", "BilateralGrid"]
+
+
+def exact_joint_bilateral(cost: np.ndarray, guide: np.ndarray, sigma_s: float, sigma_r: float) -> np.ndarray:
+    """Reference filter: ``cv2.ximgproc.jointBilateralFilter``. cost, guide (H, W) float32."""
+    d = 2 * int(math.ceil(3 * sigma_s)) + 1
+    return cv2.ximgproc.jointBilateralFilter(
+        guide.astype(np.float32), cost.astype(np.float32), d, float(sigma_r), float(sigma_s), borderType=cv2.BORDER_REFLECT
+    )
+
+
+@njit(cache=True)
+def _splat(values, cell, n_cells):
+    grid = np.zeros(n_cells, np.float32)
+    flat_v = values.ravel()
+    for p in range(flat_v.shape[0]):
+        grid[cell[p]] += flat_v[p]
+    return grid
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _blur3(g, tmp, taps):
+    """Separable blur of a (D, Hg, Wg) grid along all three axes, in place in ``g``.
+
+    The grid carries ``len(taps) // 2`` zero cells of padding on every side, so
+    only interior cells are computed and no bounds checks are needed."""
+    D, Hg, Wg = g.shape
+    r = taps.shape[0] // 2
+    n = taps.shape[0]
+    # along x (contiguous): g -> tmp
+    for k in prange(D):
+        for i in range(Hg):
+            for j in range(Wg):
+                tmp[k, i, j] = 0.0
+            for t in range(n):
+                w = taps[t]
+                for j in range(r, Wg - r):
+                    tmp[k, i, j] += w * g[k, i, j + t - r]
+    # along y: tmp -> g
+    for k in prange(D):
+        for i in range(Hg):
+            for j in range(Wg):
+                g[k, i, j] = 0.0
+        for i in range(r, Hg - r):
+            for t in range(n):
+                w = taps[t]
+                for j in range(Wg):
+                    g[k, i, j] += w * tmp[k, i + t - r, j]
+    # along the range axis: g -> tmp
+    for i in prange(Hg):
+        for k in range(D):
+            for j in range(Wg):
+                tmp[k, i, j] = 0.0
+        for k in range(r, D - r):
+            for t in range(n):
+                w = taps[t]
+                for j in range(Wg):
+                    tmp[k, i, j] += w * g[k + t - r, i, j]
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _slice(grid, base, frac, strides, norm, out):
+    """Trilinear slice: out[p] = norm[p] * interp(grid, corner base[p], fractions frac[p])."""
+    n = out.shape[0]
+    sz, sy = strides[0], strides[1]
+    for p in prange(n):
+        b = base[p]
+        fz, fy, fx = frac[p, 0], frac[p, 1], frac[p, 2]
+        c00 = grid[b] * (1 - fx) + grid[b + 1] * fx
+        c01 = grid[b + sy] * (1 - fx) + grid[b + sy + 1] * fx
+        c10 = grid[b + sz] * (1 - fx) + grid[b + sz + 1] * fx
+        c11 = grid[b + sz + sy] * (1 - fx) + grid[b + sz + sy + 1] * fx
+        c0 = c00 * (1 - fy) + c01 * fy
+        c1 = c10 * (1 - fy) + c11 * fy
+        out[p] = (c0 * (1 - fz) + c1 * fz) * norm[p]
+
+
+@njit(parallel=True, cache=True)
+def _update_argmin(f, prev, k, best, best_idx, c_prev, c_next):
+    """Streaming argmin over slices with the neighbours of the best slice kept."""
+    n = f.shape[0]
+    for p in prange(n):
+        v = f[p]
+        if best_idx[p] == k - 1:
+            c_next[p] = v
+        if v < best[p]:
+            best[p] = v
+            best_idx[p] = k
+            c_prev[p] = prev[p] if k > 0 else np.inf
+            c_next[p] = np.inf
+
+
+class BilateralGrid:
+    """Fast joint bilateral filter for many slices sharing one guide (see module doc).
+
+    guide (H, W) intensities 0..255; ``sigma_s`` px, ``sigma_r`` levels;
+    ``oversample`` cells per sigma (1 = cells of one sigma; 2 = finer, more exact).
+    """
+
+    def __init__(self, guide: np.ndarray, sigma_s: float, sigma_r: float, oversample: int = 2):
+        H, W = guide.shape
+        self.shape = (H, W)
+        q = int(oversample)
+        cs, cr = sigma_s / q, sigma_r / q
+        pad = 2 * q + 1  # blur radius + 1 for the trilinear corner
+        self.dims = (
+            int(math.ceil(255.0 / cr)) + 1 + 2 * pad,
+            int(math.ceil((H - 1) / cs)) + 1 + 2 * pad,
+            int(math.ceil((W - 1) / cs)) + 1 + 2 * pad,
+        )
+        D, Hg, Wg = self.dims
+        ys, xs = np.mgrid[0:H, 0:W]
+        gz = guide.astype(np.float64) / cr + pad
+        gy = ys / cs + pad
+        gx = xs / cs + pad
+        # nearest-cell splat
+        self.cell = (
+            (np.rint(gz).astype(np.int64) * Hg + np.rint(gy).astype(np.int64)) * Wg + np.rint(gx).astype(np.int64)
+        ).ravel()
+        # trilinear slice: the lower corner and the fractions
+        z0, y0, x0 = np.floor(gz), np.floor(gy), np.floor(gx)
+        self.frac = np.stack([(gz - z0).ravel(), (gy - y0).ravel(), (gx - x0).ravel()], -1).astype(np.float32)
+        self.base = ((z0.astype(np.int64) * Hg + y0.astype(np.int64)) * Wg + x0.astype(np.int64)).ravel().astype(np.int32)
+        self.strides = np.array([Hg * Wg, Wg], np.int64)
+        # binomial kernel with standard deviation q cells: (2q^2 ... ) taps, variance n/4 = q^2
+        n = 4 * q * q
+        taps = np.array([math.comb(n, i) for i in range(n + 1)], np.float64)
+        self.taps = (taps / taps.sum()).astype(np.float32)
+        self._tmp = np.empty(self.dims, np.float32)
+        ones = np.ones(H * W, np.float32)
+        wgt = self._filter_grid(ones)
+        raw = np.empty(H * W, np.float32)
+        _slice(wgt, self.base, self.frac, self.strides, np.ones(H * W, np.float32), raw)
+        self.norm = (1.0 / np.maximum(raw, 1e-12)).astype(np.float32)
+
+    def _filter_grid(self, values: np.ndarray) -> np.ndarray:
+        g = _splat(values.astype(np.float32), self.cell, int(np.prod(self.dims))).reshape(self.dims)
+        _blur3(g, self._tmp, self.taps)
+        return self._tmp.ravel()
+
+    def filter(self, cost: np.ndarray) -> np.ndarray:
+        """Filtered slice (H, W) float32."""
+        out = np.empty(cost.size, np.float32)
+        _slice(self._filter_grid(cost), self.base, self.frac, self.strides, self.norm, out)
+        return out.reshape(self.shape)
+
+
+def update_argmin(f: np.ndarray, prev: np.ndarray, k: int, state: dict) -> None:
+    """Fold filtered slice ``f`` (flat) of plane ``k`` into the running argmin ``state``."""
+    _update_argmin(f.ravel(), prev.ravel(), k, state["best"], state["idx"], state["prev"], state["next"])

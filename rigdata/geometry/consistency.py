@@ -1,0 +1,61 @@
+"""Multi-view depth consistency (pure numpy), after Garg et al. 2019 (left/right checks).
+
+For a pixel x of view i with depth D_i(x): back-project to the 3D point X,
+project X into view j (pixel x_j, depth z_j). If x_j falls outside view j, or
+z_j <= 0, or view j has no depth there, the consistency is 0. Otherwise read
+D_j at the pixel nearest x_j (nearest, so that depth is never mixed across an
+occlusion edge), back-project x_j with that depth to X', project X' into view i
+giving x'. With d = |x - x'| in pixels of view i:
+
+    c_ij(x) = exp(-d^2 / (2 sigma^2))         (sigma in pixels, default 1)
+
+The confidence of view i is the product of its two largest c_ij over the other
+views: a pixel must be seen consistently by at least two other views.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rigdata.geometry.camera import PinholeCamera, Pose
+
+__all__ = ["pair_consistency", "top2_product"]
+
+
+def pair_consistency(
+    depth_i: np.ndarray, cam_i: PinholeCamera, pose_i: Pose,
+    depth_j: np.ndarray, cam_j: PinholeCamera, pose_j: Pose, sigma_px: float = 1.0,
+) -> np.ndarray:
+    """c_ij (H_i, W_i) float32 in [0, 1]; depth maps in metres, 0 = unknown."""
+    grid = cam_i.pixel_grid()
+    valid = depth_i > 0
+    Xi = cam_i.unproject(grid, depth_i.astype(np.float64))
+    j_from_i = pose_j @ pose_i.inverse()
+    uv_j, z_j = cam_j.project(j_from_i.apply(Xi))
+    with np.errstate(invalid="ignore"):
+        u = np.rint(uv_j[..., 0])
+        v = np.rint(uv_j[..., 1])
+        inside = valid & (z_j > 0) & (u >= 0) & (v >= 0) & (u <= cam_j.width - 1) & (v <= cam_j.height - 1)
+    ui = np.where(inside, u, 0).astype(np.int64)
+    vi = np.where(inside, v, 0).astype(np.int64)
+    dj = np.where(inside, depth_j[vi, ui], 0.0)
+    ok = inside & (dj > 0)
+    Xj = cam_j.unproject(uv_j, dj)
+    uv_back, z_back = cam_i.project(j_from_i.inverse().apply(Xj))
+    with np.errstate(invalid="ignore"):
+        d2 = np.sum((uv_back - grid) ** 2, axis=-1)
+        c = np.where(ok & (z_back > 0), np.exp(-d2 / (2 * sigma_px**2)), 0.0)
+    return np.nan_to_num(c, nan=0.0).astype(np.float32)
+
+
+def top2_product(consistencies: list[np.ndarray]) -> np.ndarray:
+    """Product of the two largest values per pixel over a list of (H, W) maps."""
+    if len(consistencies) < 2:
+        return np.zeros_like(consistencies[0]) if consistencies else np.zeros((0, 0), np.float32)
+    a = np.zeros_like(consistencies[0])
+    b = np.zeros_like(consistencies[0])
+    for c in consistencies:
+        hi = np.maximum(a, c)
+        b = np.maximum(b, np.minimum(a, c))
+        a = hi
+    return (a * b).astype(np.float32)

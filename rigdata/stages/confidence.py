@@ -1,0 +1,82 @@
+"""Confidence stage: multi-view consistency of the MVS depth (paper supplement A.2).
+
+Formula in :mod:`rigdata.geometry.consistency`. Output ``WORK/confidence/conf_<view>.exr``
+(0..1, at the MVS resolution), ``preview.png``, ``stage.json``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from rigdata.errors import InputError
+from rigdata.geometry.camera import PinholeCamera
+from rigdata.geometry.consistency import pair_consistency, top2_product
+from rigdata.io.images import read_exr, write_exr, write_png
+from rigdata.io.jsonio import read_json
+from rigdata.stages.common import StageWriter, cached_record
+from rigdata.stages.sfm import load_calibration
+
+__all__ = ["ConfidenceConfig", "ConfidenceResult", "run"]
+
+log = logging.getLogger(__name__)
+STAGE = "confidence"
+
+
+@dataclass(frozen=True, kw_only=True)
+class ConfidenceConfig:
+    """``[confidence]``: sigma of the consistency Gaussian, pixels."""
+
+    sigma_px: float = 1.0
+
+
+@dataclass(frozen=True)
+class ConfidenceResult:
+    work: Path
+    conf: dict[str, Path]
+    stats: dict = field(default_factory=dict)
+    reused: bool = False
+
+
+def run(config: ConfidenceConfig, work: str | Path, force: bool = False, progress: bool = True) -> ConfidenceResult:
+    work = Path(work)
+    mvs_rec = work / "mvs" / "stage.json"
+    if not mvs_rec.is_file():
+        raise InputError("no MVS result: run build-gt first", mvs_rec)
+    views = read_json(mvs_rec)["stats"]["views"]
+    inputs = {"sfm/calibration.json": work / "sfm/calibration.json", "mvs/cameras.json": work / "mvs/cameras.json"}
+    inputs |= {f"mvs/depth_{v}.exr": work / f"mvs/depth_{v}.exr" for v in views}
+    if not force and (rec := cached_record(work, STAGE, config, inputs)):
+        log.info("confidence: %s is up to date, skipping", work / STAGE)
+        return ConfidenceResult(work, {v: work / STAGE / f"conf_{v}.exr" for v in views}, rec["stats"], True)
+    calib = load_calibration(work / "sfm/calibration.json")
+    cams = {v: PinholeCamera.from_json(d) for v, d in read_json(work / "mvs/cameras.json").items()}
+    depth = {v: read_exr(work / f"mvs/depth_{v}.exr") for v in views}
+    with StageWriter(work, STAGE, config, inputs) as w:
+        out, per_view = {}, {}
+        for v in tqdm(views, desc="confidence", unit="view", disable=not progress):
+            cs = [pair_consistency(depth[v], cams[v], calib[v][1], depth[o], cams[o], calib[o][1], config.sigma_px)
+                  for o in views if o != v]
+            conf = top2_product(cs)
+            write_exr(w.dir / f"conf_{v}.exr", conf)
+            out[v] = conf
+            per_view[v] = {"coverage_0.5": float((conf >= 0.5).mean()), "mean": float(conf.mean())}
+        write_png(w.dir / "preview.png", _preview(out, depth))
+        rec = w.commit({"per_view": per_view, "mean_coverage_0.5": float(np.mean([p["coverage_0.5"] for p in per_view.values()]))})
+    return ConfidenceResult(work, {v: work / STAGE / f"conf_{v}.exr" for v in out}, rec["stats"])
+
+
+def _preview(conf: dict, depth: dict) -> np.ndarray:
+    from rigdata.viz.previews import colorize, colorize_depth, fit_width, label, tile_grid, titled
+
+    tiles = []
+    for v in sorted(conf):
+        tiles.append(label(fit_width(colorize(conf[v], 0, 1), 320), f"{v} confidence"))
+    for v in sorted(conf):
+        d = np.where(conf[v] >= 0.5, depth[v], 0)
+        tiles.append(label(fit_width(colorize_depth(d), 320), f"{v} depth, conf>=0.5"))
+    return titled(tile_grid(tiles, cols=5, width=320), "confidence (blue 0 .. red 1) and the confident depth")

@@ -1,0 +1,239 @@
+"""MVS stage: per-view plane sweep with bilaterally filtered SAD costs (paper supplement A.2).
+
+For every registered view (the reference), all views are resized to
+``width x height`` (paper: 1008x756) and turned into grayscale, each scaled so
+its median is 128 (a global gain normalisation: cameras differ in exposure and
+white balance). For each of ``num_planes`` fronto-parallel planes spaced
+uniformly in inverse depth between ``near_m`` and ``far_m``, every other view is
+warped onto the reference by the plane homography; the cost is the mean absolute
+difference over the views that see the pixel (pixels that fall outside a view do
+not count; a pixel no view sees gets ``invalid_cost``). Each cost slice is
+filtered by a joint bilateral filter guided by the grayscale reference
+(``sigma_spatial`` px, ``sigma_range`` levels): ``filter = fast`` is the
+bilateral grid, ``exact`` is ``cv2.ximgproc.jointBilateralFilter`` (the
+reference, 30-70 min a capture), ``none`` skips filtering. Depth = the argmin
+plane; with ``subplane = true`` a parabola through the best cost and its two
+neighbours gives a fractional plane (not in the paper; off in
+``pipelines/du2net.toml``). Slices are streamed: no cost volume is held.
+
+Outputs in ``WORK/mvs/``: ``depth_<view>.exr`` (z-depth, metres, 0 = unknown),
+``cost_<view>.exr`` (the filtered best cost), ``cameras.json`` (intrinsics at
+the MVS resolution), ``preview.png``, ``stage.json``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numba import njit, prange
+from tqdm import tqdm
+
+from rigdata.errors import InputError
+from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral, update_argmin
+from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.geometry.planesweep import index_to_depth, inverse_depth_planes, plane_homography
+from rigdata.io.capture import Capture, load_capture
+from rigdata.io.images import read_png, write_exr, write_png
+from rigdata.io.jsonio import write_json
+from rigdata.stages.common import StageWriter, cached_record
+from rigdata.stages.sfm import capture_inputs, load_calibration
+
+__all__ = ["CostFilter", "MvsConfig", "MvsResult", "run", "sweep_view", "prepare_gray", "mvs_cameras"]
+
+log = logging.getLogger(__name__)
+STAGE = "mvs"
+
+
+class CostFilter(StrEnum):
+    FAST = "fast"
+    EXACT = "exact"
+    NONE = "none"
+
+
+@dataclass(frozen=True, kw_only=True)
+class MvsConfig:
+    """MVS settings (``[mvs]``). Sizes are width x height; 0 keeps the native size."""
+
+    width: int = 1008
+    height: int = 756
+    num_planes: int = 256
+    near_m: float = 0.2
+    far_m: float = 100.0
+    filter: CostFilter = CostFilter.FAST
+    sigma_spatial: float = 3.0
+    sigma_range: float = 12.5
+    grid_oversample: int = 1
+    subplane: bool = False
+    invalid_cost: float = 64.0
+    max_neighbors: int = 0  # 0 = every other registered view
+
+
+@dataclass(frozen=True)
+class MvsResult:
+    work: Path
+    depth: dict[str, Path]
+    stats: dict = field(default_factory=dict)
+    reused: bool = False
+
+
+@njit(parallel=True, cache=True)
+def _accumulate(ref, warped, acc, cnt):
+    """acc += |ref - warped|, cnt += 1 where warped > 0 (0 = outside the source view)."""
+    H, W = ref.shape
+    for i in prange(H):
+        for j in range(W):
+            w = warped[i, j]
+            if w > 0:
+                r = ref[i, j]
+                acc[i, j] += r - w if r > w else w - r
+                cnt[i, j] += 1
+
+
+@njit(parallel=True, cache=True)
+def _finish(acc, cnt, invalid, out, seen):
+    H, W = acc.shape
+    for i in prange(H):
+        for j in range(W):
+            c = cnt[i, j]
+            if c > 0:
+                out[i, j] = acc[i, j] / c
+                seen[i, j] = True
+            else:
+                out[i, j] = invalid
+            acc[i, j] = 0
+            cnt[i, j] = 0
+
+
+def prepare_gray(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """RGB image -> resized grayscale uint8 in 1..255 (0 is kept for 'outside'), median 128."""
+    if rgb.dtype == np.uint16:
+        rgb = (rgb / 257).astype(np.uint8)
+    img = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA) if (rgb.shape[1], rgb.shape[0]) != size else rgb
+    g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    g *= 128.0 / max(1.0, float(np.median(g)))
+    return np.clip(np.rint(g), 1, 255).astype(np.uint8)
+
+
+def mvs_cameras(cap: Capture, calib: dict[str, tuple[PinholeCamera, Pose]], cfg: MvsConfig) -> dict[str, PinholeCamera]:
+    """Intrinsics at the MVS resolution for each calibrated view."""
+    out = {}
+    for v in cap.views:
+        if v.id not in calib:
+            continue
+        cam = calib[v.id][0]
+        w = cfg.width or cam.width
+        h = cfg.height or cam.height
+        out[v.id] = cam.scaled(w / cam.width, h / cam.height)
+    return out
+
+
+def sweep_view(
+    ref: np.ndarray,
+    ref_cam: PinholeCamera,
+    ref_pose: Pose,
+    sources: list[tuple[np.ndarray, PinholeCamera, Pose]],
+    cfg: MvsConfig,
+    slice_hook=None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plane sweep for one reference view.
+
+    ref (H, W) uint8 gray; sources: (gray, camera, cam_from_world) each.
+    ``slice_hook(k, filtered_slice)`` is called per plane (benchmarks, tests).
+    Returns depth (H, W) float32 m (0 = seen by no other view), best filtered cost
+    (H, W) float32, fractional plane index (H, W) float32.
+    """
+    H, W = ref.shape
+    depths = inverse_depth_planes(cfg.num_planes, cfg.near_m, cfg.far_m)
+    guide = ref.astype(np.float32)
+    grid = BilateralGrid(guide, cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample) if cfg.filter == CostFilter.FAST else None
+    acc = np.zeros((H, W), np.float32)
+    cnt = np.zeros((H, W), np.int32)
+    seen = np.zeros((H, W), np.bool_)
+    cost = np.empty((H, W), np.float32)
+    n = H * W
+    state = {"best": np.full(n, np.inf, np.float32), "idx": np.full(n, -1, np.int32),
+             "prev": np.full(n, np.inf, np.float32), "next": np.full(n, np.inf, np.float32)}
+    prev = np.full((H, W), np.inf, np.float32)
+    rel = [(img, cam, pose @ ref_pose.inverse()) for img, cam, pose in sources]
+    for k, d in enumerate(depths):
+        for img, cam, src_from_ref in rel:
+            Hm = plane_homography(ref_cam, cam, src_from_ref, float(d))
+            warped = cv2.warpPerspective(img, Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            _accumulate(ref, warped, acc, cnt)
+        _finish(acc, cnt, np.float32(cfg.invalid_cost), cost, seen)
+        if cfg.filter == CostFilter.FAST:
+            f = grid.filter(cost)
+        elif cfg.filter == CostFilter.EXACT:
+            f = exact_joint_bilateral(cost, guide, cfg.sigma_spatial, cfg.sigma_range)
+        else:
+            f = cost.copy()
+        if slice_hook is not None:
+            slice_hook(k, f)
+        update_argmin(f, prev, k, state)
+        prev = f
+    idx = state["idx"].astype(np.float32)
+    if cfg.subplane:
+        c0, c1, c2 = state["prev"], state["best"], state["next"]
+        ok = np.isfinite(c0) & np.isfinite(c2)
+        den = c0 - 2 * c1 + c2
+        off = np.where(ok & (den > 1e-6), 0.5 * (c0 - c2) / np.where(den > 1e-6, den, 1), 0.0)
+        idx = idx + np.clip(off, -0.5, 0.5).astype(np.float32)
+    depth = index_to_depth(idx, cfg.near_m, cfg.far_m, cfg.num_planes).astype(np.float32).reshape(H, W)
+    depth[~seen] = 0.0
+    return depth, state["best"].reshape(H, W), idx.reshape(H, W)
+
+
+def _preview(depths: dict[str, np.ndarray], capture_id: str) -> np.ndarray:
+    from rigdata.viz.previews import colorize_depth, fit_width, label, tile_grid, titled
+
+    tiles = [label(fit_width(colorize_depth(d), 320), f"{v} depth") for v, d in sorted(depths.items())]
+    return titled(tile_grid(tiles, cols=5, width=320), f"{capture_id}: MVS depth (inverse depth, 0.2 m red .. 100 m blue; black = unknown)")
+
+
+def run(config: MvsConfig, capture_dir: str | Path, work: str | Path, force: bool = False, progress: bool = True) -> MvsResult:
+    """Depth for every registered view into ``WORK/mvs`` (needs ``WORK/sfm``)."""
+    cap = load_capture(capture_dir)
+    work = Path(work)
+    calib_path = work / "sfm" / "calibration.json"
+    if not calib_path.is_file():
+        raise InputError("no SfM result: run `rigdata sfm` (or build-gt) first", calib_path)
+    calib = load_calibration(calib_path)
+    inputs = capture_inputs(cap) | {"sfm/calibration.json": calib_path}
+    if not force and (rec := cached_record(work, STAGE, config, inputs)):
+        log.info("mvs: %s is up to date, skipping", work / STAGE)
+        return MvsResult(work, {v: work / STAGE / f"depth_{v}.exr" for v in rec["stats"]["views"]}, rec["stats"], True)
+    cams = mvs_cameras(cap, calib, config)
+    with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
+        for v in cap.views:
+            if v.id not in calib:
+                w.skip(v.id, "not registered by SfM: no depth")
+        views = [v for v in cap.views if v.id in calib]
+        if len(views) < 2:
+            raise InputError(f"MVS needs at least 2 registered views, have {len(views)}", calib_path)
+        gray = {v.id: prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)) for v in views}
+        out, per_view = {}, {}
+        bar = tqdm(views, desc=f"mvs {cap.capture_id}", unit="view", disable=not progress)
+        for v in bar:
+            srcs = [(gray[s.id], cams[s.id], calib[s.id][1]) for s in views if s.id != v.id]
+            if config.max_neighbors:
+                c0 = calib[v.id][1].center
+                srcs.sort(key=lambda s: np.linalg.norm(s[2].center - c0))
+                srcs = srcs[: config.max_neighbors]
+            depth, best, _ = sweep_view(gray[v.id], cams[v.id], calib[v.id][1], srcs, config)
+            write_exr(w.dir / f"depth_{v.id}.exr", depth)
+            write_exr(w.dir / f"cost_{v.id}.exr", best)
+            out[v.id] = depth
+            per_view[v.id] = {"known_fraction": float((depth > 0).mean()),
+                              "median_best_cost": float(np.median(best[depth > 0])) if (depth > 0).any() else None}
+        write_json(w.dir / "cameras.json", {v: c.to_json() for v, c in cams.items()})
+        write_png(w.dir / "preview.png", _preview(out, cap.capture_id))
+        stats = {"views": [v.id for v in views], "per_view": per_view,
+                 "size": [config.width or None, config.height or None]}
+        rec = w.commit(stats)
+    return MvsResult(work, {v: work / STAGE / f"depth_{v}.exr" for v in out}, rec["stats"])
