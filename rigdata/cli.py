@@ -183,5 +183,17 @@ def audit(work: Path, truth: Path) -> None:
     click.echo(f"written: {work / 'audit.json'}")
 
 
+@main.command(context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
+@click.argument("args", nargs=-1, type=click.UNPROCESSED)
+def bench(args) -> None:
+    """Benchmarks, e.g. `rigdata bench mvs` (same as `python -m rigdata.bench mvs`).
+
+    The last line printed is a JSON object with the figures.
+    """
+    from rigdata import bench as b
+
+    b.main(list(args))
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -126,12 +126,12 @@ class BilateralGrid:
     ``oversample`` cells per sigma (1 = cells of one sigma; 2 = finer, more exact).
     """
 
-    def __init__(self, guide: np.ndarray, sigma_s: float, sigma_r: float, oversample: int = 2):
+    def __init__(self, guide: np.ndarray, sigma_s: float, sigma_r: float, oversample: int = 1):
         H, W = guide.shape
         self.shape = (H, W)
         q = int(oversample)
         cs, cr = sigma_s / q, sigma_r / q
-        pad = 2 * q + 1  # blur radius + 1 for the trilinear corner
+        pad = 2 * q * q + 1  # blur radius (binomial of 4 q^2 taps) + 1 for the trilinear corner
         self.dims = (
             int(math.ceil(255.0 / cr)) + 1 + 2 * pad,
             int(math.ceil((H - 1) / cs)) + 1 + 2 * pad,

@@ -29,9 +29,16 @@ STAGE = "confidence"
 
 @dataclass(frozen=True, kw_only=True)
 class ConfidenceConfig:
-    """``[confidence]``: sigma of the consistency Gaussian, pixels."""
+    """``[confidence]``.
+
+    ``sigma_px``: sigma of the consistency Gaussian, pixels. ``min_baseline_m``: views
+    closer than this to the reference (e.g. the same phone's other camera, 1-2 cm away)
+    are left out: their tiny baseline makes even a wrong depth look consistent. 0 keeps
+    every view, as the paper does.
+    """
 
     sigma_px: float = 1.0
+    min_baseline_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -59,8 +66,10 @@ def run(config: ConfidenceConfig, work: str | Path, force: bool = False, progres
     with StageWriter(work, STAGE, config, inputs) as w:
         out, per_view = {}, {}
         for v in tqdm(views, desc="confidence", unit="view", disable=not progress):
+            c0 = calib[v][1].center
+            others = [o for o in views if o != v and np.linalg.norm(calib[o][1].center - c0) >= config.min_baseline_m]
             cs = [pair_consistency(depth[v], cams[v], calib[v][1], depth[o], cams[o], calib[o][1], config.sigma_px)
-                  for o in views if o != v]
+                  for o in others]
             conf = top2_product(cs)
             write_exr(w.dir / f"conf_{v}.exr", conf)
             out[v] = conf

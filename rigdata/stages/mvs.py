@@ -181,8 +181,9 @@ def sweep_view(
     if cfg.subplane:
         c0, c1, c2 = state["prev"], state["best"], state["next"]
         ok = np.isfinite(c0) & np.isfinite(c2)
-        den = c0 - 2 * c1 + c2
-        off = np.where(ok & (den > 1e-6), 0.5 * (c0 - c2) / np.where(den > 1e-6, den, 1), 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            den = c0 - 2 * c1 + c2
+            off = np.where(ok & (den > 1e-6), 0.5 * (c0 - c2) / np.where(ok & (den > 1e-6), den, 1), 0.0)
         idx = idx + np.clip(off, -0.5, 0.5).astype(np.float32)
     depth = index_to_depth(idx, cfg.near_m, cfg.far_m, cfg.num_planes).astype(np.float32).reshape(H, W)
     depth[~seen] = 0.0

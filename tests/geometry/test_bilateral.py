@@ -1,0 +1,48 @@
+from __future__ import annotations
+
+import numpy as np
+
+from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral, update_argmin
+
+
+def _guide(h=90, w=120):
+    g = np.full((h, w), 60.0, np.float32)
+    g[:, w // 2 :] = 190.0  # a strong edge
+    return g + np.random.default_rng(0).normal(0, 2, (h, w)).astype(np.float32)
+
+
+def test_grid_matches_exact_filter_and_preserves_edges():
+    g = _guide()
+    rng = np.random.default_rng(1)
+    cost = np.where(g > 120, 10.0, 30.0).astype(np.float32) + rng.normal(0, 3, g.shape).astype(np.float32)
+    fast = BilateralGrid(g, 3.0, 12.5).filter(cost)
+    exact = exact_joint_bilateral(cost, g, 3.0, 12.5)
+    assert np.corrcoef(fast.ravel(), exact.ravel())[0, 1] > 0.97
+    # edge-preserving: the two sides stay apart right at the edge (a box blur would mix them)
+    w = g.shape[1]
+    assert abs(fast[:, w // 2 - 1].mean() - 30) < 2 and abs(fast[:, w // 2].mean() - 10) < 2
+    # and noise is smoothed
+    assert fast[:, : w // 2 - 5].std() < cost[:, : w // 2 - 5].std() / 2
+
+
+def test_constant_slice_stays_constant():
+    g = _guide()
+    out = BilateralGrid(g, 3.0, 12.5).filter(np.full(g.shape, 7.0, np.float32))
+    assert np.allclose(out, 7.0, atol=1e-3)
+
+
+def test_streaming_argmin_matches_numpy():
+    rng = np.random.default_rng(2)
+    vol = rng.random((20, 50)).astype(np.float32)
+    state = {"best": np.full(50, np.inf, np.float32), "idx": np.full(50, -1, np.int32),
+             "prev": np.full(50, np.inf, np.float32), "next": np.full(50, np.inf, np.float32)}
+    prev = np.full(50, np.inf, np.float32)
+    for k in range(20):
+        update_argmin(vol[k], prev, k, state)
+        prev = vol[k]
+    idx = vol.argmin(0)
+    assert np.array_equal(state["idx"], idx)
+    inner = (idx > 0) & (idx < 19)
+    cols = np.arange(50)
+    assert np.allclose(state["prev"][inner], vol[idx[inner] - 1, cols[inner]])
+    assert np.allclose(state["next"][inner], vol[idx[inner] + 1, cols[inner]])

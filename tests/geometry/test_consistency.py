@@ -1,0 +1,37 @@
+from __future__ import annotations
+
+import numpy as np
+
+from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.geometry.consistency import pair_consistency, top2_product
+from rigdata.io.images import read_exr
+from rigdata.io.jsonio import read_json
+
+
+def _views(cap):
+    doc = read_json(cap / "truth/calibration.json")
+    return {v: (PinholeCamera.from_json(d["intrinsics"]), Pose.from_json(d["cam_from_world"]),
+                read_exr(cap / f"truth/depth/{v}.exr")) for v, d in doc["views"].items()}
+
+
+def test_truth_depth_is_consistent_and_wrong_depth_is_not(tiny_capture):
+    V = _views(tiny_capture)
+    ki, pi, di = V["p2_wide"]
+    kj, pj, dj = V["p0_wide"]
+    c = pair_consistency(di, ki, pi, dj, kj, pj, 1.0)
+    assert c.dtype == np.float32 and c.min() >= 0 and c.max() <= 1
+    assert np.median(c[c > 0]) > 0.9  # visible pixels agree to well under a pixel
+    wrong = pair_consistency(di * 1.3, ki, pi, dj, kj, pj, 1.0)
+    near = di < 5  # far points barely move with depth at a 13 cm baseline
+    assert near.mean() > 0.1
+    assert wrong[near].mean() < 0.5 * c[near].mean()
+    unknown = pair_consistency(np.zeros_like(di), ki, pi, dj, kj, pj, 1.0)
+    assert unknown.max() == 0
+
+
+def test_top2_product():
+    a = np.array([[0.9, 0.1]], np.float32)
+    b = np.array([[0.5, 0.8]], np.float32)
+    c = np.array([[0.7, 0.2]], np.float32)
+    assert np.allclose(top2_product([a, b, c]), [[0.9 * 0.7, 0.8 * 0.2]])
+    assert np.allclose(top2_product([a]), 0)

@@ -1,0 +1,132 @@
+"""build-gt: stage outputs and records, caching and invalidation, MVS/confidence accuracy, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from rigdata import config
+from rigdata.cli import main
+from rigdata.errors import InputError
+from rigdata.io.images import read_exr, read_png, write_png
+from rigdata.io.jsonio import read_json, schema_errors
+from rigdata.stages import audit, build_gt, mvs
+
+ROOT = Path(__file__).resolve().parents[2]
+FAST = ROOT / "pipelines" / "fast.toml"
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory, small_capture):
+    work = tmp_path_factory.mktemp("bgt") / "work"
+    cfgs = config.build(FAST)
+    r = build_gt.run(cfgs, small_capture, work, calibration=small_capture / "truth/calibration.json", progress=False)
+    return small_capture, work, r
+
+
+def test_outputs_and_records(built):
+    cap, work, r = built
+    for stage in ("sfm", "mvs", "confidence"):
+        rec = read_json(work / stage / "stage.json")
+        assert schema_errors(rec, "stage-record") == []
+        assert (work / stage / "preview.png").is_file()
+        for rel, digest in rec["outputs"].items():
+            assert (work / rel).is_file(), rel
+    man = read_json(cap / "capture.json")
+    for v in man["views"]:
+        d = read_exr(work / f"mvs/depth_{v['id']}.exr")
+        c = read_exr(work / f"confidence/conf_{v['id']}.exr")
+        assert d.shape == c.shape == (v["height"], v["width"])  # fast.toml keeps the native size
+        assert d.dtype == np.float32 and (d > 0).mean() > 0.9
+        assert c.min() >= 0 and c.max() <= 1
+
+
+def test_accuracy_against_truth(built):
+    cap, work, _ = built
+    s = audit.run(work, cap / "truth").sections["mvs"]["summary"]
+    # regression guards for small captures at 64 planes, far below the paper-preset
+    # targets (coverage 60 %, 95 % within a plane), which `rigdata audit` reports there
+    assert s["coverage"] > 0.3, s
+    assert s["within_plane"] > 0.75, s
+    assert s["informativeness_ratio"] < 0.7, s
+
+
+def test_rerun_skips_and_config_change_redoes_later_stages(built, tmp_path):
+    cap, work0, _ = built
+    work = tmp_path / "w"
+    shutil.copytree(work0, work)
+    calib = cap / "truth/calibration.json"
+    r = build_gt.run(config.build(FAST), cap, work, calibration=calib, progress=False)
+    assert r.sfm.reused and r.mvs.reused and r.confidence.reused
+    r = build_gt.run(config.build(FAST, ["mvs.num_planes=48"]), cap, work, calibration=calib, progress=False)
+    assert r.sfm.reused and not r.mvs.reused and not r.confidence.reused
+    assert read_json(work / "mvs/stage.json")["config"]["num_planes"] == 48
+    r = build_gt.run(config.build(FAST, ["mvs.num_planes=48", "confidence.sigma_px=2"]), cap, work, calibration=calib, progress=False)
+    assert r.sfm.reused and r.mvs.reused and not r.confidence.reused
+
+
+def test_unregistered_view_is_skipped_explicitly(built, tmp_path):
+    cap, work0, _ = built
+    work = tmp_path / "w"
+    shutil.copytree(work0 / "sfm", work / "sfm")
+    doc = read_json(work / "sfm/calibration.json")
+    del doc["views"]["p4_tele"]
+    (work / "sfm/calibration.json").write_text(json.dumps(doc))
+    r = mvs.run(config.build(FAST, ["mvs.num_planes=16"])["mvs"], cap, work, progress=False)
+    assert "p4_tele" not in r.depth
+    rec = read_json(work / "mvs/stage.json")
+    assert rec["skipped"] == [{"item": "p4_tele", "reason": "not registered by SfM: no depth"}]
+    assert not (work / "mvs/depth_p4_tele.exr").exists()
+
+
+def test_wrong_image_size_is_a_clear_error(tiny_copy, tmp_path):
+    p = tiny_copy / "images/p2_tele.png"
+    img = read_png(p)
+    write_png(p, np.ascontiguousarray(img[:-10]))
+    r = CliRunner().invoke(main, ["-q", "build-gt", str(tiny_copy), "-o", str(tmp_path / "w"),
+                                  "--calibration", str(tiny_copy / "truth/calibration.json"), "--pipeline", str(FAST)])
+    assert r.exit_code == 2 and "p2_tele.png" in r.output and "160x110" in r.output
+    assert not (tmp_path / "w/mvs").exists()
+
+
+def test_bad_overrides_are_rejected():
+    with pytest.raises(InputError, match="unknown key mvs.planes"):
+        config.build(FAST, ["mvs.planes=3"])
+    with pytest.raises(InputError, match="not a valid int"):
+        config.build(FAST, ["mvs.num_planes=many"])
+    with pytest.raises(InputError, match="not one of"):
+        config.build(FAST, ["mvs.filter=median"])
+    with pytest.raises(InputError, match="unknown stage"):
+        config.build(None, ["warp.x=1"])
+
+
+def test_exact_and_fast_filters_agree_on_a_small_sweep(tiny_capture):
+    """The shipped fast filter against the exact reference, same inputs (few planes)."""
+    from rigdata.io.capture import load_capture
+    from rigdata.stages.sfm import load_calibration
+
+    cap = load_capture(tiny_capture)
+    calib = load_calibration(tiny_capture / "truth/calibration.json", cap)
+    base = config.build(FAST, ["mvs.num_planes=32", "mvs.subplane=false"])["mvs"]
+    cams = mvs.mvs_cameras(cap, calib, base)
+    gray = {v.id: mvs.prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)) for v in cap.views}
+    srcs = [(gray[s], cams[s], calib[s][1]) for s in gray if s != "p2_wide"]
+    idx = {}
+    for f in ("fast", "exact"):
+        cfg = config.build(FAST, ["mvs.num_planes=32", "mvs.subplane=false", f"mvs.filter={f}"])["mvs"]
+        _, _, idx[f] = mvs.sweep_view(gray["p2_wide"], cams["p2_wide"], calib["p2_wide"][1], srcs, cfg)
+    assert np.mean(np.abs(idx["fast"] - idx["exact"]) <= 1) > 0.9
+
+
+def test_pipeline_files_are_valid():
+    for p in sorted((ROOT / "pipelines").glob("*.toml")):
+        cfgs = config.build(p)
+        assert set(cfgs) >= {"sfm", "mvs", "confidence"}
+    paper = config.build(ROOT / "pipelines/du2net.toml")["mvs"]
+    assert (paper.width, paper.height, paper.num_planes, paper.near_m, paper.far_m) == (1008, 756, 256, 0.2, 100.0)
+    assert (paper.sigma_spatial, paper.sigma_range, paper.subplane) == (3.0, 12.5, False)
