@@ -107,15 +107,24 @@ _set_opt = click.option("--set", "overrides", multiple=True, metavar="STAGE.KEY=
                         help="Override a pipeline value, e.g. --set sfm.attempts=2 (repeatable).")
 
 
+def _capture_work_opts(fn):
+    """CAPTURE, -o WORK, --calibration, --force, --pipeline, --set: shared by sfm and build-gt."""
+    for deco in reversed([
+        click.argument("capture", type=click.Path(path_type=Path)),
+        click.option("-o", "--out", "work", required=True, type=click.Path(file_okay=False, path_type=Path),
+                     help="Work directory (one per capture); each stage writes WORK/<stage>/."),
+        click.option("--calibration", type=click.Path(dir_okay=False, path_type=Path), default=None,
+                     help="Calibration file (schemas/calibration.schema.json) of a rig calibrated beforehand: skips SfM."),
+        click.option("--force", is_flag=True, help="Redo stages even if their records match config and inputs."),
+        _pipeline_opt,
+        _set_opt,
+    ]):
+        fn = deco(fn)
+    return fn
+
+
 @main.command()
-@click.argument("capture", type=click.Path(path_type=Path))
-@click.option("-o", "--out", "work", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Work directory; results go to WORK/sfm/.")
-@click.option("--calibration", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="A calibration file (schemas/calibration.schema.json) of a rig calibrated beforehand: skips SfM.")
-@click.option("--force", is_flag=True, help="Redo even if WORK/sfm matches config and inputs.")
-@_pipeline_opt
-@_set_opt
+@_capture_work_opts
 def sfm(capture: Path, work: Path, calibration: Path | None, force: bool, pipeline, overrides) -> None:
     """Metric rig poses and intrinsics for CAPTURE with pycolmap (SIFT, exhaustive matching,
     incremental mapping with each phone as a two-sensor rig).
@@ -137,14 +146,7 @@ def sfm(capture: Path, work: Path, calibration: Path | None, force: bool, pipeli
 
 
 @main.command("build-gt")
-@click.argument("capture", type=click.Path(path_type=Path))
-@click.option("-o", "--out", "work", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Work directory (sfm/, mvs/, confidence/ go there).")
-@click.option("--calibration", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="Use this calibration instead of running SfM.")
-@click.option("--force", is_flag=True, help="Redo every stage even if its record matches.")
-@_pipeline_opt
-@_set_opt
+@_capture_work_opts
 @click.pass_obj
 def build_gt(obj, capture: Path, work: Path, calibration, force: bool, pipeline, overrides) -> None:
     """Ground truth for every view of CAPTURE: sfm -> plane-sweep MVS -> multi-view confidence.

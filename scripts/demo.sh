@@ -1,11 +1,16 @@
 #!/usr/bin/env bash
-# The demo: set up, simulate one capture, validate it, and build what the pipeline can.
+# The demo: set up, simulate one capture, validate it, build its ground truth, audit it.
+#   PRESET=paper PIPELINE=pipelines/du2net.toml bash scripts/demo.sh   # the paper's settings
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 PRESET=${PRESET:-small}
+PIPELINE=${PIPELINE:-pipelines/fast.toml}
 OUT=${OUT:-demo}
 rigdata simulate "$OUT/captures" --count 1 --seed 0 --preset "$PRESET"
 CAP="$OUT/captures/sim-$PRESET-s0-0000"
 rigdata validate "$CAP"
-echo "demo: capture in $CAP; preview: $CAP/truth/preview.png"
+rigdata build-gt "$CAP" -o "$OUT/work" --pipeline "$PIPELINE"
+rigdata audit "$OUT/work" --truth "$CAP/truth"
+echo "demo: capture $CAP (preview: $CAP/truth/preview.png)"
+echo "demo: ground truth in $OUT/work: sfm/ mvs/ confidence/ (each with preview.png)"

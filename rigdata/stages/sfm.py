@@ -64,6 +64,8 @@ class SfmConfig:
     max_median_point_depth_m: float = 1000.0  # sparse points farther than this = degenerate
     attempts: int = 4
     max_attempt_seconds: float = 120.0  # a mapping attempt that runs longer is abandoned
+    init_min_tri_angle: float = 4.0  # deg; COLMAP's 16 is too strict for a 10-30 cm rig
+    init_min_num_inliers: int = 100
     seed: int = 0
     num_threads: int = 2
 
@@ -128,8 +130,18 @@ def _pose(rigid) -> Pose:
     return Pose(np.asarray(rigid.rotation.matrix()), np.asarray(rigid.translation, float))
 
 
+def _colmap_logging() -> None:
+    """COLMAP's own (glog) messages only at debug level; errors always."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 0 if log.isEnabledFor(logging.DEBUG) else 2
+    pycolmap.logging.stderrthreshold = 0 if log.isEnabledFor(logging.DEBUG) else 2
+
+
 def _prepare_database(cap: Capture, cfg: SfmConfig, tmp: Path) -> tuple[Path, Path, dict[str, str], bool]:
     import pycolmap
+
+    _colmap_logging()
 
     img_dir = tmp / "images"
     names = {}
@@ -218,11 +230,13 @@ def _map_once(db_path: Path, cfg: SfmConfig, seed: int, init: tuple[int, int] | 
     opts.ba_refine_focal_length = cfg.refine_focal_length
     opts.ba_refine_principal_point = cfg.refine_principal_point
     opts.mapper.abs_pose_refine_focal_length = False
+    opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle
+    opts.mapper.init_min_num_inliers = cfg.init_min_num_inliers
     if ref_cam is not None:
         opts.constant_cameras = {ref_cam}
     if init is not None:  # a given pair is not relaxed by COLMAP: accept small angles
         opts.init_image_id1, opts.init_image_id2 = int(init[0]), int(init[1])
-        opts.mapper.init_min_tri_angle = 2.0
+        opts.mapper.init_min_tri_angle = min(2.0, cfg.init_min_tri_angle)
     mgr = pycolmap.ReconstructionManager()
     db = pycolmap.Database.open(db_path)
     try:
