@@ -169,6 +169,59 @@ def build_gt(obj, capture: Path, work: Path, calibration, force: bool, pipeline,
     click.echo(str(Path(work)))
 
 
+_work_arg = click.argument("work", type=click.Path(file_okay=False, path_type=Path))
+_force_opt = click.option("--force", is_flag=True, help="Redo the stage even if its record matches config and inputs.")
+
+
+@main.command()
+@_work_arg
+@click.option("--capture", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="The capture directory (default: the one WORK/sfm/stage.json names).")
+@_force_opt
+@_pipeline_opt
+@_set_opt
+def rectify(work: Path, capture: Path | None, force: bool, pipeline, overrides) -> None:
+    """Fusiello rectification of the centre phone's tele (left) / wide (right) pair of WORK.
+
+    \b
+    WORK/rectified/  left.png right.png, disp_left/right.exr (positive px:
+                     x_left = x_right + disp_right), conf_left/right.exr,
+                     warp_left/right.exr (W_l, W_r: source pixel of each rectified pixel),
+                     warp_right_dp.exr (W_r in the dual-pixel images' grid),
+                     dp_a.png dp_b.png (the dual-pixel pair, not warped),
+                     rectification.json, preview.png, stage.json
+    Needs build-gt's outputs. Paper settings: --pipeline pipelines/du2net.toml (560x448 crop).
+    """
+    from rigdata import config
+    from rigdata.stages import rectify as stage
+
+    r = stage.run(config.build(pipeline, overrides)["rectify"], work, capture, force=force)
+    st = r.stats
+    click.echo(f"rectify: {st['size'][0]}x{st['size'][1]}, f {st['focal_px']:.1f} px, baseline "
+               f"{1000 * st['baseline_m']:.2f} mm, disparity {st['disparity_px'][0]:.1f}..{st['disparity_px'][1]:.1f} px"
+               + (" (reused)" if r.reused else ""))
+    click.echo(str(r.dir))
+
+
+@main.command("occlusion-mask")
+@_work_arg
+@_force_opt
+@_pipeline_opt
+@_set_opt
+def occlusion_mask(work: Path, force: bool, pipeline, overrides) -> None:
+    """Occlusion confidence C_occ of both rectified views (supplement B.2, Delta = occlusion.delta_px).
+
+    Writes WORK/occlusion/occ_left.exr, occ_right.exr, preview.png, stage.json. Needs rectify.
+    """
+    from rigdata import config
+    from rigdata.stages import occlusion as stage
+
+    r = stage.run(config.build(pipeline, overrides)["occlusion"], work, force=force)
+    click.echo(f"occlusion-mask: C_occ > 0 on {r.stats['occluded_fraction_left']:.2%} of the left view, "
+               f"{r.stats['occluded_fraction_right']:.2%} of the right view" + (" (reused)" if r.reused else ""))
+    click.echo(str(work / "occlusion"))
+
+
 @main.command()
 @click.argument("work", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--truth", required=True, type=click.Path(file_okay=False, path_type=Path),

@@ -25,18 +25,16 @@ def stage_configs() -> dict[str, type]:
     from rigdata.stages.sfm import SfmConfig
 
     out: dict[str, type] = {"sfm": SfmConfig}
-    try:
-        from rigdata.stages.mvs import MvsConfig
+    from rigdata.stages.mvs import MvsConfig
 
-        out["mvs"] = MvsConfig
-    except ImportError:  # pragma: no cover - stage not built yet
-        pass
-    try:
-        from rigdata.stages.confidence import ConfidenceConfig
+    out["mvs"] = MvsConfig
+    from rigdata.stages.confidence import ConfidenceConfig
+    from rigdata.stages.occlusion import OcclusionConfig
+    from rigdata.stages.rectify import RectifyConfig
 
-        out["confidence"] = ConfidenceConfig
-    except ImportError:  # pragma: no cover
-        pass
+    out["confidence"] = ConfidenceConfig
+    out["rectify"] = RectifyConfig
+    out["occlusion"] = OcclusionConfig
     return out
 
 

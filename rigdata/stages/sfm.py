@@ -416,7 +416,7 @@ def run(config: SfmConfig, capture_dir: str | Path, work: str | Path, calibratio
             source = "sfm"
         write_json(w.dir / "calibration.json", _calibration_doc(cap, views, source, stats))
         write_png(w.dir / "preview.png", _preview(cap, views, w.dir / "model"))
-        rec = w.commit(stats)
+        rec = w.commit(stats | {"capture_dir": str(cap.root.resolve())})
     log.info("sfm: %d/%d views registered, mean reprojection error %s px, %s tracks",
              stats.get("registered_views"), stats.get("views"), _fmt(stats.get("mean_reprojection_error_px")),
              stats.get("num_tracks", "n/a"))

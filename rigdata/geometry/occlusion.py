@@ -1,0 +1,69 @@
+"""Occlusion sets and occlusion confidence of a rectified pair (paper supplement B.2), pure numpy.
+
+The paper writes its equations with *signed* disparities: ``x' = x + D_r(x, y)``
+maps a right pixel into the left image and ``D_l = -D_r`` for a consistent pair.
+rigdata stores both disparities positive (DESIGN.md): ``x_left = x_right + d_r``
+and ``x_right = x_left - d_l``, i.e. ``D_r = d_r`` and ``D_l = -d_l``. Substituting,
+the right view's set becomes
+
+    Occ_r = {(x, y) : x' = x + d_r(x, y),
+             0 <= x' < W,                                   (in the left view's field)
+             |d_r(x, y) - d_l(x', y)| > Delta,              (left/right check fails)
+             |d_l(x', y) - d_r(x' - d_l(x', y), y)| <= Delta,  (the occluder is consistent)
+             d_l(x', y) > d_r(x, y)}                         (the occluder is in front)
+
+and, mirrored, the left view's set (pixels of the left view hidden in the right one)
+
+    Occ_l = {(x, y) : x' = x - d_l(x, y),
+             0 <= x' < W,
+             |d_l(x, y) - d_r(x', y)| > Delta,
+             |d_r(x', y) - d_l(x' + d_r(x', y), y)| <= Delta,
+             d_r(x', y) > d_l(x, y)}.
+
+``C_occ(x, y) = C_self(x, y) * C_other(x', y)`` on the set, 0 elsewhere. Fractional
+``x'`` are rounded to the nearest pixel. A disparity of 0 means unknown: such a
+pixel is never in a set (its confidence is 0 anyway), nor can it be an occluder.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["occlusion_set", "occlusion_confidence"]
+
+
+def occlusion_set(d_self: np.ndarray, d_other: np.ndarray, side: str, delta: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels of view ``side`` ('right' | 'left') that the other view cannot see (B.2).
+
+    ``d_self``, ``d_other`` (H, W) positive disparities, px (0 = unknown).
+    Returns the mask (H, W) bool and ``x'`` (H, W) int, the column of each pixel in
+    the other view (-1 where it falls outside).
+    """
+    if side not in ("right", "left"):
+        raise ValueError("side must be 'right' or 'left'")
+    H, W = d_self.shape
+    sgn = 1.0 if side == "right" else -1.0  # right -> left: x + d;  left -> right: x - d
+    rows = np.arange(H)[:, None]
+    x = np.arange(W)[None, :]
+    xp = np.rint(x + sgn * d_self).astype(np.int64)
+    in_view = (xp >= 0) & (xp < W) & (d_self > 0)
+    xpc = np.clip(xp, 0, W - 1)
+    d_o = d_other[rows, xpc]  # the other view's disparity at x'
+    back = np.rint(xpc - sgn * d_o).astype(np.int64)  # where x' maps back into this view
+    back_ok = (back >= 0) & (back < W)
+    d_back = d_self[rows, np.clip(back, 0, W - 1)]
+    fails = np.abs(d_self - d_o) > delta
+    occluder_consistent = back_ok & (d_o > 0) & (np.abs(d_o - d_back) <= delta)
+    in_front = d_o > d_self
+    mask = in_view & fails & occluder_consistent & in_front
+    return mask, np.where(in_view, xp, -1)
+
+
+def occlusion_confidence(
+    d_self: np.ndarray, d_other: np.ndarray, c_self: np.ndarray, c_other: np.ndarray, side: str, delta: float = 1.0
+) -> np.ndarray:
+    """C_occ (H, W) float32 in 0..1 of view ``side``: ``C_self(x, y) * C_other(x', y)`` on Occ, else 0."""
+    mask, xp = occlusion_set(d_self, d_other, side, delta)
+    rows = np.arange(d_self.shape[0])[:, None]
+    c_o = c_other[rows, np.clip(xp, 0, d_self.shape[1] - 1)]
+    return np.where(mask, c_self * c_o, 0.0).astype(np.float32)

@@ -1,0 +1,80 @@
+"""Occlusion stage: C_occ for both rectified views (paper supplement B.2).
+
+The equations, restated for rigdata's positive disparities, are in
+:mod:`rigdata.geometry.occlusion`. Outputs in ``WORK/occlusion/``:
+``occ_left.exr``, ``occ_right.exr`` (0..1), ``preview.png``, ``stage.json``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rigdata.errors import InputError
+from rigdata.geometry.occlusion import occlusion_confidence
+from rigdata.io.images import read_exr, read_png, write_exr, write_png
+from rigdata.stages.common import StageWriter, cached_record
+
+__all__ = ["OcclusionConfig", "OcclusionResult", "run"]
+
+log = logging.getLogger(__name__)
+STAGE = "occlusion"
+
+
+@dataclass(frozen=True, kw_only=True)
+class OcclusionConfig:
+    """``[occlusion]``: ``delta_px`` is the paper's Delta, the left/right consistency tolerance (px)."""
+
+    delta_px: float = 1.0
+
+
+@dataclass(frozen=True)
+class OcclusionResult:
+    work: Path
+    occ: dict[str, Path]
+    stats: dict = field(default_factory=dict)
+    reused: bool = False
+
+
+def run(config: OcclusionConfig, work: str | Path, force: bool = False) -> OcclusionResult:
+    work = Path(work)
+    rdir = work / "rectified"
+    if not (rdir / "stage.json").is_file():
+        raise InputError("no rectified pair: run `rigdata rectify` first", rdir / "stage.json")
+    names = ["disp_left.exr", "disp_right.exr", "conf_left.exr", "conf_right.exr"]
+    inputs = {f"rectified/{n}": rdir / n for n in names}
+    paths = {s: work / STAGE / f"occ_{s}.exr" for s in ("left", "right")}
+    if not force and (rec := cached_record(work, STAGE, config, inputs)):
+        log.info("occlusion: %s is up to date, skipping", work / STAGE)
+        return OcclusionResult(work, paths, rec["stats"], True)
+    d_l, d_r, c_l, c_r = (read_exr(rdir / n) for n in names)
+    with StageWriter(work, STAGE, config, inputs) as w:
+        occ = {
+            "right": occlusion_confidence(d_r, d_l, c_r, c_l, "right", config.delta_px),
+            "left": occlusion_confidence(d_l, d_r, c_l, c_r, "left", config.delta_px),
+        }
+        for s, m in occ.items():
+            write_exr(w.dir / f"occ_{s}.exr", m)
+        write_png(w.dir / "preview.png", _preview(occ, rdir))
+        stats = {f"occluded_fraction_{s}": float((m > 0).mean()) for s, m in occ.items()}
+        stats |= {f"confident_occluded_fraction_{s}": float((m >= 0.25).mean()) for s, m in occ.items()}
+        rec = w.commit(stats)
+    log.info("occlusion: %.2f%% of the right view, %.2f%% of the left view occluded in the other (C_occ > 0)",
+             100 * stats["occluded_fraction_right"], 100 * stats["occluded_fraction_left"])
+    return OcclusionResult(work, paths, rec["stats"])
+
+
+def _preview(occ: dict, rdir: Path) -> np.ndarray:
+    from rigdata.viz.previews import label, tile_grid, titled, to_rgb8
+
+    tiles = []
+    for s in ("left", "right"):
+        img = to_rgb8(read_png(rdir / f"{s}.png")).astype(np.float32) * 0.6
+        m = occ[s]
+        img[..., 0] = np.where(m > 0, 255 * (0.4 + 0.6 * m), img[..., 0])
+        img[..., 1] = np.where(m > 0, img[..., 1] * 0.3, img[..., 1])
+        tiles.append(label(img.astype(np.uint8), f"{s}: occluded in the other view (red, brighter = higher C_occ)"))
+    return titled(tile_grid(tiles, cols=2, width=min(640, tiles[0].shape[1])), "occlusion confidence C_occ (supplement B.2)")

@@ -1,0 +1,262 @@
+"""Rectify stage: the centre phone's tele (left) / wide (right) pair (paper supplement A.2).
+
+Fusiello rectification (:mod:`rigdata.geometry.rectify`) on the calibrated poses
+in ``WORK/sfm/calibration.json``. Both rectified views share one intrinsic
+matrix: focal ``focal_scale`` x the tele's focal (``focal_scale = 0`` picks the
+MVS resolution's tele focal, so the rectified pixels match the depth maps'), and
+the output is a ``width x height`` centre crop of the tele's field of view
+(paper: 448x560, here written width x height = 560 x 448, with the baseline
+horizontal), which the wide camera, with twice the field, also sees.
+
+Warp maps W_l, W_r give, for every rectified pixel, its source pixel in the tele
+and the wide image (``images/<view>.png`` grids, pixel centres at integer
+coordinates). RGB is warped bilinearly; the MVS depth and the confidence are
+sampled without smearing depth edges (bilinear in inverse depth only where the
+four neighbours agree, nearest elsewhere), the depth is converted to the
+rectified frame's z and then to disparity ``f B / z``. Disparities are stored
+positive: ``x_left = x_right + disp_right``, ``x_right = x_left - disp_left``.
+
+The dual-pixel images are not warped: they are copied unchanged
+(``dp_a.png``, ``dp_b.png``) and W_r is stored a second time in their pixel grid
+(``warp_right_dp.exr``), so a trainer can sample dual-pixel features at rectified
+pixels.
+
+Outputs in ``WORK/rectified/``: ``left.png right.png disp_left.exr disp_right.exr
+conf_left.exr conf_right.exr warp_left.exr warp_right.exr warp_right_dp.exr
+dp_a.png dp_b.png rectification.json preview.png stage.json``.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from rigdata.errors import InputError
+from rigdata.geometry.camera import PinholeCamera
+from rigdata.geometry.rectify import RectifiedPair, depth_to_rectified_disparity, rectify_pair, resample_depth, warp_map
+from rigdata.io.capture import Capture, load_capture
+from rigdata.io.images import read_exr, read_png, write_exr, write_png
+from rigdata.io.jsonio import read_json, write_json
+from rigdata.stages.common import StageWriter, cached_record
+from rigdata.stages.sfm import load_calibration
+
+__all__ = ["RectifyConfig", "RectifyResult", "run", "find_capture", "MAP_CONVENTIONS"]
+
+log = logging.getLogger(__name__)
+STAGE = "rectified"
+
+MAP_CONVENTIONS = {
+    "warp": "W(x, y) = (X, Y) channels: the source pixel of rectified pixel (x, y); pixel centres at "
+            "integer coordinates; outside the source image the value lies outside [0, width-1] x [0, height-1]",
+    "warp_left": "W_l into the left (tele) image images/<left view>.png",
+    "warp_right": "W_r into the right (wide) image images/<right view>.png",
+    "warp_right_dp": "W_r into the right view's dual-pixel half images (dp_a.png / dp_b.png grid); "
+                     "dp_xy = (image_xy - offset) / scale from the manifest",
+    "disparity": "positive px; x_left = x_right + disp_right, x_right = x_left - disp_left; 0 = unknown",
+    "confidence": "0..1, C_gt sampled at the same source pixel as the depth",
+}
+
+
+@dataclass(frozen=True, kw_only=True)
+class RectifyConfig:
+    """``[rectify]``. Sizes are width x height; 0 = the tele view's own field at the chosen focal.
+
+    ``focal_scale``: rectified focal / the tele's focal (0 = match the MVS resolution).
+    ``depth_edge_tol``: relative inverse-depth spread above which depth is sampled nearest.
+    ``min_coverage``: fraction of the crop that each source view must see, else an error.
+    """
+
+    width: int = 560
+    height: int = 448
+    focal_scale: float = 0.0
+    depth_edge_tol: float = 0.02
+    min_coverage: float = 0.98
+
+
+@dataclass(frozen=True)
+class RectifyResult:
+    work: Path
+    dir: Path
+    stats: dict = field(default_factory=dict)
+    reused: bool = False
+
+
+def find_capture(work: Path, capture: str | Path | None) -> Path:
+    """The capture directory of WORK: ``capture`` if given, else the one SfM recorded."""
+    if capture is not None:
+        return Path(capture)
+    rec = work / "sfm" / "stage.json"
+    if not rec.is_file():
+        raise InputError("no SfM result: run build-gt first", rec)
+    cd = read_json(rec).get("stats", {}).get("capture_dir")
+    if not cd or not Path(cd).is_dir():
+        raise InputError("the SfM record names no capture directory that exists here: pass --capture CAPTURE", rec)
+    return Path(cd)
+
+
+def _pair_views(cap: Capture) -> tuple:
+    tele = cap.phone_view(cap.center_phone, "tele")
+    wide = cap.phone_view(cap.center_phone, "wide")
+    if tele is None or wide is None:
+        raise InputError(f"rectify needs the centre phone {cap.center_phone}'s wide and tele views", cap.manifest_path)
+    return tele, wide
+
+
+def _inputs(cap: Capture, work: Path, tele, wide) -> dict[str, Path]:
+    d = {"capture/capture.json": cap.manifest_path, "sfm/calibration.json": work / "sfm/calibration.json",
+         "mvs/cameras.json": work / "mvs/cameras.json"}
+    for v in (tele, wide):
+        d[f"capture/{v.image.relative_to(cap.root).as_posix()}"] = v.image
+        d[f"mvs/depth_{v.id}.exr"] = work / f"mvs/depth_{v.id}.exr"
+        d[f"confidence/conf_{v.id}.exr"] = work / f"confidence/conf_{v.id}.exr"
+    if wide.dual_pixel is not None:
+        for p in (wide.dual_pixel.a, wide.dual_pixel.b):
+            d[f"capture/{p.relative_to(cap.root).as_posix()}"] = p
+    return d
+
+
+def _to_grid(xy: np.ndarray, src: PinholeCamera, dst: PinholeCamera) -> np.ndarray:
+    """Pixel coords (..., 2) of ``src``'s grid -> the same points in ``dst``'s (a resize)."""
+    s = np.array([dst.width / src.width, dst.height / src.height], np.float32)
+    return (xy + 0.5) * s - 0.5
+
+
+def _coverage(xy: np.ndarray, cam: PinholeCamera) -> float:
+    x, y = xy[..., 0], xy[..., 1]
+    return float(np.mean((x >= -0.5) & (x <= cam.width - 0.5) & (y >= -0.5) & (y <= cam.height - 0.5)))
+
+
+def run(config: RectifyConfig, work: str | Path, capture_dir: str | Path | None = None, force: bool = False) -> RectifyResult:
+    """Rectify the centre phone's tele/wide pair of WORK into ``WORK/rectified``."""
+    work = Path(work)
+    cap = load_capture(find_capture(work, capture_dir))
+    tele, wide = _pair_views(cap)
+    for need in ("sfm/calibration.json", "mvs/cameras.json"):
+        if not (work / need).is_file():
+            raise InputError("missing: run build-gt first", work / need)
+    calib = load_calibration(work / "sfm/calibration.json")
+    for v in (tele, wide):
+        if v.id not in calib:
+            raise InputError(f"view {v.id} was not registered by SfM: cannot rectify the centre pair",
+                             work / "sfm/calibration.json")
+        for p in (work / f"mvs/depth_{v.id}.exr", work / f"confidence/conf_{v.id}.exr"):
+            if not p.is_file():
+                raise InputError(f"no depth/confidence for {v.id}: run build-gt first", p)
+    inputs = _inputs(cap, work, tele, wide)
+    if not force and (rec := cached_record(work, STAGE, config, inputs)):
+        log.info("rectify: %s is up to date, skipping", work / STAGE)
+        return RectifyResult(work, work / STAGE, rec["stats"], True)
+
+    mvs_cams = {k: PinholeCamera.from_json(d) for k, d in read_json(work / "mvs/cameras.json").items()}
+    (cam_l, pose_l), (cam_r, pose_r) = calib[tele.id], calib[wide.id]
+    f_tele = 0.5 * (cam_l.fx + cam_l.fy)
+    scale = config.focal_scale or mvs_cams[tele.id].width / cam_l.width
+    focal = scale * f_tele
+    W = config.width or int(round(cam_l.width * scale))
+    H = config.height or int(round(cam_l.height * scale))
+    pair = rectify_pair(cam_l, pose_l, cam_r, pose_r, W, H, focal)
+    maps = {"left": warp_map(pair.H_left, W, H), "right": warp_map(pair.H_right, W, H)}
+    cov = {"left": _coverage(maps["left"], cam_l), "right": _coverage(maps["right"], cam_r)}
+    for side, c in cov.items():
+        if c < config.min_coverage:
+            raise InputError(f"the {W}x{H} rectified crop is only {c:.1%} inside the {side} view "
+                             f"(min_coverage {config.min_coverage:.0%}): use a smaller rectify.width/height "
+                             "or focal_scale", work / "sfm/calibration.json")
+
+    with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
+        out: dict[str, np.ndarray] = {}
+        for side, view, cam, pose in (("left", tele, cam_l, pose_l), ("right", wide, cam_r, pose_r)):
+            xy = maps[side]
+            rgb = read_png(view.image)
+            if (rgb.shape[1], rgb.shape[0]) != (cam.width, cam.height):
+                raise InputError(f"image is {rgb.shape[1]}x{rgb.shape[0]}, calibration says {cam.width}x{cam.height}",
+                                 view.image)
+            img = cv2.remap(rgb, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            depth = read_exr(work / f"mvs/depth_{view.id}.exr")
+            conf = read_exr(work / f"confidence/conf_{view.id}.exr")
+            xy_mvs = _to_grid(xy, cam, mvs_cams[view.id])
+            d_s, idx = resample_depth(depth, xy_mvs, config.depth_edge_tol)
+            c_s = np.where(idx[..., 0] >= 0, conf[np.clip(idx[..., 1], 0, None), np.clip(idx[..., 0], 0, None)], 0)
+            disp = depth_to_rectified_disparity(d_s, xy, cam, pose, pair)
+            c_s = np.where(disp > 0, c_s, 0).astype(np.float32)
+            write_png(w.dir / f"{side}.png", img)
+            write_exr(w.dir / f"disp_{side}.exr", disp)
+            write_exr(w.dir / f"conf_{side}.exr", c_s)
+            write_exr(w.dir / f"warp_{side}.exr", xy, ("X", "Y"))
+            out[f"img_{side}"], out[f"disp_{side}"], out[f"conf_{side}"] = img, disp, c_s
+        dp_doc = None
+        if wide.dual_pixel is not None:
+            dp = wide.dual_pixel
+            xy_dp = dp.from_image(maps["right"].astype(np.float64)).astype(np.float32)
+            write_exr(w.dir / "warp_right_dp.exr", xy_dp, ("X", "Y"))
+            shutil.copyfile(dp.a, w.dir / "dp_a.png")
+            shutil.copyfile(dp.b, w.dir / "dp_b.png")
+            dp_doc = {"view": wide.id, "a": "dp_a.png", "b": "dp_b.png", "width": dp.width, "height": dp.height,
+                      "split_axis": dp.split_axis, "to_image": {"scale": list(dp.scale), "offset": list(dp.offset)},
+                      "coverage": _coverage(xy_dp, PinholeCamera(dp.width, dp.height, 1, 1, 0, 0))}
+        else:
+            w.skip(wide.id, "the right (wide) view has no dual-pixel pair: no warp_right_dp.exr")
+        stats = _stats(pair, out, cov, tele.id, wide.id)
+        write_json(w.dir / "rectification.json", _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats))
+        write_png(w.dir / "preview.png", _preview(out, cap.capture_id, pair))
+        rec = w.commit(stats)
+    log.info("rectify: %dx%d, f %.1f px, baseline %.2f mm, disparity %.1f..%.1f px", W, H, pair.focal_px,
+             1000 * pair.baseline_m, stats["disparity_px"][0], stats["disparity_px"][1])
+    return RectifyResult(work, work / STAGE, rec["stats"])
+
+
+def _stats(pair: RectifiedPair, out: dict, cov: dict, left: str, right: str) -> dict:
+    d = np.concatenate([out["disp_left"][out["disp_left"] > 0], out["disp_right"][out["disp_right"] > 0]])
+    return {
+        "left_view": left, "right_view": right, "size": [pair.width, pair.height],
+        "focal_px": pair.focal_px, "baseline_m": pair.baseline_m,
+        "disparity_px": [float(d.min()), float(d.max())] if d.size else [0.0, 0.0],
+        "coverage": cov,
+        "confident_fraction": {s: float((out[f"conf_{s}"] >= 0.5).mean()) for s in ("left", "right")},
+    }
+
+
+def _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats) -> dict:
+    def side(view, cam, pose, H, name):
+        return {"view": view.id, "image": view.image.relative_to(cap.root).as_posix(),
+                "source_intrinsics": cam.to_json(), "source_cam_from_world": pose.to_json(),
+                "rect_from_source": pair.rotation_from_source(pose).tolist(),
+                "cam_from_world": pair.pose(name).to_json(), "rect_to_source_homography": H.tolist()}
+
+    return {
+        "schema_version": "1.0",
+        "capture_id": cap.capture_id,
+        "method": "Fusiello et al. 2000 (rigdata.geometry.rectify)",
+        "width": pair.width, "height": pair.height,
+        "K": pair.K.tolist(), "R_rect_from_world": pair.R.tolist(),
+        "focal_px": pair.focal_px, "baseline_m": pair.baseline_m,
+        "crop": {"width": pair.width, "height": pair.height, "centre": "the left (tele) principal ray",
+                 "principal_point": [float(pair.K[0, 2]), float(pair.K[1, 2])], "coverage": cov},
+        "left": side(tele, cam_l, pose_l, pair.H_left, "left"),
+        "right": side(wide, cam_r, pose_r, pair.H_right, "right"),
+        "dual_pixel": dp_doc,
+        "conventions": MAP_CONVENTIONS,
+        "disparity_px": stats["disparity_px"],
+    }
+
+
+def _preview(out: dict, capture_id: str, pair: RectifiedPair) -> np.ndarray:
+    from rigdata.viz.previews import colorize, label, tile_grid, titled, to_rgb8
+
+    pair_img = np.concatenate([to_rgb8(out["img_left"]), to_rgb8(out["img_right"])], axis=1).copy()
+    for y in np.linspace(0, pair.height - 1, 12)[1:-1].astype(int):
+        cv2.line(pair_img, (0, int(y)), (pair_img.shape[1] - 1, int(y)), (0, 255, 0), 1)
+    dmax = max(1.0, float(np.percentile(np.concatenate([out["disp_left"].ravel(), out["disp_right"].ravel()]), 99.5)))
+    tiles = [label(pair_img, "left (tele) | right (wide), epipolar lines in green")]
+    disp = np.concatenate([colorize(out["disp_left"], 0, dmax, out["disp_left"] > 0),
+                           colorize(out["disp_right"], 0, dmax, out["disp_right"] > 0)], axis=1)
+    tiles.append(label(disp, f"disp_left | disp_right (0 blue .. {dmax:.0f} px red; black unknown)"))
+    conf = np.concatenate([colorize(out["conf_left"], 0, 1), colorize(out["conf_right"], 0, 1)], axis=1)
+    tiles.append(label(conf, "conf_left | conf_right (0 blue .. 1 red)"))
+    return titled(tile_grid(tiles, cols=1, width=min(1280, pair_img.shape[1])),
+                  f"{capture_id}: rectified, f {pair.focal_px:.0f} px, baseline {1000 * pair.baseline_m:.1f} mm")

@@ -1,0 +1,75 @@
+"""Occlusion sets (supplement B.2) on hand-built cases: a fronto-parallel plane in front of another."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rigdata.geometry.occlusion import occlusion_confidence, occlusion_set
+
+W, H = 40, 3
+BG, FG = 4.0, 10.0  # disparities (px) of the background and the foreground plane
+FG_RIGHT = (15, 25)  # columns the foreground covers in the right view
+
+
+def _scene():
+    """Positive disparities of both views: x_left = x_right + d_r, x_right = x_left - d_l."""
+    d_r = np.full((H, W), BG)
+    d_r[:, FG_RIGHT[0] : FG_RIGHT[1]] = FG
+    d_l = np.full((H, W), BG)
+    d_l[:, FG_RIGHT[0] + int(FG) : FG_RIGHT[1] + int(FG)] = FG  # the foreground seen from the left: [25, 35)
+    return d_r, d_l
+
+
+def test_plane_in_front_of_plane_by_hand():
+    d_r, d_l = _scene()
+    occ_r, _ = occlusion_set(d_r, d_l, "right")
+    occ_l, _ = occlusion_set(d_l, d_r, "left")
+    # right view: background pixels x whose left position x + 4 lies on the foreground [25, 35),
+    # minus the foreground itself: x in [25, 31), i.e. FG - BG = 6 px beside the object
+    exp_r = np.zeros(W, bool)
+    exp_r[25:31] = True
+    # left view: background pixels x whose right position x - 4 lies on the foreground [15, 25),
+    # minus the left's foreground [25, 35): x in [19, 25)
+    exp_l = np.zeros(W, bool)
+    exp_l[19:25] = True
+    for row in range(H):
+        np.testing.assert_array_equal(occ_r[row], exp_r)
+        np.testing.assert_array_equal(occ_l[row], exp_l)
+
+
+def test_confidence_is_product_and_zero_elsewhere():
+    d_r, d_l = _scene()
+    c_r = np.full((H, W), 0.8)
+    c_l = np.full((H, W), 0.5)
+    c_l[:, 30] = 0.25  # the occluder of right pixel 26 (26 + 4 = 30)
+    occ = occlusion_confidence(d_r, d_l, c_r, c_l, "right")
+    assert occ.dtype == np.float32
+    np.testing.assert_allclose(occ[0, 25], 0.8 * 0.5)
+    np.testing.assert_allclose(occ[0, 26], 0.8 * 0.25)
+    assert np.all(occ[:, :25] == 0) and np.all(occ[:, 31:] == 0)
+
+
+def test_out_of_view_unknown_and_inconsistent_occluder_are_not_occluded():
+    d_r, d_l = _scene()
+    # a far-right background pixel leaves the left view (x + 4 >= W): not in the set
+    occ_r, xp = occlusion_set(d_r, d_l, "right")
+    assert not occ_r[:, 36:].any() and np.all(xp[:, 36:] == -1)
+    # unknown disparity (0) is never occluded
+    d_r2 = d_r.copy()
+    d_r2[:, 27] = 0
+    assert not occlusion_set(d_r2, d_l, "right")[0][:, 27].any()
+    # an occluder whose own left/right check fails does not count (third condition)
+    d_l2 = d_l.copy()
+    d_l2[:, 29] = 7.0  # right pixel 25 -> x' = 29; 29 - 7 = 22 has d_r 10 != 7
+    assert not occlusion_set(d_r, d_l2, "right")[0][:, 25].any()
+    # a "hidden" pixel whose partner is behind it is not occluded (fourth condition)
+    d_r3 = np.full((H, W), FG)
+    d_l3 = np.full((H, W), BG)
+    assert not occlusion_set(d_r3, d_l3, "right")[0].any()
+
+
+def test_side_is_checked():
+    d = np.ones((2, 2))
+    with pytest.raises(ValueError):
+        occlusion_set(d, d, "up")
