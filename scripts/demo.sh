@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The demo: set up, simulate one capture, validate it, build its ground truth, audit it.
+# The demo: set up, simulate one capture, validate it, build its ground truth, rectify the centre pair,
+# its occlusion masks, audit it.
 #   PRESET=paper PIPELINE=pipelines/du2net.toml bash scripts/demo.sh   # the paper's settings
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -11,6 +12,8 @@ rigdata simulate "$OUT/captures" --count 1 --seed 0 --preset "$PRESET"
 CAP="$OUT/captures/sim-$PRESET-s0-0000"
 rigdata validate "$CAP"
 rigdata build-gt "$CAP" -o "$OUT/work" --pipeline "$PIPELINE"
+rigdata rectify "$OUT/work" --pipeline "$PIPELINE"
+rigdata occlusion-mask "$OUT/work" --pipeline "$PIPELINE"
 rigdata audit "$OUT/work" --truth "$CAP/truth"
 echo "demo: capture $CAP (preview: $CAP/truth/preview.png)"
-echo "demo: ground truth in $OUT/work: sfm/ mvs/ confidence/ (each with preview.png)"
+echo "demo: ground truth in $OUT/work: sfm/ mvs/ confidence/ rectified/ occlusion/ (each with preview.png)"
