@@ -53,6 +53,8 @@ def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     if verbose == 0 and not quiet:
         level = logging.INFO
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    for noisy in ("distributed", "dask", "tornado", "bokeh"):  # Dask's chatter only with -vv
+        logging.getLogger(noisy).setLevel(logging.DEBUG if verbose >= 2 else logging.ERROR)
     ctx.obj = {"debug": debug, "progress": not quiet and sys.stderr.isatty()}
 
 
@@ -220,6 +222,98 @@ def occlusion_mask(work: Path, force: bool, pipeline, overrides) -> None:
     click.echo(f"occlusion-mask: C_occ > 0 on {r.stats['occluded_fraction_left']:.2%} of the left view, "
                f"{r.stats['occluded_fraction_right']:.2%} of the right view" + (" (reused)" if r.reused else ""))
     click.echo(str(work / "occlusion"))
+
+
+@main.command()
+@click.argument("works", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--out", "shards", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Shard folder to write (replaced atomically).")
+@click.option("--shard-size", "shard_size_mb", type=float, default=None, help="Shard size cap in MB (default 512).")
+@click.option("--test-fraction", type=float, default=None, help="Fraction of captures in the test split (default 0.25).")
+@_force_opt
+@_pipeline_opt
+@_set_opt
+@click.pass_obj
+def pack(obj, works, shards: Path, shard_size_mb, test_fraction, force: bool, pipeline, overrides) -> None:
+    """WebDataset tar shards of finished work folders (WORKS: work folders or folders of them).
+
+    One sample per capture (key = capture id): rectified left/right PNG, the dual-pixel pair
+    (16-bit PNG, unwarped), disp/conf/occ left/right and W_l, W_r, W_r in dual-pixel coords
+    (.npy float32), meta.json. Reproducible bytes; deterministic train/test split by hash of
+    the capture id; SHARDS/index.json (schemas/shard-index.schema.json) written last.
+    """
+    import dataclasses
+
+    from rigdata import config
+    from rigdata.stages import pack as stage
+
+    cfg = config.build(pipeline, overrides)["pack"]
+    repl = {k: v for k, v in (("shard_size_mb", shard_size_mb), ("test_fraction", test_fraction)) if v is not None}
+    cfg = dataclasses.replace(cfg, **repl)
+    r = stage.run(cfg, list(works), shards, force=force, progress=obj["progress"])
+    rate = r.bytes / 1e6 / r.seconds if r.seconds else float("nan")
+    click.echo(f"pack: {r.samples} samples in {len(r.shards)} shards, {r.bytes / 1e6:.1f} MB"
+               + (" (reused: sources unchanged)" if r.reused else f", {r.seconds:.2f} s, {rate:.0f} MB/s"))
+    for s in r.skipped:
+        click.echo(f"skipped {s['work']}: {s['reason']}")
+    click.echo(str(r.index))
+
+
+@main.command()
+@click.argument("shards", type=click.Path(path_type=Path))
+@click.pass_obj
+def verify(obj, shards: Path) -> None:
+    """Re-hash every shard of SHARDS against index.json and decode every sample. Exit 2 on any problem."""
+    from rigdata.stages import pack as stage
+
+    problems = stage.verify(shards, progress=obj["progress"])
+    for p in problems:
+        click.echo(f"error: {p}", err=True)
+    if problems:
+        click.echo(f"verify: {len(problems)} problem(s) in {shards}", err=True)
+        sys.exit(2)
+    from rigdata.io.jsonio import read_json
+
+    idx = read_json(shards / "index.json")
+    click.echo(f"verify: ok, {len(idx['shards'])} shards, {idx['samples']} samples, all checksums match")
+
+
+@main.command("run")
+@click.argument("pipeline_file", metavar="PIPELINE.toml", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("captures", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Output folder: work/<capture>/, shards/, report.html, report.json.")
+@click.option("--workers", type=click.IntRange(1), default=None,
+              help="Worker processes of the embedded LocalCluster (default: one per core).")
+@click.option("--scheduler", default=None, metavar="ADDR",
+              help="Join an existing Dask cluster (tcp://host:port) instead of starting one.")
+@click.option("--native-threads", type=click.IntRange(0), default=0,
+              help="Native threads (numba, OpenCV) per worker; 0 = cores / workers.")
+@click.option("--no-pack", is_flag=True, help="Stop after occlusion-mask (no shards).")
+@_set_opt
+@click.pass_obj
+def run_cmd(obj, pipeline_file: Path, captures, out: Path, workers, scheduler, native_threads, no_pack, overrides) -> None:
+    """Every stage for many CAPTURES (capture folders, or folders holding them), on Dask, then pack.
+
+    Resumable: a rerun (also after kill -9) recomputes nothing that had finished. A failing
+    capture never stops the others; the summary lists each failure and the exit code is 2
+    when any capture failed. A second run on the same OUT is refused while one is running.
+    """
+    from rigdata import runner
+
+    r = runner.run(pipeline_file, list(captures), out, workers=workers, scheduler=scheduler,
+                   overrides=tuple(overrides), native_threads=native_threads, progress=obj["progress"],
+                   pack=not no_pack)
+    c = r.counts()
+    click.echo(f"run: {len(r.outcomes)} captures: {c['done']} done, {c['skipped']} skipped (already done), "
+               f"{c['failed']} failed; {r.seconds:.1f} s")
+    for o in r.failed:
+        click.echo(f"failed {o.capture_id}: {o.reason}")
+    if r.pack is not None:
+        click.echo(f"shards: {r.pack.out} ({r.pack.samples} samples{', reused' if r.pack.reused else ''})")
+    click.echo(f"report: {r.report}")
+    if r.failed:
+        sys.exit(2)
 
 
 @main.command()

@@ -35,6 +35,9 @@ def stage_configs() -> dict[str, type]:
     out["confidence"] = ConfidenceConfig
     out["rectify"] = RectifyConfig
     out["occlusion"] = OcclusionConfig
+    from rigdata.stages.pack import PackConfig
+
+    out["pack"] = PackConfig
     return out
 
 

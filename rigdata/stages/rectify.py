@@ -64,7 +64,8 @@ MAP_CONVENTIONS = {
 
 @dataclass(frozen=True, kw_only=True)
 class RectifyConfig:
-    """``[rectify]``. Sizes are width x height; 0 = the tele view's own field at the chosen focal.
+    """``[rectify]``. Sizes are width x height; 0 = the largest centred crop of the tele's field
+    (with its aspect, at the chosen focal) that lies wholly inside both views.
 
     ``focal_scale``: rectified focal / the tele's focal (0 = match the MVS resolution).
     ``depth_edge_tol``: relative inverse-depth spread above which depth is sampled nearest.
@@ -126,6 +127,12 @@ def _to_grid(xy: np.ndarray, src: PinholeCamera, dst: PinholeCamera) -> np.ndarr
     return (xy + 0.5) * s - 0.5
 
 
+def _geometry(cam_l, pose_l, cam_r, pose_r, W: int, H: int, focal: float):
+    pair = rectify_pair(cam_l, pose_l, cam_r, pose_r, W, H, focal)
+    maps = {"left": warp_map(pair.H_left, W, H), "right": warp_map(pair.H_right, W, H)}
+    return pair, maps, {"left": _coverage(maps["left"], cam_l), "right": _coverage(maps["right"], cam_r)}
+
+
 def _coverage(xy: np.ndarray, cam: PinholeCamera) -> float:
     x, y = xy[..., 0], xy[..., 1]
     return float(np.mean((x >= -0.5) & (x <= cam.width - 0.5) & (y >= -0.5) & (y <= cam.height - 0.5)))
@@ -157,11 +164,16 @@ def run(config: RectifyConfig, work: str | Path, capture_dir: str | Path | None 
     f_tele = 0.5 * (cam_l.fx + cam_l.fy)
     scale = config.focal_scale or mvs_cams[tele.id].width / cam_l.width
     focal = scale * f_tele
-    W = config.width or int(round(cam_l.width * scale))
-    H = config.height or int(round(cam_l.height * scale))
-    pair = rectify_pair(cam_l, pose_l, cam_r, pose_r, W, H, focal)
-    maps = {"left": warp_map(pair.H_left, W, H), "right": warp_map(pair.H_right, W, H)}
-    cov = {"left": _coverage(maps["left"], cam_l), "right": _coverage(maps["right"], cam_r)}
+    if config.width and config.height:
+        W, H = config.width, config.height
+        pair, maps, cov = _geometry(cam_l, pose_l, cam_r, pose_r, W, H, focal)
+    else:  # auto: the largest centred crop of the tele's field (its aspect) inside both views
+        for shrink in np.arange(1.0, 0.5, -0.02):
+            W = 2 * int(round(cam_l.width * scale * shrink / 2))
+            H = 2 * int(round(cam_l.height * scale * shrink / 2))
+            pair, maps, cov = _geometry(cam_l, pose_l, cam_r, pose_r, W, H, focal)
+            if min(cov.values()) >= 1.0:
+                break
     for side, c in cov.items():
         if c < config.min_coverage:
             raise InputError(f"the {W}x{H} rectified crop is only {c:.1%} inside the {side} view "

@@ -68,6 +68,9 @@ class SfmConfig:
     init_min_num_inliers: int = 100
     seed: int = 0
     num_threads: int = 2
+    # a calibration file inside each capture (path relative to it) of a rig calibrated
+    # beforehand: used instead of solving, like --calibration; "" = solve
+    calibration_file: str = ""
 
 
 @dataclass(frozen=True)
@@ -396,6 +399,10 @@ def run(config: SfmConfig, capture_dir: str | Path, work: str | Path, calibratio
     cap = load_capture(capture_dir)
     work = Path(work)
     inputs = capture_inputs(cap)
+    if calibration is None and config.calibration_file:
+        calibration = cap.root / config.calibration_file
+        if not calibration.is_file():
+            raise InputError(f"sfm.calibration_file = {config.calibration_file!r}: no such file in the capture", calibration)
     cfg_key = {"sfm": config, "calibration": None if calibration is None else "given"}
     if calibration is not None:
         calib_views = load_calibration(calibration, cap)  # validate before any work

@@ -1,0 +1,382 @@
+"""``rigdata pack``: WebDataset tar shards of finished work folders, ``rigdata verify``.
+
+One sample per capture, key = the capture id with dots replaced by ``_`` (WebDataset
+splits member names at the first dot). Members (``<key>.<ext>``):
+
+==================  ==========================================================
+``left.png``        rectified left (tele) RGB, 8 bit
+``right.png``       rectified right (wide) RGB, 8 bit
+``dp_a.png``        dual-pixel half image a of the right view, 16 bit, *not* warped
+``dp_b.png``        dual-pixel half image b
+``disp_left.npy``   float32 (H, W), positive px (``x_right = x_left - disp_left``)
+``disp_right.npy``  float32 (H, W) (``x_left = x_right + disp_right``)
+``conf_left.npy``   float32 (H, W), C_gt 0..1; ``conf_right.npy`` likewise
+``occ_left.npy``    float32 (H, W), C_occ 0..1; ``occ_right.npy`` likewise
+``warp_left.npy``   float32 (H, W, 2): W_l, (x, y) in the tele image
+``warp_right.npy``  float32 (H, W, 2): W_r, (x, y) in the wide image
+``warp_right_dp.npy`` float32 (H, W, 2): W_r in the dual-pixel images' grid
+``meta.json``       intrinsics, baseline, crop, split and the sources' sha256
+==================  ==========================================================
+
+Written with ``webdataset.TarWriter``. Reproducible: members carry a fixed mtime and owner; samples are
+ordered by the sha256 of their key; the split is by the hash of the capture id
+(``int(sha256(id)[:8], 16) / 2**32 < test_fraction`` -> test); the same inputs give
+byte-identical shards. Shards are written into a temporary folder and renamed into
+place, ``index.json`` (schema ``shard-index``) last.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import shutil
+import tarfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import webdataset as wds
+from tqdm import tqdm
+
+from rigdata import __version__
+from rigdata.errors import InputError
+from rigdata.io.images import read_exr
+from rigdata.io.jsonio import read_json, schema_errors, write_json
+from rigdata.stages.common import config_dict, sha256_file
+
+__all__ = ["PackConfig", "PackResult", "run", "verify", "find_works", "sample_key", "split_of", "FEATURES", "MTIME"]
+
+log = logging.getLogger(__name__)
+MTIME = 1577836800  # 2020-01-01T00:00:00Z, fixed for reproducible tars
+PNG_MEMBERS = {"left.png": "rectified/left.png", "right.png": "rectified/right.png",
+               "dp_a.png": "rectified/dp_a.png", "dp_b.png": "rectified/dp_b.png"}
+NPY_MEMBERS = {"disp_left.npy": "rectified/disp_left.exr", "disp_right.npy": "rectified/disp_right.exr",
+               "conf_left.npy": "rectified/conf_left.exr", "conf_right.npy": "rectified/conf_right.exr",
+               "occ_left.npy": "occlusion/occ_left.exr", "occ_right.npy": "occlusion/occ_right.exr",
+               "warp_left.npy": "rectified/warp_left.exr", "warp_right.npy": "rectified/warp_right.exr",
+               "warp_right_dp.npy": "rectified/warp_right_dp.exr"}
+FEATURES = {
+    "left.png": {"format": "png", "dtype": "uint8", "shape": [None, None, 3]},
+    "right.png": {"format": "png", "dtype": "uint8", "shape": [None, None, 3]},
+    "dp_a.png": {"format": "png", "dtype": "uint16", "shape": [None, None]},
+    "dp_b.png": {"format": "png", "dtype": "uint16", "shape": [None, None]},
+    **{k: {"format": "npy", "dtype": "float32", "shape": [None, None] + ([2] if k.startswith("warp") else [])}
+       for k in NPY_MEMBERS},
+    "meta.json": {"format": "json", "dtype": "object", "shape": []},
+}
+STAGES = ("sfm", "mvs", "confidence", "rectified", "occlusion")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PackConfig:
+    """``[pack]``: ``shard_size_mb`` (MB = 10^6 bytes) caps a shard; ``test_fraction`` of the captures
+    go to the test split (paper: 1077 of 4385, about 0.25)."""
+
+    shard_size_mb: float = 512.0
+    test_fraction: float = 0.25
+
+
+@dataclass(frozen=True)
+class PackResult:
+    out: Path
+    index: Path
+    shards: list[Path]
+    samples: int
+    bytes: int
+    seconds: float = 0.0
+    reused: bool = False
+    skipped: list[dict] = field(default_factory=list)
+
+
+def sample_key(capture_id: str) -> str:
+    return capture_id.replace(".", "_")
+
+
+def split_of(capture_id: str, test_fraction: float) -> str:
+    u = int(hashlib.sha256(capture_id.encode()).hexdigest()[:8], 16) / 2**32
+    return "test" if u < test_fraction else "train"
+
+
+def find_works(paths: list[Path]) -> list[Path]:
+    """Work folders among ``paths``: each path is one (has ``sfm/``), or a folder of them."""
+    out = []
+    for p in paths:
+        p = Path(p)
+        if not p.is_dir():
+            raise InputError("not a directory", p)
+        if (p / "sfm").is_dir() or (p / "rectified").is_dir():
+            out.append(p)
+        else:
+            subs = sorted(d for d in p.iterdir() if d.is_dir() and ((d / "sfm").is_dir() or (d / "rectified").is_dir()))
+            if not subs:
+                raise InputError("neither a work folder nor a folder of work folders", p)
+            out.extend(subs)
+    return out
+
+
+def _complete(work: Path) -> str | None:
+    """Why ``work`` cannot be packed, or None."""
+    for st in ("rectified", "occlusion"):
+        if not (work / st / "stage.json").is_file():
+            return f"no finished {st} stage"
+    for rel in list(PNG_MEMBERS.values()) + list(NPY_MEMBERS.values()):
+        if not (work / rel).is_file():
+            return f"missing {rel}"
+    return None
+
+
+def _npy_bytes(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(arr, dtype=np.float32), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _sources(work: Path) -> dict[str, str]:
+    """sha256 of every source file of a sample, from the stage records (verified on read)."""
+    out = {}
+    for st in ("rectified", "occlusion"):
+        out.update(read_json(work / st / "stage.json")["outputs"])
+    return {rel: out[rel] for rel in sorted(set(PNG_MEMBERS.values()) | set(NPY_MEMBERS.values())) if rel in out}
+
+
+def _sample(work: Path, split: str) -> tuple[str, dict[str, bytes], dict]:
+    rec = read_json(work / "rectified" / "stage.json")
+    cid = rec.get("capture_id") or work.name
+    key = sample_key(cid)
+    doc = read_json(work / "rectified" / "rectification.json")
+    members: dict[str, bytes] = {}
+    sources = _sources(work)
+    for name, rel in PNG_MEMBERS.items():
+        data = (work / rel).read_bytes()
+        if rel in sources and hashlib.sha256(data).hexdigest() != sources[rel]:
+            raise InputError("file changed since its stage wrote it (sha256 mismatch): rerun the stage", work / rel)
+        members[name] = data
+    for name, rel in NPY_MEMBERS.items():
+        if rel in sources and sha256_file(work / rel) != sources[rel]:
+            raise InputError("file changed since its stage wrote it (sha256 mismatch): rerun the stage", work / rel)
+        members[name] = _npy_bytes(read_exr(work / rel))
+    meta = {
+        "capture_id": cid, "key": key, "split": split,
+        "width": doc["width"], "height": doc["height"],
+        "K": doc["K"], "focal_px": doc["focal_px"], "baseline_m": doc["baseline_m"], "crop": doc["crop"],
+        "left": {k: doc["left"][k] for k in ("view", "source_intrinsics", "rect_from_source")},
+        "right": {k: doc["right"][k] for k in ("view", "source_intrinsics", "rect_from_source")},
+        "dual_pixel": doc.get("dual_pixel"), "conventions": doc["conventions"],
+        "disparity_px": doc.get("disparity_px"),
+        "sources_sha256": sources,
+    }
+    members["meta.json"] = json.dumps(meta, sort_keys=True, indent=1).encode()
+    return key, members, meta
+
+
+def _pipeline(works: list[Path]) -> dict:
+    for w in works:
+        out = {}
+        for st in STAGES:
+            p = w / st / "stage.json"
+            if p.is_file():
+                out[st] = read_json(p)["config"]
+        if out:
+            return out
+    return {}
+
+
+def _digest(cfg: PackConfig, works: list[Path]) -> str:
+    h = hashlib.sha256(json.dumps(config_dict(cfg), sort_keys=True).encode())
+    h.update(__version__.encode())
+    for w in sorted(works, key=lambda p: str(p)):
+        h.update(json.dumps(_sources(w), sort_keys=True).encode())
+    return h.hexdigest()
+
+
+class _Shards:
+    """Rolls tar shards of at most ``limit`` bytes per split, named ``<split>-NNNNNN.tar``."""
+
+    def __init__(self, dir: Path, split: str, limit: int):
+        self.dir, self.split, self.limit = dir, split, limit
+        self.done: list[dict] = []
+        self._tar = None
+        self._n = 0
+
+    def _open(self):
+        name = f"{self.split}-{len(self.done):06d}.tar"
+        self._path = self.dir / name
+        self._f = open(self._path, "wb")
+        # webdataset's writer; encoder=False: members are bytes already (PNG files as written by
+        # their stage, .npy encoded here), so nothing is re-encoded and the bytes are reproducible
+        self._tar = wds.TarWriter(self._f, user="rigdata", group="rigdata", mode=0o444, encoder=False, mtime=MTIME)
+        self._keys: list[str] = []
+
+    def write(self, key: str, members: dict[str, bytes]) -> None:
+        size = sum(512 + (len(v) + 511) // 512 * 512 for v in members.values())
+        if self._tar is not None and self._keys and self._f.tell() + size + 1024 > self.limit:
+            self.close()
+        if self._tar is None:
+            self._open()
+        self._tar.write({"__key__": key, **members})
+        self._keys.append(key)
+
+    def close(self) -> None:
+        if self._tar is None:
+            return
+        self._tar.close()
+        self._f.close()
+        self.done.append({"name": self._path.name, "split": self.split, "sha256": sha256_file(self._path),
+                          "samples": len(self._keys), "bytes": self._path.stat().st_size, "keys": list(self._keys)})
+        self._tar = None
+
+
+def run(config: PackConfig, works: list[str | Path], out: str | Path, force: bool = False, progress: bool = True) -> PackResult:
+    """Pack the finished work folders ``works`` (or folders of them) into ``out``."""
+    import time
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    if not 0 <= config.test_fraction <= 1:
+        raise InputError(f"pack.test_fraction = {config.test_fraction}: must be within 0..1")
+    if config.shard_size_mb <= 0:
+        raise InputError(f"pack.shard_size_mb = {config.shard_size_mb}: must be positive")
+    all_works = find_works([Path(w) for w in works])
+    ok, skipped = [], []
+    for w in all_works:
+        why = _complete(w)
+        if why:
+            skipped.append({"work": str(w), "reason": why})
+            log.warning("pack: skipping %s: %s", w, why)
+        else:
+            ok.append(w)
+    if not ok:
+        raise InputError("nothing to pack: no work folder has finished rectify and occlusion-mask", Path(works[0]))
+    ids = {}
+    for w in ok:
+        cid = read_json(w / "rectified" / "stage.json").get("capture_id") or w.name
+        if sample_key(cid) in ids:
+            raise InputError(f"capture {cid} appears twice ({ids[sample_key(cid)][1]} and {w})", w)
+        ids[sample_key(cid)] = (cid, w)
+    digest = _digest(config, ok)
+    idx_path = out / "index.json"
+    if not force and idx_path.is_file():
+        try:
+            old = read_json(idx_path)
+            if old.get("source_digest") == digest and all((out / s["name"]).is_file() for s in old["shards"]):
+                log.info("pack: %s is up to date (same sources and configuration), skipping", out)
+                return PackResult(out, idx_path, [out / s["name"] for s in old["shards"]], old["samples"],
+                                  sum(s["bytes"] for s in old["shards"]), 0.0, True, skipped)
+        except Exception:
+            pass
+    keys = sorted(ids, key=lambda k: hashlib.sha256(k.encode()).hexdigest())
+    split = {k: split_of(ids[k][0], config.test_fraction) for k in keys}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        limit = int(config.shard_size_mb * 1e6)
+        writers = {s: _Shards(tmp, s, limit) for s in ("train", "test")}
+        for k in tqdm(keys, desc="pack", unit="capture", disable=not progress):
+            key, members, _ = _sample(ids[k][1], split[k])
+            writers[split[k]].write(key, members)
+        for wr in writers.values():
+            wr.close()
+        shards = writers["train"].done + writers["test"].done
+        index = {
+            "schema_version": "1.0", "created_by": f"rigdata {__version__}", "samples": len(keys),
+            "source_digest": digest, "shards": shards,
+            "split": {"method": "int(sha256(capture_id)[:8], 16) / 2^32 < test_fraction -> test",
+                      "test_fraction": config.test_fraction,
+                      "train": sorted(ids[k][0] for k in keys if split[k] == "train"),
+                      "test": sorted(ids[k][0] for k in keys if split[k] == "test")},
+            "features": FEATURES, "pipeline": _pipeline(ok) | {"pack": config_dict(config)},
+            "shard_size_bytes": limit,
+        }
+        errs = schema_errors(index, "shard-index")
+        if errs:  # pragma: no cover - a bug, not bad input
+            raise RuntimeError(f"index does not match its schema: {errs[:3]}")
+        write_json(tmp / "index.json", index)
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        if out.exists():
+            os.replace(out, old)
+        os.replace(tmp, out)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    total = sum(s["bytes"] for s in shards)
+    secs = time.perf_counter() - t0
+    log.info("pack: %d samples in %d shards, %.1f MB, %.1f s (%.0f MB/s)", len(keys), len(shards), total / 1e6, secs,
+             total / 1e6 / max(secs, 1e-9))
+    return PackResult(out, out / "index.json", [out / s["name"] for s in shards], len(keys), total, secs, False, skipped)
+
+
+def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
+    """Every problem of a shard folder: index schema, shard sha256/bytes, every sample decoded."""
+    import cv2
+
+    d = Path(shards_dir)
+    idx_path = d / "index.json"
+    if not idx_path.is_file():
+        return [f"{idx_path}: no index (not a rigdata shard folder, or packing did not finish)"]
+    try:
+        index = read_json(idx_path)
+    except Exception as e:
+        return [f"{idx_path}: unreadable index: {e}"]
+    errs = [f"{idx_path}: {e}" for e in schema_errors(index, "shard-index")]
+    if errs:
+        return errs
+    problems = []
+    seen = 0
+    for s in tqdm(index["shards"], desc="verify", unit="shard", disable=not progress):
+        p = d / s["name"]
+        if not p.is_file():
+            problems.append(f"{p}: missing")
+            continue
+        if p.stat().st_size != s["bytes"]:
+            problems.append(f"{p}: {p.stat().st_size} bytes, index says {s['bytes']}")
+        if sha256_file(p) != s["sha256"]:
+            problems.append(f"{p}: sha256 mismatch (the shard changed or is corrupt)")
+        try:
+            samples: dict[str, dict[str, bytes]] = {}
+            with tarfile.open(p, "r") as tar:
+                for m in tar:
+                    key, _, ext = m.name.partition(".")
+                    samples.setdefault(key, {})[ext] = tar.extractfile(m).read()
+        except (tarfile.TarError, OSError, EOFError) as e:
+            problems.append(f"{p}: unreadable tar ({e})")
+            continue
+        if sorted(samples) != sorted(s["keys"]):
+            problems.append(f"{p}: samples {sorted(samples)} differ from the index's {sorted(s['keys'])}")
+        for key, members in samples.items():
+            seen += 1
+            missing = set(FEATURES) - set(members)
+            if missing:
+                problems.append(f"{p}: sample {key}: missing members {sorted(missing)}")
+            for ext, data in members.items():
+                spec = FEATURES.get(ext)
+                where = f"{p}: sample {key}: {ext}"
+                if spec is None:
+                    problems.append(f"{where}: unexpected member")
+                    continue
+                try:
+                    if spec["format"] == "png":
+                        arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+                        if arr is None:
+                            raise ValueError("cannot decode PNG")
+                    elif spec["format"] == "npy":
+                        arr = np.load(io.BytesIO(data), allow_pickle=False)
+                    else:
+                        json.loads(data)
+                        continue
+                except Exception as e:
+                    problems.append(f"{where}: {e}")
+                    continue
+                if str(arr.dtype) != spec["dtype"] or arr.ndim != len(spec["shape"]) or any(
+                        n is not None and n != a for n, a in zip(spec["shape"], arr.shape)):
+                    problems.append(f"{where}: {arr.dtype} {arr.shape}, index says {spec['dtype']} {spec['shape']}")
+                elif spec["format"] == "npy" and not np.all(np.isfinite(arr)):
+                    problems.append(f"{where}: non-finite values")
+    if seen != index["samples"]:
+        problems.append(f"{idx_path}: {seen} samples in the shards, index says {index['samples']}")
+    return problems
