@@ -1,0 +1,187 @@
+"""rigdata run on a real Dask LocalCluster, kill -9 and resume, failures, packing, verify, DataLoader."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rigdata import runner
+from rigdata.errors import InputError
+from rigdata.io import shards as shards_io
+from rigdata.io.images import read_exr, read_png
+from rigdata.io.jsonio import read_json, schema_errors
+from rigdata.sim import simulate as sim
+from rigdata.stages import pack
+
+PIPE = """
+[sfm]
+calibration_file = "calibration.json"   # a rig calibrated beforehand (the simulator's truth, copied)
+[mvs]
+width = 0
+height = 0
+num_planes = 32
+subplane = true
+[rectify]
+width = 0
+height = 0
+[pack]
+test_fraction = 0.4
+"""
+# files whose bytes legitimately differ between runs (timings, absolute paths)
+VOLATILE = {"stage.json", "report.html", "report.json", "run.json", ".lock"}
+
+
+@pytest.fixture(scope="module")
+def captures(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("runcaps")
+    for c in sim.run(root / "caps", count=4, seed=21, preset="tiny", progress=False):
+        shutil.copy(c / "truth/calibration.json", c / "calibration.json")
+    (root / "pipe.toml").write_text(PIPE)
+    return root
+
+
+@pytest.fixture(scope="module")
+def reference(captures, tmp_path_factory) -> runner.RunResult:
+    """An uninterrupted run on 2 workers."""
+    return runner.run(captures / "pipe.toml", [captures / "caps"], tmp_path_factory.mktemp("ref") / "out",
+                      workers=2, progress=False)
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name not in VOLATILE}
+
+
+def test_run_on_local_cluster(reference):
+    r = reference
+    assert r.counts() == {"done": 4, "skipped": 0, "failed": 0}
+    assert r.pack is not None and r.pack.samples == 4
+    idx = read_json(r.out / "shards/index.json")
+    assert schema_errors(idx, "shard-index") == []
+    assert len(idx["split"]["train"]) + len(idx["split"]["test"]) == 4
+    assert pack.verify(r.out / "shards", progress=False) == []
+    rep = read_json(r.out / "report.json")
+    assert rep["totals"]["packed"] == 4 and all(c["status"] == "done" for c in rep["captures"])
+    html = (r.out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == 4  # self-contained thumbnails
+
+
+def test_rerun_skips_everything(reference, captures):
+    r = runner.run(captures / "pipe.toml", [captures / "caps"], reference.out, workers=2, progress=False)
+    assert r.counts() == {"done": 0, "skipped": 4, "failed": 0}
+    assert r.pack.reused
+
+
+def test_killed_and_rerun_matches_uninterrupted(reference, captures, tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "rigdata.cli", "-q", "run", str(captures / "pipe.toml"), str(captures / "caps"),
+           "-o", str(out), "--workers", "2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    # kill it mid-run: once some capture has finished MVS but the run is not through
+    while time.time() < deadline and not list((out / "work").glob("*/mvs/stage.json")):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (out / "shards/index.json").exists(), "the run finished before it could be killed"
+    time.sleep(1.0)
+    # no orphan worker goes on writing after the run died
+    snapshot = _files(out)
+    time.sleep(2.0)
+    assert _files(out) == snapshot
+    r = runner.run(captures / "pipe.toml", [captures / "caps"], out, workers=2, progress=False)
+    assert r.counts()["failed"] == 0
+    # what had finished before the kill was reused, not redone
+    assert any(v == "reused" for o in r.outcomes for v in o.stages.values())
+    assert not [p for p in out.rglob("*") if ".tmp" in p.name or ".old-" in p.name]
+    ref = _files(reference.out)
+    got = _files(out)
+    assert sorted(got) == sorted(ref)
+    diff = [k for k in ref if ref[k] != got[k]]
+    assert diff == [], diff[:5]
+
+
+def test_a_corrupt_capture_fails_alone(captures, tmp_path):
+    caps = tmp_path / "caps"
+    shutil.copytree(captures / "caps", caps)
+    bad = sorted(caps.iterdir())[1]
+    (bad / "images/p1_wide.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    r = runner.run(captures / "pipe.toml", [caps], tmp_path / "out", workers=2, progress=False)
+    assert r.counts() == {"done": 3, "skipped": 0, "failed": 1}
+    (f,) = r.failed
+    assert f.capture_id == bad.name and "p1_wide.png" in f.reason
+    assert r.pack.samples == 3
+    from click.testing import CliRunner
+
+    from rigdata.cli import main
+
+    res = CliRunner().invoke(main, ["-q", "run", str(captures / "pipe.toml"), str(caps), "-o", str(tmp_path / "out"),
+                                    "--workers", "1"])
+    assert res.exit_code == 2 and f"failed {bad.name}" in res.output
+
+
+def test_second_run_on_same_out_is_refused(captures, tmp_path):
+    with runner.RunLock(tmp_path / "out"):
+        with pytest.raises(InputError, match="another rigdata run"):
+            runner.run(captures / "pipe.toml", [captures / "caps"], tmp_path / "out", workers=1, progress=False)
+
+
+def test_shards_through_webdataset_and_dataloader(reference):
+    torch = pytest.importorskip("torch")
+    sh = reference.out / "shards"
+    n = 0
+    for split in ("train", "test"):
+        if not shards_io.shard_paths(sh, split):
+            continue
+        ds = shards_io.webdataset(sh, split)
+        dl = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=2)
+        for s in dl:
+            work = reference.out / "work" / s["meta"]["capture_id"]
+            np.testing.assert_array_equal(np.asarray(s["disp_right"]), read_exr(work / "rectified/disp_right.exr"))
+            np.testing.assert_array_equal(np.asarray(s["occ_left"]), read_exr(work / "occlusion/occ_left.exr"))
+            np.testing.assert_array_equal(np.asarray(s["warp_right_dp"]), read_exr(work / "rectified/warp_right_dp.exr"))
+            np.testing.assert_array_equal(np.asarray(s["left"]), read_png(work / "rectified/left.png"))
+            np.testing.assert_array_equal(np.asarray(s["dp_a"]), read_png(work / "rectified/dp_a.png"))
+            assert s["meta"]["split"] == split
+            n += 1
+    assert n == 4
+
+
+def test_pack_is_reproducible_and_verify_catches_a_flipped_byte(reference, tmp_path):
+    works = [reference.out / "work"]
+    a = pack.run(pack.PackConfig(test_fraction=0.4, shard_size_mb=0.5), works, tmp_path / "a", progress=False)
+    b = pack.run(pack.PackConfig(test_fraction=0.4, shard_size_mb=0.5), works, tmp_path / "b", force=True, progress=False)
+    assert len(a.shards) > 2  # the size cap rolls shards
+    assert [p.read_bytes() for p in a.shards] == [p.read_bytes() for p in b.shards]
+    assert pack.verify(tmp_path / "a", progress=False) == []
+    victim = a.shards[0]
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    victim.write_bytes(bytes(data))
+    problems = pack.verify(tmp_path / "a", progress=False)
+    assert any("sha256 mismatch" in p and victim.name in p for p in problems)
+    from click.testing import CliRunner
+
+    from rigdata.cli import main
+
+    res = CliRunner().invoke(main, ["-q", "verify", str(tmp_path / "a")])
+    assert res.exit_code == 2 and "sha256" in res.output
+    with pytest.raises(InputError):
+        shards_io.check_shards(tmp_path / "a")
+
+
+def test_split_is_deterministic_by_hash():
+    ids = [f"cap-{i:04d}" for i in range(2000)]
+    s1 = [pack.split_of(i, 0.25) for i in ids]
+    assert s1 == [pack.split_of(i, 0.25) for i in ids]
+    frac = s1.count("test") / len(ids)
+    assert 0.22 < frac < 0.28
+    assert pack.sample_key("a.b.c") == "a_b_c"
