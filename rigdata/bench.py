@@ -1,4 +1,7 @@
-"""Benchmarks: ``python -m rigdata.bench mvs`` (or ``rigdata bench mvs``).
+"""Benchmarks: ``python -m rigdata.bench mvs|run|pack`` (or ``rigdata bench ...``).
+
+``run`` measures the scaling of ``rigdata run`` (workers 2 vs 1); ``pack`` the
+packing throughput. See their docstrings.
 
 ``mvs`` compares the exact joint bilateral filter (``cv2.ximgproc``) with the
 fast bilateral grid in one process on the same cost slices of a ``paper``
@@ -27,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["bench_mvs", "main"]
+__all__ = ["bench_mvs", "bench_run", "bench_pack", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -131,6 +134,87 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
     return out
 
 
+SCALING_PIPELINE = """# rigdata bench run: pipelines/fast.toml with a given calibration (the simulator's, copied
+# into each capture as calibration.json), so the figure is the runner's, not SfM's luck
+[sfm]
+calibration_file = "calibration.json"
+[mvs]
+width = 0
+height = 0
+num_planes = 64
+subplane = true
+[rectify]
+width = 0
+height = 0
+"""
+
+
+def bench_run(count: int = 4, preset: str = "small", repeat: int = 1) -> dict:
+    """``rigdata run`` over ``count`` captures with 1 and with 2 workers, in one process.
+
+    Each configuration starts from an empty OUT. Measured twice: with one native thread
+    per worker in both (the runner's own scaling), and with the default native threads
+    (cores / workers, what a user gets: one worker then already uses both cores).
+    """
+    import shutil
+
+    from rigdata import runner
+    from rigdata.sim import simulate as sim
+
+    tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-run-"))
+    caps = sim.run(tmp / "caps", count=count, seed=100, preset=preset, progress=False)
+    for c in caps:
+        shutil.copy(c / "truth/calibration.json", c / "calibration.json")
+    (tmp / "pipe.toml").write_text(SCALING_PIPELINE)
+    times: dict[str, list[float]] = {}
+    for rep in range(repeat):
+        for label, workers, nt in (("w1_t1", 1, 1), ("w2_t1", 2, 1), ("w1_default", 1, 0), ("w2_default", 2, 0)):
+            out = tmp / f"out-{label}-{rep}"
+            t0 = time.perf_counter()
+            r = runner.run(tmp / "pipe.toml", [tmp / "caps"], out, workers=workers, native_threads=nt, progress=False)
+            times.setdefault(label, []).append(time.perf_counter() - t0)
+            if r.failed:
+                raise RuntimeError(f"bench run: {r.failed[0].capture_id} failed: {r.failed[0].reason}")
+            shutil.rmtree(out, ignore_errors=True)
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    shutil.rmtree(tmp, ignore_errors=True)
+    return {
+        "captures": count, "preset": preset, "repeat": repeat,
+        "seconds": {k: round(v, 2) for k, v in med.items()},
+        "scaling_one_thread_per_worker": round(med["w1_t1"] / med["w2_t1"], 3),
+        "scaling_default_threads": round(med["w1_default"] / med["w2_default"], 3),
+    }
+
+
+def bench_pack(work: Path, copies: int = 24, repeat: int = 3) -> dict:
+    """``rigdata pack`` throughput: ``copies`` copies of one finished work folder (each given
+    its own capture id), packed ``repeat`` times; MB (10^6 bytes) of shard output per second."""
+    import shutil
+
+    from rigdata.io.jsonio import read_json, write_json
+    from rigdata.stages import pack
+
+    tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-pack-"))
+    works = tmp / "works"
+    for i in range(copies):
+        dst = works / f"copy{i:03d}"
+        shutil.copytree(work, dst, ignore=shutil.ignore_patterns("sfm", "mvs", "confidence"))
+        rec = read_json(dst / "rectified/stage.json")
+        rec["capture_id"] = f"{rec.get('capture_id', 'capture')}-copy{i:03d}"
+        write_json(dst / "rectified/stage.json", rec)
+    secs, nbytes = [], 0
+    for r in range(repeat):
+        t0 = time.perf_counter()
+        res = pack.run(pack.PackConfig(), [works], tmp / f"shards{r}", force=True, progress=False)
+        secs.append(time.perf_counter() - t0)
+        nbytes = res.bytes
+        shutil.rmtree(tmp / f"shards{r}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    med = float(np.median(secs))
+    return {"samples": copies, "shard_bytes": nbytes, "seconds_median": round(med, 3),
+            "seconds": [round(s, 3) for s in secs], "throughput_MB_per_s": round(nbytes / 1e6 / med, 1)}
+
+
 def main(argv: list[str] | None = None) -> int:
     import click
 
@@ -154,7 +238,26 @@ def main(argv: list[str] | None = None) -> int:
                 click.echo(f"{k}: {v}", err=True)
         click.echo(json.dumps(res))
 
+    @cli.command("run")
+    @click.option("--count", default=4, show_default=True, help="Captures to simulate.")
+    @click.option("--preset", default="small", show_default=True, type=click.Choice(["tiny", "small", "paper"]))
+    @click.option("--repeat", default=1, show_default=True, help="Repeat each configuration; medians reported.")
+    def run_cmd(count, preset, repeat):
+        """Scaling of `rigdata run`: --workers 2 against --workers 1, in one process."""
+        res = bench_run(count, preset, repeat)
+        click.echo(json.dumps(res))
+
+    @cli.command("pack")
+    @click.argument("work", type=click.Path(exists=True, file_okay=False, path_type=Path))
+    @click.option("--copies", default=24, show_default=True)
+    @click.option("--repeat", default=3, show_default=True)
+    def pack_cmd(work, copies, repeat):
+        """Pack throughput (MB/s of shard output) on copies of one finished WORK folder."""
+        click.echo(json.dumps(bench_pack(work, copies, repeat)))
+
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    for noisy in ("distributed", "dask", "tornado", "bokeh"):
+        logging.getLogger(noisy).setLevel(logging.ERROR)
     return cli.main(args=argv, prog_name="rigdata bench", standalone_mode=True)
 
 
