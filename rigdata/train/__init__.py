@@ -1,0 +1,1 @@
+"""The bundled Du²Net reference trainer (PyTorch; install the ``train`` extra)."""

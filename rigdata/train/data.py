@@ -1,0 +1,107 @@
+"""Shards -> training tensors, through ``webdataset`` and a torch ``DataLoader``.
+
+A sample becomes (no batch axis): ``left``, ``right`` (3, H, W) float 0..1; ``dp`` (2, h, w)
+float, the two DP halves each divided by the mean of their sum / 2 (an exposure
+normalisation); ``w_r`` (H, W, 2) W_r in DP pixel coordinates; ``disp``, ``conf``, ``occ``
+(1, H, W) the right view's disparity, C_gt and C_occ; ``key``. Rectified maps are centre
+cropped to multiples of 8 (the DC features' stride); the DP images are untouched.
+
+The stream is deterministic: shards in index order, samples in shard order, shuffled
+per epoch with a buffer seeded by (seed, epoch). A resumed run skips exactly the samples
+it had consumed, so it sees what an uninterrupted run would have.
+"""
+
+from __future__ import annotations
+
+import itertools
+import random
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rigdata.io import shards as shards_io
+
+__all__ = ["to_tensors", "split_size", "stream", "loader"]
+
+
+def _crop8(a: np.ndarray, H: int, W: int) -> np.ndarray:
+    h8, w8 = H - H % 8, W - W % 8
+    y0, x0 = (H - h8) // 2, (W - w8) // 2
+    return a[y0 : y0 + h8, x0 : x0 + w8]
+
+
+def to_tensors(s: dict) -> dict:
+    H, W = s["disp_right"].shape
+    rgb = {k: torch.from_numpy(np.ascontiguousarray(_crop8(s[k], H, W)).transpose(2, 0, 1).copy()).float() / 255
+           for k in ("left", "right")}
+    a = s["dp_a"].astype(np.float32)
+    b = s["dp_b"].astype(np.float32)
+    norm = max(float((a + b).mean()) / 2, 1e-6)
+    dp = torch.from_numpy(np.stack([a, b]) / norm)
+    maps = {k: torch.from_numpy(np.ascontiguousarray(_crop8(s[src], H, W)))[None].float()
+            for k, src in (("disp", "disp_right"), ("conf", "conf_right"), ("occ", "occ_right"))}
+    w_r = torch.from_numpy(np.ascontiguousarray(_crop8(s["warp_right_dp"], H, W))).float()
+    return {"key": s["key"], **rgb, "dp": dp, "w_r": w_r, **maps}
+
+
+def split_size(shards_dir: str | Path, split: str) -> int:
+    idx = shards_io.load_index(shards_dir)
+    return sum(s["samples"] for s in idx["shards"] if s["split"] == split)
+
+
+class _Epoch(torch.utils.data.IterableDataset):
+    """One epoch of a split, deterministic for a given (seed, epoch)."""
+
+    def __init__(self, shards_dir: Path, split: str, seed: int, epoch: int, shuffle: int, skip: int = 0):
+        self.shards_dir, self.split, self.seed, self.epoch, self.shuffle, self.skip = \
+            Path(shards_dir), split, seed, epoch, shuffle, skip
+
+    def __iter__(self):
+        ds = shards_io.webdataset(self.shards_dir, self.split, verify=False)
+        it = iter(ds)
+        if self.shuffle > 1:
+            rng = random.Random(hash((self.seed, self.epoch)) & 0xFFFFFFFF)
+            it = _buffer_shuffle(it, self.shuffle, rng)
+        for s in itertools.islice(it, self.skip, None):
+            yield to_tensors(s)
+
+
+def _buffer_shuffle(it, n: int, rng: random.Random):
+    buf = []
+    for x in it:
+        buf.append(x)
+        if len(buf) >= n:
+            yield buf.pop(rng.randrange(len(buf)))
+    while buf:
+        yield buf.pop(rng.randrange(len(buf)))
+
+
+def _collate(batch: list[dict]) -> dict:
+    out = {"key": [b["key"] for b in batch]}
+    for k in batch[0]:
+        if k != "key":
+            out[k] = torch.stack([b[k] for b in batch])
+    return out
+
+
+def loader(shards_dir: str | Path, split: str, batch_size: int = 1, workers: int = 0, seed: int = 0, epoch: int = 0,
+           shuffle: int = 0, skip: int = 0) -> torch.utils.data.DataLoader:
+    """A DataLoader over one epoch. With workers, the shards are read in a worker process
+    (one, so that the order stays the index's; decoding happens there)."""
+    ds = _Epoch(Path(shards_dir), split, seed, epoch, shuffle, skip)
+    return torch.utils.data.DataLoader(ds, batch_size=batch_size, num_workers=min(workers, 1), collate_fn=_collate)
+
+
+def stream(shards_dir: str | Path, split: str, batch_size: int, workers: int, seed: int, shuffle: int, consumed: int):
+    """Endless batches, epoch after epoch, starting after ``consumed`` samples."""
+    n = split_size(shards_dir, split)
+    if n == 0:
+        from rigdata.errors import InputError
+
+        raise InputError(f"no {split} samples", Path(shards_dir) / "index.json")
+    epoch, skip = divmod(consumed, n)
+    while True:
+        for batch in loader(shards_dir, split, batch_size, workers, seed, epoch, shuffle, skip):
+            yield batch
+        epoch, skip = epoch + 1, 0

@@ -1,0 +1,200 @@
+"""``rigdata train-reference``: train Du²Net on rigdata shards, with atomic checkpoints and exact resume.
+
+RUN/ holds ``config.json`` (the resolved configuration and the shard index's digest),
+``checkpoint.pt`` (the latest: model, optimiser, step, samples consumed; written to a
+temporary file and renamed), ``log.jsonl`` (one line per logged step: every loss term,
+the learning rate, steps/s) and ``loss.png`` (the curve) at the end.
+
+Optimisation as the paper: Adam, lr 3e-5, dropped to 3e-6 at 75 % of the steps
+(``lr_drop_at``), batch 1. The learning rate is a function of the step, so a resumed
+run follows the same schedule; the data stream skips what was consumed (see
+:mod:`rigdata.train.data`), so ``--resume`` continues exactly where a run stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import torch
+
+from rigdata.errors import InputError
+from rigdata.io import shards as shards_io
+from rigdata.train.data import stream
+from rigdata.train.losses import total_loss
+from rigdata.train.model import Du2Net, Variant
+
+__all__ = ["TrainConfig", "TrainResult", "run", "load_checkpoint", "save_checkpoint"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    steps: int = 2_000_000
+    lr: float = 3e-5
+    lr_drop_at: float = 0.75
+    lr_drop_factor: float = 0.1
+    batch_size: int = 1
+    workers: int = 1
+    variant: Variant = Variant.DU2NET
+    device: str = "cpu"
+    seed: int = 0
+    shuffle: int = 0  # shuffle buffer (samples); 0 = index order
+    log_every: int = 10
+    checkpoint_every: int = 500
+    huber_delta: float = 1.0
+    lambdas: dict = field(default_factory=lambda: {"dp": 1.0, "dc": 10.0, "unref": 1.0, "ref": 1.0})
+    split: str = "train"
+
+
+@dataclass
+class TrainResult:
+    run: Path
+    step: int
+    losses: list[dict]
+    seconds: float
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    return cfg.lr * (cfg.lr_drop_factor if step >= int(cfg.lr_drop_at * cfg.steps) else 1.0)
+
+
+def save_checkpoint(path: Path, model, opt, step: int, consumed: int, cfg: TrainConfig) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "consumed": consumed,
+                "config": _cfg_json(cfg), "variant": str(cfg.variant), "format": "rigdata-du2net-1"}, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("no checkpoint", path)
+    try:
+        ck = torch.load(path, map_location=device, weights_only=False)
+    except Exception as e:
+        raise InputError(f"unreadable checkpoint ({type(e).__name__}: {e})", path) from None
+    if not isinstance(ck, dict) or ck.get("format") != "rigdata-du2net-1":
+        raise InputError("not a rigdata Du2Net checkpoint", path)
+    return ck
+
+
+def _cfg_json(cfg: TrainConfig) -> dict:
+    d = asdict(cfg)
+    d["variant"] = str(cfg.variant)
+    return d
+
+
+def _device(name: str) -> torch.device:
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"--device {name}: no CUDA device here (torch {torch.__version__})")
+    return torch.device(name)
+
+
+def run(cfg: TrainConfig, shards: str | Path, out: str | Path, resume: bool = False, progress: bool = True,
+        stop_after: int | None = None) -> TrainResult:
+    """Train into ``out``; ``stop_after`` ends the call after that many steps (tests, staged runs)
+    while the schedule still follows ``cfg.steps``."""
+    from tqdm import tqdm
+
+    shards, out = Path(shards), Path(out)
+    index = shards_io.load_index(shards)
+    shards_io.check_shards(shards, cfg.split)  # checksums before any step
+    dev = _device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    model = Du2Net(cfg.variant).to(dev)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    step, consumed = 0, 0
+    ck_path = out / "checkpoint.pt"
+    if resume:
+        ck = load_checkpoint(ck_path, str(dev))
+        if ck["variant"] != str(cfg.variant):
+            raise InputError(f"the checkpoint is a {ck['variant']} model, not {cfg.variant}", ck_path)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        step, consumed = ck["step"], ck["consumed"]
+        log.info("train: resuming %s at step %d", ck_path, step)
+    elif ck_path.exists():
+        raise InputError("a run is already here: pass --resume to continue it, or choose another --out", ck_path)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps({"train": _cfg_json(cfg), "shards": str(shards.resolve()),
+                                                  "shards_digest": index["source_digest"],
+                                                  "pipeline": index["pipeline"]}, indent=1))
+    end = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
+    data = stream(shards, cfg.split, cfg.batch_size, cfg.workers, cfg.seed, cfg.shuffle, consumed)
+    losses: list[dict] = []
+    t0 = time.perf_counter()
+    last_t, last_step = t0, step
+    bar = tqdm(total=end - step, desc=f"train {cfg.variant}", unit="step", disable=not progress)
+    logf = open(out / "log.jsonl", "a")
+    try:
+        model.train()
+        while step < end:
+            batch = next(data)
+            lr = lr_at(cfg, step)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            need_dp = model.use_dp_volume or model.refine.use_dp
+            o = model(batch["left"].to(dev), batch["right"].to(dev),
+                      batch["dp"].to(dev) if need_dp else None, batch["w_r"].to(dev) if need_dp else None)
+            loss, parts = total_loss(o, batch["disp"].to(dev), batch["conf"].to(dev), cfg.lambdas, cfg.huber_delta)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            consumed += len(batch["key"])
+            parts = {"step": step, **parts, "lr": lr}
+            losses.append(parts)
+            if step % cfg.log_every == 0 or step == end:
+                now = time.perf_counter()
+                parts["steps_per_s"] = (step - last_step) / max(now - last_t, 1e-9)
+                last_t, last_step = now, step
+                logf.write(json.dumps(parts) + "\n")
+                logf.flush()
+                log.debug("step %d: %s", step, parts)
+            bar.set_postfix(loss=f"{parts['total']:.3f}", ref=f"{parts['ref']:.3f}")
+            bar.update()
+            if step % cfg.checkpoint_every == 0 or step == end:
+                save_checkpoint(ck_path, model, opt, step, consumed, cfg)
+    finally:
+        bar.close()
+        logf.close()
+    _plot(out)
+    return TrainResult(out, step, losses, time.perf_counter() - t0)
+
+
+def _plot(out: Path) -> None:
+    """loss.png: the logged total and per-term losses against the step."""
+    import cv2
+    import numpy as np
+
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines() if line.strip()]
+    if len(rows) < 2:
+        return
+    W, H, m = 640, 360, 40
+    img = np.full((H, W, 3), 255, np.uint8)
+    steps = np.array([r["step"] for r in rows], float)
+    keys = [k for k in ("total", "dc", "dp", "unref", "ref") if k in rows[0]]
+    vals = {k: np.array([r.get(k, np.nan) for r in rows], float) for k in keys}
+    lo = min(np.nanmin(np.log10(np.maximum(v, 1e-6))) for v in vals.values())
+    hi = max(np.nanmax(np.log10(np.maximum(v, 1e-6))) for v in vals.values())
+    colours = {"total": (0, 0, 0), "dc": (200, 60, 40), "dp": (40, 140, 40), "unref": (40, 80, 200), "ref": (180, 40, 180)}
+    for i, k in enumerate(keys):
+        x = m + (steps - steps.min()) / max(np.ptp(steps), 1) * (W - 2 * m)
+        y = H - m - (np.log10(np.maximum(vals[k], 1e-6)) - lo) / max(hi - lo, 1e-6) * (H - 2 * m)
+        pts = np.stack([x, y], 1).astype(np.int32)
+        cv2.polylines(img, [pts], False, colours[k][::-1], 2 if k == "total" else 1, cv2.LINE_AA)
+        cv2.putText(img, k, (W - m - 60, m + 14 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colours[k][::-1], 1, cv2.LINE_AA)
+    cv2.rectangle(img, (m, m), (W - m, H - m), (0, 0, 0), 1)
+    cv2.putText(img, f"loss (log10 {lo:.2f}..{hi:.2f}) vs step {int(steps.min())}..{int(steps.max())}", (m, m - 10),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.imwrite(str(out / "loss.png"), img)
+
+
+def with_overrides(cfg: TrainConfig, **kw) -> TrainConfig:
+    return replace(cfg, **{k: v for k, v in kw.items() if v is not None})
