@@ -45,7 +45,8 @@ def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     """rigdata: ground-truth depth datasets from five-phone rig captures (the Du²Net pipeline).
 
     \b
-    Stages:  simulate -> validate -> sfm -> build-gt -> rectify -> occlusion-mask -> pack
+    Stages:  simulate -> validate -> sfm -> build-gt -> rectify -> occlusion-mask -> pack -> verify
+             -> train-reference -> evaluate;  `run` does validate..pack for many captures on Dask
     Conventions: OpenCV camera frame (x right, y down, z forward), poses cam_from_world,
     metres, quaternions (w, x, y, z), pixel centres at integer coordinates, z-depth.
     """
