@@ -29,7 +29,7 @@ def _rec(work: Path, stage: str) -> dict | None:
         return None
 
 
-def _thumb(work: Path, width: int = 220) -> str | None:
+def _thumb(work: Path, width: int = 160) -> str | None:
     from rigdata.io.images import read_exr, read_png
     from rigdata.viz.previews import colorize, fit_width
 
@@ -42,7 +42,7 @@ def _thumb(work: Path, width: int = 220) -> str | None:
     dmax = max(1.0, float(np.percentile(d[d > 0], 99))) if (d > 0).any() else 1.0
     dc = colorize(d, 0, dmax, c >= 0.5)
     tile = np.concatenate([fit_width(img[..., :3] if img.ndim == 3 else np.repeat(img[..., None], 3, 2), width),
-                           fit_width(dc, width)], axis=0)
+                           fit_width(dc, width)], axis=1)
     ok, buf = cv2.imencode(".png", tile[..., ::-1])
     return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode() if ok else None
 
@@ -123,7 +123,7 @@ body{{font-family:system-ui,sans-serif;margin:24px;color:#222}} h1{{font-size:22
 .cards{{display:flex;gap:12px;margin:16px 0}} .card{{background:#f4f6f8;border-radius:8px;padding:10px 16px;min-width:110px}}
 .card b{{display:block;font-size:22px}} table{{border-collapse:collapse;width:100%}}
 td,th{{border-bottom:1px solid #ddd;padding:6px 10px;text-align:left;vertical-align:top;font-size:14px}}
-th{{background:#fafafa}} img{{width:220px;display:block}} .st{{color:#fff;border-radius:4px;padding:1px 6px;font-size:12px}}
+th{{background:#fafafa}} img{{width:320px;display:block}} .st{{color:#fff;border-radius:4px;padding:1px 6px;font-size:12px}}
 .why{{color:#c62828;font-size:12px;max-width:380px;margin-top:4px}}
 </style></head><body>
 <h1>rigdata dataset report</h1><div>{html.escape(str(out.resolve()))} · {t['seconds']:.0f} s</div>
@@ -136,7 +136,7 @@ th{{background:#fafafa}} img{{width:220px;display:block}} .st{{color:#fff;border
 <div class=card><b>{_fmt(t['mean_coverage'], '.1%')}</b>mean coverage (conf ≥ 0.5)</div>
 <div class=card><b>{t['shards']}</b>shards, {t['shard_bytes'] / 1e6:.1f} MB</div>
 </div>
-<table><tr><th>right view / disparity (conf ≥ 0.5)</th><th>capture</th><th>SfM</th><th>coverage</th>
+<table><tr><th>right view | disparity (conf ≥ 0.5)</th><th>capture</th><th>SfM</th><th>coverage</th>
 <th>disparity</th><th>occluded</th><th>packed</th><th>time</th></tr>
 {''.join(trs)}
 </table></body></html>

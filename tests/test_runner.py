@@ -20,21 +20,9 @@ from rigdata.io.images import read_exr, read_png
 from rigdata.io.jsonio import read_json, schema_errors
 from rigdata.sim import simulate as sim
 from rigdata.stages import pack
+from tests.pipelines import TINY_CALIBRATED
 
-PIPE = """
-[sfm]
-calibration_file = "calibration.json"   # a rig calibrated beforehand (the simulator's truth, copied)
-[mvs]
-width = 0
-height = 0
-num_planes = 32
-subplane = true
-[rectify]
-width = 0
-height = 0
-[pack]
-test_fraction = 0.4
-"""
+PIPE = TINY_CALIBRATED.format(test_fraction=0.4)
 # files whose bytes legitimately differ between runs (timings, absolute paths)
 VOLATILE = {"stage.json", "report.html", "report.json", "run.json", ".lock"}
 

@@ -7,20 +7,9 @@ from pathlib import Path
 
 import pytest
 
-PIPE = """
-[sfm]
-calibration_file = "calibration.json"
-[mvs]
-width = 0
-height = 0
-num_planes = 32
-subplane = true
-[rectify]
-width = 0
-height = 0
-[pack]
-test_fraction = 0.34
-"""
+from tests.pipelines import TINY_CALIBRATED
+
+PIPE = TINY_CALIBRATED.format(test_fraction=0.34)
 
 
 @pytest.fixture(scope="session")
