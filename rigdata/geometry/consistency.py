@@ -59,3 +59,28 @@ def top2_product(consistencies: list[np.ndarray]) -> np.ndarray:
         b = np.maximum(b, np.minimum(a, c))
         a = hi
     return (a * b).astype(np.float32)
+
+
+def top2_product_diverse(consistencies: list[np.ndarray], baselines: list[np.ndarray], min_angle_deg: float) -> np.ndarray:
+    """Like :func:`top2_product`, but the second value must come from a view whose baseline
+    (3-vector, reference centre -> that view's centre) makes at least ``min_angle_deg`` with
+    the best view's baseline, as lines (so views on the same line, either side, do not pair).
+
+    Views along one baseline direction share the same aliasing on repeated or
+    baseline-parallel textures: a wrong depth can be consistent with all of them. Two
+    non-parallel baselines must agree instead. ``min_angle_deg = 0`` is :func:`top2_product`.
+    """
+    n = len(consistencies)
+    if n < 2:
+        return np.zeros_like(consistencies[0]) if consistencies else np.zeros((0, 0), np.float32)
+    if min_angle_deg <= 0:
+        return top2_product(consistencies)
+    u = np.array([b / max(np.linalg.norm(b), 1e-12) for b in baselines])
+    allowed = np.abs(u @ u.T) <= np.cos(np.radians(min_angle_deg))  # (n, n): j may pair with i
+    C = np.stack(consistencies)  # (n, H, W)
+    i1 = np.argmax(C, axis=0)
+    c1 = np.take_along_axis(C, i1[None], 0)[0]
+    c2 = np.zeros_like(c1)
+    for j in range(n):
+        c2 = np.maximum(c2, np.where(allowed[i1, j], C[j], 0))
+    return (c1 * c2).astype(np.float32)

@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
-from rigdata.geometry.consistency import pair_consistency, top2_product
+from rigdata.geometry.consistency import pair_consistency, top2_product_diverse
 from rigdata.io.images import read_exr, write_exr, write_png
 from rigdata.io.jsonio import read_json
 from rigdata.stages.common import StageWriter, cached_record
@@ -34,11 +34,15 @@ class ConfidenceConfig:
     ``sigma_px``: sigma of the consistency Gaussian, pixels. ``min_baseline_m``: views
     closer than this to the reference (e.g. the same phone's other camera, 1-2 cm away)
     are left out: their tiny baseline makes even a wrong depth look consistent. 0 keeps
-    every view, as the paper does.
+    every view, as the paper does. ``min_baseline_angle_deg``: the two consistencies whose
+    product is the confidence must come from views with baselines at least this far apart
+    in direction (:func:`~rigdata.geometry.consistency.top2_product_diverse`); 0 = the
+    paper's two largest, whatever their direction.
     """
 
     sigma_px: float = 1.0
     min_baseline_m: float = 0.0
+    min_baseline_angle_deg: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -70,7 +74,7 @@ def run(config: ConfidenceConfig, work: str | Path, force: bool = False, progres
             others = [o for o in views if o != v and np.linalg.norm(calib[o][1].center - c0) >= config.min_baseline_m]
             cs = [pair_consistency(depth[v], cams[v], calib[v][1], depth[o], cams[o], calib[o][1], config.sigma_px)
                   for o in others]
-            conf = top2_product(cs)
+            conf = top2_product_diverse(cs, [calib[o][1].center - c0 for o in others], config.min_baseline_angle_deg)
             write_exr(w.dir / f"conf_{v}.exr", conf)
             out[v] = conf
             per_view[v] = {"coverage_0.5": float((conf >= 0.5).mean()), "mean": float(conf.mean())}

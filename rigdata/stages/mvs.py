@@ -71,6 +71,10 @@ class MvsConfig:
     subplane: bool = False
     invalid_cost: float = 64.0
     max_neighbors: int = 0  # 0 = every other registered view
+    # a plane's cost at a pixel that fewer source views see is invalid_cost (1 = the paper:
+    # any view counts); near planes warp most views out of frame, and a mean over one or
+    # two views is a noisy, spuriously low cost
+    min_views: int = 1
 
 
 @dataclass(frozen=True)
@@ -95,12 +99,12 @@ def _accumulate(ref, warped, acc, cnt):
 
 
 @njit(parallel=True, cache=True)
-def _finish(acc, cnt, invalid, out, seen):
+def _finish(acc, cnt, invalid, out, seen, min_views):
     H, W = acc.shape
     for i in prange(H):
         for j in range(W):
             c = cnt[i, j]
-            if c > 0:
+            if c >= min_views:
                 out[i, j] = acc[i, j] / c
                 seen[i, j] = True
             else:
@@ -166,7 +170,7 @@ def sweep_view(
             warped = cv2.warpPerspective(img, Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             _accumulate(ref, warped, acc, cnt)
-        _finish(acc, cnt, np.float32(cfg.invalid_cost), cost, seen)
+        _finish(acc, cnt, np.float32(cfg.invalid_cost), cost, seen, max(1, min(cfg.min_views, len(rel))))
         if cfg.filter == CostFilter.FAST:
             f = grid.filter(cost)
         elif cfg.filter == CostFilter.EXACT:

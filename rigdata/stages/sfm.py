@@ -54,7 +54,7 @@ class SfmConfig:
     max_image_size: int = -1  # -1: full resolution
     use_rig: bool = True
     refine_focal_length: bool = True
-    refine_principal_point: bool = False  # ill-posed on a near-parallel rig: see the README
+    refine_principal_point: bool = True
     min_registered: int = 0  # views that must be registered; 0 = all of them
     max_mean_reproj_error: float = 1.0  # px
     max_image_reproj_error: float = 2.0  # px, per view
@@ -71,7 +71,7 @@ class SfmConfig:
     # a calibration file inside each capture (path relative to it) of a rig calibrated
     # beforehand: used instead of solving, like --calibration; "" = solve
     calibration_file: str = ""
-    refine_intrinsics_while_mapping: bool = False  # False: priors held until the final bundle adjustment
+    refine_intrinsics_while_mapping: bool = True  # False: priors held until the final bundle adjustment
 
 
 @dataclass(frozen=True)
@@ -231,10 +231,9 @@ def _map_once(db_path: Path, cfg: SfmConfig, seed: int, init: tuple[int, int] | 
     opts.multiple_models = False
     opts.max_runtime_seconds = int(cfg.max_attempt_seconds)
     opts.ba_refine_sensor_from_rig = False
-    # intrinsics stay at their priors while the model grows (a near-parallel rig lets focal
-    # length trade against depth and the principal point against rotation: refined from the
-    # start, the mapper drifts into degenerate solutions); the final bundle adjustment below
-    # refines them from a well-posed start
+    # refine_intrinsics_while_mapping = false holds the intrinsics at their priors while the
+    # model grows and refines them only in the final bundle adjustment below (measured on
+    # paper captures: not better; see the README)
     opts.ba_refine_focal_length = cfg.refine_focal_length and cfg.refine_intrinsics_while_mapping
     opts.ba_refine_principal_point = cfg.refine_principal_point and cfg.refine_intrinsics_while_mapping
     opts.mapper.abs_pose_refine_focal_length = False
