@@ -315,6 +315,7 @@ def rectified_errors(work: Path, truth_dir: Path) -> dict:
                 "predicted_fraction": float(pred.mean()),
                 "true_fraction": float(t.mean()),
                 "precision": float(t[pred].mean()) if pred.any() else float("nan"),
+                "precision_c025": float(t[c >= 0.25].mean()) if (c >= 0.25).any() else float("nan"),
                 "precision_weighted": float((c * t).sum() / c.sum()) if c.sum() > 0 else float("nan"),
                 "recall": float(pred[t].mean()) if t.any() else float("nan"),
             }
@@ -343,8 +344,8 @@ def format_rectified(s: dict) -> list[str]:
         lines.append(f"dual pixels through W_r vs rectified right: NCC {d['ncc']:.4f}, residual shift "
                      f"({d['shift_px'][0]:+.3f}, {d['shift_px'][1]:+.3f}) px")
     if "occlusion" in s:
-        lines.append(f"{'occl.':<6} {'precision':>9} {'prec w(C)':>9} {'recall':>7} {'predicted':>9} {'true':>7}")
+        lines.append(f"{'occl.':<6} {'precision':>9} {'C>=.25':>7} {'prec w(C)':>9} {'recall':>7} {'predicted':>9} {'true':>7}")
         for v, r in s["occlusion"].items():
-            lines.append(f"{v:<6} {r['precision']:>9.3f} {r['precision_weighted']:>9.3f} {r['recall']:>7.3f} "
+            lines.append(f"{v:<6} {r['precision']:>9.3f} {r['precision_c025']:>7.3f} {r['precision_weighted']:>9.3f} {r['recall']:>7.3f} "
                          f"{r['predicted_fraction']:>9.4f} {r['true_fraction']:>7.4f}")
     return lines
