@@ -127,8 +127,17 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
     }
     if build_gt:
         cfgs = config.build(Path(__file__).resolve().parents[1] / "pipelines" / "du2net.toml")
+        from rigdata.errors import RigdataError
+
         t0 = time.perf_counter()
-        r = bgt.run(cfgs, capture, tmp / "work", progress=False)
+        try:
+            r = bgt.run(cfgs, capture, tmp / "work", progress=False)
+            out["build_gt_calibration"] = "sfm"
+        except RigdataError as e:  # SfM can fail on a hard capture: time the rest with the truth calibration
+            out["build_gt_sfm_error"] = str(e)[:300]
+            t0 = time.perf_counter()
+            r = bgt.run(cfgs, capture, tmp / "work2", calibration=Path(capture) / "truth/calibration.json", progress=False)
+            out["build_gt_calibration"] = "truth (SfM failed)"
         out["build_gt_seconds"] = round(time.perf_counter() - t0, 1)
         out["build_gt_stage_seconds"] = {k: round(v, 1) for k, v in r.seconds.items()}
     return out
