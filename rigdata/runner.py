@@ -233,7 +233,10 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
         cpu = os.cpu_count() or 1
         if scheduler:
             cluster = None
-            client = Client(scheduler)
+            try:
+                client = Client(scheduler, timeout=30)
+            except (OSError, TimeoutError) as e:
+                raise InputError(f"cannot reach the Dask scheduler at {scheduler} ({e})") from None
             n_workers = max(1, len(client.scheduler_info().get("workers", {})))
         else:
             n_workers = workers or cpu
@@ -245,7 +248,8 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
                                    silence_logs=logging.ERROR, env=env, memory_limit=0)
             client = Client(cluster)
             client.register_plugin(_die_with_parent_plugin())
-        threads = native_threads or max(1, cpu // n_workers) if not scheduler else native_threads
+        # on a cluster the workers' machines are unknown: leave their thread pools alone unless asked
+        threads = native_threads if scheduler else (native_threads or max(1, cpu // n_workers))
         log.info("run: %d captures on %d workers (%s)", len(jobs), n_workers, scheduler or "embedded LocalCluster")
         try:
             futs = {client.submit(process_capture, pipeline, tuple(overrides), str(c.resolve()), str(w.resolve()),

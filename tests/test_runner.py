@@ -116,6 +116,20 @@ def test_a_corrupt_capture_fails_alone(captures, tmp_path):
     assert res.exit_code == 2 and f"failed {bad.name}" in res.output
 
 
+def test_joins_an_existing_cluster(reference, captures, tmp_path):
+    """--scheduler: the same code path on a cluster started elsewhere (here, a LocalCluster)."""
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        r = runner.run(captures / "pipe.toml", [captures / "caps"], tmp_path / "out", scheduler=cluster.scheduler_address,
+                       progress=False)
+    assert r.counts() == {"done": 4, "skipped": 0, "failed": 0}
+    assert _files(tmp_path / "out" / "shards") == _files(reference.out / "shards")
+    with pytest.raises(InputError, match="cannot reach"):
+        runner.run(captures / "pipe.toml", [captures / "caps"], tmp_path / "out2", scheduler="tcp://127.0.0.1:9",
+                   progress=False)
+
+
 def test_second_run_on_same_out_is_refused(captures, tmp_path):
     with runner.RunLock(tmp_path / "out"):
         with pytest.raises(InputError, match="another rigdata run"):
