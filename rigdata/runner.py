@@ -32,6 +32,7 @@ from rigdata.errors import InputError, RigdataError
 __all__ = ["CaptureOutcome", "RunResult", "find_captures", "process_capture", "run", "RunLock"]
 
 log = logging.getLogger(__name__)
+CONNECT_TIMEOUT_S = 30  # how long to wait for an external scheduler
 
 
 @dataclass
@@ -234,7 +235,7 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
         if scheduler:
             cluster = None
             try:
-                client = Client(scheduler, timeout=30)
+                client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
             except (OSError, TimeoutError) as e:
                 raise InputError(f"cannot reach the Dask scheduler at {scheduler} ({e})") from None
             n_workers = max(1, len(client.scheduler_info().get("workers", {})))

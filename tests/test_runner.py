@@ -116,7 +116,7 @@ def test_a_corrupt_capture_fails_alone(captures, tmp_path):
     assert res.exit_code == 2 and f"failed {bad.name}" in res.output
 
 
-def test_joins_an_existing_cluster(reference, captures, tmp_path):
+def test_joins_an_existing_cluster(reference, captures, tmp_path, monkeypatch):
     """--scheduler: the same code path on a cluster started elsewhere (here, a LocalCluster)."""
     from dask.distributed import LocalCluster
 
@@ -125,6 +125,7 @@ def test_joins_an_existing_cluster(reference, captures, tmp_path):
                        progress=False)
     assert r.counts() == {"done": 4, "skipped": 0, "failed": 0}
     assert _files(tmp_path / "out" / "shards") == _files(reference.out / "shards")
+    monkeypatch.setattr(runner, "CONNECT_TIMEOUT_S", 3)
     with pytest.raises(InputError, match="cannot reach"):
         runner.run(captures / "pipe.toml", [captures / "caps"], tmp_path / "out2", scheduler="tcp://127.0.0.1:9",
                    progress=False)
