@@ -84,7 +84,7 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
             Hm = plane_homography(rc, cam, rel, float(d))
             w = cv2.warpPerspective(img, Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0)
             _accumulate(ref, w, acc, cnt)
-        _finish(acc, cnt, np.float32(cfg.invalid_cost), cost, seen)
+        _finish(acc, cnt, np.float32(cfg.invalid_cost), cost, seen, max(1, min(cfg.min_views, len(srcs))))
         t_cost += time.perf_counter() - t0
         t0 = time.perf_counter()
         grid_full.filter(cost)
