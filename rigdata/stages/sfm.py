@@ -282,7 +282,10 @@ def _image_errors(rec) -> dict[int, tuple[float, int]]:
             if p2.has_point3D():
                 X = rec.point3D(p2.point3D_id).xyz
                 uv = cam.img_from_cam(im.cam_from_world() * X)
-                errs.append(np.linalg.norm(np.asarray(uv) - np.asarray(p2.xy)))
+                if uv is None:  # pycolmap 4 returns None for a point behind the camera
+                    errs.append(float("inf"))
+                    continue
+                errs.append(np.linalg.norm(np.asarray(uv, float) - np.asarray(p2.xy, float)))
         out[iid] = (float(np.mean(errs)) if errs else float("inf"), len(errs))
     return out
 
