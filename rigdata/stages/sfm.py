@@ -60,9 +60,10 @@ class SfmConfig:
     max_image_reproj_error: float = 2.0  # px, per view
     min_image_observations: int = 40
     max_focal_deviation: float = 0.05  # relative to the prior; beyond = degenerate
-    # principal point farther than this fraction of the width from its prior = degenerate
-    # (on a near-parallel rig it trades against rotation; factory priors are within ~0.1 %)
-    max_principal_point_deviation: float = 0.01
+    # principal point moved farther from its prior than this angle of view (px / focal) =
+    # degenerate: on a near-parallel rig it trades against rotation. Measured: good
+    # solutions <= 0.51 deg (small preset) / 0.11 deg (paper); degenerate ones >= 1.4 deg
+    max_principal_point_deviation_deg: float = 0.75
     max_rig_extent_m: float = 5.0  # camera centres farther apart than this = degenerate
     max_median_point_depth_m: float = 1000.0  # sparse points farther than this = degenerate
     attempts: int = 4
@@ -320,8 +321,9 @@ def _check(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str]) -> tuple[li
             if abs(dev) > cfg.max_focal_deviation:
                 problems.append(f"view {vid}: focal length {100 * dev:+.1f}% from its prior (degenerate solution)")
             dpp = float(np.hypot(cam.params[1] - (v.prior.cx + 0.5), cam.params[2] - (v.prior.cy + 0.5)))
-            if cfg.max_principal_point_deviation > 0 and dpp > cfg.max_principal_point_deviation * v.width:
-                problems.append(f"view {vid}: principal point moved {dpp:.1f} px from its prior "
+            ang = float(np.degrees(np.arctan2(dpp, 0.5 * (v.prior.fx + v.prior.fy))))
+            if cfg.max_principal_point_deviation_deg > 0 and ang > cfg.max_principal_point_deviation_deg:
+                problems.append(f"view {vid}: principal point moved {dpp:.1f} px ({ang:.2f} deg) from its prior "
                                 "(rotation/principal-point ambiguity: degenerate solution)")
     centres = np.array([_pose(rec.image(i).cam_from_world()).center for i in by_name.values()])
     if len(centres) >= 2:
