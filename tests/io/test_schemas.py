@@ -10,7 +10,7 @@ import pytest
 from rigdata.io.jsonio import schema_dir, schema_errors
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "schemas" / "examples"
-SCHEMAS = ["capture", "calibration", "stage-record"]
+SCHEMAS = ["capture", "calibration", "stage-record", "shard-index", "pipeline"]
 
 
 def _schema_of(path: Path) -> str:
@@ -40,3 +40,21 @@ def test_errors_name_the_place():
     doc = json.loads((EXAMPLES / "invalid" / "capture-bad-camera-role.json").read_text())
     errs = schema_errors(doc, "capture")
     assert any(e.startswith("views/0/camera:") for e in errs)
+
+
+def test_pipeline_schema_is_generated_from_the_configs():
+    from rigdata.config import pipeline_schema
+
+    assert json.loads((schema_dir() / "pipeline.schema.json").read_text()) == pipeline_schema()
+
+
+def test_pipeline_files_are_checked_against_the_schema(tmp_path):
+    from rigdata.config import build
+    from rigdata.errors import InputError
+
+    for p in sorted((EXAMPLES.parents[1] / "pipelines").glob("*.toml")):
+        build(p)  # every shipped pipeline is valid
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[mvs]\nnum_planes = 'many'\n")
+    with pytest.raises(InputError, match="pipeline.schema.json"):
+        build(bad)
