@@ -62,7 +62,7 @@ class SfmConfig:
     max_focal_deviation: float = 0.05  # relative to the prior; beyond = degenerate
     # principal point moved farther from its prior than this angle of view (px / focal) =
     # degenerate: on a near-parallel rig it trades against rotation. Measured: good
-    # solutions <= 0.51 deg (small preset) / 0.11 deg (paper); degenerate ones >= 1.4 deg
+    # solutions <= 0.51 deg (small preset) / 0.11 deg (paper); degenerate ones >= 1.0 deg (worst view)
     max_principal_point_deviation_deg: float = 0.75
     max_rig_extent_m: float = 5.0  # camera centres farther apart than this = degenerate
     max_median_point_depth_m: float = 1000.0  # sparse points farther than this = degenerate
