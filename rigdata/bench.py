@@ -143,19 +143,9 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
     return out
 
 
-SCALING_PIPELINE = """# rigdata bench run: pipelines/fast.toml with a given calibration (the simulator's, copied
-# into each capture as calibration.json), so the figure is the runner's, not SfM's luck
-[sfm]
-calibration_file = "calibration.json"
-[mvs]
-width = 0
-height = 0
-num_planes = 64
-subplane = true
-[rectify]
-width = 0
-height = 0
-"""
+# pipelines/fast.toml with a given calibration (the simulator's, copied into each capture),
+# so the figure is the runner's, not SfM's luck
+SCALING_PIPELINE = Path(__file__).resolve().parents[1] / "pipelines" / "fast-calibrated.toml"
 
 
 def bench_run(count: int = 4, preset: str = "small", repeat: int = 1) -> dict:
@@ -174,13 +164,12 @@ def bench_run(count: int = 4, preset: str = "small", repeat: int = 1) -> dict:
     caps = sim.run(tmp / "caps", count=count, seed=100, preset=preset, progress=False)
     for c in caps:
         shutil.copy(c / "truth/calibration.json", c / "calibration.json")
-    (tmp / "pipe.toml").write_text(SCALING_PIPELINE)
     times: dict[str, list[float]] = {}
     for rep in range(repeat):
         for label, workers, nt in (("w1_t1", 1, 1), ("w2_t1", 2, 1), ("w1_default", 1, 0), ("w2_default", 2, 0)):
             out = tmp / f"out-{label}-{rep}"
             t0 = time.perf_counter()
-            r = runner.run(tmp / "pipe.toml", [tmp / "caps"], out, workers=workers, native_threads=nt, progress=False)
+            r = runner.run(SCALING_PIPELINE, [tmp / "caps"], out, workers=workers, native_threads=nt, progress=False)
             times.setdefault(label, []).append(time.perf_counter() - t0)
             if r.failed:
                 raise RuntimeError(f"bench run: {r.failed[0].capture_id} failed: {r.failed[0].reason}")

@@ -3,26 +3,12 @@
 # du2net and dc-only trained for the same steps, both evaluated on the test split.
 #   OUT=dph N=64 STEPS=800 bash scripts/dp_helps.sh      (about 45 min on 2 cores)
 set -euo pipefail
+cd "$(dirname "$0")/.."
 OUT=${OUT:-dph}; N=${N:-64}; STEPS=${STEPS:-800}; LR=${LR:-5e-4}; PRESET=${PRESET:-tiny}
 mkdir -p "$OUT"
-cat > "$OUT/pipe.toml" <<'TOML'
-# a pre-calibrated rig (the simulator's calibration, copied into each capture)
-[sfm]
-calibration_file = "calibration.json"
-[mvs]
-width = 0
-height = 0
-num_planes = 64
-subplane = true
-[rectify]
-width = 0
-height = 0
-[pack]
-test_fraction = 0.25
-TOML
 rigdata -q simulate "$OUT/caps" -n "$N" -s 200 -p "$PRESET" > /dev/null
 for c in "$OUT"/caps/*/; do cp "$c/truth/calibration.json" "$c/calibration.json"; done
-rigdata -q run "$OUT/pipe.toml" "$OUT/caps" -o "$OUT/ds" --workers 2
+rigdata -q run pipelines/fast-calibrated.toml "$OUT/caps" -o "$OUT/ds" --workers 2
 for v in du2net dc-only; do
   rigdata -q train-reference "$OUT/ds/shards" --out "$OUT/run-$v" --variant "$v" --steps "$STEPS" --lr "$LR" \
     --log-every 20 --checkpoint-every 200
