@@ -66,7 +66,7 @@ class SfmConfig:
     max_principal_point_deviation_deg: float = 0.75
     max_rig_extent_m: float = 5.0  # camera centres farther apart than this = degenerate
     max_median_point_depth_m: float = 1000.0  # sparse points farther than this = degenerate
-    attempts: int = 4
+    attempts: int = 8  # pycolmap 4.2 fails some attempts ("Rig with ID N does not exist"), others degenerate
     max_attempt_seconds: float = 120.0  # a mapping attempt that runs longer is abandoned
     init_min_tri_angle: float = 4.0  # deg; COLMAP's 16 is too strict for a 10-30 cm rig
     init_min_num_inliers: int = 100
