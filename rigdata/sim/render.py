@@ -33,14 +33,26 @@ def half_aperture_samples(n: int, radius: float, split_axis: str) -> tuple[np.nd
     """Deterministic, well spread lens points in the two aperture halves.
 
     Returns (n, 2) arrays ``(lx, ly)`` in metres for half ``a`` (negative along
-    ``split_axis``) and half ``b`` (its mirror image).
+    ``split_axis``) and half ``b`` (its mirror image). Each half is also mirror-
+    symmetric across the split axis (points in pairs ``(+across, along)``,
+    ``(-across, along)``; for odd ``n`` one point on the axis), so the full
+    aperture's centroid is exactly the lens centre. A set whose centroid is off the
+    centre moves the defocused image's centre of projection off the lens centre:
+    with 4 points a half it was 0.17 radius (about 0.2 mm) across, which shortened
+    the effective 1.3 cm wide<->tele baseline by 1.5 % and biased SfM's metric scale
+    by as much.
     """
-    k = np.arange(n) + 0.5
-    r = radius * np.sqrt(k / n)
+    m = n // 2
+    k = np.arange(m) + 0.5
+    # a quarter disc (across > 0, along < 0) filled by equal-area radii and a golden-ratio angle
+    r = radius * np.sqrt(k / max(m, 1))
     golden = (np.sqrt(5.0) - 1.0) / 2.0
-    th = np.pi * ((np.arange(n) * golden + 0.5 / n) % 1.0)
-    along = -r * np.sin(th)  # negative half along the split axis
-    across = r * np.cos(th)
+    th = 0.5 * np.pi * ((np.arange(m) * golden + 0.5 / max(m, 1)) % 1.0)
+    across = np.concatenate([r * np.cos(th), -r * np.cos(th)])
+    along = np.concatenate([-r * np.sin(th), -r * np.sin(th)])
+    if n % 2:
+        across = np.append(across, 0.0)
+        along = np.append(along, -radius * np.sqrt(0.5))
     a = np.stack([across, along], -1) if split_axis == "y" else np.stack([along, across], -1)
     b = a.copy()
     b[:, 1 if split_axis == "y" else 0] *= -1

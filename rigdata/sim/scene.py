@@ -132,6 +132,7 @@ class Scene:
     light_dir: np.ndarray = field(default_factory=lambda: np.array([0.3, -0.8, -0.5]))
     ambient: float = 0.45
     sky: tuple[float, float, float] = (0.55, 0.65, 0.8)
+    aperiodic_tiles: tuple[int, ...] = ()  # tiles shown at a random offset per cell (see sample_atlas)
 
     def __post_init__(self) -> None:
         self._rc = o3d.t.geometry.RaycastingScene()
@@ -149,6 +150,8 @@ class Scene:
         self._offsets = np.asarray(offsets, np.int64)
         self._tri_uv = np.concatenate(tri_uv)
         self._tiles = np.concatenate(tiles)
+        self._aperiodic = np.zeros(len(self.atlas), bool)
+        self._aperiodic[list(self.aperiodic_tiles)] = True
         ld = np.asarray(self.light_dir, float)
         self._light = (ld / np.linalg.norm(ld)).astype(np.float32)
 
@@ -172,7 +175,7 @@ class Scene:
             tuv = self._tri_uv[pid]  # (n, 3, 2)
             b1, b2 = bary[:, 0:1], bary[:, 1:2]
             uv = tuv[:, 0] * (1 - b1 - b2) + tuv[:, 1] * b1 + tuv[:, 2] * b2
-            albedo = sample_atlas(self.atlas, self._tiles[pid], uv)
+            albedo = sample_atlas(self.atlas, self._tiles[pid], uv, self._aperiodic)
             shade = self.ambient + (1 - self.ambient) * np.abs(nrm @ self._light)
             rgb[hit] = albedo * shade[:, None]
         return t, rgb
@@ -193,7 +196,8 @@ def random_scene(rng: np.random.Generator, tile_size: int, half_fov: float, n_ob
     * thin structures (cylinders of a few millimetres radius) and occlusion
       boundaries (boxes and spheres in front of each other);
     * stripes parallel to the horizontal and vertical baselines (aperture problem);
-    * repeated textures (checker, dots) and textureless (flat) surfaces.
+    * repeated textures (checker, dots) and textureless (flat) surfaces; the noise
+      textures everywhere else do not repeat (``aperiodic_tiles``).
     """
     kinds = [TextureKind.NOISE] * 6 + [
         TextureKind.CHECKER,
@@ -253,4 +257,6 @@ def random_scene(rng: np.random.Generator, tile_size: int, half_fov: float, n_ob
         r = float(rng.uniform(0.0015, 0.008))
         objs.append(cylinder(p - d * L / 2, p + d * L / 2, r, texel_m=0.02, tile=int(rng.choice(noise_tiles)), name=f"thin{j}"))
 
-    return Scene(objects=objs, atlas=atlas, light_dir=np.array([rng.uniform(-0.5, 0.5), -0.8, -0.5]))
+    # noise tiles are aperiodic: only the checker / dots / stripes objects repeat on purpose
+    return Scene(objects=objs, atlas=atlas, light_dir=np.array([rng.uniform(-0.5, 0.5), -0.8, -0.5]),
+                 aperiodic_tiles=tuple(noise_tiles))

@@ -29,6 +29,7 @@ import logging
 import os
 import shutil
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -40,10 +41,17 @@ from rigdata.io.images import write_png
 from rigdata.io.jsonio import read_json, validate_or_raise, write_json
 from rigdata.stages.common import StageWriter, cached_record
 
-__all__ = ["SfmConfig", "SfmResult", "run", "capture_inputs", "load_calibration"]
+__all__ = ["FinalAdjustment", "SfmConfig", "SfmResult", "run", "capture_inputs", "load_calibration"]
 
 log = logging.getLogger(__name__)
 STAGE = "sfm"
+
+
+class FinalAdjustment(StrEnum):
+    """The bundle adjustment after mapping."""
+
+    PRIORS = "priors"  # rigdata's rig adjustment with Gaussian priors on the intrinsics
+    COLMAP = "colmap"  # pycolmap's: intrinsics free (or constant), no prior term
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -52,6 +60,9 @@ class SfmConfig:
 
     max_num_features: int = 8192
     max_image_size: int = -1  # -1: full resolution
+    # SIFT's difference-of-Gaussians contrast threshold (COLMAP's default 0.0067 = 0.02 / 3):
+    # lower finds features on low-contrast surfaces
+    sift_peak_threshold: float = 0.0067
     use_rig: bool = True
     refine_focal_length: bool = True
     refine_principal_point: bool = True
@@ -76,6 +87,13 @@ class SfmConfig:
     # beforehand: used instead of solving, like --calibration; "" = solve
     calibration_file: str = ""
     refine_intrinsics_while_mapping: bool = True  # False: priors held until the final bundle adjustment
+    final_adjustment: FinalAdjustment = FinalAdjustment.PRIORS
+    # the priors' standard deviations (final_adjustment = "priors"): focal relative, principal
+    # point in pixels; 0 = no prior on that parameter. Looser than a factory calibration on purpose
+    prior_focal_sigma: float = 0.01
+    prior_principal_point_sigma_px: float = 4.0
+    loss_scale_px: float = 1.0  # soft-L1 scale of the reprojection residuals
+    ba_max_iterations: int = 50
 
 
 @dataclass(frozen=True)
@@ -163,6 +181,7 @@ def _prepare_database(cap: Capture, cfg: SfmConfig, tmp: Path) -> tuple[Path, Pa
     ext.num_threads = cfg.num_threads
     ext.max_image_size = cfg.max_image_size if cfg.max_image_size > 0 else max(max(v.width, v.height) for v in cap.views)
     ext.sift.max_num_features = cfg.max_num_features
+    ext.sift.peak_threshold = cfg.sift_peak_threshold
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_PINHOLE"
     pycolmap.extract_features(db_path, img_dir, camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
@@ -257,6 +276,8 @@ def _map_once(db_path: Path, cfg: SfmConfig, seed: int, init: tuple[int, int] | 
     if mgr.size() == 0:
         return None
     rec = mgr.get(0)
+    if cfg.final_adjustment != FinalAdjustment.COLMAP:
+        return rec  # the caller runs the adjustment with priors
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_focal_length = cfg.refine_focal_length
     ba.refine_principal_point = cfg.refine_principal_point
@@ -270,6 +291,84 @@ def _map_once(db_path: Path, cfg: SfmConfig, seed: int, init: tuple[int, int] | 
         conf.set_constant_cam_intrinsics(ref_cam)
     pycolmap.create_default_bundle_adjuster(ba, conf, rec).solve()
     return rec
+
+
+def _ba_problem(rec, cap: Capture, names: dict[str, str], use_rig: bool):
+    """The reconstruction as a :class:`RigBAProblem` in our pixel convention (centres at
+    integers). With ``use_rig`` a phone's cameras share one pose (its wide's) and the prior
+    ``cam_from_rig``; without, every view is posed on its own. Returns (problem, view ids,
+    image ids by view, point3D ids)."""
+    from rigdata.geometry.rig_ba import RigBAProblem
+
+    views = _views_from_rec(rec, names)
+    iids = {names[rec.image(i).name]: i for i in rec.reg_image_ids()}
+    vids = [v.id for v in cap.views if v.id in views]
+    group = {v: (cap.view(v).phone if use_rig else v) for v in vids}
+    groups = sorted(set(group.values()))
+    cfr = [_tele_from_wide(cap, cap.view(v)) if use_rig else Pose.identity() for v in vids]
+    rig: dict[str, Pose] = {}
+    for i, v in enumerate(vids):  # rig_from_world: the wide's pose, else from the tele's
+        if cap.view(v).camera == "wide" or group[v] not in rig:
+            rig[group[v]] = cfr[i].inverse() @ views[v][1]
+    pids = sorted(rec.point3D_ids())
+    pindex = {pid: j for j, pid in enumerate(pids)}
+    oc, op, ouv = [], [], []
+    for i, v in enumerate(vids):
+        for p2 in rec.image(iids[v]).points2D:
+            if p2.has_point3D():
+                oc.append(i)
+                op.append(pindex[p2.point3D_id])
+                ouv.append(np.asarray(p2.xy, float) - 0.5)
+    prior = np.array([[v.prior.fx, v.prior.cx, v.prior.cy] if v.prior is not None else [np.nan] * 3
+                      for v in map(cap.view, vids)], float)
+    centre = cap.phone_view(cap.center_phone, "wide")
+    fixed = group[centre.id] if centre is not None and centre.id in group else groups[0]
+    prob = RigBAProblem(
+        obs_cam=np.asarray(oc, int), obs_point=np.asarray(op, int), obs_uv=np.asarray(ouv, float).reshape(-1, 2),
+        cam_phone=np.array([groups.index(group[v]) for v in vids]),
+        cam_from_rig_R=np.array([c.R for c in cfr]), cam_from_rig_t=np.array([c.t for c in cfr]),
+        rig_R=np.array([rig[g].R for g in groups]), rig_t=np.array([rig[g].t for g in groups]),
+        intr=np.array([[views[v][0].fx, views[v][0].cx, views[v][0].cy] for v in vids], float),
+        prior=prior, points=np.array([rec.point3D(pid).xyz for pid in pids], float).reshape(-1, 3),
+        fixed_phone=groups.index(fixed),
+    )
+    return prob, vids, iids, pids
+
+
+def _tele_from_wide(cap: Capture, v) -> Pose:
+    """The prior ``cam_from_rig`` of view ``v`` with the phone's wide as the rig frame."""
+    roles = cap.cam_from_rig.get(v.phone, {})
+    if v.camera == "wide" or v.camera not in roles:
+        return Pose.identity()
+    return roles[v.camera] @ roles.get("wide", Pose.identity()).inverse()
+
+
+def _refine_with_priors(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str], use_rig: bool) -> dict:
+    """Final bundle adjustment with priors on the intrinsics (see
+    :mod:`rigdata.geometry.rig_ba`), written back into ``rec``. Returns its stats."""
+    import time
+
+    from rigdata.geometry.rig_ba import rig_bundle_adjust
+
+    t0 = time.perf_counter()
+    prob, vids, iids, pids = _ba_problem(rec, cap, names, use_rig)
+    res = rig_bundle_adjust(prob, focal_sigma=cfg.prior_focal_sigma, principal_point_sigma_px=cfg.prior_principal_point_sigma_px,
+                            refine_focal=cfg.refine_focal_length, refine_principal_point=cfg.refine_principal_point,
+                            loss_scale_px=cfg.loss_scale_px, max_iterations=cfg.ba_max_iterations)
+    for i, v in enumerate(vids):
+        im = rec.image(iids[v])
+        cam = rec.camera(im.camera_id)
+        f, cx, cy = res.intr[i]
+        cam.params = [f, cx + 0.5, cy + 0.5] if cam.model_name == "SIMPLE_PINHOLE" else [f, f, cx + 0.5, cy + 0.5]
+        g = int(prob.cam_phone[i])  # the frame's reference sensor is the phone's wide = the rig frame
+        rec.frame(im.frame_id).rig_from_world = _rigid(Pose(res.rig_R[g], res.rig_t[g]))
+    for j, pid in enumerate(pids):
+        rec.point3D(pid).xyz = res.points[j]
+    rec.update_point_3d_errors()
+    dt = time.perf_counter() - t0
+    log.info("sfm: prior bundle adjustment: %d iterations, %.1f s, %s", res.iterations, dt, res.message)
+    return {"bundle_adjustment": "rig, with priors on the intrinsics", "ba_iterations": res.iterations,
+            "ba_seconds": round(dt, 2), "ba_message": res.message}
 
 
 def _image_errors(rec) -> dict[int, tuple[float, int]]:
@@ -478,7 +577,11 @@ def _solve(cap: Capture, cfg: SfmConfig, out: Path) -> tuple[dict, dict]:
         if rec is None:
             attempts.append(f"attempt {k + 1}: no model (no initial pair found)")
             continue
+        ba_stats = {}
+        if cfg.final_adjustment == FinalAdjustment.PRIORS and rec.num_reg_images() >= 2:
+            ba_stats = _refine_with_priors(rec, cap, cfg, names, use_rig)
         problems, stats = _check(rec, cap, cfg, names)
+        stats |= ba_stats
         attempts.append(f"attempt {k + 1}: " + ("ok" if not problems else "; ".join(problems)))
         log.info("sfm %s", attempts[-1])
         if best is None or (len(problems), stats["mean_reprojection_error_px"]) < (len(best[1]), best[2]["mean_reprojection_error_px"]):

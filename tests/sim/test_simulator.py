@@ -14,7 +14,7 @@ from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.io.images import read_exr, read_png
 from rigdata.io.jsonio import read_json, schema_errors
 from rigdata.sim import simulate as sim
-from rigdata.sim.render import render_thin_lens
+from rigdata.sim.render import half_aperture_samples, render_pinhole, render_thin_lens
 from rigdata.sim.scene import Scene, quad
 from rigdata.sim.textures import TextureKind, make_atlas
 
@@ -102,6 +102,45 @@ def test_dual_pixel_disparity_changes_sign_at_focus():
     assert np.sign(shifts[0.4]) == -np.sign(shifts[6.0]) != 0
     for z in (0.4, 6.0):
         assert abs(abs(shifts[z]) - abs(expect[z])) < 0.35 * abs(expect[z]), (z, shifts[z], expect[z])
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 8])
+def test_aperture_samples_are_centred(n):
+    a, b = half_aperture_samples(n, 1.5e-3, "y")
+    assert a.shape == b.shape == (n, 2)
+    assert np.all(a[:, 1] < 0) and np.all(b[:, 1] > 0)  # halves split along y
+    assert np.all(np.hypot(a[:, 0], a[:, 1]) <= 1.5e-3)
+    assert np.allclose(np.concatenate([a, b]).mean(0), 0, atol=1e-12)
+
+
+def test_defocused_full_image_is_centred_on_the_lens():
+    """a + b of a defocused plane has the pinhole image's centre of projection: an
+    off-centre aperture would shift it by f * dx * (1/z - 1/focus), which is a baseline
+    error for SfM (it was 0.47 px here with 4 samples a half before the fix)."""
+    rng = np.random.default_rng(0)
+    atlas = make_atlas([TextureKind.NOISE], 256, rng)
+    cam = PinholeCamera(240, 240, 600.0, 600.0, 119.5, 119.5)
+    z, focus, aperture = 0.4, 1.0, 0.006
+    w = z * 0.6
+    scene = Scene([quad([-w, -w, z], [2 * w, 0, 0], [0, 2 * w, 0], texel_m=w / 3, tile=0, name="plane")], atlas)
+    pin, _ = render_pinhole(scene, cam, Pose.identity(), 8, np.random.default_rng(1))
+    for n in (3, 4):
+        r = render_thin_lens(scene, cam, Pose.identity(), aperture, focus, n, "y", np.random.default_rng(1))
+        dx, dy = _centroid_shift(pin[..., 1], r.full[..., 1])
+        assert abs(dx) < 0.05 and abs(dy) < 0.05, (n, dx, dy)
+
+
+def _centroid_shift(ref: np.ndarray, img: np.ndarray) -> tuple[float, float]:
+    """Global shift (px) of ``img`` relative to ``ref``: Lucas-Kanade on both images blurred
+    enough that a few-point defocus kernel acts by its centroid."""
+    a = cv2.GaussianBlur(ref.astype(np.float64), (0, 0), 4.0)
+    b = cv2.GaussianBlur(img.astype(np.float64), (0, 0), 4.0)
+    a, b = a / a.mean(), b / b.mean()
+    gy, gx = np.gradient(a)
+    m = (slice(20, -20), slice(20, -20))
+    A = np.array([[np.sum(gx[m] ** 2), np.sum(gx[m] * gy[m])], [np.sum(gx[m] * gy[m]), np.sum(gy[m] ** 2)]])
+    d = np.linalg.solve(A, [np.sum(gx[m] * (a - b)[m]), np.sum(gy[m] * (a - b)[m])])
+    return float(d[0]), float(d[1])
 
 
 def test_same_seed_is_byte_identical(tmp_path):

@@ -1,0 +1,233 @@
+"""Rig bundle adjustment with priors on the intrinsics (pure numpy / scipy).
+
+Why hand-written: pycolmap's bundle adjuster can hold a camera's intrinsics constant
+or let them float, but it has no prior term on them (COLMAP's pose-prior adjuster is
+for camera positions only). On a rig of five near-parallel phones the principal
+point trades against rotation and the focal length against depth; with the
+intrinsics free, bundle adjustment can slide along that valley far from a factory
+calibration (measured: principal points 20-60 px off at a mean reprojection error
+of 0.5 px). A Gaussian prior from the manifest's prior intrinsics closes the valley.
+
+Model: each phone ``p`` has a pose ``rig_from_world`` (its wide camera's frame);
+camera ``c`` of phone ``p`` sees ``cam_from_world = cam_from_rig[c] @ rig_from_world[p]``
+with ``cam_from_rig`` held constant (the known metric wide<->tele offset that fixes the
+scale). Intrinsics are ``(f, cx, cy)`` per camera (square pixels, pixel centres at
+integer coordinates). Residuals: reprojection errors in pixels (soft-L1 robust loss,
+scale ``loss_scale_px``) and the priors ``(f - f0) / (sigma_f f0)``,
+``(c - c0) / sigma_c``. The gauge is fixed by holding one phone's pose constant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+__all__ = ["RigBAProblem", "RigBAResult", "rig_bundle_adjust", "project"]
+
+
+@dataclass(frozen=True)
+class RigBAProblem:
+    """Inputs of :func:`rig_bundle_adjust` (N observations, M points, C cameras, P phones).
+
+    obs_cam (N,) int camera of each observation; obs_point (N,) int point index;
+    obs_uv (N, 2) observed pixel (x, y), pixel centres at integers;
+    cam_phone (C,) int phone of each camera; cam_from_rig_R (C, 3, 3), cam_from_rig_t (C, 3);
+    rig_R (P, 3, 3), rig_t (P, 3): initial ``rig_from_world``; intr (C, 3): initial (f, cx, cy) px;
+    prior (C, 3): prior (f, cx, cy) px, NaN row = no prior; points (M, 3) initial, metres;
+    fixed_phone: the phone whose pose is held constant (gauge).
+    """
+
+    obs_cam: np.ndarray
+    obs_point: np.ndarray
+    obs_uv: np.ndarray
+    cam_phone: np.ndarray
+    cam_from_rig_R: np.ndarray
+    cam_from_rig_t: np.ndarray
+    rig_R: np.ndarray
+    rig_t: np.ndarray
+    intr: np.ndarray
+    prior: np.ndarray
+    points: np.ndarray
+    fixed_phone: int
+
+
+@dataclass(frozen=True)
+class RigBAResult:
+    rig_R: np.ndarray  # (P, 3, 3)
+    rig_t: np.ndarray  # (P, 3)
+    intr: np.ndarray  # (C, 3)
+    points: np.ndarray  # (M, 3)
+    residuals_px: np.ndarray  # (N,) reprojection error norms at the solution
+    cost: float
+    iterations: int
+    success: bool
+    message: str
+
+
+def project(R: np.ndarray, t: np.ndarray, intr: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Pinhole projection of points X (N, 3) by per-point cameras R (N, 3, 3), t (N, 3),
+    intr (N, 3) = (f, cx, cy). Returns (N, 2) pixels; points behind the camera give inf."""
+    Xc = np.einsum("nij,nj->ni", R, X) + t
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = intr[:, :1] * Xc[:, :2] / z[:, None] + intr[:, 1:3]
+    uv[z <= 1e-9] = np.inf
+    return uv
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3, 3) cross-product matrices."""
+    z = np.zeros(len(v))
+    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], -1), np.stack([v[:, 2], z, -v[:, 0]], -1),
+                     np.stack([-v[:, 1], v[:, 0], z], -1)], 1)
+
+
+def rig_bundle_adjust(
+    prob: RigBAProblem,
+    *,
+    focal_sigma: float = 0.01,
+    principal_point_sigma_px: float = 4.0,
+    refine_focal: bool = True,
+    refine_principal_point: bool = True,
+    refine_poses: bool = True,
+    loss_scale_px: float = 1.0,
+    max_iterations: int = 50,
+    tol: float = 1e-9,
+) -> RigBAResult:
+    """Minimise reprojection error + intrinsic priors over phone poses, intrinsics and points.
+
+    Levenberg-Marquardt with the points eliminated by the Schur complement (the reduced
+    camera system has at most 6 (P - 1) + 3 C unknowns, solved densely), and the soft-L1
+    loss by iteratively reweighted least squares. ``focal_sigma`` is relative
+    (0.01 = 1 %), ``principal_point_sigma_px`` in pixels; ``inf`` (or ``<= 0``) switches that
+    prior off. ``refine_poses = False`` (with both ``refine_*`` False) only re-triangulates
+    the points. Stops when the relative cost decrease falls below ``tol``.
+    """
+    C, P, M, N = len(prob.intr), len(prob.rig_R), len(prob.points), len(prob.obs_cam)
+    cam_phone = np.asarray(prob.cam_phone)
+    free = [p for p in range(P) if p != prob.fixed_phone] if refine_poses else []
+    slot = -np.ones(P, int)
+    slot[free] = np.arange(len(free))
+    mask = np.zeros((C, 3), bool)
+    mask[:, 0] = refine_focal
+    mask[:, 1:] = refine_principal_point
+    n_pose = 6 * len(free)
+    intr_col = -np.ones((C, 3), int)
+    intr_col[mask] = n_pose + np.arange(int(mask.sum()))
+    K = n_pose + int(mask.sum())
+
+    has_prior = np.all(np.isfinite(prob.prior), axis=1)
+    sig = np.stack([focal_sigma * np.abs(np.nan_to_num(prob.prior[:, 0], nan=1.0)),
+                    np.full(C, principal_point_sigma_px, float), np.full(C, principal_point_sigma_px, float)], 1)
+    use_prior = mask & has_prior[:, None] & np.isfinite(sig) & (sig > 0)
+    prior_col = intr_col[use_prior]
+    prior_val = np.nan_to_num(prob.prior)[use_prior]
+    prior_sig = sig[use_prior]
+
+    # observations sorted by point, for segment sums
+    order = np.argsort(prob.obs_point, kind="stable")
+    oc, op, uv = prob.obs_cam[order], prob.obs_point[order], prob.obs_uv[order]
+    seg = np.flatnonzero(np.r_[True, op[1:] != op[:-1]])
+    if len(seg) != M or not np.array_equal(op[seg], np.arange(M)):
+        raise ValueError("every point needs at least one observation")
+    ophone = cam_phone[oc]
+    oslot = slot[ophone]
+    s0 = loss_scale_px**2
+
+    rig_R, rig_t = prob.rig_R.astype(float).copy(), prob.rig_t.astype(float).copy()
+    intr, X = prob.intr.astype(float).copy(), prob.points.astype(float).copy()
+
+    def evaluate(rig_R, rig_t, intr, X):
+        Y = np.einsum("nij,nj->ni", rig_R[ophone], X[op]) + rig_t[ophone]
+        Xc = np.einsum("nij,nj->ni", prob.cam_from_rig_R[oc], Y) + prob.cam_from_rig_t[oc]
+        z = Xc[:, 2]
+        zs = np.where(z > 1e-6, z, 1e-6)
+        ic = intr[oc]
+        r = ic[:, :1] * Xc[:, :2] / zs[:, None] + ic[:, 1:3] - uv
+        r[z <= 1e-6] = 1e3  # behind the camera: a large, bounded penalty
+        s = np.sum(r * r, 1)
+        pr = (intr[use_prior] - prior_val) / prior_sig
+        cost = 0.5 * np.sum(2 * s0 * (np.sqrt(1 + s / s0) - 1)) + 0.5 * np.sum(pr * pr)
+        return cost, r, s, Y, Xc, zs, pr
+
+    cost, r, s, Y, Xc, zs, pr = evaluate(rig_R, rig_t, intr, X)
+    lam, it, success, message = 1e-4, 0, False, "max iterations reached"
+    for it in range(1, max_iterations + 1):
+        w = 1 / np.sqrt(1 + s / s0)  # IRLS weight of soft-L1
+        f = intr[oc, 0]
+        iz = 1 / zs
+        A = np.zeros((N, 2, 3))
+        A[:, 0, 0] = f * iz
+        A[:, 1, 1] = f * iz
+        A[:, 0, 2] = -f * Xc[:, 0] * iz * iz
+        A[:, 1, 2] = -f * Xc[:, 1] * iz * iz
+        AR = A @ prob.cam_from_rig_R[oc]  # (N, 2, 3) d r / d Y
+        JX = AR @ rig_R[ophone]  # d r / d X
+        Jc = np.zeros((N, 2, K))
+        has_pose = oslot >= 0
+        if n_pose:
+            RX = Y - rig_t[ophone]  # R0 X
+            Jw = AR @ (-_skew(RX))
+            idx = np.flatnonzero(has_pose)
+            base = 6 * oslot[idx]
+            for a in range(3):
+                Jc[idx, :, base + a] = Jw[idx, :, a]
+                Jc[idx, :, base + 3 + a] = AR[idx, :, a]
+        Ji = np.zeros((N, 2, 3))
+        Ji[:, 0, 0] = Xc[:, 0] * iz
+        Ji[:, 1, 0] = Xc[:, 1] * iz
+        Ji[:, 0, 1] = 1
+        Ji[:, 1, 2] = 1
+        for a in range(3):
+            col = intr_col[oc, a]
+            ok = np.flatnonzero(col >= 0)
+            Jc[ok, :, col[ok]] = Ji[ok, :, a]
+        wJc = Jc * w[:, None, None]
+        Jc2, wJc2 = Jc.reshape(2 * N, K), wJc.reshape(2 * N, K)
+        Hcc = wJc2.T @ Jc2
+        gc = wJc2.T @ r.ravel()
+        Hpp = np.add.reduceat(np.einsum("nab,nac->nbc", JX * w[:, None, None], JX), seg, axis=0)
+        gp = np.add.reduceat(np.einsum("nab,na->nb", JX * w[:, None, None], r), seg, axis=0)
+        Hcp = np.add.reduceat(np.matmul(wJc.transpose(0, 2, 1), JX), seg, axis=0)  # (M, K, 3)
+        if len(prior_col):
+            Hcc[prior_col, prior_col] += 1 / prior_sig**2
+            gc[prior_col] += pr / prior_sig
+        while True:
+            Hcc_d = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-12 * np.eye(K)
+            Hpp_d = Hpp + lam * Hpp * np.eye(3)[None] + 1e-12 * np.eye(3)[None]
+            Hpp_inv = np.linalg.inv(Hpp_d)
+            T = np.einsum("mkb,mbc->mkc", Hcp, Hpp_inv)
+            if K:
+                S = Hcc_d - T.transpose(1, 0, 2).reshape(K, -1) @ Hcp.transpose(1, 0, 2).reshape(K, -1).T
+                dc = np.linalg.solve(S, -gc + np.einsum("mkb,mb->k", T, gp))
+            else:
+                dc = np.zeros(0)
+            dp = np.einsum("mbc,mc->mb", Hpp_inv, -gp - np.einsum("mkb,k->mb", Hcp, dc))
+            nR, nt, ni = rig_R.copy(), rig_t.copy(), intr.copy()
+            for p in free:
+                d = dc[6 * slot[p] : 6 * slot[p] + 6]
+                nR[p] = Rotation.from_rotvec(d[:3]).as_matrix() @ rig_R[p]
+                nt[p] = rig_t[p] + d[3:]
+            ni[mask] = intr[mask] + dc[n_pose:]
+            nX = X + dp
+            ncost, nr, ns, nY, nXc, nzs, npr = evaluate(nR, nt, ni, nX)
+            if ncost < cost:
+                break
+            lam *= 4
+            if lam > 1e8:
+                break
+        if ncost >= cost:
+            success, message = True, "converged (no further decrease)"
+            break
+        rel = (cost - ncost) / max(cost, 1e-30)
+        rig_R, rig_t, intr, X = nR, nt, ni, nX
+        cost, r, s, Y, Xc, zs, pr = ncost, nr, ns, nY, nXc, nzs, npr
+        lam = max(lam / 3, 1e-9)
+        if rel < tol:
+            success, message = True, f"converged (relative decrease {rel:.1e})"
+            break
+    res_px = np.empty(N)
+    res_px[order] = np.sqrt(s)
+    return RigBAResult(rig_R, rig_t, intr, X, res_px, float(cost), it, success, message)

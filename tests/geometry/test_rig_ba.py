@@ -1,0 +1,119 @@
+"""Rig bundle adjustment with intrinsic priors, on synthetic rigs with exact truth."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from rigdata.geometry.camera import rotation_angle_deg
+from rigdata.geometry.rig_ba import RigBAProblem, project, rig_bundle_adjust
+from rigdata.sim.rig import make_rig, small_rotation
+
+
+def _truth_problem(seed: int = 0, n_points: int = 600, noise_px: float = 0.3, outliers: float = 0.0):
+    rng = np.random.default_rng(seed)
+    rig = make_rig(rng, 448, 336)
+    phones = sorted({c.phone for c in rig.cameras})
+    cams = list(rig.cameras)
+    ref = {c.phone: c for c in cams if c.role == "wide"}
+    # points 1.5-20 m in front of the centre phone, inside its view
+    z = np.exp(rng.uniform(np.log(1.5), np.log(20), n_points))
+    xy = rng.uniform(-0.45, 0.45, (n_points, 2)) * z[:, None]
+    Xc = np.column_stack([xy, z])
+    centre = ref["p2"].cam_from_world
+    X = centre.inverse().apply(Xc)
+    oc, op, ouv = [], [], []
+    for i, c in enumerate(cams):
+        uv = project(np.repeat(c.cam_from_world.R[None], n_points, 0), np.repeat(c.cam_from_world.t[None], n_points, 0),
+                     np.repeat([[c.cam.fx, c.cam.cx, c.cam.cy]], n_points, 0), X)
+        ok = np.flatnonzero((uv[:, 0] > 0) & (uv[:, 0] < 447) & (uv[:, 1] > 0) & (uv[:, 1] < 335))
+        oc += [i] * len(ok)
+        op += ok.tolist()
+        ouv.append(uv[ok] + rng.normal(0, noise_px, (len(ok), 2)))
+    ouv = np.concatenate(ouv)
+    if outliers:
+        bad = rng.uniform(size=len(ouv)) < outliers
+        ouv[bad] += rng.uniform(-30, 30, (bad.sum(), 2))
+    truth = RigBAProblem(
+        obs_cam=np.array(oc), obs_point=np.array(op), obs_uv=ouv,
+        cam_phone=np.array([phones.index(c.phone) for c in cams]),
+        cam_from_rig_R=np.array([c.cam_from_rig.R for c in cams]), cam_from_rig_t=np.array([c.cam_from_rig.t for c in cams]),
+        rig_R=np.array([ref[p].cam_from_world.R for p in phones]), rig_t=np.array([ref[p].cam_from_world.t for p in phones]),
+        intr=np.array([[c.cam.fx, c.cam.cx, c.cam.cy] for c in cams]),
+        prior=np.array([[c.cam.fx * (1 + rng.normal(0, 0.002)), c.cam.cx + rng.normal(0, 0.5), c.cam.cy + rng.normal(0, 0.5)]
+                        for c in cams]),
+        points=X, fixed_phone=phones.index("p2"),
+    )
+    return truth, rng
+
+
+def _perturbed(truth: RigBAProblem, rng) -> RigBAProblem:
+    R = truth.rig_R.copy()
+    t = truth.rig_t.copy()
+    for p in range(len(R)):
+        if p != truth.fixed_phone:
+            R[p] = small_rotation(rng, 0.5) @ R[p]
+            t[p] = t[p] + rng.normal(0, 0.005, 3)
+    intr = truth.prior.copy()
+    intr[:, 0] *= 1 + rng.normal(0, 0.005, len(intr))
+    intr[:, 1:] += rng.normal(0, 3, (len(intr), 2))
+    X = truth.points + rng.normal(0, 0.01, truth.points.shape) * np.linalg.norm(truth.points, axis=1, keepdims=True) / 5
+    return dataclasses.replace(truth, rig_R=R, rig_t=t, intr=intr, points=X)
+
+
+def _errors(res, truth: RigBAProblem):
+    f = truth.fixed_phone
+    rot, centre = [], []
+    for p in range(len(truth.rig_R)):
+        Re, Rt = res.rig_R[p] @ res.rig_R[f].T, truth.rig_R[p] @ truth.rig_R[f].T
+        rot.append(rotation_angle_deg(Re @ Rt.T))
+        ce = -(res.rig_R[p].T @ res.rig_t[p]) + res.rig_R[f].T @ res.rig_t[f]
+        ct = -(truth.rig_R[p].T @ truth.rig_t[p]) + truth.rig_R[f].T @ truth.rig_t[f]
+        centre.append(np.linalg.norm(ce - ct) * 1000)
+    focal = np.abs(res.intr[:, 0] / truth.intr[:, 0] - 1) * 100
+    pp = np.hypot(*(res.intr[:, 1:] - truth.intr[:, 1:]).T)
+    return max(rot), max(centre), focal.max(), pp.max()
+
+
+def test_recovers_a_perturbed_rig():
+    truth, rng = _truth_problem(n_points=2500)
+    res = rig_bundle_adjust(_perturbed(truth, rng), focal_sigma=0.01, principal_point_sigma_px=4.0)
+    rot, centre, focal, pp = _errors(res, truth)
+    assert res.success and res.iterations < 30, res.message
+    assert np.median(res.residuals_px) < 0.4  # ~ the 0.3 px noise (norm of 2 components)
+    assert rot < 0.05 and centre < 1.0 and focal < 0.2 and pp < 2.0, (rot, centre, focal, pp)
+    # the same minimum as when started at the truth: the errors left are the noise's
+    ref = rig_bundle_adjust(truth, focal_sigma=0.01, principal_point_sigma_px=4.0)
+    assert np.allclose(res.intr, ref.intr, atol=1e-3) and np.allclose(res.rig_t, ref.rig_t, atol=1e-6)
+
+
+def test_soft_l1_resists_gross_outliers():
+    truth, rng = _truth_problem(seed=1, outliers=0.05)
+    res = rig_bundle_adjust(_perturbed(truth, rng), focal_sigma=0.01, principal_point_sigma_px=4.0)
+    rot, centre, focal, pp = _errors(res, truth)
+    assert rot < 0.1 and centre < 2.0 and focal < 0.3, (rot, centre, focal, pp)
+
+
+def test_tight_priors_hold_the_intrinsics():
+    truth, rng = _truth_problem(seed=2)
+    start = _perturbed(truth, rng)
+    res = rig_bundle_adjust(start, focal_sigma=1e-7, principal_point_sigma_px=1e-5)
+    assert np.allclose(res.intr, truth.prior, atol=1e-2)
+
+
+def test_fixed_cameras_only_triangulate():
+    truth, rng = _truth_problem(seed=3, noise_px=0.0)
+    start = dataclasses.replace(truth, points=truth.points * 1.01)
+    res = rig_bundle_adjust(start, refine_focal=False, refine_principal_point=False, refine_poses=False)
+    assert np.array_equal(res.rig_R, truth.rig_R) and np.array_equal(res.intr, truth.intr)
+    assert np.abs(res.points - truth.points).max() < 1e-6
+    assert res.residuals_px.max() < 1e-6
+
+
+def test_rejects_a_point_without_observations():
+    truth, _ = _truth_problem(seed=4, n_points=50)
+    extra = dataclasses.replace(truth, points=np.vstack([truth.points, [[0, 0, 5.0]]]))
+    with pytest.raises(ValueError, match="observation"):
+        rig_bundle_adjust(extra)
