@@ -9,14 +9,19 @@ Pipeline (pycolmap >= 3.12 / 4.x API):
    (``RigConfig`` + ``apply_rig_config``).
 3. Exhaustive matching, then incremental mapping. ``sensor_from_rig`` is held
    constant: the known metric wide<->tele offset fixes the scale, so the model is
-   metric. Focal lengths and principal points are refined, except the centre
-   wide camera's, which stays at its prior: with five near-parallel phones the
-   common scale of all focal lengths is nearly unobservable (a focal/depth
-   ambiguity), and letting it float lets bundle adjustment drift by >10 %.
-4. A final global bundle adjustment (soft-L1 loss), then checks. Mapping is
-   retried with other seeds and initial pairs when a solution fails a check
-   (views not registered, high reprojection error, a focal length far from its
-   prior, degenerate poses); if none passes, the stage fails naming the views.
+   metric. Focal lengths and principal points are refined while the model grows,
+   except the centre wide camera's.
+4. A final bundle adjustment of the whole rig with Gaussian priors on every
+   camera's focal length and principal point (``final_adjustment = "priors"``,
+   :mod:`rigdata.geometry.rig_ba`; pycolmap's adjuster has no prior term). With five
+   near-parallel phones the principal point trades against rotation and the focal
+   length against depth; unconstrained, bundle adjustment slid 20-60 px along that
+   valley on simulated captures. ``final_adjustment = "colmap"`` runs pycolmap's
+   adjuster (soft-L1, intrinsics free) instead.
+5. Checks. Mapping is retried with other seeds and initial pairs when a solution
+   fails one (views not registered, high reprojection error, a focal length or
+   principal point far from its prior, degenerate poses); if none passes, the
+   stage fails naming the views.
 
 Without any prior ``cam_from_rig`` the phones are solved as independent cameras
 and the scale is arbitrary: the calibration is written with
@@ -60,9 +65,10 @@ class SfmConfig:
 
     max_num_features: int = 8192
     max_image_size: int = -1  # -1: full resolution
-    # SIFT's difference-of-Gaussians contrast threshold (COLMAP's default 0.0067 = 0.02 / 3):
-    # lower finds features on low-contrast surfaces
-    sift_peak_threshold: float = 0.0067
+    # SIFT's difference-of-Gaussians contrast threshold. COLMAP's default 0.0067 (0.02 / 3)
+    # found 2000 features a view on a low-contrast paper capture (seed 2: 700 tracks);
+    # 0.004 finds 5000-9000 (3200 tracks) and met the accuracy targets on all three seeds
+    sift_peak_threshold: float = 0.004
     use_rig: bool = True
     refine_focal_length: bool = True
     refine_principal_point: bool = True
