@@ -99,6 +99,7 @@ class SfmConfig:
     prior_focal_sigma: float = 0.01
     prior_principal_point_sigma_px: float = 4.0
     loss_scale_px: float = 1.0  # soft-L1 scale of the reprojection residuals
+    filter_max_reproj_error_px: float = 4.0  # after the adjustment, points reprojecting worse are dropped (COLMAP's 4 px)
     ba_max_iterations: int = 50
 
 
@@ -357,24 +358,34 @@ def _refine_with_priors(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str]
     from rigdata.geometry.rig_ba import rig_bundle_adjust
 
     t0 = time.perf_counter()
-    prob, vids, iids, pids = _ba_problem(rec, cap, names, use_rig)
-    res = rig_bundle_adjust(prob, focal_sigma=cfg.prior_focal_sigma, principal_point_sigma_px=cfg.prior_principal_point_sigma_px,
-                            refine_focal=cfg.refine_focal_length, refine_principal_point=cfg.refine_principal_point,
-                            loss_scale_px=cfg.loss_scale_px, max_iterations=cfg.ba_max_iterations)
-    for i, v in enumerate(vids):
-        im = rec.image(iids[v])
-        cam = rec.camera(im.camera_id)
-        f, cx, cy = res.intr[i]
-        cam.params = [f, cx + 0.5, cy + 0.5] if cam.model_name == "SIMPLE_PINHOLE" else [f, f, cx + 0.5, cy + 0.5]
-        g = int(prob.cam_phone[i])  # the frame's reference sensor is the phone's wide = the rig frame
-        rec.frame(im.frame_id).rig_from_world = _rigid(Pose(res.rig_R[g], res.rig_t[g]))
-    for j, pid in enumerate(pids):
-        rec.point3D(pid).xyz = res.points[j]
+    iterations, removed, res = 0, 0, None
+    for _ in range(3):  # adjust; drop points that still reproject badly (or behind a camera); again
+        prob, vids, iids, pids = _ba_problem(rec, cap, names, use_rig)
+        res = rig_bundle_adjust(prob, focal_sigma=cfg.prior_focal_sigma, principal_point_sigma_px=cfg.prior_principal_point_sigma_px,
+                                refine_focal=cfg.refine_focal_length, refine_principal_point=cfg.refine_principal_point,
+                                loss_scale_px=cfg.loss_scale_px, max_iterations=cfg.ba_max_iterations)
+        iterations += res.iterations
+        for i, v in enumerate(vids):
+            im = rec.image(iids[v])
+            cam = rec.camera(im.camera_id)
+            f, cx, cy = res.intr[i]
+            cam.params = [f, cx + 0.5, cy + 0.5] if cam.model_name == "SIMPLE_PINHOLE" else [f, f, cx + 0.5, cy + 0.5]
+            g = int(prob.cam_phone[i])  # the frame's reference sensor is the phone's wide = the rig frame
+            rec.frame(im.frame_id).rig_from_world = _rigid(Pose(res.rig_R[g], res.rig_t[g]))
+        for j, pid in enumerate(pids):
+            rec.point3D(pid).xyz = res.points[j]
+        bad = np.unique(prob.obs_point[~(res.residuals_px <= cfg.filter_max_reproj_error_px)])
+        for j in bad:
+            rec.delete_point3D(pids[j])
+        removed += len(bad)
+        if len(bad) == 0 or rec.num_points3D() == 0:
+            break
     rec.update_point_3d_errors()
     dt = time.perf_counter() - t0
-    log.info("sfm: prior bundle adjustment: %d iterations, %.1f s, %s", res.iterations, dt, res.message)
-    return {"bundle_adjustment": "rig, with priors on the intrinsics", "ba_iterations": res.iterations,
-            "ba_seconds": round(dt, 2), "ba_message": res.message}
+    log.info("sfm: prior bundle adjustment: %d iterations, %.1f s, %d points dropped (> %.1f px), %s", iterations, dt,
+             removed, cfg.filter_max_reproj_error_px, res.message)
+    return {"bundle_adjustment": "rig, with priors on the intrinsics", "ba_iterations": iterations,
+            "ba_seconds": round(dt, 2), "ba_message": res.message, "ba_points_dropped": int(removed)}
 
 
 def _image_errors(rec) -> dict[int, tuple[float, int]]:
