@@ -98,8 +98,8 @@ class SfmConfig:
     # point in pixels; 0 = no prior on that parameter. Looser than a factory calibration on purpose
     prior_focal_sigma: float = 0.01
     prior_principal_point_sigma_px: float = 4.0
-    loss_scale_px: float = 1.0  # soft-L1 scale of the reprojection residuals
-    filter_max_reproj_error_px: float = 4.0  # after the adjustment, points reprojecting worse are dropped (COLMAP's 4 px)
+    loss_scale_px: float = 0.3  # soft-L1 scale of the reprojection residuals (px); 1.0 left 2-3 mm centre errors on seeds 3, 4
+    filter_max_reproj_error_px: float = 2.0  # after the adjustment, points reprojecting worse are dropped
     ba_max_iterations: int = 50
 
 
