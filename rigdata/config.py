@@ -10,6 +10,7 @@ stage's ``stage.json`` and compared before a result is reused.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from pathlib import Path
@@ -17,7 +18,35 @@ from typing import Any
 
 from rigdata.errors import InputError
 
-__all__ = ["stage_configs", "load_pipeline", "parse_overrides", "build", "pipeline_schema"]
+__all__ = ["stage_configs", "load_pipeline", "parse_overrides", "build", "pipeline_schema", "check_range", "config_error"]
+
+
+def config_error(stage: str, key: str, value: Any, why: str) -> InputError:
+    """The error for a configuration value out of range: names the key."""
+    return InputError(f"{stage}.{key} = {value!r}: {why}")
+
+
+def check_range(stage: str, cfg: Any, positive: tuple[str, ...] = (), non_negative: tuple[str, ...] = (),
+                at_least: dict[str, float] | None = None, at_most: dict[str, float] | None = None) -> None:
+    """Range checks of a stage config, called from its ``__post_init__`` so that no config
+    object can hold nonsense: every float finite, and the named fields positive, >= 0, or
+    within bounds. Raises :class:`InputError` naming ``stage.key``."""
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if isinstance(v, float) and not math.isfinite(v):
+            raise config_error(stage, f.name, v, "must be a finite number")
+    for k in positive:
+        if not getattr(cfg, k) > 0:
+            raise config_error(stage, k, getattr(cfg, k), "must be positive")
+    for k in non_negative:
+        if not getattr(cfg, k) >= 0:
+            raise config_error(stage, k, getattr(cfg, k), "must be >= 0")
+    for k, lo in (at_least or {}).items():
+        if not getattr(cfg, k) >= lo:
+            raise config_error(stage, k, getattr(cfg, k), f"must be >= {lo:g}")
+    for k, hi in (at_most or {}).items():
+        if not getattr(cfg, k) <= hi:
+            raise config_error(stage, k, getattr(cfg, k), f"must be <= {hi:g}")
 
 
 def stage_configs() -> dict[str, type]:
@@ -48,9 +77,13 @@ def load_pipeline(path: str | Path | None) -> dict[str, dict]:
     if not path.is_file():
         raise InputError("pipeline file not found", path)
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise InputError("not a text file (a pipeline file is UTF-8 TOML)", path) from None
     except tomllib.TOMLDecodeError as e:
         raise InputError(f"invalid TOML: {e}", path) from None
+    except OSError as e:
+        raise InputError(f"cannot read: {e.strerror}", path) from None
     from rigdata.io.jsonio import schema_errors
 
     errs = schema_errors(doc, "pipeline")
@@ -117,6 +150,7 @@ def build(pipeline: str | Path | None = None, overrides: tuple[str, ...] | list[
     classes = stage_configs()
     layers = [(str(pipeline), load_pipeline(pipeline)), ("--set", parse_overrides(overrides))]
     values: dict[str, dict] = {s: {} for s in classes}
+    origin: dict[str, str] = {}
     for src, layer in layers:
         for stage, table in layer.items():
             if stage not in classes:
@@ -129,7 +163,16 @@ def build(pipeline: str | Path | None = None, overrides: tuple[str, ...] | list[
                 if k not in fields:
                     raise InputError(f"{src}: unknown key {stage}.{k} (known: {', '.join(fields)})")
                 values[stage][k] = _coerce(v, hints[k], f"{src}: {stage}.{k}")
-    return {s: classes[s](**values[s]) for s in classes}
+                origin[f"{stage}.{k}"] = src
+    out = {}
+    for s in classes:
+        try:
+            out[s] = classes[s](**values[s])
+        except InputError as e:  # a range check: say which layer set the key
+            key = str(e).split(" = ", 1)[0]
+            where = origin.get(key)
+            raise InputError(f"{where}: {e}" if where else f"{e} (a combination of settings)") from None
+    return out
 
 
 def _json_type(typ: Any) -> dict:

@@ -18,7 +18,7 @@ from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.io.images import read_png
 from rigdata.io.jsonio import read_json, schema_errors
 
-__all__ = ["DualPixel", "View", "Capture", "Problem", "load_capture", "check_capture", "MANIFEST"]
+__all__ = ["DualPixel", "View", "Capture", "Problem", "load_capture", "check_capture", "capture_inputs", "MANIFEST"]
 
 MANIFEST = "capture.json"
 
@@ -221,3 +221,11 @@ def load_capture(root: str | Path, check_files: bool = True) -> Capture:
     if errors or cap is None:
         raise InputError("invalid capture:\n  " + "\n  ".join(str(p) for p in errors), Path(root))
     return cap
+
+
+def capture_inputs(cap: Capture) -> dict[str, Path]:
+    """The capture files a stage depends on (for its record): the manifest and the RGB images."""
+    d = {"capture/capture.json": cap.manifest_path}
+    for v in cap.views:
+        d[f"capture/{v.image.relative_to(cap.root).as_posix()}"] = v.image
+    return d

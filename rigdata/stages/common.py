@@ -1,10 +1,15 @@
 """What every stage shares: hashing, the stage record, atomic stage folders, caching.
 
-A stage writes into ``WORK/.<stage>.tmp-<pid>``; :meth:`StageWriter.commit`
+A stage writes into ``WORK/.rigdata-tmp-<stage>-<pid>``; :meth:`StageWriter.commit`
 writes ``stage.json`` last (schema ``stage-record``) and renames the folder
 into place, so a killed run never leaves a half stage that looks finished. A
-rerun reuses a stage only when its record's config hash and every input hash
-match (:func:`cached_record`); otherwise it is redone.
+rerun reuses a stage only when its record's algorithm version, config hash and
+every input hash match (:func:`cached_record`); otherwise it is redone.
+
+:data:`ALGORITHMS` names the version of each stage's algorithm. Bump a stage's entry
+whenever a code change changes what it computes: a record of another version is stale,
+and the stage is redone (``rigdata run`` after an upgrade says so and recomputes).
+A stage folder that exists but has no rigdata record is never replaced.
 """
 
 from __future__ import annotations
@@ -21,11 +26,23 @@ from pathlib import Path
 from typing import Any
 
 from rigdata import __version__
+from rigdata.errors import InputError
+from rigdata.io.atomic import clean_leftovers, old_path, tmp_path
 from rigdata.io.jsonio import read_json, schema_errors, write_json
 
-__all__ = ["sha256_file", "config_dict", "config_sha256", "cached_record", "StageWriter", "versions"]
+__all__ = ["sha256_file", "config_dict", "config_sha256", "cached_record", "StageWriter", "versions", "ALGORITHMS",
+           "stale_reason", "remove_owned"]
 
 log = logging.getLogger(__name__)
+
+# stage -> version of its algorithm; bump on any change of what the stage computes
+ALGORITHMS: dict[str, str] = {
+    "sfm": "2",  # 2: mapping without COLMAP rigs, the rig imposed in the prior adjustment
+    "mvs": "2",  # 2: non-finite depth refused; blank views left out
+    "confidence": "1",
+    "rectified": "1",
+    "occlusion": "1",
+}
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
@@ -60,33 +77,56 @@ def hash_inputs(inputs: dict[str, Path]) -> dict[str, str]:
     return {k: sha256_file(p) for k, p in sorted(inputs.items())}
 
 
-def cached_record(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> dict | None:
-    """The stage's record if it is complete and matches ``cfg`` and ``inputs``, else None."""
+def stale_reason(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> str | None:
+    """Why the stage's record in ``work`` cannot be reused (None = it is current): missing, from
+    another algorithm version, another configuration, other inputs, or changed outputs."""
     rec_path = Path(work) / stage / "stage.json"
     if not rec_path.is_file():
-        return None
+        return "not done yet"
     try:
         rec = read_json(rec_path)
     except Exception:
-        return None
+        return "unreadable stage record"
     if schema_errors(rec, "stage-record"):
-        log.warning("%s: invalid stage record, redoing %s", rec_path, stage)
-        return None
+        return "invalid stage record"
+    want = ALGORITHMS.get(stage)
+    if want is not None and rec.get("algorithm") != want:
+        return (f"computed by other code (algorithm version {rec.get('algorithm', 'unrecorded')}, "
+                f"this rigdata has {want})")
     if rec["config_sha256"] != config_sha256(cfg):
-        log.info("%s: configuration changed, redoing", stage)
-        return None
+        return "configuration changed"
     if set(rec["inputs"]) != set(inputs) or any(not Path(p).is_file() for p in inputs.values()):
-        log.info("%s: inputs changed, redoing", stage)
-        return None
+        return "inputs changed"
     if rec["inputs"] != hash_inputs(inputs):
-        log.info("%s: input files changed, redoing", stage)
-        return None
+        return "input files changed"
     for rel, digest in rec["outputs"].items():
         p = Path(work) / rel
         if not p.is_file() or sha256_file(p) != digest:
-            log.info("%s: output %s missing or changed, redoing", stage, rel)
-            return None
-    return rec
+            return f"output {rel} missing or changed"
+    return None
+
+
+def cached_record(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> dict | None:
+    """The stage's record if it is complete and current (see :func:`stale_reason`), else None."""
+    why = stale_reason(work, stage, cfg, inputs)
+    if why is None:
+        return read_json(Path(work) / stage / "stage.json")
+    if why != "not done yet":
+        log.info("%s: %s, redoing", stage, why)
+    return None
+
+
+def is_stage_folder(path: Path, stage: str) -> bool:
+    """True when ``path`` is a stage folder rigdata wrote (its record names the stage)."""
+    try:
+        return read_json(path / "stage.json").get("stage") == stage
+    except Exception:
+        return False
+
+
+def remove_owned(path: Path) -> None:
+    """Remove a file that rigdata itself names and writes (e.g. ``WORK/logs/sfm-colmap.log``)."""
+    Path(path).unlink(missing_ok=True)
 
 
 class StageWriter:
@@ -103,14 +143,21 @@ class StageWriter:
         self.cfg = cfg
         self.inputs = dict(inputs)
         self.capture_id = capture_id
-        self.dir = self.work / f".{stage}.tmp-{os.getpid()}"
         self.final = self.work / stage
+        self.dir = tmp_path(self.final)
         self.started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         self._t0 = time.perf_counter()
         self.skipped: list[dict] = []
 
     def __enter__(self) -> "StageWriter":
+        if self.work.exists() and not self.work.is_dir():
+            raise InputError("the work folder is a file", self.work)
+        if self.final.exists() and not is_stage_folder(self.final, self.stage):
+            raise InputError(f"{self.final.name}/ exists but was not written by rigdata's {self.stage} stage (no "
+                             "stage.json): rigdata never replaces what it did not write; move it or give another work folder",
+                             self.final)
         self.work.mkdir(parents=True, exist_ok=True)
+        clean_leftovers(self.final)  # what a killed earlier run of this stage left
         if self.dir.exists():
             shutil.rmtree(self.dir)
         self.dir.mkdir(parents=True)
@@ -138,6 +185,7 @@ class StageWriter:
             "status": "done",
             "config": config_dict(self.cfg),
             "config_sha256": config_sha256(self.cfg),
+            "algorithm": ALGORITHMS.get(self.stage, "1"),
             "inputs": self._input_hashes,
             "outputs": outputs,
             "versions": versions(),
@@ -148,7 +196,7 @@ class StageWriter:
         if self.capture_id:
             rec["capture_id"] = self.capture_id
         write_json(self.dir / "stage.json", rec)
-        old = self.work / f".{self.stage}.old-{os.getpid()}"
+        old = old_path(self.final)
         if self.final.exists():
             os.replace(self.final, old)
         os.replace(self.dir, self.final)
