@@ -48,7 +48,7 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
     from rigdata.stages import build_gt as bgt
     from rigdata.stages import mvs
     from rigdata.stages.mvs import _accumulate, _finish
-    from rigdata.stages.sfm import load_calibration
+    from rigdata.io.calibration import load_calibration
 
     tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-"))
     if capture is None:

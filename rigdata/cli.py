@@ -23,6 +23,17 @@ class _Group(click.Group):
         except RigdataError as e:
             click.echo(f"error: {e}", err=True)
             sys.exit(e.exit_code)
+        except OSError as e:  # the environment (disk full, read-only, permissions): not a bug
+            from rigdata.io.atomic import describe_os_error
+
+            why = describe_os_error(e)
+            if why is None:
+                if ctx.obj and ctx.obj.get("debug"):
+                    raise
+                click.echo(f"internal error: {type(e).__name__}: {e} (rerun with --debug for a traceback)", err=True)
+                sys.exit(1)
+            click.echo(f"error: {why}", err=True)
+            sys.exit(2)
         except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException, SystemExit):
             raise
         except KeyboardInterrupt:
@@ -288,12 +299,15 @@ def verify(obj, shards: Path) -> None:
               help="Worker processes of the embedded LocalCluster (default: one per core).")
 @click.option("--scheduler", default=None, metavar="ADDR",
               help="Join an existing Dask cluster (tcp://host:port) instead of starting one.")
+@click.option("--connect-timeout", type=float, default=30.0, show_default=True, metavar="SECONDS",
+              help="Deadline for reaching --scheduler; a peer that does not answer as Dask does fails within it.")
 @click.option("--native-threads", type=click.IntRange(0), default=0,
               help="Native threads (numba, OpenCV) per worker; 0 = cores / workers.")
 @click.option("--no-pack", is_flag=True, help="Stop after occlusion-mask (no shards).")
 @_set_opt
 @click.pass_obj
-def run_cmd(obj, pipeline_file: Path, captures, out: Path, workers, scheduler, native_threads, no_pack, overrides) -> None:
+def run_cmd(obj, pipeline_file: Path, captures, out: Path, workers, scheduler, connect_timeout, native_threads, no_pack,
+            overrides) -> None:
     """Every stage for many CAPTURES (capture folders, or folders holding them), on Dask, then pack.
 
     Resumable: a rerun (also after kill -9) recomputes nothing that had finished. A failing
@@ -302,7 +316,7 @@ def run_cmd(obj, pipeline_file: Path, captures, out: Path, workers, scheduler, n
     """
     from rigdata import runner
 
-    r = runner.run(pipeline_file, list(captures), out, workers=workers, scheduler=scheduler,
+    r = runner.run(pipeline_file, list(captures), out, workers=workers, scheduler=scheduler, connect_timeout=connect_timeout,
                    overrides=tuple(overrides), native_threads=native_threads, progress=obj["progress"],
                    pack=not no_pack)
     c = r.counts()
@@ -312,8 +326,12 @@ def run_cmd(obj, pipeline_file: Path, captures, out: Path, workers, scheduler, n
         click.echo(f"failed {o.capture_id}: {o.reason}")
     if r.pack is not None:
         click.echo(f"shards: {r.pack.out} ({r.pack.samples} samples{', reused' if r.pack.reused else ''})")
+        for sk in r.pack.skipped:
+            click.echo(f"not packed {sk['work']}: {sk['reason']}")
+    if r.pack_error:
+        click.echo(f"packing failed: {r.pack_error}", err=True)
     click.echo(f"report: {r.report}")
-    if r.failed:
+    if r.failed or r.pack_error:
         sys.exit(2)
 
 

@@ -13,8 +13,9 @@ Layout of OUT: ``work/<capture_id>/<stage>/``, ``shards/``, ``report.html``,
 ``report.json``, ``run.json`` (the last run's summary), ``.lock``.
 
 Killed at any moment (even SIGKILL), a run leaves only complete stage folders and
-hidden temporaries (``.<name>.tmp-<pid>``), which the next run removes; the lock is an
-``flock`` that the kernel releases with the process.
+hidden temporaries (``.rigdata-tmp-<name>-<pid>``), which the next run removes (nothing
+else is ever removed); the lock is an ``flock`` that the kernel releases with the process.
+OUT must be new, empty, or an earlier run's folder (marker ``.rigdata-output``).
 """
 
 from __future__ import annotations
@@ -28,11 +29,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from rigdata.errors import InputError, RigdataError
+from rigdata.io.atomic import claim_output_dir, clean_tree, describe_os_error
 
 __all__ = ["CaptureOutcome", "RunResult", "find_captures", "process_capture", "run", "RunLock"]
 
 log = logging.getLogger(__name__)
-CONNECT_TIMEOUT_S = 30  # how long to wait for an external scheduler
+CONNECT_TIMEOUT_S = 30.0  # default deadline for reaching an external scheduler (--connect-timeout)
+MAX_HANDSHAKE_BYTES = 1 << 20  # a Dask handshake frame is a few hundred bytes
 
 
 @dataclass
@@ -53,6 +56,7 @@ class RunResult:
     pack: object | None
     seconds: float
     report: Path | None = None
+    pack_error: str | None = None
 
     @property
     def failed(self) -> list[CaptureOutcome]:
@@ -111,17 +115,76 @@ def find_captures(paths: list[str | Path]) -> list[Path]:
     return out
 
 
-def _clean_temporaries(root: Path) -> int:
-    """Remove what killed runs left: ``.<name>.tmp-<pid>`` / ``.<name>.old-<pid>`` folders and files."""
-    n = 0
-    for pat in (".*.tmp-*", ".*.old-*", ".*.tmp.*"):
-        for p in list(root.rglob(pat)):
-            if p.is_dir():
-                shutil.rmtree(p, ignore_errors=True)
-            else:
-                p.unlink(missing_ok=True)
-            n += 1
-    return n
+def probe_scheduler(address: str, timeout: float) -> None:
+    """Check within ``timeout`` seconds that ``address`` (``tcp://host:port``) is a Dask
+    scheduler, before Dask's own client (whose connect can hang on a silent peer, or try to
+    allocate exabytes when an HTTP server answers) touches it. A Dask server writes its
+    handshake first: an 8-byte little-endian length, then that many bytes. Raises
+    :class:`InputError` with what the peer did."""
+    import socket
+    import struct
+    from urllib.parse import urlsplit
+
+    u = urlsplit(address if "://" in address else f"tcp://{address}")
+    if u.scheme not in ("tcp", "tls") or not u.hostname or not u.port:
+        raise InputError(f"--scheduler {address!r}: expected tcp://HOST:PORT")
+    if u.scheme == "tls":
+        return  # the TLS handshake comes first; Dask's client is then bounded by the deadline thread
+    deadline = time.monotonic() + timeout
+
+    def left() -> float:
+        return max(0.05, deadline - time.monotonic())
+
+    try:
+        with socket.create_connection((u.hostname, u.port), timeout=left()) as sock:
+            head = b""
+            while len(head) < 8:
+                sock.settimeout(left())
+                chunk = sock.recv(8 - len(head))
+                if not chunk:
+                    raise InputError(f"the peer at {address} closed the connection without a Dask handshake")
+                head += chunk
+            if head[:4] in (b"HTTP", b"SSH-", b"<!DO", b"<htm"):
+                raise InputError(f"the peer at {address} is not a Dask scheduler (it speaks {head[:4].decode()}...)")
+            (n,) = struct.unpack("<Q", head)
+            if not 0 < n <= MAX_HANDSHAKE_BYTES:
+                raise InputError(f"the peer at {address} is not a Dask scheduler (its first frame claims {n} bytes)")
+    except socket.timeout:
+        raise InputError(f"the peer at {address} accepted the connection but sent no Dask handshake within "
+                         f"{timeout:g} s (--connect-timeout): not a Dask scheduler, or it is stuck") from None
+    except OSError as e:
+        raise InputError(f"cannot reach the Dask scheduler at {address} ({e.strerror or e})") from None
+
+
+def connect_client(address: str, timeout: float):
+    """A ``distributed.Client`` of the scheduler at ``address``, or :class:`InputError` within
+    ``timeout`` seconds (plus a few for the client's own start), whatever the peer does."""
+    import threading
+
+    from dask.distributed import Client
+
+    t0 = time.monotonic()
+    probe_scheduler(address, timeout)
+    box: dict = {}
+
+    def connect() -> None:
+        try:
+            c = Client(address, timeout=max(1.0, timeout - (time.monotonic() - t0)))
+            box["info"] = c.scheduler_info()
+            box["client"] = c
+        except BaseException as e:  # noqa: BLE001 - reported below, whatever it is
+            box["error"] = e
+
+    th = threading.Thread(target=connect, name="rigdata-scheduler-connect", daemon=True)
+    th.start()
+    th.join(max(1.0, timeout - (time.monotonic() - t0)) + 5.0)
+    if th.is_alive():
+        raise InputError(f"the Dask scheduler at {address} did not complete the connection within {timeout:g} s "
+                         "(--connect-timeout)")
+    if "error" in box:
+        e = box["error"]
+        raise InputError(f"cannot use the Dask scheduler at {address} ({type(e).__name__}: {str(e)[:200]})")
+    return box["client"], box["info"]
 
 
 def _limit_threads(n: int) -> None:
@@ -168,6 +231,12 @@ def process_capture(pipeline: str | None, overrides: tuple[str, ...], capture_di
         out.status = "skipped" if all(v == "reused" for v in out.stages.values()) else "done"
     except RigdataError as e:
         out.reason = str(e)
+    except OSError as e:
+        if (why := describe_os_error(e)) is None:
+            out.reason = f"internal error: {type(e).__name__}: {e}"
+            log.error("%s: %s", capture_dir, traceback.format_exc())
+        else:
+            out.reason = why
     except Exception as e:  # an internal error: say what, keep the others going
         out.reason = f"internal error: {type(e).__name__}: {e}"
         log.error("%s: %s", capture_dir, traceback.format_exc())
@@ -200,7 +269,7 @@ def _die_with_parent_plugin():
 
 def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path, workers: int | None = None,
         scheduler: str | None = None, overrides: tuple[str, ...] = (), native_threads: int = 0,
-        progress: bool = True, pack: bool = True) -> RunResult:
+        progress: bool = True, pack: bool = True, connect_timeout: float = CONNECT_TIMEOUT_S) -> RunResult:
     """Run every stage for ``captures`` into ``out``; see the module doc."""
     from dask.distributed import Client, LocalCluster, as_completed
     from distributed import KilledWorker
@@ -217,8 +286,11 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
     caps = find_captures(captures)
     cfgs = config.build(pipeline, overrides)  # configuration errors before any work
     pipeline = str(Path(pipeline).resolve()) if pipeline else None
+    if not connect_timeout > 0:
+        raise InputError(f"--connect-timeout {connect_timeout}: must be positive")
+    claim_output_dir(out, "run", "the run folder (run -o)", own=(".lock",))  # never fill or clean a folder that is not ours
     with RunLock(out):
-        n = _clean_temporaries(out)
+        n = clean_tree(out)
         if n:
             log.info("run: removed %d temporaries left by an interrupted run", n)
         seen: dict[str, Path] = {}
@@ -234,11 +306,8 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
         cpu = os.cpu_count() or 1
         if scheduler:
             cluster = None
-            try:
-                client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
-            except (OSError, TimeoutError) as e:
-                raise InputError(f"cannot reach the Dask scheduler at {scheduler} ({e})") from None
-            n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+            client, info = connect_client(scheduler, connect_timeout)
+            n_workers = max(1, len(info.get("workers", {})))
         else:
             n_workers = workers or cpu
             threads = native_threads or max(1, cpu // n_workers)
@@ -278,15 +347,22 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
         outcomes.sort(key=lambda o: o.capture_id)
         pk = None
         good = [Path(o.work) for o in outcomes if o.status in ("done", "skipped")]
+        pack_error = None
         if pack and good:
-            pk = pack_stage.run(cfgs["pack"], good, out / "shards", progress=progress)
+            try:
+                pk = pack_stage.run(cfgs["pack"], good, out / "shards", progress=progress)
+            except RigdataError as e:  # the report is still written, and says so
+                pack_error = str(e)
+                log.error("run: packing failed: %s", e)
         res = RunResult(out, outcomes, pk, time.perf_counter() - t0)
+        res.pack_error = pack_error
         from rigdata.report import write_report
 
         res.report = write_report(res)
         from rigdata.io.jsonio import write_json
 
         write_json(out / "run.json", {"counts": res.counts(), "seconds": res.seconds, "workers": n_workers,
+                                      "pack_error": pack_error,
                                       "scheduler": scheduler or "embedded LocalCluster",
                                       "captures": [asdict(o) for o in outcomes]})
     return res

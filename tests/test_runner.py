@@ -89,7 +89,7 @@ def test_killed_and_rerun_matches_uninterrupted(reference, captures, tmp_path):
     assert r.counts()["failed"] == 0
     # what had finished before the kill was reused, not redone
     assert any(v == "reused" for o in r.outcomes for v in o.stages.values())
-    assert not [p for p in out.rglob("*") if ".tmp" in p.name or ".old-" in p.name]
+    assert not [p for p in out.rglob("*") if p.name.startswith((".rigdata-tmp-", ".rigdata-old-"))]
     ref = _files(reference.out)
     got = _files(out)
     assert sorted(got) == sorted(ref)

@@ -18,7 +18,6 @@ import json
 import os
 import re
 import shutil
-import time
 from pathlib import Path
 
 from rigdata.errors import InputError
@@ -110,21 +109,22 @@ def is_rigdata_output(path: str | Path, kind: str | None = None) -> bool:
 def write_marker(path: str | Path, kind: str) -> None:
     from rigdata import __version__
 
-    (Path(path) / MARKER).write_text(json.dumps({"kind": kind, "created_by": f"rigdata {__version__}",
-                                                 "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}) + "\n")
+    # no timestamp: outputs stay byte-reproducible
+    (Path(path) / MARKER).write_text(json.dumps({"kind": kind, "created_by": f"rigdata {__version__}"}) + "\n")
 
 
-def claim_output_dir(path: str | Path, kind: str, what: str) -> Path:
+def claim_output_dir(path: str | Path, kind: str, what: str, own: tuple[str, ...] = ()) -> Path:
     """Make sure ``path`` may be filled (and later replaced) by rigdata as a ``kind`` folder:
     missing or empty (the marker is written), or marked by rigdata as ``kind``. Anything else is
-    refused with :class:`InputError`: rigdata never deletes what it did not write."""
+    refused with :class:`InputError`: rigdata never deletes what it did not write. Names in ``own``
+    (e.g. a run's ``.lock``) do not make the folder non-empty."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise InputError(f"{what} must be a folder; this is a file", path)
     if path.is_dir():
         if is_rigdata_output(path, kind):
             return path
-        if any(path.iterdir()):
+        if any(p.name not in own for p in path.iterdir()):
             other = is_rigdata_output(path)
             raise InputError(f"{what} is not empty and is not a rigdata {kind} folder"
                              + (" (it is another kind of rigdata output)" if other else f" (no {MARKER} marker)")

@@ -8,6 +8,8 @@ starts).
 
 from __future__ import annotations
 
+import dataclasses
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -69,6 +71,13 @@ class Capture:
     center_phone: str
     cam_from_rig: dict[str, dict[str, Pose]] = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
+    blank: tuple[str, ...] = ()  # views whose image is blank (near-constant): left out of every stage
+
+    def usable(self) -> "Capture":
+        """The capture without its blank views (what SfM and MVS work on)."""
+        if not self.blank:
+            return self
+        return dataclasses.replace(self, views=tuple(v for v in self.views if v.id not in self.blank))
 
     @property
     def manifest_path(self) -> Path:
@@ -120,13 +129,48 @@ def _parse(root: Path, doc: dict) -> Capture:
     return Capture(root, doc["capture_id"], tuple(views), doc["rig"]["center_phone"], cfr, doc.get("metadata", {}))
 
 
+_ID = re.compile(r"[A-Za-z0-9_-]+")
+# a view whose grey levels vary less than this (8-bit units, standard deviation) is blank: an
+# all-black frame from a failed exposure halved every other view's coverage (57.9 % -> 28.5 %)
+BLANK_STD = 1.0
+
+
 def _structure_problems(root: Path, doc: dict) -> list[Problem]:
     """Cross-field checks the schema cannot express."""
     m = str(root / MANIFEST)
     out: list[Problem] = []
+    # JSON Schema's "^...$" lets a trailing newline through under Python's re: check whole ids here
+    if not _ID.fullmatch(doc["capture_id"]):
+        out.append(Problem(m, f"capture_id {doc['capture_id']!r}: only letters, digits, '_' and '-' (it names tar members)"))
+    for what, idv in [("view id", v["id"]) for v in doc["views"]] + [("phone id", p["id"]) for p in doc["rig"]["phones"]]:
+        if not _ID.fullmatch(idv):
+            out.append(Problem(m, f"{what} {idv!r}: only letters, digits, '_' and '-'"))
     ids = [v["id"] for v in doc["views"]]
     for dup in sorted({i for i in ids if ids.count(i) > 1}):
         out.append(Problem(m, f"view id {dup!r} is listed more than once"))
+    roles = [(v["phone"], v["camera"]) for v in doc["views"]]
+    for phone, role in sorted({r for r in roles if roles.count(r) > 1}):
+        out.append(Problem(m, f"phone {phone!r} has more than one {role} view (one wide and one tele per phone)"))
+    files: dict[str, str] = {}
+    for v in doc["views"]:
+        refs = [(v["image"], f"the image of view {v['id']!r}")]
+        if "dual_pixel" in v:
+            refs += [(v["dual_pixel"]["a"], f"dual-pixel half a of view {v['id']!r}"),
+                     (v["dual_pixel"]["b"], f"dual-pixel half b of view {v['id']!r}")]
+        for rel, what in refs:
+            p = root / rel
+            try:
+                real = p.resolve()
+            except (OSError, RuntimeError):
+                out.append(Problem(str(p), f"{what}: cannot resolve the path (a link loop?)"))
+                continue
+            if Path(rel).is_absolute() or root.resolve() not in real.parents:
+                out.append(Problem(str(p), f"{what} lies outside the capture folder (an absolute path, '..' or a link out)"))
+            key = str(real)
+            if key in files:
+                out.append(Problem(str(p), f"{what} is the same file as {files[key]}"))
+            else:
+                files[key] = what
     phones = [p["id"] for p in doc["rig"]["phones"]]
     for v in doc["views"]:
         if v["phone"] not in phones:
@@ -164,7 +208,17 @@ def _structure_problems(root: Path, doc: dict) -> list[Problem]:
     return out
 
 
-def _file_problems(cap: Capture) -> list[Problem]:
+def _is_blank(img: np.ndarray) -> bool:
+    """Near-constant content: grey standard deviation below :data:`BLANK_STD` (8-bit units)."""
+    g = img.astype(np.float32)
+    if img.dtype == np.uint16:
+        g /= 257.0
+    if g.ndim == 3:
+        g = g.mean(axis=2)
+    return float(g[::2, ::2].std()) < BLANK_STD
+
+
+def _file_problems(cap: Capture, blank: list[str]) -> list[Problem]:
     out: list[Problem] = []
 
     def check_png(path: Path, w: int, h: int, what: str, bits: int | None, gray: bool | None):
@@ -172,7 +226,7 @@ def _file_problems(cap: Capture) -> list[Problem]:
             img = read_png(path)
         except InputError as e:
             out.append(Problem(str(path), str(e).removeprefix(f"{path}: ")))
-            return
+            return None
         if (img.shape[1], img.shape[0]) != (w, h):
             out.append(Problem(str(path), f"{what} is {img.shape[1]}x{img.shape[0]}, the manifest says {w}x{h}"))
         if bits is not None and img.dtype != (np.uint16 if bits == 16 else np.uint8):
@@ -181,16 +235,25 @@ def _file_problems(cap: Capture) -> list[Problem]:
             out.append(Problem(str(path), f"{what} must be single-channel"))
         if gray is False and img.ndim != 3:
             out.append(Problem(str(path), f"{what} must be RGB"))
+        return img
 
     for v in cap.views:
-        check_png(v.image, v.width, v.height, f"image of view {v.id}", v.bit_depth, False)
+        img = check_png(v.image, v.width, v.height, f"image of view {v.id}", v.bit_depth, False)
+        if img is not None and _is_blank(img):
+            blank.append(v.id)
+            out.append(Problem(str(v.image), f"the image of view {v.id} is blank (near-constant, grey std < {BLANK_STD:g}): "
+                                             "it is left out of sfm, mvs and confidence", "warning"))
         if v.dual_pixel:
             dp = v.dual_pixel
+            halves = []
             for half, p in (("a", dp.a), ("b", dp.b)):
                 if not p.is_file():
                     out.append(Problem(str(p), f"dual-pixel half {half} of view {v.id} is declared but missing"))
                 else:
-                    check_png(p, dp.width, dp.height, f"dual-pixel half {half} of view {v.id}", 16, True)
+                    halves.append(check_png(p, dp.width, dp.height, f"dual-pixel half {half} of view {v.id}", 16, True))
+            if len(halves) == 2 and all(h is not None for h in halves) and halves[0].shape == halves[1].shape \
+                    and np.array_equal(halves[0], halves[1]):
+                out.append(Problem(str(dp.b), f"dual-pixel halves a and b of view {v.id} are identical: no dual-pixel signal"))
     return out
 
 
@@ -208,9 +271,14 @@ def check_capture(root: str | Path, check_files: bool = True) -> tuple[Capture |
     if errs:
         return None, [Problem(str(mpath), f"schema: {e}") for e in errs]
     problems = _structure_problems(root, doc)
-    cap = _parse(root, doc)
+    try:
+        cap = _parse(root, doc)
+    except (ValueError, KeyError) as e:  # e.g. intrinsics the schema let through
+        return None, problems + [Problem(str(mpath), f"cannot read the manifest: {e}")]
     if check_files:
-        problems += _file_problems(cap)
+        blank: list[str] = []
+        problems += _file_problems(cap, blank)
+        cap = dataclasses.replace(cap, blank=tuple(blank))
     return cap, problems
 
 

@@ -14,14 +14,16 @@ import cv2
 import numpy as np
 import OpenEXR
 
+from rigdata.io.atomic import tmp_path
 from rigdata.errors import InputError
 
 __all__ = ["read_png", "write_png", "read_exr", "write_exr", "png_size"]
 
 
 def _atomic_target(path: Path) -> Path:
+    """``.rigdata-tmp-<name>-<pid>.<ext>``: the extension stays last, OpenCV picks the format by it."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    return path.with_name(f".{path.stem}.tmp{path.suffix}")
+    return path.with_name(f"{tmp_path(path).name}{path.suffix}")
 
 
 def write_png(path: str | Path, img: np.ndarray) -> None:
@@ -31,8 +33,15 @@ def write_png(path: str | Path, img: np.ndarray) -> None:
         raise TypeError(f"PNG needs uint8 or uint16, got {img.dtype}")
     out = img[..., ::-1] if img.ndim == 3 else img
     tmp = _atomic_target(path)
-    if not cv2.imwrite(str(tmp), np.ascontiguousarray(out), [cv2.IMWRITE_PNG_COMPRESSION, 3]):
-        raise OSError(f"{path}: cannot write PNG")
+    try:
+        ok = cv2.imwrite(str(tmp), np.ascontiguousarray(out), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    except cv2.error as e:
+        ok, why = False, str(e).strip().splitlines()[-1]
+    else:
+        why = "is the disk full or the folder read-only?"
+    if not ok:
+        Path(tmp).unlink(missing_ok=True)
+        raise InputError(f"cannot write the PNG ({why})", path)
     os.replace(tmp, path)
 
 
@@ -80,7 +89,15 @@ def write_exr(path: str | Path, arr: np.ndarray, channels: tuple[str, ...] | Non
         names = channels or ("X", "Y", "Z", "W")[: arr.shape[2]]
         chans = {n: np.ascontiguousarray(arr[..., i]) for i, n in enumerate(names)}
     tmp = _atomic_target(path)
-    OpenEXR.File(dict(_HEADER), chans).write(str(tmp))
+    try:
+        OpenEXR.File(dict(_HEADER), chans).write(str(tmp))
+    except OSError:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    except Exception as e:  # OpenEXR reports a failed write as a RuntimeError
+        Path(tmp).unlink(missing_ok=True)
+        raise InputError(f"cannot write the EXR ({str(e).strip()[:200]}; is the disk full or the folder read-only?)",
+                         path) from None
     os.replace(tmp, path)
 
 

@@ -88,6 +88,13 @@ def validate_or_raise(doc: Any, name: str, path: str | Path) -> None:
 def write_json(path: str | Path, doc: Any) -> None:
     """Deterministic JSON (sorted keys, 2-space indent, trailing newline), written atomically."""
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n")
+    from rigdata.io.atomic import tmp_path
+
+    text = json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n"  # before touching the disk
+    tmp = tmp_path(path)
+    try:
+        tmp.write_text(text)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)

@@ -17,9 +17,40 @@ import numpy as np
 
 from rigdata.errors import InputError
 from rigdata.io.jsonio import read_json, schema_errors
-from rigdata.stages.common import sha256_file
+from rigdata.io.files import sha256_file
 
-__all__ = ["load_index", "shard_paths", "decode_sample", "webdataset", "check_shards"]
+__all__ = ["load_index", "shard_paths", "decode_sample", "webdataset", "check_shards", "FEATURES", "PNG_MEMBERS",
+           "NPY_MEMBERS", "member_problems"]
+
+# sample members (``<key>.<name>``) and the work-folder file each is made from
+PNG_MEMBERS = {"left.png": "rectified/left.png", "right.png": "rectified/right.png",
+               "dp_a.png": "rectified/dp_a.png", "dp_b.png": "rectified/dp_b.png"}
+NPY_MEMBERS = {"disp_left.npy": "rectified/disp_left.exr", "disp_right.npy": "rectified/disp_right.exr",
+               "conf_left.npy": "rectified/conf_left.exr", "conf_right.npy": "rectified/conf_right.exr",
+               "occ_left.npy": "occlusion/occ_left.exr", "occ_right.npy": "occlusion/occ_right.exr",
+               "warp_left.npy": "rectified/warp_left.exr", "warp_right.npy": "rectified/warp_right.exr",
+               "warp_right_dp.npy": "rectified/warp_right_dp.exr"}
+FEATURES = {
+    "left.png": {"format": "png", "dtype": "uint8", "shape": [None, None, 3]},
+    "right.png": {"format": "png", "dtype": "uint8", "shape": [None, None, 3]},
+    "dp_a.png": {"format": "png", "dtype": "uint16", "shape": [None, None]},
+    "dp_b.png": {"format": "png", "dtype": "uint16", "shape": [None, None]},
+    **{k: {"format": "npy", "dtype": "float32", "shape": [None, None] + ([2] if k.startswith("warp") else [])}
+       for k in NPY_MEMBERS},
+    "meta.json": {"format": "json", "dtype": "object", "shape": []},
+}
+
+
+def member_problems(where: str, key: str, names: list[str]) -> list[str]:
+    """What is wrong with the member names of one sample: missing or unexpected members."""
+    out = []
+    missing = set(FEATURES) - set(names)
+    extra = sorted(set(names) - set(FEATURES))
+    if missing:
+        out.append(f"{where}: sample {key}: missing members {sorted(missing)}")
+    if extra:
+        out.append(f"{where}: sample {key}: unexpected members {extra}")
+    return out
 
 
 def load_index(shards_dir: str | Path) -> dict:
@@ -40,7 +71,11 @@ def shard_paths(shards_dir: str | Path, split: str | None = None) -> list[Path]:
 
 
 def check_shards(shards_dir: str | Path, split: str | None = None) -> None:
-    """Raise :class:`InputError` if a shard's sha256 or size differs from the index."""
+    """Raise :class:`InputError` if a shard's sha256 or size differs from the index, or its tar
+    holds other samples or members than the index and the format say (e.g. a shard resealed
+    by hand), or members that are not regular files: checked before any step reads one."""
+    import tarfile
+
     d = Path(shards_dir)
     for s in load_index(d)["shards"]:
         if split is not None and s["split"] != split:
@@ -48,6 +83,22 @@ def check_shards(shards_dir: str | Path, split: str | None = None) -> None:
         p = d / s["name"]
         if not p.is_file() or p.stat().st_size != s["bytes"] or sha256_file(p) != s["sha256"]:
             raise InputError("shard missing or its sha256 differs from index.json (run `rigdata verify`)", p)
+        samples: dict[str, list[str]] = {}
+        try:
+            with tarfile.open(p, "r") as tar:
+                for m in tar:
+                    if not m.isfile():
+                        raise InputError(f"member {m.name!r} is not a regular file (run `rigdata verify`)", p)
+                    key, _, name = m.name.partition(".")
+                    samples.setdefault(key, []).append(name)
+        except (tarfile.TarError, OSError, EOFError) as e:
+            raise InputError(f"unreadable tar ({e})", p) from None
+        if sorted(samples) != sorted(s["keys"]):
+            raise InputError("its samples differ from index.json's (run `rigdata verify`)", p)
+        for key, names in samples.items():
+            probs = member_problems(str(p), key, names)
+            if probs:
+                raise InputError(probs[0].removeprefix(f"{p}: ") + " (run `rigdata verify`)", p)
 
 
 def decode_sample(raw: dict) -> dict:

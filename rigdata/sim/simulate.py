@@ -11,8 +11,8 @@ Sizes are written ``width x height`` (pixels) everywhere in this module.
 
 from __future__ import annotations
 
+import json
 import logging
-import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from rigdata.errors import InputError
+from rigdata.io.atomic import clean_leftovers, replace_dir, tmp_path
 from rigdata.io.images import write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.sim.preview import capture_preview
@@ -113,7 +115,11 @@ def _encode_rgb8(lin: np.ndarray, gain: np.ndarray, gamma: float, cfg: SimConfig
 def simulate_capture(out: Path, capture_id: str, cfg: SimConfig, seed: int, preset: str, progress: bool = True) -> Path:
     """Render one capture into ``out/capture_id`` (written to a temp dir, then renamed)."""
     final = out / capture_id
-    tmp = out / f".{capture_id}.tmp"
+    if final.exists() and not _is_simulated(final, capture_id):
+        raise InputError(f"{capture_id}/ exists and is not a capture the simulator wrote: rigdata never replaces what "
+                         "it did not write; give another OUT", final)
+    clean_leftovers(final)
+    tmp = tmp_path(final)
     if tmp.exists():
         shutil.rmtree(tmp)
     for d in ("images", "dp", "truth/depth"):
@@ -202,10 +208,18 @@ def simulate_capture(out: Path, capture_id: str, cfg: SimConfig, seed: int, pres
         "depth_range_m": [float(min(d[d > 0].min() for d in depths.values())), float(max(d.max() for d in depths.values()))],
     })
     write_png(tmp / "truth/preview.png", capture_preview(capture_id, images, dps, depths, rig.center_phone))
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
+    replace_dir(tmp, final)
     return final
+
+
+def _is_simulated(path: Path, capture_id: str) -> bool:
+    """True when ``path`` is a capture this simulator wrote (its manifest and truth say so)."""
+    try:
+        doc = json.loads((path / "capture.json").read_text())
+        truth = json.loads((path / "truth/calibration.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return doc.get("capture_id") == capture_id and truth.get("source") == "simulator"
 
 
 def truth_calibration(rig: VirtualRig, capture_id: str) -> dict:

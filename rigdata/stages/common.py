@@ -28,6 +28,7 @@ from typing import Any
 from rigdata import __version__
 from rigdata.errors import InputError
 from rigdata.io.atomic import clean_leftovers, old_path, tmp_path
+from rigdata.io.files import sha256_file
 from rigdata.io.jsonio import read_json, schema_errors, write_json
 
 __all__ = ["sha256_file", "config_dict", "config_sha256", "cached_record", "StageWriter", "versions", "ALGORITHMS",
@@ -43,14 +44,6 @@ ALGORITHMS: dict[str, str] = {
     "rectified": "1",
     "occlusion": "1",
 }
-
-
-def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while b := f.read(chunk):
-            h.update(b)
-    return h.hexdigest()
 
 
 def config_dict(cfg: Any) -> dict:

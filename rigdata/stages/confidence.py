@@ -13,13 +13,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from rigdata.config import check_range, config_error
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
 from rigdata.geometry.consistency import pair_consistency, top2_product_diverse
 from rigdata.io.images import read_exr, write_exr, write_png
 from rigdata.io.jsonio import read_json
 from rigdata.stages.common import StageWriter, cached_record
-from rigdata.stages.sfm import load_calibration
+from rigdata.io.calibration import load_calibration
 
 __all__ = ["ConfidenceConfig", "ConfidenceResult", "run"]
 
@@ -43,6 +44,10 @@ class ConfidenceConfig:
     sigma_px: float = 1.0
     min_baseline_m: float = 0.0
     min_baseline_angle_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_range("confidence", self, positive=("sigma_px",), non_negative=("min_baseline_m",),
+                    at_least={"min_baseline_angle_deg": 0}, at_most={"min_baseline_angle_deg": 90})
 
 
 @dataclass(frozen=True)

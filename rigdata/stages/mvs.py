@@ -33,7 +33,8 @@ import numpy as np
 from numba import njit, prange
 from tqdm import tqdm
 
-from rigdata.errors import InputError
+from rigdata.config import check_range, config_error
+from rigdata.errors import InputError, StageError
 from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral, update_argmin
 from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.geometry.planesweep import index_to_depth, inverse_depth_planes, plane_homography
@@ -41,7 +42,8 @@ from rigdata.io.capture import Capture, load_capture
 from rigdata.io.images import read_png, write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.stages.common import StageWriter, cached_record
-from rigdata.stages.sfm import capture_inputs, load_calibration
+from rigdata.io.calibration import load_calibration
+from rigdata.io.capture import capture_inputs
 
 __all__ = ["CostFilter", "MvsConfig", "MvsResult", "run", "sweep_view", "prepare_gray", "mvs_cameras"]
 
@@ -75,6 +77,16 @@ class MvsConfig:
     # any view counts); near planes warp most views out of frame, and a mean over one or
     # two views is a noisy, spuriously low cost
     min_views: int = 1
+
+    def __post_init__(self) -> None:
+        check_range("mvs", self, positive=("near_m", "far_m", "sigma_spatial", "sigma_range", "invalid_cost"),
+                    at_least={"num_planes": 2, "grid_oversample": 1, "min_views": 1, "max_neighbors": 0,
+                              "width": 0, "height": 0},
+                    at_most={"width": 16384, "height": 16384, "num_planes": 4096})
+        if not self.far_m > self.near_m:
+            raise config_error("mvs", "near_m", self.near_m, f"must be below mvs.far_m = {self.far_m!r}")
+        if (self.width == 0) != (self.height == 0):
+            raise config_error("mvs", "width", self.width, f"and mvs.height = {self.height}: both 0 (native) or both set")
 
 
 @dataclass(frozen=True)
@@ -216,9 +228,11 @@ def run(config: MvsConfig, capture_dir: str | Path, work: str | Path, force: boo
     cams = mvs_cameras(cap, calib, config)
     with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
         for v in cap.views:
-            if v.id not in calib:
+            if v.id in cap.blank:
+                w.skip(v.id, "blank image (near-constant): no depth, and not used as a source view")
+            elif v.id not in calib:
                 w.skip(v.id, "not registered by SfM: no depth")
-        views = [v for v in cap.views if v.id in calib]
+        views = [v for v in cap.views if v.id in calib and v.id not in cap.blank]
         if len(views) < 2:
             raise InputError(f"MVS needs at least 2 registered views, have {len(views)}", calib_path)
         gray = {v.id: prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)) for v in views}
@@ -231,6 +245,9 @@ def run(config: MvsConfig, capture_dir: str | Path, work: str | Path, force: boo
                 srcs.sort(key=lambda s: np.linalg.norm(s[2].center - c0))
                 srcs = srcs[: config.max_neighbors]
             depth, best, _ = sweep_view(gray[v.id], cams[v.id], calib[v.id][1], srcs, config)
+            if not np.all(np.isfinite(depth)):  # a sanity check of the result: never written, never packed
+                raise StageError(f"mvs: view {v.id}: the plane sweep gave non-finite depth "
+                                 f"({int((~np.isfinite(depth)).sum())} pixels); check the [mvs] settings", calib_path)
             write_exr(w.dir / f"depth_{v.id}.exr", depth)
             write_exr(w.dir / f"cost_{v.id}.exr", best)
             out[v.id] = depth

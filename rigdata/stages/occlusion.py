@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rigdata.config import check_range, config_error
 from rigdata.errors import InputError
 from rigdata.geometry.occlusion import occlusion_confidence
 from rigdata.io.images import read_exr, read_png, write_exr, write_png
@@ -29,6 +30,9 @@ class OcclusionConfig:
     """``[occlusion]``: ``delta_px`` is the paper's Delta, the left/right consistency tolerance (px)."""
 
     delta_px: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_range("occlusion", self, positive=("delta_px",))
 
 
 @dataclass(frozen=True)

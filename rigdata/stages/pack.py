@@ -41,32 +41,20 @@ import numpy as np
 import webdataset as wds
 from tqdm import tqdm
 
+from rigdata.config import check_range, config_error
 from rigdata import __version__
 from rigdata.errors import InputError
+from rigdata.io.atomic import claim_output_dir, clean_leftovers, replace_dir, tmp_path, write_marker
+from rigdata.io.files import sha256_file
 from rigdata.io.images import read_exr
 from rigdata.io.jsonio import read_json, schema_errors, write_json
-from rigdata.stages.common import config_dict, sha256_file
+from rigdata.io.shards import FEATURES, NPY_MEMBERS, PNG_MEMBERS, member_problems
+from rigdata.stages.common import ALGORITHMS, config_dict
 
 __all__ = ["PackConfig", "PackResult", "run", "verify", "find_works", "sample_key", "split_of", "FEATURES", "MTIME"]
 
 log = logging.getLogger(__name__)
 MTIME = 1577836800  # 2020-01-01T00:00:00Z, fixed for reproducible tars
-PNG_MEMBERS = {"left.png": "rectified/left.png", "right.png": "rectified/right.png",
-               "dp_a.png": "rectified/dp_a.png", "dp_b.png": "rectified/dp_b.png"}
-NPY_MEMBERS = {"disp_left.npy": "rectified/disp_left.exr", "disp_right.npy": "rectified/disp_right.exr",
-               "conf_left.npy": "rectified/conf_left.exr", "conf_right.npy": "rectified/conf_right.exr",
-               "occ_left.npy": "occlusion/occ_left.exr", "occ_right.npy": "occlusion/occ_right.exr",
-               "warp_left.npy": "rectified/warp_left.exr", "warp_right.npy": "rectified/warp_right.exr",
-               "warp_right_dp.npy": "rectified/warp_right_dp.exr"}
-FEATURES = {
-    "left.png": {"format": "png", "dtype": "uint8", "shape": [None, None, 3]},
-    "right.png": {"format": "png", "dtype": "uint8", "shape": [None, None, 3]},
-    "dp_a.png": {"format": "png", "dtype": "uint16", "shape": [None, None]},
-    "dp_b.png": {"format": "png", "dtype": "uint16", "shape": [None, None]},
-    **{k: {"format": "npy", "dtype": "float32", "shape": [None, None] + ([2] if k.startswith("warp") else [])}
-       for k in NPY_MEMBERS},
-    "meta.json": {"format": "json", "dtype": "object", "shape": []},
-}
 STAGES = ("sfm", "mvs", "confidence", "rectified", "occlusion")
 
 
@@ -77,6 +65,9 @@ class PackConfig:
 
     shard_size_mb: float = 512.0
     test_fraction: float = 0.25
+
+    def __post_init__(self) -> None:
+        check_range("pack", self, positive=("shard_size_mb",), at_least={"test_fraction": 0}, at_most={"test_fraction": 1})
 
 
 @dataclass(frozen=True)
@@ -118,13 +109,38 @@ def find_works(paths: list[Path]) -> list[Path]:
 
 
 def _complete(work: Path) -> str | None:
-    """Why ``work`` cannot be packed, or None."""
+    """Why ``work`` cannot be packed, or None: a stage missing, from other code, or computed from
+    inputs that have changed since (e.g. ``mvs/`` rebuilt with other settings after ``rectified/``
+    was made: packing it would ship the old data under the new settings)."""
     for st in ("rectified", "occlusion"):
         if not (work / st / "stage.json").is_file():
             return f"no finished {st} stage"
     for rel in list(PNG_MEMBERS.values()) + list(NPY_MEMBERS.values()):
         if not (work / rel).is_file():
             return f"missing {rel}"
+    for st in STAGES:
+        p = work / st / "stage.json"
+        if not p.is_file():
+            continue
+        try:
+            rec = read_json(p)
+        except InputError as e:
+            return str(e)
+        if rec.get("algorithm") != ALGORITHMS.get(st, rec.get("algorithm")):
+            return f"{st}/ was computed by other code (algorithm version {rec.get('algorithm', 'unrecorded')}): rerun it"
+        for key, digest in rec["inputs"].items():
+            if key.split("/", 1)[0] not in STAGES:
+                continue  # capture files: not part of the work folder
+            f = work / key
+            if not f.is_file() or sha256_file(f) != digest:
+                return (f"{st}/ is stale: it was made from another {key} than the one there now; rerun "
+                        f"{st} and the stages after it (or `rigdata run`)")
+    for rel in ("rectified/disp_right.exr", "rectified/conf_right.exr", "rectified/disp_left.exr", "rectified/conf_left.exr"):
+        a = read_exr(work / rel)
+        if not np.all(np.isfinite(a)):
+            return f"{rel} has non-finite values"
+    if not np.any(read_exr(work / "rectified/conf_right.exr") >= 0.5):
+        return "no pixel of the right view has confidence >= 0.5: the sample has no usable ground truth"
     return None
 
 
@@ -240,6 +256,10 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
     if config.shard_size_mb <= 0:
         raise InputError(f"pack.shard_size_mb = {config.shard_size_mb}: must be positive")
     all_works = find_works([Path(w) for w in works])
+    for w in all_works:
+        if out.resolve() == w.resolve() or out.resolve() in w.resolve().parents:
+            raise InputError(f"the shard folder would replace the work folder {w}: give another -o", out)
+    claim_output_dir(out, "shards", "the shard folder (pack -o)")  # before any work: never replace a user's folder
     ok, skipped = [], []
     for w in all_works:
         why = _complete(w)
@@ -250,12 +270,21 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
             ok.append(w)
     if not ok:
         raise InputError("nothing to pack: no work folder has finished rectify and occlusion-mask", Path(works[0]))
-    ids = {}
+    by_key: dict[str, list[tuple[str, Path]]] = {}
     for w in ok:
         cid = read_json(w / "rectified" / "stage.json").get("capture_id") or w.name
-        if sample_key(cid) in ids:
-            raise InputError(f"capture {cid} appears twice ({ids[sample_key(cid)][1]} and {w})", w)
-        ids[sample_key(cid)] = (cid, w)
+        by_key.setdefault(sample_key(cid), []).append((cid, w))
+    ids = {}
+    for k, entries in by_key.items():
+        if len(entries) == 1:
+            ids[k] = entries[0]
+            continue
+        for cid, w in entries:  # which copy is right is unknown: none is packed
+            why = f"capture id {cid!r} (sample key {k}) is in {len(entries)} work folders: " + ", ".join(str(e[1]) for e in entries)
+            skipped.append({"work": str(w), "reason": why})
+            log.warning("pack: skipping %s: %s", w, why)
+    if not ids:
+        raise InputError("nothing to pack: every finished work folder shares its capture id with another", Path(works[0]))
     digest = _digest(config, ok)
     idx_path = out / "index.json"
     if not force and idx_path.is_file():
@@ -270,11 +299,11 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
     keys = sorted(ids, key=lambda k: hashlib.sha256(k.encode()).hexdigest())
     split = {k: split_of(ids[k][0], config.test_fraction) for k in keys}
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    clean_leftovers(out)  # what a killed earlier pack left
+    tmp = tmp_path(out)
     tmp.mkdir()
     try:
+        write_marker(tmp, "shards")
         limit = int(config.shard_size_mb * 1e6)
         writers = {s: _Shards(tmp, s, limit) for s in ("train", "test")}
         for k in tqdm(keys, desc="pack", unit="capture", disable=not progress):
@@ -290,18 +319,14 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
                       "test_fraction": config.test_fraction,
                       "train": sorted(ids[k][0] for k in keys if split[k] == "train"),
                       "test": sorted(ids[k][0] for k in keys if split[k] == "test")},
-            "features": FEATURES, "pipeline": _pipeline(ok) | {"pack": config_dict(config)},
+            "features": FEATURES, "pipeline": _pipeline([ids[k][1] for k in keys]) | {"pack": config_dict(config)},
             "shard_size_bytes": limit,
         }
         errs = schema_errors(index, "shard-index")
         if errs:  # pragma: no cover - a bug, not bad input
             raise RuntimeError(f"index does not match its schema: {errs[:3]}")
         write_json(tmp / "index.json", index)
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        if out.exists():
-            os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
+        replace_dir(tmp, out)  # out was claimed above: empty, missing or rigdata's shards
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     total = sum(s["bytes"] for s in shards)
@@ -328,6 +353,13 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
         return errs
     problems = []
     seen = 0
+    where_key: dict[str, str] = {}  # sample key -> the shard that holds it
+    indexed = {s["name"] for s in index["shards"]}
+    for stray in sorted(p.name for p in d.glob("*.tar") if p.name not in indexed):
+        problems.append(f"{d / stray}: a shard that index.json does not list")
+    in_both = sorted(set(index["split"]["train"]) & set(index["split"]["test"]))
+    if in_both:
+        problems.append(f"{idx_path}: captures in both the train and the test split: {', '.join(in_both)}")
     for s in tqdm(index["shards"], desc="verify", unit="shard", disable=not progress):
         p = d / s["name"]
         if not p.is_file():
@@ -337,10 +369,15 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
             problems.append(f"{p}: {p.stat().st_size} bytes, index says {s['bytes']}")
         if sha256_file(p) != s["sha256"]:
             problems.append(f"{p}: sha256 mismatch (the shard changed or is corrupt)")
+        if not s["name"].startswith(f"{s['split']}-"):
+            problems.append(f"{p}: a {s['split']} shard whose name says otherwise")
         try:
             samples: dict[str, dict[str, bytes]] = {}
             with tarfile.open(p, "r") as tar:
                 for m in tar:
+                    if not m.isfile():
+                        problems.append(f"{p}: member {m.name!r} is not a regular file (a link or a folder)")
+                        continue
                     key, _, ext = m.name.partition(".")
                     samples.setdefault(key, {})[ext] = tar.extractfile(m).read()
         except (tarfile.TarError, OSError, EOFError) as e:
@@ -350,15 +387,15 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
             problems.append(f"{p}: samples {sorted(samples)} differ from the index's {sorted(s['keys'])}")
         for key, members in samples.items():
             seen += 1
-            missing = set(FEATURES) - set(members)
-            if missing:
-                problems.append(f"{p}: sample {key}: missing members {sorted(missing)}")
+            if key in where_key:
+                problems.append(f"{p}: sample {key} is also in {where_key[key]}")
+            where_key[key] = s["name"]
+            problems += member_problems(str(p), key, list(members))
             for ext, data in members.items():
                 spec = FEATURES.get(ext)
                 where = f"{p}: sample {key}: {ext}"
                 if spec is None:
-                    problems.append(f"{where}: unexpected member")
-                    continue
+                    continue  # reported by member_problems
                 try:
                     if spec["format"] == "png":
                         arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
@@ -367,7 +404,9 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
                     elif spec["format"] == "npy":
                         arr = np.load(io.BytesIO(data), allow_pickle=False)
                     else:
-                        json.loads(data)
+                        meta = json.loads(data)
+                        if isinstance(meta, dict) and meta.get("split") not in (None, s["split"]):
+                            problems.append(f"{where}: says split {meta.get('split')!r}, but it is in a {s['split']} shard")
                         continue
                 except Exception as e:
                     problems.append(f"{where}: {e}")

@@ -36,6 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from rigdata.config import check_range, config_error
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
 from rigdata.geometry.rectify import RectifiedPair, depth_to_rectified_disparity, rectify_pair, resample_depth, warp_map
@@ -43,7 +44,7 @@ from rigdata.io.capture import Capture, load_capture
 from rigdata.io.images import read_exr, read_png, write_exr, write_png
 from rigdata.io.jsonio import read_json, write_json
 from rigdata.stages.common import StageWriter, cached_record
-from rigdata.stages.sfm import load_calibration
+from rigdata.io.calibration import load_calibration
 
 __all__ = ["RectifyConfig", "RectifyResult", "run", "find_capture", "MAP_CONVENTIONS"]
 
@@ -77,6 +78,12 @@ class RectifyConfig:
     focal_scale: float = 0.0
     depth_edge_tol: float = 0.02
     min_coverage: float = 0.98
+
+    def __post_init__(self) -> None:
+        check_range("rectify", self, positive=("depth_edge_tol", "min_coverage"), non_negative=("focal_scale",),
+                    at_least={"width": 0, "height": 0}, at_most={"width": 16384, "height": 16384, "min_coverage": 1})
+        if (self.width == 0) != (self.height == 0):
+            raise config_error("rectify", "width", self.width, f"and rectify.height = {self.height}: both 0 (automatic) or both set")
 
 
 @dataclass(frozen=True)

@@ -165,7 +165,12 @@ def run(config: SfmConfig, capture_dir: str | Path, work: str | Path, calibratio
             views = calib_views
             source = "user"
         else:
-            views, stats = _solve(cap, config, w.dir, work)
+            for vid in cap.blank:
+                w.skip(vid, "blank image (near-constant): left out of SfM")
+            usable = cap.usable()
+            if len(usable.views) < 2:
+                raise StageError(f"SfM failed: fewer than 2 views have content (blank: {', '.join(cap.blank)})", cap.root)
+            views, stats = _solve(usable, config, w.dir, work)
             source = "sfm"
         write_json(w.dir / "calibration.json", calibration_doc(cap, views, source, stats))
         write_png(w.dir / "preview.png", sfm_preview(cap, views, w.dir / "model"))

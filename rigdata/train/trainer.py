@@ -24,6 +24,7 @@ import torch
 
 from rigdata.errors import InputError
 from rigdata.io import shards as shards_io
+from rigdata.io.atomic import clean_leftovers, tmp_path
 from rigdata.train.data import stream
 from rigdata.train.losses import total_loss
 from rigdata.train.model import Du2Net, Variant
@@ -65,22 +66,35 @@ def lr_at(cfg: TrainConfig, step: int) -> float:
 
 
 def save_checkpoint(path: Path, model, opt, step: int, consumed: int, cfg: TrainConfig) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = tmp_path(path)
     torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "consumed": consumed,
                 "config": _cfg_json(cfg), "variant": str(cfg.variant), "format": "rigdata-du2net-1"}, tmp)
     os.replace(tmp, path)
 
 
 def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
+    """Read a checkpoint with ``torch.load(weights_only=True)``: only tensors and plain types
+    (dicts, lists, numbers, strings) are accepted, so a crafted pickle cannot run code; it is
+    refused as "not a rigdata checkpoint" without being executed."""
+    import pickle
+
     path = Path(path)
     if not path.is_file():
         raise InputError("no checkpoint", path)
     try:
-        ck = torch.load(path, map_location=device, weights_only=False)
+        ck = torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError("not a rigdata checkpoint: it holds objects other than tensors and plain values, which "
+                         f"rigdata refuses to unpickle ({first[:160]})", path) from None
     except Exception as e:
-        raise InputError(f"unreadable checkpoint ({type(e).__name__}: {e})", path) from None
+        raise InputError(f"unreadable checkpoint ({type(e).__name__}: {str(e)[:200]})", path) from None
     if not isinstance(ck, dict) or ck.get("format") != "rigdata-du2net-1":
         raise InputError("not a rigdata Du2Net checkpoint", path)
+    for k, typ in (("model", dict), ("optimizer", dict), ("step", int), ("consumed", int), ("config", dict),
+                   ("variant", str)):
+        if not isinstance(ck.get(k), typ):
+            raise InputError(f"not a rigdata Du2Net checkpoint: {k!r} is missing or not a {typ.__name__}", path)
     return ck
 
 
@@ -111,6 +125,7 @@ def run(cfg: TrainConfig, shards: str | Path, out: str | Path, resume: bool = Fa
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, consumed = 0, 0
     ck_path = out / "checkpoint.pt"
+    clean_leftovers(ck_path)  # a checkpoint half written by a killed run
     if resume:
         ck = load_checkpoint(ck_path, str(dev))
         if ck["variant"] != str(cfg.variant):

@@ -108,7 +108,7 @@ def test_bad_overrides_are_rejected():
 def test_exact_and_fast_filters_agree_on_a_small_sweep(tiny_capture):
     """The shipped fast filter against the exact reference, same inputs (few planes)."""
     from rigdata.io.capture import load_capture
-    from rigdata.stages.sfm import load_calibration
+    from rigdata.io.calibration import load_calibration
 
     cap = load_capture(tiny_capture)
     calib = load_calibration(tiny_capture / "truth/calibration.json", cap)

@@ -91,9 +91,9 @@ def test_textureless_capture_fails_clearly(tiny_copy, tmp_path):
         write_png(p, np.full_like(img, 128))
     r = CliRunner().invoke(main, ["-q", "sfm", str(tiny_copy), "-o", str(tmp_path / "w")])
     assert r.exit_code == 2, r.output
-    assert "SfM failed" in r.output and "Traceback" not in r.output
+    assert "SfM failed" in r.output and "blank" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "w/sfm").exists()
-    assert not list((tmp_path / "w").glob(".sfm*"))
+    assert not list((tmp_path / "w").glob(".rigdata-tmp-*"))
 
 
 def test_shuffled_manifest_fails_naming_views(sfm_capture, tmp_path):
@@ -110,6 +110,36 @@ def test_shuffled_manifest_fails_naming_views(sfm_capture, tmp_path):
     msg = str(ei.value)
     assert any(v in msg for v in ("p0_wide", "p4_tele", "p1_wide", "p3_tele", "degenerate")), msg
     assert not (tmp_path / "w/sfm").exists()
+    # the evidence stays in the work folder, outside the (never committed) stage folder
+    log_text = (tmp_path / "w" / sfm.LOG_NAME).read_text()
+    assert "attempt 1" in log_text and len(log_text.splitlines()) > 10  # COLMAP's own lines too
+    summary = read_json(tmp_path / "w" / sfm.ATTEMPTS_NAME)
+    assert summary["capture_id"] and len(summary["attempts"]) >= 1 and all("result" in a for a in summary["attempts"])
+    assert str(tmp_path / "w" / sfm.LOG_NAME) in msg
+
+
+def test_sfm_gives_up_within_its_time_budget(sfm_capture, tmp_path):
+    import time
+
+    cap, _ = sfm_capture
+    t0 = time.perf_counter()
+    # a budget that the features and matching alone use up: no mapping attempt may start
+    with pytest.raises(StageError, match="max_seconds"):
+        sfm.run(sfm.SfmConfig(max_seconds=1.0, attempts=8), cap, tmp_path / "w")
+    assert time.perf_counter() - t0 < 60
+    assert "not started" in (tmp_path / "w" / sfm.LOG_NAME).read_text() or \
+        "max_seconds" in json.dumps(read_json(tmp_path / "w" / sfm.ATTEMPTS_NAME))
+
+
+def test_sfm_success_removes_stale_failure_evidence(sfm_capture, tmp_path):
+    cap, res = sfm_capture
+    w = tmp_path / "w"
+    (w / "logs").mkdir(parents=True)
+    (w / sfm.LOG_NAME).write_text("old failure")
+    (w / sfm.ATTEMPTS_NAME).write_text("{}")
+    shutil.copytree(res.work / "sfm", w / "sfm")
+    sfm.run(sfm.SfmConfig(), cap, w, force=True)
+    assert not (w / sfm.LOG_NAME).exists() and not (w / sfm.ATTEMPTS_NAME).exists()
 
 
 def _rot(axis, deg):
