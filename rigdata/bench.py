@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["bench_mvs", "bench_run", "bench_pack", "main"]
+__all__ = ["bench_mvs", "bench_run", "bench_pack", "bench_sfm", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -254,6 +254,72 @@ def bench_train(width: int = 560, height: int = 448, dp_width: int = 1250, dp_he
             "step_ms_median": round(1000 * float(np.median(times)), 1), "step_ms": [round(1000 * t, 1) for t in times]}
 
 
+def bench_sfm(captures: list[Path], pipeline: Path | None = None, overrides: tuple[str, ...] = (),
+              echo=print) -> dict:
+    """SfM success, attempts, time and accuracy on simulated ``captures`` (each with ``truth/``),
+    one after another, each into a fresh work folder. Accuracy is the audit's (relative to the
+    centre wide camera, maximum over the views); targets: 0.1 deg, 2 mm, 0.5 %."""
+    import shutil
+
+    from rigdata import config
+    from rigdata.errors import RigdataError
+    from rigdata.io.jsonio import read_json
+    from rigdata.stages import audit
+    from rigdata.stages import sfm as sfm_stage
+
+    cfg = config.build(pipeline, overrides)["sfm"]
+    rows = []
+    echo(f"{'capture':28s} {'ok':>3s} {'att':>3s} {'first':>5s} {'seconds':>7s} {'rot deg':>8s} {'centre mm':>9s} "
+         f"{'focal %':>7s} {'tracks':>6s}  reason")
+    for cap in captures:
+        tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-sfm-"))
+        t0 = time.perf_counter()
+        row: dict = {"capture": cap.name}
+        try:
+            res = sfm_stage.run(cfg, cap, tmp / "w")
+            row["seconds"] = round(time.perf_counter() - t0, 1)
+            st = res.stats
+            s = audit.sfm_errors(read_json(res.calibration), read_json(cap / "truth/calibration.json"),
+                                 audit_ref(cap))["summary"]
+            row |= {"ok": True, "attempts": st.get("num_attempts"), "first_attempt": st.get("num_attempts") == 1,
+                    "tracks": st.get("num_tracks"), "rotation_deg": s["max_rotation_deg"],
+                    "centre_mm": s["max_centre_mm"], "focal_pct": s["max_abs_focal_pct"], "reason": ""}
+            row["within_targets"] = s["max_rotation_deg"] <= 0.1 and s["max_centre_mm"] <= 2 and s["max_abs_focal_pct"] <= 0.5
+        except RigdataError as e:
+            row["seconds"] = round(time.perf_counter() - t0, 1)
+            summary = tmp / "w" / sfm_stage.ATTEMPTS_NAME
+            att = read_json(summary)["attempts"] if summary.is_file() else []
+            row |= {"ok": False, "attempts": len(att), "first_attempt": False, "reason": str(e).splitlines()[0][:200],
+                    "attempt_results": [a.get("result", "")[:200] for a in att]}
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        rows.append(row)
+        f = lambda k, fmt: format(row[k], fmt) if row.get(k) is not None else "-"  # noqa: E731
+        echo(f"{row['capture']:28s} {'yes' if row['ok'] else 'NO':>3s} {row['attempts'] or 0:>3d} "
+             f"{'yes' if row['first_attempt'] else 'no':>5s} {row['seconds']:>7.1f} {f('rotation_deg', '8.4f'):>8s} "
+             f"{f('centre_mm', '9.3f'):>9s} {f('focal_pct', '7.3f'):>7s} {f('tracks', '6d'):>6s}  {row['reason']}")
+    ok = [r for r in rows if r["ok"]]
+    secs = sorted(r["seconds"] for r in rows)
+    res = {"captures": len(rows), "solved": len(ok), "first_attempt": sum(r["first_attempt"] for r in rows),
+           "within_targets": sum(bool(r.get("within_targets")) for r in ok),
+           "median_seconds": float(np.median(secs)) if secs else None, "max_seconds": max(secs) if secs else None,
+           "max_rotation_deg": max((r["rotation_deg"] for r in ok), default=None),
+           "max_centre_mm": max((r["centre_mm"] for r in ok), default=None),
+           "max_focal_pct": max((r["focal_pct"] for r in ok), default=None),
+           "pipeline": str(pipeline) if pipeline else None, "overrides": list(overrides), "rows": rows}
+    echo(f"solved {res['solved']}/{res['captures']}, first attempt {res['first_attempt']}, within the paper targets "
+         f"{res['within_targets']}, median {res['median_seconds']} s, max {res['max_seconds']} s")
+    return res
+
+
+def audit_ref(cap: Path) -> str:
+    """The centre wide view of a capture (the audit's reference)."""
+    from rigdata.io.capture import load_capture
+
+    c = load_capture(cap, check_files=False)
+    return c.phone_view(c.center_phone, "wide").id
+
+
 def main(argv: list[str] | None = None) -> int:
     import click
 
@@ -293,6 +359,28 @@ def main(argv: list[str] | None = None) -> int:
     def pack_cmd(work, copies, repeat):
         """Pack throughput (MB/s of shard output) on copies of one finished WORK folder."""
         click.echo(json.dumps(bench_pack(work, copies, repeat)))
+
+    @cli.command("sfm")
+    @click.argument("captures", nargs=-1, type=click.Path(exists=True, file_okay=False, path_type=Path))
+    @click.option("--preset", default="paper", show_default=True, type=click.Choice(["tiny", "small", "paper"]),
+                  help="Without CAPTURES: simulate this preset.")
+    @click.option("--seed", default=7000, show_default=True, help="Without CAPTURES: base seed of the simulated captures.")
+    @click.option("--count", default=8, show_default=True, help="Without CAPTURES: how many to simulate.")
+    @click.option("--pipeline", type=click.Path(dir_okay=False, path_type=Path), default=None)
+    @click.option("--set", "overrides", multiple=True, metavar="STAGE.KEY=VALUE")
+    def sfm_cmd(captures, preset, seed, count, pipeline, overrides):
+        """SfM success rate, attempts, time and accuracy on simulated captures (CAPTURES: capture
+        folders or folders of them, each with truth/; default: simulate --count of --preset)."""
+        from rigdata.runner import find_captures
+        from rigdata.sim import simulate as sim
+
+        if captures:
+            caps = find_captures(list(captures))
+        else:
+            caps = sim.run(Path(tempfile.mkdtemp(prefix="rigdata-bench-caps-")), count=count, seed=seed, preset=preset,
+                           progress=False)
+        res = bench_sfm(caps, pipeline, tuple(overrides), echo=lambda m: click.echo(m, err=True))
+        click.echo(json.dumps(res))
 
     @cli.command("train")
     @click.option("--size", default="560x448", show_default=True, help="Rectified size, W x H (paper: 448x560).")

@@ -413,10 +413,11 @@ def audit(work: Path, truth: Path) -> None:
     click.echo(f"written: {work / 'audit.json'}")
 
 
-@main.command(context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
+@main.command(add_help_option=False, context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
 @click.argument("args", nargs=-1, type=click.UNPROCESSED)
 def bench(args) -> None:
-    """Benchmarks, e.g. `rigdata bench mvs` (same as `python -m rigdata.bench mvs`).
+    """Benchmarks: mvs | sfm | run | pack | train (same as `python -m rigdata.bench ...`);
+    `rigdata bench SUB --help` lists each one's options.
 
     The last line printed is a JSON object with the figures.
     """

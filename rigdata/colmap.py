@@ -197,6 +197,7 @@ def map_once(db_path: Path, cfg, seed: int, init: tuple[int, int] | None, ref_ca
     opts.mapper.abs_pose_refine_focal_length = False
     opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle
     opts.mapper.init_min_num_inliers = cfg.init_min_num_inliers
+    opts.init_num_trials = cfg.init_num_trials
     if ref_cam is not None:
         opts.constant_cameras = {ref_cam}
     if init is not None:  # a given pair is not relaxed by COLMAP: accept small angles
@@ -329,7 +330,8 @@ def refine_with_priors(rec, cap: Capture, cfg, names: dict[str, str], use_rig: b
         prob, vids, iids, pids, cfr = _ba_problem(rec, cap, names, use_rig)
         res = rig_bundle_adjust(prob, focal_sigma=cfg.prior_focal_sigma, principal_point_sigma_px=cfg.prior_principal_point_sigma_px,
                                 refine_focal=cfg.refine_focal_length, refine_principal_point=cfg.refine_principal_point,
-                                loss_scale_px=cfg.loss_scale_px, max_iterations=cfg.ba_max_iterations)
+                                loss_scale_px=cfg.loss_scale_px, max_iterations=cfg.ba_max_iterations,
+                                tol=cfg.ba_tolerance)
         iterations += res.iterations
         for i, v in enumerate(vids):
             im = rec.image(iids[v])

@@ -96,6 +96,10 @@ class SfmConfig:
     max_seconds: float = 110.0  # the whole solve (features, matching, every attempt); then it fails
     init_min_tri_angle: float = 4.0  # deg; COLMAP's 16 is too strict for a 10-30 cm rig
     init_min_num_inliers: int = 100
+    # trials of an initial pair before COLMAP relaxes its angle and inlier thresholds (COLMAP: 200).
+    # A 10-30 cm rig seldom meets 2 deg on a scene 2-65 m away: on a paper capture 400 failed trials
+    # took 27 of the mapper's 36 s before the relaxed thresholds accepted the same pair
+    init_num_trials: int = 10
     seed: int = 0
     num_threads: int = 2
     # a calibration file inside each capture (path relative to it) of a rig calibrated
@@ -105,8 +109,9 @@ class SfmConfig:
     # once and used for many captures)
     calibration_any_capture: bool = False
     refine_intrinsics_while_mapping: bool = True  # False: priors held until the final bundle adjustment
-    # once the rig is imposed, triangulate every match again with the poses held, then adjust again
-    retriangulate: bool = True
+    # once the rig is imposed: at most this many rounds of triangulating every match again with the
+    # poses held, then adjusting again (while the tracks grow by 5 %); 0 = none
+    retriangulate: int = 3
     final_adjustment: FinalAdjustment = FinalAdjustment.PRIORS
     # the priors' standard deviations (final_adjustment = "priors"): focal relative, principal
     # point in pixels; 0 = no prior on that parameter. Looser than a factory calibration on purpose
@@ -115,13 +120,16 @@ class SfmConfig:
     loss_scale_px: float = 0.3  # soft-L1 scale of the reprojection residuals (px); 1.0 left 2-3 mm centre errors on seeds 3, 4
     filter_max_reproj_error_px: float = 2.0  # after the adjustment, points reprojecting worse are dropped
     ba_max_iterations: int = 50
+    # the prior adjustment stops when an iteration lowers the cost by less than this (relative):
+    # 1e-9 took 60-110 iterations a pass on paper captures for changes far below the audit's precision
+    ba_tolerance: float = 1e-6
 
     def __post_init__(self) -> None:
         check_range("sfm", self, positive=("max_num_features", "sift_peak_threshold", "max_mean_reproj_error",
                                            "max_image_reproj_error", "max_focal_deviation", "max_rig_extent_m",
                                            "max_median_point_depth_m", "max_attempt_seconds", "max_seconds",
-                                           "loss_scale_px", "filter_max_reproj_error_px", "num_threads"),
-                    at_least={"attempts": 1, "min_registered": 0, "min_image_observations": 0, "ba_max_iterations": 1,
+                                           "loss_scale_px", "filter_max_reproj_error_px", "num_threads", "ba_tolerance"),
+                    at_least={"attempts": 1, "min_registered": 0, "retriangulate": 0, "init_num_trials": 1, "min_image_observations": 0, "ba_max_iterations": 1,
                               "init_min_num_inliers": 1},
                     non_negative=("max_principal_point_deviation_deg", "min_baseline_m", "init_min_tri_angle",
                                   "prior_focal_sigma", "prior_principal_point_sigma_px"))
@@ -303,13 +311,17 @@ def _solve(cap: Capture, cfg: SfmConfig, out: Path, work: Path) -> tuple[dict[st
             if cfg.final_adjustment == FinalAdjustment.PRIORS and rec.num_reg_images() >= 2:
                 extra |= colmap.refine_with_priors(rec, cap, cfg, names, use_rig)
                 phase["adjustment_s"] = round(time.perf_counter() - t1 - phase["mapping_s"], 2)
-                if cfg.retriangulate:
-                    n0 = rec.num_points3D()
-                    t2 = time.perf_counter()
+                n0 = rec.num_points3D()
+                t2, rounds = time.perf_counter(), []
+                for _ in range(cfg.retriangulate):  # while better poses explain more of the matches
+                    before = rec.num_points3D()
                     rec = colmap.retriangulate(rec, db_path, img_dir, tmp, cfg, clog)
-                    phase["retriangulation_s"] = round(time.perf_counter() - t2, 2)
                     extra |= colmap.refine_with_priors(rec, cap, cfg, names, use_rig)
-                    extra |= {"tracks_before_retriangulation": int(n0)}
+                    rounds.append(int(rec.num_points3D()))
+                    if rec.num_points3D() < 1.05 * before:
+                        break
+                phase["retriangulation_s"] = round(time.perf_counter() - t2, 2)
+                extra |= {"tracks_before_retriangulation": int(n0), "tracks_after_each_retriangulation": rounds}
             elif cfg.final_adjustment == FinalAdjustment.COLMAP:
                 colmap.colmap_adjust(rec, cfg, ref_cam, clog)
                 if use_rig:
