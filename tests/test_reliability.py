@@ -350,7 +350,7 @@ def test_pack_refuses_a_stale_work_folder(work, tmp_path):
     w = tmp_path / "w"
     shutil.copytree(work, w)
     (w / "mvs/depth_p2_wide.exr").write_bytes((w / "mvs/depth_p0_wide.exr").read_bytes())  # mvs redone since
-    with pytest.raises(InputError, match="nothing to pack"):
+    with pytest.raises(InputError, match="nothing to pack.*stale"):
         pack.run(pack.PackConfig(), [w], tmp_path / "shards", progress=False)
     r = CliRunner().invoke(main, ["-q", "pack", str(w), str(work), "-o", str(tmp_path / "s2")])
     assert r.exit_code == 0 and "stale" in r.output, r.output

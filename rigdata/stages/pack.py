@@ -269,7 +269,8 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
         else:
             ok.append(w)
     if not ok:
-        raise InputError("nothing to pack: no work folder has finished rectify and occlusion-mask", Path(works[0]))
+        why = "; ".join(f"{sk['work']}: {sk['reason']}" for sk in skipped[:3]) + (" ..." if len(skipped) > 3 else "")
+        raise InputError(f"nothing to pack: no work folder can be packed ({why})", Path(works[0]))
     by_key: dict[str, list[tuple[str, Path]]] = {}
     for w in ok:
         cid = read_json(w / "rectified" / "stage.json").get("capture_id") or w.name

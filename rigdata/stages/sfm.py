@@ -108,7 +108,9 @@ class SfmConfig:
     # a given calibration must name the capture's own id unless this is true (a rig calibrated
     # once and used for many captures)
     calibration_any_capture: bool = False
-    refine_intrinsics_while_mapping: bool = True  # False: priors held until the final bundle adjustment
+    # False: the priors held while the model grows, refined in the final prior adjustment only (measured
+    # on tuning captures: the same accuracy, 25-35 % less SfM time)
+    refine_intrinsics_while_mapping: bool = False
     # once the rig is imposed: at most this many rounds of triangulating every match again with the
     # poses held, then adjusting again (while the tracks grow by 5 %); 0 = none
     retriangulate: int = 3

@@ -84,7 +84,10 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
     try:
         ck = torch.load(path, map_location=device, weights_only=True)
     except pickle.UnpicklingError as e:
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        # torch's message advises weights_only=False; rigdata never does that: keep the line naming the object
+        first = next((ln for ln in lines if "GLOBAL" in ln or ln.startswith("WeightsUnpickler")),
+                     lines[-1] if lines else type(e).__name__)
         raise InputError("not a rigdata checkpoint: it holds objects other than tensors and plain values, which "
                          f"rigdata refuses to unpickle ({first[:160]})", path) from None
     except Exception as e:
