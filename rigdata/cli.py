@@ -48,7 +48,7 @@ class _Group(click.Group):
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, prog_name="rigdata")
-@click.option("-v", "--verbose", count=True, help="More logging (-v info, -vv debug).")
+@click.option("-v", "--verbose", count=True, help="Debug logging (-vv: Dask's own messages too).")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
 @click.option("--debug", is_flag=True, help="Show tracebacks of internal errors.")
 @click.pass_context
@@ -61,9 +61,7 @@ def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     Conventions: OpenCV camera frame (x right, y down, z forward), poses cam_from_world,
     metres, quaternions (w, x, y, z), pixel centres at integer coordinates, z-depth.
     """
-    level = logging.WARNING if quiet else (logging.INFO if verbose <= 1 else logging.DEBUG)
-    if verbose == 0 and not quiet:
-        level = logging.INFO
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose else logging.INFO)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     for noisy in ("distributed", "dask", "tornado", "bokeh"):  # Dask's chatter only with -vv
         logging.getLogger(noisy).setLevel(logging.DEBUG if verbose >= 2 else logging.ERROR)
@@ -291,8 +289,8 @@ def verify(obj, shards: Path) -> None:
 
 
 @main.command("run")
-@click.argument("pipeline_file", metavar="PIPELINE.toml", type=click.Path(dir_okay=False, path_type=Path))
-@click.argument("captures", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.argument("captures", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="[PIPELINE.toml] CAPTURES...")
+@_pipeline_opt
 @click.option("-o", "--out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Output folder: work/<capture>/, shards/, report.html, report.json.")
 @click.option("--workers", type=click.IntRange(1), default=None,
@@ -306,9 +304,12 @@ def verify(obj, shards: Path) -> None:
 @click.option("--no-pack", is_flag=True, help="Stop after occlusion-mask (no shards).")
 @_set_opt
 @click.pass_obj
-def run_cmd(obj, pipeline_file: Path, captures, out: Path, workers, scheduler, connect_timeout, native_threads, no_pack,
+def run_cmd(obj, captures, pipeline: Path | None, out: Path, workers, scheduler, connect_timeout, native_threads, no_pack,
             overrides) -> None:
     """Every stage for many CAPTURES (capture folders, or folders holding them), on Dask, then pack.
+
+    The pipeline is --pipeline P.toml, as for every other command (the older form, a .toml
+    file as the first argument, still works).
 
     Resumable: a rerun (also after kill -9) recomputes nothing that had finished. A failing
     capture never stops the others; the summary lists each failure and the exit code is 2
@@ -316,7 +317,14 @@ def run_cmd(obj, pipeline_file: Path, captures, out: Path, workers, scheduler, c
     """
     from rigdata import runner
 
-    r = runner.run(pipeline_file, list(captures), out, workers=workers, scheduler=scheduler, connect_timeout=connect_timeout,
+    captures = list(captures)
+    if captures and captures[0].suffix == ".toml" and captures[0].is_file():  # the positional alias
+        if pipeline is not None:
+            raise click.UsageError("give the pipeline once: --pipeline P.toml or as the first argument")
+        pipeline = captures.pop(0)
+    if not captures:
+        raise click.UsageError("no CAPTURES given")
+    r = runner.run(pipeline, captures, out, workers=workers, scheduler=scheduler, connect_timeout=connect_timeout,
                    overrides=tuple(overrides), native_threads=native_threads, progress=obj["progress"],
                    pack=not no_pack)
     c = r.counts()

@@ -32,7 +32,7 @@ from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.io.capture import Capture, View
 
 __all__ = ["colmap_name", "ColmapLog", "prepare_database", "init_pairs", "map_once", "scale_to_metric", "retriangulate",
-           "refine_with_priors", "image_errors", "views_from_rec", "write_model_from_calibration",
+           "refine_with_priors", "register_through_rig", "image_errors", "views_from_rec", "write_model_from_calibration",
            "tele_from_wide", "rigid", "pose"]
 
 log = logging.getLogger(__name__)
@@ -129,6 +129,8 @@ def prepare_database(cap: Capture, cfg, tmp: Path, clog: ColmapLog) -> tuple[Pat
     ext.max_image_size = cfg.max_image_size if cfg.max_image_size > 0 else max(max(v.width, v.height) for v in cap.views)
     ext.sift.max_num_features = cfg.max_num_features
     ext.sift.peak_threshold = cfg.sift_peak_threshold
+    longest = max(max(v.width, v.height) for v in cap.views)
+    ext.sift.first_octave = -1 if (cfg.sift_upsample_below_px == 0 or longest < cfg.sift_upsample_below_px) else 0
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_PINHOLE"
     t0 = time.perf_counter()
@@ -274,6 +276,26 @@ def scale_to_metric(rec, cap: Capture, names: dict[str, str]) -> dict:
     return {"initial_scale": s, "initial_scale_phones": len(ratios), "initial_scale_spread": round(spread, 4)}
 
 
+def register_through_rig(rec, cap: Capture, names: dict[str, str]) -> list[str]:
+    """Register every view that mapping left out but whose phone's wide is registered, with the
+    pose the rig prior gives it (``cam_from_rig @ wide_from_world``), as COLMAP's rig-aware
+    mapper registers whole frames. Re-triangulation then gives it observations; the checks still
+    require enough of them. Returns the view ids registered this way."""
+    by_view = {names[rec.image(i).name]: i for i in rec.images}
+    reg = {names[rec.image(i).name] for i in rec.reg_image_ids()}
+    added = []
+    for v in cap.views:
+        w = cap.phone_view(v.phone, "wide")
+        if v.id in reg or v.id not in by_view or w is None or w.id not in reg or v.camera not in cap.cam_from_rig.get(v.phone, {}):
+            continue
+        wide_pose = pose(rec.image(by_view[w.id]).cam_from_world())
+        im = rec.image(by_view[v.id])
+        rec.frame(im.frame_id).rig_from_world = rigid(tele_from_wide(cap, v) @ wide_pose)
+        rec.register_frame(im.frame_id)
+        added.append(v.id)
+    return added
+
+
 def _ba_problem(rec, cap: Capture, names: dict[str, str], use_rig: bool):
     """The reconstruction as a :class:`RigBAProblem` in rigdata's pixel convention. With
     ``use_rig`` a phone's cameras share one pose (its wide's) and the prior ``cam_from_rig``;
@@ -316,21 +338,23 @@ def _ba_problem(rec, cap: Capture, names: dict[str, str], use_rig: bool):
     return prob, vids, iids, pids, cfr
 
 
-def refine_with_priors(rec, cap: Capture, cfg, names: dict[str, str], use_rig: bool) -> dict:
+def refine_with_priors(rec, cap: Capture, cfg, names: dict[str, str], use_rig: bool, passes: int = 3,
+                       max_iterations: int | None = None) -> dict:
     """Final bundle adjustment with priors on the intrinsics (:mod:`rigdata.geometry.rig_ba`),
     with ``use_rig`` one pose per phone and the prior ``cam_from_rig`` held constant; written
     back into ``rec`` (each view's trivial frame gets ``cam_from_rig @ rig_from_world``).
     Points that still reproject worse than ``cfg.filter_max_reproj_error_px`` (or fall behind
-    a camera) are dropped and the adjustment repeated, at most three passes. Returns stats."""
+    a camera) are dropped and the adjustment repeated, at most ``passes`` passes of at most
+    ``max_iterations`` (default ``cfg.ba_max_iterations``) iterations. Returns stats."""
     from rigdata.geometry.rig_ba import rig_bundle_adjust
 
     t0 = time.perf_counter()
     iterations, removed, res = 0, 0, None
-    for _ in range(3):
+    for _ in range(passes):
         prob, vids, iids, pids, cfr = _ba_problem(rec, cap, names, use_rig)
         res = rig_bundle_adjust(prob, focal_sigma=cfg.prior_focal_sigma, principal_point_sigma_px=cfg.prior_principal_point_sigma_px,
                                 refine_focal=cfg.refine_focal_length, refine_principal_point=cfg.refine_principal_point,
-                                loss_scale_px=cfg.loss_scale_px, max_iterations=cfg.ba_max_iterations,
+                                loss_scale_px=cfg.loss_scale_px, max_iterations=max_iterations or cfg.ba_max_iterations,
                                 tol=cfg.ba_tolerance)
         iterations += res.iterations
         for i, v in enumerate(vids):

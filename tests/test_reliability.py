@@ -122,6 +122,10 @@ def test_run_refuses_a_user_folder_and_leaves_user_files_in_its_own(calibrated, 
     for rel, data in mine.items():
         assert (out / rel).read_bytes() == data
     assert not (out / "work" / calibrated.name / f".rigdata-tmp-mvs-{dead}").exists()
+    # the pipeline as --pipeline, like every other command (the positional form above is an alias)
+    r = CliRunner().invoke(main, ["-q", "run", "--pipeline", str(calibrated.parent / "pipe.toml"), str(calibrated),
+                                  "-o", str(out), "--workers", "1"])
+    assert r.exit_code == 0 and "1 skipped" in r.output, r.output
 
 
 def test_a_stage_folder_rigdata_did_not_write_is_not_replaced(calibrated, tmp_path):

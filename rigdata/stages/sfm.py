@@ -76,13 +76,20 @@ class SfmConfig:
     # found 2000 features a view on a low-contrast paper capture (seed 2: 700 tracks);
     # 0.004 finds 5000-9000 (3200 tracks) and met the accuracy targets on all three seeds
     sift_peak_threshold: float = 0.004
+    # SIFT upsamples an image 2x first (first octave -1, COLMAP's default) only when its longer side
+    # is below this: small images need it for enough features; at 1344x1008 it took 20 of 57 s of
+    # SfM (4x the pixels) for twice the tracks but no better poses (0 = always upsample)
+    sift_upsample_below_px: int = 1024
     use_rig: bool = True  # impose each phone's prior wide<->tele cam_from_rig in the final adjustment
     refine_focal_length: bool = True
     refine_principal_point: bool = True
     min_registered: int = 0  # views that must be registered; 0 = all of them
     max_mean_reproj_error: float = 1.0  # px
     max_image_reproj_error: float = 2.0  # px, per view
-    min_image_observations: int = 40
+    min_image_observations: int = 40  # a view whose pose is its own (a wide, or any view without a rig prior)
+    # a view posed through the rig (a tele, with the prior cam_from_rig imposed): its pose follows
+    # from its phone's wide, its own observations only refine its intrinsics against their priors
+    min_rig_view_observations: int = 10
     max_focal_deviation: float = 0.05  # relative to the prior; beyond = degenerate
     # principal point moved farther from its prior than this angle of view (px / focal) =
     # degenerate: on a near-parallel rig it trades against rotation. Measured: good
@@ -131,8 +138,8 @@ class SfmConfig:
                                            "max_image_reproj_error", "max_focal_deviation", "max_rig_extent_m",
                                            "max_median_point_depth_m", "max_attempt_seconds", "max_seconds",
                                            "loss_scale_px", "filter_max_reproj_error_px", "num_threads", "ba_tolerance"),
-                    at_least={"attempts": 1, "min_registered": 0, "retriangulate": 0, "init_num_trials": 1, "min_image_observations": 0, "ba_max_iterations": 1,
-                              "init_min_num_inliers": 1},
+                    at_least={"attempts": 1, "min_registered": 0, "retriangulate": 0, "init_num_trials": 1, "min_image_observations": 0, "min_rig_view_observations": 0, "ba_max_iterations": 1,
+                              "init_min_num_inliers": 1, "sift_upsample_below_px": 0},
                     non_negative=("max_principal_point_deviation_deg", "min_baseline_m", "init_min_tri_angle",
                                   "prior_focal_sigma", "prior_principal_point_sigma_px"))
         if self.max_image_size == 0 or self.max_image_size < -1:
@@ -195,8 +202,9 @@ def _fmt(x) -> str:
     return "n/a" if x is None else f"{x:.3f}"
 
 
-def _check(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str]) -> tuple[list[str], dict]:
-    """Problems of a reconstruction (empty = acceptable) and its stats."""
+def _check(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str], use_rig: bool = False) -> tuple[list[str], dict]:
+    """Problems of a reconstruction (empty = acceptable) and its stats. With ``use_rig`` (the rig
+    imposed), a view posed through its phone's wide needs only ``min_rig_view_observations``."""
     problems = []
     by_name = {rec.image(i).name: i for i in rec.reg_image_ids()}
     reg = [names[n] for n in by_name]
@@ -211,11 +219,14 @@ def _check(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str]) -> tuple[li
     for n, iid in by_name.items():
         e, nobs = errs[iid]
         vid = names[n]
-        if nobs < cfg.min_image_observations:
-            problems.append(f"view {vid}: only {nobs} observations")
+        v = cap.view(vid)
+        through_rig = use_rig and v.camera != "wide" and cap.phone_view(v.phone, "wide") is not None \
+            and cap.phone_view(v.phone, "wide").id in reg and v.camera in cap.cam_from_rig.get(v.phone, {})
+        need_obs = cfg.min_rig_view_observations if through_rig else cfg.min_image_observations
+        if nobs < need_obs:
+            problems.append(f"view {vid}: only {nobs} observations (need {need_obs})")
         elif e > cfg.max_image_reproj_error:
             problems.append(f"view {vid}: reprojection error {e:.2f} px > {cfg.max_image_reproj_error}")
-        v = cap.view(vid)
         cam = rec.camera(rec.image(iid).camera_id)
         pose = colmap.pose(rec.image(iid).cam_from_world())
         if not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t)) and np.all(np.isfinite(cam.params))):
@@ -310,8 +321,14 @@ def _solve(cap: Capture, cfg: SfmConfig, out: Path, work: Path) -> tuple[dict[st
         try:
             if use_rig and rec.num_reg_images() >= 2:
                 extra |= colmap.scale_to_metric(rec, cap, names)
+                if cfg.retriangulate and (added := colmap.register_through_rig(rec, cap, names)):
+                    extra["registered_through_rig"] = added
+                    clog.note(f"attempt {k + 1}: registered through the rig prior: {', '.join(added)}")
             if cfg.final_adjustment == FinalAdjustment.PRIORS and rec.num_reg_images() >= 2:
-                extra |= colmap.refine_with_priors(rec, cap, cfg, names, use_rig)
+                # with re-triangulation to follow, the first adjustment only needs to bring the rig close:
+                # one pass of a few iterations (the full passes run after every re-triangulation)
+                first = {"passes": 1, "max_iterations": 15} if cfg.retriangulate else {}
+                extra |= colmap.refine_with_priors(rec, cap, cfg, names, use_rig, **first)
                 phase["adjustment_s"] = round(time.perf_counter() - t1 - phase["mapping_s"], 2)
                 n0 = rec.num_points3D()
                 t2, rounds = time.perf_counter(), []
@@ -332,7 +349,7 @@ def _solve(cap: Capture, cfg: SfmConfig, out: Path, work: Path) -> tuple[dict[st
             entry |= {"result": f"could not impose the rig ({e})", "seconds": round(time.perf_counter() - t1, 1)}
             clog.note(f"attempt {k + 1}: {entry['result']}")
             continue
-        problems, stats = _check(rec, cap, cfg, names)
+        problems, stats = _check(rec, cap, cfg, names, use_rig)
         stats |= extra
         phase["total_s"] = round(time.perf_counter() - t1, 2)
         entry |= {"result": "ok" if not problems else "; ".join(problems), "seconds": round(time.perf_counter() - t1, 1),

@@ -182,3 +182,31 @@ def test_sfm_paper_targets(tmp_path, seed):
     res = sfm.run(sfm.SfmConfig(), cap, tmp_path / "work")
     s = audit.run(res.work, cap / "truth").sections["sfm"]["summary"]
     assert s["max_rotation_deg"] <= 0.1 and s["max_centre_mm"] <= 2.0 and s["max_abs_focal_pct"] <= 0.5, s
+
+
+def test_a_view_mapping_missed_is_registered_through_the_rig(sfm_capture, tmp_path):
+    """Mapping without COLMAP rigs can miss a tele; with the rig imposed, its pose follows from its
+    wide, and re-triangulation gives it observations (rigdata.colmap.register_through_rig)."""
+    from rigdata import colmap
+    from rigdata.io.capture import load_capture
+
+    cap_dir, _ = sfm_capture
+    cap = load_capture(cap_dir)
+    cfg = sfm.SfmConfig()
+    clog = colmap.ColmapLog(tmp_path / "log.txt", verbose=False)
+    db, img, names = colmap.prepare_database(cap, cfg, tmp_path, clog)
+    rec = colmap.map_once(db, cfg, 0, colmap.init_pairs(db, cap, names)[0], None, 60, clog)
+    assert rec is not None and rec.num_reg_images() == 10
+    iid = next(i for i in rec.reg_image_ids() if names[rec.image(i).name] == "p1_tele")
+    rec.deregister_frame(rec.image(iid).frame_id)
+    colmap.scale_to_metric(rec, cap, names)
+    assert colmap.register_through_rig(rec, cap, names) == ["p1_tele"] and rec.num_reg_images() == 10
+    colmap.refine_with_priors(rec, cap, cfg, names, True, passes=1, max_iterations=15)
+    rec = colmap.retriangulate(rec, db, img, tmp_path, cfg, clog)
+    colmap.refine_with_priors(rec, cap, cfg, names, True)
+    err, nobs = colmap.image_errors(rec)[iid]
+    assert nobs >= cfg.min_image_observations and err < 1.0, (err, nobs)
+    # the tele's pose is its wide's through the prior cam_from_rig
+    views = colmap.views_from_rec(rec, names)
+    want = colmap.tele_from_wide(cap, cap.view("p1_tele")) @ views["p1_wide"][1]
+    assert np.allclose(views["p1_tele"][1].R, want.R, atol=1e-9) and np.allclose(views["p1_tele"][1].t, want.t, atol=1e-9)
