@@ -106,7 +106,8 @@ def find_captures(paths: list[str | Path]) -> list[Path]:
         if (p / "capture.json").is_file():
             out.append(p)
         elif p.is_dir():
-            subs = sorted(d for d in p.iterdir() if (d / "capture.json").is_file())
+            # a killed `rigdata simulate` leaves .rigdata-tmp-<capture>-<pid>: never a capture
+            subs = sorted(d for d in p.iterdir() if (d / "capture.json").is_file() and not d.name.startswith(".rigdata-"))
             if not subs:
                 raise InputError("neither a capture directory (no capture.json) nor a folder of captures", p)
             out.extend(subs)
