@@ -276,23 +276,33 @@ def scale_to_metric(rec, cap: Capture, names: dict[str, str]) -> dict:
     return {"initial_scale": s, "initial_scale_phones": len(ratios), "initial_scale_spread": round(spread, 4)}
 
 
-def register_through_rig(rec, cap: Capture, names: dict[str, str]) -> list[str]:
+def register_through_rig(rec, cap: Capture, names: dict[str, str], db_path: Path) -> list[str]:
     """Register every view that mapping left out but whose phone's wide is registered, with the
     pose the rig prior gives it (``cam_from_rig @ wide_from_world``), as COLMAP's rig-aware
-    mapper registers whole frames. Re-triangulation then gives it observations; the checks still
-    require enough of them. Returns the view ids registered this way."""
-    by_view = {names[rec.image(i).name]: i for i in rec.images}
-    reg = {names[rec.image(i).name] for i in rec.reg_image_ids()}
+    mapper registers whole frames. A view the mapper never touched is not in its model: it is
+    added from the database (its camera and keypoints). Re-triangulation then gives it
+    observations; the checks still require enough of them. Returns the view ids registered."""
+    import pycolmap
+
+    reg = {names[rec.image(i).name]: i for i in rec.reg_image_ids()}
     added = []
-    for v in cap.views:
-        w = cap.phone_view(v.phone, "wide")
-        if v.id in reg or v.id not in by_view or w is None or w.id not in reg or v.camera not in cap.cam_from_rig.get(v.phone, {}):
-            continue
-        wide_pose = pose(rec.image(by_view[w.id]).cam_from_world())
-        im = rec.image(by_view[v.id])
-        rec.frame(im.frame_id).rig_from_world = rigid(tele_from_wide(cap, v) @ wide_pose)
-        rec.register_frame(im.frame_id)
-        added.append(v.id)
+    with pycolmap.Database.open(db_path) as db:
+        for im in db.read_all_images():
+            v = cap.view(names[im.name])
+            w = cap.phone_view(v.phone, "wide")
+            if v.id in reg or w is None or w.id not in reg or v.camera not in cap.cam_from_rig.get(v.phone, {}):
+                continue
+            p = tele_from_wide(cap, v) @ pose(rec.image(reg[w.id]).cam_from_world())
+            if rec.exists_image(im.image_id):
+                rec.frame(rec.image(im.image_id).frame_id).rig_from_world = rigid(p)
+                rec.register_frame(rec.image(im.image_id).frame_id)
+            else:
+                if not rec.exists_camera(im.camera_id):
+                    rec.add_camera_with_trivial_rig(db.read_camera(im.camera_id))
+                kp = np.asarray(db.read_keypoints(im.image_id), float)[:, :2]
+                rec.add_image_with_trivial_frame(pycolmap.Image(name=im.name, keypoints=kp, camera_id=im.camera_id,
+                                                                image_id=im.image_id), rigid(p))
+            added.append(v.id)
     return added
 
 

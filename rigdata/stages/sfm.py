@@ -321,7 +321,7 @@ def _solve(cap: Capture, cfg: SfmConfig, out: Path, work: Path) -> tuple[dict[st
         try:
             if use_rig and rec.num_reg_images() >= 2:
                 extra |= colmap.scale_to_metric(rec, cap, names)
-                if cfg.retriangulate and (added := colmap.register_through_rig(rec, cap, names)):
+                if cfg.retriangulate and (added := colmap.register_through_rig(rec, cap, names, db_path)):
                     extra["registered_through_rig"] = added
                     clog.note(f"attempt {k + 1}: registered through the rig prior: {', '.join(added)}")
             if cfg.final_adjustment == FinalAdjustment.PRIORS and rec.num_reg_images() >= 2:

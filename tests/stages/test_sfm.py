@@ -200,7 +200,7 @@ def test_a_view_mapping_missed_is_registered_through_the_rig(sfm_capture, tmp_pa
     iid = next(i for i in rec.reg_image_ids() if names[rec.image(i).name] == "p1_tele")
     rec.deregister_frame(rec.image(iid).frame_id)
     colmap.scale_to_metric(rec, cap, names)
-    assert colmap.register_through_rig(rec, cap, names) == ["p1_tele"] and rec.num_reg_images() == 10
+    assert colmap.register_through_rig(rec, cap, names, db) == ["p1_tele"] and rec.num_reg_images() == 10
     colmap.refine_with_priors(rec, cap, cfg, names, True, passes=1, max_iterations=15)
     rec = colmap.retriangulate(rec, db, img, tmp_path, cfg, clog)
     colmap.refine_with_priors(rec, cap, cfg, names, True)
