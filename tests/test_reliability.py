@@ -29,7 +29,7 @@ from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import check_capture, load_capture
 from rigdata.io.images import read_png, write_png
 from rigdata.io.jsonio import read_json, write_json
-from rigdata.stages import build_gt, common, occlusion, pack, rectify
+from rigdata.stages import build_gt, occlusion, pack, rectify
 from rigdata.stages import sfm as sfm_stage
 from tests.pipelines import TINY_CALIBRATED
 

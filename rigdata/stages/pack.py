@@ -31,7 +31,6 @@ import hashlib
 import io
 import json
 import logging
-import os
 import shutil
 import tarfile
 from dataclasses import dataclass, field
@@ -41,7 +40,7 @@ import numpy as np
 import webdataset as wds
 from tqdm import tqdm
 
-from rigdata.config import check_range, config_error
+from rigdata.config import check_range
 from rigdata import __version__
 from rigdata.errors import InputError
 from rigdata.io.atomic import claim_output_dir, clean_leftovers, replace_dir, tmp_path, write_marker
