@@ -33,7 +33,7 @@ from rigdata.io.capture import Capture, View
 
 __all__ = ["colmap_name", "ColmapLog", "prepare_database", "init_pairs", "map_once", "scale_to_metric", "retriangulate",
            "refine_with_priors", "register_through_rig", "image_errors", "views_from_rec", "write_model_from_calibration",
-           "tele_from_wide", "rigid", "pose"]
+           "tele_from_wide", "rigid", "pose", "posed_through_rig"]
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +67,13 @@ def has_rig_prior(cap: Capture) -> bool:
     the known metric offset then fixes the scale."""
     return any(cap.phone_view(p, "wide") is not None and cap.phone_view(p, "tele") is not None and "tele" in roles
                for p, roles in cap.cam_from_rig.items())
+
+
+def posed_through_rig(cap: Capture, v: View, registered) -> bool:
+    """True when view ``v``'s pose follows from its phone's wide (registered, ids in
+    ``registered``) through a prior ``cam_from_rig``."""
+    w = cap.phone_view(v.phone, "wide")
+    return v.camera != "wide" and w is not None and w.id in registered and v.camera in cap.cam_from_rig.get(v.phone, {})
 
 
 class ColmapLog:
@@ -289,10 +296,9 @@ def register_through_rig(rec, cap: Capture, names: dict[str, str], db_path: Path
     with pycolmap.Database.open(db_path) as db:
         for im in db.read_all_images():
             v = cap.view(names[im.name])
-            w = cap.phone_view(v.phone, "wide")
-            if v.id in reg or w is None or w.id not in reg or v.camera not in cap.cam_from_rig.get(v.phone, {}):
+            if v.id in reg or not posed_through_rig(cap, v, reg):
                 continue
-            p = tele_from_wide(cap, v) @ pose(rec.image(reg[w.id]).cam_from_world())
+            p = tele_from_wide(cap, v) @ pose(rec.image(reg[cap.phone_view(v.phone, "wide").id]).cam_from_world())
             if rec.exists_image(im.image_id):
                 rec.frame(rec.image(im.image_id).frame_id).rig_from_world = rigid(p)
                 rec.register_frame(rec.image(im.image_id).frame_id)

@@ -12,6 +12,7 @@ from typing import Any
 import jsonschema
 from referencing import Registry, Resource
 
+from rigdata.io.atomic import tmp_path
 from rigdata.errors import InputError
 
 __all__ = ["schema_dir", "load_schema", "schema_errors", "read_json", "write_json", "validate_or_raise"]
@@ -88,8 +89,6 @@ def validate_or_raise(doc: Any, name: str, path: str | Path) -> None:
 def write_json(path: str | Path, doc: Any) -> None:
     """Deterministic JSON (sorted keys, 2-space indent, trailing newline), written atomically."""
     path = Path(path)
-    from rigdata.io.atomic import tmp_path
-
     text = json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n"  # before touching the disk
     tmp = tmp_path(path)
     try:

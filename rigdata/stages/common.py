@@ -32,7 +32,7 @@ from rigdata.io.files import sha256_file
 from rigdata.io.jsonio import read_json, schema_errors, write_json
 
 __all__ = ["sha256_file", "config_dict", "config_sha256", "cached_record", "StageWriter", "versions", "ALGORITHMS",
-           "stale_reason", "remove_owned"]
+           "stale_reason"]
 
 log = logging.getLogger(__name__)
 
@@ -115,11 +115,6 @@ def is_stage_folder(path: Path, stage: str) -> bool:
         return read_json(path / "stage.json").get("stage") == stage
     except Exception:
         return False
-
-
-def remove_owned(path: Path) -> None:
-    """Remove a file that rigdata itself names and writes (e.g. ``WORK/logs/sfm-colmap.log``)."""
-    Path(path).unlink(missing_ok=True)
 
 
 class StageWriter:

@@ -134,11 +134,12 @@ def _complete(work: Path) -> str | None:
             if not f.is_file() or sha256_file(f) != digest:
                 return (f"{st}/ is stale: it was made from another {key} than the one there now; rerun "
                         f"{st} and the stages after it (or `rigdata run`)")
-    for rel in ("rectified/disp_right.exr", "rectified/conf_right.exr", "rectified/disp_left.exr", "rectified/conf_left.exr"):
-        a = read_exr(work / rel)
+    maps = {rel: read_exr(work / rel) for rel in ("rectified/disp_right.exr", "rectified/conf_right.exr",
+                                                   "rectified/disp_left.exr", "rectified/conf_left.exr")}
+    for rel, a in maps.items():
         if not np.all(np.isfinite(a)):
             return f"{rel} has non-finite values"
-    if not np.any(read_exr(work / "rectified/conf_right.exr") >= 0.5):
+    if not np.any(maps["rectified/conf_right.exr"] >= 0.5):
         return "no pixel of the right view has confidence >= 0.5: the sample has no usable ground truth"
     return None
 

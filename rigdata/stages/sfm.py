@@ -47,7 +47,7 @@ from rigdata.io.calibration import calibration_doc, check_baselines, load_calibr
 from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import write_png
 from rigdata.io.jsonio import write_json
-from rigdata.stages.common import StageWriter, cached_record, remove_owned
+from rigdata.stages.common import StageWriter, cached_record
 from rigdata.viz.sfm import sfm_preview
 
 __all__ = ["FinalAdjustment", "SfmConfig", "SfmResult", "run", "capture_inputs", "load_calibration", "LOG_NAME",
@@ -220,8 +220,7 @@ def _check(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str], use_rig: bo
         e, nobs = errs[iid]
         vid = names[n]
         v = cap.view(vid)
-        through_rig = use_rig and v.camera != "wide" and cap.phone_view(v.phone, "wide") is not None \
-            and cap.phone_view(v.phone, "wide").id in reg and v.camera in cap.cam_from_rig.get(v.phone, {})
+        through_rig = use_rig and colmap.posed_through_rig(cap, v, reg)
         need_obs = cfg.min_rig_view_observations if through_rig else cfg.min_image_observations
         if nobs < need_obs:
             problems.append(f"view {vid}: only {nobs} observations (need {need_obs})")
@@ -272,7 +271,7 @@ def _solve(cap: Capture, cfg: SfmConfig, out: Path, work: Path) -> tuple[dict[st
     t0 = time.perf_counter()
     deadline = t0 + cfg.max_seconds
     log_path, attempts_path = work / LOG_NAME, work / ATTEMPTS_NAME
-    remove_owned(attempts_path)
+    attempts_path.unlink(missing_ok=True)  # rigdata's own file, from an earlier failure
     clog = colmap.ColmapLog(log_path, verbose=True)
     tmp = out / "colmap"
     tmp.mkdir()
@@ -380,5 +379,5 @@ def _solve(cap: Capture, cfg: SfmConfig, out: Path, work: Path) -> tuple[dict[st
     (out / "model").mkdir()
     rec.write(str(out / "model"))
     shutil.rmtree(tmp)
-    remove_owned(log_path)  # success: the evidence of earlier failures is stale
+    log_path.unlink(missing_ok=True)  # success: the evidence of earlier failures is stale
     return colmap.views_from_rec(rec, names), stats
