@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rigdata.io.layout import TruthLayout
+
 __all__ = ["bench_mvs", "bench_run", "bench_pack", "bench_sfm", "main"]
 
 log = logging.getLogger(__name__)
@@ -55,7 +57,7 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
         log.info("simulating a paper capture (seed 0)")
         capture = sim.run(tmp / "caps", count=1, seed=0, preset="paper", progress=False)[0]
     cap = load_capture(capture)
-    calib = load_calibration(capture / "truth" / "calibration.json", cap)
+    calib = load_calibration(TruthLayout.of_capture(capture).calibration, cap)
     cfg = config.build(Path(__file__).resolve().parents[1] / "pipelines" / "du2net.toml", [f"mvs.num_planes={planes}"])["mvs"]
     cams = mvs.mvs_cameras(cap, calib, cfg)
     ref_id = f"{cap.center_phone}_wide"
@@ -136,7 +138,7 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
         except RigdataError as e:  # SfM can fail on a hard capture: time the rest with the truth calibration
             out["build_gt_sfm_error"] = str(e)[:300]
             t0 = time.perf_counter()
-            r = bgt.run(cfgs, capture, tmp / "work2", calibration=Path(capture) / "truth/calibration.json", progress=False)
+            r = bgt.run(cfgs, capture, tmp / "work2", calibration=TruthLayout.of_capture(capture).calibration, progress=False)
             out["build_gt_calibration"] = "truth (SfM failed)"
         out["build_gt_seconds"] = round(time.perf_counter() - t0, 1)
         out["build_gt_stage_seconds"] = {k: round(v, 1) for k, v in r.seconds.items()}
@@ -163,7 +165,7 @@ def bench_run(count: int = 4, preset: str = "small", repeat: int = 1) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-run-"))
     caps = sim.run(tmp / "caps", count=count, seed=100, preset=preset, progress=False)
     for c in caps:
-        shutil.copy(c / "truth/calibration.json", c / "calibration.json")
+        shutil.copy(TruthLayout.of_capture(c).calibration, c / "calibration.json")
     times: dict[str, list[float]] = {}
     for rep in range(repeat):
         for label, workers, nt in (("w1_t1", 1, 1), ("w2_t1", 2, 1), ("w1_default", 1, 0), ("w2_default", 2, 0)):
@@ -190,6 +192,7 @@ def bench_pack(work: Path, copies: int = 24, repeat: int = 3) -> dict:
     import shutil
 
     from rigdata.io.jsonio import read_json, write_json
+    from rigdata.io.layout import WorkLayout
     from rigdata.stages import pack
 
     tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-pack-"))
@@ -197,9 +200,9 @@ def bench_pack(work: Path, copies: int = 24, repeat: int = 3) -> dict:
     for i in range(copies):
         dst = works / f"copy{i:03d}"
         shutil.copytree(work, dst, ignore=shutil.ignore_patterns("sfm", "mvs", "confidence"))
-        rec = read_json(dst / "rectified/stage.json")
+        rec = read_json(WorkLayout(dst).record("rectify"))
         rec["capture_id"] = f"{rec.get('capture_id', 'capture')}-copy{i:03d}"
-        write_json(dst / "rectified/stage.json", rec)
+        write_json(WorkLayout(dst).record("rectify"), rec)
     secs, nbytes = [], 0
     for r in range(repeat):
         t0 = time.perf_counter()
@@ -240,7 +243,7 @@ def bench_train(width: int = 560, height: int = 448, dp_width: int = 1250, dp_he
         if dev.type == "cuda":
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        o = m(left, right, dp, w_r)
+        o = m({"left": left, "right": right, "dp": dp, "w_r": w_r})
         loss, _ = total_loss(o, gt, conf, lam)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -265,6 +268,7 @@ def bench_sfm(captures: list[Path], pipeline: Path | None = None, overrides: tup
     from rigdata.errors import RigdataError
     from rigdata.io.jsonio import read_json
     from rigdata.stages import audit
+    from rigdata.io.layout import WorkLayout
     from rigdata.stages import sfm as sfm_stage
 
     cfg = config.build(pipeline, overrides)["sfm"]
@@ -279,7 +283,7 @@ def bench_sfm(captures: list[Path], pipeline: Path | None = None, overrides: tup
             res = sfm_stage.run(cfg, cap, tmp / "w")
             row["seconds"] = round(time.perf_counter() - t0, 1)
             st = res.stats
-            s = audit.sfm_errors(read_json(res.calibration), read_json(cap / "truth/calibration.json"),
+            s = audit.sfm_errors(read_json(res.calibration), read_json(TruthLayout.of_capture(cap).calibration),
                                  audit_ref(cap))["summary"]
             row |= {"ok": True, "attempts": st.get("num_attempts"), "first_attempt": st.get("num_attempts") == 1,
                     "tracks": st.get("num_tracks"), "rotation_deg": s["max_rotation_deg"],
@@ -287,7 +291,7 @@ def bench_sfm(captures: list[Path], pipeline: Path | None = None, overrides: tup
             row["within_targets"] = s["max_rotation_deg"] <= 0.1 and s["max_centre_mm"] <= 2 and s["max_abs_focal_pct"] <= 0.5
         except RigdataError as e:
             row["seconds"] = round(time.perf_counter() - t0, 1)
-            summary = tmp / "w" / sfm_stage.ATTEMPTS_NAME
+            summary = WorkLayout(tmp / "w").sfm_attempts
             att = read_json(summary)["attempts"] if summary.is_file() else []
             row |= {"ok": False, "attempts": len(att), "first_attempt": False, "reason": str(e).splitlines()[0][:200],
                     "attempt_results": [a.get("result", "")[:200] for a in att]}

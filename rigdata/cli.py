@@ -10,6 +10,7 @@ import click
 
 from rigdata import __version__
 from rigdata.errors import RigdataError
+from rigdata.io.layout import WorkLayout
 
 log = logging.getLogger("rigdata")
 
@@ -56,7 +57,7 @@ def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     """rigdata: ground-truth depth datasets from five-phone rig captures (the Du²Net pipeline).
 
     \b
-    Stages:  simulate -> validate -> sfm -> build-gt -> rectify -> occlusion-mask -> pack -> verify
+    Stages:  simulate -> validate -> sfm -> build-gt -> rectify -> occlusion -> pack -> verify
              -> train-reference -> evaluate;  `run` does validate..pack for many captures on Dask
     Conventions: OpenCV camera frame (x right, y down, z forward), poses cam_from_world,
     metres, quaternions (w, x, y, z), pixel centres at integer coordinates, z-depth.
@@ -196,7 +197,7 @@ def rectify(work: Path, capture: Path | None, force: bool, pipeline, overrides) 
     """Fusiello rectification of the centre phone's tele (left) / wide (right) pair of WORK.
 
     \b
-    WORK/rectified/  left.png right.png, disp_left/right.exr (positive px:
+    WORK/rectify/    left.png right.png, disp_left/right.exr (positive px:
                      x_left = x_right + disp_right), conf_left/right.exr,
                      warp_left/right.exr (W_l, W_r: source pixel of each rectified pixel),
                      warp_right_dp.exr (W_r in the dual-pixel images' grid),
@@ -215,7 +216,7 @@ def rectify(work: Path, capture: Path | None, force: bool, pipeline, overrides) 
     click.echo(str(r.dir))
 
 
-@main.command("occlusion-mask")
+@main.command("occlusion")
 @_work_arg
 @_force_opt
 @_pipeline_opt
@@ -224,14 +225,18 @@ def occlusion_mask(work: Path, force: bool, pipeline, overrides) -> None:
     """Occlusion confidence C_occ of both rectified views (supplement B.2, Delta = occlusion.delta_px).
 
     Writes WORK/occlusion/occ_left.exr, occ_right.exr, preview.png, stage.json. Needs rectify.
+    `rigdata occlusion-mask` is the same command (its name in the paper's pipeline).
     """
     from rigdata import config
     from rigdata.stages import occlusion as stage
 
     r = stage.run(config.build(pipeline, overrides)["occlusion"], work, force=force)
-    click.echo(f"occlusion-mask: C_occ > 0 on {r.stats['occluded_fraction_left']:.2%} of the left view, "
+    click.echo(f"occlusion: C_occ > 0 on {r.stats['occluded_fraction_left']:.2%} of the left view, "
                f"{r.stats['occluded_fraction_right']:.2%} of the right view" + (" (reused)" if r.reused else ""))
-    click.echo(str(work / "occlusion"))
+    click.echo(str(WorkLayout(work).stage("occlusion")))
+
+
+main.add_command(occlusion_mask, "occlusion-mask")  # the documented alias
 
 
 @main.command()
@@ -301,7 +306,7 @@ def verify(obj, shards: Path) -> None:
               help="Deadline for reaching --scheduler; a peer that does not answer as Dask does fails within it.")
 @click.option("--native-threads", type=click.IntRange(0), default=0,
               help="Native threads (numba, OpenCV) per worker; 0 = cores / workers.")
-@click.option("--no-pack", is_flag=True, help="Stop after occlusion-mask (no shards).")
+@click.option("--no-pack", is_flag=True, help="Stop after occlusion (no shards).")
 @_set_opt
 @click.pass_obj
 def run_cmd(obj, captures, pipeline: Path | None, out: Path, workers, scheduler, connect_timeout, native_threads, no_pack,
@@ -358,20 +363,26 @@ def run_cmd(obj, captures, pipeline: Path | None, out: Path, workers, scheduler,
 @click.option("--checkpoint-every", type=click.IntRange(1), default=None, help="Steps between checkpoints (default 500).")
 @click.option("--log-every", type=click.IntRange(1), default=None, help="Steps between log lines (default 10).")
 @click.option("--seed", type=int, default=None)
+@click.option("--eval-every", type=click.IntRange(0), default=None, metavar="N",
+              help="Evaluate on the test split every N steps (and at the end) into RUN/eval.jsonl; 0 = never (default).")
+@click.option("--grad-clip", type=click.FloatRange(0), default=None, metavar="NORM",
+              help="Clip the gradients' total L2 norm to NORM; 0 = no clipping.  [default: 10]")
 @click.pass_obj
 def train_reference(obj, shards, run_dir, steps, device, variant, resume, lr, batch_size, workers, checkpoint_every,
-                    log_every, seed) -> None:
+                    log_every, seed, eval_every, grad_clip) -> None:
     """Train the bundled Du²Net reference model on rigdata SHARDS (the train split).
 
     Reads the shards through index.json (checksums verified), webdataset feeding a DataLoader.
     Adam, lr 3e-5 dropping to 3e-6 at 75% of the steps, batch 1, weighted Huber loss on the
-    four outputs (lambda_DC = 10). Checkpoints are atomic; --resume continues exactly.
+    four outputs (lambda_DC = 10), gradients clipped (--grad-clip). With --eval-every N the
+    test split is evaluated every N steps (RUN/eval.jsonl). Checkpoints are atomic; --resume
+    continues exactly.
     """
     from rigdata.train import trainer
 
     cfg = trainer.with_overrides(trainer.TrainConfig(), steps=steps, device=device, variant=variant, lr=lr,
                                  batch_size=batch_size, workers=workers, checkpoint_every=checkpoint_every,
-                                 log_every=log_every, seed=seed)
+                                 log_every=log_every, seed=seed, eval_every=eval_every, grad_clip_norm=grad_clip)
     if resume and steps is None:
         from rigdata.train.trainer import load_checkpoint
 

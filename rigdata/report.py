@@ -17,12 +17,13 @@ import cv2
 import numpy as np
 
 from rigdata.io.jsonio import read_json, write_json
+from rigdata.io.layout import RunLayout, WorkLayout
 
 __all__ = ["capture_row", "write_report"]
 
 
 def _rec(work: Path, stage: str) -> dict | None:
-    p = work / stage / "stage.json"
+    p = WorkLayout(work).record(stage)
     try:
         return read_json(p) if p.is_file() else None
     except Exception:
@@ -34,9 +35,10 @@ def _thumb(work: Path, width: int = 160) -> str | None:
     from rigdata.viz.previews import colorize, fit_width
 
     try:
-        img = read_png(work / "rectified/right.png")
-        d = read_exr(work / "rectified/disp_right.exr")
-        c = read_exr(work / "rectified/conf_right.exr")
+        lay = WorkLayout(work)
+        img = read_png(lay.rectified("right"))
+        d = read_exr(lay.rectified("disp_right"))
+        c = read_exr(lay.rectified("conf_right"))
     except Exception:
         return None
     dmax = max(1.0, float(np.percentile(d[d > 0], 99))) if (d > 0).any() else 1.0
@@ -65,12 +67,12 @@ def capture_row(outcome: dict, index: dict | None) -> dict:
                       "reprojection_px": st.get("mean_reprojection_error_px"), "tracks": st.get("num_tracks")}
     if (r := _rec(work, "confidence")):
         row["coverage"] = r["stats"].get("mean_coverage_0.5")
-    if (r := _rec(work, "rectified")):
+    if (r := _rec(work, "rectify")):
         row["disparity_px"] = r["stats"].get("disparity_px")
         row["confident_right"] = r["stats"].get("confident_fraction", {}).get("right")
     if (r := _rec(work, "occlusion")):
         row["occluded"] = {s: r["stats"].get(f"occluded_fraction_{s}") for s in ("left", "right")}
-    row["thumbnail"] = _thumb(work) if (work / "rectified/stage.json").is_file() else None
+    row["thumbnail"] = _thumb(work) if WorkLayout(work).record("rectify").is_file() else None
     return row
 
 
@@ -97,7 +99,7 @@ def write_report(res) -> Path:
         "shard_bytes": sum(s["bytes"] for s in index["shards"]) if index else 0,
         "seconds": res.seconds,
     }
-    write_json(out / "report.json", {"totals": totals, "captures": [{k: v for k, v in r.items() if k != "thumbnail"} for r in rows]})
+    write_json(RunLayout(out).report_json, {"totals": totals, "captures": [{k: v for k, v in r.items() if k != "thumbnail"} for r in rows]})
     colour = {"done": "#2e7d32", "skipped": "#1565c0", "failed": "#c62828"}
     trs = []
     for r in rows:
@@ -141,5 +143,5 @@ th{{background:#fafafa}} img{{width:320px;display:block}} .st{{color:#fff;border
 {''.join(trs)}
 </table></body></html>
 """
-    (out / "report.html").write_text(doc)
-    return out / "report.html"
+    RunLayout(out).report_html.write_text(doc)
+    return RunLayout(out).report_html

@@ -29,6 +29,7 @@ from pathlib import Path
 
 from rigdata.errors import InputError, RigdataError
 from rigdata.io.atomic import claim_output_dir, clean_tree, describe_os_error
+from rigdata.io.layout import RunLayout
 
 __all__ = ["CaptureOutcome", "RunResult", "find_captures", "process_capture", "run", "RunLock"]
 
@@ -72,7 +73,7 @@ class RunLock:
     """An exclusive ``flock`` on ``OUT/.lock``; a second run on the same OUT is refused."""
 
     def __init__(self, out: Path):
-        self.path = Path(out) / ".lock"
+        self.path = RunLayout(out).lock
         self.fd: int | None = None
 
     def __enter__(self) -> "RunLock":
@@ -226,7 +227,7 @@ def process_capture(pipeline: str | None, overrides: tuple[str, ...], capture_di
         r = rectify.run(cfgs["rectify"], work, capture_dir)
         o = occlusion.run(cfgs["occlusion"], work)
         out.stages = {"sfm": b.sfm.reused, "mvs": b.mvs.reused, "confidence": b.confidence.reused,
-                      "rectified": r.reused, "occlusion": o.reused}
+                      "rectify": r.reused, "occlusion": o.reused}
         out.stages = {k: "reused" if v else "done" for k, v in out.stages.items()}
         out.status = "skipped" if all(v == "reused" for v in out.stages.values()) else "done"
     except RigdataError as e:
@@ -283,12 +284,13 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
         for name in ("distributed", "dask", "tornado", "bokeh"):  # Dask's chatter only at debug level
             logging.getLogger(name).setLevel(logging.ERROR)
     out = Path(out)
+    lay = RunLayout(out)
     caps = find_captures(captures)
     cfgs = config.build(pipeline, overrides)  # configuration errors before any work
     pipeline = str(Path(pipeline).resolve()) if pipeline else None
     if not connect_timeout > 0:
         raise InputError(f"--connect-timeout {connect_timeout}: must be positive")
-    claim_output_dir(out, "run", "the run folder (run -o)", own=(".lock",))  # never fill or clean a folder that is not ours
+    claim_output_dir(out, "run", "the run folder (run -o)", own=(lay.lock.name,))  # never fill or clean a folder that is not ours
     with RunLock(out):
         n = clean_tree(out)
         if n:
@@ -302,7 +304,7 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
                 outcomes.append(CaptureOutcome(name, str(c), "", "failed", f"same capture folder name as {seen[name]}"))
                 continue
             seen[name] = c
-            jobs.append((c, out / "work" / name))
+            jobs.append((c, lay.work(name).root))
         cpu = os.cpu_count() or 1
         if scheduler:
             cluster = None
@@ -350,7 +352,7 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
         pack_error = None
         if pack and good:
             try:
-                pk = pack_stage.run(cfgs["pack"], good, out / "shards", progress=progress)
+                pk = pack_stage.run(cfgs["pack"], good, lay.shards, progress=progress)
             except RigdataError as e:  # the report is still written, and says so
                 pack_error = str(e)
                 log.error("run: packing failed: %s", e)
@@ -361,7 +363,7 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
         res.report = write_report(res)
         from rigdata.io.jsonio import write_json
 
-        write_json(out / "run.json", {"counts": res.counts(), "seconds": res.seconds, "workers": n_workers,
+        write_json(lay.summary, {"counts": res.counts(), "seconds": res.seconds, "workers": n_workers,
                                       "pack_error": pack_error,
                                       "scheduler": scheduler or "embedded LocalCluster",
                                       "captures": [asdict(o) for o in outcomes]})

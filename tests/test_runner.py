@@ -18,6 +18,7 @@ from rigdata.errors import InputError
 from rigdata.io import shards as shards_io
 from rigdata.io.images import read_exr, read_png
 from rigdata.io.jsonio import read_json, schema_errors
+from rigdata.io.layout import WorkLayout
 from rigdata.sim import simulate as sim
 from rigdata.stages import pack
 from tests.pipelines import TINY_CALIBRATED
@@ -148,11 +149,11 @@ def test_shards_through_webdataset_and_dataloader(reference):
         dl = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=2)
         for s in dl:
             work = reference.out / "work" / s["meta"]["capture_id"]
-            np.testing.assert_array_equal(np.asarray(s["disp_right"]), read_exr(work / "rectified/disp_right.exr"))
+            np.testing.assert_array_equal(np.asarray(s["disp_right"]), read_exr(WorkLayout(work).rectified("disp_right")))
             np.testing.assert_array_equal(np.asarray(s["occ_left"]), read_exr(work / "occlusion/occ_left.exr"))
-            np.testing.assert_array_equal(np.asarray(s["warp_right_dp"]), read_exr(work / "rectified/warp_right_dp.exr"))
-            np.testing.assert_array_equal(np.asarray(s["left"]), read_png(work / "rectified/left.png"))
-            np.testing.assert_array_equal(np.asarray(s["dp_a"]), read_png(work / "rectified/dp_a.png"))
+            np.testing.assert_array_equal(np.asarray(s["warp_right_dp"]), read_exr(WorkLayout(work).rectified("warp_right_dp")))
+            np.testing.assert_array_equal(np.asarray(s["left"]), read_png(WorkLayout(work).rectified("left")))
+            np.testing.assert_array_equal(np.asarray(s["dp_a"]), read_png(WorkLayout(work).rectified("dp_a")))
             assert s["meta"]["split"] == split
             n += 1
     assert n == 4

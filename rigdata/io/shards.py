@@ -18,18 +18,19 @@ import numpy as np
 from rigdata.errors import InputError
 from rigdata.io.jsonio import read_json, schema_errors
 from rigdata.io.files import sha256_file
+from rigdata.io.layout import WorkLayout
 
 __all__ = ["load_index", "shard_paths", "decode_sample", "webdataset", "check_shards", "FEATURES", "PNG_MEMBERS",
            "NPY_MEMBERS", "member_problems"]
 
 # sample members (``<key>.<name>``) and the work-folder file each is made from
-PNG_MEMBERS = {"left.png": "rectified/left.png", "right.png": "rectified/right.png",
-               "dp_a.png": "rectified/dp_a.png", "dp_b.png": "rectified/dp_b.png"}
-NPY_MEMBERS = {"disp_left.npy": "rectified/disp_left.exr", "disp_right.npy": "rectified/disp_right.exr",
-               "conf_left.npy": "rectified/conf_left.exr", "conf_right.npy": "rectified/conf_right.exr",
-               "occ_left.npy": "occlusion/occ_left.exr", "occ_right.npy": "occlusion/occ_right.exr",
-               "warp_left.npy": "rectified/warp_left.exr", "warp_right.npy": "rectified/warp_right.exr",
-               "warp_right_dp.npy": "rectified/warp_right_dp.exr"}
+_REL = WorkLayout(Path())  # paths relative to a work folder, as stage records name them
+PNG_MEMBERS = {f"{n}.png": _REL.rel(_REL.rectified(n)) for n in ("left", "right", "dp_a", "dp_b")}
+NPY_MEMBERS = {
+    **{f"{n}.npy": _REL.rel(_REL.rectified(n)) for n in ("disp_left", "disp_right", "conf_left", "conf_right")},
+    **{f"occ_{s}.npy": _REL.rel(_REL.occlusion(s)) for s in ("left", "right")},
+    **{f"{n}.npy": _REL.rel(_REL.rectified(n)) for n in ("warp_left", "warp_right", "warp_right_dp")},
+}
 FEATURES = {
     "left.png": {"format": "png", "dtype": "uint8", "shape": [None, None, 3]},
     "right.png": {"format": "png", "dtype": "uint8", "shape": [None, None, 3]},

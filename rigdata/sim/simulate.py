@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from rigdata.errors import InputError
 from rigdata.io.atomic import clean_leftovers, replace_dir, tmp_path
+from rigdata.io.layout import TruthLayout
 from rigdata.io.images import write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.sim.preview import capture_preview
@@ -122,8 +123,9 @@ def simulate_capture(out: Path, capture_id: str, cfg: SimConfig, seed: int, pres
     tmp = tmp_path(final)
     if tmp.exists():
         shutil.rmtree(tmp)
-    for d in ("images", "dp", "truth/depth"):
-        (tmp / d).mkdir(parents=True)
+    truth = TruthLayout.of_capture(tmp)
+    for d in (tmp / "images", tmp / "dp", truth.depth("x").parent):
+        d.mkdir(parents=True)
     ss = np.random.SeedSequence(seed)
     rng_rig, rng_scene, rng_optics, rng_render, rng_noise = (np.random.default_rng(s) for s in ss.spawn(5))
 
@@ -172,7 +174,7 @@ def simulate_capture(out: Path, capture_id: str, cfg: SimConfig, seed: int, pres
             lin, depth = render_pinhole(scene, rc.cam, rc.cam_from_world, cfg.tele_samples, rng_render)
         img = _encode_rgb8(lin, gain, gamma, cfg, rng_noise)
         write_png(tmp / view["image"], img)
-        write_exr(tmp / f"truth/depth/{rc.view_id}.exr", depth)
+        write_exr(truth.depth(rc.view_id), depth)
         images[rc.view_id], depths[rc.view_id] = img, depth
         # prior intrinsics as a per-unit factory calibration gives them: focal length
         # within ~0.2 %, principal point within ~0.1 % of the width
@@ -201,13 +203,13 @@ def simulate_capture(out: Path, capture_id: str, cfg: SimConfig, seed: int, pres
         },
     }
     write_json(tmp / "capture.json", manifest)
-    write_json(tmp / "truth/calibration.json", truth_calibration(rig, capture_id))
-    write_json(tmp / "truth/optics.json", optics)
-    write_json(tmp / "truth/scene.json", {
+    write_json(truth.calibration, truth_calibration(rig, capture_id))
+    write_json(truth.optics, optics)
+    write_json(truth.scene, {
         "objects": [{"name": o.name, "kind": o.kind, "tile": int(o.tile), "triangles": int(len(o.triangles))} for o in scene.objects],
         "depth_range_m": [float(min(d[d > 0].min() for d in depths.values())), float(max(d.max() for d in depths.values()))],
     })
-    write_png(tmp / "truth/preview.png", capture_preview(capture_id, images, dps, depths, rig.center_phone))
+    write_png(truth.preview, capture_preview(capture_id, images, dps, depths, rig.center_phone))
     replace_dir(tmp, final)
     return final
 
@@ -216,7 +218,7 @@ def _is_simulated(path: Path, capture_id: str) -> bool:
     """True when ``path`` is a capture this simulator wrote (its manifest and truth say so)."""
     try:
         doc = json.loads((path / "capture.json").read_text())
-        truth = json.loads((path / "truth/calibration.json").read_text())
+        truth = json.loads(TruthLayout.of_capture(path).calibration.read_text())
     except (OSError, ValueError):
         return False
     return doc.get("capture_id") == capture_id and truth.get("source") == "simulator"

@@ -20,6 +20,7 @@ import numpy as np
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera, Pose, rotation_angle_deg
 from rigdata.io.jsonio import read_json, write_json
+from rigdata.io.layout import STAGES, TruthLayout, WorkLayout
 
 __all__ = ["AuditReport", "sfm_errors", "run", "format_table"]
 
@@ -82,26 +83,27 @@ def _ref_view(truth: dict, manifest: dict | None) -> str:
 
 def run(work: str | Path, truth_dir: str | Path) -> AuditReport:
     work, truth_dir = Path(work), Path(truth_dir)
-    tcal = truth_dir / "calibration.json"
+    lay = WorkLayout(work)
+    tcal = TruthLayout(truth_dir).calibration
     if not tcal.is_file():
         raise InputError("no truth calibration here (is this a simulated capture's truth/ folder?)", tcal)
     truth = read_json(tcal)
     man_path = truth_dir.parent / "capture.json"
     manifest = read_json(man_path) if man_path.is_file() else None
     rep = AuditReport(work)
-    done = [p.parent.name for p in sorted(work.glob("*/stage.json"))]
+    done = [s for s in STAGES if lay.record(s).is_file()]
     if not done:
         raise InputError("no finished stage to audit (no */stage.json)", work)
     if "sfm" in done:
-        est = read_json(work / "sfm" / "calibration.json")
+        est = read_json(lay.calibration)
         rep.sections["sfm"] = sfm_errors(est, truth, _ref_view(truth, manifest))
         rep.sections["sfm"]["stats"] = {k: v for k, v in est.get("stats", {}).items() if k in
                                         ("mean_reprojection_error_px", "num_tracks", "registered_views", "metric")}
     if "mvs" in done and "confidence" in done:
         rep.sections["mvs"] = mvs_errors(work, truth_dir)
-    if "rectified" in done:
+    if "rectify" in done:
         rep.sections["rectified"] = rectified_errors(work, truth_dir)
-    write_json(work / "audit.json", rep.to_json())
+    write_json(lay.audit, rep.to_json())
     return rep
 
 
@@ -124,14 +126,15 @@ def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict
     """
     from rigdata.io.images import read_exr
 
-    rec = read_json(work / "mvs" / "stage.json")
+    lay, truth = WorkLayout(work), TruthLayout(truth_dir)
+    rec = read_json(lay.record("mvs"))
     c = rec["config"]
     spacing = (1 / c["near_m"] - 1 / c["far_m"]) / (c["num_planes"] - 1)
     rows = {}
     for v in rec["stats"]["views"]:
-        d = read_exr(work / "mvs" / f"depth_{v}.exr")
-        conf = read_exr(work / "confidence" / f"conf_{v}.exr")
-        t = _truth_at(read_exr(truth_dir / "depth" / f"{v}.exr"), d.shape)
+        d = read_exr(lay.depth(v))
+        conf = read_exr(lay.conf(v))
+        t = _truth_at(read_exr(truth.depth(v)), d.shape)
         valid = (t > 0) & (d > 0)
         rel = np.where(valid, np.abs(d - t) / np.where(t > 0, t, 1), np.nan)
         inv_err = np.where(valid, np.abs(1 / np.where(d > 0, d, 1) - 1 / np.where(t > 0, t, 1)), np.nan)
@@ -259,23 +262,23 @@ def rectified_errors(work: Path, truth_dir: Path) -> dict:
 
     from rigdata.io.images import read_exr, read_png
 
-    rdir = work / "rectified"
-    doc = read_json(rdir / "rectification.json")
-    truth = _calib_views(read_json(truth_dir / "calibration.json"))
+    lay, tl = WorkLayout(work), TruthLayout(truth_dir)
+    doc = read_json(lay.rectified("doc"))
+    truth = _calib_views(read_json(tl.calibration))
     W, H = doc["width"], doc["height"]
     out: dict = {"views": {}}
     sides = {"left": doc["left"], "right": doc["right"]}
     occ_true = {}
     for side, other in (("right", "left"), ("left", "right")):
         s, o = sides[side], sides[other]
-        xy = read_exr(rdir / f"warp_{side}.exr")
+        xy = read_exr(lay.rectified(f"warp_{side}"))
         cam_s, pose_s = truth[s["view"]]
         cam_o, pose_o = truth[o["view"]]
         from rigdata.geometry.rectify import resample_depth
 
-        z_s, _ = resample_depth(read_exr(truth_dir / "depth" / f"{s['view']}.exr"), xy)
+        z_s, _ = resample_depth(read_exr(tl.depth(s["view"])), xy)
         p_o, vis, _inside = _truth_correspondence(xy, z_s, cam_s, pose_s, cam_o, pose_o,
-                                                  read_exr(truth_dir / "depth" / f"{o['view']}.exr"),
+                                                  read_exr(tl.depth(o["view"])),
                                                   np.asarray(o["rect_to_source_homography"]))
         grid = np.stack(np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), axis=-1)
         valid = z_s > 0
@@ -283,8 +286,8 @@ def rectified_errors(work: Path, truth_dir: Path) -> dict:
         both = vis & in_other
         dy = p_o[..., 1] - grid[..., 1]
         d_true = (p_o[..., 0] - grid[..., 0]) * (1 if side == "right" else -1)
-        disp = read_exr(rdir / f"disp_{side}.exr")
-        conf = read_exr(rdir / f"conf_{side}.exr")
+        disp = read_exr(lay.rectified(f"disp_{side}"))
+        conf = read_exr(lay.rectified(f"conf_{side}"))
         known = valid & (disp > 0)
         row = {"vertical_rms_px": float(np.sqrt(np.mean(dy[both] ** 2))) if both.any() else float("nan"),
                "vertical_max_px": float(np.max(np.abs(dy[both]))) if both.any() else float("nan"),
@@ -295,20 +298,20 @@ def rectified_errors(work: Path, truth_dir: Path) -> dict:
         occ_true[side] = in_other & ~vis
     # dual-pixel alignment
     if doc.get("dual_pixel"):
-        a = read_png(rdir / "dp_a.png").astype(np.float32)
-        b = read_png(rdir / "dp_b.png").astype(np.float32)
-        xy_dp = read_exr(rdir / "warp_right_dp.exr")
+        a = read_png(lay.rectified("dp_a")).astype(np.float32)
+        b = read_png(lay.rectified("dp_b")).astype(np.float32)
+        xy_dp = read_exr(lay.rectified("warp_right_dp"))
         dp_sum = _sample_bilinear(a + b, xy_dp)
-        right = read_png(rdir / "right.png").astype(np.float32)
+        right = read_png(lay.rectified("right")).astype(np.float32)
         g = right[..., 1] if right.ndim == 3 else right
         m = (dp_sum > 0) & (g > 0)
         ncc = float(np.corrcoef(dp_sum[m], g[m])[0, 1]) if m.sum() > 100 else float("nan")
         sx, sy = _residual_shift(np.where(m, dp_sum, 0), np.where(m, g, 0), m)
         out["dual_pixel"] = {"ncc": ncc, "shift_px": [float(sx), float(sy)], "shift_norm_px": float(np.hypot(sx, sy))}
-    if (work / "occlusion" / "stage.json").is_file():
+    if lay.record("occlusion").is_file():
         occ = {}
         for side in ("left", "right"):
-            c = read_exr(work / "occlusion" / f"occ_{side}.exr")
+            c = read_exr(lay.occlusion(side))
             t = occ_true[side]
             pred = c > 0
             occ[side] = {

@@ -30,6 +30,7 @@ from rigdata.errors import InputError
 from rigdata.io.atomic import clean_leftovers, old_path, tmp_path
 from rigdata.io.files import sha256_file
 from rigdata.io.jsonio import read_json, schema_errors, write_json
+from rigdata.io.layout import RECORD, WorkLayout
 
 __all__ = ["sha256_file", "config_dict", "config_sha256", "cached_record", "StageWriter", "versions", "ALGORITHMS",
            "stale_reason"]
@@ -41,7 +42,7 @@ ALGORITHMS: dict[str, str] = {
     "sfm": "2",  # 2: mapping without COLMAP rigs, the rig imposed in the prior adjustment
     "mvs": "2",  # 2: non-finite depth refused; blank views left out
     "confidence": "1",
-    "rectified": "1",
+    "rectify": "1",
     "occlusion": "1",
 }
 
@@ -73,7 +74,7 @@ def hash_inputs(inputs: dict[str, Path]) -> dict[str, str]:
 def stale_reason(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> str | None:
     """Why the stage's record in ``work`` cannot be reused (None = it is current): missing, from
     another algorithm version, another configuration, other inputs, or changed outputs."""
-    rec_path = Path(work) / stage / "stage.json"
+    rec_path = WorkLayout(work).record(stage)
     if not rec_path.is_file():
         return "not done yet"
     try:
@@ -103,7 +104,7 @@ def cached_record(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> 
     """The stage's record if it is complete and current (see :func:`stale_reason`), else None."""
     why = stale_reason(work, stage, cfg, inputs)
     if why is None:
-        return read_json(Path(work) / stage / "stage.json")
+        return read_json(WorkLayout(work).record(stage))
     if why != "not done yet":
         log.info("%s: %s, redoing", stage, why)
     return None
@@ -112,7 +113,7 @@ def cached_record(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> 
 def is_stage_folder(path: Path, stage: str) -> bool:
     """True when ``path`` is a stage folder rigdata wrote (its record names the stage)."""
     try:
-        return read_json(path / "stage.json").get("stage") == stage
+        return read_json(path / RECORD).get("stage") == stage
     except Exception:
         return False
 
@@ -131,7 +132,7 @@ class StageWriter:
         self.cfg = cfg
         self.inputs = dict(inputs)
         self.capture_id = capture_id
-        self.final = self.work / stage
+        self.final = WorkLayout(self.work).stage(stage)
         self.dir = tmp_path(self.final)
         self.started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
         self._t0 = time.perf_counter()
@@ -155,6 +156,11 @@ class StageWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         if self.dir.exists():
             shutil.rmtree(self.dir, ignore_errors=True)
+
+    def out(self, path: Path) -> Path:
+        """Where the final path ``path`` (inside ``WORK/<stage>/``, from :class:`WorkLayout`) is
+        written while the stage runs: the same name inside the temporary folder."""
+        return self.dir / Path(path).relative_to(self.final)
 
     def skip(self, item: str, reason: str) -> None:
         """Record an item (e.g. a view) that the stage skipped on purpose."""
@@ -183,7 +189,7 @@ class StageWriter:
         }
         if self.capture_id:
             rec["capture_id"] = self.capture_id
-        write_json(self.dir / "stage.json", rec)
+        write_json(self.dir / RECORD, rec)
         old = old_path(self.final)
         if self.final.exists():
             os.replace(self.final, old)

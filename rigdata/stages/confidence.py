@@ -19,6 +19,7 @@ from rigdata.geometry.camera import PinholeCamera
 from rigdata.geometry.consistency import pair_consistency, top2_product_diverse
 from rigdata.io.images import read_exr, write_exr, write_png
 from rigdata.io.jsonio import read_json
+from rigdata.io.layout import WorkLayout
 from rigdata.stages.common import StageWriter, cached_record
 from rigdata.io.calibration import load_calibration
 
@@ -60,18 +61,18 @@ class ConfidenceResult:
 
 def run(config: ConfidenceConfig, work: str | Path, force: bool = False, progress: bool = True) -> ConfidenceResult:
     work = Path(work)
-    mvs_rec = work / "mvs" / "stage.json"
+    lay = WorkLayout(work)
+    mvs_rec = lay.record("mvs")
     if not mvs_rec.is_file():
         raise InputError("no MVS result: run build-gt first", mvs_rec)
     views = read_json(mvs_rec)["stats"]["views"]
-    inputs = {"sfm/calibration.json": work / "sfm/calibration.json", "mvs/cameras.json": work / "mvs/cameras.json"}
-    inputs |= {f"mvs/depth_{v}.exr": work / f"mvs/depth_{v}.exr" for v in views}
+    inputs = lay.keyed(lay.calibration, lay.mvs_cameras, *(lay.depth(v) for v in views))
     if not force and (rec := cached_record(work, STAGE, config, inputs)):
-        log.info("confidence: %s is up to date, skipping", work / STAGE)
-        return ConfidenceResult(work, {v: work / STAGE / f"conf_{v}.exr" for v in views}, rec["stats"], True)
-    calib = load_calibration(work / "sfm/calibration.json")
-    cams = {v: PinholeCamera.from_json(d) for v, d in read_json(work / "mvs/cameras.json").items()}
-    depth = {v: read_exr(work / f"mvs/depth_{v}.exr") for v in views}
+        log.info("confidence: %s is up to date, skipping", lay.stage(STAGE))
+        return ConfidenceResult(work, {v: lay.conf(v) for v in views}, rec["stats"], True)
+    calib = load_calibration(lay.calibration)
+    cams = {v: PinholeCamera.from_json(d) for v, d in read_json(lay.mvs_cameras).items()}
+    depth = {v: read_exr(lay.depth(v)) for v in views}
     with StageWriter(work, STAGE, config, inputs) as w:
         out, per_view = {}, {}
         for v in tqdm(views, desc="confidence", unit="view", disable=not progress):
@@ -80,12 +81,12 @@ def run(config: ConfidenceConfig, work: str | Path, force: bool = False, progres
             cs = [pair_consistency(depth[v], cams[v], calib[v][1], depth[o], cams[o], calib[o][1], config.sigma_px)
                   for o in others]
             conf = top2_product_diverse(cs, [calib[o][1].center - c0 for o in others], config.min_baseline_angle_deg)
-            write_exr(w.dir / f"conf_{v}.exr", conf)
+            write_exr(w.out(lay.conf(v)), conf)
             out[v] = conf
             per_view[v] = {"coverage_0.5": float((conf >= 0.5).mean()), "mean": float(conf.mean())}
-        write_png(w.dir / "preview.png", _preview(out, depth))
+        write_png(w.out(lay.preview(STAGE)), _preview(out, depth))
         rec = w.commit({"per_view": per_view, "mean_coverage_0.5": float(np.mean([p["coverage_0.5"] for p in per_view.values()]))})
-    return ConfidenceResult(work, {v: work / STAGE / f"conf_{v}.exr" for v in out}, rec["stats"])
+    return ConfidenceResult(work, {v: lay.conf(v) for v in out}, rec["stats"])
 
 
 def _preview(conf: dict, depth: dict) -> np.ndarray:

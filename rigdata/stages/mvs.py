@@ -41,6 +41,7 @@ from rigdata.geometry.planesweep import index_to_depth, inverse_depth_planes, pl
 from rigdata.io.capture import Capture, load_capture
 from rigdata.io.images import read_png, write_exr, write_png
 from rigdata.io.jsonio import write_json
+from rigdata.io.layout import WorkLayout
 from rigdata.stages.common import StageWriter, cached_record
 from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import capture_inputs
@@ -217,14 +218,15 @@ def run(config: MvsConfig, capture_dir: str | Path, work: str | Path, force: boo
     """Depth for every registered view into ``WORK/mvs`` (needs ``WORK/sfm``)."""
     cap = load_capture(capture_dir)
     work = Path(work)
-    calib_path = work / "sfm" / "calibration.json"
+    lay = WorkLayout(work)
+    calib_path = lay.calibration
     if not calib_path.is_file():
         raise InputError("no SfM result: run `rigdata sfm` (or build-gt) first", calib_path)
     calib = load_calibration(calib_path)
-    inputs = capture_inputs(cap) | {"sfm/calibration.json": calib_path}
+    inputs = capture_inputs(cap) | lay.keyed(calib_path)
     if not force and (rec := cached_record(work, STAGE, config, inputs)):
-        log.info("mvs: %s is up to date, skipping", work / STAGE)
-        return MvsResult(work, {v: work / STAGE / f"depth_{v}.exr" for v in rec["stats"]["views"]}, rec["stats"], True)
+        log.info("mvs: %s is up to date, skipping", lay.stage(STAGE))
+        return MvsResult(work, {v: lay.depth(v) for v in rec["stats"]["views"]}, rec["stats"], True)
     cams = mvs_cameras(cap, calib, config)
     with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
         for v in cap.views:
@@ -248,14 +250,14 @@ def run(config: MvsConfig, capture_dir: str | Path, work: str | Path, force: boo
             if not np.all(np.isfinite(depth)):  # a sanity check of the result: never written, never packed
                 raise StageError(f"mvs: view {v.id}: the plane sweep gave non-finite depth "
                                  f"({int((~np.isfinite(depth)).sum())} pixels); check the [mvs] settings", calib_path)
-            write_exr(w.dir / f"depth_{v.id}.exr", depth)
-            write_exr(w.dir / f"cost_{v.id}.exr", best)
+            write_exr(w.out(lay.depth(v.id)), depth)
+            write_exr(w.out(lay.cost(v.id)), best)
             out[v.id] = depth
             per_view[v.id] = {"known_fraction": float((depth > 0).mean()),
                               "median_best_cost": float(np.median(best[depth > 0])) if (depth > 0).any() else None}
-        write_json(w.dir / "cameras.json", {v: c.to_json() for v, c in cams.items()})
-        write_png(w.dir / "preview.png", _preview(out, cap.capture_id))
+        write_json(w.out(lay.mvs_cameras), {v: c.to_json() for v, c in cams.items()})
+        write_png(w.out(lay.preview(STAGE)), _preview(out, cap.capture_id))
         stats = {"views": [v.id for v in views], "per_view": per_view,
                  "size": [config.width or None, config.height or None]}
         rec = w.commit(stats)
-    return MvsResult(work, {v: work / STAGE / f"depth_{v}.exr" for v in out}, rec["stats"])
+    return MvsResult(work, {v: lay.depth(v) for v in out}, rec["stats"])

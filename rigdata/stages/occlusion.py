@@ -17,6 +17,7 @@ from rigdata.config import check_range
 from rigdata.errors import InputError
 from rigdata.geometry.occlusion import occlusion_confidence
 from rigdata.io.images import read_exr, read_png, write_exr, write_png
+from rigdata.io.layout import WorkLayout
 from rigdata.stages.common import StageWriter, cached_record
 
 __all__ = ["OcclusionConfig", "OcclusionResult", "run"]
@@ -45,24 +46,24 @@ class OcclusionResult:
 
 def run(config: OcclusionConfig, work: str | Path, force: bool = False) -> OcclusionResult:
     work = Path(work)
-    rdir = work / "rectified"
-    if not (rdir / "stage.json").is_file():
-        raise InputError("no rectified pair: run `rigdata rectify` first", rdir / "stage.json")
-    names = ["disp_left.exr", "disp_right.exr", "conf_left.exr", "conf_right.exr"]
-    inputs = {f"rectified/{n}": rdir / n for n in names}
-    paths = {s: work / STAGE / f"occ_{s}.exr" for s in ("left", "right")}
+    lay = WorkLayout(work)
+    if not lay.record("rectify").is_file():
+        raise InputError("no rectified pair: run `rigdata rectify` first", lay.record("rectify"))
+    names = ["disp_left", "disp_right", "conf_left", "conf_right"]
+    inputs = lay.keyed(*(lay.rectified(n) for n in names))
+    paths = {s: lay.occlusion(s) for s in ("left", "right")}
     if not force and (rec := cached_record(work, STAGE, config, inputs)):
-        log.info("occlusion: %s is up to date, skipping", work / STAGE)
+        log.info("occlusion: %s is up to date, skipping", lay.stage(STAGE))
         return OcclusionResult(work, paths, rec["stats"], True)
-    d_l, d_r, c_l, c_r = (read_exr(rdir / n) for n in names)
+    d_l, d_r, c_l, c_r = (read_exr(lay.rectified(n)) for n in names)
     with StageWriter(work, STAGE, config, inputs) as w:
         occ = {
             "right": occlusion_confidence(d_r, d_l, c_r, c_l, "right", config.delta_px),
             "left": occlusion_confidence(d_l, d_r, c_l, c_r, "left", config.delta_px),
         }
         for s, m in occ.items():
-            write_exr(w.dir / f"occ_{s}.exr", m)
-        write_png(w.dir / "preview.png", _preview(occ, rdir))
+            write_exr(w.out(paths[s]), m)
+        write_png(w.out(lay.preview(STAGE)), _preview(occ, lay))
         stats = {f"occluded_fraction_{s}": float((m > 0).mean()) for s, m in occ.items()}
         stats |= {f"confident_occluded_fraction_{s}": float((m >= 0.25).mean()) for s, m in occ.items()}
         rec = w.commit(stats)
@@ -71,12 +72,12 @@ def run(config: OcclusionConfig, work: str | Path, force: bool = False) -> Occlu
     return OcclusionResult(work, paths, rec["stats"])
 
 
-def _preview(occ: dict, rdir: Path) -> np.ndarray:
+def _preview(occ: dict, lay: WorkLayout) -> np.ndarray:
     from rigdata.viz.previews import label, tile_grid, titled, to_rgb8
 
     tiles = []
     for s in ("left", "right"):
-        img = to_rgb8(read_png(rdir / f"{s}.png")).astype(np.float32) * 0.6
+        img = to_rgb8(read_png(lay.rectified(s))).astype(np.float32) * 0.6
         m = occ[s]
         img[..., 0] = np.where(m > 0, 255 * (0.4 + 0.6 * m), img[..., 0])
         img[..., 1] = np.where(m > 0, img[..., 1] * 0.3, img[..., 1])

@@ -47,6 +47,7 @@ from rigdata.io.atomic import claim_output_dir, clean_leftovers, replace_dir, tm
 from rigdata.io.files import sha256_file
 from rigdata.io.images import read_exr
 from rigdata.io.jsonio import read_json, schema_errors, write_json
+from rigdata.io.layout import STAGES, WorkLayout
 from rigdata.io.shards import FEATURES, NPY_MEMBERS, PNG_MEMBERS, member_problems
 from rigdata.stages.common import ALGORITHMS, config_dict
 
@@ -54,7 +55,7 @@ __all__ = ["PackConfig", "PackResult", "run", "verify", "find_works", "sample_ke
 
 log = logging.getLogger(__name__)
 MTIME = 1577836800  # 2020-01-01T00:00:00Z, fixed for reproducible tars
-STAGES = ("sfm", "mvs", "confidence", "rectified", "occlusion")
+PIPELINE_NAME = "pipeline.toml"  # SHARDS/pipeline.toml: the index's pipeline block as a pipeline file
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -90,6 +91,11 @@ def split_of(capture_id: str, test_fraction: float) -> str:
     return "test" if u < test_fraction else "train"
 
 
+def _is_work(p: Path) -> bool:
+    lay = WorkLayout(p)
+    return lay.stage("sfm").is_dir() or lay.stage("rectify").is_dir()
+
+
 def find_works(paths: list[Path]) -> list[Path]:
     """Work folders among ``paths``: each path is one (has ``sfm/``), or a folder of them."""
     out = []
@@ -97,10 +103,10 @@ def find_works(paths: list[Path]) -> list[Path]:
         p = Path(p)
         if not p.is_dir():
             raise InputError("not a directory", p)
-        if (p / "sfm").is_dir() or (p / "rectified").is_dir():
+        if _is_work(p):
             out.append(p)
         else:
-            subs = sorted(d for d in p.iterdir() if d.is_dir() and ((d / "sfm").is_dir() or (d / "rectified").is_dir()))
+            subs = sorted(d for d in p.iterdir() if d.is_dir() and _is_work(d))
             if not subs:
                 raise InputError("neither a work folder nor a folder of work folders", p)
             out.extend(subs)
@@ -109,16 +115,17 @@ def find_works(paths: list[Path]) -> list[Path]:
 
 def _complete(work: Path) -> str | None:
     """Why ``work`` cannot be packed, or None: a stage missing, from other code, or computed from
-    inputs that have changed since (e.g. ``mvs/`` rebuilt with other settings after ``rectified/``
+    inputs that have changed since (e.g. ``mvs/`` rebuilt with other settings after ``rectify/``
     was made: packing it would ship the old data under the new settings)."""
-    for st in ("rectified", "occlusion"):
-        if not (work / st / "stage.json").is_file():
+    lay = WorkLayout(work)
+    for st in ("rectify", "occlusion"):
+        if not lay.record(st).is_file():
             return f"no finished {st} stage"
     for rel in list(PNG_MEMBERS.values()) + list(NPY_MEMBERS.values()):
         if not (work / rel).is_file():
             return f"missing {rel}"
     for st in STAGES:
-        p = work / st / "stage.json"
+        p = lay.record(st)
         if not p.is_file():
             continue
         try:
@@ -134,12 +141,11 @@ def _complete(work: Path) -> str | None:
             if not f.is_file() or sha256_file(f) != digest:
                 return (f"{st}/ is stale: it was made from another {key} than the one there now; rerun "
                         f"{st} and the stages after it (or `rigdata run`)")
-    maps = {rel: read_exr(work / rel) for rel in ("rectified/disp_right.exr", "rectified/conf_right.exr",
-                                                   "rectified/disp_left.exr", "rectified/conf_left.exr")}
-    for rel, a in maps.items():
+    maps = {n: read_exr(lay.rectified(n)) for n in ("disp_right", "conf_right", "disp_left", "conf_left")}
+    for n, a in maps.items():
         if not np.all(np.isfinite(a)):
-            return f"{rel} has non-finite values"
-    if not np.any(maps["rectified/conf_right.exr"] >= 0.5):
+            return f"{lay.rel(lay.rectified(n))} has non-finite values"
+    if not np.any(maps["conf_right"] >= 0.5):
         return "no pixel of the right view has confidence >= 0.5: the sample has no usable ground truth"
     return None
 
@@ -153,16 +159,17 @@ def _npy_bytes(arr: np.ndarray) -> bytes:
 def _sources(work: Path) -> dict[str, str]:
     """sha256 of every source file of a sample, from the stage records (verified on read)."""
     out = {}
-    for st in ("rectified", "occlusion"):
-        out.update(read_json(work / st / "stage.json")["outputs"])
+    for st in ("rectify", "occlusion"):
+        out.update(read_json(WorkLayout(work).record(st))["outputs"])
     return {rel: out[rel] for rel in sorted(set(PNG_MEMBERS.values()) | set(NPY_MEMBERS.values())) if rel in out}
 
 
 def _sample(work: Path, split: str) -> tuple[str, dict[str, bytes], dict]:
-    rec = read_json(work / "rectified" / "stage.json")
+    lay = WorkLayout(work)
+    rec = read_json(lay.record("rectify"))
     cid = rec.get("capture_id") or work.name
     key = sample_key(cid)
-    doc = read_json(work / "rectified" / "rectification.json")
+    doc = read_json(lay.rectified("doc"))
     members: dict[str, bytes] = {}
     sources = _sources(work)
     for name, rel in PNG_MEMBERS.items():
@@ -189,15 +196,33 @@ def _sample(work: Path, split: str) -> tuple[str, dict[str, bytes], dict]:
 
 
 def _pipeline(works: list[Path]) -> dict:
+    """The pipeline that built every work folder of ``works``: ``{stage: config}`` from their
+    stage records, a valid pipeline file (``schemas/pipeline.schema.json``) that reproduces the
+    build. Work folders built with different settings make no one dataset: refused, naming
+    the first difference."""
+    first: dict[str, tuple[dict, Path]] = {}
     for w in works:
-        out = {}
+        lay = WorkLayout(w)
         for st in STAGES:
-            p = w / st / "stage.json"
-            if p.is_file():
-                out[st] = read_json(p)["config"]
-        if out:
-            return out
-    return {}
+            cfg = read_json(lay.record(st))["config"]
+            if st not in first:
+                first[st] = (cfg, w)
+            elif cfg != first[st][0]:
+                other, w0 = first[st]
+                diff = sorted(k for k in set(cfg) | set(other) if cfg.get(k) != other.get(k))
+                raise InputError(f"work folders built with different [{st}] settings cannot make one dataset: "
+                                 f"{', '.join(f'{st}.{k}' for k in diff[:5])} differ between {w0} and {w}; rebuild "
+                                 "them with one pipeline (`rigdata run --pipeline P.toml`) or pack them apart", w)
+    return {st: first[st][0] for st in STAGES if st in first}
+
+
+def pipeline_toml(pipeline: dict) -> str:
+    """The ``pipeline`` block of an index as pipeline TOML (``SHARDS/pipeline.toml``)."""
+    import tomli_w
+
+    return tomli_w.dumps({"pipeline": {"name": "from a shard index",
+                                        "description": "the settings every packed sample was built with"},
+                          **pipeline})
 
 
 def _digest(cfg: PackConfig, works: list[Path]) -> str:
@@ -273,7 +298,7 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
         raise InputError(f"nothing to pack: no work folder can be packed ({why})", Path(works[0]))
     by_key: dict[str, list[tuple[str, Path]]] = {}
     for w in ok:
-        cid = read_json(w / "rectified" / "stage.json").get("capture_id") or w.name
+        cid = read_json(WorkLayout(w).record("rectify")).get("capture_id") or w.name
         by_key.setdefault(sample_key(cid), []).append((cid, w))
     ids = {}
     for k, entries in by_key.items():
@@ -298,6 +323,7 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
         except Exception:
             pass
     keys = sorted(ids, key=lambda k: hashlib.sha256(k.encode()).hexdigest())
+    pipeline = _pipeline([ids[k][1] for k in keys]) | {"pack": config_dict(config)}  # refused before any writing
     split = {k: split_of(ids[k][0], config.test_fraction) for k in keys}
     out.parent.mkdir(parents=True, exist_ok=True)
     clean_leftovers(out)  # what a killed earlier pack left
@@ -320,12 +346,13 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
                       "test_fraction": config.test_fraction,
                       "train": sorted(ids[k][0] for k in keys if split[k] == "train"),
                       "test": sorted(ids[k][0] for k in keys if split[k] == "test")},
-            "features": FEATURES, "pipeline": _pipeline([ids[k][1] for k in keys]) | {"pack": config_dict(config)},
+            "features": FEATURES, "pipeline": pipeline,
             "shard_size_bytes": limit,
         }
         errs = schema_errors(index, "shard-index")
         if errs:  # pragma: no cover - a bug, not bad input
             raise RuntimeError(f"index does not match its schema: {errs[:3]}")
+        (tmp / PIPELINE_NAME).write_text(pipeline_toml(pipeline))
         write_json(tmp / "index.json", index)
         replace_dir(tmp, out)  # out was claimed above: empty, missing or rigdata's shards
     finally:

@@ -21,7 +21,7 @@ The dual-pixel images are not warped: they are copied unchanged
 (``warp_right_dp.exr``), so a trainer can sample dual-pixel features at rectified
 pixels.
 
-Outputs in ``WORK/rectified/``: ``left.png right.png disp_left.exr disp_right.exr
+Outputs in ``WORK/rectify/``: ``left.png right.png disp_left.exr disp_right.exr
 conf_left.exr conf_right.exr warp_left.exr warp_right.exr warp_right_dp.exr
 dp_a.png dp_b.png rectification.json preview.png stage.json``.
 """
@@ -43,13 +43,14 @@ from rigdata.geometry.rectify import RectifiedPair, depth_to_rectified_disparity
 from rigdata.io.capture import Capture, load_capture
 from rigdata.io.images import read_exr, read_png, write_exr, write_png
 from rigdata.io.jsonio import read_json, write_json
+from rigdata.io.layout import WorkLayout
 from rigdata.stages.common import StageWriter, cached_record
 from rigdata.io.calibration import load_calibration
 
 __all__ = ["RectifyConfig", "RectifyResult", "run", "find_capture", "MAP_CONVENTIONS"]
 
 log = logging.getLogger(__name__)
-STAGE = "rectified"
+STAGE = "rectify"
 
 MAP_CONVENTIONS = {
     "warp": "W(x, y) = (X, Y) channels: the source pixel of rectified pixel (x, y); pixel centres at "
@@ -98,7 +99,7 @@ def find_capture(work: Path, capture: str | Path | None) -> Path:
     """The capture directory of WORK: ``capture`` if given, else the one SfM recorded."""
     if capture is not None:
         return Path(capture)
-    rec = work / "sfm" / "stage.json"
+    rec = WorkLayout(work).record("sfm")
     if not rec.is_file():
         raise InputError("no SfM result: run build-gt first", rec)
     cd = read_json(rec).get("stats", {}).get("capture_dir")
@@ -115,13 +116,11 @@ def _pair_views(cap: Capture) -> tuple:
     return tele, wide
 
 
-def _inputs(cap: Capture, work: Path, tele, wide) -> dict[str, Path]:
-    d = {"capture/capture.json": cap.manifest_path, "sfm/calibration.json": work / "sfm/calibration.json",
-         "mvs/cameras.json": work / "mvs/cameras.json"}
+def _inputs(cap: Capture, lay: WorkLayout, tele, wide) -> dict[str, Path]:
+    d = {"capture/capture.json": cap.manifest_path} | lay.keyed(lay.calibration, lay.mvs_cameras)
     for v in (tele, wide):
         d[f"capture/{v.image.relative_to(cap.root).as_posix()}"] = v.image
-        d[f"mvs/depth_{v.id}.exr"] = work / f"mvs/depth_{v.id}.exr"
-        d[f"confidence/conf_{v.id}.exr"] = work / f"confidence/conf_{v.id}.exr"
+        d |= lay.keyed(lay.depth(v.id), lay.conf(v.id))
     if wide.dual_pixel is not None:
         for p in (wide.dual_pixel.a, wide.dual_pixel.b):
             d[f"capture/{p.relative_to(cap.root).as_posix()}"] = p
@@ -146,27 +145,28 @@ def _coverage(xy: np.ndarray, cam: PinholeCamera) -> float:
 
 
 def run(config: RectifyConfig, work: str | Path, capture_dir: str | Path | None = None, force: bool = False) -> RectifyResult:
-    """Rectify the centre phone's tele/wide pair of WORK into ``WORK/rectified``."""
+    """Rectify the centre phone's tele/wide pair of WORK into ``WORK/rectify``."""
     work = Path(work)
+    lay = WorkLayout(work)
     cap = load_capture(find_capture(work, capture_dir))
     tele, wide = _pair_views(cap)
-    for need in ("sfm/calibration.json", "mvs/cameras.json"):
-        if not (work / need).is_file():
-            raise InputError("missing: run build-gt first", work / need)
-    calib = load_calibration(work / "sfm/calibration.json")
+    for need in (lay.calibration, lay.mvs_cameras):
+        if not need.is_file():
+            raise InputError("missing: run build-gt first", need)
+    calib = load_calibration(lay.calibration)
     for v in (tele, wide):
         if v.id not in calib:
             raise InputError(f"view {v.id} was not registered by SfM: cannot rectify the centre pair",
-                             work / "sfm/calibration.json")
-        for p in (work / f"mvs/depth_{v.id}.exr", work / f"confidence/conf_{v.id}.exr"):
+                             lay.calibration)
+        for p in (lay.depth(v.id), lay.conf(v.id)):
             if not p.is_file():
                 raise InputError(f"no depth/confidence for {v.id}: run build-gt first", p)
-    inputs = _inputs(cap, work, tele, wide)
+    inputs = _inputs(cap, lay, tele, wide)
     if not force and (rec := cached_record(work, STAGE, config, inputs)):
-        log.info("rectify: %s is up to date, skipping", work / STAGE)
-        return RectifyResult(work, work / STAGE, rec["stats"], True)
+        log.info("rectify: %s is up to date, skipping", lay.stage(STAGE))
+        return RectifyResult(work, lay.stage(STAGE), rec["stats"], True)
 
-    mvs_cams = {k: PinholeCamera.from_json(d) for k, d in read_json(work / "mvs/cameras.json").items()}
+    mvs_cams = {k: PinholeCamera.from_json(d) for k, d in read_json(lay.mvs_cameras).items()}
     (cam_l, pose_l), (cam_r, pose_r) = calib[tele.id], calib[wide.id]
     f_tele = 0.5 * (cam_l.fx + cam_l.fy)
     scale = config.focal_scale or mvs_cams[tele.id].width / cam_l.width
@@ -185,7 +185,7 @@ def run(config: RectifyConfig, work: str | Path, capture_dir: str | Path | None 
         if c < config.min_coverage:
             raise InputError(f"the {W}x{H} rectified crop is only {c:.1%} inside the {side} view "
                              f"(min_coverage {config.min_coverage:.0%}): use a smaller rectify.width/height "
-                             "or focal_scale", work / "sfm/calibration.json")
+                             "or focal_scale", lay.calibration)
 
     with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
         out: dict[str, np.ndarray] = {}
@@ -196,37 +196,37 @@ def run(config: RectifyConfig, work: str | Path, capture_dir: str | Path | None 
                 raise InputError(f"image is {rgb.shape[1]}x{rgb.shape[0]}, calibration says {cam.width}x{cam.height}",
                                  view.image)
             img = cv2.remap(rgb, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-            depth = read_exr(work / f"mvs/depth_{view.id}.exr")
-            conf = read_exr(work / f"confidence/conf_{view.id}.exr")
+            depth = read_exr(lay.depth(view.id))
+            conf = read_exr(lay.conf(view.id))
             xy_mvs = _to_grid(xy, cam, mvs_cams[view.id])
             d_s, idx = resample_depth(depth, xy_mvs, config.depth_edge_tol)
             c_s = np.where(idx[..., 0] >= 0, conf[np.clip(idx[..., 1], 0, None), np.clip(idx[..., 0], 0, None)], 0)
             disp = depth_to_rectified_disparity(d_s, xy, cam, pose, pair)
             c_s = np.where(disp > 0, c_s, 0).astype(np.float32)
-            write_png(w.dir / f"{side}.png", img)
-            write_exr(w.dir / f"disp_{side}.exr", disp)
-            write_exr(w.dir / f"conf_{side}.exr", c_s)
-            write_exr(w.dir / f"warp_{side}.exr", xy, ("X", "Y"))
+            write_png(w.out(lay.rectified(side)), img)
+            write_exr(w.out(lay.rectified(f"disp_{side}")), disp)
+            write_exr(w.out(lay.rectified(f"conf_{side}")), c_s)
+            write_exr(w.out(lay.rectified(f"warp_{side}")), xy, ("X", "Y"))
             out[f"img_{side}"], out[f"disp_{side}"], out[f"conf_{side}"] = img, disp, c_s
         dp_doc = None
         if wide.dual_pixel is not None:
             dp = wide.dual_pixel
             xy_dp = dp.from_image(maps["right"].astype(np.float64)).astype(np.float32)
-            write_exr(w.dir / "warp_right_dp.exr", xy_dp, ("X", "Y"))
-            shutil.copyfile(dp.a, w.dir / "dp_a.png")
-            shutil.copyfile(dp.b, w.dir / "dp_b.png")
-            dp_doc = {"view": wide.id, "a": "dp_a.png", "b": "dp_b.png", "width": dp.width, "height": dp.height,
+            write_exr(w.out(lay.rectified("warp_right_dp")), xy_dp, ("X", "Y"))
+            shutil.copyfile(dp.a, w.out(lay.rectified("dp_a")))
+            shutil.copyfile(dp.b, w.out(lay.rectified("dp_b")))
+            dp_doc = {"view": wide.id, "a": lay.rectified("dp_a").name, "b": lay.rectified("dp_b").name, "width": dp.width, "height": dp.height,
                       "split_axis": dp.split_axis, "to_image": {"scale": list(dp.scale), "offset": list(dp.offset)},
                       "coverage": _coverage(xy_dp, PinholeCamera(dp.width, dp.height, 1, 1, 0, 0))}
         else:
             w.skip(wide.id, "the right (wide) view has no dual-pixel pair: no warp_right_dp.exr")
         stats = _stats(pair, out, cov, tele.id, wide.id)
-        write_json(w.dir / "rectification.json", _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats))
-        write_png(w.dir / "preview.png", _preview(out, cap.capture_id, pair))
+        write_json(w.out(lay.rectified("doc")), _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats))
+        write_png(w.out(lay.preview(STAGE)), _preview(out, cap.capture_id, pair))
         rec = w.commit(stats)
     log.info("rectify: %dx%d, f %.1f px, baseline %.2f mm, disparity %.1f..%.1f px", W, H, pair.focal_px,
              1000 * pair.baseline_m, stats["disparity_px"][0], stats["disparity_px"][1])
-    return RectifyResult(work, work / STAGE, rec["stats"])
+    return RectifyResult(work, lay.stage(STAGE), rec["stats"])
 
 
 def _stats(pair: RectifiedPair, out: dict, cov: dict, left: str, right: str) -> dict:

@@ -47,16 +47,14 @@ from rigdata.io.calibration import calibration_doc, check_baselines, load_calibr
 from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import write_png
 from rigdata.io.jsonio import write_json
+from rigdata.io.layout import WorkLayout
 from rigdata.stages.common import StageWriter, cached_record
 from rigdata.viz.sfm import sfm_preview
 
-__all__ = ["FinalAdjustment", "SfmConfig", "SfmResult", "run", "capture_inputs", "load_calibration", "LOG_NAME",
-           "ATTEMPTS_NAME"]
+__all__ = ["FinalAdjustment", "SfmConfig", "SfmResult", "run"]
 
 log = logging.getLogger(__name__)
 STAGE = "sfm"
-LOG_NAME = "logs/sfm-colmap.log"  # COLMAP's log of the last SfM (kept when it failed)
-ATTEMPTS_NAME = "logs/sfm-attempts.json"  # each attempt's summary (kept when it failed)
 
 
 class FinalAdjustment(StrEnum):
@@ -160,25 +158,25 @@ def run(config: SfmConfig, capture_dir: str | Path, work: str | Path, calibratio
     """Solve (or import) the capture's calibration into ``WORK/sfm``."""
     cap = load_capture(capture_dir)
     work = Path(work)
+    lay = WorkLayout(work)
     inputs = capture_inputs(cap)
     if calibration is None and config.calibration_file:
         calibration = cap.root / config.calibration_file
         if not calibration.is_file():
             raise InputError(f"sfm.calibration_file = {config.calibration_file!r}: no such file in the capture", calibration)
-    cfg_key = {"sfm": config, "calibration": None if calibration is None else "given"}
     if calibration is not None:
         calib_views = load_calibration(calibration, cap, check_capture_id=not config.calibration_any_capture,
                                        min_baseline_m=config.min_baseline_m)  # validate before any work
         inputs["calibration"] = Path(calibration)
-    if not force and (rec := cached_record(work, STAGE, cfg_key, inputs)):
-        log.info("sfm: %s is up to date, skipping", work / STAGE)
-        return SfmResult(work, work / STAGE / "calibration.json", work / STAGE / "model", rec["stats"], reused=True)
+    if not force and (rec := cached_record(work, STAGE, config, inputs)):
+        log.info("sfm: %s is up to date, skipping", lay.stage(STAGE))
+        return SfmResult(work, lay.calibration, lay.sfm_model, rec["stats"], reused=True)
 
-    with StageWriter(work, STAGE, cfg_key, inputs, cap.capture_id) as w:
+    with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
         if calibration is not None:
             stats = {"source": "given calibration", "registered_views": len(cap.views), "views": len(cap.views),
                      "metric": True, "scale_source": "given calibration"}
-            colmap.write_model_from_calibration(cap, calib_views, w.dir / "model")
+            colmap.write_model_from_calibration(cap, calib_views, w.out(lay.sfm_model))
             views = calib_views
             source = "user"
         else:
@@ -187,15 +185,15 @@ def run(config: SfmConfig, capture_dir: str | Path, work: str | Path, calibratio
             usable = cap.usable()
             if len(usable.views) < 2:
                 raise StageError(f"SfM failed: fewer than 2 views have content (blank: {', '.join(cap.blank)})", cap.root)
-            views, stats = _solve(usable, config, w.dir, work)
+            views, stats = _solve(usable, config, w.out(lay.sfm_model), lay)
             source = "sfm"
-        write_json(w.dir / "calibration.json", calibration_doc(cap, views, source, stats))
-        write_png(w.dir / "preview.png", sfm_preview(cap, views, w.dir / "model"))
+        write_json(w.out(lay.calibration), calibration_doc(cap, views, source, stats))
+        write_png(w.out(lay.preview(STAGE)), sfm_preview(cap, views, w.out(lay.sfm_model)))
         rec = w.commit(stats | {"capture_dir": str(cap.root.resolve())})
     log.info("sfm: %d/%d views registered, mean reprojection error %s px, %s tracks",
              stats.get("registered_views"), stats.get("views"), _fmt(stats.get("mean_reprojection_error_px")),
              stats.get("num_tracks", "n/a"))
-    return SfmResult(work, work / STAGE / "calibration.json", work / STAGE / "model", rec["stats"])
+    return SfmResult(work, lay.calibration, lay.sfm_model, rec["stats"])
 
 
 def _fmt(x) -> str:
@@ -265,15 +263,15 @@ def _check(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str], use_rig: bo
     return problems, stats
 
 
-def _solve(cap: Capture, cfg: SfmConfig, out: Path, work: Path) -> tuple[dict[str, tuple[PinholeCamera, Pose]], dict]:
-    """Map, impose the rig, check; retry within ``cfg.max_seconds``. On failure COLMAP's log and
+def _solve(cap: Capture, cfg: SfmConfig, model_dir: Path, work: WorkLayout) -> tuple[dict[str, tuple[PinholeCamera, Pose]], dict]:
+    """Map, impose the rig, check; retry within ``cfg.max_seconds``; write the model to ``model_dir``. On failure COLMAP's log and
     every attempt's summary stay in ``WORK/logs/`` and :class:`StageError` is raised."""
     t0 = time.perf_counter()
     deadline = t0 + cfg.max_seconds
-    log_path, attempts_path = work / LOG_NAME, work / ATTEMPTS_NAME
+    log_path, attempts_path = work.sfm_log, work.sfm_attempts
     attempts_path.unlink(missing_ok=True)  # rigdata's own file, from an earlier failure
     clog = colmap.ColmapLog(log_path, verbose=True)
-    tmp = out / "colmap"
+    tmp = model_dir.with_name("colmap")  # scratch, inside the stage's temporary folder
     tmp.mkdir()
     use_rig = cfg.use_rig and colmap.has_rig_prior(cap)
     attempts: list[dict] = []
@@ -376,8 +374,8 @@ def _solve(cap: Capture, cfg: SfmConfig, out: Path, work: Path) -> tuple[dict[st
     )
     if not use_rig:
         log.warning("sfm: no prior cam_from_rig in the manifest (or sfm.use_rig = false): poses are NOT metric")
-    (out / "model").mkdir()
-    rec.write(str(out / "model"))
+    model_dir.mkdir()
+    rec.write(str(model_dir))
     shutil.rmtree(tmp)
     log_path.unlink(missing_ok=True)  # success: the evidence of earlier failures is stale
     return colmap.views_from_rec(rec, names), stats

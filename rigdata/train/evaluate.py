@@ -24,7 +24,7 @@ from rigdata.train.metrics import THRESHOLDS, weighted_affine_fit, weighted_metr
 from rigdata.train.model import Du2Net
 from rigdata.train.trainer import load_checkpoint
 
-__all__ = ["run", "format_table"]
+__all__ = ["run", "evaluate_model", "summary", "format_table"]
 
 log = logging.getLogger(__name__)
 METRICS = ["mae", "rmse"] + [f"bad_{d:g}" for d in THRESHOLDS]
@@ -39,43 +39,58 @@ def _mean(rows: list[dict]) -> dict:
 
 
 @torch.no_grad()
-def run(checkpoint: str | Path, shards: str | Path, split: str = "test", device: str = "cpu",
-        prediction_dir: str | Path | None = None, out_json: str | Path | None = None, progress: bool = True) -> dict:
+def evaluate_model(model: Du2Net, shards: str | Path, split: str = "test", prediction_dir: str | Path | None = None,
+                   progress: bool = True) -> tuple[dict[str, list[dict]], list[str]]:
+    """Per-sample metrics of ``model`` (put in eval mode, then back in the mode it was in) on a
+    split: ``({"all": [...], "all*": [...], "occ": [...], "occ*": [...]}, keys)``."""
     from tqdm import tqdm
 
+    per: dict[str, list[dict]] = {"all": [], "all*": [], "occ": [], "occ*": []}
+    keys: list[str] = []
+    pdir = Path(prediction_dir) if prediction_dir else None
+    if pdir:
+        pdir.mkdir(parents=True, exist_ok=True)
+    was_training = model.training
+    model.eval()
+    try:
+        for b in tqdm(loader(shards, split, 1, 0), desc=f"evaluate {model.variant}", unit="sample", disable=not progress):
+            o = model(b)
+            pred = o["ref"][0, 0].cpu().numpy()
+            gt, c, occ = (b[k][0, 0].numpy() for k in ("disp", "conf", "occ"))
+            a, bb = weighted_affine_fit(pred, gt, c)
+            fit = a + bb * pred
+            per["all"].append(weighted_metrics(pred, gt, c))
+            per["all*"].append(weighted_metrics(fit, gt, c))
+            per["occ"].append(weighted_metrics(pred, gt, occ))
+            ao, bo = weighted_affine_fit(pred, gt, occ) if occ.sum() > 0 else (0.0, 1.0)
+            per["occ*"].append(weighted_metrics(ao + bo * pred, gt, occ))
+            keys.append(b["key"][0])
+            if pdir:
+                _save_prediction(pdir, b["key"][0], pred, gt, c, b["right"][0].numpy())
+    finally:
+        model.train(was_training)
+    return per, keys
+
+
+def summary(per: dict[str, list[dict]]) -> dict:
+    """The mean over images of every metric, per weighting (``all``, ``all*``, ``occ``, ``occ*``)."""
+    return {k: _mean(v) for k, v in per.items()}
+
+
+def run(checkpoint: str | Path, shards: str | Path, split: str = "test", device: str = "cpu",
+        prediction_dir: str | Path | None = None, out_json: str | Path | None = None, progress: bool = True) -> dict:
     from rigdata.io import shards as shards_io
 
     ck = load_checkpoint(checkpoint, device)
     shards_io.check_shards(shards, split)
     model = Du2Net(ck["variant"]).to(device)
     model.load_state_dict(ck["model"])
-    model.eval()
-    need_dp = model.use_dp_volume or model.refine.use_dp
-    per = {"all": [], "all*": [], "occ": [], "occ*": []}
-    keys = []
-    pdir = Path(prediction_dir) if prediction_dir else None
-    if pdir:
-        pdir.mkdir(parents=True, exist_ok=True)
-    for b in tqdm(loader(shards, split, 1, 0), desc=f"evaluate {ck['variant']}", unit="sample", disable=not progress):
-        o = model(b["left"].to(device), b["right"].to(device), b["dp"].to(device) if need_dp else None,
-                  b["w_r"].to(device) if need_dp else None)
-        pred = o["ref"][0, 0].cpu().numpy()
-        gt, c, occ = (b[k][0, 0].numpy() for k in ("disp", "conf", "occ"))
-        a, bb = weighted_affine_fit(pred, gt, c)
-        fit = a + bb * pred
-        per["all"].append(weighted_metrics(pred, gt, c))
-        per["all*"].append(weighted_metrics(fit, gt, c))
-        per["occ"].append(weighted_metrics(pred, gt, occ))
-        ao, bo = weighted_affine_fit(pred, gt, occ) if occ.sum() > 0 else (0.0, 1.0)
-        per["occ*"].append(weighted_metrics(ao + bo * pred, gt, occ))
-        keys.append(b["key"][0])
-        if pdir:
-            _save_prediction(pdir, b["key"][0], pred, gt, c, b["right"][0].numpy())
+    per, keys = evaluate_model(model, shards, split, prediction_dir, progress)
     if not keys:
         raise InputError(f"no {split} samples to evaluate", Path(shards) / "index.json")
     res = {"checkpoint": str(checkpoint), "variant": ck["variant"], "step": ck["step"], "split": split,
            "samples": len(keys), "weighting": "per image, then the mean over images",
-           "metrics": {k: _mean(v) for k, v in per.items()},
+           "metrics": summary(per),
            "per_sample": {k: {p: per[p][i] for p in per} for i, k in enumerate(keys)}}
     if out_json:
         Path(out_json).parent.mkdir(parents=True, exist_ok=True)

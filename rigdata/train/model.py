@@ -261,8 +261,25 @@ class Du2Net(nn.Module):
         self.fusion = Fusion(2 if self.use_dp_volume else 1)
         self.refine = Refinement(use_dp=self.variant == Variant.DU2NET)
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor, dp: torch.Tensor | None = None,
-                w_r: torch.Tensor | None = None) -> dict:
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """The batch entries this model reads: ``left``, ``right`` (B, 3, H, W) and, when a
+        dual-pixel branch is used, ``dp`` (B, 2, h, w) and ``w_r`` (B, H, W, 2)."""
+        return ("left", "right") + (("dp", "w_r") if self.use_dp_volume or self.refine.use_dp else ())
+
+    def forward(self, batch: dict) -> dict:
+        """The prediction for a batch dict (as :mod:`rigdata.train.data` gives it): the model takes
+        the entries it declares in :attr:`inputs` and moves them to its own device; callers need
+        not know which."""
+        missing = [k for k in self.inputs if batch.get(k) is None]
+        if missing:
+            raise ValueError(f"the batch lacks {missing}: a {self.variant} model reads {list(self.inputs)}")
+        dev = self.z.device
+        x = {k: batch[k].to(dev, non_blocking=True) for k in self.inputs}
+        return self._forward(x["left"], x["right"], x.get("dp"), x.get("w_r"))
+
+    def _forward(self, left: torch.Tensor, right: torch.Tensor, dp: torch.Tensor | None,
+                 w_r: torch.Tensor | None) -> dict:
         B, _, H, W = right.shape
         if H % self.stride or W % self.stride:
             raise ValueError(f"image size {W}x{H} must be a multiple of {self.stride}")

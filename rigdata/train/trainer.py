@@ -3,10 +3,13 @@
 RUN/ holds ``config.json`` (the resolved configuration and the shard index's digest),
 ``checkpoint.pt`` (the latest: model, optimiser, step, samples consumed; written to a
 temporary file and renamed), ``log.jsonl`` (one line per logged step: every loss term,
-the learning rate, steps/s) and ``loss.png`` (the curve) at the end.
+the learning rate, the gradient norm before clipping, steps/s), ``eval.jsonl`` (with
+``eval_every``: the test split's metrics, as ``rigdata evaluate`` computes them, every N steps)
+and ``loss.png`` (the curve) at the end.
 
 Optimisation as the paper: Adam, lr 3e-5, dropped to 3e-6 at 75 % of the steps
-(``lr_drop_at``), batch 1. The learning rate is a function of the step, so a resumed
+(``lr_drop_at``), batch 1. Gradients are clipped to a total L2 norm of ``grad_clip_norm``
+(0 = no clipping; the paper does not say). The learning rate is a function of the step, so a resumed
 run follows the same schedule; the data stream skips what was consumed (see
 :mod:`rigdata.train.data`), so ``--resume`` continues exactly where a run stopped.
 """
@@ -32,6 +35,7 @@ from rigdata.train.model import Du2Net, Variant
 __all__ = ["TrainConfig", "TrainResult", "run", "load_checkpoint", "save_checkpoint"]
 
 log = logging.getLogger(__name__)
+GRAD_CLIP_NORM = 10.0  # default max total gradient norm (see the module docstring)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -51,6 +55,16 @@ class TrainConfig:
     huber_delta: float = 1.0
     lambdas: dict = field(default_factory=lambda: {"dp": 1.0, "dc": 10.0, "unref": 1.0, "ref": 1.0})
     split: str = "train"
+    grad_clip_norm: float = GRAD_CLIP_NORM
+    eval_every: int = 0  # steps between evaluations on eval_split; 0 = never
+    eval_split: str = "test"
+
+    def __post_init__(self) -> None:
+        from rigdata.config import check_range
+
+        check_range("train", self, positive=("steps", "lr", "batch_size", "log_every", "checkpoint_every"),
+                    non_negative=("grad_clip_norm", "eval_every", "workers"),
+                    at_least={"lr_drop_at": 0}, at_most={"lr_drop_at": 1})
 
 
 @dataclass
@@ -124,6 +138,8 @@ def run(cfg: TrainConfig, shards: str | Path, out: str | Path, resume: bool = Fa
     shards_io.check_shards(shards, cfg.split)  # checksums before any step
     dev = _device(cfg.device)
     torch.manual_seed(cfg.seed)
+    if cfg.eval_every:
+        shards_io.check_shards(shards, cfg.eval_split)  # and a split to evaluate on, before any step
     model = Du2Net(cfg.variant).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, consumed = 0, 0
@@ -157,16 +173,16 @@ def run(cfg: TrainConfig, shards: str | Path, out: str | Path, resume: bool = Fa
             lr = lr_at(cfg, step)
             for g in opt.param_groups:
                 g["lr"] = lr
-            need_dp = model.use_dp_volume or model.refine.use_dp
-            o = model(batch["left"].to(dev), batch["right"].to(dev),
-                      batch["dp"].to(dev) if need_dp else None, batch["w_r"].to(dev) if need_dp else None)
+            o = model(batch)
             loss, parts = total_loss(o, batch["disp"].to(dev), batch["conf"].to(dev), cfg.lambdas, cfg.huber_delta)
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            # the total norm before clipping is logged; inf disables clipping but still measures it
+            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm or float("inf"))
             opt.step()
             step += 1
             consumed += len(batch["key"])
-            parts = {"step": step, **parts, "lr": lr}
+            parts = {"step": step, **parts, "lr": lr, "grad_norm": float(gnorm)}
             losses.append(parts)
             if step % cfg.log_every == 0 or step == end:
                 now = time.perf_counter()
@@ -179,11 +195,27 @@ def run(cfg: TrainConfig, shards: str | Path, out: str | Path, resume: bool = Fa
             bar.update()
             if step % cfg.checkpoint_every == 0 or step == end:
                 save_checkpoint(ck_path, model, opt, step, consumed, cfg)
+            if cfg.eval_every and (step % cfg.eval_every == 0 or step == end):
+                _evaluate(model, shards, cfg.eval_split, step, out)
     finally:
         bar.close()
         logf.close()
     _plot(out)
     return TrainResult(out, step, losses, time.perf_counter() - t0)
+
+
+def _evaluate(model: Du2Net, shards: Path, split: str, step: int, out: Path) -> dict:
+    """Evaluate during training (``eval_every``): one line of ``eval.jsonl`` and a log line."""
+    from rigdata.train.evaluate import evaluate_model, summary
+
+    per, keys = evaluate_model(model, shards, split, progress=False)
+    row = {"step": step, "split": split, "samples": len(keys), "metrics": summary(per)}
+    with open(out / "eval.jsonl", "a") as f:
+        f.write(json.dumps(row) + "\n")
+    m = row["metrics"]["all"]
+    log.info("train: step %d, %s split (%d samples): MAE %.3f px, RMSE %.3f px, bad-2 %.1f %%", step, split,
+             len(keys), m["mae"], m["rmse"], 100 * m["bad_2"])
+    return row
 
 
 def _plot(out: Path) -> None:

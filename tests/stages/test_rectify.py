@@ -16,6 +16,7 @@ from rigdata.errors import InputError
 from rigdata.io.capture import load_capture
 from rigdata.io.images import read_exr, read_png
 from rigdata.io.jsonio import read_json, schema_errors
+from rigdata.io.layout import WorkLayout
 from rigdata.stages import audit, build_gt, occlusion, rectify
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -34,7 +35,7 @@ def rectified(tmp_path_factory, small_capture):
 
 def test_outputs(rectified):
     cap, work, r, o = rectified
-    rd = work / "rectified"
+    rd = WorkLayout(work).stage("rectify")
     doc = read_json(rd / "rectification.json")
     W, H = doc["width"], doc["height"]
     for name in ("left.png", "right.png"):
@@ -49,7 +50,7 @@ def test_outputs(rectified):
         assert occ.shape == (H, W) and 0 <= occ.min() and occ.max() <= 1
         # C_occ is a product of confidences: never above the pixel's own
         assert np.all(occ <= read_exr(rd / f"conf_{s}.exr") + 1e-6)
-    for stage in ("rectified", "occlusion"):
+    for stage in ("rectify", "occlusion"):
         rec = read_json(work / stage / "stage.json")
         assert schema_errors(rec, "stage-record") == []
         assert (work / stage / "preview.png").is_file()
@@ -61,7 +62,7 @@ def test_outputs(rectified):
 
 def test_dual_pixels_are_not_warped_and_wr_is_given_in_their_grid(rectified):
     cap, work, _, _ = rectified
-    rd = work / "rectified"
+    rd = WorkLayout(work).stage("rectify")
     wide = load_capture(cap).phone_view("p2", "wide")
     assert (rd / "dp_a.png").read_bytes() == wide.dual_pixel.a.read_bytes()
     assert (rd / "dp_b.png").read_bytes() == wide.dual_pixel.b.read_bytes()
@@ -87,13 +88,13 @@ def test_true_disparity_gives_precise_occlusion(rectified):
     from rigdata.geometry.rectify import resample_depth
 
     cap, work, _, _ = rectified
-    doc = read_json(work / "rectified/rectification.json")
+    doc = read_json(WorkLayout(work).rectified("doc"))
     truth = audit._calib_views(read_json(cap / "truth/calibration.json"))
     W = doc["width"]
     d, t = {}, {}
     for side, other in (("right", "left"), ("left", "right")):
         s, o = doc[side], doc[other]
-        xy = read_exr(work / f"rectified/warp_{side}.exr")
+        xy = read_exr(WorkLayout(work).rectified(f"warp_{side}"))
         z, _ = resample_depth(read_exr(cap / f"truth/depth/{s['view']}.exr"), xy)
         p, vis, _ = audit._truth_correspondence(xy, z, *truth[s["view"]], *truth[o["view"]],
                                                 read_exr(cap / f"truth/depth/{o['view']}.exr"),

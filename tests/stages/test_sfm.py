@@ -15,6 +15,7 @@ from rigdata.errors import InputError, StageError
 from rigdata.geometry.camera import Pose, quat_to_rotmat
 from rigdata.io.images import read_png, write_png
 from rigdata.io.jsonio import read_json, schema_errors
+from rigdata.io.layout import WorkLayout
 from rigdata.sim import simulate as sim
 from rigdata.stages import audit, sfm
 
@@ -111,11 +112,11 @@ def test_shuffled_manifest_fails_naming_views(sfm_capture, tmp_path):
     assert any(v in msg for v in ("p0_wide", "p4_tele", "p1_wide", "p3_tele", "degenerate")), msg
     assert not (tmp_path / "w/sfm").exists()
     # the evidence stays in the work folder, outside the (never committed) stage folder
-    log_text = (tmp_path / "w" / sfm.LOG_NAME).read_text()
+    log_text = WorkLayout(tmp_path / "w").sfm_log.read_text()
     assert "attempt 1" in log_text and len(log_text.splitlines()) > 10  # COLMAP's own lines too
-    summary = read_json(tmp_path / "w" / sfm.ATTEMPTS_NAME)
+    summary = read_json(WorkLayout(tmp_path / "w").sfm_attempts)
     assert summary["capture_id"] and len(summary["attempts"]) >= 1 and all("result" in a for a in summary["attempts"])
-    assert str(tmp_path / "w" / sfm.LOG_NAME) in msg
+    assert str(WorkLayout(tmp_path / "w").sfm_log) in msg
 
 
 def test_sfm_gives_up_within_its_time_budget(sfm_capture, tmp_path):
@@ -127,19 +128,19 @@ def test_sfm_gives_up_within_its_time_budget(sfm_capture, tmp_path):
     with pytest.raises(StageError, match="max_seconds"):
         sfm.run(sfm.SfmConfig(max_seconds=1.0, attempts=8), cap, tmp_path / "w")
     assert time.perf_counter() - t0 < 60
-    assert "not started" in (tmp_path / "w" / sfm.LOG_NAME).read_text() or \
-        "max_seconds" in json.dumps(read_json(tmp_path / "w" / sfm.ATTEMPTS_NAME))
+    assert "not started" in WorkLayout(tmp_path / "w").sfm_log.read_text() or \
+        "max_seconds" in json.dumps(read_json(WorkLayout(tmp_path / "w").sfm_attempts))
 
 
 def test_sfm_success_removes_stale_failure_evidence(sfm_capture, tmp_path):
     cap, res = sfm_capture
     w = tmp_path / "w"
     (w / "logs").mkdir(parents=True)
-    (w / sfm.LOG_NAME).write_text("old failure")
-    (w / sfm.ATTEMPTS_NAME).write_text("{}")
+    WorkLayout(w).sfm_log.write_text("old failure")
+    WorkLayout(w).sfm_attempts.write_text("{}")
     shutil.copytree(res.work / "sfm", w / "sfm")
     sfm.run(sfm.SfmConfig(), cap, w, force=True)
-    assert not (w / sfm.LOG_NAME).exists() and not (w / sfm.ATTEMPTS_NAME).exists()
+    assert not WorkLayout(w).sfm_log.exists() and not WorkLayout(w).sfm_attempts.exists()
 
 
 def _rot(axis, deg):

@@ -31,3 +31,23 @@ def test_weighted_affine_fit_recovers_an_affine_map():
     w[:50] = 0
     a, b = weighted_affine_fit(raw, gt_noisy, w)
     assert np.isclose(a, 12.0) and np.isclose(b, 3.0)
+
+
+def test_affine_fit_minimises_the_c_squared_weighted_error_not_the_mae():
+    """What the fit guarantees: its C^2-weighted squared error is at most that of any other affine
+    map (the identity included). Its C-weighted MAE can be higher than the plain one: the test
+    keeps a case where it is, so that nobody asserts the opposite again."""
+    rng = np.random.default_rng(5)
+    worse_mae = 0
+    for _ in range(200):
+        n = 50
+        gt = rng.uniform(0, 30, n)
+        pred = gt + rng.standard_t(1.5, n)  # heavy-tailed errors: the L2 fit chases outliers
+        w = rng.uniform(0, 1, n)
+        a, b = weighted_affine_fit(pred, gt, w)
+        sq = lambda p: float(np.sum(w**2 * (p - gt) ** 2))  # noqa: E731
+        assert sq(a + b * pred) <= sq(pred) * (1 + 1e-12)
+        for da, db in rng.normal(0, 0.1, (5, 2)):
+            assert sq(a + b * pred) <= sq((a + da) + (b + db) * pred) * (1 + 1e-12)
+        worse_mae += weighted_metrics(a + b * pred, gt, w)["mae"] > weighted_metrics(pred, gt, w)["mae"]
+    assert worse_mae > 0

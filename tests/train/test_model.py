@@ -78,7 +78,7 @@ def test_variants_shapes_and_gradients(variant):
     left, right = torch.rand(1, 3, 32, 48), torch.rand(1, 3, 32, 48)
     dp = torch.rand(1, 2, 20, 28)
     w_r = _grid(1, 32, 48).float() * 0.55
-    o = m(left, right, dp, w_r)
+    o = m({"left": left, "right": right, "dp": dp, "w_r": w_r})
     for k in ("dc", "unref", "ref"):
         assert o[k].shape == (1, 1, 32, 48)
     assert (o["dp_fit"] is None) == (variant == "dc-only")
@@ -89,4 +89,11 @@ def test_variants_shapes_and_gradients(variant):
     if variant != "dc-only":
         assert any(n.startswith("dp_cost") for n in grads)  # and the fused volume
     with pytest.raises(ValueError):
-        m(torch.rand(1, 3, 30, 48), torch.rand(1, 3, 30, 48), dp, w_r)
+        m({"left": torch.rand(1, 3, 30, 48), "right": torch.rand(1, 3, 30, 48), "dp": dp, "w_r": w_r})
+    # the model takes what it declares, and says what is missing
+    assert m.inputs[:2] == ("left", "right") and (("dp" in m.inputs) == (variant != "dc-only"))
+    if variant != "dc-only":
+        with pytest.raises(ValueError, match="dp"):
+            m({"left": left, "right": right})
+    else:
+        assert m({"left": left, "right": right})["ref"].shape == (1, 1, 32, 48)
