@@ -37,20 +37,26 @@ __all__ = ["bench_mvs", "bench_run", "bench_pack", "bench_sfm", "main"]
 log = logging.getLogger(__name__)
 
 
-def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), exact_slices: int = 3,
-              margin: float = 0.05, build_gt: bool = True, planes: int = 256) -> dict:
+def bench_mvs(
+    capture: Path | None = None,
+    crop: tuple[int, int] = (320, 240),
+    exact_slices: int = 3,
+    margin: float = 0.05,
+    build_gt: bool = True,
+    planes: int = 256,
+) -> dict:
     import cv2
 
     from rigdata import config
     from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral
     from rigdata.geometry.planesweep import inverse_depth_planes, plane_homography
+    from rigdata.io.calibration import load_calibration
     from rigdata.io.capture import load_capture
     from rigdata.io.images import read_png
     from rigdata.sim import simulate as sim
     from rigdata.stages import build_gt as bgt
     from rigdata.stages import mvs
     from rigdata.stages.mvs import _accumulate, _finish
-    from rigdata.io.calibration import load_calibration
 
     tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-"))
     if capture is None:
@@ -58,10 +64,16 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
         capture = sim.run(tmp / "caps", count=1, seed=0, preset="paper", progress=False)[0]
     cap = load_capture(capture)
     calib = load_calibration(TruthLayout.of_capture(capture).calibration, cap)
-    cfg = config.build(Path(__file__).resolve().parents[1] / "pipelines" / "du2net.toml", [f"mvs.num_planes={planes}"])["mvs"]
+    cfg = config.build(
+        Path(__file__).resolve().parents[1] / "pipelines" / "du2net.toml",
+        [f"mvs.num_planes={planes}"],
+    )["mvs"]
     cams = mvs.mvs_cameras(cap, calib, cfg)
     ref_id = f"{cap.center_phone}_wide"
-    gray = {v.id: mvs.prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)) for v in cap.views}
+    gray = {
+        v.id: mvs.prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height))
+        for v in cap.views
+    }
     ref, rc, rp = gray[ref_id], cams[ref_id], calib[ref_id][1]
     H, W = ref.shape
     cw, ch = crop
@@ -70,7 +82,9 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
     t0 = time.perf_counter()
     grid_full = BilateralGrid(guide, cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample)
     t_setup = time.perf_counter() - t0
-    grid_crop = BilateralGrid(guide[y0 : y0 + ch, x0 : x0 + cw], cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample)
+    grid_crop = BilateralGrid(
+        guide[y0 : y0 + ch, x0 : x0 + cw], cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample
+    )
     srcs = [(gray[s], cams[s], calib[s][1] @ rp.inverse()) for s in gray if s != ref_id]
     acc = np.zeros((H, W), np.float32)
     cnt = np.zeros((H, W), np.int32)
@@ -84,9 +98,18 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
         t0 = time.perf_counter()
         for img, cam, rel in srcs:
             Hm = plane_homography(rc, cam, rel, float(d))
-            w = cv2.warpPerspective(img, Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0)
+            w = cv2.warpPerspective(
+                img, Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0
+            )
             _accumulate(ref, w, acc, cnt)
-        _finish(acc, cnt, np.float32(cfg.invalid_cost), cost, seen, max(1, min(cfg.min_views, len(srcs))))
+        _finish(
+            acc,
+            cnt,
+            np.float32(cfg.invalid_cost),
+            cost,
+            seen,
+            max(1, min(cfg.min_views, len(srcs))),
+        )
         t_cost += time.perf_counter() - t0
         t0 = time.perf_counter()
         grid_full.filter(cost)
@@ -98,7 +121,9 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
             exact_done += 1
         c = np.ascontiguousarray(cost[y0 : y0 + ch, x0 : x0 + cw])
         t0 = time.perf_counter()
-        vol_exact[k] = exact_joint_bilateral(c, guide[y0 : y0 + ch, x0 : x0 + cw], cfg.sigma_spatial, cfg.sigma_range)
+        vol_exact[k] = exact_joint_bilateral(
+            c, guide[y0 : y0 + ch, x0 : x0 + cw], cfg.sigma_spatial, cfg.sigma_range
+        )
         t_exact_crop += time.perf_counter() - t0
         vol_fast[k] = grid_crop.filter(c)
     best_e = vol_exact.argmin(0)
@@ -113,8 +138,15 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
     exact_per_slice = t_exact_full / max(1, exact_done)
     out = {
         "capture": str(capture),
-        "settings": {"size": [W, H], "planes": planes, "neighbours": len(srcs), "sigma_spatial": cfg.sigma_spatial,
-                     "sigma_range": cfg.sigma_range, "crop": [cw, ch], "margin": margin},
+        "settings": {
+            "size": [W, H],
+            "planes": planes,
+            "neighbours": len(srcs),
+            "sigma_spatial": cfg.sigma_spatial,
+            "sigma_range": cfg.sigma_range,
+            "crop": [cw, ch],
+            "margin": margin,
+        },
         "fast_seconds_per_slice": round(fast_per_slice, 5),
         "exact_seconds_per_slice": round(exact_per_slice, 4),
         "speed_ratio": round(exact_per_slice / fast_per_slice, 1),
@@ -135,10 +167,18 @@ def bench_mvs(capture: Path | None = None, crop: tuple[int, int] = (320, 240), e
         try:
             r = bgt.run(cfgs, capture, tmp / "work", progress=False)
             out["build_gt_calibration"] = "sfm"
-        except RigdataError as e:  # SfM can fail on a hard capture: time the rest with the truth calibration
+        except (
+            RigdataError
+        ) as e:  # SfM can fail on a hard capture: time the rest with the truth calibration
             out["build_gt_sfm_error"] = str(e)[:300]
             t0 = time.perf_counter()
-            r = bgt.run(cfgs, capture, tmp / "work2", calibration=TruthLayout.of_capture(capture).calibration, progress=False)
+            r = bgt.run(
+                cfgs,
+                capture,
+                tmp / "work2",
+                calibration=TruthLayout.of_capture(capture).calibration,
+                progress=False,
+            )
             out["build_gt_calibration"] = "truth (SfM failed)"
         out["build_gt_seconds"] = round(time.perf_counter() - t0, 1)
         out["build_gt_stage_seconds"] = {k: round(v, 1) for k, v in r.seconds.items()}
@@ -168,18 +208,34 @@ def bench_run(count: int = 4, preset: str = "small", repeat: int = 1) -> dict:
         shutil.copy(TruthLayout.of_capture(c).calibration, c / "calibration.json")
     times: dict[str, list[float]] = {}
     for rep in range(repeat):
-        for label, workers, nt in (("w1_t1", 1, 1), ("w2_t1", 2, 1), ("w1_default", 1, 0), ("w2_default", 2, 0)):
+        for label, workers, nt in (
+            ("w1_t1", 1, 1),
+            ("w2_t1", 2, 1),
+            ("w1_default", 1, 0),
+            ("w2_default", 2, 0),
+        ):
             out = tmp / f"out-{label}-{rep}"
             t0 = time.perf_counter()
-            r = runner.run(SCALING_PIPELINE, [tmp / "caps"], out, workers=workers, native_threads=nt, progress=False)
+            r = runner.run(
+                SCALING_PIPELINE,
+                [tmp / "caps"],
+                out,
+                workers=workers,
+                native_threads=nt,
+                progress=False,
+            )
             times.setdefault(label, []).append(time.perf_counter() - t0)
             if r.failed:
-                raise RuntimeError(f"bench run: {r.failed[0].capture_id} failed: {r.failed[0].reason}")
+                raise RuntimeError(
+                    f"bench run: {r.failed[0].capture_id} failed: {r.failed[0].reason}"
+                )
             shutil.rmtree(out, ignore_errors=True)
     med = {k: float(np.median(v)) for k, v in times.items()}
     shutil.rmtree(tmp, ignore_errors=True)
     return {
-        "captures": count, "preset": preset, "repeat": repeat,
+        "captures": count,
+        "preset": preset,
+        "repeat": repeat,
         "seconds": {k: round(v, 2) for k, v in med.items()},
         "scaling_one_thread_per_worker": round(med["w1_t1"] / med["w2_t1"], 3),
         "scaling_default_threads": round(med["w1_default"] / med["w2_default"], 3),
@@ -212,12 +268,24 @@ def bench_pack(work: Path, copies: int = 24, repeat: int = 3) -> dict:
         shutil.rmtree(tmp / f"shards{r}")
     shutil.rmtree(tmp, ignore_errors=True)
     med = float(np.median(secs))
-    return {"samples": copies, "shard_bytes": nbytes, "seconds_median": round(med, 3),
-            "seconds": [round(s, 3) for s in secs], "throughput_MB_per_s": round(nbytes / 1e6 / med, 1)}
+    return {
+        "samples": copies,
+        "shard_bytes": nbytes,
+        "seconds_median": round(med, 3),
+        "seconds": [round(s, 3) for s in secs],
+        "throughput_MB_per_s": round(nbytes / 1e6 / med, 1),
+    }
 
 
-def bench_train(width: int = 560, height: int = 448, dp_width: int = 1250, dp_height: int = 1000,
-                device: str = "cpu", steps: int = 5, variant: str = "du2net") -> dict:
+def bench_train(
+    width: int = 560,
+    height: int = 448,
+    dp_width: int = 1250,
+    dp_height: int = 1000,
+    device: str = "cpu",
+    steps: int = 5,
+    variant: str = "du2net",
+) -> dict:
     """One Du2Net training step (forward, backward, Adam) at ``width x height``, batch 1, with
     dual-pixel images of ``dp_width x dp_height``; median over ``steps`` after one warm-up."""
     import torch
@@ -229,12 +297,20 @@ def bench_train(width: int = 560, height: int = 448, dp_width: int = 1250, dp_he
     torch.manual_seed(0)
     m = Du2Net(variant).to(dev)
     opt = torch.optim.Adam(m.parameters(), lr=3e-5)
-    left, right = torch.rand(1, 3, height, width, device=dev), torch.rand(1, 3, height, width, device=dev)
+    left, right = (
+        torch.rand(1, 3, height, width, device=dev),
+        torch.rand(1, 3, height, width, device=dev),
+    )
     dp = torch.rand(1, 2, dp_height, dp_width, device=dev)
-    ys, xs = torch.meshgrid(torch.arange(height, device=dev, dtype=torch.float32),
-                            torch.arange(width, device=dev, dtype=torch.float32), indexing="ij")
+    ys, xs = torch.meshgrid(
+        torch.arange(height, device=dev, dtype=torch.float32),
+        torch.arange(width, device=dev, dtype=torch.float32),
+        indexing="ij",
+    )
     s = 0.7  # rectified px -> DP px, about the paper preset's
-    w_r = torch.stack([(xs - width / 2) * s + dp_width / 2, (ys - height / 2) * s + dp_height / 2], -1)[None]
+    w_r = torch.stack(
+        [(xs - width / 2) * s + dp_width / 2, (ys - height / 2) * s + dp_height / 2], -1
+    )[None]
     gt = torch.rand(1, 1, height, width, device=dev) * 64
     conf = torch.ones_like(gt)
     lam = {"dp": 1.0, "dc": 10.0, "unref": 1.0, "ref": 1.0}
@@ -252,13 +328,24 @@ def bench_train(width: int = 560, height: int = 448, dp_width: int = 1250, dp_he
             torch.cuda.synchronize()
         if i:
             times.append(time.perf_counter() - t0)
-    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
-    return {"variant": variant, "size": [width, height], "dp_size": [dp_width, dp_height], "device": name,
-            "step_ms_median": round(1000 * float(np.median(times)), 1), "step_ms": [round(1000 * t, 1) for t in times]}
+    name = (
+        torch.cuda.get_device_name(dev)
+        if dev.type == "cuda"
+        else f"cpu ({torch.get_num_threads()} threads)"
+    )
+    return {
+        "variant": variant,
+        "size": [width, height],
+        "dp_size": [dp_width, dp_height],
+        "device": name,
+        "step_ms_median": round(1000 * float(np.median(times)), 1),
+        "step_ms": [round(1000 * t, 1) for t in times],
+    }
 
 
-def bench_sfm(captures: list[Path], pipeline: Path | None = None, overrides: tuple[str, ...] = (),
-              echo=print) -> dict:
+def bench_sfm(
+    captures: list[Path], pipeline: Path | None = None, overrides: tuple[str, ...] = (), echo=print
+) -> dict:
     """SfM success, attempts, time and accuracy on simulated ``captures`` (each with ``truth/``),
     one after another, each into a fresh work folder. Accuracy is the audit's (relative to the
     centre wide camera, maximum over the views); targets: 0.1 deg, 2 mm, 0.5 %."""
@@ -267,14 +354,16 @@ def bench_sfm(captures: list[Path], pipeline: Path | None = None, overrides: tup
     from rigdata import config
     from rigdata.errors import RigdataError
     from rigdata.io.jsonio import read_json
-    from rigdata.stages import audit
     from rigdata.io.layout import WorkLayout
+    from rigdata.stages import audit
     from rigdata.stages import sfm as sfm_stage
 
     cfg = config.build(pipeline, overrides)["sfm"]
     rows = []
-    echo(f"{'capture':28s} {'ok':>3s} {'att':>3s} {'first':>5s} {'seconds':>7s} {'rot deg':>8s} {'centre mm':>9s} "
-         f"{'focal %':>7s} {'tracks':>6s}  reason")
+    echo(
+        f"{'capture':28s} {'ok':>3s} {'att':>3s} {'first':>5s} {'seconds':>7s} {'rot deg':>8s} {'centre mm':>9s} "
+        f"{'focal %':>7s} {'tracks':>6s}  reason"
+    )
     for cap in captures:
         tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-sfm-"))
         t0 = time.perf_counter()
@@ -283,36 +372,66 @@ def bench_sfm(captures: list[Path], pipeline: Path | None = None, overrides: tup
             res = sfm_stage.run(cfg, cap, tmp / "w")
             row["seconds"] = round(time.perf_counter() - t0, 1)
             st = res.stats
-            s = audit.sfm_errors(read_json(res.calibration), read_json(TruthLayout.of_capture(cap).calibration),
-                                 audit_ref(cap))["summary"]
-            row |= {"ok": True, "attempts": st.get("num_attempts"), "first_attempt": st.get("num_attempts") == 1,
-                    "tracks": st.get("num_tracks"), "rotation_deg": s["max_rotation_deg"],
-                    "centre_mm": s["max_centre_mm"], "focal_pct": s["max_abs_focal_pct"], "reason": ""}
-            row["within_targets"] = s["max_rotation_deg"] <= 0.1 and s["max_centre_mm"] <= 2 and s["max_abs_focal_pct"] <= 0.5
+            s = audit.sfm_errors(
+                read_json(res.calibration),
+                read_json(TruthLayout.of_capture(cap).calibration),
+                audit_ref(cap),
+            )["summary"]
+            row |= {
+                "ok": True,
+                "attempts": st.get("num_attempts"),
+                "first_attempt": st.get("num_attempts") == 1,
+                "tracks": st.get("num_tracks"),
+                "rotation_deg": s["max_rotation_deg"],
+                "centre_mm": s["max_centre_mm"],
+                "focal_pct": s["max_abs_focal_pct"],
+                "reason": "",
+            }
+            row["within_targets"] = (
+                s["max_rotation_deg"] <= 0.1
+                and s["max_centre_mm"] <= 2
+                and s["max_abs_focal_pct"] <= 0.5
+            )
         except RigdataError as e:
             row["seconds"] = round(time.perf_counter() - t0, 1)
             summary = WorkLayout(tmp / "w").sfm_attempts
             att = read_json(summary)["attempts"] if summary.is_file() else []
-            row |= {"ok": False, "attempts": len(att), "first_attempt": False, "reason": str(e).splitlines()[0][:200],
-                    "attempt_results": [a.get("result", "")[:200] for a in att]}
+            row |= {
+                "ok": False,
+                "attempts": len(att),
+                "first_attempt": False,
+                "reason": str(e).splitlines()[0][:200],
+                "attempt_results": [a.get("result", "")[:200] for a in att],
+            }
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         rows.append(row)
-        f = lambda k, fmt: format(row[k], fmt) if row.get(k) is not None else "-"  # noqa: E731
-        echo(f"{row['capture']:28s} {'yes' if row['ok'] else 'NO':>3s} {row['attempts'] or 0:>3d} "
-             f"{'yes' if row['first_attempt'] else 'no':>5s} {row['seconds']:>7.1f} {f('rotation_deg', '8.4f'):>8s} "
-             f"{f('centre_mm', '9.3f'):>9s} {f('focal_pct', '7.3f'):>7s} {f('tracks', '6d'):>6s}  {row['reason']}")
+        f = lambda k, fmt, row=row: format(row[k], fmt) if row.get(k) is not None else "-"
+        echo(
+            f"{row['capture']:28s} {'yes' if row['ok'] else 'NO':>3s} {row['attempts'] or 0:>3d} "
+            f"{'yes' if row['first_attempt'] else 'no':>5s} {row['seconds']:>7.1f} {f('rotation_deg', '8.4f'):>8s} "
+            f"{f('centre_mm', '9.3f'):>9s} {f('focal_pct', '7.3f'):>7s} {f('tracks', '6d'):>6s}  {row['reason']}"
+        )
     ok = [r for r in rows if r["ok"]]
     secs = sorted(r["seconds"] for r in rows)
-    res = {"captures": len(rows), "solved": len(ok), "first_attempt": sum(r["first_attempt"] for r in rows),
-           "within_targets": sum(bool(r.get("within_targets")) for r in ok),
-           "median_seconds": float(np.median(secs)) if secs else None, "max_seconds": max(secs) if secs else None,
-           "max_rotation_deg": max((r["rotation_deg"] for r in ok), default=None),
-           "max_centre_mm": max((r["centre_mm"] for r in ok), default=None),
-           "max_focal_pct": max((r["focal_pct"] for r in ok), default=None),
-           "pipeline": str(pipeline) if pipeline else None, "overrides": list(overrides), "rows": rows}
-    echo(f"solved {res['solved']}/{res['captures']}, first attempt {res['first_attempt']}, within the paper targets "
-         f"{res['within_targets']}, median {res['median_seconds']} s, max {res['max_seconds']} s")
+    res = {
+        "captures": len(rows),
+        "solved": len(ok),
+        "first_attempt": sum(r["first_attempt"] for r in rows),
+        "within_targets": sum(bool(r.get("within_targets")) for r in ok),
+        "median_seconds": float(np.median(secs)) if secs else None,
+        "max_seconds": max(secs) if secs else None,
+        "max_rotation_deg": max((r["rotation_deg"] for r in ok), default=None),
+        "max_centre_mm": max((r["centre_mm"] for r in ok), default=None),
+        "max_focal_pct": max((r["focal_pct"] for r in ok), default=None),
+        "pipeline": str(pipeline) if pipeline else None,
+        "overrides": list(overrides),
+        "rows": rows,
+    }
+    echo(
+        f"solved {res['solved']}/{res['captures']}, first attempt {res['first_attempt']}, within the paper targets "
+        f"{res['within_targets']}, median {res['median_seconds']} s, max {res['max_seconds']} s"
+    )
     return res
 
 
@@ -332,10 +451,16 @@ def main(argv: list[str] | None = None) -> int:
         """rigdata benchmarks."""
 
     @cli.command("mvs")
-    @click.option("--capture", type=click.Path(exists=True, file_okay=False, path_type=Path), default=None,
-                  help="A paper-preset capture with truth/ (default: simulate one).")
+    @click.option(
+        "--capture",
+        type=click.Path(exists=True, file_okay=False, path_type=Path),
+        default=None,
+        help="A paper-preset capture with truth/ (default: simulate one).",
+    )
     @click.option("--crop", default="320x240", show_default=True, help="Agreement crop, W x H.")
-    @click.option("--exact-slices", default=3, show_default=True, help="Full-size exact slices to time.")
+    @click.option(
+        "--exact-slices", default=3, show_default=True, help="Full-size exact slices to time."
+    )
     @click.option("--planes", default=256, show_default=True)
     @click.option("--no-build-gt", is_flag=True, help="Skip timing a whole build-gt.")
     def mvs_cmd(capture, crop, exact_slices, planes, no_build_gt):
@@ -349,8 +474,18 @@ def main(argv: list[str] | None = None) -> int:
 
     @cli.command("run")
     @click.option("--count", default=4, show_default=True, help="Captures to simulate.")
-    @click.option("--preset", default="small", show_default=True, type=click.Choice(["tiny", "small", "paper"]))
-    @click.option("--repeat", default=1, show_default=True, help="Repeat each configuration; medians reported.")
+    @click.option(
+        "--preset",
+        default="small",
+        show_default=True,
+        type=click.Choice(["tiny", "small", "paper"]),
+    )
+    @click.option(
+        "--repeat",
+        default=1,
+        show_default=True,
+        help="Repeat each configuration; medians reported.",
+    )
     def run_cmd(count, preset, repeat):
         """Scaling of `rigdata run`: --workers 2 against --workers 1, in one process."""
         res = bench_run(count, preset, repeat)
@@ -365,11 +500,25 @@ def main(argv: list[str] | None = None) -> int:
         click.echo(json.dumps(bench_pack(work, copies, repeat)))
 
     @cli.command("sfm")
-    @click.argument("captures", nargs=-1, type=click.Path(exists=True, file_okay=False, path_type=Path))
-    @click.option("--preset", default="paper", show_default=True, type=click.Choice(["tiny", "small", "paper"]),
-                  help="Without CAPTURES: simulate this preset.")
-    @click.option("--seed", default=7000, show_default=True, help="Without CAPTURES: base seed of the simulated captures.")
-    @click.option("--count", default=8, show_default=True, help="Without CAPTURES: how many to simulate.")
+    @click.argument(
+        "captures", nargs=-1, type=click.Path(exists=True, file_okay=False, path_type=Path)
+    )
+    @click.option(
+        "--preset",
+        default="paper",
+        show_default=True,
+        type=click.Choice(["tiny", "small", "paper"]),
+        help="Without CAPTURES: simulate this preset.",
+    )
+    @click.option(
+        "--seed",
+        default=7000,
+        show_default=True,
+        help="Without CAPTURES: base seed of the simulated captures.",
+    )
+    @click.option(
+        "--count", default=8, show_default=True, help="Without CAPTURES: how many to simulate."
+    )
     @click.option("--pipeline", type=click.Path(dir_okay=False, path_type=Path), default=None)
     @click.option("--set", "overrides", multiple=True, metavar="STAGE.KEY=VALUE")
     def sfm_cmd(captures, preset, seed, count, pipeline, overrides):
@@ -381,17 +530,34 @@ def main(argv: list[str] | None = None) -> int:
         if captures:
             caps = find_captures(list(captures))
         else:
-            caps = sim.run(Path(tempfile.mkdtemp(prefix="rigdata-bench-caps-")), count=count, seed=seed, preset=preset,
-                           progress=False)
+            caps = sim.run(
+                Path(tempfile.mkdtemp(prefix="rigdata-bench-caps-")),
+                count=count,
+                seed=seed,
+                preset=preset,
+                progress=False,
+            )
         res = bench_sfm(caps, pipeline, tuple(overrides), echo=lambda m: click.echo(m, err=True))
         click.echo(json.dumps(res))
 
     @cli.command("train")
-    @click.option("--size", default="560x448", show_default=True, help="Rectified size, W x H (paper: 448x560).")
-    @click.option("--dp-size", default="1250x1000", show_default=True, help="Dual-pixel size, W x H.")
+    @click.option(
+        "--size",
+        default="560x448",
+        show_default=True,
+        help="Rectified size, W x H (paper: 448x560).",
+    )
+    @click.option(
+        "--dp-size", default="1250x1000", show_default=True, help="Dual-pixel size, W x H."
+    )
     @click.option("--device", default="cpu", show_default=True)
     @click.option("--steps", default=5, show_default=True)
-    @click.option("--variant", default="du2net", show_default=True, type=click.Choice(["du2net", "dc-only", "rgb-refine"]))
+    @click.option(
+        "--variant",
+        default="du2net",
+        show_default=True,
+        type=click.Choice(["du2net", "dc-only", "rgb-refine"]),
+    )
     def train_cmd(size, dp_size, device, steps, variant):
         """Du2Net training step time (forward + backward + Adam, batch 1)."""
         w, h = (int(x) for x in size.lower().split("x"))

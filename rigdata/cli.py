@@ -31,7 +31,10 @@ class _Group(click.Group):
             if why is None:
                 if ctx.obj and ctx.obj.get("debug"):
                     raise
-                click.echo(f"internal error: {type(e).__name__}: {e} (rerun with --debug for a traceback)", err=True)
+                click.echo(
+                    f"internal error: {type(e).__name__}: {e} (rerun with --debug for a traceback)",
+                    err=True,
+                )
                 sys.exit(1)
             click.echo(f"error: {why}", err=True)
             sys.exit(2)
@@ -43,11 +46,16 @@ class _Group(click.Group):
         except Exception as e:  # a bug, not bad input: still no traceback unless asked
             if ctx.obj and ctx.obj.get("debug"):
                 raise
-            click.echo(f"internal error: {type(e).__name__}: {e} (rerun with --debug for a traceback)", err=True)
+            click.echo(
+                f"internal error: {type(e).__name__}: {e} (rerun with --debug for a traceback)",
+                err=True,
+            )
             sys.exit(1)
 
 
-@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.group(
+    cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100}
+)
 @click.version_option(__version__, prog_name="rigdata")
 @click.option("-v", "--verbose", count=True, help="Debug logging (-vv: Dask's own messages too).")
 @click.option("-q", "--quiet", is_flag=True, help="Only warnings and errors; no progress bars.")
@@ -63,7 +71,9 @@ def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     metres, quaternions (w, x, y, z), pixel centres at integer coordinates, z-depth.
     """
     level = logging.WARNING if quiet else (logging.DEBUG if verbose else logging.INFO)
-    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.basicConfig(
+        level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
+    )
     for noisy in ("distributed", "dask", "tornado", "bokeh"):  # Dask's chatter only with -vv
         logging.getLogger(noisy).setLevel(logging.DEBUG if verbose >= 2 else logging.ERROR)
     ctx.obj = {"debug": debug, "progress": not quiet and sys.stderr.isatty()}
@@ -71,10 +81,30 @@ def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
 
 @main.command()
 @click.argument("out", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--count", "-n", default=1, show_default=True, type=click.IntRange(1), help="Captures to render.")
-@click.option("--seed", "-s", default=0, show_default=True, type=int, help="Base seed; capture i uses (seed, i).")
-@click.option("--preset", "-p", default="small", show_default=True, type=click.Choice(["paper", "small", "tiny"]),
-              help="paper: 1344x1008 views, 1250x1000 DP (W x H); small: 448x336; tiny: 160x120.")
+@click.option(
+    "--count",
+    "-n",
+    default=1,
+    show_default=True,
+    type=click.IntRange(1),
+    help="Captures to render.",
+)
+@click.option(
+    "--seed",
+    "-s",
+    default=0,
+    show_default=True,
+    type=int,
+    help="Base seed; capture i uses (seed, i).",
+)
+@click.option(
+    "--preset",
+    "-p",
+    default="small",
+    show_default=True,
+    type=click.Choice(["paper", "small", "tiny"]),
+    help="paper: 1344x1008 views, 1250x1000 DP (W x H); small: 448x336; tiny: 160x120.",
+)
 @click.pass_obj
 def simulate(obj, out: Path, count: int, seed: int, preset: str) -> None:
     """Render synthetic rig captures with exact truth into OUT/<capture_id>/.
@@ -114,31 +144,57 @@ def validate(captures: tuple[Path, ...]) -> None:
 
 
 _pipeline_opt = click.option(
-    "--pipeline", type=click.Path(dir_okay=False, path_type=Path), default=None,
-    help="Pipeline TOML (e.g. pipelines/du2net.toml); defaults in code otherwise.")
-_set_opt = click.option("--set", "overrides", multiple=True, metavar="STAGE.KEY=VALUE",
-                        help="Override a pipeline value, e.g. --set sfm.attempts=2 (repeatable).")
+    "--pipeline",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Pipeline TOML (e.g. pipelines/du2net.toml); defaults in code otherwise.",
+)
+_set_opt = click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="STAGE.KEY=VALUE",
+    help="Override a pipeline value, e.g. --set sfm.attempts=2 (repeatable).",
+)
 
 
 def _capture_work_opts(fn):
     """CAPTURE, -o WORK, --calibration, --force, --pipeline, --set: shared by sfm and build-gt."""
-    for deco in reversed([
-        click.argument("capture", type=click.Path(path_type=Path)),
-        click.option("-o", "--out", "work", required=True, type=click.Path(file_okay=False, path_type=Path),
-                     help="Work directory (one per capture); each stage writes WORK/<stage>/."),
-        click.option("--calibration", type=click.Path(dir_okay=False, path_type=Path), default=None,
-                     help="Calibration file (schemas/calibration.schema.json) of a rig calibrated beforehand: skips SfM."),
-        click.option("--force", is_flag=True, help="Redo stages even if their records match config and inputs."),
-        _pipeline_opt,
-        _set_opt,
-    ]):
+    for deco in reversed(
+        [
+            click.argument("capture", type=click.Path(path_type=Path)),
+            click.option(
+                "-o",
+                "--out",
+                "work",
+                required=True,
+                type=click.Path(file_okay=False, path_type=Path),
+                help="Work directory (one per capture); each stage writes WORK/<stage>/.",
+            ),
+            click.option(
+                "--calibration",
+                type=click.Path(dir_okay=False, path_type=Path),
+                default=None,
+                help="Calibration file (schemas/calibration.schema.json) of a rig calibrated beforehand: skips SfM.",
+            ),
+            click.option(
+                "--force",
+                is_flag=True,
+                help="Redo stages even if their records match config and inputs.",
+            ),
+            _pipeline_opt,
+            _set_opt,
+        ]
+    ):
         fn = deco(fn)
     return fn
 
 
 @main.command()
 @_capture_work_opts
-def sfm(capture: Path, work: Path, calibration: Path | None, force: bool, pipeline, overrides) -> None:
+def sfm(
+    capture: Path, work: Path, calibration: Path | None, force: bool, pipeline, overrides
+) -> None:
     """Metric rig poses and intrinsics for CAPTURE with pycolmap (SIFT, exhaustive matching,
     incremental mapping with each phone as a two-sensor rig).
 
@@ -152,9 +208,15 @@ def sfm(capture: Path, work: Path, calibration: Path | None, force: bool, pipeli
     r = stage.run(cfg, capture, work, calibration=calibration, force=force)
     st = r.stats
     err = st.get("mean_reprojection_error_px")
-    click.echo(f"sfm: {st.get('registered_views')}/{st.get('views')} views registered"
-               + (f", mean reprojection error {err:.3f} px, {st.get('num_tracks')} tracks" if err is not None else "")
-               + (" (reused)" if r.reused else ""))
+    click.echo(
+        f"sfm: {st.get('registered_views')}/{st.get('views')} views registered"
+        + (
+            f", mean reprojection error {err:.3f} px, {st.get('num_tracks')} tracks"
+            if err is not None
+            else ""
+        )
+        + (" (reused)" if r.reused else "")
+    )
     click.echo(str(r.calibration))
 
 
@@ -175,21 +237,31 @@ def build_gt(obj, capture: Path, work: Path, calibration, force: bool, pipeline,
     from rigdata.stages import build_gt as stage
 
     cfgs = config.build(pipeline, overrides)
-    r = stage.run(cfgs, capture, work, calibration=calibration, force=force, progress=obj["progress"])
+    r = stage.run(
+        cfgs, capture, work, calibration=calibration, force=force, progress=obj["progress"]
+    )
     cov = r.confidence.stats.get("mean_coverage_0.5")
-    click.echo(f"build-gt: {len(r.mvs.depth)} depth maps, mean coverage (conf >= 0.5) {cov:.1%}; "
-               + ", ".join(f"{k} {v:.1f} s" for k, v in r.seconds.items()))
+    click.echo(
+        f"build-gt: {len(r.mvs.depth)} depth maps, mean coverage (conf >= 0.5) {cov:.1%}; "
+        + ", ".join(f"{k} {v:.1f} s" for k, v in r.seconds.items())
+    )
     click.echo(str(Path(work)))
 
 
 _work_arg = click.argument("work", type=click.Path(file_okay=False, path_type=Path))
-_force_opt = click.option("--force", is_flag=True, help="Redo the stage even if its record matches config and inputs.")
+_force_opt = click.option(
+    "--force", is_flag=True, help="Redo the stage even if its record matches config and inputs."
+)
 
 
 @main.command()
 @_work_arg
-@click.option("--capture", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="The capture directory (default: the one WORK/sfm/stage.json names).")
+@click.option(
+    "--capture",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="The capture directory (default: the one WORK/sfm/stage.json names).",
+)
 @_force_opt
 @_pipeline_opt
 @_set_opt
@@ -210,9 +282,11 @@ def rectify(work: Path, capture: Path | None, force: bool, pipeline, overrides) 
 
     r = stage.run(config.build(pipeline, overrides)["rectify"], work, capture, force=force)
     st = r.stats
-    click.echo(f"rectify: {st['size'][0]}x{st['size'][1]}, f {st['focal_px']:.1f} px, baseline "
-               f"{1000 * st['baseline_m']:.2f} mm, disparity {st['disparity_px'][0]:.1f}..{st['disparity_px'][1]:.1f} px"
-               + (" (reused)" if r.reused else ""))
+    click.echo(
+        f"rectify: {st['size'][0]}x{st['size'][1]}, f {st['focal_px']:.1f} px, baseline "
+        f"{1000 * st['baseline_m']:.2f} mm, disparity {st['disparity_px'][0]:.1f}..{st['disparity_px'][1]:.1f} px"
+        + (" (reused)" if r.reused else "")
+    )
     click.echo(str(r.dir))
 
 
@@ -231,8 +305,11 @@ def occlusion_mask(work: Path, force: bool, pipeline, overrides) -> None:
     from rigdata.stages import occlusion as stage
 
     r = stage.run(config.build(pipeline, overrides)["occlusion"], work, force=force)
-    click.echo(f"occlusion: C_occ > 0 on {r.stats['occluded_fraction_left']:.2%} of the left view, "
-               f"{r.stats['occluded_fraction_right']:.2%} of the right view" + (" (reused)" if r.reused else ""))
+    click.echo(
+        f"occlusion: C_occ > 0 on {r.stats['occluded_fraction_left']:.2%} of the left view, "
+        f"{r.stats['occluded_fraction_right']:.2%} of the right view"
+        + (" (reused)" if r.reused else "")
+    )
     click.echo(str(WorkLayout(work).stage("occlusion")))
 
 
@@ -241,15 +318,34 @@ main.add_command(occlusion_mask, "occlusion-mask")  # the documented alias
 
 @main.command()
 @click.argument("works", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("-o", "--out", "shards", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Shard folder to write (replaced atomically).")
-@click.option("--shard-size", "shard_size_mb", type=float, default=None, help="Shard size cap in MB (default 512).")
-@click.option("--test-fraction", type=float, default=None, help="Fraction of captures in the test split (default 0.25).")
+@click.option(
+    "-o",
+    "--out",
+    "shards",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Shard folder to write (replaced atomically).",
+)
+@click.option(
+    "--shard-size",
+    "shard_size_mb",
+    type=float,
+    default=None,
+    help="Shard size cap in MB (default 512).",
+)
+@click.option(
+    "--test-fraction",
+    type=float,
+    default=None,
+    help="Fraction of captures in the test split (default 0.25).",
+)
 @_force_opt
 @_pipeline_opt
 @_set_opt
 @click.pass_obj
-def pack(obj, works, shards: Path, shard_size_mb, test_fraction, force: bool, pipeline, overrides) -> None:
+def pack(
+    obj, works, shards: Path, shard_size_mb, test_fraction, force: bool, pipeline, overrides
+) -> None:
     """WebDataset tar shards of finished work folders (WORKS: work folders or folders of them).
 
     One sample per capture (key = capture id): rectified left/right PNG, the dual-pixel pair
@@ -263,12 +359,18 @@ def pack(obj, works, shards: Path, shard_size_mb, test_fraction, force: bool, pi
     from rigdata.stages import pack as stage
 
     cfg = config.build(pipeline, overrides)["pack"]
-    repl = {k: v for k, v in (("shard_size_mb", shard_size_mb), ("test_fraction", test_fraction)) if v is not None}
+    repl = {
+        k: v
+        for k, v in (("shard_size_mb", shard_size_mb), ("test_fraction", test_fraction))
+        if v is not None
+    }
     cfg = dataclasses.replace(cfg, **repl)
     r = stage.run(cfg, list(works), shards, force=force, progress=obj["progress"])
     rate = r.bytes / 1e6 / r.seconds if r.seconds else float("nan")
-    click.echo(f"pack: {r.samples} samples in {len(r.shards)} shards, {r.bytes / 1e6:.1f} MB"
-               + (" (reused: sources unchanged)" if r.reused else f", {r.seconds:.2f} s, {rate:.0f} MB/s"))
+    click.echo(
+        f"pack: {r.samples} samples in {len(r.shards)} shards, {r.bytes / 1e6:.1f} MB"
+        + (" (reused: sources unchanged)" if r.reused else f", {r.seconds:.2f} s, {rate:.0f} MB/s")
+    )
     for s in r.skipped:
         click.echo(f"skipped {s['work']}: {s['reason']}")
     click.echo(str(r.index))
@@ -290,27 +392,68 @@ def verify(obj, shards: Path) -> None:
     from rigdata.io.jsonio import read_json
 
     idx = read_json(shards / "index.json")
-    click.echo(f"verify: ok, {len(idx['shards'])} shards, {idx['samples']} samples, all checksums match")
+    click.echo(
+        f"verify: ok, {len(idx['shards'])} shards, {idx['samples']} samples, all checksums match"
+    )
 
 
 @main.command("run")
-@click.argument("captures", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="[PIPELINE.toml] CAPTURES...")
+@click.argument(
+    "captures",
+    nargs=-1,
+    required=True,
+    type=click.Path(path_type=Path),
+    metavar="[PIPELINE.toml] CAPTURES...",
+)
 @_pipeline_opt
-@click.option("-o", "--out", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Output folder: work/<capture>/, shards/, report.html, report.json.")
-@click.option("--workers", type=click.IntRange(1), default=None,
-              help="Worker processes of the embedded LocalCluster (default: one per core).")
-@click.option("--scheduler", default=None, metavar="ADDR",
-              help="Join an existing Dask cluster (tcp://host:port) instead of starting one.")
-@click.option("--connect-timeout", type=float, default=30.0, show_default=True, metavar="SECONDS",
-              help="Deadline for reaching --scheduler; a peer that does not answer as Dask does fails within it.")
-@click.option("--native-threads", type=click.IntRange(0), default=0,
-              help="Native threads (numba, OpenCV) per worker; 0 = cores / workers.")
+@click.option(
+    "-o",
+    "--out",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Output folder: work/<capture>/, shards/, report.html, report.json.",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(1),
+    default=None,
+    help="Worker processes of the embedded LocalCluster (default: one per core).",
+)
+@click.option(
+    "--scheduler",
+    default=None,
+    metavar="ADDR",
+    help="Join an existing Dask cluster (tcp://host:port) instead of starting one.",
+)
+@click.option(
+    "--connect-timeout",
+    type=float,
+    default=30.0,
+    show_default=True,
+    metavar="SECONDS",
+    help="Deadline for reaching --scheduler; a peer that does not answer as Dask does fails within it.",
+)
+@click.option(
+    "--native-threads",
+    type=click.IntRange(0),
+    default=0,
+    help="Native threads (numba, OpenCV) per worker; 0 = cores / workers.",
+)
 @click.option("--no-pack", is_flag=True, help="Stop after occlusion (no shards).")
 @_set_opt
 @click.pass_obj
-def run_cmd(obj, captures, pipeline: Path | None, out: Path, workers, scheduler, connect_timeout, native_threads, no_pack,
-            overrides) -> None:
+def run_cmd(
+    obj,
+    captures,
+    pipeline: Path | None,
+    out: Path,
+    workers,
+    scheduler,
+    connect_timeout,
+    native_threads,
+    no_pack,
+    overrides,
+) -> None:
     """Every stage for many CAPTURES (capture folders, or folders holding them), on Dask, then pack.
 
     The pipeline is --pipeline P.toml, as for every other command (the older form, a .toml
@@ -325,20 +468,35 @@ def run_cmd(obj, captures, pipeline: Path | None, out: Path, workers, scheduler,
     captures = list(captures)
     if captures and captures[0].suffix == ".toml" and captures[0].is_file():  # the positional alias
         if pipeline is not None:
-            raise click.UsageError("give the pipeline once: --pipeline P.toml or as the first argument")
+            raise click.UsageError(
+                "give the pipeline once: --pipeline P.toml or as the first argument"
+            )
         pipeline = captures.pop(0)
     if not captures:
         raise click.UsageError("no CAPTURES given")
-    r = runner.run(pipeline, captures, out, workers=workers, scheduler=scheduler, connect_timeout=connect_timeout,
-                   overrides=tuple(overrides), native_threads=native_threads, progress=obj["progress"],
-                   pack=not no_pack)
+    r = runner.run(
+        pipeline,
+        captures,
+        out,
+        workers=workers,
+        scheduler=scheduler,
+        connect_timeout=connect_timeout,
+        overrides=tuple(overrides),
+        native_threads=native_threads,
+        progress=obj["progress"],
+        pack=not no_pack,
+    )
     c = r.counts()
-    click.echo(f"run: {len(r.outcomes)} captures: {c['done']} done, {c['skipped']} skipped (already done), "
-               f"{c['failed']} failed; {r.seconds:.1f} s")
+    click.echo(
+        f"run: {len(r.outcomes)} captures: {c['done']} done, {c['skipped']} skipped (already done), "
+        f"{c['failed']} failed; {r.seconds:.1f} s"
+    )
     for o in r.failed:
         click.echo(f"failed {o.capture_id}: {o.reason}")
     if r.pack is not None:
-        click.echo(f"shards: {r.pack.out} ({r.pack.samples} samples{', reused' if r.pack.reused else ''})")
+        click.echo(
+            f"shards: {r.pack.out} ({r.pack.samples} samples{', reused' if r.pack.reused else ''})"
+        )
         for sk in r.pack.skipped:
             click.echo(f"not packed {sk['work']}: {sk['reason']}")
     if r.pack_error:
@@ -350,26 +508,80 @@ def run_cmd(obj, captures, pipeline: Path | None, out: Path, workers, scheduler,
 
 @main.command("train-reference")
 @click.argument("shards", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--out", "run_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="Run folder: config.json, checkpoint.pt, log.jsonl, loss.png.")
-@click.option("--steps", type=click.IntRange(1), default=None, help="Training steps (paper: 2,000,000).")
+@click.option(
+    "--out",
+    "run_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Run folder: config.json, checkpoint.pt, log.jsonl, loss.png.",
+)
+@click.option(
+    "--steps", type=click.IntRange(1), default=None, help="Training steps (paper: 2,000,000)."
+)
 @click.option("--device", default="cpu", show_default=True, help="cpu or cuda (cuda:N).")
-@click.option("--variant", type=click.Choice(["du2net", "dc-only", "rgb-refine"]), default="du2net", show_default=True,
-              help="du2net; dc-only (DC volume only, StereoNet-like); rgb-refine (refinement with RGB only).")
+@click.option(
+    "--variant",
+    type=click.Choice(["du2net", "dc-only", "rgb-refine"]),
+    default="du2net",
+    show_default=True,
+    help="du2net; dc-only (DC volume only, StereoNet-like); rgb-refine (refinement with RGB only).",
+)
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
-@click.option("--lr", type=float, default=None, help="Learning rate (paper: 3e-5, /10 at 75% of the steps).")
+@click.option(
+    "--lr", type=float, default=None, help="Learning rate (paper: 3e-5, /10 at 75% of the steps)."
+)
 @click.option("--batch-size", type=click.IntRange(1), default=None, help="Batch size (paper: 1).")
-@click.option("--workers", type=click.IntRange(0), default=None, help="DataLoader worker processes (default 1).")
-@click.option("--checkpoint-every", type=click.IntRange(1), default=None, help="Steps between checkpoints (default 500).")
-@click.option("--log-every", type=click.IntRange(1), default=None, help="Steps between log lines (default 10).")
+@click.option(
+    "--workers",
+    type=click.IntRange(0),
+    default=None,
+    help="DataLoader worker processes (default 1).",
+)
+@click.option(
+    "--checkpoint-every",
+    type=click.IntRange(1),
+    default=None,
+    help="Steps between checkpoints (default 500).",
+)
+@click.option(
+    "--log-every",
+    type=click.IntRange(1),
+    default=None,
+    help="Steps between log lines (default 10).",
+)
 @click.option("--seed", type=int, default=None)
-@click.option("--eval-every", type=click.IntRange(0), default=None, metavar="N",
-              help="Evaluate on the test split every N steps (and at the end) into RUN/eval.jsonl; 0 = never (default).")
-@click.option("--grad-clip", type=click.FloatRange(0), default=None, metavar="NORM",
-              help="Clip the gradients' total L2 norm to NORM; 0 = no clipping.  [default: 10]")
+@click.option(
+    "--eval-every",
+    type=click.IntRange(0),
+    default=None,
+    metavar="N",
+    help="Evaluate on the test split every N steps (and at the end) into RUN/eval.jsonl; 0 = never (default).",
+)
+@click.option(
+    "--grad-clip",
+    type=click.FloatRange(0),
+    default=None,
+    metavar="NORM",
+    help="Clip the gradients' total L2 norm to NORM; 0 = no clipping.  [default: 10]",
+)
 @click.pass_obj
-def train_reference(obj, shards, run_dir, steps, device, variant, resume, lr, batch_size, workers, checkpoint_every,
-                    log_every, seed, eval_every, grad_clip) -> None:
+def train_reference(
+    obj,
+    shards,
+    run_dir,
+    steps,
+    device,
+    variant,
+    resume,
+    lr,
+    batch_size,
+    workers,
+    checkpoint_every,
+    log_every,
+    seed,
+    eval_every,
+    grad_clip,
+) -> None:
     """Train the bundled Du²Net reference model on rigdata SHARDS (the train split).
 
     Reads the shards through index.json (checksums verified), webdataset feeding a DataLoader.
@@ -380,18 +592,33 @@ def train_reference(obj, shards, run_dir, steps, device, variant, resume, lr, ba
     """
     from rigdata.train import trainer
 
-    cfg = trainer.with_overrides(trainer.TrainConfig(), steps=steps, device=device, variant=variant, lr=lr,
-                                 batch_size=batch_size, workers=workers, checkpoint_every=checkpoint_every,
-                                 log_every=log_every, seed=seed, eval_every=eval_every, grad_clip_norm=grad_clip)
+    cfg = trainer.with_overrides(
+        trainer.TrainConfig(),
+        steps=steps,
+        device=device,
+        variant=variant,
+        lr=lr,
+        batch_size=batch_size,
+        workers=workers,
+        checkpoint_every=checkpoint_every,
+        log_every=log_every,
+        seed=seed,
+        eval_every=eval_every,
+        grad_clip_norm=grad_clip,
+    )
     if resume and steps is None:
         from rigdata.train.trainer import load_checkpoint
 
         ck = load_checkpoint(run_dir / "checkpoint.pt", device)
-        cfg = trainer.with_overrides(cfg, **{k: ck["config"][k] for k in ("steps", "lr", "batch_size", "seed")})
+        cfg = trainer.with_overrides(
+            cfg, **{k: ck["config"][k] for k in ("steps", "lr", "batch_size", "seed")}
+        )
     r = trainer.run(cfg, shards, run_dir, resume=resume, progress=obj["progress"])
     last = r.losses[-1] if r.losses else {}
-    click.echo(f"train-reference: {cfg.variant} at step {r.step}/{cfg.steps}, loss {last.get('total', float('nan')):.4f} "
-               f"(ref {last.get('ref', float('nan')):.4f}), {r.seconds:.1f} s")
+    click.echo(
+        f"train-reference: {cfg.variant} at step {r.step}/{cfg.steps}, loss {last.get('total', float('nan')):.4f} "
+        f"(ref {last.get('ref', float('nan')):.4f}), {r.seconds:.1f} s"
+    )
     click.echo(str(run_dir / "checkpoint.pt"))
 
 
@@ -400,10 +627,19 @@ def train_reference(obj, shards, run_dir, steps, device, variant, resume, lr, ba
 @click.argument("shards", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--split", default="test", show_default=True, type=click.Choice(["train", "test"]))
 @click.option("--device", default="cpu", show_default=True)
-@click.option("--prediction-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Save each predicted disparity (EXR) and a preview (PNG) here.")
-@click.option("--out", "out_json", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="JSON file for the results (default: next to the checkpoint, eval-<split>.json).")
+@click.option(
+    "--prediction-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Save each predicted disparity (EXR) and a preview (PNG) here.",
+)
+@click.option(
+    "--out",
+    "out_json",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="JSON file for the results (default: next to the checkpoint, eval-<split>.json).",
+)
 @click.pass_obj
 def evaluate(obj, checkpoint, shards, split, device, prediction_dir, out_json) -> None:
     """MAE, RMSE, bad-1.25/2/3 of a checkpoint on a split, weighted by C_gt (all pixels) and
@@ -411,15 +647,21 @@ def evaluate(obj, checkpoint, shards, split, device, prediction_dir, out_json) -
     from rigdata.train import evaluate as ev
 
     out_json = out_json or checkpoint.parent / f"eval-{split}.json"
-    res = ev.run(checkpoint, shards, split, device, prediction_dir, out_json, progress=obj["progress"])
+    res = ev.run(
+        checkpoint, shards, split, device, prediction_dir, out_json, progress=obj["progress"]
+    )
     click.echo(ev.format_table([res]))
     click.echo(f"written: {out_json}")
 
 
 @main.command()
 @click.argument("work", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--truth", required=True, type=click.Path(file_okay=False, path_type=Path),
-              help="The simulated capture's truth/ folder.")
+@click.option(
+    "--truth",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="The simulated capture's truth/ folder.",
+)
 def audit(work: Path, truth: Path) -> None:
     """Compare every finished stage in WORK with the simulator's exact truth.
 
@@ -432,7 +674,10 @@ def audit(work: Path, truth: Path) -> None:
     click.echo(f"written: {work / 'audit.json'}")
 
 
-@main.command(add_help_option=False, context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
+@main.command(
+    add_help_option=False,
+    context_settings={"ignore_unknown_options": True, "allow_extra_args": True},
+)
 @click.argument("args", nargs=-1, type=click.UNPROCESSED)
 def bench(args) -> None:
     """Benchmarks: mvs | sfm | run | pack | train (same as `python -m rigdata.bench ...`);

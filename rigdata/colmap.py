@@ -31,9 +31,24 @@ import numpy as np
 from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.io.capture import Capture, View
 
-__all__ = ["colmap_name", "ColmapLog", "prepare_database", "init_pairs", "map_once", "scale_to_metric", "retriangulate",
-           "refine_with_priors", "register_through_rig", "image_errors", "views_from_rec", "write_model_from_calibration",
-           "tele_from_wide", "rigid", "pose", "posed_through_rig"]
+__all__ = [
+    "colmap_name",
+    "ColmapLog",
+    "prepare_database",
+    "init_pairs",
+    "map_once",
+    "scale_to_metric",
+    "retriangulate",
+    "refine_with_priors",
+    "register_through_rig",
+    "image_errors",
+    "views_from_rec",
+    "write_model_from_calibration",
+    "tele_from_wide",
+    "rigid",
+    "pose",
+    "posed_through_rig",
+]
 
 log = logging.getLogger(__name__)
 
@@ -65,15 +80,24 @@ def tele_from_wide(cap: Capture, v: View) -> Pose:
 def has_rig_prior(cap: Capture) -> bool:
     """True when at least one phone has a wide and a tele view and a prior tele ``cam_from_rig``:
     the known metric offset then fixes the scale."""
-    return any(cap.phone_view(p, "wide") is not None and cap.phone_view(p, "tele") is not None and "tele" in roles
-               for p, roles in cap.cam_from_rig.items())
+    return any(
+        cap.phone_view(p, "wide") is not None
+        and cap.phone_view(p, "tele") is not None
+        and "tele" in roles
+        for p, roles in cap.cam_from_rig.items()
+    )
 
 
 def posed_through_rig(cap: Capture, v: View, registered) -> bool:
     """True when view ``v``'s pose follows from its phone's wide (registered, ids in
     ``registered``) through a prior ``cam_from_rig``."""
     w = cap.phone_view(v.phone, "wide")
-    return v.camera != "wide" and w is not None and w.id in registered and v.camera in cap.cam_from_rig.get(v.phone, {})
+    return (
+        v.camera != "wide"
+        and w is not None
+        and w.id in registered
+        and v.camera in cap.cam_from_rig.get(v.phone, {})
+    )
 
 
 class ColmapLog:
@@ -117,7 +141,9 @@ class ColmapLog:
             os.close(fd)
 
 
-def prepare_database(cap: Capture, cfg, tmp: Path, clog: ColmapLog) -> tuple[Path, Path, dict[str, str]]:
+def prepare_database(
+    cap: Capture, cfg, tmp: Path, clog: ColmapLog
+) -> tuple[Path, Path, dict[str, str]]:
     """SIFT features of every view and exhaustive matches in ``tmp/database.db``; one camera
     per view seeded with its prior intrinsics, no rigs. Returns (database, image folder,
     {COLMAP image name: view id})."""
@@ -133,17 +159,29 @@ def prepare_database(cap: Capture, cfg, tmp: Path, clog: ColmapLog) -> tuple[Pat
     db_path = tmp / "database.db"
     ext = pycolmap.FeatureExtractionOptions()
     ext.num_threads = cfg.num_threads
-    ext.max_image_size = cfg.max_image_size if cfg.max_image_size > 0 else max(max(v.width, v.height) for v in cap.views)
+    ext.max_image_size = (
+        cfg.max_image_size
+        if cfg.max_image_size > 0
+        else max(max(v.width, v.height) for v in cap.views)
+    )
     ext.sift.max_num_features = cfg.max_num_features
     ext.sift.peak_threshold = cfg.sift_peak_threshold
     longest = max(max(v.width, v.height) for v in cap.views)
-    ext.sift.first_octave = -1 if (cfg.sift_upsample_below_px == 0 or longest < cfg.sift_upsample_below_px) else 0
+    ext.sift.first_octave = (
+        -1 if (cfg.sift_upsample_below_px == 0 or longest < cfg.sift_upsample_below_px) else 0
+    )
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_PINHOLE"
     t0 = time.perf_counter()
     with clog.capture():
-        pycolmap.extract_features(db_path, img_dir, camera_mode=pycolmap.CameraMode.PER_IMAGE, reader_options=reader,
-                                  extraction_options=ext, device=pycolmap.Device.cpu)
+        pycolmap.extract_features(
+            db_path,
+            img_dir,
+            camera_mode=pycolmap.CameraMode.PER_IMAGE,
+            reader_options=reader,
+            extraction_options=ext,
+            device=pycolmap.Device.cpu,
+        )
     with pycolmap.Database.open(db_path) as db:
         for im in db.read_all_images():
             v = cap.view(names[im.name])
@@ -158,7 +196,10 @@ def prepare_database(cap: Capture, cfg, tmp: Path, clog: ColmapLog) -> tuple[Pat
     mo.num_threads = cfg.num_threads
     with clog.capture():
         pycolmap.match_exhaustive(db_path, matching_options=mo, device=pycolmap.Device.cpu)
-    clog.timings = {"features_s": round(t1 - t0, 2), "matching_s": round(time.perf_counter() - t1, 2)}
+    clog.timings = {
+        "features_s": round(t1 - t0, 2),
+        "matching_s": round(time.perf_counter() - t1, 2),
+    }
     return db_path, img_dir, names
 
 
@@ -166,7 +207,9 @@ def camera_id_of(db_path: Path, names: dict[str, str], view_id: str) -> int | No
     import pycolmap
 
     with pycolmap.Database.open(db_path) as db:
-        return next((im.camera_id for im in db.read_all_images() if names[im.name] == view_id), None)
+        return next(
+            (im.camera_id for im in db.read_all_images() if names[im.name] == view_id), None
+        )
 
 
 def init_pairs(db_path: Path, cap: Capture, names: dict[str, str]) -> list[tuple[int, int]]:
@@ -179,7 +222,7 @@ def init_pairs(db_path: Path, cap: Capture, names: dict[str, str]) -> list[tuple
         wides = [v for v in cap.views if v.camera == "wide"]
         pairs = []
         for i, a in enumerate(wides):
-            for b in wides[i + 1:]:
+            for b in wides[i + 1 :]:
                 if a.phone == b.phone:
                     continue
                 ia, ib = ids[a.id], ids[b.id]
@@ -191,8 +234,15 @@ def init_pairs(db_path: Path, cap: Capture, names: dict[str, str]) -> list[tuple
     return [(a, b) for n, a, b in sorted(pairs, reverse=True) if n > 0]
 
 
-def map_once(db_path: Path, cfg, seed: int, init: tuple[int, int] | None, ref_cam: int | None, max_seconds: float,
-             clog: ColmapLog):
+def map_once(
+    db_path: Path,
+    cfg,
+    seed: int,
+    init: tuple[int, int] | None,
+    ref_cam: int | None,
+    max_seconds: float,
+    clog: ColmapLog,
+):
     """One incremental mapping attempt (no rigs). Returns the reconstruction, or None."""
     import pycolmap
 
@@ -202,7 +252,9 @@ def map_once(db_path: Path, cfg, seed: int, init: tuple[int, int] | None, ref_ca
     opts.multiple_models = False
     opts.max_runtime_seconds = max(1, int(max_seconds))
     opts.ba_refine_focal_length = cfg.refine_focal_length and cfg.refine_intrinsics_while_mapping
-    opts.ba_refine_principal_point = cfg.refine_principal_point and cfg.refine_intrinsics_while_mapping
+    opts.ba_refine_principal_point = (
+        cfg.refine_principal_point and cfg.refine_intrinsics_while_mapping
+    )
     opts.mapper.abs_pose_refine_focal_length = False
     opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle
     opts.mapper.init_min_num_inliers = cfg.init_min_num_inliers
@@ -234,8 +286,9 @@ def retriangulate(rec, db_path: Path, img_dir: Path, tmp: Path, cfg, clog: Colma
     out = tmp / "retriangulated"
     out.mkdir(exist_ok=True)
     with clog.capture():
-        return pycolmap.triangulate_points(rec, db_path, img_dir, out, clear_points=True, options=opts,
-                                           refine_intrinsics=False)
+        return pycolmap.triangulate_points(
+            rec, db_path, img_dir, out, clear_points=True, options=opts, refine_intrinsics=False
+        )
 
 
 def colmap_adjust(rec, cfg, ref_cam: int | None, clog: ColmapLog) -> None:
@@ -276,11 +329,17 @@ def scale_to_metric(rec, cap: Capture, names: dict[str, str]) -> dict:
         if metric > 0 and model > 0 and np.isfinite(model):
             ratios.append(metric / model)
     if not ratios:
-        raise ValueError("no phone has both its wide and tele registered: the metric scale is unknown")
+        raise ValueError(
+            "no phone has both its wide and tele registered: the metric scale is unknown"
+        )
     s = float(np.median(ratios))
     rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(), np.zeros(3)))
     spread = float(np.max(np.abs(np.asarray(ratios) / s - 1))) if len(ratios) > 1 else 0.0
-    return {"initial_scale": s, "initial_scale_phones": len(ratios), "initial_scale_spread": round(spread, 4)}
+    return {
+        "initial_scale": s,
+        "initial_scale_phones": len(ratios),
+        "initial_scale_spread": round(spread, 4),
+    }
 
 
 def register_through_rig(rec, cap: Capture, names: dict[str, str], db_path: Path) -> list[str]:
@@ -298,7 +357,9 @@ def register_through_rig(rec, cap: Capture, names: dict[str, str], db_path: Path
             v = cap.view(names[im.name])
             if v.id in reg or not posed_through_rig(cap, v, reg):
                 continue
-            p = tele_from_wide(cap, v) @ pose(rec.image(reg[cap.phone_view(v.phone, "wide").id]).cam_from_world())
+            p = tele_from_wide(cap, v) @ pose(
+                rec.image(reg[cap.phone_view(v.phone, "wide").id]).cam_from_world()
+            )
             if rec.exists_image(im.image_id):
                 rec.frame(rec.image(im.image_id).frame_id).rig_from_world = rigid(p)
                 rec.register_frame(rec.image(im.image_id).frame_id)
@@ -306,8 +367,12 @@ def register_through_rig(rec, cap: Capture, names: dict[str, str], db_path: Path
                 if not rec.exists_camera(im.camera_id):
                     rec.add_camera_with_trivial_rig(db.read_camera(im.camera_id))
                 kp = np.asarray(db.read_keypoints(im.image_id), float)[:, :2]
-                rec.add_image_with_trivial_frame(pycolmap.Image(name=im.name, keypoints=kp, camera_id=im.camera_id,
-                                                                image_id=im.image_id), rigid(p))
+                rec.add_image_with_trivial_frame(
+                    pycolmap.Image(
+                        name=im.name, keypoints=kp, camera_id=im.camera_id, image_id=im.image_id
+                    ),
+                    rigid(p),
+                )
             added.append(v.id)
     return added
 
@@ -338,24 +403,41 @@ def _ba_problem(rec, cap: Capture, names: dict[str, str], use_rig: bool):
                 oc.append(i)
                 op.append(pindex[p2.point3D_id])
                 ouv.append(np.asarray(p2.xy, float) - 0.5)
-    prior = np.array([[v.prior.fx, v.prior.cx, v.prior.cy] if v.prior is not None else [np.nan] * 3
-                      for v in map(cap.view, vids)], float)
+    prior = np.array(
+        [
+            [v.prior.fx, v.prior.cx, v.prior.cy] if v.prior is not None else [np.nan] * 3
+            for v in map(cap.view, vids)
+        ],
+        float,
+    )
     centre = cap.phone_view(cap.center_phone, "wide")
     fixed = group[centre.id] if centre is not None and centre.id in group else groups[0]
     prob = RigBAProblem(
-        obs_cam=np.asarray(oc, int), obs_point=np.asarray(op, int), obs_uv=np.asarray(ouv, float).reshape(-1, 2),
+        obs_cam=np.asarray(oc, int),
+        obs_point=np.asarray(op, int),
+        obs_uv=np.asarray(ouv, float).reshape(-1, 2),
         cam_phone=np.array([groups.index(group[v]) for v in vids]),
-        cam_from_rig_R=np.array([c.R for c in cfr]), cam_from_rig_t=np.array([c.t for c in cfr]),
-        rig_R=np.array([rig[g].R for g in groups]), rig_t=np.array([rig[g].t for g in groups]),
+        cam_from_rig_R=np.array([c.R for c in cfr]),
+        cam_from_rig_t=np.array([c.t for c in cfr]),
+        rig_R=np.array([rig[g].R for g in groups]),
+        rig_t=np.array([rig[g].t for g in groups]),
         intr=np.array([[views[v][0].fx, views[v][0].cx, views[v][0].cy] for v in vids], float),
-        prior=prior, points=np.array([rec.point3D(pid).xyz for pid in pids], float).reshape(-1, 3),
+        prior=prior,
+        points=np.array([rec.point3D(pid).xyz for pid in pids], float).reshape(-1, 3),
         fixed_phone=groups.index(fixed),
     )
     return prob, vids, iids, pids, cfr
 
 
-def refine_with_priors(rec, cap: Capture, cfg, names: dict[str, str], use_rig: bool, passes: int = 3,
-                       max_iterations: int | None = None) -> dict:
+def refine_with_priors(
+    rec,
+    cap: Capture,
+    cfg,
+    names: dict[str, str],
+    use_rig: bool,
+    passes: int = 3,
+    max_iterations: int | None = None,
+) -> dict:
     """Final bundle adjustment with priors on the intrinsics (:mod:`rigdata.geometry.rig_ba`),
     with ``use_rig`` one pose per phone and the prior ``cam_from_rig`` held constant; written
     back into ``rec`` (each view's trivial frame gets ``cam_from_rig @ rig_from_world``).
@@ -368,16 +450,26 @@ def refine_with_priors(rec, cap: Capture, cfg, names: dict[str, str], use_rig: b
     iterations, removed, res = 0, 0, None
     for _ in range(passes):
         prob, vids, iids, pids, cfr = _ba_problem(rec, cap, names, use_rig)
-        res = rig_bundle_adjust(prob, focal_sigma=cfg.prior_focal_sigma, principal_point_sigma_px=cfg.prior_principal_point_sigma_px,
-                                refine_focal=cfg.refine_focal_length, refine_principal_point=cfg.refine_principal_point,
-                                loss_scale_px=cfg.loss_scale_px, max_iterations=max_iterations or cfg.ba_max_iterations,
-                                tol=cfg.ba_tolerance)
+        res = rig_bundle_adjust(
+            prob,
+            focal_sigma=cfg.prior_focal_sigma,
+            principal_point_sigma_px=cfg.prior_principal_point_sigma_px,
+            refine_focal=cfg.refine_focal_length,
+            refine_principal_point=cfg.refine_principal_point,
+            loss_scale_px=cfg.loss_scale_px,
+            max_iterations=max_iterations or cfg.ba_max_iterations,
+            tol=cfg.ba_tolerance,
+        )
         iterations += res.iterations
         for i, v in enumerate(vids):
             im = rec.image(iids[v])
             cam = rec.camera(im.camera_id)
             f, cx, cy = res.intr[i]
-            cam.params = [f, cx + 0.5, cy + 0.5] if cam.model_name == "SIMPLE_PINHOLE" else [f, f, cx + 0.5, cy + 0.5]
+            cam.params = (
+                [f, cx + 0.5, cy + 0.5]
+                if cam.model_name == "SIMPLE_PINHOLE"
+                else [f, f, cx + 0.5, cy + 0.5]
+            )
             g = int(prob.cam_phone[i])
             # trivial rigs: the frame's pose is the camera's own
             rec.frame(im.frame_id).rig_from_world = rigid(cfr[i] @ Pose(res.rig_R[g], res.rig_t[g]))
@@ -391,11 +483,23 @@ def refine_with_priors(rec, cap: Capture, cfg, names: dict[str, str], use_rig: b
             break
     rec.update_point_3d_errors()
     dt = time.perf_counter() - t0
-    log.info("sfm: prior bundle adjustment: %d iterations, %.1f s, %d points dropped (> %.1f px), %s", iterations, dt,
-             removed, cfg.filter_max_reproj_error_px, res.message)
-    return {"bundle_adjustment": "rig, with priors on the intrinsics" if use_rig else "per view, with priors on the intrinsics",
-            "ba_iterations": iterations, "ba_seconds": round(dt, 2), "ba_message": res.message,
-            "ba_points_dropped": int(removed)}
+    log.info(
+        "sfm: prior bundle adjustment: %d iterations, %.1f s, %d points dropped (> %.1f px), %s",
+        iterations,
+        dt,
+        removed,
+        cfg.filter_max_reproj_error_px,
+        res.message,
+    )
+    return {
+        "bundle_adjustment": "rig, with priors on the intrinsics"
+        if use_rig
+        else "per view, with priors on the intrinsics",
+        "ba_iterations": iterations,
+        "ba_seconds": round(dt, 2),
+        "ba_message": res.message,
+        "ba_points_dropped": int(removed),
+    }
 
 
 def image_errors(rec) -> dict[int, tuple[float, int]]:
@@ -434,11 +538,16 @@ def views_from_rec(rec, names: dict[str, str]) -> dict[str, tuple[PinholeCamera,
     out = {}
     for iid in rec.reg_image_ids():
         im = rec.image(iid)
-        out[names[im.name]] = (camera_from_colmap(rec.camera(im.camera_id)), pose(im.cam_from_world()))
+        out[names[im.name]] = (
+            camera_from_colmap(rec.camera(im.camera_id)),
+            pose(im.cam_from_world()),
+        )
     return out
 
 
-def write_model_from_calibration(cap: Capture, views: dict[str, tuple[PinholeCamera, Pose]], out: Path) -> None:
+def write_model_from_calibration(
+    cap: Capture, views: dict[str, tuple[PinholeCamera, Pose]], out: Path
+) -> None:
     """A COLMAP model (cameras + posed images, no points) for a given calibration."""
     import pycolmap
 

@@ -18,7 +18,15 @@ from typing import Any
 
 from rigdata.errors import InputError
 
-__all__ = ["stage_configs", "load_pipeline", "parse_overrides", "build", "pipeline_schema", "check_range", "config_error"]
+__all__ = [
+    "stage_configs",
+    "load_pipeline",
+    "parse_overrides",
+    "build",
+    "pipeline_schema",
+    "check_range",
+    "config_error",
+]
 
 
 def config_error(stage: str, key: str, value: Any, why: str) -> InputError:
@@ -26,8 +34,14 @@ def config_error(stage: str, key: str, value: Any, why: str) -> InputError:
     return InputError(f"{stage}.{key} = {value!r}: {why}")
 
 
-def check_range(stage: str, cfg: Any, positive: tuple[str, ...] = (), non_negative: tuple[str, ...] = (),
-                at_least: dict[str, float] | None = None, at_most: dict[str, float] | None = None) -> None:
+def check_range(
+    stage: str,
+    cfg: Any,
+    positive: tuple[str, ...] = (),
+    non_negative: tuple[str, ...] = (),
+    at_least: dict[str, float] | None = None,
+    at_most: dict[str, float] | None = None,
+) -> None:
     """Range checks of a stage config, called from its ``__post_init__`` so that no config
     object can hold nonsense: every float finite, and the named fields positive, >= 0, or
     within bounds. Raises :class:`InputError` naming ``stage.key``."""
@@ -88,7 +102,9 @@ def load_pipeline(path: str | Path | None) -> dict[str, dict]:
 
     errs = schema_errors(doc, "pipeline")
     if errs:
-        raise InputError("not a valid pipeline (schemas/pipeline.schema.json): " + "; ".join(errs[:5]), path)
+        raise InputError(
+            "not a valid pipeline (schemas/pipeline.schema.json): " + "; ".join(errs[:5]), path
+        )
     doc.pop("pipeline", None)  # [pipeline] holds name/description only
     doc.pop("schema_version", None)
     return doc
@@ -122,7 +138,11 @@ def _coerce(value: Any, typ: Any, where: str) -> Any:
             try:
                 return typ(value)
             except ValueError:
-                choices = ", ".join(getattr(typ, "__members__", {}).values()) if hasattr(typ, "__members__") else ""
+                choices = (
+                    ", ".join(getattr(typ, "__members__", {}).values())
+                    if hasattr(typ, "__members__")
+                    else ""
+                )
                 raise InputError(f"{where}: {value!r} is not one of {choices}") from None
     elif origin is tuple:
         if isinstance(value, str):
@@ -145,7 +165,9 @@ def parse_overrides(items: tuple[str, ...] | list[str]) -> dict[str, dict]:
     return out
 
 
-def build(pipeline: str | Path | None = None, overrides: tuple[str, ...] | list[str] = ()) -> dict[str, Any]:
+def build(
+    pipeline: str | Path | None = None, overrides: tuple[str, ...] | list[str] = ()
+) -> dict[str, Any]:
     """Resolved config objects ``{stage: Config}`` for every known stage."""
     classes = stage_configs()
     layers = [(str(pipeline), load_pipeline(pipeline)), ("--set", parse_overrides(overrides))]
@@ -171,7 +193,9 @@ def build(pipeline: str | Path | None = None, overrides: tuple[str, ...] | list[
         except InputError as e:  # a range check: say which layer set the key
             key = str(e).split(" = ", 1)[0]
             where = origin.get(key)
-            raise InputError(f"{where}: {e}" if where else f"{e} (a combination of settings)") from None
+            raise InputError(
+                f"{where}: {e}" if where else f"{e} (a combination of settings)"
+            ) from None
     return out
 
 
@@ -188,8 +212,12 @@ def _json_type(typ: Any) -> dict:
     if typ is str:
         return {"type": "string"}
     if origin is tuple:
-        return {"type": "array", "prefixItems": [_json_type(a) for a in typing.get_args(typ)],
-                "minItems": len(typing.get_args(typ)), "maxItems": len(typing.get_args(typ))}
+        return {
+            "type": "array",
+            "prefixItems": [_json_type(a) for a in typing.get_args(typ)],
+            "minItems": len(typing.get_args(typ)),
+            "maxItems": len(typing.get_args(typ)),
+        }
     if typ is dict or origin is dict:
         return {"type": "object"}
     return {}
@@ -201,20 +229,27 @@ def pipeline_schema() -> dict:
     stages = {}
     for name, cls in stage_configs().items():
         hints = typing.get_type_hints(cls)
-        stages[name] = {"type": "object", "additionalProperties": False, "description": (cls.__doc__ or "").split("\n")[0],
-                        "properties": {f.name: _json_type(hints[f.name]) for f in dataclasses.fields(cls)}}
+        stages[name] = {
+            "type": "object",
+            "additionalProperties": False,
+            "description": (cls.__doc__ or "").split("\n")[0],
+            "properties": {f.name: _json_type(hints[f.name]) for f in dataclasses.fields(cls)},
+        }
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",
         "$id": "https://rigdata.dev/schemas/pipeline.schema.json",
         "title": "rigdata pipeline (pipelines/*.toml, read with tomllib)",
         "description": "One table per stage; its keys are the fields of the stage's config dataclass. "
-                       "Generated by rigdata.config.pipeline_schema().",
+        "Generated by rigdata.config.pipeline_schema().",
         "type": "object",
         "additionalProperties": False,
         "properties": {
             "schema_version": {"const": "1.0"},
-            "pipeline": {"type": "object", "properties": {"name": {"type": "string"}, "description": {"type": "string"}},
-                         "additionalProperties": False},
+            "pipeline": {
+                "type": "object",
+                "properties": {"name": {"type": "string"}, "description": {"type": "string"}},
+                "additionalProperties": False,
+            },
             **stages,
         },
     }

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 from pathlib import Path
 
 import cv2
@@ -43,8 +42,13 @@ def _thumb(work: Path, width: int = 160) -> str | None:
         return None
     dmax = max(1.0, float(np.percentile(d[d > 0], 99))) if (d > 0).any() else 1.0
     dc = colorize(d, 0, dmax, c >= 0.5)
-    tile = np.concatenate([fit_width(img[..., :3] if img.ndim == 3 else np.repeat(img[..., None], 3, 2), width),
-                           fit_width(dc, width)], axis=1)
+    tile = np.concatenate(
+        [
+            fit_width(img[..., :3] if img.ndim == 3 else np.repeat(img[..., None], 3, 2), width),
+            fit_width(dc, width),
+        ],
+        axis=1,
+    )
     ok, buf = cv2.imencode(".png", tile[..., ::-1])
     return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode() if ok else None
 
@@ -61,16 +65,20 @@ def capture_row(outcome: dict, index: dict | None) -> dict:
     row["split"] = packed.get("split")
     if work is None:
         return row
-    if (r := _rec(work, "sfm")):
+    if r := _rec(work, "sfm"):
         st = r["stats"]
-        row["sfm"] = {"source": st.get("source", "sfm"), "registered": f"{st.get('registered_views')}/{st.get('views')}",
-                      "reprojection_px": st.get("mean_reprojection_error_px"), "tracks": st.get("num_tracks")}
-    if (r := _rec(work, "confidence")):
+        row["sfm"] = {
+            "source": st.get("source", "sfm"),
+            "registered": f"{st.get('registered_views')}/{st.get('views')}",
+            "reprojection_px": st.get("mean_reprojection_error_px"),
+            "tracks": st.get("num_tracks"),
+        }
+    if r := _rec(work, "confidence"):
         row["coverage"] = r["stats"].get("mean_coverage_0.5")
-    if (r := _rec(work, "rectify")):
+    if r := _rec(work, "rectify"):
         row["disparity_px"] = r["stats"].get("disparity_px")
         row["confident_right"] = r["stats"].get("confident_fraction", {}).get("right")
-    if (r := _rec(work, "occlusion")):
+    if r := _rec(work, "occlusion"):
         row["occluded"] = {s: r["stats"].get(f"occluded_fraction_{s}") for s in ("left", "right")}
     row["thumbnail"] = _thumb(work) if WorkLayout(work).record("rectify").is_file() else None
     return row
@@ -91,15 +99,23 @@ def write_report(res) -> Path:
     rows = [capture_row(asdict(o), index) for o in res.outcomes]
     cov = [r["coverage"] for r in rows if r.get("coverage") is not None]
     totals = {
-        "captures": len(rows), **res.counts(),
+        "captures": len(rows),
+        **res.counts(),
         "packed": sum(r["packed"] for r in rows),
-        "train": sum(r["split"] == "train" for r in rows), "test": sum(r["split"] == "test" for r in rows),
+        "train": sum(r["split"] == "train" for r in rows),
+        "test": sum(r["split"] == "test" for r in rows),
         "mean_coverage": float(np.mean(cov)) if cov else None,
         "shards": len(index["shards"]) if index else 0,
         "shard_bytes": sum(s["bytes"] for s in index["shards"]) if index else 0,
         "seconds": res.seconds,
     }
-    write_json(RunLayout(out).report_json, {"totals": totals, "captures": [{k: v for k, v in r.items() if k != "thumbnail"} for r in rows]})
+    write_json(
+        RunLayout(out).report_json,
+        {
+            "totals": totals,
+            "captures": [{k: v for k, v in r.items() if k != "thumbnail"} for r in rows],
+        },
+    )
     colour = {"done": "#2e7d32", "skipped": "#1565c0", "failed": "#c62828"}
     trs = []
     for r in rows:
@@ -116,31 +132,34 @@ def write_report(res) -> Path:
             f"<td>{_fmt(r.get('coverage'), '.1%')}</td>"
             f"<td>{'–' if not dr else f'{dr[0]:.1f} – {dr[1]:.1f} px'}</td>"
             f"<td>L {_fmt(occ.get('left'), '.2%')}<br>R {_fmt(occ.get('right'), '.2%')}</td>"
-            f"<td>{'yes, ' + r['split'] if r['packed'] else 'no'}</td><td>{r['seconds']:.1f} s</td></tr>")
+            f"<td>{'yes, ' + r['split'] if r['packed'] else 'no'}</td><td>{r['seconds']:.1f} s</td></tr>"
+        )
     t = totals
     doc = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>rigdata report: {html.escape(str(out))}</title>
 <style>
 body{{font-family:system-ui,sans-serif;margin:24px;color:#222}} h1{{font-size:22px;margin:0 0 4px}}
-.cards{{display:flex;gap:12px;margin:16px 0}} .card{{background:#f4f6f8;border-radius:8px;padding:10px 16px;min-width:110px}}
+.cards{{display:flex;gap:12px;margin:16px 0}}
+.card{{background:#f4f6f8;border-radius:8px;padding:10px 16px;min-width:110px}}
 .card b{{display:block;font-size:22px}} table{{border-collapse:collapse;width:100%}}
 td,th{{border-bottom:1px solid #ddd;padding:6px 10px;text-align:left;vertical-align:top;font-size:14px}}
-th{{background:#fafafa}} img{{width:320px;display:block}} .st{{color:#fff;border-radius:4px;padding:1px 6px;font-size:12px}}
+th{{background:#fafafa}} img{{width:320px;display:block}}
+.st{{color:#fff;border-radius:4px;padding:1px 6px;font-size:12px}}
 .why{{color:#c62828;font-size:12px;max-width:380px;margin-top:4px}}
 </style></head><body>
-<h1>rigdata dataset report</h1><div>{html.escape(str(out.resolve()))} · {t['seconds']:.0f} s</div>
+<h1>rigdata dataset report</h1><div>{html.escape(str(out.resolve()))} · {t["seconds"]:.0f} s</div>
 <div class=cards>
-<div class=card><b>{t['captures']}</b>captures</div>
-<div class=card style="color:{colour['done']}"><b>{t['done']}</b>built now</div>
-<div class=card style="color:{colour['skipped']}"><b>{t['skipped']}</b>already done</div>
-<div class=card style="color:{colour['failed']}"><b>{t['failed']}</b>failed</div>
-<div class=card><b>{t['packed']}</b>packed ({t['train']} train / {t['test']} test)</div>
-<div class=card><b>{_fmt(t['mean_coverage'], '.1%')}</b>mean coverage (conf ≥ 0.5)</div>
-<div class=card><b>{t['shards']}</b>shards, {t['shard_bytes'] / 1e6:.1f} MB</div>
+<div class=card><b>{t["captures"]}</b>captures</div>
+<div class=card style="color:{colour["done"]}"><b>{t["done"]}</b>built now</div>
+<div class=card style="color:{colour["skipped"]}"><b>{t["skipped"]}</b>already done</div>
+<div class=card style="color:{colour["failed"]}"><b>{t["failed"]}</b>failed</div>
+<div class=card><b>{t["packed"]}</b>packed ({t["train"]} train / {t["test"]} test)</div>
+<div class=card><b>{_fmt(t["mean_coverage"], ".1%")}</b>mean coverage (conf ≥ 0.5)</div>
+<div class=card><b>{t["shards"]}</b>shards, {t["shard_bytes"] / 1e6:.1f} MB</div>
 </div>
 <table><tr><th>right view | disparity (conf ≥ 0.5)</th><th>capture</th><th>SfM</th><th>coverage</th>
 <th>disparity</th><th>occluded</th><th>packed</th><th>time</th></tr>
-{''.join(trs)}
+{"".join(trs)}
 </table></body></html>
 """
     RunLayout(out).report_html.write_text(doc)

@@ -76,7 +76,7 @@ class RunLock:
         self.path = RunLayout(out).lock
         self.fd: int | None = None
 
-    def __enter__(self) -> "RunLock":
+    def __enter__(self) -> RunLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -84,8 +84,11 @@ class RunLock:
         except BlockingIOError:
             holder = os.pread(fd, 200, 0).decode(errors="replace").strip()
             os.close(fd)
-            raise InputError(f"another rigdata run is using this output folder ({holder or 'unknown process'}); "
-                             "wait for it to finish or stop it", self.path) from None
+            raise InputError(
+                f"another rigdata run is using this output folder ({holder or 'unknown process'}); "
+                "wait for it to finish or stop it",
+                self.path,
+            ) from None
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"pid {os.getpid()} since {time.strftime('%Y-%m-%d %H:%M:%S')}\n".encode(), 0)
         self.fd = fd
@@ -107,9 +110,15 @@ def find_captures(paths: list[str | Path]) -> list[Path]:
             out.append(p)
         elif p.is_dir():
             # a killed `rigdata simulate` leaves .rigdata-tmp-<capture>-<pid>: never a capture
-            subs = sorted(d for d in p.iterdir() if (d / "capture.json").is_file() and not d.name.startswith(".rigdata-"))
+            subs = sorted(
+                d
+                for d in p.iterdir()
+                if (d / "capture.json").is_file() and not d.name.startswith(".rigdata-")
+            )
             if not subs:
-                raise InputError("neither a capture directory (no capture.json) nor a folder of captures", p)
+                raise InputError(
+                    "neither a capture directory (no capture.json) nor a folder of captures", p
+                )
             out.extend(subs)
         else:
             raise InputError("not a directory", p)
@@ -143,18 +152,28 @@ def probe_scheduler(address: str, timeout: float) -> None:
                 sock.settimeout(left())
                 chunk = sock.recv(8 - len(head))
                 if not chunk:
-                    raise InputError(f"the peer at {address} closed the connection without a Dask handshake")
+                    raise InputError(
+                        f"the peer at {address} closed the connection without a Dask handshake"
+                    )
                 head += chunk
             if head[:4] in (b"HTTP", b"SSH-", b"<!DO", b"<htm"):
-                raise InputError(f"the peer at {address} is not a Dask scheduler (it speaks {head[:4].decode()}...)")
+                raise InputError(
+                    f"the peer at {address} is not a Dask scheduler (it speaks {head[:4].decode()}...)"
+                )
             (n,) = struct.unpack("<Q", head)
             if not 0 < n <= MAX_HANDSHAKE_BYTES:
-                raise InputError(f"the peer at {address} is not a Dask scheduler (its first frame claims {n} bytes)")
-    except socket.timeout:
-        raise InputError(f"the peer at {address} accepted the connection but sent no Dask handshake within "
-                         f"{timeout:g} s (--connect-timeout): not a Dask scheduler, or it is stuck") from None
+                raise InputError(
+                    f"the peer at {address} is not a Dask scheduler (its first frame claims {n} bytes)"
+                )
+    except TimeoutError:
+        raise InputError(
+            f"the peer at {address} accepted the connection but sent no Dask handshake within "
+            f"{timeout:g} s (--connect-timeout): not a Dask scheduler, or it is stuck"
+        ) from None
     except OSError as e:
-        raise InputError(f"cannot reach the Dask scheduler at {address} ({e.strerror or e})") from None
+        raise InputError(
+            f"cannot reach the Dask scheduler at {address} ({e.strerror or e})"
+        ) from None
 
 
 def connect_client(address: str, timeout: float):
@@ -180,11 +199,15 @@ def connect_client(address: str, timeout: float):
     th.start()
     th.join(max(1.0, timeout - (time.monotonic() - t0)) + 5.0)
     if th.is_alive():
-        raise InputError(f"the Dask scheduler at {address} did not complete the connection within {timeout:g} s "
-                         "(--connect-timeout)")
+        raise InputError(
+            f"the Dask scheduler at {address} did not complete the connection within {timeout:g} s "
+            "(--connect-timeout)"
+        )
     if "error" in box:
         e = box["error"]
-        raise InputError(f"cannot use the Dask scheduler at {address} ({type(e).__name__}: {str(e)[:200]})")
+        raise InputError(
+            f"cannot use the Dask scheduler at {address} ({type(e).__name__}: {str(e)[:200]})"
+        )
     return box["client"], box["info"]
 
 
@@ -201,8 +224,13 @@ def _limit_threads(n: int) -> None:
         pass
 
 
-def process_capture(pipeline: str | None, overrides: tuple[str, ...], capture_dir: str, work: str,
-                    native_threads: int = 0) -> dict:
+def process_capture(
+    pipeline: str | None,
+    overrides: tuple[str, ...],
+    capture_dir: str,
+    work: str,
+    native_threads: int = 0,
+) -> dict:
     """Every stage of one capture; never raises for bad input (returns a failed outcome)."""
     import traceback
 
@@ -219,15 +247,23 @@ def process_capture(pipeline: str | None, overrides: tuple[str, ...], capture_di
         cap, problems = check_capture(Path(capture_dir))
         problems = [p for p in problems if p.severity == "error"]
         if problems:
-            raise InputError("invalid capture: " + "; ".join(str(p) for p in problems[:5])
-                             + (f" (+{len(problems) - 5} more)" if len(problems) > 5 else ""))
+            raise InputError(
+                "invalid capture: "
+                + "; ".join(str(p) for p in problems[:5])
+                + (f" (+{len(problems) - 5} more)" if len(problems) > 5 else "")
+            )
         out.capture_id = cap.capture_id
         cfgs = config.build(pipeline, overrides)
         b = build_gt.run(cfgs, capture_dir, work, progress=False)
         r = rectify.run(cfgs["rectify"], work, capture_dir)
         o = occlusion.run(cfgs["occlusion"], work)
-        out.stages = {"sfm": b.sfm.reused, "mvs": b.mvs.reused, "confidence": b.confidence.reused,
-                      "rectify": r.reused, "occlusion": o.reused}
+        out.stages = {
+            "sfm": b.sfm.reused,
+            "mvs": b.mvs.reused,
+            "confidence": b.confidence.reused,
+            "rectify": r.reused,
+            "occlusion": o.reused,
+        }
         out.stages = {k: "reused" if v else "done" for k, v in out.stages.items()}
         out.status = "skipped" if all(v == "reused" for v in out.stages.values()) else "done"
     except RigdataError as e:
@@ -259,7 +295,9 @@ def _die_with_parent_plugin():
             import signal
 
             try:
-                ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+                ctypes.CDLL("libc.so.6", use_errno=True).prctl(
+                    1, signal.SIGKILL
+                )  # PR_SET_PDEATHSIG
             except OSError:
                 pass
             if os.getppid() == 1:
@@ -268,9 +306,18 @@ def _die_with_parent_plugin():
     return _DieWithParent()
 
 
-def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path, workers: int | None = None,
-        scheduler: str | None = None, overrides: tuple[str, ...] = (), native_threads: int = 0,
-        progress: bool = True, pack: bool = True, connect_timeout: float = CONNECT_TIMEOUT_S) -> RunResult:
+def run(
+    pipeline: str | Path | None,
+    captures: list[str | Path],
+    out: str | Path,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    overrides: tuple[str, ...] = (),
+    native_threads: int = 0,
+    progress: bool = True,
+    pack: bool = True,
+    connect_timeout: float = CONNECT_TIMEOUT_S,
+) -> RunResult:
     """Run every stage for ``captures`` into ``out``; see the module doc."""
     from dask.distributed import Client, LocalCluster, as_completed
     from distributed import KilledWorker
@@ -281,7 +328,12 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
 
     t0 = time.perf_counter()
     if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
-        for name in ("distributed", "dask", "tornado", "bokeh"):  # Dask's chatter only at debug level
+        for name in (
+            "distributed",
+            "dask",
+            "tornado",
+            "bokeh",
+        ):  # Dask's chatter only at debug level
             logging.getLogger(name).setLevel(logging.ERROR)
     out = Path(out)
     lay = RunLayout(out)
@@ -290,7 +342,9 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
     pipeline = str(Path(pipeline).resolve()) if pipeline else None
     if not connect_timeout > 0:
         raise InputError(f"--connect-timeout {connect_timeout}: must be positive")
-    claim_output_dir(out, "run", "the run folder (run -o)", own=(lay.lock.name,))  # never fill or clean a folder that is not ours
+    claim_output_dir(
+        out, "run", "the run folder (run -o)", own=(lay.lock.name,)
+    )  # never fill or clean a folder that is not ours
     with RunLock(out):
         n = clean_tree(out)
         if n:
@@ -301,7 +355,11 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
         for c in caps:
             name = c.name
             if name in seen:
-                outcomes.append(CaptureOutcome(name, str(c), "", "failed", f"same capture folder name as {seen[name]}"))
+                outcomes.append(
+                    CaptureOutcome(
+                        name, str(c), "", "failed", f"same capture folder name as {seen[name]}"
+                    )
+                )
                 continue
             seen[name] = c
             jobs.append((c, lay.work(name).root))
@@ -313,27 +371,63 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
         else:
             n_workers = workers or cpu
             threads = native_threads or max(1, cpu // n_workers)
-            env = {k: str(threads) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                                             "NUMBA_NUM_THREADS")}
+            env = {
+                k: str(threads)
+                for k in (
+                    "OMP_NUM_THREADS",
+                    "OPENBLAS_NUM_THREADS",
+                    "MKL_NUM_THREADS",
+                    "NUMBA_NUM_THREADS",
+                )
+            }
             env["NUMBA_THREADING_LAYER"] = "omp"
-            cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                                   silence_logs=logging.ERROR, env=env, memory_limit=0)
+            cluster = LocalCluster(
+                n_workers=n_workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=logging.ERROR,
+                env=env,
+                memory_limit=0,
+            )
             client = Client(cluster)
             client.register_plugin(_die_with_parent_plugin())
         # on a cluster the workers' machines are unknown: leave their thread pools alone unless asked
         threads = native_threads if scheduler else (native_threads or max(1, cpu // n_workers))
-        log.info("run: %d captures on %d workers (%s)", len(jobs), n_workers, scheduler or "embedded LocalCluster")
+        log.info(
+            "run: %d captures on %d workers (%s)",
+            len(jobs),
+            n_workers,
+            scheduler or "embedded LocalCluster",
+        )
         try:
-            futs = {client.submit(process_capture, pipeline, tuple(overrides), str(c.resolve()), str(w.resolve()),
-                                  threads, key=f"rigdata-{c.name}-{os.getpid()}-{time.time_ns()}", pure=False, retries=1): (c, w)
-                    for c, w in jobs}
+            futs = {
+                client.submit(
+                    process_capture,
+                    pipeline,
+                    tuple(overrides),
+                    str(c.resolve()),
+                    str(w.resolve()),
+                    threads,
+                    key=f"rigdata-{c.name}-{os.getpid()}-{time.time_ns()}",
+                    pure=False,
+                    retries=1,
+                ): (c, w)
+                for c, w in jobs
+            }
             bar = tqdm(total=len(futs), desc="captures", unit="capture", disable=not progress)
             for fut in as_completed(futs):
                 c, w = futs[fut]
                 try:
                     o = CaptureOutcome(**fut.result())
                 except KilledWorker as e:
-                    o = CaptureOutcome(c.name, str(c), str(w), "failed", f"its worker died repeatedly ({e}); out of memory?")
+                    o = CaptureOutcome(
+                        c.name,
+                        str(c),
+                        str(w),
+                        "failed",
+                        f"its worker died repeatedly ({e}); out of memory?",
+                    )
                 except Exception as e:
                     o = CaptureOutcome(c.name, str(c), str(w), "failed", f"{type(e).__name__}: {e}")
                 outcomes.append(o)
@@ -363,8 +457,15 @@ def run(pipeline: str | Path | None, captures: list[str | Path], out: str | Path
         res.report = write_report(res)
         from rigdata.io.jsonio import write_json
 
-        write_json(lay.summary, {"counts": res.counts(), "seconds": res.seconds, "workers": n_workers,
-                                      "pack_error": pack_error,
-                                      "scheduler": scheduler or "embedded LocalCluster",
-                                      "captures": [asdict(o) for o in outcomes]})
+        write_json(
+            lay.summary,
+            {
+                "counts": res.counts(),
+                "seconds": res.seconds,
+                "workers": n_workers,
+                "pack_error": pack_error,
+                "scheduler": scheduler or "embedded LocalCluster",
+                "captures": [asdict(o) for o in outcomes],
+            },
+        )
     return res

@@ -31,21 +31,43 @@ ROWS: list[tuple[str, str, str, str, str]] = []
 
 
 def rigdata(*args: str, cwd: Path | None = None, timeout: float = 300) -> tuple[int, str]:
-    p = subprocess.run([sys.executable, "-m", "rigdata.cli", "-q", *args], capture_output=True, text=True,
-                       cwd=cwd, timeout=timeout)
+    p = subprocess.run(
+        [sys.executable, "-m", "rigdata.cli", "-q", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=timeout,
+    )
     lines = [ln for ln in (p.stderr + "\n" + p.stdout).splitlines() if ln.strip()]
-    first = next((ln for ln in lines if ln.startswith(("error", "internal error", "Traceback"))), lines[0] if lines else "")
+    first = next(
+        (ln for ln in lines if ln.startswith(("error", "internal error", "Traceback"))),
+        lines[0] if lines else "",
+    )
     return p.returncode, first
 
 
-def row(case: str, args: list[str], untouched: str = "n/a", show: list[str] | None = None, **kw) -> int:
+def row(
+    case: str, args: list[str], untouched: str = "n/a", show: list[str] | None = None, **kw
+) -> int:
     rc, first = rigdata(*args, **kw)
-    ROWS.append((case, "rigdata " + " ".join(show or args), str(rc), first.replace("|", "\\|")[:220], untouched))
+    ROWS.append(
+        (
+            case,
+            "rigdata " + " ".join(show or args),
+            str(rc),
+            first.replace("|", "\\|")[:220],
+            untouched,
+        )
+    )
     return rc
 
 
 def snapshot(root: Path) -> dict[str, bytes]:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 def short(p: Path, base: Path) -> str:
@@ -57,7 +79,12 @@ def short(p: Path, base: Path) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--keep", type=Path, default=None, help="Work here and keep it (default: a temporary folder).")
+    ap.add_argument(
+        "--keep",
+        type=Path,
+        default=None,
+        help="Work here and keep it (default: a temporary folder).",
+    )
     a = ap.parse_args()
     base = a.keep or Path(tempfile.mkdtemp(prefix="rigdata-cases-"))
     base.mkdir(parents=True, exist_ok=True)
@@ -97,7 +124,10 @@ def main() -> int:
     for rel, data in mine.items():
         (base / "out" / rel).parent.mkdir(parents=True, exist_ok=True)
         (base / "out" / rel).write_bytes(data)
-    row("run -o OUT holding user files named .*.tmp.*, .*.tmp-*, .*.old-*", ["run", P, c, "-o", "out"])
+    row(
+        "run -o OUT holding user files named .*.tmp.*, .*.tmp-*, .*.old-*",
+        ["run", P, c, "-o", "out"],
+    )
     ok = all((base / "out" / r).read_bytes() == d for r, d in mine.items())
     ROWS[-1] = ROWS[-1][:4] + ("yes" if ok else "NO",)
 
@@ -113,10 +143,20 @@ def main() -> int:
     (base / "run").mkdir()
     torch.save({"format": "rigdata-du2net-1", "x": Exploit()}, base / "run/checkpoint.pt")
     (base / "raw.pt").write_bytes(pickle.dumps(Exploit()))
-    row("evaluate --checkpoint a crafted pickle", ["evaluate", "--checkpoint", "run/checkpoint.pt", "out/shards"])
-    ROWS[-1] = ROWS[-1][:4] + ("yes (no code ran)" if not (base / "PWNED").exists() else "NO: code ran",)
-    row("train-reference --resume with a crafted checkpoint", ["train-reference", "out/shards", "--out", "run", "--resume"])
-    ROWS[-1] = ROWS[-1][:4] + ("yes (no code ran)" if not (base / "PWNED").exists() else "NO: code ran",)
+    row(
+        "evaluate --checkpoint a crafted pickle",
+        ["evaluate", "--checkpoint", "run/checkpoint.pt", "out/shards"],
+    )
+    ROWS[-1] = ROWS[-1][:4] + (
+        "yes (no code ran)" if not (base / "PWNED").exists() else "NO: code ran",
+    )
+    row(
+        "train-reference --resume with a crafted checkpoint",
+        ["train-reference", "out/shards", "--out", "run", "--resume"],
+    )
+    ROWS[-1] = ROWS[-1][:4] + (
+        "yes (no code ran)" if not (base / "PWNED").exists() else "NO: code ran",
+    )
 
     # ---- network peers
     silent = socket.socket()
@@ -124,10 +164,34 @@ def main() -> int:
     silent.listen()
     hs = http.server.ThreadingHTTPServer(("127.0.0.1", 0), http.server.SimpleHTTPRequestHandler)
     threading.Thread(target=hs.serve_forever, daemon=True).start()
-    row("--scheduler to a peer that accepts and never answers",
-        ["run", P, c, "-o", "out2", "--scheduler", f"tcp://127.0.0.1:{silent.getsockname()[1]}", "--connect-timeout", "5"])
-    row("--scheduler to an HTTP server",
-        ["run", P, c, "-o", "out3", "--scheduler", f"tcp://127.0.0.1:{hs.server_address[1]}", "--connect-timeout", "5"])
+    row(
+        "--scheduler to a peer that accepts and never answers",
+        [
+            "run",
+            P,
+            c,
+            "-o",
+            "out2",
+            "--scheduler",
+            f"tcp://127.0.0.1:{silent.getsockname()[1]}",
+            "--connect-timeout",
+            "5",
+        ],
+    )
+    row(
+        "--scheduler to an HTTP server",
+        [
+            "run",
+            P,
+            c,
+            "-o",
+            "out3",
+            "--scheduler",
+            f"tcp://127.0.0.1:{hs.server_address[1]}",
+            "--connect-timeout",
+            "5",
+        ],
+    )
     hs.shutdown()
     silent.close()
 
@@ -137,14 +201,26 @@ def main() -> int:
     for v in one["views"].values():
         v["cam_from_world"] = copy.deepcopy(doc["views"]["p2_wide"]["cam_from_world"])
     (base / "one-pose.json").write_text(json.dumps(one))
-    row("a calibration with every camera at one pose", ["build-gt", c, "-o", "w1", "--calibration", "one-pose.json"])
+    row(
+        "a calibration with every camera at one pose",
+        ["build-gt", c, "-o", "w1", "--calibration", "one-pose.json"],
+    )
     other = copy.deepcopy(doc)
     other["capture_id"] = "sim-tiny-s99-0000"
     (base / "other.json").write_text(json.dumps(other))
     row("another capture's calibration", ["build-gt", c, "-o", "w2", "--calibration", "other.json"])
-    for sets in (["mvs.near_m=5", "mvs.far_m=1"], ["mvs.num_planes=1"], ["mvs.num_planes=0"], ["mvs.num_planes=-3"],
-                 ["confidence.sigma_px=0"], ["occlusion.delta_px=-1"], ["mvs.near_m=0"], ["mvs.sigma_spatial=0"],
-                 ["mvs.near_m=nan"], ["rectify.width=-5", "rectify.height=100"]):
+    for sets in (
+        ["mvs.near_m=5", "mvs.far_m=1"],
+        ["mvs.num_planes=1"],
+        ["mvs.num_planes=0"],
+        ["mvs.num_planes=-3"],
+        ["confidence.sigma_px=0"],
+        ["occlusion.delta_px=-1"],
+        ["mvs.near_m=0"],
+        ["mvs.sigma_spatial=0"],
+        ["mvs.near_m=nan"],
+        ["rectify.width=-5", "rectify.height=100"],
+    ):
         args = ["build-gt", c, "-o", "w3", "--calibration", f"{c}/calibration.json"]
         for s in sets:
             args += ["--set", s]
@@ -169,11 +245,29 @@ def main() -> int:
 
     b = variant("black", black)
     row("an all-black view: validate", ["validate", b])
-    row("an all-black view: build-gt (it is left out, recorded in mvs/stage.json)",
-        ["build-gt", b, "-o", "wb", "--pipeline", P])
-    row("intrinsics with the wrong parameter count", ["validate", variant(
-        "params", lambda d, m: m["views"][0]["prior_intrinsics"].update(params=m["views"][0]["prior_intrinsics"]["params"][:3]))])
-    row("one image file for two views", ["validate", variant("same", lambda d, m: m["views"][1].update(image=m["views"][0]["image"]))])
+    row(
+        "an all-black view: build-gt (it is left out, recorded in mvs/stage.json)",
+        ["build-gt", b, "-o", "wb", "--pipeline", P],
+    )
+    row(
+        "intrinsics with the wrong parameter count",
+        [
+            "validate",
+            variant(
+                "params",
+                lambda d, m: m["views"][0]["prior_intrinsics"].update(
+                    params=m["views"][0]["prior_intrinsics"]["params"][:3]
+                ),
+            ),
+        ],
+    )
+    row(
+        "one image file for two views",
+        [
+            "validate",
+            variant("same", lambda d, m: m["views"][1].update(image=m["views"][0]["image"])),
+        ],
+    )
 
     def dp_same(d, m):
         v = next(v for v in m["views"] if "dual_pixel" in v)
@@ -194,7 +288,10 @@ def main() -> int:
         os.symlink(base / "outside.png", d / "images/p0_wide.png")
 
     row("a symlink out of the capture", ["validate", variant("link", link_out)])
-    row("a capture id ending in a newline", ["validate", variant("newline", lambda d, m: m.update(capture_id=m["capture_id"] + "\n"))])
+    row(
+        "a capture id ending in a newline",
+        ["validate", variant("newline", lambda d, m: m.update(capture_id=m["capture_id"] + "\n"))],
+    )
 
     # ---- stale caches and packs
     from rigdata.io.jsonio import read_json, write_json
@@ -203,20 +300,44 @@ def main() -> int:
     rec["algorithm"] = "0"
     write_json(base / "w/mvs/stage.json", rec)
     rc, first = rigdata("build-gt", c, "-o", "w", "--pipeline", P)
-    p = subprocess.run([sys.executable, "-m", "rigdata.cli", "build-gt", c, "-o", "w", "--pipeline", P],
-                       capture_output=True, text=True)
-    ROWS.append(("a stage record from other code (algorithm version 0)", f"rigdata build-gt {c} -o w --pipeline {P}",
-                 str(rc), next((ln for ln in p.stderr.splitlines() if "redoing" in ln), "(nothing redone)"), "n/a"))
+    p = subprocess.run(
+        [sys.executable, "-m", "rigdata.cli", "build-gt", c, "-o", "w", "--pipeline", P],
+        capture_output=True,
+        text=True,
+    )
+    ROWS.append(
+        (
+            "a stage record from other code (algorithm version 0)",
+            f"rigdata build-gt {c} -o w --pipeline {P}",
+            str(rc),
+            next((ln for ln in p.stderr.splitlines() if "redoing" in ln), "(nothing redone)"),
+            "n/a",
+        )
+    )
     rec = read_json(base / "w/mvs/stage.json")
     rec["algorithm"] = "0"
     write_json(base / "w/mvs/stage.json", rec)
-    p = subprocess.run([sys.executable, "-m", "rigdata.cli", "build-gt", c, "-o", "w", "--pipeline", P],
-                       capture_output=True, text=True)
-    ROWS[-1] = (ROWS[-1][0], ROWS[-1][1], str(p.returncode),
-                next((ln for ln in p.stderr.splitlines() if "redoing" in ln), "(nothing redone)"), "n/a")
+    p = subprocess.run(
+        [sys.executable, "-m", "rigdata.cli", "build-gt", c, "-o", "w", "--pipeline", P],
+        capture_output=True,
+        text=True,
+    )
+    ROWS[-1] = (
+        ROWS[-1][0],
+        ROWS[-1][1],
+        str(p.returncode),
+        next((ln for ln in p.stderr.splitlines() if "redoing" in ln), "(nothing redone)"),
+        "n/a",
+    )
     assert rigdata("build-gt", c, "-o", "w", "--pipeline", P, "--set", "mvs.num_planes=24")[0] == 0
-    row("pack after mvs was rebuilt with other settings (rectified/ stale)", ["pack", "w", "-o", "s-stale"])
-    assert rigdata("rectify", "w", "--pipeline", P)[0] == 0 and rigdata("occlusion-mask", "w", "--pipeline", P)[0] == 0
+    row(
+        "pack after mvs was rebuilt with other settings (rectified/ stale)",
+        ["pack", "w", "-o", "s-stale"],
+    )
+    assert (
+        rigdata("rectify", "w", "--pipeline", P)[0] == 0
+        and rigdata("occlusion-mask", "w", "--pipeline", P)[0] == 0
+    )
     shutil.copytree(base / "w", base / "w-copy")
     row("two work folders with one capture id", ["pack", "w", "w-copy", "-o", "s-dup"])
 
@@ -258,25 +379,46 @@ def main() -> int:
     extra = tarfile.TarInfo(f"{key}.extra.bin")
     extra.size = 3
     reseal("s-extra", extra, b"abc")
-    row("train-reference on a resealed shard with unexpected members",
-        ["train-reference", "s-extra", "--out", "run2", "--steps", "2"])
+    row(
+        "train-reference on a resealed shard with unexpected members",
+        ["train-reference", "s-extra", "--out", "run2", "--steps", "2"],
+    )
 
     # ---- killed commands' temporaries
-    dead = 2 ** 22 + 777
+    dead = 2**22 + 777
     (base / f".rigdata-tmp-s-{dead}").mkdir()
     (base / "w" / f".rigdata-tmp-mvs-{dead}").mkdir()
     rigdata("pack", "w", "-o", "s", "--force", "--test-fraction", "0")
-    rc = row("rerun after killed pack and build-gt (their temporaries)", ["build-gt", c, "-o", "w", "--pipeline", P, "--force"])
-    gone = not (base / f".rigdata-tmp-s-{dead}").exists() and not (base / "w" / f".rigdata-tmp-mvs-{dead}").exists()
-    ROWS[-1] = ROWS[-1][:3] + (ROWS[-1][3] + (" (temporaries removed)" if gone else " (temporaries LEFT)"), ROWS[-1][4])
+    rc = row(
+        "rerun after killed pack and build-gt (their temporaries)",
+        ["build-gt", c, "-o", "w", "--pipeline", P, "--force"],
+    )
+    gone = (
+        not (base / f".rigdata-tmp-s-{dead}").exists()
+        and not (base / "w" / f".rigdata-tmp-mvs-{dead}").exists()
+    )
+    ROWS[-1] = ROWS[-1][:3] + (
+        ROWS[-1][3] + (" (temporaries removed)" if gone else " (temporaries LEFT)"),
+        ROWS[-1][4],
+    )
 
     # ---- the environment: read-only and full disks (tmpfs, needs root)
     if os.geteuid() == 0 and shutil.which("mount"):
         ro, full = base / "ro", base / "full"
         ro.mkdir()
         full.mkdir()
-        ok_ro = subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(ro)]).returncode == 0
-        ok_full = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(full)]).returncode == 0
+        ok_ro = (
+            subprocess.run(
+                ["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(ro)]
+            ).returncode
+            == 0
+        )
+        ok_full = (
+            subprocess.run(
+                ["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(full)]
+            ).returncode
+            == 0
+        )
         try:
             if ok_ro:
                 row("a read-only disk", ["build-gt", c, "-o", "ro/w", "--pipeline", P])
@@ -295,7 +437,9 @@ def main() -> int:
     for r in ROWS:
         print("| " + " | ".join(x if i != 1 else f"`{x}`" for i, x in enumerate(r)) + " |")
     bad = [r for r in ROWS if r[2] == "1" or "Traceback" in r[3] or r[4].startswith("NO")]
-    print(f"\n{len(ROWS)} cases; {len(bad)} with an internal error, a traceback or touched files (in {base})")
+    print(
+        f"\n{len(ROWS)} cases; {len(bad)} with an internal error, a traceback or touched files (in {base})"
+    )
     return 1 if bad else 0
 
 

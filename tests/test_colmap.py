@@ -43,10 +43,14 @@ def synthetic_rec(cap, views, n_points: int = 400, seed: int = 0, skip: str | No
         names[name] = v.id
         if v.id == skip:
             continue
-        c = pycolmap.Camera.create_from_model_name(iid, "SIMPLE_PINHOLE", cam.fx, cam.width, cam.height)
+        c = pycolmap.Camera.create_from_model_name(
+            iid, "SIMPLE_PINHOLE", cam.fx, cam.width, cam.height
+        )
         c.params = [cam.fx, cam.cx + 0.5, cam.cy + 0.5]
         rec.add_camera_with_trivial_rig(c)
-        rec.add_image_with_trivial_frame(pycolmap.Image(image_id=iid, name=name, camera_id=iid), colmap.rigid(p))
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(image_id=iid, name=name, camera_id=iid), colmap.rigid(p)
+        )
         iids[v.id] = iid
     ref_cam, ref = views[cap.phone_view(cap.center_phone, "wide").id]
     # points 3..12 m in front of the centre wide, inside its field of view
@@ -67,21 +71,34 @@ def synthetic_rec(cap, views, n_points: int = 400, seed: int = 0, skip: str | No
             u, w = cam.fx * xc[0] / xc[2] + cam.cx, cam.fy * xc[1] / xc[2] + cam.cy
             if -0.5 <= u <= cam.width - 0.5 and -0.5 <= w <= cam.height - 0.5:
                 track.append((v.id, len(obs[v.id])))
-                obs[v.id].append((u + 0.5, w + 0.5))  # COLMAP: the top-left pixel's corner at (0, 0)
+                obs[v.id].append(
+                    (u + 0.5, w + 0.5)
+                )  # COLMAP: the top-left pixel's corner at (0, 0)
         tracks.append(track)
     for v in shown:  # points2D must exist before the tracks refer to them
         im = rec.image(iids[v.id])
-        im.points2D = pycolmap.Point2DList([pycolmap.Point2D(np.array(uv, float)) for uv in obs[v.id]])
+        im.points2D = pycolmap.Point2DList(
+            [pycolmap.Point2D(np.array(uv, float)) for uv in obs[v.id]]
+        )
     for Xj, track in zip(X, tracks):
         if len(track) >= 2:
-            rec.add_point3D(Xj, pycolmap.Track([pycolmap.TrackElement(iids[vid], k) for vid, k in track]))
+            rec.add_point3D(
+                Xj, pycolmap.Track([pycolmap.TrackElement(iids[vid], k) for vid, k in track])
+            )
     return rec, names
 
 
 def _cfg(**kw):
-    base = dict(prior_focal_sigma=0.005, prior_principal_point_sigma_px=2.0, refine_focal_length=True,
-                refine_principal_point=True, loss_scale_px=1.0, ba_max_iterations=50, ba_tolerance=1e-10,
-                filter_max_reproj_error_px=4.0)
+    base = dict(
+        prior_focal_sigma=0.005,
+        prior_principal_point_sigma_px=2.0,
+        refine_focal_length=True,
+        refine_principal_point=True,
+        loss_scale_px=1.0,
+        ba_max_iterations=50,
+        ba_tolerance=1e-10,
+        filter_max_reproj_error_px=4.0,
+    )
     return types.SimpleNamespace(**(base | kw))
 
 
@@ -93,13 +110,20 @@ def test_camera_conversion_is_the_half_pixel_and_nothing_else():
     c = pycolmap.Camera.create_from_model_name(1, "SIMPLE_PINHOLE", 100.0, 64, 48)
     c.params = [100.0, 32.0, 24.0]  # COLMAP's centre of a 64x48 image
     cam = colmap.camera_from_colmap(c)
-    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (100.0, 100.0, 31.5, 23.5)  # rigdata's: pixel centres at integers
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (
+        100.0,
+        100.0,
+        31.5,
+        23.5,
+    )  # rigdata's: pixel centres at integers
     c2 = pycolmap.Camera.create_from_model_name(2, "PINHOLE", 100.0, 64, 48)
     c2.params = [100.0, 101.0, 10.0, 20.0]
     cam2 = colmap.camera_from_colmap(c2)
     assert (cam2.fx, cam2.fy, cam2.cx, cam2.cy) == (100.0, 101.0, 9.5, 19.5)
     with pytest.raises(ValueError, match="SIMPLE_RADIAL"):
-        colmap.camera_from_colmap(pycolmap.Camera.create_from_model_name(3, "SIMPLE_RADIAL", 100.0, 64, 48))
+        colmap.camera_from_colmap(
+            pycolmap.Camera.create_from_model_name(3, "SIMPLE_RADIAL", 100.0, 64, 48)
+        )
 
 
 def test_model_writer_round_trips_a_calibration(truth, tmp_path):
@@ -110,7 +134,9 @@ def test_model_writer_round_trips_a_calibration(truth, tmp_path):
     assert set(back) == set(views)
     for vid, (cam, p) in views.items():
         c2, p2 = back[vid]
-        assert np.allclose([c2.fx, c2.fy, c2.cx, c2.cy], [cam.fx, cam.fy, cam.cx, cam.cy], atol=1e-9)
+        assert np.allclose(
+            [c2.fx, c2.fy, c2.cx, c2.cy], [cam.fx, cam.fy, cam.cx, cam.cy], atol=1e-9
+        )
         assert np.allclose(p2.R, p.R, atol=1e-12) and np.allclose(p2.t, p.t, atol=1e-12)
 
 
@@ -122,8 +148,13 @@ def test_exact_reconstruction_reprojects_exactly(truth):
     # and the rig adjustment's view of it: observations in rigdata's convention (-0.5)
     prob, vids, *_ = colmap._ba_problem(rec, cap, names, use_rig=True)
     R = np.einsum("cij,cjk->cik", prob.cam_from_rig_R, prob.rig_R[prob.cam_phone])
-    t = np.einsum("cij,cj->ci", prob.cam_from_rig_R, prob.rig_t[prob.cam_phone]) + prob.cam_from_rig_t
-    uv = project(R[prob.obs_cam], t[prob.obs_cam], prob.intr[prob.obs_cam], prob.points[prob.obs_point])
+    t = (
+        np.einsum("cij,cj->ci", prob.cam_from_rig_R, prob.rig_t[prob.cam_phone])
+        + prob.cam_from_rig_t
+    )
+    uv = project(
+        R[prob.obs_cam], t[prob.obs_cam], prob.intr[prob.obs_cam], prob.points[prob.obs_point]
+    )
     assert np.max(np.abs(uv - prob.obs_uv)) < 1e-8
     assert len(set(prob.cam_phone)) == 5  # one pose per phone
 
@@ -131,9 +162,13 @@ def test_exact_reconstruction_reprojects_exactly(truth):
 def test_scale_to_metric_recovers_the_scale_from_the_rig(truth):
     cap, views = truth
     rec, names = synthetic_rec(cap, views)
-    rec.transform(pycolmap.Sim3d(0.37, pycolmap.Rotation3d(), np.zeros(3)))  # an arbitrary mapping scale
+    rec.transform(
+        pycolmap.Sim3d(0.37, pycolmap.Rotation3d(), np.zeros(3))
+    )  # an arbitrary mapping scale
     st = colmap.scale_to_metric(rec, cap, names)
-    assert st["initial_scale"] == pytest.approx(1 / 0.37, rel=1e-9) and st["initial_scale_phones"] == 5
+    assert (
+        st["initial_scale"] == pytest.approx(1 / 0.37, rel=1e-9) and st["initial_scale_phones"] == 5
+    )
     assert st["initial_scale_spread"] < 1e-9
     back = colmap.views_from_rec(rec, names)
     for vid, (_, p) in views.items():
@@ -147,7 +182,9 @@ def test_register_through_rig_poses_a_view_from_its_wide(truth):
     tele = cap.phone_view("p1", "tele")
     iid = next(i for i in rec.reg_image_ids() if names[rec.image(i).name] == tele.id)
     rec.deregister_frame(rec.image(iid).frame_id)
-    assert colmap.posed_through_rig(cap, tele, {names[rec.image(i).name] for i in rec.reg_image_ids()})
+    assert colmap.posed_through_rig(
+        cap, tele, {names[rec.image(i).name] for i in rec.reg_image_ids()}
+    )
     db_path = _database_for(cap, rec, names)
     added = colmap.register_through_rig(rec, cap, names, db_path)
     assert added == [tele.id]
@@ -166,7 +203,10 @@ def _database_for(cap, rec, names, drop: str | None = None):
         for iid in sorted(rec.images):
             im = rec.image(iid)
             db.write_camera(rec.camera(im.camera_id), use_camera_id=True)
-            db.write_image(pycolmap.Image(image_id=iid, name=im.name, camera_id=im.camera_id), use_image_id=True)
+            db.write_image(
+                pycolmap.Image(image_id=iid, name=im.name, camera_id=im.camera_id),
+                use_image_id=True,
+            )
             kp = np.array([p.xy for p in im.points2D], np.float32).reshape(-1, 2)
             db.write_keypoints(iid, kp)
     return path
@@ -201,12 +241,19 @@ def test_prior_adjustment_recovers_a_perturbed_rig(truth):
         if v.phone != cap.center_phone:  # the gauge: the centre phone stays
             p = colmap.pose(rec.image(i).cam_from_world())
             rec.frame(rec.image(i).frame_id).rig_from_world = colmap.rigid(
-                type(p)(p.R, p.t + rng.normal(0, 0.002, 3)))
+                type(p)(p.R, p.t + rng.normal(0, 0.002, 3))
+            )
     before = max(e for e, _ in colmap.image_errors(rec).values())
     # loose priors: the manifest's prior intrinsics are not the truth, and tight ones would
     # (rightly) hold the solution off it by a hundredth of a pixel
-    st = colmap.refine_with_priors(rec, cap, _cfg(prior_focal_sigma=1.0, prior_principal_point_sigma_px=400.0), names,
-                                   use_rig=True, passes=2)
+    st = colmap.refine_with_priors(
+        rec,
+        cap,
+        _cfg(prior_focal_sigma=1.0, prior_principal_point_sigma_px=400.0),
+        names,
+        use_rig=True,
+        passes=2,
+    )
     after = colmap.image_errors(rec)
     assert before > 0.3 and max(e for e, _ in after.values()) < 1e-3, (before, after)
     back = colmap.views_from_rec(rec, names)
@@ -237,7 +284,9 @@ def test_initial_pairs_are_wide_views_of_different_phones_best_first(truth, tmp_
             for b in cap.views:
                 if a.id < b.id:
                     try:
-                        counts[(a.id, b.id)] = db.read_two_view_geometry(ids[a.id], ids[b.id]).inlier_matches.shape[0]
+                        counts[(a.id, b.id)] = db.read_two_view_geometry(
+                            ids[a.id], ids[b.id]
+                        ).inlier_matches.shape[0]
                     except Exception:
                         counts[(a.id, b.id)] = 0
     pairs = colmap.init_pairs(db_path, cap, names)
@@ -249,6 +298,11 @@ def test_initial_pairs_are_wide_views_of_different_phones_best_first(truth, tmp_
         assert va.camera == vb.camera == "wide" and va.phone != vb.phone
     n = [counts[tuple(sorted(p))] for p in got]
     assert n == sorted(n, reverse=True) and min(n) > 0
-    want = {p for p, k in counts.items() if k > 0 and cap.view(p[0]).camera == cap.view(p[1]).camera == "wide"
-            and cap.view(p[0]).phone != cap.view(p[1]).phone}
+    want = {
+        p
+        for p, k in counts.items()
+        if k > 0
+        and cap.view(p[0]).camera == cap.view(p[1]).camera == "wide"
+        and cap.view(p[0]).phone != cap.view(p[1]).phone
+    }
     assert {tuple(sorted(p)) for p in got} == want

@@ -37,7 +37,11 @@ PIPE = TINY_CALIBRATED.format(test_fraction=0.5)
 
 
 def _snapshot(root: Path) -> dict[str, bytes]:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -63,6 +67,7 @@ def work(calibrated, tmp_path_factory) -> Path:
 
 
 # ---------------------------------------------------------------- never delete what rigdata did not write
+
 
 def test_pack_refuses_a_user_folder(work, tmp_path):
     thesis = tmp_path / "thesis"
@@ -91,7 +96,7 @@ def test_pack_into_an_empty_folder_then_again(work, tmp_path):
 
 
 def test_leftover_temporaries_are_cleaned_but_user_lookalikes_are_not(tmp_path):
-    dead = 2 ** 22 + 12345  # above the default pid_max: no such process
+    dead = 2**22 + 12345  # above the default pid_max: no such process
     (tmp_path / f".rigdata-tmp-shards-{dead}").mkdir()
     (tmp_path / f".rigdata-old-shards-{dead}").write_text("x")
     users = [".thesis.tmp.tex", ".notes.tmp-1", ".draft.old-2", ".rigdata-tmp-other"]
@@ -106,25 +111,44 @@ def test_run_refuses_a_user_folder_and_leaves_user_files_in_its_own(calibrated, 
     user = tmp_path / "home"
     user.mkdir()
     (user / ".bashrc.tmp.1").write_text("mine")
-    r = CliRunner().invoke(main, ["-q", "run", str(calibrated.parent / "pipe.toml"), str(calibrated), "-o", str(user)])
+    r = CliRunner().invoke(
+        main, ["-q", "run", str(calibrated.parent / "pipe.toml"), str(calibrated), "-o", str(user)]
+    )
     assert r.exit_code == 2 and "not a rigdata run folder" in r.output, r.output
     assert _snapshot(user) == {".bashrc.tmp.1": b"mine"}
     out = tmp_path / "out"
     res = runner.run(calibrated.parent / "pipe.toml", [calibrated], out, workers=1, progress=False)
     assert not res.failed, res.failed
-    mine = {"work/notes/.draft.tmp.txt": b"a", "work/.x.tmp-1": b"b", ".y.old-2": b"c", "shards-notes.txt": b"d"}
+    mine = {
+        "work/notes/.draft.tmp.txt": b"a",
+        "work/.x.tmp-1": b"b",
+        ".y.old-2": b"c",
+        "shards-notes.txt": b"d",
+    }
     for rel, data in mine.items():
         (out / rel).parent.mkdir(parents=True, exist_ok=True)
         (out / rel).write_bytes(data)
-    dead = 2 ** 22 + 54321
+    dead = 2**22 + 54321
     (out / "work" / calibrated.name / f".rigdata-tmp-mvs-{dead}").mkdir()
     runner.run(calibrated.parent / "pipe.toml", [calibrated], out, workers=1, progress=False)
     for rel, data in mine.items():
         assert (out / rel).read_bytes() == data
     assert not (out / "work" / calibrated.name / f".rigdata-tmp-mvs-{dead}").exists()
     # the pipeline as --pipeline, like every other command (the positional form above is an alias)
-    r = CliRunner().invoke(main, ["-q", "run", "--pipeline", str(calibrated.parent / "pipe.toml"), str(calibrated),
-                                  "-o", str(out), "--workers", "1"])
+    r = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "run",
+            "--pipeline",
+            str(calibrated.parent / "pipe.toml"),
+            str(calibrated),
+            "-o",
+            str(out),
+            "--workers",
+            "1",
+        ],
+    )
     assert r.exit_code == 0 and "1 skipped" in r.output, r.output
 
 
@@ -149,6 +173,7 @@ def test_simulate_does_not_replace_a_user_folder(tmp_path):
 
 
 # ---------------------------------------------------------------- checkpoints load weights only
+
 
 class _Exploit:
     def __init__(self, path: str):
@@ -179,6 +204,7 @@ def test_a_crafted_checkpoint_is_refused_without_running(tmp_path):
 
 # ---------------------------------------------------------------- every network wait has a deadline
 
+
 def _serve(kind: str, stop: threading.Event) -> int:
     srv = socket.socket()
     srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -191,7 +217,7 @@ def _serve(kind: str, stop: threading.Event) -> int:
         while not stop.is_set():
             try:
                 c, _ = srv.accept()
-            except socket.timeout:
+            except TimeoutError:
                 continue
             conns.append(c)
             if kind == "http":  # answers anything with an HTTP error, as a web server does
@@ -235,24 +261,48 @@ def test_unreachable_scheduler_is_a_clear_error():
 
 # ---------------------------------------------------------------- configuration range-checked on load
 
-@pytest.mark.parametrize("setting, key", [
-    (["mvs.num_planes=1"], "mvs.num_planes"), (["mvs.num_planes=0"], "mvs.num_planes"),
-    (["mvs.num_planes=-4"], "mvs.num_planes"), (["mvs.near_m=5", "mvs.far_m=1"], "mvs.near_m"),
-    (["mvs.near_m=0"], "mvs.near_m"), (["mvs.near_m=nan"], "mvs.near_m"), (["mvs.far_m=inf"], "mvs.far_m"),
-    (["mvs.sigma_spatial=0"], "mvs.sigma_spatial"), (["mvs.width=0"], "mvs.width"),
-    (["confidence.sigma_px=0"], "confidence.sigma_px"), (["occlusion.delta_px=-1"], "occlusion.delta_px"),
-    (["rectify.width=-5", "rectify.height=10"], "rectify.width"), (["rectify.min_coverage=2"], "rectify.min_coverage"),
-    (["sfm.attempts=0"], "sfm.attempts"), (["sfm.max_seconds=0"], "sfm.max_seconds"),
-    (["pack.test_fraction=1.5"], "pack.test_fraction"),
-])
+
+@pytest.mark.parametrize(
+    "setting, key",
+    [
+        (["mvs.num_planes=1"], "mvs.num_planes"),
+        (["mvs.num_planes=0"], "mvs.num_planes"),
+        (["mvs.num_planes=-4"], "mvs.num_planes"),
+        (["mvs.near_m=5", "mvs.far_m=1"], "mvs.near_m"),
+        (["mvs.near_m=0"], "mvs.near_m"),
+        (["mvs.near_m=nan"], "mvs.near_m"),
+        (["mvs.far_m=inf"], "mvs.far_m"),
+        (["mvs.sigma_spatial=0"], "mvs.sigma_spatial"),
+        (["mvs.width=0"], "mvs.width"),
+        (["confidence.sigma_px=0"], "confidence.sigma_px"),
+        (["occlusion.delta_px=-1"], "occlusion.delta_px"),
+        (["rectify.width=-5", "rectify.height=10"], "rectify.width"),
+        (["rectify.min_coverage=2"], "rectify.min_coverage"),
+        (["sfm.attempts=0"], "sfm.attempts"),
+        (["sfm.max_seconds=0"], "sfm.max_seconds"),
+        (["pack.test_fraction=1.5"], "pack.test_fraction"),
+    ],
+)
 def test_nonsense_settings_are_refused_naming_the_key(setting, key):
     with pytest.raises(InputError, match=key.replace(".", r"\.")):
         config.build(None, setting)
 
 
 def test_nonsense_setting_exits_2_before_any_work(tiny_capture, tmp_path):
-    r = CliRunner().invoke(main, ["-q", "build-gt", str(tiny_capture), "-o", str(tmp_path / "w"),
-                                  "--set", "mvs.near_m=5", "--set", "mvs.far_m=1"])
+    r = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "build-gt",
+            str(tiny_capture),
+            "-o",
+            str(tmp_path / "w"),
+            "--set",
+            "mvs.near_m=5",
+            "--set",
+            "mvs.far_m=1",
+        ],
+    )
     assert r.exit_code == 2 and "mvs.near_m" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "w").exists()
 
@@ -269,14 +319,25 @@ def test_binary_and_invalid_pipeline_files(tmp_path):
 
 # ---------------------------------------------------------------- calibrations that would give confident nonsense
 
+
 def test_calibration_with_every_camera_at_one_pose_is_refused(calibrated, tmp_path):
     doc = read_json(calibrated / "truth/calibration.json")
     one = doc["views"]["p2_wide"]["cam_from_world"]
     for v in doc["views"].values():
         v["cam_from_world"] = copy.deepcopy(one)
     write_json(tmp_path / "c.json", doc)
-    r = CliRunner().invoke(main, ["-q", "build-gt", str(calibrated), "-o", str(tmp_path / "w"),
-                                  "--calibration", str(tmp_path / "c.json")])
+    r = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "build-gt",
+            str(calibrated),
+            "-o",
+            str(tmp_path / "w"),
+            "--calibration",
+            str(tmp_path / "c.json"),
+        ],
+    )
     assert r.exit_code == 2 and "no baseline" in r.output, r.output
     assert not (tmp_path / "w").exists()
 
@@ -289,20 +350,35 @@ def test_another_captures_calibration_is_refused_unless_allowed(calibrated, tmp_
     with pytest.raises(InputError, match="some-other-capture"):
         load_calibration(tmp_path / "c.json", cap)
     assert len(load_calibration(tmp_path / "c.json", cap, check_capture_id=False)) == len(cap.views)
-    r = CliRunner().invoke(main, ["-q", "sfm", str(calibrated), "-o", str(tmp_path / "w"), "--calibration",
-                                  str(tmp_path / "c.json"), "--set", "sfm.calibration_any_capture=true"])
+    r = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "sfm",
+            str(calibrated),
+            "-o",
+            str(tmp_path / "w"),
+            "--calibration",
+            str(tmp_path / "c.json"),
+            "--set",
+            "sfm.calibration_any_capture=true",
+        ],
+    )
     assert r.exit_code == 0, r.output
 
 
 def test_intrinsics_with_the_wrong_parameter_count(tiny_copy):
     m = json.loads((tiny_copy / "capture.json").read_text())
-    m["views"][0]["prior_intrinsics"]["params"] = m["views"][0]["prior_intrinsics"]["params"][:3]  # PINHOLE with 3
+    m["views"][0]["prior_intrinsics"]["params"] = m["views"][0]["prior_intrinsics"]["params"][
+        :3
+    ]  # PINHOLE with 3
     (tiny_copy / "capture.json").write_text(json.dumps(m))
     r = CliRunner().invoke(main, ["validate", str(tiny_copy)])
     assert r.exit_code == 2 and "params" in r.output and "Traceback" not in r.output, r.output
 
 
 # ---------------------------------------------------------------- blank views, non-finite results
+
 
 def test_a_blank_view_is_flagged_and_left_out(calibrated, tmp_path):
     cap = tmp_path / calibrated.name
@@ -311,7 +387,9 @@ def test_a_blank_view_is_flagged_and_left_out(calibrated, tmp_path):
     write_png(cap / "images/p4_tele.png", np.zeros_like(img))
     r = CliRunner().invoke(main, ["validate", str(cap)])
     assert r.exit_code == 0 and "blank" in r.output and "p4_tele" in r.output, r.output
-    res = build_gt.run(config.build(calibrated.parent / "pipe.toml"), cap, tmp_path / "w", progress=False)
+    res = build_gt.run(
+        config.build(calibrated.parent / "pipe.toml"), cap, tmp_path / "w", progress=False
+    )
     assert "p4_tele" not in res.mvs.depth
     rec = read_json(tmp_path / "w/mvs/stage.json")
     assert any(s["item"] == "p4_tele" and "blank" in s["reason"] for s in rec["skipped"])
@@ -337,6 +415,7 @@ def test_non_finite_depth_is_refused(calibrated, tmp_path, monkeypatch):
 
 # ---------------------------------------------------------------- caches keyed by code; stale packs
 
+
 def test_a_record_of_other_code_is_redone(calibrated, tmp_path, caplog):
     w = tmp_path / "w"
     cfg = sfm_stage.SfmConfig(calibration_file="calibration.json")
@@ -353,7 +432,9 @@ def test_a_record_of_other_code_is_redone(calibrated, tmp_path, caplog):
 def test_pack_refuses_a_stale_work_folder(work, tmp_path):
     w = tmp_path / "w"
     shutil.copytree(work, w)
-    (w / "mvs/depth_p2_wide.exr").write_bytes((w / "mvs/depth_p0_wide.exr").read_bytes())  # mvs redone since
+    (w / "mvs/depth_p2_wide.exr").write_bytes(
+        (w / "mvs/depth_p0_wide.exr").read_bytes()
+    )  # mvs redone since
     with pytest.raises(InputError, match="nothing to pack.*stale"):
         pack.run(pack.PackConfig(), [w], tmp_path / "shards", progress=False)
     r = CliRunner().invoke(main, ["-q", "pack", str(w), str(work), "-o", str(tmp_path / "s2")])
@@ -368,6 +449,7 @@ def test_duplicate_capture_ids_skip_those_samples_not_the_pack(work, tmp_path):
 
 
 # ---------------------------------------------------------------- validate: the smaller cases
+
 
 def _manifest(cap: Path) -> dict:
     return json.loads((cap / "capture.json").read_text())
@@ -419,6 +501,7 @@ def test_validate_capture_id_with_a_newline(tiny_copy):
 
 # ---------------------------------------------------------------- verify and the trainer's shard checks
 
+
 @pytest.fixture
 def shards(work, tmp_path) -> Path:
     out = tmp_path / "shards"
@@ -451,7 +534,9 @@ def test_verify_a_stray_shard_and_a_sample_in_both_splits(shards):
     idx["split"]["test"] = sorted(set(idx["split"]["test"]) | {cid})
     write_json(shards / "index.json", idx)
     probs = pack.verify(shards, progress=False)
-    assert any("does not list" in p for p in probs) and any("both the train and the test" in p for p in probs), probs
+    assert any("does not list" in p for p in probs) and any(
+        "both the train and the test" in p for p in probs
+    ), probs
 
 
 def test_verify_a_symlink_member(shards):
@@ -482,14 +567,27 @@ def test_trainer_refuses_a_resealed_shard_before_any_step(shards):
 
 # ---------------------------------------------------------------- environment failures are clear, exit 2
 
+
 def test_disk_full_is_a_clear_message(calibrated, tmp_path, monkeypatch):
     def full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "w/x"))
 
     monkeypatch.setattr(sfm_stage, "write_json", full)
-    r = CliRunner().invoke(main, ["-q", "sfm", str(calibrated), "-o", str(tmp_path / "w"),
-                                  "--calibration", str(calibrated / "calibration.json")])
-    assert r.exit_code == 2 and "no space left" in r.output and "internal error" not in r.output, r.output
+    r = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "sfm",
+            str(calibrated),
+            "-o",
+            str(tmp_path / "w"),
+            "--calibration",
+            str(calibrated / "calibration.json"),
+        ],
+    )
+    assert r.exit_code == 2 and "no space left" in r.output and "internal error" not in r.output, (
+        r.output
+    )
     assert not list((tmp_path / "w").glob(".rigdata-tmp-*"))
 
 

@@ -40,13 +40,21 @@ def captures(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def reference(captures, tmp_path_factory) -> runner.RunResult:
     """An uninterrupted run on 2 workers."""
-    return runner.run(captures / "pipe.toml", [captures / "caps"], tmp_path_factory.mktemp("ref") / "out",
-                      workers=2, progress=False)
+    return runner.run(
+        captures / "pipe.toml",
+        [captures / "caps"],
+        tmp_path_factory.mktemp("ref") / "out",
+        workers=2,
+        progress=False,
+    )
 
 
 def _files(root: Path) -> dict[str, bytes]:
-    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file() and p.name not in VOLATILE}
+    return {
+        p.relative_to(root).as_posix(): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name not in VOLATILE
+    }
 
 
 def test_run_on_local_cluster(reference):
@@ -64,16 +72,31 @@ def test_run_on_local_cluster(reference):
 
 
 def test_rerun_skips_everything(reference, captures):
-    r = runner.run(captures / "pipe.toml", [captures / "caps"], reference.out, workers=2, progress=False)
+    r = runner.run(
+        captures / "pipe.toml", [captures / "caps"], reference.out, workers=2, progress=False
+    )
     assert r.counts() == {"done": 0, "skipped": 4, "failed": 0}
     assert r.pack.reused
 
 
 def test_killed_and_rerun_matches_uninterrupted(reference, captures, tmp_path):
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "rigdata.cli", "-q", "run", str(captures / "pipe.toml"), str(captures / "caps"),
-           "-o", str(out), "--workers", "2"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "rigdata.cli",
+        "-q",
+        "run",
+        str(captures / "pipe.toml"),
+        str(captures / "caps"),
+        "-o",
+        str(out),
+        "--workers",
+        "2",
+    ]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     deadline = time.time() + 120
     # kill it mid-run: once some capture has finished MVS but the run is not through
     while time.time() < deadline and not list((out / "work").glob("*/mvs/stage.json")):
@@ -112,8 +135,19 @@ def test_a_corrupt_capture_fails_alone(captures, tmp_path):
 
     from rigdata.cli import main
 
-    res = CliRunner().invoke(main, ["-q", "run", str(captures / "pipe.toml"), str(caps), "-o", str(tmp_path / "out"),
-                                    "--workers", "1"])
+    res = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "run",
+            str(captures / "pipe.toml"),
+            str(caps),
+            "-o",
+            str(tmp_path / "out"),
+            "--workers",
+            "1",
+        ],
+    )
     assert res.exit_code == 2 and f"failed {bad.name}" in res.output
 
 
@@ -121,21 +155,39 @@ def test_joins_an_existing_cluster(reference, captures, tmp_path, monkeypatch):
     """--scheduler: the same code path on a cluster started elsewhere (here, a LocalCluster)."""
     from dask.distributed import LocalCluster
 
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
-        r = runner.run(captures / "pipe.toml", [captures / "caps"], tmp_path / "out", scheduler=cluster.scheduler_address,
-                       progress=False)
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        r = runner.run(
+            captures / "pipe.toml",
+            [captures / "caps"],
+            tmp_path / "out",
+            scheduler=cluster.scheduler_address,
+            progress=False,
+        )
     assert r.counts() == {"done": 4, "skipped": 0, "failed": 0}
     assert _files(tmp_path / "out" / "shards") == _files(reference.out / "shards")
     monkeypatch.setattr(runner, "CONNECT_TIMEOUT_S", 3)
     with pytest.raises(InputError, match="cannot reach"):
-        runner.run(captures / "pipe.toml", [captures / "caps"], tmp_path / "out2", scheduler="tcp://127.0.0.1:9",
-                   progress=False)
+        runner.run(
+            captures / "pipe.toml",
+            [captures / "caps"],
+            tmp_path / "out2",
+            scheduler="tcp://127.0.0.1:9",
+            progress=False,
+        )
 
 
 def test_second_run_on_same_out_is_refused(captures, tmp_path):
     with runner.RunLock(tmp_path / "out"):
         with pytest.raises(InputError, match="another rigdata run"):
-            runner.run(captures / "pipe.toml", [captures / "caps"], tmp_path / "out", workers=1, progress=False)
+            runner.run(
+                captures / "pipe.toml",
+                [captures / "caps"],
+                tmp_path / "out",
+                workers=1,
+                progress=False,
+            )
 
 
 def test_shards_through_webdataset_and_dataloader(reference):
@@ -149,11 +201,22 @@ def test_shards_through_webdataset_and_dataloader(reference):
         dl = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=2)
         for s in dl:
             work = reference.out / "work" / s["meta"]["capture_id"]
-            np.testing.assert_array_equal(np.asarray(s["disp_right"]), read_exr(WorkLayout(work).rectified("disp_right")))
-            np.testing.assert_array_equal(np.asarray(s["occ_left"]), read_exr(work / "occlusion/occ_left.exr"))
-            np.testing.assert_array_equal(np.asarray(s["warp_right_dp"]), read_exr(WorkLayout(work).rectified("warp_right_dp")))
-            np.testing.assert_array_equal(np.asarray(s["left"]), read_png(WorkLayout(work).rectified("left")))
-            np.testing.assert_array_equal(np.asarray(s["dp_a"]), read_png(WorkLayout(work).rectified("dp_a")))
+            np.testing.assert_array_equal(
+                np.asarray(s["disp_right"]), read_exr(WorkLayout(work).rectified("disp_right"))
+            )
+            np.testing.assert_array_equal(
+                np.asarray(s["occ_left"]), read_exr(work / "occlusion/occ_left.exr")
+            )
+            np.testing.assert_array_equal(
+                np.asarray(s["warp_right_dp"]),
+                read_exr(WorkLayout(work).rectified("warp_right_dp")),
+            )
+            np.testing.assert_array_equal(
+                np.asarray(s["left"]), read_png(WorkLayout(work).rectified("left"))
+            )
+            np.testing.assert_array_equal(
+                np.asarray(s["dp_a"]), read_png(WorkLayout(work).rectified("dp_a"))
+            )
             assert s["meta"]["split"] == split
             n += 1
     assert n == 4
@@ -161,8 +224,16 @@ def test_shards_through_webdataset_and_dataloader(reference):
 
 def test_pack_is_reproducible_and_verify_catches_a_flipped_byte(reference, tmp_path):
     works = [reference.out / "work"]
-    a = pack.run(pack.PackConfig(test_fraction=0.4, shard_size_mb=0.5), works, tmp_path / "a", progress=False)
-    b = pack.run(pack.PackConfig(test_fraction=0.4, shard_size_mb=0.5), works, tmp_path / "b", force=True, progress=False)
+    a = pack.run(
+        pack.PackConfig(test_fraction=0.4, shard_size_mb=0.5), works, tmp_path / "a", progress=False
+    )
+    b = pack.run(
+        pack.PackConfig(test_fraction=0.4, shard_size_mb=0.5),
+        works,
+        tmp_path / "b",
+        force=True,
+        progress=False,
+    )
     assert len(a.shards) > 2  # the size cap rolls shards
     assert [p.read_bytes() for p in a.shards] == [p.read_bytes() for p in b.shards]
     assert pack.verify(tmp_path / "a", progress=False) == []

@@ -30,11 +30,18 @@ from numba import njit, prange
 __all__ = ["exact_joint_bilateral", "BilateralGrid"]
 
 
-def exact_joint_bilateral(cost: np.ndarray, guide: np.ndarray, sigma_s: float, sigma_r: float) -> np.ndarray:
+def exact_joint_bilateral(
+    cost: np.ndarray, guide: np.ndarray, sigma_s: float, sigma_r: float
+) -> np.ndarray:
     """Reference filter: ``cv2.ximgproc.jointBilateralFilter``. cost, guide (H, W) float32."""
     d = 2 * int(math.ceil(3 * sigma_s)) + 1
     return cv2.ximgproc.jointBilateralFilter(
-        guide.astype(np.float32), cost.astype(np.float32), d, float(sigma_r), float(sigma_s), borderType=cv2.BORDER_REFLECT
+        guide.astype(np.float32),
+        cost.astype(np.float32),
+        d,
+        float(sigma_r),
+        float(sigma_s),
+        borderType=cv2.BORDER_REFLECT,
     )
 
 
@@ -144,12 +151,19 @@ class BilateralGrid:
         gx = xs / cs + pad
         # nearest-cell splat
         self.cell = (
-            (np.rint(gz).astype(np.int64) * Hg + np.rint(gy).astype(np.int64)) * Wg + np.rint(gx).astype(np.int64)
+            (np.rint(gz).astype(np.int64) * Hg + np.rint(gy).astype(np.int64)) * Wg
+            + np.rint(gx).astype(np.int64)
         ).ravel()
         # trilinear slice: the lower corner and the fractions
         z0, y0, x0 = np.floor(gz), np.floor(gy), np.floor(gx)
-        self.frac = np.stack([(gz - z0).ravel(), (gy - y0).ravel(), (gx - x0).ravel()], -1).astype(np.float32)
-        self.base = ((z0.astype(np.int64) * Hg + y0.astype(np.int64)) * Wg + x0.astype(np.int64)).ravel().astype(np.int32)
+        self.frac = np.stack([(gz - z0).ravel(), (gy - y0).ravel(), (gx - x0).ravel()], -1).astype(
+            np.float32
+        )
+        self.base = (
+            ((z0.astype(np.int64) * Hg + y0.astype(np.int64)) * Wg + x0.astype(np.int64))
+            .ravel()
+            .astype(np.int32)
+        )
         self.strides = np.array([Hg * Wg, Wg], np.int64)
         # binomial kernel with standard deviation q cells: (2q^2 ... ) taps, variance n/4 = q^2
         n = 4 * q * q
@@ -176,4 +190,6 @@ class BilateralGrid:
 
 def update_argmin(f: np.ndarray, prev: np.ndarray, k: int, state: dict) -> None:
     """Fold filtered slice ``f`` (flat) of plane ``k`` into the running argmin ``state``."""
-    _update_argmin(f.ravel(), prev.ravel(), k, state["best"], state["idx"], state["prev"], state["next"])
+    _update_argmin(
+        f.ravel(), prev.ravel(), k, state["best"], state["idx"], state["prev"], state["next"]
+    )

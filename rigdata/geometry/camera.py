@@ -48,16 +48,24 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     tr = np.trace(R)
     if tr > 0:
         s = 2.0 * np.sqrt(tr + 1.0)
-        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+        q = np.array(
+            [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+        )
     elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
         s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
+        q = np.array(
+            [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
+        )
     elif R[1, 1] > R[2, 2]:
         s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
+        q = np.array(
+            [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
+        )
     else:
         s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
+        q = np.array(
+            [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
+        )
     q /= np.linalg.norm(q)
     return q if q[0] >= 0 else -q
 
@@ -68,7 +76,9 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(2.0 * np.arctan2(np.linalg.norm(q[1:]), abs(q[0]))))
 
 
-def look_at_rotation(forward: np.ndarray, up_hint: np.ndarray = np.array([0.0, -1.0, 0.0])) -> np.ndarray:
+def look_at_rotation(
+    forward: np.ndarray, up_hint: np.ndarray = np.array([0.0, -1.0, 0.0])
+) -> np.ndarray:
     """Rotation ``cam_from_world`` (3, 3) whose camera z axis points along ``forward``.
 
     ``up_hint`` is the world direction that should appear as image-up
@@ -90,21 +100,21 @@ class Pose:
     t: np.ndarray
 
     @staticmethod
-    def identity() -> "Pose":
+    def identity() -> Pose:
         return Pose(np.eye(3), np.zeros(3))
 
     @staticmethod
-    def from_quat(q: np.ndarray, t: np.ndarray) -> "Pose":
+    def from_quat(q: np.ndarray, t: np.ndarray) -> Pose:
         return Pose(quat_to_rotmat(q), np.asarray(t, dtype=np.float64))
 
     @property
     def quat(self) -> np.ndarray:
         return rotmat_to_quat(self.R)
 
-    def inverse(self) -> "Pose":
+    def inverse(self) -> Pose:
         return Pose(self.R.T, -self.R.T @ self.t)
 
-    def __matmul__(self, other: "Pose") -> "Pose":
+    def __matmul__(self, other: Pose) -> Pose:
         """Composition: ``(a @ b)(X) = a(b(X))``."""
         return Pose(self.R @ other.R, self.R @ other.t + self.t)
 
@@ -119,10 +129,13 @@ class Pose:
         return -self.R.T @ self.t
 
     def to_json(self) -> dict:
-        return {"rotation": [float(v) for v in self.quat], "translation": [float(v) for v in self.t]}
+        return {
+            "rotation": [float(v) for v in self.quat],
+            "translation": [float(v) for v in self.t],
+        }
 
     @staticmethod
-    def from_json(d: dict) -> "Pose":
+    def from_json(d: dict) -> Pose:
         return Pose.from_quat(np.asarray(d["rotation"], float), np.asarray(d["translation"], float))
 
 
@@ -145,7 +158,7 @@ class PinholeCamera:
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    def scaled(self, sx: float, sy: float | None = None) -> "PinholeCamera":
+    def scaled(self, sx: float, sy: float | None = None) -> PinholeCamera:
         """Camera for the image resized by ``sx`` (and ``sy``), keeping pixel-centre convention."""
         sy = sx if sy is None else sy
         return PinholeCamera(
@@ -173,7 +186,9 @@ class PinholeCamera:
 
     def pixel_grid(self) -> np.ndarray:
         """Pixel-centre coordinates (H, W, 2) as (x, y)."""
-        xs, ys = np.meshgrid(np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64))
+        xs, ys = np.meshgrid(
+            np.arange(self.width, dtype=np.float64), np.arange(self.height, dtype=np.float64)
+        )
         return np.stack([xs, ys], axis=-1)
 
     def to_json(self) -> dict:
@@ -185,7 +200,7 @@ class PinholeCamera:
         }
 
     @staticmethod
-    def from_json(d: dict) -> "PinholeCamera":
+    def from_json(d: dict) -> PinholeCamera:
         model = d.get("model", "PINHOLE")
         p = [float(v) for v in d["params"]]
         if model == "PINHOLE":

@@ -23,8 +23,13 @@ __all__ = ["pair_consistency", "top2_product"]
 
 
 def pair_consistency(
-    depth_i: np.ndarray, cam_i: PinholeCamera, pose_i: Pose,
-    depth_j: np.ndarray, cam_j: PinholeCamera, pose_j: Pose, sigma_px: float = 1.0,
+    depth_i: np.ndarray,
+    cam_i: PinholeCamera,
+    pose_i: Pose,
+    depth_j: np.ndarray,
+    cam_j: PinholeCamera,
+    pose_j: Pose,
+    sigma_px: float = 1.0,
 ) -> np.ndarray:
     """c_ij (H_i, W_i) float32 in [0, 1]; depth maps in metres, 0 = unknown."""
     grid = cam_i.pixel_grid()
@@ -35,7 +40,14 @@ def pair_consistency(
     with np.errstate(invalid="ignore"):
         u = np.rint(uv_j[..., 0])
         v = np.rint(uv_j[..., 1])
-        inside = valid & (z_j > 0) & (u >= 0) & (v >= 0) & (u <= cam_j.width - 1) & (v <= cam_j.height - 1)
+        inside = (
+            valid
+            & (z_j > 0)
+            & (u >= 0)
+            & (v >= 0)
+            & (u <= cam_j.width - 1)
+            & (v <= cam_j.height - 1)
+        )
     ui = np.where(inside, u, 0).astype(np.int64)
     vi = np.where(inside, v, 0).astype(np.int64)
     dj = np.where(inside, depth_j[vi, ui], 0.0)
@@ -61,7 +73,9 @@ def top2_product(consistencies: list[np.ndarray]) -> np.ndarray:
     return (a * b).astype(np.float32)
 
 
-def top2_product_diverse(consistencies: list[np.ndarray], baselines: list[np.ndarray], min_angle_deg: float) -> np.ndarray:
+def top2_product_diverse(
+    consistencies: list[np.ndarray], baselines: list[np.ndarray], min_angle_deg: float
+) -> np.ndarray:
     """Like :func:`top2_product`, but the second value must come from a view whose baseline
     (3-vector, reference centre -> that view's centre) makes at least ``min_angle_deg`` with
     the best view's baseline, as lines (so views on the same line, either side, do not pair).

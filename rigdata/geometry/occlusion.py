@@ -32,7 +32,9 @@ import numpy as np
 __all__ = ["occlusion_set", "occlusion_confidence"]
 
 
-def occlusion_set(d_self: np.ndarray, d_other: np.ndarray, side: str, delta: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def occlusion_set(
+    d_self: np.ndarray, d_other: np.ndarray, side: str, delta: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixels of view ``side`` ('right' | 'left') that the other view cannot see (B.2).
 
     ``d_self``, ``d_other`` (H, W) positive disparities, px (0 = unknown).
@@ -60,7 +62,12 @@ def occlusion_set(d_self: np.ndarray, d_other: np.ndarray, side: str, delta: flo
 
 
 def occlusion_confidence(
-    d_self: np.ndarray, d_other: np.ndarray, c_self: np.ndarray, c_other: np.ndarray, side: str, delta: float = 1.0
+    d_self: np.ndarray,
+    d_other: np.ndarray,
+    c_self: np.ndarray,
+    c_other: np.ndarray,
+    side: str,
+    delta: float = 1.0,
 ) -> np.ndarray:
     """C_occ (H, W) float32 in 0..1 of view ``side``: ``C_self(x, y) * C_other(x', y)`` on Occ, else 0."""
     mask, xp = occlusion_set(d_self, d_other, side, delta)

@@ -21,7 +21,9 @@ def inverse_depth_planes(num: int, near_m: float, far_m: float) -> np.ndarray:
     return 1.0 / inv
 
 
-def plane_homography(K_ref: PinholeCamera, K_src: PinholeCamera, src_from_ref: Pose, depth: float) -> np.ndarray:
+def plane_homography(
+    K_ref: PinholeCamera, K_src: PinholeCamera, src_from_ref: Pose, depth: float
+) -> np.ndarray:
     """3x3 homography taking reference pixels (pixel-centre coords) to source pixels for
     the plane ``z = depth`` (metres) in the reference frame."""
     n = np.array([0.0, 0.0, 1.0])

@@ -97,7 +97,9 @@ def fusiello_rotation(left: Pose, right: Pose) -> np.ndarray:
     return np.stack([r1, r2, r3])
 
 
-def rect_to_source_homography(K_rect: np.ndarray, R_rect: np.ndarray, cam: PinholeCamera, pose: Pose) -> np.ndarray:
+def rect_to_source_homography(
+    K_rect: np.ndarray, R_rect: np.ndarray, cam: PinholeCamera, pose: Pose
+) -> np.ndarray:
     """(3, 3) homography: rectified pixel -> source pixel of ``cam`` (pure rotation about its centre)."""
     return cam.K @ pose.R @ R_rect.T @ np.linalg.inv(K_rect)
 
@@ -124,8 +126,14 @@ def rectify_pair(
     cy = (height - 1) / 2 - focal_px * d[1] / d[2]
     K = np.array([[focal_px, 0, cx], [0, focal_px, cy], [0, 0, 1.0]])
     return RectifiedPair(
-        K, R, pose_l.center, pose_r.center, int(width), int(height),
-        rect_to_source_homography(K, R, cam_l, pose_l), rect_to_source_homography(K, R, cam_r, pose_r),
+        K,
+        R,
+        pose_l.center,
+        pose_r.center,
+        int(width),
+        int(height),
+        rect_to_source_homography(K, R, cam_l, pose_l),
+        rect_to_source_homography(K, R, cam_r, pose_r),
     )
 
 
@@ -139,7 +147,9 @@ def warp_map(H: np.ndarray, width: int, height: int) -> np.ndarray:
     return out.astype(np.float32)
 
 
-def resample_depth(depth: np.ndarray, xy: np.ndarray, rel_tol: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+def resample_depth(
+    depth: np.ndarray, xy: np.ndarray, rel_tol: float = 0.02
+) -> tuple[np.ndarray, np.ndarray]:
     """Sample a depth map (h, w) metres at source coords ``xy`` (H, W, 2) without smearing edges.
 
     Where the four neighbours are all known and their inverse depths agree within
@@ -166,7 +176,12 @@ def resample_depth(depth: np.ndarray, xy: np.ndarray, rel_tol: float = 0.02) -> 
         lo = np.minimum(np.minimum(inv[0], inv[1]), np.minimum(inv[2], inv[3]))
         hi = np.maximum(np.maximum(inv[0], inv[1]), np.maximum(inv[2], inv[3]))
         smooth = known & (hi - lo <= rel_tol * hi)
-        ib = (inv[0] * (1 - fx) * (1 - fy) + inv[1] * fx * (1 - fy) + inv[2] * (1 - fx) * fy + inv[3] * fx * fy)
+        ib = (
+            inv[0] * (1 - fx) * (1 - fy)
+            + inv[1] * fx * (1 - fy)
+            + inv[2] * (1 - fx) * fy
+            + inv[3] * fx * fy
+        )
         bil = np.where(smooth, 1 / np.where(smooth, ib, 1), 0)
     out = np.where(smooth, bil, nearest)
     out = np.where(inside, out, 0).astype(np.float32)
@@ -193,5 +208,7 @@ def depth_to_rectified_disparity(
     z_rect_per_unit = rays @ pair.rotation_from_source(src_pose)[2]
     z_rect = depth_src * z_rect_per_unit
     with np.errstate(divide="ignore", invalid="ignore"):
-        disp = np.where((depth_src > 0) & (z_rect > 0), pair.focal_px * pair.baseline_m / z_rect, 0.0)
+        disp = np.where(
+            (depth_src > 0) & (z_rect > 0), pair.focal_px * pair.baseline_m / z_rect, 0.0
+        )
     return disp.astype(np.float32)

@@ -80,8 +80,14 @@ def project(R: np.ndarray, t: np.ndarray, intr: np.ndarray, X: np.ndarray) -> np
 def _skew(v: np.ndarray) -> np.ndarray:
     """(N, 3) -> (N, 3, 3) cross-product matrices."""
     z = np.zeros(len(v))
-    return np.stack([np.stack([z, -v[:, 2], v[:, 1]], -1), np.stack([v[:, 2], z, -v[:, 0]], -1),
-                     np.stack([-v[:, 1], v[:, 0], z], -1)], 1)
+    return np.stack(
+        [
+            np.stack([z, -v[:, 2], v[:, 1]], -1),
+            np.stack([v[:, 2], z, -v[:, 0]], -1),
+            np.stack([-v[:, 1], v[:, 0], z], -1),
+        ],
+        1,
+    )
 
 
 def rig_bundle_adjust(
@@ -119,8 +125,14 @@ def rig_bundle_adjust(
     K = n_pose + int(mask.sum())
 
     has_prior = np.all(np.isfinite(prob.prior), axis=1)
-    sig = np.stack([focal_sigma * np.abs(np.nan_to_num(prob.prior[:, 0], nan=1.0)),
-                    np.full(C, principal_point_sigma_px, float), np.full(C, principal_point_sigma_px, float)], 1)
+    sig = np.stack(
+        [
+            focal_sigma * np.abs(np.nan_to_num(prob.prior[:, 0], nan=1.0)),
+            np.full(C, principal_point_sigma_px, float),
+            np.full(C, principal_point_sigma_px, float),
+        ],
+        1,
+    )
     use_prior = mask & has_prior[:, None] & np.isfinite(sig) & (sig > 0)
     prior_col = intr_col[use_prior]
     prior_val = np.nan_to_num(prob.prior)[use_prior]
@@ -154,7 +166,7 @@ def rig_bundle_adjust(
 
     cost, r, s, Y, Xc, zs, pr = evaluate(rig_R, rig_t, intr, X)
     lam, it, success, message = 1e-4, 0, False, "max iterations reached"
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007 - `it` is the count reported after the loop
         w = 1 / np.sqrt(1 + s / s0)  # IRLS weight of soft-L1
         f = intr[oc, 0]
         iz = 1 / zs
@@ -200,7 +212,10 @@ def rig_bundle_adjust(
             Hpp_inv = np.linalg.inv(Hpp_d)
             T = np.einsum("mkb,mbc->mkc", Hcp, Hpp_inv)
             if K:
-                S = Hcc_d - T.transpose(1, 0, 2).reshape(K, -1) @ Hcp.transpose(1, 0, 2).reshape(K, -1).T
+                S = (
+                    Hcc_d
+                    - T.transpose(1, 0, 2).reshape(K, -1) @ Hcp.transpose(1, 0, 2).reshape(K, -1).T
+                )
                 dc = np.linalg.solve(S, -gc + np.einsum("mkb,mb->k", T, gp))
             else:
                 dc = np.zeros(0)

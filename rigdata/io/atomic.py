@@ -22,8 +22,18 @@ from pathlib import Path
 
 from rigdata.errors import InputError
 
-__all__ = ["TMP_PREFIX", "OLD_PREFIX", "MARKER", "tmp_path", "old_path", "clean_leftovers", "clean_tree",
-           "claim_output_dir", "is_rigdata_output", "replace_dir"]
+__all__ = [
+    "TMP_PREFIX",
+    "OLD_PREFIX",
+    "MARKER",
+    "tmp_path",
+    "old_path",
+    "clean_leftovers",
+    "clean_tree",
+    "claim_output_dir",
+    "is_rigdata_output",
+    "replace_dir",
+]
 
 TMP_PREFIX = ".rigdata-tmp-"
 OLD_PREFIX = ".rigdata-old-"
@@ -110,7 +120,9 @@ def write_marker(path: str | Path, kind: str) -> None:
     from rigdata import __version__
 
     # no timestamp: outputs stay byte-reproducible
-    (Path(path) / MARKER).write_text(json.dumps({"kind": kind, "created_by": f"rigdata {__version__}"}) + "\n")
+    (Path(path) / MARKER).write_text(
+        json.dumps({"kind": kind, "created_by": f"rigdata {__version__}"}) + "\n"
+    )
 
 
 def claim_output_dir(path: str | Path, kind: str, what: str, own: tuple[str, ...] = ()) -> Path:
@@ -126,9 +138,12 @@ def claim_output_dir(path: str | Path, kind: str, what: str, own: tuple[str, ...
             return path
         if any(p.name not in own for p in path.iterdir()):
             other = is_rigdata_output(path)
-            raise InputError(f"{what} is not empty and is not a rigdata {kind} folder"
-                             + (" (it is another kind of rigdata output)" if other else f" (no {MARKER} marker)")
-                             + ": rigdata never overwrites what it did not write; give a new or empty folder", path)
+            raise InputError(
+                f"{what} is not empty and is not a rigdata {kind} folder"
+                + (" (it is another kind of rigdata output)" if other else f" (no {MARKER} marker)")
+                + ": rigdata never overwrites what it did not write; give a new or empty folder",
+                path,
+            )
     path.mkdir(parents=True, exist_ok=True)
     write_marker(path, kind)
     return path
@@ -148,10 +163,15 @@ def replace_dir(tmp: Path, final: Path) -> None:
 
 def describe_os_error(e: OSError) -> str | None:
     """A user-facing sentence for environment failures (disk full, read-only, permissions), or None."""
-    known = {errno.ENOSPC: "no space left on the device", errno.EROFS: "the file system is read-only",
-             errno.EACCES: "permission denied", errno.EPERM: "operation not permitted",
-             errno.EDQUOT: "disk quota exceeded"}
+    known = {
+        errno.ENOSPC: "no space left on the device",
+        errno.EROFS: "the file system is read-only",
+        errno.EACCES: "permission denied",
+        errno.EPERM: "operation not permitted",
+        errno.EDQUOT: "disk quota exceeded",
+    }
     if e.errno in known:
         where = e.filename or ""
-        return f"{where + ': ' if where else ''}{known[e.errno]} (cannot write there; free space or choose another folder)"
+        prefix = f"{where}: " if where else ""
+        return f"{prefix}{known[e.errno]} (cannot write there; free space or choose another folder)"
     return None

@@ -23,7 +23,9 @@ __all__ = ["load_calibration", "calibration_doc", "check_baselines", "MIN_BASELI
 MIN_BASELINE_M = 0.005
 
 
-def check_baselines(views: dict[str, tuple[PinholeCamera, Pose]], min_baseline_m: float = MIN_BASELINE_M) -> str | None:
+def check_baselines(
+    views: dict[str, tuple[PinholeCamera, Pose]], min_baseline_m: float = MIN_BASELINE_M
+) -> str | None:
     """Why the camera centres cannot support multi-view stereo (all pairwise baselines below
     ``min_baseline_m``), or None."""
     if len(views) < 2 or min_baseline_m <= 0:
@@ -32,13 +34,19 @@ def check_baselines(views: dict[str, tuple[PinholeCamera, Pose]], min_baseline_m
     d = np.linalg.norm(c[:, None] - c[None], axis=-1)
     longest = float(d.max())
     if not np.isfinite(longest) or longest < min_baseline_m:
-        return (f"every camera centre is within {1000 * longest:.3g} mm of the others (< {1000 * min_baseline_m:.3g} mm): "
-                "no baseline to triangulate with")
+        return (
+            f"every camera centre is within {1000 * longest:.3g} mm of the others (< {1000 * min_baseline_m:.3g} mm): "
+            "no baseline to triangulate with"
+        )
     return None
 
 
-def load_calibration(path: str | Path, cap: Capture | None = None, check_capture_id: bool = True,
-                     min_baseline_m: float = MIN_BASELINE_M) -> dict[str, tuple[PinholeCamera, Pose]]:
+def load_calibration(
+    path: str | Path,
+    cap: Capture | None = None,
+    check_capture_id: bool = True,
+    min_baseline_m: float = MIN_BASELINE_M,
+) -> dict[str, tuple[PinholeCamera, Pose]]:
     """Read and check a calibration file; returns ``{view_id: (camera, cam_from_world)}``.
 
     Raises :class:`InputError` on schema violations, NaNs, non-unit quaternions, non-positive
@@ -53,7 +61,9 @@ def load_calibration(path: str | Path, cap: Capture | None = None, check_capture
     for vid, d in doc["views"].items():
         q = np.asarray(d["cam_from_world"]["rotation"], float)
         if abs(np.linalg.norm(q) - 1) > 1e-3:
-            raise InputError(f"view {vid}: rotation quaternion has norm {np.linalg.norm(q):.4f}", path)
+            raise InputError(
+                f"view {vid}: rotation quaternion has norm {np.linalg.norm(q):.4f}", path
+            )
         cam = PinholeCamera.from_json(d["intrinsics"])
         if cam.fx <= 0 or cam.fy <= 0:
             raise InputError(f"view {vid}: focal length must be positive", path)
@@ -61,15 +71,21 @@ def load_calibration(path: str | Path, cap: Capture | None = None, check_capture
     if cap is not None:
         other = doc.get("capture_id")
         if check_capture_id and other is not None and other != cap.capture_id:
-            raise InputError(f"this calibration is of capture {other!r}, not {cap.capture_id!r}; if the rig is the same "
-                             "and was not moved, set sfm.calibration_any_capture = true", path)
+            raise InputError(
+                f"this calibration is of capture {other!r}, not {cap.capture_id!r}; if the rig is the same "
+                "and was not moved, set sfm.calibration_any_capture = true",
+                path,
+            )
         missing = [v.id for v in cap.views if v.id not in out]
         if missing:
             raise InputError(f"no calibration for views {', '.join(missing)}", path)
         for v in cap.views:
             c = out[v.id][0]
             if (c.width, c.height) != (v.width, v.height):
-                raise InputError(f"view {v.id}: calibration is for {c.width}x{c.height}, the image is {v.width}x{v.height}", path)
+                raise InputError(
+                    f"view {v.id}: calibration is for {c.width}x{c.height}, the image is {v.width}x{v.height}",
+                    path,
+                )
         out = {v.id: out[v.id] for v in cap.views}
     why = check_baselines(out, min_baseline_m)
     if why:
@@ -77,8 +93,12 @@ def load_calibration(path: str | Path, cap: Capture | None = None, check_capture
     return out
 
 
-def calibration_doc(cap: Capture, views: dict[str, tuple[PinholeCamera, Pose]], source: str,
-                    stats: dict | None = None) -> dict:
+def calibration_doc(
+    cap: Capture,
+    views: dict[str, tuple[PinholeCamera, Pose]],
+    source: str,
+    stats: dict | None = None,
+) -> dict:
     """The ``calibration.json`` document of ``views`` (``source``: sfm | user | simulator)."""
     cfr: dict[str, dict] = {}
     for phone in sorted({v.phone for v in cap.views}):
@@ -97,9 +117,14 @@ def calibration_doc(cap: Capture, views: dict[str, tuple[PinholeCamera, Pose]], 
         "capture_id": cap.capture_id,
         "source": source,
         "views": {
-            v.id: {"phone": v.phone, "camera": v.camera, "intrinsics": views[v.id][0].to_json(),
-                   "cam_from_world": views[v.id][1].to_json()}
-            for v in cap.views if v.id in views
+            v.id: {
+                "phone": v.phone,
+                "camera": v.camera,
+                "intrinsics": views[v.id][0].to_json(),
+                "cam_from_world": views[v.id][1].to_json(),
+            }
+            for v in cap.views
+            if v.id in views
         },
         "rig": {"cam_from_rig": cfr},
     }

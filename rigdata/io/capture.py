@@ -20,7 +20,16 @@ from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.io.images import read_png
 from rigdata.io.jsonio import read_json, schema_errors
 
-__all__ = ["DualPixel", "View", "Capture", "Problem", "load_capture", "check_capture", "capture_inputs", "MANIFEST"]
+__all__ = [
+    "DualPixel",
+    "View",
+    "Capture",
+    "Problem",
+    "load_capture",
+    "check_capture",
+    "capture_inputs",
+    "MANIFEST",
+]
 
 MANIFEST = "capture.json"
 
@@ -71,13 +80,17 @@ class Capture:
     center_phone: str
     cam_from_rig: dict[str, dict[str, Pose]] = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
-    blank: tuple[str, ...] = ()  # views whose image is blank (near-constant): left out of every stage
+    blank: tuple[
+        str, ...
+    ] = ()  # views whose image is blank (near-constant): left out of every stage
 
-    def usable(self) -> "Capture":
+    def usable(self) -> Capture:
         """The capture without its blank views (what SfM and MVS work on)."""
         if not self.blank:
             return self
-        return dataclasses.replace(self, views=tuple(v for v in self.views if v.id not in self.blank))
+        return dataclasses.replace(
+            self, views=tuple(v for v in self.views if v.id not in self.blank)
+        )
 
     @property
     def manifest_path(self) -> Path:
@@ -116,17 +129,40 @@ def _parse(root: Path, doc: dict) -> Capture:
         if "dual_pixel" in v:
             d = v["dual_pixel"]
             dp = DualPixel(
-                a=root / d["a"], b=root / d["b"], split_axis=d["split_axis"], width=d["width"], height=d["height"],
-                scale=tuple(d["to_image"]["scale"]), offset=tuple(d["to_image"]["offset"]),
+                a=root / d["a"],
+                b=root / d["b"],
+                split_axis=d["split_axis"],
+                width=d["width"],
+                height=d["height"],
+                scale=tuple(d["to_image"]["scale"]),
+                offset=tuple(d["to_image"]["offset"]),
             )
         prior = PinholeCamera.from_json(v["prior_intrinsics"]) if "prior_intrinsics" in v else None
-        views.append(View(v["id"], v["phone"], v["camera"], root / v["image"], v["width"], v["height"],
-                          v.get("bit_depth"), dp, prior))
+        views.append(
+            View(
+                v["id"],
+                v["phone"],
+                v["camera"],
+                root / v["image"],
+                v["width"],
+                v["height"],
+                v.get("bit_depth"),
+                dp,
+                prior,
+            )
+        )
     cfr = {
         p["id"]: {role: Pose.from_json(pose) for role, pose in p.get("cam_from_rig", {}).items()}
         for p in doc["rig"]["phones"]
     }
-    return Capture(root, doc["capture_id"], tuple(views), doc["rig"]["center_phone"], cfr, doc.get("metadata", {}))
+    return Capture(
+        root,
+        doc["capture_id"],
+        tuple(views),
+        doc["rig"]["center_phone"],
+        cfr,
+        doc.get("metadata", {}),
+    )
 
 
 _ID = re.compile(r"[A-Za-z0-9_-]+")
@@ -141,8 +177,15 @@ def _structure_problems(root: Path, doc: dict) -> list[Problem]:
     out: list[Problem] = []
     # JSON Schema's "^...$" lets a trailing newline through under Python's re: check whole ids here
     if not _ID.fullmatch(doc["capture_id"]):
-        out.append(Problem(m, f"capture_id {doc['capture_id']!r}: only letters, digits, '_' and '-' (it names tar members)"))
-    for what, idv in [("view id", v["id"]) for v in doc["views"]] + [("phone id", p["id"]) for p in doc["rig"]["phones"]]:
+        out.append(
+            Problem(
+                m,
+                f"capture_id {doc['capture_id']!r}: only letters, digits, '_' and '-' (it names tar members)",
+            )
+        )
+    for what, idv in [("view id", v["id"]) for v in doc["views"]] + [
+        ("phone id", p["id"]) for p in doc["rig"]["phones"]
+    ]:
         if not _ID.fullmatch(idv):
             out.append(Problem(m, f"{what} {idv!r}: only letters, digits, '_' and '-'"))
     ids = [v["id"] for v in doc["views"]]
@@ -150,13 +193,20 @@ def _structure_problems(root: Path, doc: dict) -> list[Problem]:
         out.append(Problem(m, f"view id {dup!r} is listed more than once"))
     roles = [(v["phone"], v["camera"]) for v in doc["views"]]
     for phone, role in sorted({r for r in roles if roles.count(r) > 1}):
-        out.append(Problem(m, f"phone {phone!r} has more than one {role} view (one wide and one tele per phone)"))
+        out.append(
+            Problem(
+                m,
+                f"phone {phone!r} has more than one {role} view (one wide and one tele per phone)",
+            )
+        )
     files: dict[str, str] = {}
     for v in doc["views"]:
         refs = [(v["image"], f"the image of view {v['id']!r}")]
         if "dual_pixel" in v:
-            refs += [(v["dual_pixel"]["a"], f"dual-pixel half a of view {v['id']!r}"),
-                     (v["dual_pixel"]["b"], f"dual-pixel half b of view {v['id']!r}")]
+            refs += [
+                (v["dual_pixel"]["a"], f"dual-pixel half a of view {v['id']!r}"),
+                (v["dual_pixel"]["b"], f"dual-pixel half b of view {v['id']!r}"),
+            ]
         for rel, what in refs:
             p = root / rel
             try:
@@ -165,7 +215,12 @@ def _structure_problems(root: Path, doc: dict) -> list[Problem]:
                 out.append(Problem(str(p), f"{what}: cannot resolve the path (a link loop?)"))
                 continue
             if Path(rel).is_absolute() or root.resolve() not in real.parents:
-                out.append(Problem(str(p), f"{what} lies outside the capture folder (an absolute path, '..' or a link out)"))
+                out.append(
+                    Problem(
+                        str(p),
+                        f"{what} lies outside the capture folder (an absolute path, '..' or a link out)",
+                    )
+                )
             key = str(real)
             if key in files:
                 out.append(Problem(str(p), f"{what} is the same file as {files[key]}"))
@@ -174,37 +229,73 @@ def _structure_problems(root: Path, doc: dict) -> list[Problem]:
     phones = [p["id"] for p in doc["rig"]["phones"]]
     for v in doc["views"]:
         if v["phone"] not in phones:
-            out.append(Problem(m, f"view {v['id']!r} names phone {v['phone']!r}, which rig.phones does not list"))
+            out.append(
+                Problem(
+                    m,
+                    f"view {v['id']!r} names phone {v['phone']!r}, which rig.phones does not list",
+                )
+            )
         pr = v.get("prior_intrinsics")
         if pr and (pr["width"], pr["height"]) != (v["width"], v["height"]):
-            out.append(Problem(m, f"view {v['id']!r}: prior_intrinsics are for {pr['width']}x{pr['height']}, "
-                                  f"the image is {v['width']}x{v['height']}"))
+            out.append(
+                Problem(
+                    m,
+                    f"view {v['id']!r}: prior_intrinsics are for {pr['width']}x{pr['height']}, "
+                    f"the image is {v['width']}x{v['height']}",
+                )
+            )
         if pr and pr["params"][0] <= 0:
             out.append(Problem(m, f"view {v['id']!r}: prior focal length must be positive"))
         if "dual_pixel" in v:
             d = v["dual_pixel"]
             if v["camera"] != "wide":
-                out.append(Problem(m, f"view {v['id']!r}: dual pixels are declared on a {v['camera']} camera", "warning"))
+                out.append(
+                    Problem(
+                        m,
+                        f"view {v['id']!r}: dual pixels are declared on a {v['camera']} camera",
+                        "warning",
+                    )
+                )
             sx, sy = d["to_image"]["scale"]
             ox, oy = d["to_image"]["offset"]
             if sx <= 0 or sy <= 0:
-                out.append(Problem(m, f"view {v['id']!r}: dual_pixel.to_image.scale must be positive"))
+                out.append(
+                    Problem(m, f"view {v['id']!r}: dual_pixel.to_image.scale must be positive")
+                )
             else:
                 x1, y1 = sx * (d["width"] - 1) + ox, sy * (d["height"] - 1) + oy
                 if ox < -0.5 or oy < -0.5 or x1 > v["width"] - 0.5 or y1 > v["height"] - 0.5:
-                    out.append(Problem(m, f"view {v['id']!r}: the dual-pixel grid maps outside the "
-                                          f"{v['width']}x{v['height']} image ({ox:.1f},{oy:.1f})..({x1:.1f},{y1:.1f})"))
+                    out.append(
+                        Problem(
+                            m,
+                            f"view {v['id']!r}: the dual-pixel grid maps outside the "
+                            f"{v['width']}x{v['height']} image ({ox:.1f},{oy:.1f})..({x1:.1f},{y1:.1f})",
+                        )
+                    )
     if doc["rig"]["center_phone"] not in phones:
-        out.append(Problem(m, f"rig.center_phone {doc['rig']['center_phone']!r} is not in rig.phones"))
+        out.append(
+            Problem(m, f"rig.center_phone {doc['rig']['center_phone']!r} is not in rig.phones")
+        )
     else:
         roles = {v["camera"] for v in doc["views"] if v["phone"] == doc["rig"]["center_phone"]}
         if roles != {"wide", "tele"}:
-            out.append(Problem(m, "the centre phone lacks a wide and a tele view: `rigdata rectify` will not run", "warning"))
+            out.append(
+                Problem(
+                    m,
+                    "the centre phone lacks a wide and a tele view: `rigdata rectify` will not run",
+                    "warning",
+                )
+            )
     for p in doc["rig"]["phones"]:
         for role, pose in p.get("cam_from_rig", {}).items():
             n = float(np.linalg.norm(pose["rotation"]))
             if abs(n - 1) > 1e-3:
-                out.append(Problem(m, f"rig phone {p['id']!r} cam_from_rig.{role}: rotation quaternion has norm {n:.4f}, not 1"))
+                out.append(
+                    Problem(
+                        m,
+                        f"rig phone {p['id']!r} cam_from_rig.{role}: rotation quaternion has norm {n:.4f}, not 1",
+                    )
+                )
     return out
 
 
@@ -228,9 +319,17 @@ def _file_problems(cap: Capture, blank: list[str]) -> list[Problem]:
             out.append(Problem(str(path), str(e).removeprefix(f"{path}: ")))
             return None
         if (img.shape[1], img.shape[0]) != (w, h):
-            out.append(Problem(str(path), f"{what} is {img.shape[1]}x{img.shape[0]}, the manifest says {w}x{h}"))
+            out.append(
+                Problem(
+                    str(path), f"{what} is {img.shape[1]}x{img.shape[0]}, the manifest says {w}x{h}"
+                )
+            )
         if bits is not None and img.dtype != (np.uint16 if bits == 16 else np.uint8):
-            out.append(Problem(str(path), f"{what} is {8 * img.itemsize}-bit, the manifest says {bits}-bit"))
+            out.append(
+                Problem(
+                    str(path), f"{what} is {8 * img.itemsize}-bit, the manifest says {bits}-bit"
+                )
+            )
         if gray is True and img.ndim != 2:
             out.append(Problem(str(path), f"{what} must be single-channel"))
         if gray is False and img.ndim != 3:
@@ -241,23 +340,53 @@ def _file_problems(cap: Capture, blank: list[str]) -> list[Problem]:
         img = check_png(v.image, v.width, v.height, f"image of view {v.id}", v.bit_depth, False)
         if img is not None and _is_blank(img):
             blank.append(v.id)
-            out.append(Problem(str(v.image), f"the image of view {v.id} is blank (near-constant, grey std < {BLANK_STD:g}): "
-                                             "it is left out of sfm, mvs and confidence", "warning"))
+            out.append(
+                Problem(
+                    str(v.image),
+                    f"the image of view {v.id} is blank (near-constant, grey std < {BLANK_STD:g}): "
+                    "it is left out of sfm, mvs and confidence",
+                    "warning",
+                )
+            )
         if v.dual_pixel:
             dp = v.dual_pixel
             halves = []
             for half, p in (("a", dp.a), ("b", dp.b)):
                 if not p.is_file():
-                    out.append(Problem(str(p), f"dual-pixel half {half} of view {v.id} is declared but missing"))
+                    out.append(
+                        Problem(
+                            str(p), f"dual-pixel half {half} of view {v.id} is declared but missing"
+                        )
+                    )
                 else:
-                    halves.append(check_png(p, dp.width, dp.height, f"dual-pixel half {half} of view {v.id}", 16, True))
-            if len(halves) == 2 and all(h is not None for h in halves) and halves[0].shape == halves[1].shape \
-                    and np.array_equal(halves[0], halves[1]):
-                out.append(Problem(str(dp.b), f"dual-pixel halves a and b of view {v.id} are identical: no dual-pixel signal"))
+                    halves.append(
+                        check_png(
+                            p,
+                            dp.width,
+                            dp.height,
+                            f"dual-pixel half {half} of view {v.id}",
+                            16,
+                            True,
+                        )
+                    )
+            if (
+                len(halves) == 2
+                and all(h is not None for h in halves)
+                and halves[0].shape == halves[1].shape
+                and np.array_equal(halves[0], halves[1])
+            ):
+                out.append(
+                    Problem(
+                        str(dp.b),
+                        f"dual-pixel halves a and b of view {v.id} are identical: no dual-pixel signal",
+                    )
+                )
     return out
 
 
-def check_capture(root: str | Path, check_files: bool = True) -> tuple[Capture | None, list[Problem]]:
+def check_capture(
+    root: str | Path, check_files: bool = True
+) -> tuple[Capture | None, list[Problem]]:
     """Every problem of a capture directory; the parsed capture when the manifest is usable."""
     root = Path(root)
     mpath = root / MANIFEST

@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 import OpenEXR
 
-from rigdata.io.atomic import tmp_path
 from rigdata.errors import InputError
+from rigdata.io.atomic import tmp_path
 
 __all__ = ["read_png", "write_png", "read_exr", "write_exr", "png_size"]
 
@@ -96,8 +96,10 @@ def write_exr(path: str | Path, arr: np.ndarray, channels: tuple[str, ...] | Non
         raise
     except Exception as e:  # OpenEXR reports a failed write as a RuntimeError
         Path(tmp).unlink(missing_ok=True)
-        raise InputError(f"cannot write the EXR ({str(e).strip()[:200]}; is the disk full or the folder read-only?)",
-                         path) from None
+        raise InputError(
+            f"cannot write the EXR ({str(e).strip()[:200]}; is the disk full or the folder read-only?)",
+            path,
+        ) from None
     os.replace(tmp, path)
 
 

@@ -5,17 +5,24 @@ from __future__ import annotations
 import json
 import math
 import os
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from typing import Any
 
 import jsonschema
 from referencing import Registry, Resource
 
-from rigdata.io.atomic import tmp_path
 from rigdata.errors import InputError
+from rigdata.io.atomic import tmp_path
 
-__all__ = ["schema_dir", "load_schema", "schema_errors", "read_json", "write_json", "validate_or_raise"]
+__all__ = [
+    "schema_dir",
+    "load_schema",
+    "schema_errors",
+    "read_json",
+    "write_json",
+    "validate_or_raise",
+]
 
 
 def schema_dir() -> Path:
@@ -24,7 +31,7 @@ def schema_dir() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[2] / "schemas"
 
 
-@lru_cache(maxsize=None)
+@cache
 def _registry() -> Registry:
     resources = []
     for p in sorted(schema_dir().glob("*.schema.json")):
@@ -35,7 +42,7 @@ def _registry() -> Registry:
     return Registry().with_resources(resources)
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_schema(name: str) -> dict:
     """Schema by short name, e.g. ``"capture"`` -> ``schemas/capture.schema.json``."""
     path = schema_dir() / f"{name}.schema.json"
@@ -76,7 +83,9 @@ def read_json(path: str | Path) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
-        raise InputError(f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}", path) from None
+        raise InputError(
+            f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}", path
+        ) from None
 
 
 def validate_or_raise(doc: Any, name: str, path: str | Path) -> None:
@@ -89,7 +98,9 @@ def validate_or_raise(doc: Any, name: str, path: str | Path) -> None:
 def write_json(path: str | Path, doc: Any) -> None:
     """Deterministic JSON (sorted keys, 2-space indent, trailing newline), written atomically."""
     path = Path(path)
-    text = json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n"  # before touching the disk
+    text = (
+        json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n"
+    )  # before touching the disk
     tmp = tmp_path(path)
     try:
         tmp.write_text(text)

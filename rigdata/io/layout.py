@@ -139,7 +139,9 @@ class WorkLayout:
         try:
             return self.stage("rectify") / RECTIFIED_FILES[name]
         except KeyError:
-            raise KeyError(f"no rectified file {name!r} (known: {', '.join(RECTIFIED_FILES)})") from None
+            raise KeyError(
+                f"no rectified file {name!r} (known: {', '.join(RECTIFIED_FILES)})"
+            ) from None
 
     def occlusion(self, side: str) -> Path:
         """``WORK/occlusion/occ_<side>.exr`` for side ``left`` or ``right``."""
@@ -158,7 +160,7 @@ class TruthLayout:
         object.__setattr__(self, "root", Path(self.root))
 
     @classmethod
-    def of_capture(cls, capture: Path) -> "TruthLayout":
+    def of_capture(cls, capture: Path) -> TruthLayout:
         return cls(Path(capture) / "truth")
 
     @property

@@ -16,28 +16,49 @@ import cv2
 import numpy as np
 
 from rigdata.errors import InputError
-from rigdata.io.jsonio import read_json, schema_errors
 from rigdata.io.files import sha256_file
+from rigdata.io.jsonio import read_json, schema_errors
 from rigdata.io.layout import WorkLayout
 
-__all__ = ["load_index", "shard_paths", "decode_sample", "webdataset", "check_shards", "FEATURES", "PNG_MEMBERS",
-           "NPY_MEMBERS", "member_problems"]
+__all__ = [
+    "load_index",
+    "shard_paths",
+    "decode_sample",
+    "webdataset",
+    "check_shards",
+    "FEATURES",
+    "PNG_MEMBERS",
+    "NPY_MEMBERS",
+    "member_problems",
+]
 
 # sample members (``<key>.<name>``) and the work-folder file each is made from
 _REL = WorkLayout(Path())  # paths relative to a work folder, as stage records name them
 PNG_MEMBERS = {f"{n}.png": _REL.rel(_REL.rectified(n)) for n in ("left", "right", "dp_a", "dp_b")}
 NPY_MEMBERS = {
-    **{f"{n}.npy": _REL.rel(_REL.rectified(n)) for n in ("disp_left", "disp_right", "conf_left", "conf_right")},
+    **{
+        f"{n}.npy": _REL.rel(_REL.rectified(n))
+        for n in ("disp_left", "disp_right", "conf_left", "conf_right")
+    },
     **{f"occ_{s}.npy": _REL.rel(_REL.occlusion(s)) for s in ("left", "right")},
-    **{f"{n}.npy": _REL.rel(_REL.rectified(n)) for n in ("warp_left", "warp_right", "warp_right_dp")},
+    **{
+        f"{n}.npy": _REL.rel(_REL.rectified(n))
+        for n in ("warp_left", "warp_right", "warp_right_dp")
+    },
 }
 FEATURES = {
     "left.png": {"format": "png", "dtype": "uint8", "shape": [None, None, 3]},
     "right.png": {"format": "png", "dtype": "uint8", "shape": [None, None, 3]},
     "dp_a.png": {"format": "png", "dtype": "uint16", "shape": [None, None]},
     "dp_b.png": {"format": "png", "dtype": "uint16", "shape": [None, None]},
-    **{k: {"format": "npy", "dtype": "float32", "shape": [None, None] + ([2] if k.startswith("warp") else [])}
-       for k in NPY_MEMBERS},
+    **{
+        k: {
+            "format": "npy",
+            "dtype": "float32",
+            "shape": [None, None] + ([2] if k.startswith("warp") else []),
+        }
+        for k in NPY_MEMBERS
+    },
     "meta.json": {"format": "json", "dtype": "object", "shape": []},
 }
 
@@ -83,13 +104,17 @@ def check_shards(shards_dir: str | Path, split: str | None = None) -> None:
             continue
         p = d / s["name"]
         if not p.is_file() or p.stat().st_size != s["bytes"] or sha256_file(p) != s["sha256"]:
-            raise InputError("shard missing or its sha256 differs from index.json (run `rigdata verify`)", p)
+            raise InputError(
+                "shard missing or its sha256 differs from index.json (run `rigdata verify`)", p
+            )
         samples: dict[str, list[str]] = {}
         try:
             with tarfile.open(p, "r") as tar:
                 for m in tar:
                     if not m.isfile():
-                        raise InputError(f"member {m.name!r} is not a regular file (run `rigdata verify`)", p)
+                        raise InputError(
+                            f"member {m.name!r} is not a regular file (run `rigdata verify`)", p
+                        )
                     key, _, name = m.name.partition(".")
                     samples.setdefault(key, []).append(name)
         except (tarfile.TarError, OSError, EOFError) as e:
@@ -119,7 +144,9 @@ def decode_sample(raw: dict) -> dict:
     return out
 
 
-def webdataset(shards_dir: str | Path, split: str | None = "train", verify: bool = True, shuffle: int = 0, **kw):
+def webdataset(
+    shards_dir: str | Path, split: str | None = "train", verify: bool = True, shuffle: int = 0, **kw
+):
     """A ``webdataset.WebDataset`` of decoded samples of ``split`` (checksums verified first)."""
     import webdataset as wds
 

@@ -2,18 +2,28 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
-import cv2
-
-from rigdata.viz.previews import colorize, colorize_depth, fit_width, label, tile_grid, titled, to_rgb8
+from rigdata.viz.previews import (
+    colorize,
+    colorize_depth,
+    fit_width,
+    label,
+    tile_grid,
+    titled,
+    to_rgb8,
+)
 
 __all__ = ["capture_preview"]
 
 
-def capture_preview(capture_id: str, images: dict, dps: dict, depths: dict, center_phone: str, width: int = 320) -> np.ndarray:
+def capture_preview(
+    capture_id: str, images: dict, dps: dict, depths: dict, center_phone: str, width: int = 320
+) -> np.ndarray:
     """Grid: row 1 wide views, row 2 tele views, row 3 centre DP a, b, |a-b|x8 and
     the centre wide/tele truth depth (inverse-depth colours). Returns RGB uint8."""
+
     def lab(img, text):
         return label(fit_width(to_rgb8(img), width), text)
 

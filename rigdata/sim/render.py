@@ -64,7 +64,9 @@ def _chief_dirs(cam: PinholeCamera, xs: np.ndarray, ys: np.ndarray) -> np.ndarra
     return np.stack([(xs - cam.cx) / cam.fx, (ys - cam.cy) / cam.fy, np.ones_like(xs)], -1)
 
 
-def _to_world(pose: Pose, origins_c: np.ndarray, dirs_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _to_world(
+    pose: Pose, origins_c: np.ndarray, dirs_c: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     Rt = pose.R.T
     o = (origins_c - pose.t) @ Rt.T
     d = dirs_c @ Rt.T
@@ -157,7 +159,7 @@ def render_thin_lens(
         o, dw = _to_world(pose, L, pf - L)
         _, col = scene.trace(o, dw)
         col = col.reshape(r1 - r0, W, n2, 3)
-        a[r0:r1] = 0.5 * col[:, :, : samples_per_half].mean(axis=2)
+        a[r0:r1] = 0.5 * col[:, :, :samples_per_half].mean(axis=2)
         b[r0:r1] = 0.5 * col[:, :, samples_per_half:].mean(axis=2)
         depth[r0:r1] = _depth_rows(scene, cam, pose, r0, r1)
     return DPRender(a, b, depth)

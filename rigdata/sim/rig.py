@@ -70,13 +70,17 @@ def make_rig(
     cams = []
     for phone in PHONES:
         ox, oy = _OFFSETS[phone]
-        c_body = np.array([ox, oy, 0.0]) * spacing + rng.uniform(-0.01, 0.01, 3) * (phone != CENTER_PHONE)
+        c_body = np.array([ox, oy, 0.0]) * spacing + rng.uniform(-0.01, 0.01, 3) * (
+            phone != CENTER_PHONE
+        )
         target = np.array([0.0, 0.0, z_conv])
         R_body = small_rotation(rng, 0.5) @ look_at_rotation(target - c_body)
         wide_from_body = Pose(R_body, -R_body @ c_body)
         wide_from_world = wide_from_body @ body_from_world
         # telephoto: 1.0-1.6 cm to the left of the wide, slightly rotated
-        c_tele = np.array([-rng.uniform(0.010, 0.016), rng.uniform(-0.002, 0.002), rng.uniform(-0.001, 0.001)])
+        c_tele = np.array(
+            [-rng.uniform(0.010, 0.016), rng.uniform(-0.002, 0.002), rng.uniform(-0.001, 0.001)]
+        )
         R_tr = small_rotation(rng, 0.3)
         tele_from_rig = Pose(R_tr, -R_tr @ c_tele)
         fw = f_wide0 * (1 + rng.normal(0, 0.005))
@@ -90,5 +94,7 @@ def make_rig(
                 (width - 1) / 2 + rng.normal(0, 0.004 * width),
                 (height - 1) / 2 + rng.normal(0, 0.004 * width),
             )
-            cams.append(RigCamera(f"{phone}_{role}", phone, role, cam, rig_pose @ wide_from_world, rig_pose))
+            cams.append(
+                RigCamera(f"{phone}_{role}", phone, role, cam, rig_pose @ wide_from_world, rig_pose)
+            )
     return VirtualRig(tuple(cams), CENTER_PHONE)

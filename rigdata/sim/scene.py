@@ -17,7 +17,16 @@ import open3d.core as o3c
 
 from rigdata.sim.textures import TextureKind, make_atlas, sample_atlas
 
-__all__ = ["SceneObject", "Scene", "grid_surface", "box", "cylinder", "sphere", "quad", "random_scene"]
+__all__ = [
+    "SceneObject",
+    "Scene",
+    "grid_surface",
+    "box",
+    "cylinder",
+    "sphere",
+    "quad",
+    "random_scene",
+]
 
 
 @dataclass
@@ -32,7 +41,9 @@ class SceneObject:
     kind: str = "surface"
 
 
-def grid_surface(fn, nu: int, nv: int, uv_scale: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def grid_surface(
+    fn, nu: int, nv: int, uv_scale: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Triangulate a parametric surface ``fn(u, v) -> (..., 3)`` over u, v in [0, 1].
 
     Returns vertices ((nu+1)(nv+1), 3), triangles (2 nu nv, 3), uv (in tile units).
@@ -41,7 +52,9 @@ def grid_surface(fn, nu: int, nv: int, uv_scale: tuple[float, float]) -> tuple[n
     P = fn(u, v).reshape(-1, 3)
     idx = np.arange((nu + 1) * (nv + 1)).reshape(nv + 1, nu + 1)
     a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    tris = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    tris = np.concatenate(
+        [np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)]
+    )
     uv = np.stack([u.ravel() * uv_scale[0], v.ravel() * uv_scale[1]], axis=-1)
     return P, tris, uv
 
@@ -76,7 +89,7 @@ def box(center, size, yaw: float, texel_m: float, tile: int, name: str) -> Scene
     for o, eu, ev in faces:
         o, eu, ev = Ry @ np.array(o) + c, Ry @ np.array(eu), Ry @ np.array(ev)
         P, T, uv = grid_surface(
-            lambda s, t: o + s[..., None] * eu + t[..., None] * ev,
+            lambda s, t, o=o, eu=eu, ev=ev: o + s[..., None] * eu + t[..., None] * ev,
             1,
             1,
             (np.linalg.norm(eu) / texel_m, np.linalg.norm(ev) / texel_m),
@@ -84,10 +97,14 @@ def box(center, size, yaw: float, texel_m: float, tile: int, name: str) -> Scene
         Ts.append(T + sum(len(v) for v in Vs))
         Vs.append(P)
         UVs.append(uv)
-    return SceneObject(name, np.concatenate(Vs), np.concatenate(Ts), np.concatenate(UVs), tile, "box")
+    return SceneObject(
+        name, np.concatenate(Vs), np.concatenate(Ts), np.concatenate(UVs), tile, "box"
+    )
 
 
-def cylinder(p0, p1, radius: float, texel_m: float, tile: int, name: str, segments: int = 24) -> SceneObject:
+def cylinder(
+    p0, p1, radius: float, texel_m: float, tile: int, name: str, segments: int = 24
+) -> SceneObject:
     """Capless cylinder from p0 to p1 (m); thin ones model poles, wires, branches."""
     p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
     axis = p1 - p0
@@ -107,19 +124,27 @@ def cylinder(p0, p1, radius: float, texel_m: float, tile: int, name: str, segmen
         )
 
     circ = 2 * np.pi * radius
-    P, T, uv = grid_surface(fn, segments, max(1, int(L / 0.5)), (max(1.0, round(circ / texel_m)), L / texel_m))
+    P, T, uv = grid_surface(
+        fn, segments, max(1, int(L / 0.5)), (max(1.0, round(circ / texel_m)), L / texel_m)
+    )
     return SceneObject(name, P, T, uv, tile, "cylinder")
 
 
-def sphere(center, radius: float, texel_m: float, tile: int, name: str, nu: int = 48, nv: int = 24) -> SceneObject:
+def sphere(
+    center, radius: float, texel_m: float, tile: int, name: str, nu: int = 48, nv: int = 24
+) -> SceneObject:
     c = np.asarray(center, float)
 
     def fn(u, v):
         th, ph = 2 * np.pi * u, np.pi * v
-        return c + radius * np.stack([np.sin(ph) * np.cos(th), -np.cos(ph), np.sin(ph) * np.sin(th)], -1)
+        return c + radius * np.stack(
+            [np.sin(ph) * np.cos(th), -np.cos(ph), np.sin(ph) * np.sin(th)], -1
+        )
 
     circ = 2 * np.pi * radius
-    P, T, uv = grid_surface(fn, nu, nv, (max(1.0, round(circ / texel_m)), max(1.0, round(circ / 2 / texel_m))))
+    P, T, uv = grid_surface(
+        fn, nu, nv, (max(1.0, round(circ / texel_m)), max(1.0, round(circ / 2 / texel_m)))
+    )
     return SceneObject(name, P, T, uv, tile, "sphere")
 
 
@@ -132,7 +157,9 @@ class Scene:
     light_dir: np.ndarray = field(default_factory=lambda: np.array([0.3, -0.8, -0.5]))
     ambient: float = 0.45
     sky: tuple[float, float, float] = (0.55, 0.65, 0.8)
-    aperiodic_tiles: tuple[int, ...] = ()  # tiles shown at a random offset per cell (see sample_atlas)
+    aperiodic_tiles: tuple[
+        int, ...
+    ] = ()  # tiles shown at a random offset per cell (see sample_atlas)
 
     def __post_init__(self) -> None:
         self._rc = o3d.t.geometry.RaycastingScene()
@@ -188,7 +215,9 @@ def _in_view(rng, z: float, half_fov: float, frac: float = 0.8) -> np.ndarray:
     return np.array([rng.uniform(-tx, tx) * z, rng.uniform(-ty, ty) * z, z])
 
 
-def random_scene(rng: np.random.Generator, tile_size: int, half_fov: float, n_objects: int) -> Scene:
+def random_scene(
+    rng: np.random.Generator, tile_size: int, half_fov: float, n_objects: int
+) -> Scene:
     """A random scene exercising what the paper cares about.
 
     * depths from ~0.3 m (a near object) to a background wall at 50-90 m, with a
@@ -215,9 +244,27 @@ def random_scene(rng: np.random.Generator, tile_size: int, half_fov: float, n_ob
 
     z_bg = float(rng.uniform(50.0, 90.0))
     w = 3.0 * z_bg
-    objs.append(quad([-w / 2, -w / 2, z_bg], [w, 0, 0], [0, w, 0], texel_m=z_bg * 0.25, tile=noise_tiles[0], name="background"))
+    objs.append(
+        quad(
+            [-w / 2, -w / 2, z_bg],
+            [w, 0, 0],
+            [0, w, 0],
+            texel_m=z_bg * 0.25,
+            tile=noise_tiles[0],
+            name="background",
+        )
+    )
     y_ground = float(rng.uniform(1.2, 2.0))
-    objs.append(quad([-60, y_ground, 0.3], [120, 0, 0], [0, 0, z_bg - 0.5], texel_m=4.0, tile=noise_tiles[1], name="ground"))
+    objs.append(
+        quad(
+            [-60, y_ground, 0.3],
+            [120, 0, 0],
+            [0, 0, z_bg - 0.5],
+            texel_m=4.0,
+            tile=noise_tiles[1],
+            name="ground",
+        )
+    )
     # a textured mid-distance wall covering one side of the view (a building, a hedge),
     # leaving the far background visible on the other: gives SfM parallax at all ranges
     z_mid = float(rng.uniform(4.0, 10.0))
@@ -226,16 +273,39 @@ def random_scene(rng: np.random.Generator, tile_size: int, half_fov: float, n_ob
     span = 3 * z_mid
     x0 = x_edge if side < 0 else x_edge - span
     x0, x1 = (x_edge - span, x_edge) if side < 0 else (x_edge, x_edge + span)
-    objs.append(quad([x0, -span / 2, z_mid], [x1 - x0, 0, 0], [0, span / 2 + y_ground, 0], texel_m=z_mid * 0.3,
-                     tile=noise_tiles[2], name="mid_wall"))
+    objs.append(
+        quad(
+            [x0, -span / 2, z_mid],
+            [x1 - x0, 0, 0],
+            [0, span / 2 + y_ground, 0],
+            texel_m=z_mid * 0.3,
+            tile=noise_tiles[2],
+            name="mid_wall",
+        )
+    )
 
     # a near object (0.3 - 0.5 m) in the centre phone's view
     zn = float(rng.uniform(0.3, 0.45))
     pn = _in_view(rng, zn + 0.03, half_fov, 0.5)
-    objs.append(box(pn, [0.06, 0.06, 0.06], rng.uniform(-0.5, 0.5), 0.05, int(rng.choice(noise_tiles)), "near_box"))
+    objs.append(
+        box(
+            pn,
+            [0.06, 0.06, 0.06],
+            rng.uniform(-0.5, 0.5),
+            0.05,
+            int(rng.choice(noise_tiles)),
+            "near_box",
+        )
+    )
 
-    specials = [special[TextureKind.CHECKER], special[TextureKind.DOTS], special[TextureKind.HSTRIPES],
-                special[TextureKind.VSTRIPES], flat_tiles[0], flat_tiles[1]]
+    specials = [
+        special[TextureKind.CHECKER],
+        special[TextureKind.DOTS],
+        special[TextureKind.HSTRIPES],
+        special[TextureKind.VSTRIPES],
+        flat_tiles[0],
+        flat_tiles[1],
+    ]
     for i in range(n_objects):
         z = float(np.exp(rng.uniform(np.log(0.7), np.log(20.0))))
         p = _in_view(rng, z, half_fov)
@@ -243,7 +313,9 @@ def random_scene(rng: np.random.Generator, tile_size: int, half_fov: float, n_ob
         tile = specials[i] if i < len(specials) else int(rng.choice(noise_tiles))
         if rng.uniform() < 0.65:
             size = s * rng.uniform(0.5, 1.5, size=3)
-            objs.append(box(p, size, rng.uniform(-0.7, 0.7), texel_m=s * 1.2, tile=tile, name=f"box{i}"))
+            objs.append(
+                box(p, size, rng.uniform(-0.7, 0.7), texel_m=s * 1.2, tile=tile, name=f"box{i}")
+            )
         else:
             objs.append(sphere(p, s / 2, texel_m=s * 0.8, tile=tile, name=f"sphere{i}"))
 
@@ -255,8 +327,21 @@ def random_scene(rng: np.random.Generator, tile_size: int, half_fov: float, n_ob
         d = np.array([rng.uniform(-0.5, 0.5), 1.0, rng.uniform(-0.3, 0.3)])
         d /= np.linalg.norm(d)
         r = float(rng.uniform(0.0015, 0.008))
-        objs.append(cylinder(p - d * L / 2, p + d * L / 2, r, texel_m=0.02, tile=int(rng.choice(noise_tiles)), name=f"thin{j}"))
+        objs.append(
+            cylinder(
+                p - d * L / 2,
+                p + d * L / 2,
+                r,
+                texel_m=0.02,
+                tile=int(rng.choice(noise_tiles)),
+                name=f"thin{j}",
+            )
+        )
 
     # noise tiles are aperiodic: only the checker / dots / stripes objects repeat on purpose
-    return Scene(objects=objs, atlas=atlas, light_dir=np.array([rng.uniform(-0.5, 0.5), -0.8, -0.5]),
-                 aperiodic_tiles=tuple(noise_tiles))
+    return Scene(
+        objects=objs,
+        atlas=atlas,
+        light_dir=np.array([rng.uniform(-0.5, 0.5), -0.8, -0.5]),
+        aperiodic_tiles=tuple(noise_tiles),
+    )

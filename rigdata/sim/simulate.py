@@ -24,9 +24,9 @@ from tqdm import tqdm
 
 from rigdata.errors import InputError
 from rigdata.io.atomic import clean_leftovers, replace_dir, tmp_path
-from rigdata.io.layout import TruthLayout
 from rigdata.io.images import write_exr, write_png
 from rigdata.io.jsonio import write_json
+from rigdata.io.layout import TruthLayout
 from rigdata.sim.preview import capture_preview
 from rigdata.sim.render import render_pinhole, render_thin_lens
 from rigdata.sim.rig import VirtualRig, make_rig
@@ -80,16 +80,40 @@ class SimConfig:
 PRESETS: dict[Preset, SimConfig] = {
     # MVS resizes to 1008x756; rectified centre crop 560x448; DP 1250x1000.
     Preset.PAPER: SimConfig(
-        width=1344, height=1008, dp_width=1250, dp_height=1000, dp_scale=1, dp_crop=(47, 4),
-        samples_per_half=4, tele_samples=2, texture_size=512, n_objects=14,
+        width=1344,
+        height=1008,
+        dp_width=1250,
+        dp_height=1000,
+        dp_scale=1,
+        dp_crop=(47, 4),
+        samples_per_half=4,
+        tele_samples=2,
+        texture_size=512,
+        n_objects=14,
     ),
     Preset.SMALL: SimConfig(
-        width=448, height=336, dp_width=224, dp_height=168, dp_scale=2, dp_crop=(0, 0),
-        samples_per_half=3, tele_samples=2, texture_size=256, n_objects=10,
+        width=448,
+        height=336,
+        dp_width=224,
+        dp_height=168,
+        dp_scale=2,
+        dp_crop=(0, 0),
+        samples_per_half=3,
+        tele_samples=2,
+        texture_size=256,
+        n_objects=10,
     ),
     Preset.TINY: SimConfig(
-        width=160, height=120, dp_width=80, dp_height=60, dp_scale=2, dp_crop=(0, 0),
-        samples_per_half=2, tele_samples=1, texture_size=128, n_objects=6,
+        width=160,
+        height=120,
+        dp_width=80,
+        dp_height=60,
+        dp_scale=2,
+        dp_crop=(0, 0),
+        samples_per_half=2,
+        tele_samples=1,
+        texture_size=128,
+        n_objects=6,
     ),
 }
 
@@ -102,23 +126,32 @@ def _bin_to_dp(img: np.ndarray, cfg: SimConfig) -> np.ndarray:
     return crop.reshape(cfg.dp_height, s, cfg.dp_width, s).mean(axis=(1, 3))
 
 
-def _noisy(x: np.ndarray, cfg: SimConfig, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+def _noisy(
+    x: np.ndarray, cfg: SimConfig, rng: np.random.Generator, scale: float = 1.0
+) -> np.ndarray:
     """Sensor noise on linear values in [0, 1] (``scale``: fraction of full well)."""
     sigma = np.sqrt(cfg.shot_noise * np.maximum(x, 0) / scale + cfg.read_noise**2) * scale
     return x + rng.standard_normal(x.shape).astype(np.float32) * sigma.astype(np.float32)
 
 
-def _encode_rgb8(lin: np.ndarray, gain: np.ndarray, gamma: float, cfg: SimConfig, rng) -> np.ndarray:
+def _encode_rgb8(
+    lin: np.ndarray, gain: np.ndarray, gamma: float, cfg: SimConfig, rng
+) -> np.ndarray:
     x = _noisy(lin * gain[None, None, :], cfg, rng)
     return np.round(np.clip(x, 0, 1) ** (1 / gamma) * 255).astype(np.uint8)
 
 
-def simulate_capture(out: Path, capture_id: str, cfg: SimConfig, seed: int, preset: str, progress: bool = True) -> Path:
+def simulate_capture(
+    out: Path, capture_id: str, cfg: SimConfig, seed: int, preset: str, progress: bool = True
+) -> Path:
     """Render one capture into ``out/capture_id`` (written to a temp dir, then renamed)."""
     final = out / capture_id
     if final.exists() and not _is_simulated(final, capture_id):
-        raise InputError(f"{capture_id}/ exists and is not a capture the simulator wrote: rigdata never replaces what "
-                         "it did not write; give another OUT", final)
+        raise InputError(
+            f"{capture_id}/ exists and is not a capture the simulator wrote: rigdata never replaces what "
+            "it did not write; give another OUT",
+            final,
+        )
     clean_leftovers(final)
     tmp = tmp_path(final)
     if tmp.exists():
@@ -127,51 +160,84 @@ def simulate_capture(out: Path, capture_id: str, cfg: SimConfig, seed: int, pres
     for d in (tmp / "images", tmp / "dp", truth.depth("x").parent):
         d.mkdir(parents=True)
     ss = np.random.SeedSequence(seed)
-    rng_rig, rng_scene, rng_optics, rng_render, rng_noise = (np.random.default_rng(s) for s in ss.spawn(5))
+    rng_rig, rng_scene, rng_optics, rng_render, rng_noise = (
+        np.random.default_rng(s) for s in ss.spawn(5)
+    )
 
     rig: VirtualRig = make_rig(rng_rig, cfg.width, cfg.height, cfg.wide_hfov_deg, cfg.tele_ratio)
-    scene = random_scene(rng_scene, cfg.texture_size, np.radians(cfg.wide_hfov_deg) / 2, cfg.n_objects)
+    scene = random_scene(
+        rng_scene, cfg.texture_size, np.radians(cfg.wide_hfov_deg) / 2, cfg.n_objects
+    )
     gamma = 2.2
     optics: dict = {"gamma": gamma, "views": {}, "dp_full_scale": 65535}
     focus_m = float(np.exp(rng_optics.uniform(*np.log(cfg.focus_m))))
     aperture_m = float(rng_optics.uniform(*cfg.aperture_mm)) / 1000
     views_json, depths, images, dps = [], {}, {}, {}
 
-    bar = tqdm(rig.cameras, desc=f"render {capture_id}", unit="view", disable=not progress, leave=False)
+    bar = tqdm(
+        rig.cameras, desc=f"render {capture_id}", unit="view", disable=not progress, leave=False
+    )
     for rc in bar:
         exposure = float(rng_optics.uniform(0.9, 1.05))
         wb = rng_optics.uniform(0.95, 1.05, size=3)
         wb[1] = 1.0
         gain = (exposure * wb).astype(np.float32)
         view = {
-            "id": rc.view_id, "phone": rc.phone, "camera": rc.role,
-            "image": f"images/{rc.view_id}.png", "width": cfg.width, "height": cfg.height, "bit_depth": 8,
+            "id": rc.view_id,
+            "phone": rc.phone,
+            "camera": rc.role,
+            "image": f"images/{rc.view_id}.png",
+            "width": cfg.width,
+            "height": cfg.height,
+            "bit_depth": 8,
         }
         vopt: dict = {"exposure": exposure, "white_balance": [float(v) for v in wb]}
         if rc.role == "wide":
-            r = render_thin_lens(scene, rc.cam, rc.cam_from_world, aperture_m, focus_m, cfg.samples_per_half, "y", rng_render)
+            r = render_thin_lens(
+                scene,
+                rc.cam,
+                rc.cam_from_world,
+                aperture_m,
+                focus_m,
+                cfg.samples_per_half,
+                "y",
+                rng_render,
+            )
             lin, depth = r.full, r.depth
             dp_gain = 0.9
             dp_a = _bin_to_dp(r.a[..., 1], cfg) * exposure * dp_gain
             dp_b = _bin_to_dp(r.b[..., 1], cfg) * exposure * dp_gain
             enc = [
-                np.round(np.clip(_noisy(x, cfg, rng_noise, 0.5), 0, 1) * 65535).astype(np.uint16) for x in (dp_a, dp_b)
+                np.round(np.clip(_noisy(x, cfg, rng_noise, 0.5), 0, 1) * 65535).astype(np.uint16)
+                for x in (dp_a, dp_b)
             ]
             write_png(tmp / f"dp/{rc.view_id}_a.png", enc[0])
             write_png(tmp / f"dp/{rc.view_id}_b.png", enc[1])
             dps[rc.view_id] = enc
             view["dual_pixel"] = {
-                "a": f"dp/{rc.view_id}_a.png", "b": f"dp/{rc.view_id}_b.png", "split_axis": "y",
-                "width": cfg.dp_width, "height": cfg.dp_height, "bit_depth": 16,
-                "to_image": {"scale": [float(cfg.dp_scale)] * 2, "offset": [float(v) for v in cfg.dp_offset]},
+                "a": f"dp/{rc.view_id}_a.png",
+                "b": f"dp/{rc.view_id}_b.png",
+                "split_axis": "y",
+                "width": cfg.dp_width,
+                "height": cfg.dp_height,
+                "bit_depth": 16,
+                "to_image": {
+                    "scale": [float(cfg.dp_scale)] * 2,
+                    "offset": [float(v) for v in cfg.dp_offset],
+                },
             }
             vopt.update(
-                focus_distance_m=focus_m, aperture_diameter_m=aperture_m, dp_gain=dp_gain,
-                dp_channel="green", dp_split_axis="y",
+                focus_distance_m=focus_m,
+                aperture_diameter_m=aperture_m,
+                dp_gain=dp_gain,
+                dp_channel="green",
+                dp_split_axis="y",
                 dp_half_a="aperture half with negative camera-frame y",
             )
         else:
-            lin, depth = render_pinhole(scene, rc.cam, rc.cam_from_world, cfg.tele_samples, rng_render)
+            lin, depth = render_pinhole(
+                scene, rc.cam, rc.cam_from_world, cfg.tele_samples, rng_render
+            )
         img = _encode_rgb8(lin, gain, gamma, cfg, rng_noise)
         write_png(tmp / view["image"], img)
         write_exr(truth.depth(rc.view_id), depth)
@@ -181,8 +247,15 @@ def simulate_capture(out: Path, capture_id: str, cfg: SimConfig, seed: int, pres
         f_prior = rc.cam.fx * (1 + rng_optics.normal(0, cfg.prior_focal_sigma))
         pp_sigma = cfg.prior_pp_sigma * cfg.width
         view["prior_intrinsics"] = {
-            "model": "PINHOLE", "width": cfg.width, "height": cfg.height,
-            "params": [f_prior, f_prior, rc.cam.cx + rng_optics.normal(0, pp_sigma), rc.cam.cy + rng_optics.normal(0, pp_sigma)],
+            "model": "PINHOLE",
+            "width": cfg.width,
+            "height": cfg.height,
+            "params": [
+                f_prior,
+                f_prior,
+                rc.cam.cx + rng_optics.normal(0, pp_sigma),
+                rc.cam.cy + rng_optics.normal(0, pp_sigma),
+            ],
         }
         views_json.append(view)
         optics["views"][rc.view_id] = vopt
@@ -190,25 +263,51 @@ def simulate_capture(out: Path, capture_id: str, cfg: SimConfig, seed: int, pres
     phones = []
     for phone in sorted({c.phone for c in rig.cameras}):
         tele = rig.camera(f"{phone}_tele")
-        phones.append({"id": phone, "cam_from_rig": {"wide": {"rotation": [1.0, 0.0, 0.0, 0.0], "translation": [0.0, 0.0, 0.0]},
-                                                     "tele": tele.cam_from_rig.to_json()}})
+        phones.append(
+            {
+                "id": phone,
+                "cam_from_rig": {
+                    "wide": {"rotation": [1.0, 0.0, 0.0, 0.0], "translation": [0.0, 0.0, 0.0]},
+                    "tele": tele.cam_from_rig.to_json(),
+                },
+            }
+        )
     manifest = {
         "schema_version": "1.0",
         "capture_id": capture_id,
         "views": views_json,
         "rig": {"center_phone": rig.center_phone, "phones": phones},
         "metadata": {
-            "source": "simulator", "seed": int(seed), "preset": preset, "device": "rigdata virtual rig",
-            "timestamp": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(1577836800 + (seed % 10**8))),
+            "source": "simulator",
+            "seed": int(seed),
+            "preset": preset,
+            "device": "rigdata virtual rig",
+            "timestamp": time.strftime(
+                "%Y-%m-%dT%H:%M:%SZ", time.gmtime(1577836800 + (seed % 10**8))
+            ),
         },
     }
     write_json(tmp / "capture.json", manifest)
     write_json(truth.calibration, truth_calibration(rig, capture_id))
     write_json(truth.optics, optics)
-    write_json(truth.scene, {
-        "objects": [{"name": o.name, "kind": o.kind, "tile": int(o.tile), "triangles": int(len(o.triangles))} for o in scene.objects],
-        "depth_range_m": [float(min(d[d > 0].min() for d in depths.values())), float(max(d.max() for d in depths.values()))],
-    })
+    write_json(
+        truth.scene,
+        {
+            "objects": [
+                {
+                    "name": o.name,
+                    "kind": o.kind,
+                    "tile": int(o.tile),
+                    "triangles": int(len(o.triangles)),
+                }
+                for o in scene.objects
+            ],
+            "depth_range_m": [
+                float(min(d[d > 0].min() for d in depths.values())),
+                float(max(d.max() for d in depths.values())),
+            ],
+        },
+    )
     write_png(truth.preview, capture_preview(capture_id, images, dps, depths, rig.center_phone))
     replace_dir(tmp, final)
     return final
@@ -228,14 +327,29 @@ def truth_calibration(rig: VirtualRig, capture_id: str) -> dict:
     """The rig's exact calibration in ``schemas/calibration.schema.json`` form."""
     views, cfr = {}, {}
     for c in rig.cameras:
-        views[c.view_id] = {"phone": c.phone, "camera": c.role, "intrinsics": c.cam.to_json(),
-                            "cam_from_world": c.cam_from_world.to_json()}
+        views[c.view_id] = {
+            "phone": c.phone,
+            "camera": c.role,
+            "intrinsics": c.cam.to_json(),
+            "cam_from_world": c.cam_from_world.to_json(),
+        }
         cfr.setdefault(c.phone, {})[c.role] = c.cam_from_rig.to_json()
-    return {"schema_version": "1.0", "capture_id": capture_id, "source": "simulator", "views": views,
-            "rig": {"cam_from_rig": cfr}}
+    return {
+        "schema_version": "1.0",
+        "capture_id": capture_id,
+        "source": "simulator",
+        "views": views,
+        "rig": {"cam_from_rig": cfr},
+    }
 
 
-def run(out: str | Path, count: int = 1, seed: int = 0, preset: str | Preset = Preset.SMALL, progress: bool = True) -> list[Path]:
+def run(
+    out: str | Path,
+    count: int = 1,
+    seed: int = 0,
+    preset: str | Preset = Preset.SMALL,
+    progress: bool = True,
+) -> list[Path]:
     """Simulate ``count`` captures into ``out``; capture i uses seed ``(seed, i)``.
 
     Returns the capture directories. Same seed -> byte-identical files.
@@ -245,7 +359,9 @@ def run(out: str | Path, count: int = 1, seed: int = 0, preset: str | Preset = P
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
-    for i in tqdm(range(count), desc="simulate", unit="capture", disable=not progress or count == 1):
+    for i in tqdm(
+        range(count), desc="simulate", unit="capture", disable=not progress or count == 1
+    ):
         cap_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
         cid = f"sim-{preset.value}-s{seed}-{i:04d}"
         t0 = time.perf_counter()

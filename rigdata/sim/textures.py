@@ -85,7 +85,9 @@ def make_atlas(kinds: list[TextureKind], size: int, rng: np.random.Generator) ->
 def _cell_hash(ix: np.ndarray, iy: np.ndarray, tile: np.ndarray) -> np.ndarray:
     """Deterministic 64-bit hash of integer texture cells (splitmix64 finaliser)."""
     with np.errstate(over="ignore"):
-        h = (ix.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) ^ (iy.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F))
+        h = (ix.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) ^ (
+            iy.astype(np.uint64) * np.uint64(0xC2B2AE3D27D4EB4F)
+        )
         h ^= tile.astype(np.uint64) * np.uint64(0x165667B19E3779F9)
         h ^= h >> np.uint64(30)
         h *= np.uint64(0xBF58476D1CE4E5B9)
@@ -95,7 +97,9 @@ def _cell_hash(ix: np.ndarray, iy: np.ndarray, tile: np.ndarray) -> np.ndarray:
     return h
 
 
-def sample_atlas(atlas: np.ndarray, tile: np.ndarray, uv: np.ndarray, aperiodic: np.ndarray | None = None) -> np.ndarray:
+def sample_atlas(
+    atlas: np.ndarray, tile: np.ndarray, uv: np.ndarray, aperiodic: np.ndarray | None = None
+) -> np.ndarray:
     """Bilinear, wrapping lookup.
 
     atlas (K, T, T, 3); tile (N,) int tile index; uv (N, 2) texture coordinates

@@ -37,7 +37,10 @@ class AuditReport:
 
 
 def _calib_views(doc: dict) -> dict[str, tuple[PinholeCamera, Pose]]:
-    return {v: (PinholeCamera.from_json(d["intrinsics"]), Pose.from_json(d["cam_from_world"])) for v, d in doc["views"].items()}
+    return {
+        v: (PinholeCamera.from_json(d["intrinsics"]), Pose.from_json(d["cam_from_world"]))
+        for v, d in doc["views"].items()
+    }
 
 
 def sfm_errors(est: dict, truth: dict, ref_view: str) -> dict:
@@ -61,7 +64,13 @@ def sfm_errors(est: dict, truth: dict, ref_view: str) -> dict:
         fe, ft = E[vid][0], T[vid][0]
         focal = 100 * (0.5 * (fe.fx + fe.fy) - 0.5 * (ft.fx + ft.fy)) / (0.5 * (ft.fx + ft.fy))
         pp = float(np.hypot(fe.cx - ft.cx, fe.cy - ft.cy))
-        rows[vid] = {"registered": True, "rotation_deg": rot, "centre_mm": centre, "focal_pct": focal, "principal_point_px": pp}
+        rows[vid] = {
+            "registered": True,
+            "rotation_deg": rot,
+            "centre_mm": centre,
+            "focal_pct": focal,
+            "principal_point_px": pp,
+        }
     reg = [r for r in rows.values() if r["registered"]]
     others = [r for v, r in rows.items() if r["registered"] and v != ref_view]
     summary = {
@@ -86,7 +95,9 @@ def run(work: str | Path, truth_dir: str | Path) -> AuditReport:
     lay = WorkLayout(work)
     tcal = TruthLayout(truth_dir).calibration
     if not tcal.is_file():
-        raise InputError("no truth calibration here (is this a simulated capture's truth/ folder?)", tcal)
+        raise InputError(
+            "no truth calibration here (is this a simulated capture's truth/ folder?)", tcal
+        )
     truth = read_json(tcal)
     man_path = truth_dir.parent / "capture.json"
     manifest = read_json(man_path) if man_path.is_file() else None
@@ -97,8 +108,11 @@ def run(work: str | Path, truth_dir: str | Path) -> AuditReport:
     if "sfm" in done:
         est = read_json(lay.calibration)
         rep.sections["sfm"] = sfm_errors(est, truth, _ref_view(truth, manifest))
-        rep.sections["sfm"]["stats"] = {k: v for k, v in est.get("stats", {}).items() if k in
-                                        ("mean_reprojection_error_px", "num_tracks", "registered_views", "metric")}
+        rep.sections["sfm"]["stats"] = {
+            k: v
+            for k, v in est.get("stats", {}).items()
+            if k in ("mean_reprojection_error_px", "num_tracks", "registered_views", "metric")
+        }
     if "mvs" in done and "confidence" in done:
         rep.sections["mvs"] = mvs_errors(work, truth_dir)
     if "rectify" in done:
@@ -137,12 +151,17 @@ def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict
         t = _truth_at(read_exr(truth.depth(v)), d.shape)
         valid = (t > 0) & (d > 0)
         rel = np.where(valid, np.abs(d - t) / np.where(t > 0, t, 1), np.nan)
-        inv_err = np.where(valid, np.abs(1 / np.where(d > 0, d, 1) - 1 / np.where(t > 0, t, 1)), np.nan)
+        inv_err = np.where(
+            valid, np.abs(1 / np.where(d > 0, d, 1) - 1 / np.where(t > 0, t, 1)), np.nan
+        )
         m = valid & (conf >= conf_threshold)
         order = np.argsort(-conf[valid], kind="stable")
         rv = rel[valid][order]
         half = len(rv) // 2
-        top, rest = float(np.mean(rv[:half])) if half else float("nan"), float(np.mean(rv[half:])) if half else float("nan")
+        top, rest = (
+            float(np.mean(rv[:half])) if half else float("nan"),
+            float(np.mean(rv[half:])) if half else float("nan"),
+        )
         rows[v] = {
             "coverage": float(m.mean()),
             "within_plane": float(np.mean(inv_err[m] <= spacing)) if m.any() else 0.0,
@@ -162,26 +181,43 @@ def format_table(rep: AuditReport) -> str:
     if "sfm" in rep.sections:
         s = rep.sections["sfm"]
         lines.append(f"SfM vs truth (relative to {s['reference']})")
-        lines.append(f"{'view':<10} {'rot [deg]':>10} {'centre [mm]':>12} {'focal [%]':>10} {'pp [px]':>8}")
+        lines.append(
+            f"{'view':<10} {'rot [deg]':>10} {'centre [mm]':>12} {'focal [%]':>10} {'pp [px]':>8}"
+        )
         for v, r in s["views"].items():
             if not r["registered"]:
                 lines.append(f"{v:<10} {'not registered':>42}")
                 continue
-            lines.append(f"{v:<10} {r['rotation_deg']:>10.4f} {r['centre_mm']:>12.3f} {r['focal_pct']:>+10.3f} {r['principal_point_px']:>8.2f}")
+            lines.append(
+                f"{v:<10} {r['rotation_deg']:>10.4f} {r['centre_mm']:>12.3f} {r['focal_pct']:>+10.3f} "
+                f"{r['principal_point_px']:>8.2f}"
+            )
         m = s["summary"]
-        lines.append(f"{'max':<10} {m['max_rotation_deg']:>10.4f} {m['max_centre_mm']:>12.3f} {m['max_abs_focal_pct']:>10.3f} "
-                     f"{m['max_principal_point_px']:>8.2f}   registered {m['registered']}")
+        lines.append(
+            f"{'max':<10} {m['max_rotation_deg']:>10.4f} {m['max_centre_mm']:>12.3f} {m['max_abs_focal_pct']:>10.3f} "
+            f"{m['max_principal_point_px']:>8.2f}   registered {m['registered']}"
+        )
         st = s.get("stats", {})
         if st:
-            lines.append("   ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in st.items()))
+            lines.append(
+                "   ".join(
+                    f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in st.items()
+                )
+            )
     if "mvs" in rep.sections:
         s = rep.sections["mvs"]
         lines.append("")
-        lines.append(f"MVS + confidence vs truth (confident = conf >= 0.5; plane spacing {s['plane_spacing_inv_m']:.4f} 1/m)")
-        lines.append(f"{'view':<10} {'coverage':>9} {'in 1 plane':>10} {'absrel':>8} {'absrel all':>10} {'top/rest':>9}")
+        lines.append(
+            f"MVS + confidence vs truth (confident = conf >= 0.5; plane spacing {s['plane_spacing_inv_m']:.4f} 1/m)"
+        )
+        lines.append(
+            f"{'view':<10} {'coverage':>9} {'in 1 plane':>10} {'absrel':>8} {'absrel all':>10} {'top/rest':>9}"
+        )
         for v, r in list(s["views"].items()) + [("mean", s["summary"])]:
-            lines.append(f"{v:<10} {r['coverage']:>9.3f} {r['within_plane']:>10.3f} {r['absrel']:>8.4f} "
-                         f"{r['absrel_all']:>10.4f} {r['informativeness_ratio']:>9.3f}")
+            lines.append(
+                f"{v:<10} {r['coverage']:>9.3f} {r['within_plane']:>10.3f} {r['absrel']:>8.4f} "
+                f"{r['absrel_all']:>10.4f} {r['informativeness_ratio']:>9.3f}"
+            )
     if "rectified" in rep.sections:
         lines += format_rectified(rep.sections["rectified"])
     return "\n".join(lines)
@@ -190,13 +226,27 @@ def format_table(rep: AuditReport) -> str:
 def _sample_bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
     import cv2
 
-    return cv2.remap(img.astype(np.float32), xy[..., 0].astype(np.float32), xy[..., 1].astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.remap(
+        img.astype(np.float32),
+        xy[..., 0].astype(np.float32),
+        xy[..., 1].astype(np.float32),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
 
 
-def _truth_correspondence(xy_src: np.ndarray, z_src_truth: np.ndarray, cam_s: PinholeCamera, pose_s: Pose,
-                          cam_o: PinholeCamera, pose_o: Pose, depth_o_truth: np.ndarray, H_o: np.ndarray,
-                          vis_tol: float = 0.01):
+def _truth_correspondence(
+    xy_src: np.ndarray,
+    z_src_truth: np.ndarray,
+    cam_s: PinholeCamera,
+    pose_s: Pose,
+    cam_o: PinholeCamera,
+    pose_o: Pose,
+    depth_o_truth: np.ndarray,
+    H_o: np.ndarray,
+    vis_tol: float = 0.01,
+):
     """Follow the true 3D point seen at source pixels ``xy_src`` into the other view.
 
     Returns the other view's rectified pixel (H, W, 2), whether the point is visible there
@@ -205,9 +255,17 @@ def _truth_correspondence(xy_src: np.ndarray, z_src_truth: np.ndarray, cam_s: Pi
     """
     from rigdata.geometry.rectify import resample_depth
 
-    X = pose_s.inverse().apply(cam_s.unproject(xy_src.astype(np.float64), z_src_truth.astype(np.float64)))
+    X = pose_s.inverse().apply(
+        cam_s.unproject(xy_src.astype(np.float64), z_src_truth.astype(np.float64))
+    )
     uv, z = cam_o.project(pose_o.apply(X))
-    inside = (z > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] <= cam_o.width - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= cam_o.height - 0.5)
+    inside = (
+        (z > 0)
+        & (uv[..., 0] >= -0.5)
+        & (uv[..., 0] <= cam_o.width - 0.5)
+        & (uv[..., 1] >= -0.5)
+        & (uv[..., 1] <= cam_o.height - 0.5)
+    )
     z_there, _ = resample_depth(depth_o_truth, uv.astype(np.float32))
     visible = inside & (z_there > 0) & (z_there >= (1 - vis_tol) * z)
     p = np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], axis=-1) @ np.linalg.inv(H_o).T
@@ -216,9 +274,12 @@ def _truth_correspondence(xy_src: np.ndarray, z_src_truth: np.ndarray, cam_s: Pi
     return p_rect, visible, inside
 
 
-def _residual_shift(a: np.ndarray, b: np.ndarray, valid: np.ndarray, r: int = 2) -> tuple[float, float]:
+def _residual_shift(
+    a: np.ndarray, b: np.ndarray, valid: np.ndarray, r: int = 2
+) -> tuple[float, float]:
     """Sub-pixel shift (x, y) of ``b`` relative to ``a``: NCC at integer shifts -r..r along each
     axis (interior pixels valid in both), refined by a parabola through the best and its neighbours."""
+
     def ncc(dx: int, dy: int) -> float:
         sh = np.roll(b, (-dy, -dx), axis=(0, 1))
         vm = valid & np.roll(valid, (-dy, -dx), axis=(0, 1))
@@ -242,8 +303,12 @@ def _weighted(err: np.ndarray, w: np.ndarray) -> dict:
     if s <= 0:
         return {"mae_px": float("nan"), "bad1": float("nan"), "bad2": float("nan"), "weight": 0.0}
     a = np.abs(err)
-    return {"mae_px": float((a * w).sum() / s), "bad1": float(((a > 1) * w).sum() / s),
-            "bad2": float(((a > 2) * w).sum() / s), "weight": s}
+    return {
+        "mae_px": float((a * w).sum() / s),
+        "bad1": float(((a > 1) * w).sum() / s),
+        "bad2": float(((a > 2) * w).sum() / s),
+        "weight": s,
+    }
 
 
 def rectified_errors(work: Path, truth_dir: Path) -> dict:
@@ -277,23 +342,42 @@ def rectified_errors(work: Path, truth_dir: Path) -> dict:
         from rigdata.geometry.rectify import resample_depth
 
         z_s, _ = resample_depth(read_exr(tl.depth(s["view"])), xy)
-        p_o, vis, _inside = _truth_correspondence(xy, z_s, cam_s, pose_s, cam_o, pose_o,
-                                                  read_exr(tl.depth(o["view"])),
-                                                  np.asarray(o["rect_to_source_homography"]))
-        grid = np.stack(np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), axis=-1)
+        p_o, vis, _inside = _truth_correspondence(
+            xy,
+            z_s,
+            cam_s,
+            pose_s,
+            cam_o,
+            pose_o,
+            read_exr(tl.depth(o["view"])),
+            np.asarray(o["rect_to_source_homography"]),
+        )
+        grid = np.stack(
+            np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), axis=-1
+        )
         valid = z_s > 0
-        in_other = valid & (p_o[..., 0] >= 0) & (p_o[..., 0] < W) & (p_o[..., 1] >= 0) & (p_o[..., 1] < H)
+        in_other = (
+            valid & (p_o[..., 0] >= 0) & (p_o[..., 0] < W) & (p_o[..., 1] >= 0) & (p_o[..., 1] < H)
+        )
         both = vis & in_other
         dy = p_o[..., 1] - grid[..., 1]
         d_true = (p_o[..., 0] - grid[..., 0]) * (1 if side == "right" else -1)
         disp = read_exr(lay.rectified(f"disp_{side}"))
         conf = read_exr(lay.rectified(f"conf_{side}"))
         known = valid & (disp > 0)
-        row = {"vertical_rms_px": float(np.sqrt(np.mean(dy[both] ** 2))) if both.any() else float("nan"),
-               "vertical_max_px": float(np.max(np.abs(dy[both]))) if both.any() else float("nan"),
-               "true_disparity_px": [float(np.min(d_true[valid])), float(np.max(d_true[valid]))] if valid.any() else [0, 0]}
-        row |= {"conf_weighted": _weighted(disp - d_true, np.where(known, conf, 0)),
-                "confident": _weighted(disp - d_true, (known & (conf >= 0.5)).astype(np.float64))}
+        row = {
+            "vertical_rms_px": float(np.sqrt(np.mean(dy[both] ** 2)))
+            if both.any()
+            else float("nan"),
+            "vertical_max_px": float(np.max(np.abs(dy[both]))) if both.any() else float("nan"),
+            "true_disparity_px": [float(np.min(d_true[valid])), float(np.max(d_true[valid]))]
+            if valid.any()
+            else [0, 0],
+        }
+        row |= {
+            "conf_weighted": _weighted(disp - d_true, np.where(known, conf, 0)),
+            "confident": _weighted(disp - d_true, (known & (conf >= 0.5)).astype(np.float64)),
+        }
         out["views"][side] = row
         occ_true[side] = in_other & ~vis
     # dual-pixel alignment
@@ -307,7 +391,11 @@ def rectified_errors(work: Path, truth_dir: Path) -> dict:
         m = (dp_sum > 0) & (g > 0)
         ncc = float(np.corrcoef(dp_sum[m], g[m])[0, 1]) if m.sum() > 100 else float("nan")
         sx, sy = _residual_shift(np.where(m, dp_sum, 0), np.where(m, g, 0), m)
-        out["dual_pixel"] = {"ncc": ncc, "shift_px": [float(sx), float(sy)], "shift_norm_px": float(np.hypot(sx, sy))}
+        out["dual_pixel"] = {
+            "ncc": ncc,
+            "shift_px": [float(sx), float(sy)],
+            "shift_norm_px": float(np.hypot(sx, sy)),
+        }
     if lay.record("occlusion").is_file():
         occ = {}
         for side in ("left", "right"):
@@ -319,36 +407,62 @@ def rectified_errors(work: Path, truth_dir: Path) -> dict:
                 "true_fraction": float(t.mean()),
                 "precision": float(t[pred].mean()) if pred.any() else float("nan"),
                 "precision_c025": float(t[c >= 0.25].mean()) if (c >= 0.25).any() else float("nan"),
-                "precision_weighted": float((c * t).sum() / c.sum()) if c.sum() > 0 else float("nan"),
+                "precision_weighted": float((c * t).sum() / c.sum())
+                if c.sum() > 0
+                else float("nan"),
                 "recall": float(pred[t].mean()) if t.any() else float("nan"),
             }
         out["occlusion"] = occ
     out["summary"] = {
-        "vertical_rms_px": float(np.sqrt(np.mean([r["vertical_rms_px"] ** 2 for r in out["views"].values()]))),
-        "disparity_mae_confident_px": float(np.mean([r["confident"]["mae_px"] for r in out["views"].values()])),
-        "disparity_mae_weighted_px": float(np.mean([r["conf_weighted"]["mae_px"] for r in out["views"].values()])),
+        "vertical_rms_px": float(
+            np.sqrt(np.mean([r["vertical_rms_px"] ** 2 for r in out["views"].values()]))
+        ),
+        "disparity_mae_confident_px": float(
+            np.mean([r["confident"]["mae_px"] for r in out["views"].values()])
+        ),
+        "disparity_mae_weighted_px": float(
+            np.mean([r["conf_weighted"]["mae_px"] for r in out["views"].values()])
+        ),
     }
     if "occlusion" in out:
-        out["summary"]["occlusion_precision"] = float(np.nanmean([r["precision"] for r in out["occlusion"].values()]))
-        out["summary"]["occlusion_recall"] = float(np.nanmean([r["recall"] for r in out["occlusion"].values()]))
+        out["summary"]["occlusion_precision"] = float(
+            np.nanmean([r["precision"] for r in out["occlusion"].values()])
+        )
+        out["summary"]["occlusion_recall"] = float(
+            np.nanmean([r["recall"] for r in out["occlusion"].values()])
+        )
     return out
 
 
 def format_rectified(s: dict) -> list[str]:
-    lines = ["", "Rectified pair vs truth (truth correspondences through the estimated rectification)"]
-    lines.append(f"{'view':<6} {'vert RMS':>9} {'vert max':>9} {'MAE conf>=.5':>12} {'bad1':>6} {'bad2':>6} "
-                 f"{'MAE w(C)':>9} {'bad1 w':>7} {'bad2 w':>7}")
+    lines = [
+        "",
+        "Rectified pair vs truth (truth correspondences through the estimated rectification)",
+    ]
+    lines.append(
+        f"{'view':<6} {'vert RMS':>9} {'vert max':>9} {'MAE conf>=.5':>12} {'bad1':>6} {'bad2':>6} "
+        f"{'MAE w(C)':>9} {'bad1 w':>7} {'bad2 w':>7}"
+    )
     for v, r in s["views"].items():
         c, w = r["confident"], r["conf_weighted"]
-        lines.append(f"{v:<6} {r['vertical_rms_px']:>9.4f} {r['vertical_max_px']:>9.3f} {c['mae_px']:>12.3f} "
-                     f"{c['bad1']:>6.3f} {c['bad2']:>6.3f} {w['mae_px']:>9.3f} {w['bad1']:>7.3f} {w['bad2']:>7.3f}")
+        lines.append(
+            f"{v:<6} {r['vertical_rms_px']:>9.4f} {r['vertical_max_px']:>9.3f} {c['mae_px']:>12.3f} "
+            f"{c['bad1']:>6.3f} {c['bad2']:>6.3f} {w['mae_px']:>9.3f} {w['bad1']:>7.3f} {w['bad2']:>7.3f}"
+        )
     if "dual_pixel" in s:
         d = s["dual_pixel"]
-        lines.append(f"dual pixels through W_r vs rectified right: NCC {d['ncc']:.4f}, residual shift "
-                     f"({d['shift_px'][0]:+.3f}, {d['shift_px'][1]:+.3f}) px")
+        lines.append(
+            f"dual pixels through W_r vs rectified right: NCC {d['ncc']:.4f}, residual shift "
+            f"({d['shift_px'][0]:+.3f}, {d['shift_px'][1]:+.3f}) px"
+        )
     if "occlusion" in s:
-        lines.append(f"{'occl.':<6} {'precision':>9} {'C>=.25':>7} {'prec w(C)':>9} {'recall':>7} {'predicted':>9} {'true':>7}")
+        lines.append(
+            f"{'occl.':<6} {'precision':>9} {'C>=.25':>7} {'prec w(C)':>9} {'recall':>7} {'predicted':>9} {'true':>7}"
+        )
         for v, r in s["occlusion"].items():
-            lines.append(f"{v:<6} {r['precision']:>9.3f} {r['precision_c025']:>7.3f} {r['precision_weighted']:>9.3f} {r['recall']:>7.3f} "
-                         f"{r['predicted_fraction']:>9.4f} {r['true_fraction']:>7.4f}")
+            lines.append(
+                f"{v:<6} {r['precision']:>9.3f} {r['precision_c025']:>7.3f} "
+                f"{r['precision_weighted']:>9.3f} {r['recall']:>7.3f} "
+                f"{r['predicted_fraction']:>9.4f} {r['true_fraction']:>7.4f}"
+            )
     return lines

@@ -27,8 +27,14 @@ class BuildResult:
     seconds: dict
 
 
-def run(configs: dict, capture_dir: str | Path, work: str | Path, calibration: str | Path | None = None,
-        force: bool = False, progress: bool = True) -> BuildResult:
+def run(
+    configs: dict,
+    capture_dir: str | Path,
+    work: str | Path,
+    calibration: str | Path | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> BuildResult:
     """``configs`` maps stage name to its config (see :func:`rigdata.config.build`)."""
     t: dict[str, float] = {}
     t0 = time.perf_counter()

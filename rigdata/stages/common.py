@@ -32,8 +32,16 @@ from rigdata.io.files import sha256_file
 from rigdata.io.jsonio import read_json, schema_errors, write_json
 from rigdata.io.layout import RECORD, WorkLayout
 
-__all__ = ["sha256_file", "config_dict", "config_sha256", "cached_record", "StageWriter", "versions", "ALGORITHMS",
-           "stale_reason"]
+__all__ = [
+    "sha256_file",
+    "config_dict",
+    "config_sha256",
+    "cached_record",
+    "StageWriter",
+    "versions",
+    "ALGORITHMS",
+    "stale_reason",
+]
 
 log = logging.getLogger(__name__)
 
@@ -85,8 +93,10 @@ def stale_reason(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> s
         return "invalid stage record"
     want = ALGORITHMS.get(stage)
     if want is not None and rec.get("algorithm") != want:
-        return (f"computed by other code (algorithm version {rec.get('algorithm', 'unrecorded')}, "
-                f"this rigdata has {want})")
+        return (
+            f"computed by other code (algorithm version {rec.get('algorithm', 'unrecorded')}, "
+            f"this rigdata has {want})"
+        )
     if rec["config_sha256"] != config_sha256(cfg):
         return "configuration changed"
     if set(rec["inputs"]) != set(inputs) or any(not Path(p).is_file() for p in inputs.values()):
@@ -126,7 +136,14 @@ class StageWriter:
     and leaves any earlier, complete result of the stage untouched.
     """
 
-    def __init__(self, work: str | Path, stage: str, cfg: Any, inputs: dict[str, Path], capture_id: str | None = None):
+    def __init__(
+        self,
+        work: str | Path,
+        stage: str,
+        cfg: Any,
+        inputs: dict[str, Path],
+        capture_id: str | None = None,
+    ):
         self.work = Path(work)
         self.stage = stage
         self.cfg = cfg
@@ -138,13 +155,15 @@ class StageWriter:
         self._t0 = time.perf_counter()
         self.skipped: list[dict] = []
 
-    def __enter__(self) -> "StageWriter":
+    def __enter__(self) -> StageWriter:
         if self.work.exists() and not self.work.is_dir():
             raise InputError("the work folder is a file", self.work)
         if self.final.exists() and not is_stage_folder(self.final, self.stage):
-            raise InputError(f"{self.final.name}/ exists but was not written by rigdata's {self.stage} stage (no "
-                             "stage.json): rigdata never replaces what it did not write; move it or give another work folder",
-                             self.final)
+            raise InputError(
+                f"{self.final.name}/ exists but was not written by rigdata's {self.stage} stage (no "
+                "stage.json): rigdata never replaces what it did not write; move it or give another work folder",
+                self.final,
+            )
         self.work.mkdir(parents=True, exist_ok=True)
         clean_leftovers(self.final)  # what a killed earlier run of this stage left
         if self.dir.exists():
@@ -183,7 +202,10 @@ class StageWriter:
             "inputs": self._input_hashes,
             "outputs": outputs,
             "versions": versions(),
-            "timings": {"started": self.started, "seconds": round(time.perf_counter() - self._t0, 3)},
+            "timings": {
+                "started": self.started,
+                "seconds": round(time.perf_counter() - self._t0, 3),
+            },
             "skipped": self.skipped,
             "stats": stats or {},
         }

@@ -17,11 +17,11 @@ from rigdata.config import check_range
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
 from rigdata.geometry.consistency import pair_consistency, top2_product_diverse
+from rigdata.io.calibration import load_calibration
 from rigdata.io.images import read_exr, write_exr, write_png
 from rigdata.io.jsonio import read_json
 from rigdata.io.layout import WorkLayout
 from rigdata.stages.common import StageWriter, cached_record
-from rigdata.io.calibration import load_calibration
 
 __all__ = ["ConfidenceConfig", "ConfidenceResult", "run"]
 
@@ -47,8 +47,14 @@ class ConfidenceConfig:
     min_baseline_angle_deg: float = 0.0
 
     def __post_init__(self) -> None:
-        check_range("confidence", self, positive=("sigma_px",), non_negative=("min_baseline_m",),
-                    at_least={"min_baseline_angle_deg": 0}, at_most={"min_baseline_angle_deg": 90})
+        check_range(
+            "confidence",
+            self,
+            positive=("sigma_px",),
+            non_negative=("min_baseline_m",),
+            at_least={"min_baseline_angle_deg": 0},
+            at_most={"min_baseline_angle_deg": 90},
+        )
 
 
 @dataclass(frozen=True)
@@ -59,7 +65,9 @@ class ConfidenceResult:
     reused: bool = False
 
 
-def run(config: ConfidenceConfig, work: str | Path, force: bool = False, progress: bool = True) -> ConfidenceResult:
+def run(
+    config: ConfidenceConfig, work: str | Path, force: bool = False, progress: bool = True
+) -> ConfidenceResult:
     work = Path(work)
     lay = WorkLayout(work)
     mvs_rec = lay.record("mvs")
@@ -77,15 +85,30 @@ def run(config: ConfidenceConfig, work: str | Path, force: bool = False, progres
         out, per_view = {}, {}
         for v in tqdm(views, desc="confidence", unit="view", disable=not progress):
             c0 = calib[v][1].center
-            others = [o for o in views if o != v and np.linalg.norm(calib[o][1].center - c0) >= config.min_baseline_m]
-            cs = [pair_consistency(depth[v], cams[v], calib[v][1], depth[o], cams[o], calib[o][1], config.sigma_px)
-                  for o in others]
-            conf = top2_product_diverse(cs, [calib[o][1].center - c0 for o in others], config.min_baseline_angle_deg)
+            others = [
+                o
+                for o in views
+                if o != v and np.linalg.norm(calib[o][1].center - c0) >= config.min_baseline_m
+            ]
+            cs = [
+                pair_consistency(
+                    depth[v], cams[v], calib[v][1], depth[o], cams[o], calib[o][1], config.sigma_px
+                )
+                for o in others
+            ]
+            conf = top2_product_diverse(
+                cs, [calib[o][1].center - c0 for o in others], config.min_baseline_angle_deg
+            )
             write_exr(w.out(lay.conf(v)), conf)
             out[v] = conf
             per_view[v] = {"coverage_0.5": float((conf >= 0.5).mean()), "mean": float(conf.mean())}
         write_png(w.out(lay.preview(STAGE)), _preview(out, depth))
-        rec = w.commit({"per_view": per_view, "mean_coverage_0.5": float(np.mean([p["coverage_0.5"] for p in per_view.values()]))})
+        rec = w.commit(
+            {
+                "per_view": per_view,
+                "mean_coverage_0.5": float(np.mean([p["coverage_0.5"] for p in per_view.values()])),
+            }
+        )
     return ConfidenceResult(work, {v: lay.conf(v) for v in out}, rec["stats"])
 
 
@@ -98,4 +121,6 @@ def _preview(conf: dict, depth: dict) -> np.ndarray:
     for v in sorted(conf):
         d = np.where(conf[v] >= 0.5, depth[v], 0)
         tiles.append(label(fit_width(colorize_depth(d), 320), f"{v} depth, conf>=0.5"))
-    return titled(tile_grid(tiles, cols=5, width=320), "confidence (blue 0 .. red 1) and the confident depth")
+    return titled(
+        tile_grid(tiles, cols=5, width=320), "confidence (blue 0 .. red 1) and the confident depth"
+    )

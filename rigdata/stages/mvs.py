@@ -38,15 +38,22 @@ from rigdata.errors import InputError, StageError
 from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral, update_argmin
 from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.geometry.planesweep import index_to_depth, inverse_depth_planes, plane_homography
-from rigdata.io.capture import Capture, load_capture
+from rigdata.io.calibration import load_calibration
+from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import read_png, write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import WorkLayout
 from rigdata.stages.common import StageWriter, cached_record
-from rigdata.io.calibration import load_calibration
-from rigdata.io.capture import capture_inputs
 
-__all__ = ["CostFilter", "MvsConfig", "MvsResult", "run", "sweep_view", "prepare_gray", "mvs_cameras"]
+__all__ = [
+    "CostFilter",
+    "MvsConfig",
+    "MvsResult",
+    "run",
+    "sweep_view",
+    "prepare_gray",
+    "mvs_cameras",
+]
 
 log = logging.getLogger(__name__)
 STAGE = "mvs"
@@ -80,14 +87,31 @@ class MvsConfig:
     min_views: int = 1
 
     def __post_init__(self) -> None:
-        check_range("mvs", self, positive=("near_m", "far_m", "sigma_spatial", "sigma_range", "invalid_cost"),
-                    at_least={"num_planes": 2, "grid_oversample": 1, "min_views": 1, "max_neighbors": 0,
-                              "width": 0, "height": 0},
-                    at_most={"width": 16384, "height": 16384, "num_planes": 4096})
+        check_range(
+            "mvs",
+            self,
+            positive=("near_m", "far_m", "sigma_spatial", "sigma_range", "invalid_cost"),
+            at_least={
+                "num_planes": 2,
+                "grid_oversample": 1,
+                "min_views": 1,
+                "max_neighbors": 0,
+                "width": 0,
+                "height": 0,
+            },
+            at_most={"width": 16384, "height": 16384, "num_planes": 4096},
+        )
         if not self.far_m > self.near_m:
-            raise config_error("mvs", "near_m", self.near_m, f"must be below mvs.far_m = {self.far_m!r}")
+            raise config_error(
+                "mvs", "near_m", self.near_m, f"must be below mvs.far_m = {self.far_m!r}"
+            )
         if (self.width == 0) != (self.height == 0):
-            raise config_error("mvs", "width", self.width, f"and mvs.height = {self.height}: both 0 (native) or both set")
+            raise config_error(
+                "mvs",
+                "width",
+                self.width,
+                f"and mvs.height = {self.height}: both 0 (native) or both set",
+            )
 
 
 @dataclass(frozen=True)
@@ -130,13 +154,19 @@ def prepare_gray(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """RGB image -> resized grayscale uint8 in 1..255 (0 is kept for 'outside'), median 128."""
     if rgb.dtype == np.uint16:
         rgb = (rgb / 257).astype(np.uint8)
-    img = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA) if (rgb.shape[1], rgb.shape[0]) != size else rgb
+    img = (
+        cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        if (rgb.shape[1], rgb.shape[0]) != size
+        else rgb
+    )
     g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float32)
     g *= 128.0 / max(1.0, float(np.median(g)))
     return np.clip(np.rint(g), 1, 255).astype(np.uint8)
 
 
-def mvs_cameras(cap: Capture, calib: dict[str, tuple[PinholeCamera, Pose]], cfg: MvsConfig) -> dict[str, PinholeCamera]:
+def mvs_cameras(
+    cap: Capture, calib: dict[str, tuple[PinholeCamera, Pose]], cfg: MvsConfig
+) -> dict[str, PinholeCamera]:
     """Intrinsics at the MVS resolution for each calibrated view."""
     out = {}
     for v in cap.views:
@@ -167,23 +197,39 @@ def sweep_view(
     H, W = ref.shape
     depths = inverse_depth_planes(cfg.num_planes, cfg.near_m, cfg.far_m)
     guide = ref.astype(np.float32)
-    grid = BilateralGrid(guide, cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample) if cfg.filter == CostFilter.FAST else None
+    grid = (
+        BilateralGrid(guide, cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample)
+        if cfg.filter == CostFilter.FAST
+        else None
+    )
     acc = np.zeros((H, W), np.float32)
     cnt = np.zeros((H, W), np.int32)
     seen = np.zeros((H, W), np.bool_)
     cost = np.empty((H, W), np.float32)
     n = H * W
-    state = {"best": np.full(n, np.inf, np.float32), "idx": np.full(n, -1, np.int32),
-             "prev": np.full(n, np.inf, np.float32), "next": np.full(n, np.inf, np.float32)}
+    state = {
+        "best": np.full(n, np.inf, np.float32),
+        "idx": np.full(n, -1, np.int32),
+        "prev": np.full(n, np.inf, np.float32),
+        "next": np.full(n, np.inf, np.float32),
+    }
     prev = np.full((H, W), np.inf, np.float32)
     rel = [(img, cam, pose @ ref_pose.inverse()) for img, cam, pose in sources]
     for k, d in enumerate(depths):
         for img, cam, src_from_ref in rel:
             Hm = plane_homography(ref_cam, cam, src_from_ref, float(d))
-            warped = cv2.warpPerspective(img, Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            warped = cv2.warpPerspective(
+                img,
+                Hm,
+                (W, H),
+                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
             _accumulate(ref, warped, acc, cnt)
-        _finish(acc, cnt, np.float32(cfg.invalid_cost), cost, seen, max(1, min(cfg.min_views, len(rel))))
+        _finish(
+            acc, cnt, np.float32(cfg.invalid_cost), cost, seen, max(1, min(cfg.min_views, len(rel)))
+        )
         if cfg.filter == CostFilter.FAST:
             f = grid.filter(cost)
         elif cfg.filter == CostFilter.EXACT:
@@ -200,9 +246,13 @@ def sweep_view(
         ok = np.isfinite(c0) & np.isfinite(c2)
         with np.errstate(invalid="ignore", divide="ignore"):
             den = c0 - 2 * c1 + c2
-            off = np.where(ok & (den > 1e-6), 0.5 * (c0 - c2) / np.where(ok & (den > 1e-6), den, 1), 0.0)
+            off = np.where(
+                ok & (den > 1e-6), 0.5 * (c0 - c2) / np.where(ok & (den > 1e-6), den, 1), 0.0
+            )
         idx = idx + np.clip(off, -0.5, 0.5).astype(np.float32)
-    depth = index_to_depth(idx, cfg.near_m, cfg.far_m, cfg.num_planes).astype(np.float32).reshape(H, W)
+    depth = (
+        index_to_depth(idx, cfg.near_m, cfg.far_m, cfg.num_planes).astype(np.float32).reshape(H, W)
+    )
     depth[~seen] = 0.0
     return depth, state["best"].reshape(H, W), idx.reshape(H, W)
 
@@ -210,11 +260,22 @@ def sweep_view(
 def _preview(depths: dict[str, np.ndarray], capture_id: str) -> np.ndarray:
     from rigdata.viz.previews import colorize_depth, fit_width, label, tile_grid, titled
 
-    tiles = [label(fit_width(colorize_depth(d), 320), f"{v} depth") for v, d in sorted(depths.items())]
-    return titled(tile_grid(tiles, cols=5, width=320), f"{capture_id}: MVS depth (inverse depth, 0.2 m red .. 100 m blue; black = unknown)")
+    tiles = [
+        label(fit_width(colorize_depth(d), 320), f"{v} depth") for v, d in sorted(depths.items())
+    ]
+    return titled(
+        tile_grid(tiles, cols=5, width=320),
+        f"{capture_id}: MVS depth (inverse depth, 0.2 m red .. 100 m blue; black = unknown)",
+    )
 
 
-def run(config: MvsConfig, capture_dir: str | Path, work: str | Path, force: bool = False, progress: bool = True) -> MvsResult:
+def run(
+    config: MvsConfig,
+    capture_dir: str | Path,
+    work: str | Path,
+    force: bool = False,
+    progress: bool = True,
+) -> MvsResult:
     """Depth for every registered view into ``WORK/mvs`` (needs ``WORK/sfm``)."""
     cap = load_capture(capture_dir)
     work = Path(work)
@@ -236,8 +297,13 @@ def run(config: MvsConfig, capture_dir: str | Path, work: str | Path, force: boo
                 w.skip(v.id, "not registered by SfM: no depth")
         views = [v for v in cap.views if v.id in calib and v.id not in cap.blank]
         if len(views) < 2:
-            raise InputError(f"MVS needs at least 2 registered views, have {len(views)}", calib_path)
-        gray = {v.id: prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)) for v in views}
+            raise InputError(
+                f"MVS needs at least 2 registered views, have {len(views)}", calib_path
+            )
+        gray = {
+            v.id: prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height))
+            for v in views
+        }
         out, per_view = {}, {}
         bar = tqdm(views, desc=f"mvs {cap.capture_id}", unit="view", disable=not progress)
         for v in bar:
@@ -247,17 +313,29 @@ def run(config: MvsConfig, capture_dir: str | Path, work: str | Path, force: boo
                 srcs.sort(key=lambda s: np.linalg.norm(s[2].center - c0))
                 srcs = srcs[: config.max_neighbors]
             depth, best, _ = sweep_view(gray[v.id], cams[v.id], calib[v.id][1], srcs, config)
-            if not np.all(np.isfinite(depth)):  # a sanity check of the result: never written, never packed
-                raise StageError(f"mvs: view {v.id}: the plane sweep gave non-finite depth "
-                                 f"({int((~np.isfinite(depth)).sum())} pixels); check the [mvs] settings", calib_path)
+            if not np.all(
+                np.isfinite(depth)
+            ):  # a sanity check of the result: never written, never packed
+                raise StageError(
+                    f"mvs: view {v.id}: the plane sweep gave non-finite depth "
+                    f"({int((~np.isfinite(depth)).sum())} pixels); check the [mvs] settings",
+                    calib_path,
+                )
             write_exr(w.out(lay.depth(v.id)), depth)
             write_exr(w.out(lay.cost(v.id)), best)
             out[v.id] = depth
-            per_view[v.id] = {"known_fraction": float((depth > 0).mean()),
-                              "median_best_cost": float(np.median(best[depth > 0])) if (depth > 0).any() else None}
+            per_view[v.id] = {
+                "known_fraction": float((depth > 0).mean()),
+                "median_best_cost": float(np.median(best[depth > 0]))
+                if (depth > 0).any()
+                else None,
+            }
         write_json(w.out(lay.mvs_cameras), {v: c.to_json() for v, c in cams.items()})
         write_png(w.out(lay.preview(STAGE)), _preview(out, cap.capture_id))
-        stats = {"views": [v.id for v in views], "per_view": per_view,
-                 "size": [config.width or None, config.height or None]}
+        stats = {
+            "views": [v.id for v in views],
+            "per_view": per_view,
+            "size": [config.width or None, config.height or None],
+        }
         rec = w.commit(stats)
     return MvsResult(work, {v: lay.depth(v) for v in out}, rec["stats"])

@@ -65,10 +65,15 @@ def run(config: OcclusionConfig, work: str | Path, force: bool = False) -> Occlu
             write_exr(w.out(paths[s]), m)
         write_png(w.out(lay.preview(STAGE)), _preview(occ, lay))
         stats = {f"occluded_fraction_{s}": float((m > 0).mean()) for s, m in occ.items()}
-        stats |= {f"confident_occluded_fraction_{s}": float((m >= 0.25).mean()) for s, m in occ.items()}
+        stats |= {
+            f"confident_occluded_fraction_{s}": float((m >= 0.25).mean()) for s, m in occ.items()
+        }
         rec = w.commit(stats)
-    log.info("occlusion: %.2f%% of the right view, %.2f%% of the left view occluded in the other (C_occ > 0)",
-             100 * stats["occluded_fraction_right"], 100 * stats["occluded_fraction_left"])
+    log.info(
+        "occlusion: %.2f%% of the right view, %.2f%% of the left view occluded in the other (C_occ > 0)",
+        100 * stats["occluded_fraction_right"],
+        100 * stats["occluded_fraction_left"],
+    )
     return OcclusionResult(work, paths, rec["stats"])
 
 
@@ -81,5 +86,13 @@ def _preview(occ: dict, lay: WorkLayout) -> np.ndarray:
         m = occ[s]
         img[..., 0] = np.where(m > 0, 255 * (0.4 + 0.6 * m), img[..., 0])
         img[..., 1] = np.where(m > 0, img[..., 1] * 0.3, img[..., 1])
-        tiles.append(label(img.astype(np.uint8), f"{s}: occluded in the other view (red, brighter = higher C_occ)"))
-    return titled(tile_grid(tiles, cols=2, width=min(640, tiles[0].shape[1])), "occlusion confidence C_occ (supplement B.2)")
+        tiles.append(
+            label(
+                img.astype(np.uint8),
+                f"{s}: occluded in the other view (red, brighter = higher C_occ)",
+            )
+        )
+    return titled(
+        tile_grid(tiles, cols=2, width=min(640, tiles[0].shape[1])),
+        "occlusion confidence C_occ (supplement B.2)",
+    )

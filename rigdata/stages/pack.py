@@ -40,8 +40,8 @@ import numpy as np
 import webdataset as wds
 from tqdm import tqdm
 
-from rigdata.config import check_range
 from rigdata import __version__
+from rigdata.config import check_range
 from rigdata.errors import InputError
 from rigdata.io.atomic import claim_output_dir, clean_leftovers, replace_dir, tmp_path, write_marker
 from rigdata.io.files import sha256_file
@@ -51,11 +51,23 @@ from rigdata.io.layout import STAGES, WorkLayout
 from rigdata.io.shards import FEATURES, NPY_MEMBERS, PNG_MEMBERS, member_problems
 from rigdata.stages.common import ALGORITHMS, config_dict
 
-__all__ = ["PackConfig", "PackResult", "run", "verify", "find_works", "sample_key", "split_of", "FEATURES", "MTIME"]
+__all__ = [
+    "PackConfig",
+    "PackResult",
+    "run",
+    "verify",
+    "find_works",
+    "sample_key",
+    "split_of",
+    "FEATURES",
+    "MTIME",
+]
 
 log = logging.getLogger(__name__)
 MTIME = 1577836800  # 2020-01-01T00:00:00Z, fixed for reproducible tars
-PIPELINE_NAME = "pipeline.toml"  # SHARDS/pipeline.toml: the index's pipeline block as a pipeline file
+PIPELINE_NAME = (
+    "pipeline.toml"  # SHARDS/pipeline.toml: the index's pipeline block as a pipeline file
+)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -67,7 +79,13 @@ class PackConfig:
     test_fraction: float = 0.25
 
     def __post_init__(self) -> None:
-        check_range("pack", self, positive=("shard_size_mb",), at_least={"test_fraction": 0}, at_most={"test_fraction": 1})
+        check_range(
+            "pack",
+            self,
+            positive=("shard_size_mb",),
+            at_least={"test_fraction": 0},
+            at_most={"test_fraction": 1},
+        )
 
 
 @dataclass(frozen=True)
@@ -133,15 +151,21 @@ def _complete(work: Path) -> str | None:
         except InputError as e:
             return str(e)
         if rec.get("algorithm") != ALGORITHMS.get(st, rec.get("algorithm")):
-            return f"{st}/ was computed by other code (algorithm version {rec.get('algorithm', 'unrecorded')}): rerun it"
+            version = rec.get("algorithm", "unrecorded")
+            return f"{st}/ was computed by other code (algorithm version {version}): rerun it"
         for key, digest in rec["inputs"].items():
             if key.split("/", 1)[0] not in STAGES:
                 continue  # capture files: not part of the work folder
             f = work / key
             if not f.is_file() or sha256_file(f) != digest:
-                return (f"{st}/ is stale: it was made from another {key} than the one there now; rerun "
-                        f"{st} and the stages after it (or `rigdata run`)")
-    maps = {n: read_exr(lay.rectified(n)) for n in ("disp_right", "conf_right", "disp_left", "conf_left")}
+                return (
+                    f"{st}/ is stale: it was made from another {key} than the one there now; rerun "
+                    f"{st} and the stages after it (or `rigdata run`)"
+                )
+    maps = {
+        n: read_exr(lay.rectified(n))
+        for n in ("disp_right", "conf_right", "disp_left", "conf_left")
+    }
     for n, a in maps.items():
         if not np.all(np.isfinite(a)):
             return f"{lay.rel(lay.rectified(n))} has non-finite values"
@@ -161,7 +185,11 @@ def _sources(work: Path) -> dict[str, str]:
     out = {}
     for st in ("rectify", "occlusion"):
         out.update(read_json(WorkLayout(work).record(st))["outputs"])
-    return {rel: out[rel] for rel in sorted(set(PNG_MEMBERS.values()) | set(NPY_MEMBERS.values())) if rel in out}
+    return {
+        rel: out[rel]
+        for rel in sorted(set(PNG_MEMBERS.values()) | set(NPY_MEMBERS.values()))
+        if rel in out
+    }
 
 
 def _sample(work: Path, split: str) -> tuple[str, dict[str, bytes], dict]:
@@ -175,19 +203,32 @@ def _sample(work: Path, split: str) -> tuple[str, dict[str, bytes], dict]:
     for name, rel in PNG_MEMBERS.items():
         data = (work / rel).read_bytes()
         if rel in sources and hashlib.sha256(data).hexdigest() != sources[rel]:
-            raise InputError("file changed since its stage wrote it (sha256 mismatch): rerun the stage", work / rel)
+            raise InputError(
+                "file changed since its stage wrote it (sha256 mismatch): rerun the stage",
+                work / rel,
+            )
         members[name] = data
     for name, rel in NPY_MEMBERS.items():
         if rel in sources and sha256_file(work / rel) != sources[rel]:
-            raise InputError("file changed since its stage wrote it (sha256 mismatch): rerun the stage", work / rel)
+            raise InputError(
+                "file changed since its stage wrote it (sha256 mismatch): rerun the stage",
+                work / rel,
+            )
         members[name] = _npy_bytes(read_exr(work / rel))
     meta = {
-        "capture_id": cid, "key": key, "split": split,
-        "width": doc["width"], "height": doc["height"],
-        "K": doc["K"], "focal_px": doc["focal_px"], "baseline_m": doc["baseline_m"], "crop": doc["crop"],
+        "capture_id": cid,
+        "key": key,
+        "split": split,
+        "width": doc["width"],
+        "height": doc["height"],
+        "K": doc["K"],
+        "focal_px": doc["focal_px"],
+        "baseline_m": doc["baseline_m"],
+        "crop": doc["crop"],
         "left": {k: doc["left"][k] for k in ("view", "source_intrinsics", "rect_from_source")},
         "right": {k: doc["right"][k] for k in ("view", "source_intrinsics", "rect_from_source")},
-        "dual_pixel": doc.get("dual_pixel"), "conventions": doc["conventions"],
+        "dual_pixel": doc.get("dual_pixel"),
+        "conventions": doc["conventions"],
         "disparity_px": doc.get("disparity_px"),
         "sources_sha256": sources,
     }
@@ -210,9 +251,12 @@ def _pipeline(works: list[Path]) -> dict:
             elif cfg != first[st][0]:
                 other, w0 = first[st]
                 diff = sorted(k for k in set(cfg) | set(other) if cfg.get(k) != other.get(k))
-                raise InputError(f"work folders built with different [{st}] settings cannot make one dataset: "
-                                 f"{', '.join(f'{st}.{k}' for k in diff[:5])} differ between {w0} and {w}; rebuild "
-                                 "them with one pipeline (`rigdata run --pipeline P.toml`) or pack them apart", w)
+                raise InputError(
+                    f"work folders built with different [{st}] settings cannot make one dataset: "
+                    f"{', '.join(f'{st}.{k}' for k in diff[:5])} differ between {w0} and {w}; rebuild "
+                    "them with one pipeline (`rigdata run --pipeline P.toml`) or pack them apart",
+                    w,
+                )
     return {st: first[st][0] for st in STAGES if st in first}
 
 
@@ -220,9 +264,15 @@ def pipeline_toml(pipeline: dict) -> str:
     """The ``pipeline`` block of an index as pipeline TOML (``SHARDS/pipeline.toml``)."""
     import tomli_w
 
-    return tomli_w.dumps({"pipeline": {"name": "from a shard index",
-                                        "description": "the settings every packed sample was built with"},
-                          **pipeline})
+    return tomli_w.dumps(
+        {
+            "pipeline": {
+                "name": "from a shard index",
+                "description": "the settings every packed sample was built with",
+            },
+            **pipeline,
+        }
+    )
 
 
 def _digest(cfg: PackConfig, works: list[Path]) -> str:
@@ -248,7 +298,9 @@ class _Shards:
         self._f = open(self._path, "wb")
         # webdataset's writer; encoder=False: members are bytes already (PNG files as written by
         # their stage, .npy encoded here), so nothing is re-encoded and the bytes are reproducible
-        self._tar = wds.TarWriter(self._f, user="rigdata", group="rigdata", mode=0o444, encoder=False, mtime=MTIME)
+        self._tar = wds.TarWriter(
+            self._f, user="rigdata", group="rigdata", mode=0o444, encoder=False, mtime=MTIME
+        )
         self._keys: list[str] = []
 
     def write(self, key: str, members: dict[str, bytes]) -> None:
@@ -265,12 +317,26 @@ class _Shards:
             return
         self._tar.close()
         self._f.close()
-        self.done.append({"name": self._path.name, "split": self.split, "sha256": sha256_file(self._path),
-                          "samples": len(self._keys), "bytes": self._path.stat().st_size, "keys": list(self._keys)})
+        self.done.append(
+            {
+                "name": self._path.name,
+                "split": self.split,
+                "sha256": sha256_file(self._path),
+                "samples": len(self._keys),
+                "bytes": self._path.stat().st_size,
+                "keys": list(self._keys),
+            }
+        )
         self._tar = None
 
 
-def run(config: PackConfig, works: list[str | Path], out: str | Path, force: bool = False, progress: bool = True) -> PackResult:
+def run(
+    config: PackConfig,
+    works: list[str | Path],
+    out: str | Path,
+    force: bool = False,
+    progress: bool = True,
+) -> PackResult:
     """Pack the finished work folders ``works`` (or folders of them) into ``out``."""
     import time
 
@@ -283,8 +349,12 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
     all_works = find_works([Path(w) for w in works])
     for w in all_works:
         if out.resolve() == w.resolve() or out.resolve() in w.resolve().parents:
-            raise InputError(f"the shard folder would replace the work folder {w}: give another -o", out)
-    claim_output_dir(out, "shards", "the shard folder (pack -o)")  # before any work: never replace a user's folder
+            raise InputError(
+                f"the shard folder would replace the work folder {w}: give another -o", out
+            )
+    claim_output_dir(
+        out, "shards", "the shard folder (pack -o)"
+    )  # before any work: never replace a user's folder
     ok, skipped = [], []
     for w in all_works:
         why = _complete(w)
@@ -294,7 +364,9 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
         else:
             ok.append(w)
     if not ok:
-        why = "; ".join(f"{sk['work']}: {sk['reason']}" for sk in skipped[:3]) + (" ..." if len(skipped) > 3 else "")
+        why = "; ".join(f"{sk['work']}: {sk['reason']}" for sk in skipped[:3]) + (
+            " ..." if len(skipped) > 3 else ""
+        )
         raise InputError(f"nothing to pack: no work folder can be packed ({why})", Path(works[0]))
     by_key: dict[str, list[tuple[str, Path]]] = {}
     for w in ok:
@@ -306,24 +378,42 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
             ids[k] = entries[0]
             continue
         for cid, w in entries:  # which copy is right is unknown: none is packed
-            why = f"capture id {cid!r} (sample key {k}) is in {len(entries)} work folders: " + ", ".join(str(e[1]) for e in entries)
+            why = (
+                f"capture id {cid!r} (sample key {k}) is in {len(entries)} work folders: "
+                + ", ".join(str(e[1]) for e in entries)
+            )
             skipped.append({"work": str(w), "reason": why})
             log.warning("pack: skipping %s: %s", w, why)
     if not ids:
-        raise InputError("nothing to pack: every finished work folder shares its capture id with another", Path(works[0]))
+        raise InputError(
+            "nothing to pack: every finished work folder shares its capture id with another",
+            Path(works[0]),
+        )
     digest = _digest(config, ok)
     idx_path = out / "index.json"
     if not force and idx_path.is_file():
         try:
             old = read_json(idx_path)
-            if old.get("source_digest") == digest and all((out / s["name"]).is_file() for s in old["shards"]):
+            if old.get("source_digest") == digest and all(
+                (out / s["name"]).is_file() for s in old["shards"]
+            ):
                 log.info("pack: %s is up to date (same sources and configuration), skipping", out)
-                return PackResult(out, idx_path, [out / s["name"] for s in old["shards"]], old["samples"],
-                                  sum(s["bytes"] for s in old["shards"]), 0.0, True, skipped)
+                return PackResult(
+                    out,
+                    idx_path,
+                    [out / s["name"] for s in old["shards"]],
+                    old["samples"],
+                    sum(s["bytes"] for s in old["shards"]),
+                    0.0,
+                    True,
+                    skipped,
+                )
         except Exception:
             pass
     keys = sorted(ids, key=lambda k: hashlib.sha256(k.encode()).hexdigest())
-    pipeline = _pipeline([ids[k][1] for k in keys]) | {"pack": config_dict(config)}  # refused before any writing
+    pipeline = _pipeline([ids[k][1] for k in keys]) | {
+        "pack": config_dict(config)
+    }  # refused before any writing
     split = {k: split_of(ids[k][0], config.test_fraction) for k in keys}
     out.parent.mkdir(parents=True, exist_ok=True)
     clean_leftovers(out)  # what a killed earlier pack left
@@ -340,13 +430,19 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
             wr.close()
         shards = writers["train"].done + writers["test"].done
         index = {
-            "schema_version": "1.0", "created_by": f"rigdata {__version__}", "samples": len(keys),
-            "source_digest": digest, "shards": shards,
-            "split": {"method": "int(sha256(capture_id)[:8], 16) / 2^32 < test_fraction -> test",
-                      "test_fraction": config.test_fraction,
-                      "train": sorted(ids[k][0] for k in keys if split[k] == "train"),
-                      "test": sorted(ids[k][0] for k in keys if split[k] == "test")},
-            "features": FEATURES, "pipeline": pipeline,
+            "schema_version": "1.0",
+            "created_by": f"rigdata {__version__}",
+            "samples": len(keys),
+            "source_digest": digest,
+            "shards": shards,
+            "split": {
+                "method": "int(sha256(capture_id)[:8], 16) / 2^32 < test_fraction -> test",
+                "test_fraction": config.test_fraction,
+                "train": sorted(ids[k][0] for k in keys if split[k] == "train"),
+                "test": sorted(ids[k][0] for k in keys if split[k] == "test"),
+            },
+            "features": FEATURES,
+            "pipeline": pipeline,
             "shard_size_bytes": limit,
         }
         errs = schema_errors(index, "shard-index")
@@ -359,9 +455,24 @@ def run(config: PackConfig, works: list[str | Path], out: str | Path, force: boo
         shutil.rmtree(tmp, ignore_errors=True)
     total = sum(s["bytes"] for s in shards)
     secs = time.perf_counter() - t0
-    log.info("pack: %d samples in %d shards, %.1f MB, %.1f s (%.0f MB/s)", len(keys), len(shards), total / 1e6, secs,
-             total / 1e6 / max(secs, 1e-9))
-    return PackResult(out, out / "index.json", [out / s["name"] for s in shards], len(keys), total, secs, False, skipped)
+    log.info(
+        "pack: %d samples in %d shards, %.1f MB, %.1f s (%.0f MB/s)",
+        len(keys),
+        len(shards),
+        total / 1e6,
+        secs,
+        total / 1e6 / max(secs, 1e-9),
+    )
+    return PackResult(
+        out,
+        out / "index.json",
+        [out / s["name"] for s in shards],
+        len(keys),
+        total,
+        secs,
+        False,
+        skipped,
+    )
 
 
 def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
@@ -387,7 +498,9 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
         problems.append(f"{d / stray}: a shard that index.json does not list")
     in_both = sorted(set(index["split"]["train"]) & set(index["split"]["test"]))
     if in_both:
-        problems.append(f"{idx_path}: captures in both the train and the test split: {', '.join(in_both)}")
+        problems.append(
+            f"{idx_path}: captures in both the train and the test split: {', '.join(in_both)}"
+        )
     for s in tqdm(index["shards"], desc="verify", unit="shard", disable=not progress):
         p = d / s["name"]
         if not p.is_file():
@@ -404,7 +517,9 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
             with tarfile.open(p, "r") as tar:
                 for m in tar:
                     if not m.isfile():
-                        problems.append(f"{p}: member {m.name!r} is not a regular file (a link or a folder)")
+                        problems.append(
+                            f"{p}: member {m.name!r} is not a regular file (a link or a folder)"
+                        )
                         continue
                     key, _, ext = m.name.partition(".")
                     samples.setdefault(key, {})[ext] = tar.extractfile(m).read()
@@ -412,7 +527,9 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
             problems.append(f"{p}: unreadable tar ({e})")
             continue
         if sorted(samples) != sorted(s["keys"]):
-            problems.append(f"{p}: samples {sorted(samples)} differ from the index's {sorted(s['keys'])}")
+            problems.append(
+                f"{p}: samples {sorted(samples)} differ from the index's {sorted(s['keys'])}"
+            )
         for key, members in samples.items():
             seen += 1
             if key in where_key:
@@ -434,14 +551,21 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
                     else:
                         meta = json.loads(data)
                         if isinstance(meta, dict) and meta.get("split") not in (None, s["split"]):
-                            problems.append(f"{where}: says split {meta.get('split')!r}, but it is in a {s['split']} shard")
+                            problems.append(
+                                f"{where}: says split {meta.get('split')!r}, but it is in a {s['split']} shard"
+                            )
                         continue
                 except Exception as e:
                     problems.append(f"{where}: {e}")
                     continue
-                if str(arr.dtype) != spec["dtype"] or arr.ndim != len(spec["shape"]) or any(
-                        n is not None and n != a for n, a in zip(spec["shape"], arr.shape)):
-                    problems.append(f"{where}: {arr.dtype} {arr.shape}, index says {spec['dtype']} {spec['shape']}")
+                if (
+                    str(arr.dtype) != spec["dtype"]
+                    or arr.ndim != len(spec["shape"])
+                    or any(n is not None and n != a for n, a in zip(spec["shape"], arr.shape))
+                ):
+                    problems.append(
+                        f"{where}: {arr.dtype} {arr.shape}, index says {spec['dtype']} {spec['shape']}"
+                    )
                 elif spec["format"] == "npy" and not np.all(np.isfinite(arr)):
                     problems.append(f"{where}: non-finite values")
     if seen != index["samples"]:

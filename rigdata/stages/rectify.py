@@ -39,13 +39,19 @@ import numpy as np
 from rigdata.config import check_range, config_error
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
-from rigdata.geometry.rectify import RectifiedPair, depth_to_rectified_disparity, rectify_pair, resample_depth, warp_map
+from rigdata.geometry.rectify import (
+    RectifiedPair,
+    depth_to_rectified_disparity,
+    rectify_pair,
+    resample_depth,
+    warp_map,
+)
+from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import Capture, load_capture
 from rigdata.io.images import read_exr, read_png, write_exr, write_png
 from rigdata.io.jsonio import read_json, write_json
 from rigdata.io.layout import WorkLayout
 from rigdata.stages.common import StageWriter, cached_record
-from rigdata.io.calibration import load_calibration
 
 __all__ = ["RectifyConfig", "RectifyResult", "run", "find_capture", "MAP_CONVENTIONS"]
 
@@ -54,11 +60,11 @@ STAGE = "rectify"
 
 MAP_CONVENTIONS = {
     "warp": "W(x, y) = (X, Y) channels: the source pixel of rectified pixel (x, y); pixel centres at "
-            "integer coordinates; outside the source image the value lies outside [0, width-1] x [0, height-1]",
+    "integer coordinates; outside the source image the value lies outside [0, width-1] x [0, height-1]",
     "warp_left": "W_l into the left (tele) image images/<left view>.png",
     "warp_right": "W_r into the right (wide) image images/<right view>.png",
     "warp_right_dp": "W_r into the right view's dual-pixel half images (dp_a.png / dp_b.png grid); "
-                     "dp_xy = (image_xy - offset) / scale from the manifest",
+    "dp_xy = (image_xy - offset) / scale from the manifest",
     "disparity": "positive px; x_left = x_right + disp_right, x_right = x_left - disp_left; 0 = unknown",
     "confidence": "0..1, C_gt sampled at the same source pixel as the depth",
 }
@@ -81,10 +87,21 @@ class RectifyConfig:
     min_coverage: float = 0.98
 
     def __post_init__(self) -> None:
-        check_range("rectify", self, positive=("depth_edge_tol", "min_coverage"), non_negative=("focal_scale",),
-                    at_least={"width": 0, "height": 0}, at_most={"width": 16384, "height": 16384, "min_coverage": 1})
+        check_range(
+            "rectify",
+            self,
+            positive=("depth_edge_tol", "min_coverage"),
+            non_negative=("focal_scale",),
+            at_least={"width": 0, "height": 0},
+            at_most={"width": 16384, "height": 16384, "min_coverage": 1},
+        )
         if (self.width == 0) != (self.height == 0):
-            raise config_error("rectify", "width", self.width, f"and rectify.height = {self.height}: both 0 (automatic) or both set")
+            raise config_error(
+                "rectify",
+                "width",
+                self.width,
+                f"and rectify.height = {self.height}: both 0 (automatic) or both set",
+            )
 
 
 @dataclass(frozen=True)
@@ -104,7 +121,10 @@ def find_capture(work: Path, capture: str | Path | None) -> Path:
         raise InputError("no SfM result: run build-gt first", rec)
     cd = read_json(rec).get("stats", {}).get("capture_dir")
     if not cd or not Path(cd).is_dir():
-        raise InputError("the SfM record names no capture directory that exists here: pass --capture CAPTURE", rec)
+        raise InputError(
+            "the SfM record names no capture directory that exists here: pass --capture CAPTURE",
+            rec,
+        )
     return Path(cd)
 
 
@@ -112,7 +132,10 @@ def _pair_views(cap: Capture) -> tuple:
     tele = cap.phone_view(cap.center_phone, "tele")
     wide = cap.phone_view(cap.center_phone, "wide")
     if tele is None or wide is None:
-        raise InputError(f"rectify needs the centre phone {cap.center_phone}'s wide and tele views", cap.manifest_path)
+        raise InputError(
+            f"rectify needs the centre phone {cap.center_phone}'s wide and tele views",
+            cap.manifest_path,
+        )
     return tele, wide
 
 
@@ -136,15 +159,26 @@ def _to_grid(xy: np.ndarray, src: PinholeCamera, dst: PinholeCamera) -> np.ndarr
 def _geometry(cam_l, pose_l, cam_r, pose_r, W: int, H: int, focal: float):
     pair = rectify_pair(cam_l, pose_l, cam_r, pose_r, W, H, focal)
     maps = {"left": warp_map(pair.H_left, W, H), "right": warp_map(pair.H_right, W, H)}
-    return pair, maps, {"left": _coverage(maps["left"], cam_l), "right": _coverage(maps["right"], cam_r)}
+    return (
+        pair,
+        maps,
+        {"left": _coverage(maps["left"], cam_l), "right": _coverage(maps["right"], cam_r)},
+    )
 
 
 def _coverage(xy: np.ndarray, cam: PinholeCamera) -> float:
     x, y = xy[..., 0], xy[..., 1]
-    return float(np.mean((x >= -0.5) & (x <= cam.width - 0.5) & (y >= -0.5) & (y <= cam.height - 0.5)))
+    return float(
+        np.mean((x >= -0.5) & (x <= cam.width - 0.5) & (y >= -0.5) & (y <= cam.height - 0.5))
+    )
 
 
-def run(config: RectifyConfig, work: str | Path, capture_dir: str | Path | None = None, force: bool = False) -> RectifyResult:
+def run(
+    config: RectifyConfig,
+    work: str | Path,
+    capture_dir: str | Path | None = None,
+    force: bool = False,
+) -> RectifyResult:
     """Rectify the centre phone's tele/wide pair of WORK into ``WORK/rectify``."""
     work = Path(work)
     lay = WorkLayout(work)
@@ -156,8 +190,10 @@ def run(config: RectifyConfig, work: str | Path, capture_dir: str | Path | None 
     calib = load_calibration(lay.calibration)
     for v in (tele, wide):
         if v.id not in calib:
-            raise InputError(f"view {v.id} was not registered by SfM: cannot rectify the centre pair",
-                             lay.calibration)
+            raise InputError(
+                f"view {v.id} was not registered by SfM: cannot rectify the centre pair",
+                lay.calibration,
+            )
         for p in (lay.depth(v.id), lay.conf(v.id)):
             if not p.is_file():
                 raise InputError(f"no depth/confidence for {v.id}: run build-gt first", p)
@@ -183,24 +219,43 @@ def run(config: RectifyConfig, work: str | Path, capture_dir: str | Path | None 
                 break
     for side, c in cov.items():
         if c < config.min_coverage:
-            raise InputError(f"the {W}x{H} rectified crop is only {c:.1%} inside the {side} view "
-                             f"(min_coverage {config.min_coverage:.0%}): use a smaller rectify.width/height "
-                             "or focal_scale", lay.calibration)
+            raise InputError(
+                f"the {W}x{H} rectified crop is only {c:.1%} inside the {side} view "
+                f"(min_coverage {config.min_coverage:.0%}): use a smaller rectify.width/height "
+                "or focal_scale",
+                lay.calibration,
+            )
 
     with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
         out: dict[str, np.ndarray] = {}
-        for side, view, cam, pose in (("left", tele, cam_l, pose_l), ("right", wide, cam_r, pose_r)):
+        for side, view, cam, pose in (
+            ("left", tele, cam_l, pose_l),
+            ("right", wide, cam_r, pose_r),
+        ):
             xy = maps[side]
             rgb = read_png(view.image)
             if (rgb.shape[1], rgb.shape[0]) != (cam.width, cam.height):
-                raise InputError(f"image is {rgb.shape[1]}x{rgb.shape[0]}, calibration says {cam.width}x{cam.height}",
-                                 view.image)
-            img = cv2.remap(rgb, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                raise InputError(
+                    f"image is {rgb.shape[1]}x{rgb.shape[0]}, calibration says {cam.width}x{cam.height}",
+                    view.image,
+                )
+            img = cv2.remap(
+                rgb,
+                xy[..., 0],
+                xy[..., 1],
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
             depth = read_exr(lay.depth(view.id))
             conf = read_exr(lay.conf(view.id))
             xy_mvs = _to_grid(xy, cam, mvs_cams[view.id])
             d_s, idx = resample_depth(depth, xy_mvs, config.depth_edge_tol)
-            c_s = np.where(idx[..., 0] >= 0, conf[np.clip(idx[..., 1], 0, None), np.clip(idx[..., 0], 0, None)], 0)
+            c_s = np.where(
+                idx[..., 0] >= 0,
+                conf[np.clip(idx[..., 1], 0, None), np.clip(idx[..., 0], 0, None)],
+                0,
+            )
             disp = depth_to_rectified_disparity(d_s, xy, cam, pose, pair)
             c_s = np.where(disp > 0, c_s, 0).astype(np.float32)
             write_png(w.out(lay.rectified(side)), img)
@@ -215,47 +270,84 @@ def run(config: RectifyConfig, work: str | Path, capture_dir: str | Path | None 
             write_exr(w.out(lay.rectified("warp_right_dp")), xy_dp, ("X", "Y"))
             shutil.copyfile(dp.a, w.out(lay.rectified("dp_a")))
             shutil.copyfile(dp.b, w.out(lay.rectified("dp_b")))
-            dp_doc = {"view": wide.id, "a": lay.rectified("dp_a").name, "b": lay.rectified("dp_b").name, "width": dp.width, "height": dp.height,
-                      "split_axis": dp.split_axis, "to_image": {"scale": list(dp.scale), "offset": list(dp.offset)},
-                      "coverage": _coverage(xy_dp, PinholeCamera(dp.width, dp.height, 1, 1, 0, 0))}
+            dp_doc = {
+                "view": wide.id,
+                "a": lay.rectified("dp_a").name,
+                "b": lay.rectified("dp_b").name,
+                "width": dp.width,
+                "height": dp.height,
+                "split_axis": dp.split_axis,
+                "to_image": {"scale": list(dp.scale), "offset": list(dp.offset)},
+                "coverage": _coverage(xy_dp, PinholeCamera(dp.width, dp.height, 1, 1, 0, 0)),
+            }
         else:
             w.skip(wide.id, "the right (wide) view has no dual-pixel pair: no warp_right_dp.exr")
         stats = _stats(pair, out, cov, tele.id, wide.id)
-        write_json(w.out(lay.rectified("doc")), _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats))
+        write_json(
+            w.out(lay.rectified("doc")),
+            _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats),
+        )
         write_png(w.out(lay.preview(STAGE)), _preview(out, cap.capture_id, pair))
         rec = w.commit(stats)
-    log.info("rectify: %dx%d, f %.1f px, baseline %.2f mm, disparity %.1f..%.1f px", W, H, pair.focal_px,
-             1000 * pair.baseline_m, stats["disparity_px"][0], stats["disparity_px"][1])
+    log.info(
+        "rectify: %dx%d, f %.1f px, baseline %.2f mm, disparity %.1f..%.1f px",
+        W,
+        H,
+        pair.focal_px,
+        1000 * pair.baseline_m,
+        stats["disparity_px"][0],
+        stats["disparity_px"][1],
+    )
     return RectifyResult(work, lay.stage(STAGE), rec["stats"])
 
 
 def _stats(pair: RectifiedPair, out: dict, cov: dict, left: str, right: str) -> dict:
-    d = np.concatenate([out["disp_left"][out["disp_left"] > 0], out["disp_right"][out["disp_right"] > 0]])
+    d = np.concatenate(
+        [out["disp_left"][out["disp_left"] > 0], out["disp_right"][out["disp_right"] > 0]]
+    )
     return {
-        "left_view": left, "right_view": right, "size": [pair.width, pair.height],
-        "focal_px": pair.focal_px, "baseline_m": pair.baseline_m,
+        "left_view": left,
+        "right_view": right,
+        "size": [pair.width, pair.height],
+        "focal_px": pair.focal_px,
+        "baseline_m": pair.baseline_m,
         "disparity_px": [float(d.min()), float(d.max())] if d.size else [0.0, 0.0],
         "coverage": cov,
-        "confident_fraction": {s: float((out[f"conf_{s}"] >= 0.5).mean()) for s in ("left", "right")},
+        "confident_fraction": {
+            s: float((out[f"conf_{s}"] >= 0.5).mean()) for s in ("left", "right")
+        },
     }
 
 
 def _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats) -> dict:
     def side(view, cam, pose, H, name):
-        return {"view": view.id, "image": view.image.relative_to(cap.root).as_posix(),
-                "source_intrinsics": cam.to_json(), "source_cam_from_world": pose.to_json(),
-                "rect_from_source": pair.rotation_from_source(pose).tolist(),
-                "cam_from_world": pair.pose(name).to_json(), "rect_to_source_homography": H.tolist()}
+        return {
+            "view": view.id,
+            "image": view.image.relative_to(cap.root).as_posix(),
+            "source_intrinsics": cam.to_json(),
+            "source_cam_from_world": pose.to_json(),
+            "rect_from_source": pair.rotation_from_source(pose).tolist(),
+            "cam_from_world": pair.pose(name).to_json(),
+            "rect_to_source_homography": H.tolist(),
+        }
 
     return {
         "schema_version": "1.0",
         "capture_id": cap.capture_id,
         "method": "Fusiello et al. 2000 (rigdata.geometry.rectify)",
-        "width": pair.width, "height": pair.height,
-        "K": pair.K.tolist(), "R_rect_from_world": pair.R.tolist(),
-        "focal_px": pair.focal_px, "baseline_m": pair.baseline_m,
-        "crop": {"width": pair.width, "height": pair.height, "centre": "the left (tele) principal ray",
-                 "principal_point": [float(pair.K[0, 2]), float(pair.K[1, 2])], "coverage": cov},
+        "width": pair.width,
+        "height": pair.height,
+        "K": pair.K.tolist(),
+        "R_rect_from_world": pair.R.tolist(),
+        "focal_px": pair.focal_px,
+        "baseline_m": pair.baseline_m,
+        "crop": {
+            "width": pair.width,
+            "height": pair.height,
+            "centre": "the left (tele) principal ray",
+            "principal_point": [float(pair.K[0, 2]), float(pair.K[1, 2])],
+            "coverage": cov,
+        },
         "left": side(tele, cam_l, pose_l, pair.H_left, "left"),
         "right": side(wide, cam_r, pose_r, pair.H_right, "right"),
         "dual_pixel": dp_doc,
@@ -270,12 +362,30 @@ def _preview(out: dict, capture_id: str, pair: RectifiedPair) -> np.ndarray:
     pair_img = np.concatenate([to_rgb8(out["img_left"]), to_rgb8(out["img_right"])], axis=1).copy()
     for y in np.linspace(0, pair.height - 1, 12)[1:-1].astype(int):
         cv2.line(pair_img, (0, int(y)), (pair_img.shape[1] - 1, int(y)), (0, 255, 0), 1)
-    dmax = max(1.0, float(np.percentile(np.concatenate([out["disp_left"].ravel(), out["disp_right"].ravel()]), 99.5)))
+    dmax = max(
+        1.0,
+        float(
+            np.percentile(
+                np.concatenate([out["disp_left"].ravel(), out["disp_right"].ravel()]), 99.5
+            )
+        ),
+    )
     tiles = [label(pair_img, "left (tele) | right (wide), epipolar lines in green")]
-    disp = np.concatenate([colorize(out["disp_left"], 0, dmax, out["disp_left"] > 0),
-                           colorize(out["disp_right"], 0, dmax, out["disp_right"] > 0)], axis=1)
-    tiles.append(label(disp, f"disp_left | disp_right (0 blue .. {dmax:.0f} px red; black unknown)"))
-    conf = np.concatenate([colorize(out["conf_left"], 0, 1), colorize(out["conf_right"], 0, 1)], axis=1)
+    disp = np.concatenate(
+        [
+            colorize(out["disp_left"], 0, dmax, out["disp_left"] > 0),
+            colorize(out["disp_right"], 0, dmax, out["disp_right"] > 0),
+        ],
+        axis=1,
+    )
+    tiles.append(
+        label(disp, f"disp_left | disp_right (0 blue .. {dmax:.0f} px red; black unknown)")
+    )
+    conf = np.concatenate(
+        [colorize(out["conf_left"], 0, 1), colorize(out["conf_right"], 0, 1)], axis=1
+    )
     tiles.append(label(conf, "conf_left | conf_right (0 blue .. 1 red)"))
-    return titled(tile_grid(tiles, cols=1, width=min(1280, pair_img.shape[1])),
-                  f"{capture_id}: rectified, f {pair.focal_px:.0f} px, baseline {1000 * pair.baseline_m:.1f} mm")
+    return titled(
+        tile_grid(tiles, cols=1, width=min(1280, pair_img.shape[1])),
+        f"{capture_id}: rectified, f {pair.focal_px:.0f} px, baseline {1000 * pair.baseline_m:.1f} mm",
+    )

@@ -61,7 +61,9 @@ class FinalAdjustment(StrEnum):
     """The bundle adjustment after mapping."""
 
     PRIORS = "priors"  # rigdata's rig adjustment with Gaussian priors on the intrinsics
-    COLMAP = "colmap"  # pycolmap's: per view, intrinsics free, no prior term; scaled by the rig prior
+    COLMAP = (
+        "colmap"  # pycolmap's: per view, intrinsics free, no prior term; scaled by the rig prior
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -78,13 +80,17 @@ class SfmConfig:
     # is below this: small images need it for enough features; at 1344x1008 it took 20 of 57 s of
     # SfM (4x the pixels) for twice the tracks but no better poses (0 = always upsample)
     sift_upsample_below_px: int = 1024
-    use_rig: bool = True  # impose each phone's prior wide<->tele cam_from_rig in the final adjustment
+    use_rig: bool = (
+        True  # impose each phone's prior wide<->tele cam_from_rig in the final adjustment
+    )
     refine_focal_length: bool = True
     refine_principal_point: bool = True
     min_registered: int = 0  # views that must be registered; 0 = all of them
     max_mean_reproj_error: float = 1.0  # px
     max_image_reproj_error: float = 2.0  # px, per view
-    min_image_observations: int = 40  # a view whose pose is its own (a wide, or any view without a rig prior)
+    min_image_observations: int = (
+        40  # a view whose pose is its own (a wide, or any view without a rig prior)
+    )
     # a view posed through the rig (a tele, with the prior cam_from_rig imposed): its pose follows
     # from its phone's wide, its own observations only refine its intrinsics against their priors
     min_rig_view_observations: int = 10
@@ -95,8 +101,12 @@ class SfmConfig:
     max_principal_point_deviation_deg: float = 0.75
     max_rig_extent_m: float = 5.0  # camera centres farther apart than this = degenerate
     max_median_point_depth_m: float = 1000.0  # sparse points farther than this = degenerate
-    min_baseline_m: float = 0.005  # every camera centre closer than this to every other = degenerate
-    attempts: int = 4  # mapping attempts (other seeds and initial pairs) when a solution fails a check
+    min_baseline_m: float = (
+        0.005  # every camera centre closer than this to every other = degenerate
+    )
+    attempts: int = (
+        4  # mapping attempts (other seeds and initial pairs) when a solution fails a check
+    )
     max_attempt_seconds: float = 60.0  # one mapping attempt that runs longer is abandoned
     max_seconds: float = 110.0  # the whole solve (features, matching, every attempt); then it fails
     init_min_tri_angle: float = 4.0  # deg; COLMAP's 16 is too strict for a 10-30 cm rig
@@ -124,24 +134,61 @@ class SfmConfig:
     # point in pixels; 0 = no prior on that parameter. Looser than a factory calibration on purpose
     prior_focal_sigma: float = 0.01
     prior_principal_point_sigma_px: float = 4.0
-    loss_scale_px: float = 0.3  # soft-L1 scale of the reprojection residuals (px); 1.0 left 2-3 mm centre errors on seeds 3, 4
-    filter_max_reproj_error_px: float = 2.0  # after the adjustment, points reprojecting worse are dropped
+    # soft-L1 scale of the reprojection residuals (px); 1.0 left 2-3 mm centre errors on seeds 3, 4
+    loss_scale_px: float = 0.3
+    filter_max_reproj_error_px: float = (
+        2.0  # after the adjustment, points reprojecting worse are dropped
+    )
     ba_max_iterations: int = 50
     # the prior adjustment stops when an iteration lowers the cost by less than this (relative):
     # 1e-9 took 60-110 iterations a pass on paper captures for changes far below the audit's precision
     ba_tolerance: float = 1e-6
 
     def __post_init__(self) -> None:
-        check_range("sfm", self, positive=("max_num_features", "sift_peak_threshold", "max_mean_reproj_error",
-                                           "max_image_reproj_error", "max_focal_deviation", "max_rig_extent_m",
-                                           "max_median_point_depth_m", "max_attempt_seconds", "max_seconds",
-                                           "loss_scale_px", "filter_max_reproj_error_px", "num_threads", "ba_tolerance"),
-                    at_least={"attempts": 1, "min_registered": 0, "retriangulate": 0, "init_num_trials": 1, "min_image_observations": 0, "min_rig_view_observations": 0, "ba_max_iterations": 1,
-                              "init_min_num_inliers": 1, "sift_upsample_below_px": 0},
-                    non_negative=("max_principal_point_deviation_deg", "min_baseline_m", "init_min_tri_angle",
-                                  "prior_focal_sigma", "prior_principal_point_sigma_px"))
+        check_range(
+            "sfm",
+            self,
+            positive=(
+                "max_num_features",
+                "sift_peak_threshold",
+                "max_mean_reproj_error",
+                "max_image_reproj_error",
+                "max_focal_deviation",
+                "max_rig_extent_m",
+                "max_median_point_depth_m",
+                "max_attempt_seconds",
+                "max_seconds",
+                "loss_scale_px",
+                "filter_max_reproj_error_px",
+                "num_threads",
+                "ba_tolerance",
+            ),
+            at_least={
+                "attempts": 1,
+                "min_registered": 0,
+                "retriangulate": 0,
+                "init_num_trials": 1,
+                "min_image_observations": 0,
+                "min_rig_view_observations": 0,
+                "ba_max_iterations": 1,
+                "init_min_num_inliers": 1,
+                "sift_upsample_below_px": 0,
+            },
+            non_negative=(
+                "max_principal_point_deviation_deg",
+                "min_baseline_m",
+                "init_min_tri_angle",
+                "prior_focal_sigma",
+                "prior_principal_point_sigma_px",
+            ),
+        )
         if self.max_image_size == 0 or self.max_image_size < -1:
-            raise config_error("sfm", "max_image_size", self.max_image_size, "must be -1 (full resolution) or positive")
+            raise config_error(
+                "sfm",
+                "max_image_size",
+                self.max_image_size,
+                "must be -1 (full resolution) or positive",
+            )
 
 
 @dataclass(frozen=True)
@@ -153,8 +200,13 @@ class SfmResult:
     reused: bool = False
 
 
-def run(config: SfmConfig, capture_dir: str | Path, work: str | Path, calibration: str | Path | None = None,
-        force: bool = False) -> SfmResult:
+def run(
+    config: SfmConfig,
+    capture_dir: str | Path,
+    work: str | Path,
+    calibration: str | Path | None = None,
+    force: bool = False,
+) -> SfmResult:
     """Solve (or import) the capture's calibration into ``WORK/sfm``."""
     cap = load_capture(capture_dir)
     work = Path(work)
@@ -163,10 +215,17 @@ def run(config: SfmConfig, capture_dir: str | Path, work: str | Path, calibratio
     if calibration is None and config.calibration_file:
         calibration = cap.root / config.calibration_file
         if not calibration.is_file():
-            raise InputError(f"sfm.calibration_file = {config.calibration_file!r}: no such file in the capture", calibration)
+            raise InputError(
+                f"sfm.calibration_file = {config.calibration_file!r}: no such file in the capture",
+                calibration,
+            )
     if calibration is not None:
-        calib_views = load_calibration(calibration, cap, check_capture_id=not config.calibration_any_capture,
-                                       min_baseline_m=config.min_baseline_m)  # validate before any work
+        calib_views = load_calibration(
+            calibration,
+            cap,
+            check_capture_id=not config.calibration_any_capture,
+            min_baseline_m=config.min_baseline_m,
+        )  # validate before any work
         inputs["calibration"] = Path(calibration)
     if not force and (rec := cached_record(work, STAGE, config, inputs)):
         log.info("sfm: %s is up to date, skipping", lay.stage(STAGE))
@@ -174,8 +233,13 @@ def run(config: SfmConfig, capture_dir: str | Path, work: str | Path, calibratio
 
     with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
         if calibration is not None:
-            stats = {"source": "given calibration", "registered_views": len(cap.views), "views": len(cap.views),
-                     "metric": True, "scale_source": "given calibration"}
+            stats = {
+                "source": "given calibration",
+                "registered_views": len(cap.views),
+                "views": len(cap.views),
+                "metric": True,
+                "scale_source": "given calibration",
+            }
             colmap.write_model_from_calibration(cap, calib_views, w.out(lay.sfm_model))
             views = calib_views
             source = "user"
@@ -184,15 +248,22 @@ def run(config: SfmConfig, capture_dir: str | Path, work: str | Path, calibratio
                 w.skip(vid, "blank image (near-constant): left out of SfM")
             usable = cap.usable()
             if len(usable.views) < 2:
-                raise StageError(f"SfM failed: fewer than 2 views have content (blank: {', '.join(cap.blank)})", cap.root)
+                raise StageError(
+                    f"SfM failed: fewer than 2 views have content (blank: {', '.join(cap.blank)})",
+                    cap.root,
+                )
             views, stats = _solve(usable, config, w.out(lay.sfm_model), lay)
             source = "sfm"
         write_json(w.out(lay.calibration), calibration_doc(cap, views, source, stats))
         write_png(w.out(lay.preview(STAGE)), sfm_preview(cap, views, w.out(lay.sfm_model)))
         rec = w.commit(stats | {"capture_dir": str(cap.root.resolve())})
-    log.info("sfm: %d/%d views registered, mean reprojection error %s px, %s tracks",
-             stats.get("registered_views"), stats.get("views"), _fmt(stats.get("mean_reprojection_error_px")),
-             stats.get("num_tracks", "n/a"))
+    log.info(
+        "sfm: %d/%d views registered, mean reprojection error %s px, %s tracks",
+        stats.get("registered_views"),
+        stats.get("views"),
+        _fmt(stats.get("mean_reprojection_error_px")),
+        stats.get("num_tracks", "n/a"),
+    )
     return SfmResult(work, lay.calibration, lay.sfm_model, rec["stats"])
 
 
@@ -200,7 +271,9 @@ def _fmt(x) -> str:
     return "n/a" if x is None else f"{x:.3f}"
 
 
-def _check(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str], use_rig: bool = False) -> tuple[list[str], dict]:
+def _check(
+    rec, cap: Capture, cfg: SfmConfig, names: dict[str, str], use_rig: bool = False
+) -> tuple[list[str], dict]:
     """Problems of a reconstruction (empty = acceptable) and its stats. With ``use_rig`` (the rig
     imposed), a view posed through its phone's wide needs only ``min_rig_view_observations``."""
     problems = []
@@ -209,7 +282,9 @@ def _check(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str], use_rig: bo
     unreg = [v.id for v in cap.views if v.id not in reg]
     need = cfg.min_registered or len(cap.views)
     if len(reg) < need:
-        problems.append(f"registered {len(reg)} of {len(cap.views)} views (need {need}); not registered: {', '.join(unreg)}")
+        problems.append(
+            f"registered {len(reg)} of {len(cap.views)} views (need {need}); not registered: {', '.join(unreg)}"
+        )
     errs = colmap.image_errors(rec)
     mean_err = float(rec.compute_mean_reprojection_error())
     if not np.isfinite(mean_err) or mean_err > cfg.max_mean_reproj_error:
@@ -223,27 +298,46 @@ def _check(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str], use_rig: bo
         if nobs < need_obs:
             problems.append(f"view {vid}: only {nobs} observations (need {need_obs})")
         elif e > cfg.max_image_reproj_error:
-            problems.append(f"view {vid}: reprojection error {e:.2f} px > {cfg.max_image_reproj_error}")
+            problems.append(
+                f"view {vid}: reprojection error {e:.2f} px > {cfg.max_image_reproj_error}"
+            )
         cam = rec.camera(rec.image(iid).camera_id)
         pose = colmap.pose(rec.image(iid).cam_from_world())
-        if not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t)) and np.all(np.isfinite(cam.params))):
+        if not (
+            np.all(np.isfinite(pose.R))
+            and np.all(np.isfinite(pose.t))
+            and np.all(np.isfinite(cam.params))
+        ):
             problems.append(f"view {vid}: non-finite pose or intrinsics")
         if v.prior is not None:
             dev = cam.params[0] / (0.5 * (v.prior.fx + v.prior.fy)) - 1
             if abs(dev) > cfg.max_focal_deviation:
-                problems.append(f"view {vid}: focal length {100 * dev:+.1f}% from its prior (degenerate solution)")
-            dpp = float(np.hypot(cam.params[1] - (v.prior.cx + 0.5), cam.params[2] - (v.prior.cy + 0.5)))
+                problems.append(
+                    f"view {vid}: focal length {100 * dev:+.1f}% from its prior (degenerate solution)"
+                )
+            dpp = float(
+                np.hypot(cam.params[1] - (v.prior.cx + 0.5), cam.params[2] - (v.prior.cy + 0.5))
+            )
             ang = float(np.degrees(np.arctan2(dpp, 0.5 * (v.prior.fx + v.prior.fy))))
-            if cfg.max_principal_point_deviation_deg > 0 and ang > cfg.max_principal_point_deviation_deg:
-                problems.append(f"view {vid}: principal point moved {dpp:.1f} px ({ang:.2f} deg) from its prior "
-                                "(rotation/principal-point ambiguity: degenerate solution)")
-    centres = np.array([colmap.pose(rec.image(i).cam_from_world()).center for i in by_name.values()])
+            if (
+                cfg.max_principal_point_deviation_deg > 0
+                and ang > cfg.max_principal_point_deviation_deg
+            ):
+                problems.append(
+                    f"view {vid}: principal point moved {dpp:.1f} px ({ang:.2f} deg) from its prior "
+                    "(rotation/principal-point ambiguity: degenerate solution)"
+                )
+    centres = np.array(
+        [colmap.pose(rec.image(i).cam_from_world()).center for i in by_name.values()]
+    )
     if len(centres) >= 2:
         spread = float(np.max(np.linalg.norm(centres - centres.mean(0), axis=1)))
         if not np.isfinite(spread) or spread < 1e-6:
             problems.append("degenerate poses: all camera centres coincide")
         elif spread > cfg.max_rig_extent_m:
-            problems.append(f"degenerate poses: camera centres {spread:.1f} m apart (> {cfg.max_rig_extent_m} m)")
+            problems.append(
+                f"degenerate poses: camera centres {spread:.1f} m apart (> {cfg.max_rig_extent_m} m)"
+            )
         elif why := check_baselines(colmap.views_from_rec(rec, names), cfg.min_baseline_m):
             problems.append(f"degenerate poses: {why}")
     if rec.num_points3D():
@@ -263,9 +357,12 @@ def _check(rec, cap: Capture, cfg: SfmConfig, names: dict[str, str], use_rig: bo
     return problems, stats
 
 
-def _solve(cap: Capture, cfg: SfmConfig, model_dir: Path, work: WorkLayout) -> tuple[dict[str, tuple[PinholeCamera, Pose]], dict]:
-    """Map, impose the rig, check; retry within ``cfg.max_seconds``; write the model to ``model_dir``. On failure COLMAP's log and
-    every attempt's summary stay in ``WORK/logs/`` and :class:`StageError` is raised."""
+def _solve(
+    cap: Capture, cfg: SfmConfig, model_dir: Path, work: WorkLayout
+) -> tuple[dict[str, tuple[PinholeCamera, Pose]], dict]:
+    """Map, impose the rig, check; retry within ``cfg.max_seconds``; write the model to
+    ``model_dir``. On failure COLMAP's log and every attempt's summary stay in ``WORK/logs/``
+    and :class:`StageError` is raised."""
     t0 = time.perf_counter()
     deadline = t0 + cfg.max_seconds
     log_path, attempts_path = work.sfm_log, work.sfm_attempts
@@ -277,40 +374,78 @@ def _solve(cap: Capture, cfg: SfmConfig, model_dir: Path, work: WorkLayout) -> t
     attempts: list[dict] = []
 
     def fail(reason: str) -> StageError:
-        summary = {"capture_id": cap.capture_id, "reason": reason, "seconds": round(time.perf_counter() - t0, 1),
-                   "attempts": attempts, "config": {k: str(v) for k, v in vars(cfg).items()}}
+        summary = {
+            "capture_id": cap.capture_id,
+            "reason": reason,
+            "seconds": round(time.perf_counter() - t0, 1),
+            "attempts": attempts,
+            "config": {k: str(v) for k, v in vars(cfg).items()},
+        }
         write_json(attempts_path, summary)
         clog.note(f"SfM failed: {reason}")
         lines = [f"attempt {a['attempt']}: {a['result']}" for a in attempts]
-        return StageError(f"SfM failed: {reason}:\n  " + "\n  ".join(lines or ["no mapping attempt ran"])
-                          + f"\n  (evidence: {log_path}, {attempts_path})", cap.root)
+        return StageError(
+            f"SfM failed: {reason}:\n  "
+            + "\n  ".join(lines or ["no mapping attempt ran"])
+            + f"\n  (evidence: {log_path}, {attempts_path})",
+            cap.root,
+        )
 
-    clog.note(f"capture {cap.capture_id}: {len(cap.views)} views, rig prior {'used' if use_rig else 'not used'}")
+    clog.note(
+        f"capture {cap.capture_id}: {len(cap.views)} views, rig prior {'used' if use_rig else 'not used'}"
+    )
     db_path, img_dir, names = colmap.prepare_database(cap, cfg, tmp, clog)
     centre = cap.phone_view(cap.center_phone, "wide")
-    ref_cam = colmap.camera_id_of(db_path, names, centre.id) if centre is not None and centre.prior is not None else None
+    ref_cam = (
+        colmap.camera_id_of(db_path, names, centre.id)
+        if centre is not None and centre.prior is not None
+        else None
+    )
     pairs = colmap.init_pairs(db_path, cap, names)
     # every attempt starts from a given pair of wide views of different phones, best matched first:
     # without rigs in COLMAP its own choice can be a phone's wide and tele, 1-2 cm apart
-    inits: list = pairs[:cfg.attempts] + [None] * max(0, cfg.attempts - len(pairs))
+    inits: list = pairs[: cfg.attempts] + [None] * max(0, cfg.attempts - len(pairs))
     best = None
     for k in range(cfg.attempts):
         left = deadline - time.perf_counter()
         if left < 5:
-            attempts.append({"attempt": k + 1, "result": f"not started: sfm.max_seconds = {cfg.max_seconds:g} s reached"})
+            attempts.append(
+                {
+                    "attempt": k + 1,
+                    "result": f"not started: sfm.max_seconds = {cfg.max_seconds:g} s reached",
+                }
+            )
             break
         t1 = time.perf_counter()
-        entry = {"attempt": k + 1, "seed": cfg.seed + k, "init_pair": None if inits[k] is None else list(map(int, inits[k]))}
+        entry = {
+            "attempt": k + 1,
+            "seed": cfg.seed + k,
+            "init_pair": None if inits[k] is None else list(map(int, inits[k])),
+        }
         attempts.append(entry)
         phase: dict[str, float] = {}
         try:
-            rec = colmap.map_once(db_path, cfg, cfg.seed + k, inits[k], ref_cam, min(cfg.max_attempt_seconds, left), clog)
+            rec = colmap.map_once(
+                db_path,
+                cfg,
+                cfg.seed + k,
+                inits[k],
+                ref_cam,
+                min(cfg.max_attempt_seconds, left),
+                clog,
+            )
         except (IndexError, RuntimeError, ValueError) as e:  # pycolmap raises these on failure
-            entry |= {"result": f"mapping failed ({e})", "seconds": round(time.perf_counter() - t1, 1)}
+            entry |= {
+                "result": f"mapping failed ({e})",
+                "seconds": round(time.perf_counter() - t1, 1),
+            }
             clog.note(f"attempt {k + 1}: {entry['result']}")
             continue
         if rec is None:
-            entry |= {"result": "no model (no initial pair found)", "seconds": round(time.perf_counter() - t1, 1)}
+            entry |= {
+                "result": "no model (no initial pair found)",
+                "seconds": round(time.perf_counter() - t1, 1),
+            }
             clog.note(f"attempt {k + 1}: {entry['result']}")
             continue
         phase["mapping_s"] = round(time.perf_counter() - t1, 2)
@@ -318,9 +453,13 @@ def _solve(cap: Capture, cfg: SfmConfig, model_dir: Path, work: WorkLayout) -> t
         try:
             if use_rig and rec.num_reg_images() >= 2:
                 extra |= colmap.scale_to_metric(rec, cap, names)
-                if cfg.retriangulate and (added := colmap.register_through_rig(rec, cap, names, db_path)):
+                if cfg.retriangulate and (
+                    added := colmap.register_through_rig(rec, cap, names, db_path)
+                ):
                     extra["registered_through_rig"] = added
-                    clog.note(f"attempt {k + 1}: registered through the rig prior: {', '.join(added)}")
+                    clog.note(
+                        f"attempt {k + 1}: registered through the rig prior: {', '.join(added)}"
+                    )
             if cfg.final_adjustment == FinalAdjustment.PRIORS and rec.num_reg_images() >= 2:
                 # with re-triangulation to follow, the first adjustment only needs to bring the rig close:
                 # one pass of a few iterations (the full passes run after every re-triangulation)
@@ -337,25 +476,38 @@ def _solve(cap: Capture, cfg: SfmConfig, model_dir: Path, work: WorkLayout) -> t
                     if rec.num_points3D() < 1.05 * before:
                         break
                 phase["retriangulation_s"] = round(time.perf_counter() - t2, 2)
-                extra |= {"tracks_before_retriangulation": int(n0), "tracks_after_each_retriangulation": rounds}
+                extra |= {
+                    "tracks_before_retriangulation": int(n0),
+                    "tracks_after_each_retriangulation": rounds,
+                }
             elif cfg.final_adjustment == FinalAdjustment.COLMAP:
                 colmap.colmap_adjust(rec, cfg, ref_cam, clog)
                 if use_rig:
                     extra |= colmap.scale_to_metric(rec, cap, names)
         except (ValueError, np.linalg.LinAlgError) as e:
-            entry |= {"result": f"could not impose the rig ({e})", "seconds": round(time.perf_counter() - t1, 1)}
+            entry |= {
+                "result": f"could not impose the rig ({e})",
+                "seconds": round(time.perf_counter() - t1, 1),
+            }
             clog.note(f"attempt {k + 1}: {entry['result']}")
             continue
         problems, stats = _check(rec, cap, cfg, names, use_rig)
         stats |= extra
         phase["total_s"] = round(time.perf_counter() - t1, 2)
-        entry |= {"result": "ok" if not problems else "; ".join(problems), "seconds": round(time.perf_counter() - t1, 1),
-                  "phases": phase,
-                  "registered": stats["registered_views"], "tracks": stats["num_tracks"],
-                  "mean_reprojection_error_px": round(stats["mean_reprojection_error_px"], 4)}
+        entry |= {
+            "result": "ok" if not problems else "; ".join(problems),
+            "seconds": round(time.perf_counter() - t1, 1),
+            "phases": phase,
+            "registered": stats["registered_views"],
+            "tracks": stats["num_tracks"],
+            "mean_reprojection_error_px": round(stats["mean_reprojection_error_px"], 4),
+        }
         log.info("sfm attempt %d: %s", k + 1, entry["result"])
         clog.note(f"attempt {k + 1}: {entry['result']}")
-        if best is None or (len(problems), stats["mean_reprojection_error_px"]) < (len(best[1]), best[2]["mean_reprojection_error_px"]):
+        if best is None or (len(problems), stats["mean_reprojection_error_px"]) < (
+            len(best[1]),
+            best[2]["mean_reprojection_error_px"],
+        ):
             best = (rec, problems, stats)
         if not problems:
             break
@@ -364,7 +516,8 @@ def _solve(cap: Capture, cfg: SfmConfig, model_dir: Path, work: WorkLayout) -> t
     rec, _, stats = best
     stats.update(
         metric=use_rig,
-        scale_source="prior wide<->tele cam_from_rig (held constant in the final bundle adjustment)" if use_rig
+        scale_source="prior wide<->tele cam_from_rig (held constant in the final bundle adjustment)"
+        if use_rig
         else "none: no prior cam_from_rig, scale is arbitrary",
         reference_camera=centre.id if ref_cam is not None else None,
         attempts=[f"attempt {a['attempt']}: {a['result']}" for a in attempts],
@@ -373,7 +526,9 @@ def _solve(cap: Capture, cfg: SfmConfig, model_dir: Path, work: WorkLayout) -> t
         timings=clog.timings | {f"attempt_{a['attempt']}": a.get("phases", {}) for a in attempts},
     )
     if not use_rig:
-        log.warning("sfm: no prior cam_from_rig in the manifest (or sfm.use_rig = false): poses are NOT metric")
+        log.warning(
+            "sfm: no prior cam_from_rig in the manifest (or sfm.use_rig = false): poses are NOT metric"
+        )
     model_dir.mkdir()
     rec.write(str(model_dir))
     shutil.rmtree(tmp)

@@ -33,14 +33,21 @@ def _crop8(a: np.ndarray, H: int, W: int) -> np.ndarray:
 
 def to_tensors(s: dict) -> dict:
     H, W = s["disp_right"].shape
-    rgb = {k: torch.from_numpy(np.ascontiguousarray(_crop8(s[k], H, W)).transpose(2, 0, 1).copy()).float() / 255
-           for k in ("left", "right")}
+    rgb = {
+        k: torch.from_numpy(
+            np.ascontiguousarray(_crop8(s[k], H, W)).transpose(2, 0, 1).copy()
+        ).float()
+        / 255
+        for k in ("left", "right")
+    }
     a = s["dp_a"].astype(np.float32)
     b = s["dp_b"].astype(np.float32)
     norm = max(float((a + b).mean()) / 2, 1e-6)
     dp = torch.from_numpy(np.stack([a, b]) / norm)
-    maps = {k: torch.from_numpy(np.ascontiguousarray(_crop8(s[src], H, W)))[None].float()
-            for k, src in (("disp", "disp_right"), ("conf", "conf_right"), ("occ", "occ_right"))}
+    maps = {
+        k: torch.from_numpy(np.ascontiguousarray(_crop8(s[src], H, W)))[None].float()
+        for k, src in (("disp", "disp_right"), ("conf", "conf_right"), ("occ", "occ_right"))
+    }
     w_r = torch.from_numpy(np.ascontiguousarray(_crop8(s["warp_right_dp"], H, W))).float()
     return {"key": s["key"], **rgb, "dp": dp, "w_r": w_r, **maps}
 
@@ -53,9 +60,17 @@ def split_size(shards_dir: str | Path, split: str) -> int:
 class _Epoch(torch.utils.data.IterableDataset):
     """One epoch of a split, deterministic for a given (seed, epoch)."""
 
-    def __init__(self, shards_dir: Path, split: str, seed: int, epoch: int, shuffle: int, skip: int = 0):
-        self.shards_dir, self.split, self.seed, self.epoch, self.shuffle, self.skip = \
-            Path(shards_dir), split, seed, epoch, shuffle, skip
+    def __init__(
+        self, shards_dir: Path, split: str, seed: int, epoch: int, shuffle: int, skip: int = 0
+    ):
+        self.shards_dir, self.split, self.seed, self.epoch, self.shuffle, self.skip = (
+            Path(shards_dir),
+            split,
+            seed,
+            epoch,
+            shuffle,
+            skip,
+        )
 
     def __iter__(self):
         ds = shards_io.webdataset(self.shards_dir, self.split, verify=False)
@@ -85,15 +100,33 @@ def _collate(batch: list[dict]) -> dict:
     return out
 
 
-def loader(shards_dir: str | Path, split: str, batch_size: int = 1, workers: int = 0, seed: int = 0, epoch: int = 0,
-           shuffle: int = 0, skip: int = 0) -> torch.utils.data.DataLoader:
+def loader(
+    shards_dir: str | Path,
+    split: str,
+    batch_size: int = 1,
+    workers: int = 0,
+    seed: int = 0,
+    epoch: int = 0,
+    shuffle: int = 0,
+    skip: int = 0,
+) -> torch.utils.data.DataLoader:
     """A DataLoader over one epoch. With workers, the shards are read in a worker process
     (one, so that the order stays the index's; decoding happens there)."""
     ds = _Epoch(Path(shards_dir), split, seed, epoch, shuffle, skip)
-    return torch.utils.data.DataLoader(ds, batch_size=batch_size, num_workers=min(workers, 1), collate_fn=_collate)
+    return torch.utils.data.DataLoader(
+        ds, batch_size=batch_size, num_workers=min(workers, 1), collate_fn=_collate
+    )
 
 
-def stream(shards_dir: str | Path, split: str, batch_size: int, workers: int, seed: int, shuffle: int, consumed: int):
+def stream(
+    shards_dir: str | Path,
+    split: str,
+    batch_size: int,
+    workers: int,
+    seed: int,
+    shuffle: int,
+    consumed: int,
+):
     """Endless batches, epoch after epoch, starting after ``consumed`` samples."""
     n = split_size(shards_dir, split)
     if n == 0:
@@ -102,6 +135,5 @@ def stream(shards_dir: str | Path, split: str, batch_size: int, workers: int, se
         raise InputError(f"no {split} samples", Path(shards_dir) / "index.json")
     epoch, skip = divmod(consumed, n)
     while True:
-        for batch in loader(shards_dir, split, batch_size, workers, seed, epoch, shuffle, skip):
-            yield batch
+        yield from loader(shards_dir, split, batch_size, workers, seed, epoch, shuffle, skip)
         epoch, skip = epoch + 1, 0

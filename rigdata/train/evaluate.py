@@ -39,8 +39,13 @@ def _mean(rows: list[dict]) -> dict:
 
 
 @torch.no_grad()
-def evaluate_model(model: Du2Net, shards: str | Path, split: str = "test", prediction_dir: str | Path | None = None,
-                   progress: bool = True) -> tuple[dict[str, list[dict]], list[str]]:
+def evaluate_model(
+    model: Du2Net,
+    shards: str | Path,
+    split: str = "test",
+    prediction_dir: str | Path | None = None,
+    progress: bool = True,
+) -> tuple[dict[str, list[dict]], list[str]]:
     """Per-sample metrics of ``model`` (put in eval mode, then back in the mode it was in) on a
     split: ``({"all": [...], "all*": [...], "occ": [...], "occ*": [...]}, keys)``."""
     from tqdm import tqdm
@@ -53,7 +58,12 @@ def evaluate_model(model: Du2Net, shards: str | Path, split: str = "test", predi
     was_training = model.training
     model.eval()
     try:
-        for b in tqdm(loader(shards, split, 1, 0), desc=f"evaluate {model.variant}", unit="sample", disable=not progress):
+        for b in tqdm(
+            loader(shards, split, 1, 0),
+            desc=f"evaluate {model.variant}",
+            unit="sample",
+            disable=not progress,
+        ):
             o = model(b)
             pred = o["ref"][0, 0].cpu().numpy()
             gt, c, occ = (b[k][0, 0].numpy() for k in ("disp", "conf", "occ"))
@@ -77,8 +87,15 @@ def summary(per: dict[str, list[dict]]) -> dict:
     return {k: _mean(v) for k, v in per.items()}
 
 
-def run(checkpoint: str | Path, shards: str | Path, split: str = "test", device: str = "cpu",
-        prediction_dir: str | Path | None = None, out_json: str | Path | None = None, progress: bool = True) -> dict:
+def run(
+    checkpoint: str | Path,
+    shards: str | Path,
+    split: str = "test",
+    device: str = "cpu",
+    prediction_dir: str | Path | None = None,
+    out_json: str | Path | None = None,
+    progress: bool = True,
+) -> dict:
     from rigdata.io import shards as shards_io
 
     ck = load_checkpoint(checkpoint, device)
@@ -88,10 +105,16 @@ def run(checkpoint: str | Path, shards: str | Path, split: str = "test", device:
     per, keys = evaluate_model(model, shards, split, prediction_dir, progress)
     if not keys:
         raise InputError(f"no {split} samples to evaluate", Path(shards) / "index.json")
-    res = {"checkpoint": str(checkpoint), "variant": ck["variant"], "step": ck["step"], "split": split,
-           "samples": len(keys), "weighting": "per image, then the mean over images",
-           "metrics": summary(per),
-           "per_sample": {k: {p: per[p][i] for p in per} for i, k in enumerate(keys)}}
+    res = {
+        "checkpoint": str(checkpoint),
+        "variant": ck["variant"],
+        "step": ck["step"],
+        "split": split,
+        "samples": len(keys),
+        "weighting": "per image, then the mean over images",
+        "metrics": summary(per),
+        "per_sample": {k: {p: per[p][i] for p in per} for i, k in enumerate(keys)},
+    }
     if out_json:
         Path(out_json).parent.mkdir(parents=True, exist_ok=True)
         Path(out_json).write_text(json.dumps(res, indent=1))
@@ -103,26 +126,46 @@ def _save_prediction(pdir: Path, key: str, pred, gt, conf, right) -> None:
     from rigdata.viz.previews import colorize, label
 
     write_exr(pdir / f"{key}.exr", pred.astype(np.float32))
-    dmax = max(1.0, float(np.percentile(gt[conf > 0.5], 99))) if (conf > 0.5).any() else max(1.0, float(pred.max()))
-    tiles = [label((right.transpose(1, 2, 0) * 255).astype(np.uint8), "right"),
-             label(colorize(gt, 0, dmax, conf >= 0.5), "ground truth (conf >= 0.5)"),
-             label(colorize(pred, 0, dmax), "prediction D_ref")]
+    dmax = (
+        max(1.0, float(np.percentile(gt[conf > 0.5], 99)))
+        if (conf > 0.5).any()
+        else max(1.0, float(pred.max()))
+    )
+    tiles = [
+        label((right.transpose(1, 2, 0) * 255).astype(np.uint8), "right"),
+        label(colorize(gt, 0, dmax, conf >= 0.5), "ground truth (conf >= 0.5)"),
+        label(colorize(pred, 0, dmax), "prediction D_ref"),
+    ]
     write_png(pdir / f"{key}.png", np.concatenate(tiles, axis=1))
 
 
 def format_table(results: list[dict]) -> str:
     """The paper's Table 2 layout: one row per model (and its * row), all pixels || occluded pixels."""
     head = ["MAE", "RMSE"] + [f"d>{d:g}" for d in THRESHOLDS]
-    lines = [f"{'':<16}|{'All Pixels':^40}||{'Occluded Pixels':^40}",
-             f"{'Method':<16}|" + "".join(f"{h:>8}" for h in head) + "||" + "".join(f"{h:>8}" for h in head)]
+    lines = [
+        f"{'':<16}|{'All Pixels':^40}||{'Occluded Pixels':^40}",
+        f"{'Method':<16}|"
+        + "".join(f"{h:>8}" for h in head)
+        + "||"
+        + "".join(f"{h:>8}" for h in head),
+    ]
 
     def cells(m):
-        return "".join(f"{m[k]:>8.3f}" if k in ("mae", "rmse") else f"{100 * m[k]:>7.1f}%" for k in METRICS)
+        return "".join(
+            f"{m[k]:>8.3f}" if k in ("mae", "rmse") else f"{100 * m[k]:>7.1f}%" for k in METRICS
+        )
 
     for r in results:
         for star in ("", "*"):
             m = r["metrics"]
-            lines.append(f"{r['variant'] + star:<16}|" + cells(m["all" + star]) + "||" + cells(m["occ" + star]))
-    lines.append(f"({results[0]['samples']} {results[0]['split']} samples; bad-delta in % of C-weighted pixels; "
-                 "* = affine-fitted to the ground truth)")
+            lines.append(
+                f"{r['variant'] + star:<16}|"
+                + cells(m["all" + star])
+                + "||"
+                + cells(m["occ" + star])
+            )
+    lines.append(
+        f"({results[0]['samples']} {results[0]['split']} samples; bad-delta in % of C-weighted pixels; "
+        "* = affine-fitted to the ground truth)"
+    )
     return "\n".join(lines)

@@ -8,7 +8,9 @@ import torch.nn.functional as F
 __all__ = ["weighted_huber", "total_loss"]
 
 
-def weighted_huber(pred: torch.Tensor, gt: torch.Tensor, conf: torch.Tensor, delta: float = 1.0) -> torch.Tensor:
+def weighted_huber(
+    pred: torch.Tensor, gt: torch.Tensor, conf: torch.Tensor, delta: float = 1.0
+) -> torch.Tensor:
     """sum_p H(pred - gt, delta) C(p) / sum_p C(p), per batch then averaged; (B, 1, H, W) inputs."""
     h = F.huber_loss(pred, gt, reduction="none", delta=delta)
     num = (h * conf).flatten(1).sum(1)
@@ -16,8 +18,9 @@ def weighted_huber(pred: torch.Tensor, gt: torch.Tensor, conf: torch.Tensor, del
     return (num / den).mean()
 
 
-def total_loss(out: dict, gt: torch.Tensor, conf: torch.Tensor, lambdas: dict[str, float], delta: float = 1.0
-               ) -> tuple[torch.Tensor, dict[str, float]]:
+def total_loss(
+    out: dict, gt: torch.Tensor, conf: torch.Tensor, lambdas: dict[str, float], delta: float = 1.0
+) -> tuple[torch.Tensor, dict[str, float]]:
     """L_total = l_DP L(alpha + beta D_DP) + l_DC L(D_DC) + l_unref L(D_unref) + l_ref L(D_ref).
 
     ``out`` from :class:`~rigdata.train.model.Du2Net`; terms whose output is None (dc-only
@@ -29,8 +32,8 @@ def total_loss(out: dict, gt: torch.Tensor, conf: torch.Tensor, lambdas: dict[st
     for k, pred in terms.items():
         if pred is None:
             continue
-        l = weighted_huber(pred, gt, conf, delta)
-        parts[k] = float(l.detach())
-        total = total + lambdas[k] * l
+        term = weighted_huber(pred, gt, conf, delta)
+        parts[k] = float(term.detach())
+        total = total + lambdas[k] * term
     parts["total"] = float(total.detach())
     return total, parts

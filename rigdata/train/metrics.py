@@ -19,7 +19,11 @@ def weighted_metrics(pred: np.ndarray, gt: np.ndarray, w: np.ndarray) -> dict[st
     s = w.sum()
     e = np.abs(np.asarray(pred, np.float64) - np.asarray(gt, np.float64))
     if s <= 0:
-        return {"mae": float("nan"), "rmse": float("nan"), **{f"bad_{d:g}": float("nan") for d in THRESHOLDS}}
+        return {
+            "mae": float("nan"),
+            "rmse": float("nan"),
+            **{f"bad_{d:g}": float("nan") for d in THRESHOLDS},
+        }
     out = {"mae": float((e * w).sum() / s), "rmse": float(np.sqrt((e * e * w).sum() / s))}
     for d in THRESHOLDS:
         out[f"bad_{d:g}"] = float(((e > d) * w).sum() / s)

@@ -58,7 +58,15 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = ["Variant", "Du2Net", "affine_fit", "warp_dp_volume", "soft_argmax", "confidence_volume", "sample_at"]
+__all__ = [
+    "Variant",
+    "Du2Net",
+    "affine_fit",
+    "warp_dp_volume",
+    "soft_argmax",
+    "confidence_volume",
+    "sample_at",
+]
 
 SLOPE = 0.2
 
@@ -95,7 +103,9 @@ def soft_argmax(conf: torch.Tensor, values: torch.Tensor, dim: int = 1) -> torch
     return (conf * values.view(shape).to(conf)).sum(dim)
 
 
-def affine_fit(d_dp: torch.Tensor, d_dc: torch.Tensor, gamma: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
+def affine_fit(
+    d_dp: torch.Tensor, d_dc: torch.Tensor, gamma: float = 0.1
+) -> tuple[torch.Tensor, torch.Tensor]:
     """alpha, beta (B,) minimising ||alpha + beta d_dp - d_dc||^2 + gamma (beta - 1)^2 + gamma alpha^2.
 
     ``d_dp``, ``d_dc``: (B, ...) on the same pixels. The normal equations
@@ -128,16 +138,25 @@ def sample_at(img: torch.Tensor, xy: torch.Tensor, mode: str = "bilinear") -> to
 
 def upsample(d: torch.Tensor, stride: int, H: int, W: int) -> torch.Tensor:
     """(B, 1, h, w) map whose pixel i sits at full-res coordinate stride * i -> (B, 1, H, W)."""
-    ys, xs = torch.meshgrid(torch.arange(H, device=d.device, dtype=d.dtype),
-                            torch.arange(W, device=d.device, dtype=d.dtype), indexing="ij")
+    ys, xs = torch.meshgrid(
+        torch.arange(H, device=d.device, dtype=d.dtype),
+        torch.arange(W, device=d.device, dtype=d.dtype),
+        indexing="ij",
+    )
     xy = torch.stack([xs / stride, ys / stride], -1).expand(d.shape[0], H, W, 2)
     h, w = d.shape[-2:]
     xy = torch.stack([xy[..., 0].clamp(0, w - 1), xy[..., 1].clamp(0, h - 1)], -1)  # edge-extend
     return sample_at(d, xy)
 
 
-def warp_dp_volume(conf_dp: torch.Tensor, xy: torch.Tensor, z: torch.Tensor, alpha: torch.Tensor,
-                   beta: torch.Tensor, dp_values: torch.Tensor) -> torch.Tensor:
+def warp_dp_volume(
+    conf_dp: torch.Tensor,
+    xy: torch.Tensor,
+    z: torch.Tensor,
+    alpha: torch.Tensor,
+    beta: torch.Tensor,
+    dp_values: torch.Tensor,
+) -> torch.Tensor:
     """C_DP(W_r^x, W_r^y, (z - alpha) / beta): the DP confidence volume in the DC space.
 
     conf_dp (B, N_dp, h, w): DP confidence over ``dp_values`` (N_dp,) (uniformly spaced);
@@ -154,16 +173,30 @@ def warp_dp_volume(conf_dp: torch.Tensor, xy: torch.Tensor, z: torch.Tensor, alp
     gx = _normalise(xy[..., 0], w)
     gy = _normalise(xy[..., 1], h)
     nz = z.numel()
-    grid = torch.stack([gx[:, None].expand(B, nz, H, W), gy[:, None].expand(B, nz, H, W),
-                        zn[:, :, None, None].expand(B, nz, H, W)], -1)
-    out = F.grid_sample(conf_dp[:, None], grid.to(conf_dp), mode="bilinear", padding_mode="zeros", align_corners=True)
+    grid = torch.stack(
+        [
+            gx[:, None].expand(B, nz, H, W),
+            gy[:, None].expand(B, nz, H, W),
+            zn[:, :, None, None].expand(B, nz, H, W),
+        ],
+        -1,
+    )
+    out = F.grid_sample(
+        conf_dp[:, None],
+        grid.to(conf_dp),
+        mode="bilinear",
+        padding_mode="zeros",
+        align_corners=True,
+    )
     return out[:, 0]
 
 
 class DCFeatures(nn.Module):
     def __init__(self, ch: int = 32):
         super().__init__()
-        self.down = nn.ModuleList([nn.Conv2d(3 if i == 0 else ch, ch, 3, stride=2, padding=1) for i in range(3)])
+        self.down = nn.ModuleList(
+            [nn.Conv2d(3 if i == 0 else ch, ch, 3, stride=2, padding=1) for i in range(3)]
+        )
         self.res = nn.Sequential(*[ResBlock(ch) for _ in range(6)])
         self.out = nn.Conv2d(ch, ch, 3, padding=1)
 
@@ -177,7 +210,9 @@ def dc_cost(f_l: torch.Tensor, f_r: torch.Tensor, max_disp: int = 16) -> torch.T
     """l1 (channel-mean) cost (B, max_disp + 1, h, w) of right pixel x against left pixel x + d."""
     w = f_r.shape[-1]
     padded = F.pad(f_l, (0, max_disp, 0, 0), mode="replicate")
-    return torch.stack([(f_r - padded[..., d : d + w]).abs().mean(1) for d in range(max_disp + 1)], 1)
+    return torch.stack(
+        [(f_r - padded[..., d : d + w]).abs().mean(1) for d in range(max_disp + 1)], 1
+    )
 
 
 class DPCost(nn.Module):
@@ -185,7 +220,9 @@ class DPCost(nn.Module):
 
     def __init__(self, ch: int = 32, n_d: int = 17):
         super().__init__()
-        self.down = nn.ModuleList([nn.Conv2d(2 if i == 0 else ch, ch, 3, stride=2, padding=1) for i in range(2)])
+        self.down = nn.ModuleList(
+            [nn.Conv2d(2 if i == 0 else ch, ch, 3, stride=2, padding=1) for i in range(2)]
+        )
         self.res = nn.Sequential(*[ResBlock(ch) for _ in range(6)])
         self.out = nn.Conv2d(ch, n_d, 3, padding=1)
         self.stride = 4
@@ -232,8 +269,13 @@ class Refinement(nn.Module):
         self.res = nn.Sequential(*[ResBlock(ch, d) for d in (1, 2, 4, 8, 1, 1)])
         self.out = nn.Conv2d(ch, 1, 3, padding=1)
 
-    def forward(self, d_unref: torch.Tensor, right: torch.Tensor, dp: torch.Tensor | None,
-                w_r: torch.Tensor | None) -> torch.Tensor:
+    def forward(
+        self,
+        d_unref: torch.Tensor,
+        right: torch.Tensor,
+        dp: torch.Tensor | None,
+        w_r: torch.Tensor | None,
+    ) -> torch.Tensor:
         feats = [_act(self.rgb(right))]
         if self.use_dp:
             f = self.dp(dp)
@@ -247,14 +289,25 @@ class Du2Net(nn.Module):
     (B, 1, H, W): ``dc``, ``dp_fit`` (None for dc-only), ``unref``, ``ref``; and
     ``alpha``, ``beta`` (B,) (None for dc-only)."""
 
-    def __init__(self, variant: Variant | str = Variant.DU2NET, max_disp: int = 16, n_dp: int = 17,
-                 dp_range: float = 4.0, t: float = 0.5, gamma: float = 0.1):
+    def __init__(
+        self,
+        variant: Variant | str = Variant.DU2NET,
+        max_disp: int = 16,
+        n_dp: int = 17,
+        dp_range: float = 4.0,
+        t: float = 0.5,
+        gamma: float = 0.1,
+    ):
         super().__init__()
         self.variant = Variant(variant)
         self.max_disp, self.t, self.gamma = max_disp, t, gamma
         self.stride = 8
-        self.register_buffer("z", torch.arange(max_disp + 1, dtype=torch.float32) * self.stride, persistent=False)
-        self.register_buffer("dp_values", torch.linspace(-dp_range, dp_range, n_dp), persistent=False)
+        self.register_buffer(
+            "z", torch.arange(max_disp + 1, dtype=torch.float32) * self.stride, persistent=False
+        )
+        self.register_buffer(
+            "dp_values", torch.linspace(-dp_range, dp_range, n_dp), persistent=False
+        )
         self.features = DCFeatures()
         self.use_dp_volume = self.variant != Variant.DC_ONLY
         self.dp_cost = DPCost(n_d=n_dp) if self.use_dp_volume else None
@@ -265,7 +318,9 @@ class Du2Net(nn.Module):
     def inputs(self) -> tuple[str, ...]:
         """The batch entries this model reads: ``left``, ``right`` (B, 3, H, W) and, when a
         dual-pixel branch is used, ``dp`` (B, 2, h, w) and ``w_r`` (B, H, W, 2)."""
-        return ("left", "right") + (("dp", "w_r") if self.use_dp_volume or self.refine.use_dp else ())
+        return ("left", "right") + (
+            ("dp", "w_r") if self.use_dp_volume or self.refine.use_dp else ()
+        )
 
     def forward(self, batch: dict) -> dict:
         """The prediction for a batch dict (as :mod:`rigdata.train.data` gives it): the model takes
@@ -273,13 +328,20 @@ class Du2Net(nn.Module):
         not know which."""
         missing = [k for k in self.inputs if batch.get(k) is None]
         if missing:
-            raise ValueError(f"the batch lacks {missing}: a {self.variant} model reads {list(self.inputs)}")
+            raise ValueError(
+                f"the batch lacks {missing}: a {self.variant} model reads {list(self.inputs)}"
+            )
         dev = self.z.device
         x = {k: batch[k].to(dev, non_blocking=True) for k in self.inputs}
         return self._forward(x["left"], x["right"], x.get("dp"), x.get("w_r"))
 
-    def _forward(self, left: torch.Tensor, right: torch.Tensor, dp: torch.Tensor | None,
-                 w_r: torch.Tensor | None) -> dict:
+    def _forward(
+        self,
+        left: torch.Tensor,
+        right: torch.Tensor,
+        dp: torch.Tensor | None,
+        w_r: torch.Tensor | None,
+    ) -> dict:
         B, _, H, W = right.shape
         if H % self.stride or W % self.stride:
             raise ValueError(f"image size {W}x{H} must be a multiple of {self.stride}")
@@ -291,15 +353,21 @@ class Du2Net(nn.Module):
         if self.use_dp_volume:
             conf_dp = confidence_volume(self.dp_cost(dp), self.t)  # (B, 17, h4, w4)
             d_dp = soft_argmax(conf_dp, self.dp_values)[:, None]  # DP px on the DP grid
-            xy8 = w_r[:, :: self.stride, :: self.stride] / self.dp_cost.stride  # on the DP volume's grid
+            xy8 = (
+                w_r[:, :: self.stride, :: self.stride] / self.dp_cost.stride
+            )  # on the DP volume's grid
             d_dp8 = sample_at(d_dp, xy8)
             alpha, beta = affine_fit(d_dp8, d_dc, self.gamma)
             vols.append(warp_dp_volume(conf_dp, xy8, self.z, alpha, beta, self.dp_values))
             out["alpha"], out["beta"] = alpha, beta
-            out["dp_fit"] = upsample(alpha.view(-1, 1, 1, 1) + beta.view(-1, 1, 1, 1) * d_dp8, self.stride, H, W)
+            out["dp_fit"] = upsample(
+                alpha.view(-1, 1, 1, 1) + beta.view(-1, 1, 1, 1) * d_dp8, self.stride, H, W
+            )
         fused = self.fusion(torch.stack(vols, 1))
         d_unref8 = soft_argmax(fused, self.z)[:, None]
         d_unref = upsample(d_unref8, self.stride, H, W)
-        r = self.refine(d_unref, right, dp if self.refine.use_dp else None, w_r if self.refine.use_dp else None)
+        r = self.refine(
+            d_unref, right, dp if self.refine.use_dp else None, w_r if self.refine.use_dp else None
+        )
         out |= {"dc": upsample(d_dc, self.stride, H, W), "unref": d_unref, "ref": d_unref + r}
         return out

@@ -62,9 +62,14 @@ class TrainConfig:
     def __post_init__(self) -> None:
         from rigdata.config import check_range
 
-        check_range("train", self, positive=("steps", "lr", "batch_size", "log_every", "checkpoint_every"),
-                    non_negative=("grad_clip_norm", "eval_every", "workers"),
-                    at_least={"lr_drop_at": 0}, at_most={"lr_drop_at": 1})
+        check_range(
+            "train",
+            self,
+            positive=("steps", "lr", "batch_size", "log_every", "checkpoint_every"),
+            non_negative=("grad_clip_norm", "eval_every", "workers"),
+            at_least={"lr_drop_at": 0},
+            at_most={"lr_drop_at": 1},
+        )
 
 
 @dataclass
@@ -81,8 +86,18 @@ def lr_at(cfg: TrainConfig, step: int) -> float:
 
 def save_checkpoint(path: Path, model, opt, step: int, consumed: int, cfg: TrainConfig) -> None:
     tmp = tmp_path(path)
-    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step, "consumed": consumed,
-                "config": _cfg_json(cfg), "variant": str(cfg.variant), "format": "rigdata-du2net-1"}, tmp)
+    torch.save(
+        {
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "step": step,
+            "consumed": consumed,
+            "config": _cfg_json(cfg),
+            "variant": str(cfg.variant),
+            "format": "rigdata-du2net-1",
+        },
+        tmp,
+    )
     os.replace(tmp, path)
 
 
@@ -100,18 +115,33 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
     except pickle.UnpicklingError as e:
         lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
         # torch's message advises weights_only=False; rigdata never does that: keep the line naming the object
-        first = next((ln for ln in lines if "GLOBAL" in ln or ln.startswith("WeightsUnpickler")),
-                     lines[-1] if lines else type(e).__name__)
-        raise InputError("not a rigdata checkpoint: it holds objects other than tensors and plain values, which "
-                         f"rigdata refuses to unpickle ({first[:160]})", path) from None
+        first = next(
+            (ln for ln in lines if "GLOBAL" in ln or ln.startswith("WeightsUnpickler")),
+            lines[-1] if lines else type(e).__name__,
+        )
+        raise InputError(
+            "not a rigdata checkpoint: it holds objects other than tensors and plain values, which "
+            f"rigdata refuses to unpickle ({first[:160]})",
+            path,
+        ) from None
     except Exception as e:
-        raise InputError(f"unreadable checkpoint ({type(e).__name__}: {str(e)[:200]})", path) from None
+        raise InputError(
+            f"unreadable checkpoint ({type(e).__name__}: {str(e)[:200]})", path
+        ) from None
     if not isinstance(ck, dict) or ck.get("format") != "rigdata-du2net-1":
         raise InputError("not a rigdata Du2Net checkpoint", path)
-    for k, typ in (("model", dict), ("optimizer", dict), ("step", int), ("consumed", int), ("config", dict),
-                   ("variant", str)):
+    for k, typ in (
+        ("model", dict),
+        ("optimizer", dict),
+        ("step", int),
+        ("consumed", int),
+        ("config", dict),
+        ("variant", str),
+    ):
         if not isinstance(ck.get(k), typ):
-            raise InputError(f"not a rigdata Du2Net checkpoint: {k!r} is missing or not a {typ.__name__}", path)
+            raise InputError(
+                f"not a rigdata Du2Net checkpoint: {k!r} is missing or not a {typ.__name__}", path
+            )
     return ck
 
 
@@ -127,8 +157,14 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def run(cfg: TrainConfig, shards: str | Path, out: str | Path, resume: bool = False, progress: bool = True,
-        stop_after: int | None = None) -> TrainResult:
+def run(
+    cfg: TrainConfig,
+    shards: str | Path,
+    out: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> TrainResult:
     """Train into ``out``; ``stop_after`` ends the call after that many steps (tests, staged runs)
     while the schedule still follows ``cfg.steps``."""
     from tqdm import tqdm
@@ -139,7 +175,9 @@ def run(cfg: TrainConfig, shards: str | Path, out: str | Path, resume: bool = Fa
     dev = _device(cfg.device)
     torch.manual_seed(cfg.seed)
     if cfg.eval_every:
-        shards_io.check_shards(shards, cfg.eval_split)  # and a split to evaluate on, before any step
+        shards_io.check_shards(
+            shards, cfg.eval_split
+        )  # and a split to evaluate on, before any step
     model = Du2Net(cfg.variant).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, consumed = 0, 0
@@ -148,17 +186,29 @@ def run(cfg: TrainConfig, shards: str | Path, out: str | Path, resume: bool = Fa
     if resume:
         ck = load_checkpoint(ck_path, str(dev))
         if ck["variant"] != str(cfg.variant):
-            raise InputError(f"the checkpoint is a {ck['variant']} model, not {cfg.variant}", ck_path)
+            raise InputError(
+                f"the checkpoint is a {ck['variant']} model, not {cfg.variant}", ck_path
+            )
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         step, consumed = ck["step"], ck["consumed"]
         log.info("train: resuming %s at step %d", ck_path, step)
     elif ck_path.exists():
-        raise InputError("a run is already here: pass --resume to continue it, or choose another --out", ck_path)
+        raise InputError(
+            "a run is already here: pass --resume to continue it, or choose another --out", ck_path
+        )
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps({"train": _cfg_json(cfg), "shards": str(shards.resolve()),
-                                                  "shards_digest": index["source_digest"],
-                                                  "pipeline": index["pipeline"]}, indent=1))
+    (out / "config.json").write_text(
+        json.dumps(
+            {
+                "train": _cfg_json(cfg),
+                "shards": str(shards.resolve()),
+                "shards_digest": index["source_digest"],
+                "pipeline": index["pipeline"],
+            },
+            indent=1,
+        )
+    )
     end = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
     data = stream(shards, cfg.split, cfg.batch_size, cfg.workers, cfg.seed, cfg.shuffle, consumed)
     losses: list[dict] = []
@@ -174,11 +224,15 @@ def run(cfg: TrainConfig, shards: str | Path, out: str | Path, resume: bool = Fa
             for g in opt.param_groups:
                 g["lr"] = lr
             o = model(batch)
-            loss, parts = total_loss(o, batch["disp"].to(dev), batch["conf"].to(dev), cfg.lambdas, cfg.huber_delta)
+            loss, parts = total_loss(
+                o, batch["disp"].to(dev), batch["conf"].to(dev), cfg.lambdas, cfg.huber_delta
+            )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             # the total norm before clipping is logged; inf disables clipping but still measures it
-            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip_norm or float("inf"))
+            gnorm = torch.nn.utils.clip_grad_norm_(
+                model.parameters(), cfg.grad_clip_norm or float("inf")
+            )
             opt.step()
             step += 1
             consumed += len(batch["key"])
@@ -213,8 +267,15 @@ def _evaluate(model: Du2Net, shards: Path, split: str, step: int, out: Path) -> 
     with open(out / "eval.jsonl", "a") as f:
         f.write(json.dumps(row) + "\n")
     m = row["metrics"]["all"]
-    log.info("train: step %d, %s split (%d samples): MAE %.3f px, RMSE %.3f px, bad-2 %.1f %%", step, split,
-             len(keys), m["mae"], m["rmse"], 100 * m["bad_2"])
+    log.info(
+        "train: step %d, %s split (%d samples): MAE %.3f px, RMSE %.3f px, bad-2 %.1f %%",
+        step,
+        split,
+        len(keys),
+        m["mae"],
+        m["rmse"],
+        100 * m["bad_2"],
+    )
     return row
 
 
@@ -223,7 +284,9 @@ def _plot(out: Path) -> None:
     import cv2
     import numpy as np
 
-    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines() if line.strip()]
+    rows = [
+        json.loads(line) for line in (out / "log.jsonl").read_text().splitlines() if line.strip()
+    ]
     if len(rows) < 2:
         return
     W, H, m = 640, 360, 40
@@ -233,16 +296,39 @@ def _plot(out: Path) -> None:
     vals = {k: np.array([r.get(k, np.nan) for r in rows], float) for k in keys}
     lo = min(np.nanmin(np.log10(np.maximum(v, 1e-6))) for v in vals.values())
     hi = max(np.nanmax(np.log10(np.maximum(v, 1e-6))) for v in vals.values())
-    colours = {"total": (0, 0, 0), "dc": (200, 60, 40), "dp": (40, 140, 40), "unref": (40, 80, 200), "ref": (180, 40, 180)}
+    colours = {
+        "total": (0, 0, 0),
+        "dc": (200, 60, 40),
+        "dp": (40, 140, 40),
+        "unref": (40, 80, 200),
+        "ref": (180, 40, 180),
+    }
     for i, k in enumerate(keys):
         x = m + (steps - steps.min()) / max(np.ptp(steps), 1) * (W - 2 * m)
         y = H - m - (np.log10(np.maximum(vals[k], 1e-6)) - lo) / max(hi - lo, 1e-6) * (H - 2 * m)
         pts = np.stack([x, y], 1).astype(np.int32)
         cv2.polylines(img, [pts], False, colours[k][::-1], 2 if k == "total" else 1, cv2.LINE_AA)
-        cv2.putText(img, k, (W - m - 60, m + 14 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colours[k][::-1], 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            k,
+            (W - m - 60, m + 14 * i),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.4,
+            colours[k][::-1],
+            1,
+            cv2.LINE_AA,
+        )
     cv2.rectangle(img, (m, m), (W - m, H - m), (0, 0, 0), 1)
-    cv2.putText(img, f"loss (log10 {lo:.2f}..{hi:.2f}) vs step {int(steps.min())}..{int(steps.max())}", (m, m - 10),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(
+        img,
+        f"loss (log10 {lo:.2f}..{hi:.2f}) vs step {int(steps.min())}..{int(steps.max())}",
+        (m, m - 10),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.45,
+        (0, 0, 0),
+        1,
+        cv2.LINE_AA,
+    )
     cv2.imwrite(str(out / "loss.png"), img)
 
 

@@ -23,7 +23,9 @@ def to_rgb8(img: np.ndarray) -> np.ndarray:
     return img
 
 
-def colorize(values: np.ndarray, vmin: float, vmax: float, valid: np.ndarray | None = None) -> np.ndarray:
+def colorize(
+    values: np.ndarray, vmin: float, vmax: float, valid: np.ndarray | None = None
+) -> np.ndarray:
     """Scalar map (H, W) -> turbo colours (H, W, 3) uint8; invalid pixels black."""
     x = np.clip((values - vmin) / max(vmax - vmin, 1e-12), 0, 1)
     rgb = cv2.applyColorMap((x * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1].copy()
@@ -50,7 +52,9 @@ def label(img: np.ndarray, text: str, scale: float | None = None) -> np.ndarray:
     scale = scale or float(np.clip(img.shape[1] / 700, 0.35, 0.8))
     (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
     cv2.rectangle(out, (0, 0), (tw + 6, th + 8), (0, 0, 0), -1)
-    cv2.putText(out, text, (3, th + 4), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(
+        out, text, (3, th + 4), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA
+    )
     return out
 
 

@@ -14,7 +14,9 @@ def _guide(h=90, w=120):
 def test_grid_matches_exact_filter_and_preserves_edges():
     g = _guide()
     rng = np.random.default_rng(1)
-    cost = np.where(g > 120, 10.0, 30.0).astype(np.float32) + rng.normal(0, 3, g.shape).astype(np.float32)
+    cost = np.where(g > 120, 10.0, 30.0).astype(np.float32) + rng.normal(0, 3, g.shape).astype(
+        np.float32
+    )
     fast = BilateralGrid(g, 3.0, 12.5).filter(cost)
     exact = exact_joint_bilateral(cost, g, 3.0, 12.5)
     assert np.corrcoef(fast.ravel(), exact.ravel())[0, 1] > 0.97
@@ -34,8 +36,12 @@ def test_constant_slice_stays_constant():
 def test_streaming_argmin_matches_numpy():
     rng = np.random.default_rng(2)
     vol = rng.random((20, 50)).astype(np.float32)
-    state = {"best": np.full(50, np.inf, np.float32), "idx": np.full(50, -1, np.int32),
-             "prev": np.full(50, np.inf, np.float32), "next": np.full(50, np.inf, np.float32)}
+    state = {
+        "best": np.full(50, np.inf, np.float32),
+        "idx": np.full(50, -1, np.int32),
+        "prev": np.full(50, np.inf, np.float32),
+        "next": np.full(50, np.inf, np.float32),
+    }
     prev = np.full(50, np.inf, np.float32)
     for k in range(20):
         update_argmin(vol[k], prev, k, state)

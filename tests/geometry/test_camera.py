@@ -2,7 +2,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from rigdata.geometry.camera import PinholeCamera, Pose, quat_to_rotmat, rotation_angle_deg, rotmat_to_quat
+from rigdata.geometry.camera import (
+    PinholeCamera,
+    Pose,
+    quat_to_rotmat,
+    rotation_angle_deg,
+    rotmat_to_quat,
+)
 from rigdata.sim.rig import small_rotation
 
 
@@ -23,7 +29,12 @@ def test_pose_algebra():
     assert np.allclose((a @ b).apply(X), a.apply(b.apply(X)))
     assert np.allclose(a.inverse().apply(a.apply(X)), X)
     assert np.allclose(a.apply(a.center[None])[0], 0)
-    assert abs(rotation_angle_deg(quat_to_rotmat([np.cos(0.25), np.sin(0.25), 0, 0])) - np.degrees(0.5)) < 1e-9
+    assert (
+        abs(
+            rotation_angle_deg(quat_to_rotmat([np.cos(0.25), np.sin(0.25), 0, 0])) - np.degrees(0.5)
+        )
+        < 1e-9
+    )
 
 
 def test_project_unproject_and_scaling():

@@ -10,8 +10,14 @@ from rigdata.io.jsonio import read_json
 
 def _views(cap):
     doc = read_json(cap / "truth/calibration.json")
-    return {v: (PinholeCamera.from_json(d["intrinsics"]), Pose.from_json(d["cam_from_world"]),
-                read_exr(cap / f"truth/depth/{v}.exr")) for v, d in doc["views"].items()}
+    return {
+        v: (
+            PinholeCamera.from_json(d["intrinsics"]),
+            Pose.from_json(d["cam_from_world"]),
+            read_exr(cap / f"truth/depth/{v}.exr"),
+        )
+        for v, d in doc["views"].items()
+    }
 
 
 def test_truth_depth_is_consistent_and_wrong_depth_is_not(tiny_capture):

@@ -17,7 +17,9 @@ def _scene():
     d_r = np.full((H, W), BG)
     d_r[:, FG_RIGHT[0] : FG_RIGHT[1]] = FG
     d_l = np.full((H, W), BG)
-    d_l[:, FG_RIGHT[0] + int(FG) : FG_RIGHT[1] + int(FG)] = FG  # the foreground seen from the left: [25, 35)
+    d_l[:, FG_RIGHT[0] + int(FG) : FG_RIGHT[1] + int(FG)] = (
+        FG  # the foreground seen from the left: [25, 35)
+    )
     return d_r, d_l
 
 

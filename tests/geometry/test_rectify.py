@@ -10,8 +10,13 @@ import numpy as np
 import pytest
 
 from rigdata.geometry.camera import PinholeCamera, Pose, look_at_rotation
-from rigdata.geometry.rectify import (depth_to_rectified_disparity, fusiello_rotation, rectify_pair, resample_depth,
-                                      warp_map)
+from rigdata.geometry.rectify import (
+    depth_to_rectified_disparity,
+    fusiello_rotation,
+    rectify_pair,
+    resample_depth,
+    warp_map,
+)
 from rigdata.sim.rig import small_rotation
 
 CHESS = Path("/usr/share/doc/opencv-doc/examples/data")
@@ -66,8 +71,14 @@ def test_depth_to_disparity_matches_projection():
     xy = warp_map(pair.H_right, 80, 60)
     z_rect = rng.uniform(0.5, 5, (60, 80))
     grid = np.stack(np.meshgrid(np.arange(80.0), np.arange(60.0)), -1)
-    Xr = np.concatenate([grid, np.ones((60, 80, 1))], -1) @ np.linalg.inv(pair.K).T * z_rect[..., None]
-    z_src = pr.apply(pair.pose("right").inverse().apply(Xr))[..., 2]  # the source view's own z-depth
+    Xr = (
+        np.concatenate([grid, np.ones((60, 80, 1))], -1)
+        @ np.linalg.inv(pair.K).T
+        * z_rect[..., None]
+    )
+    z_src = pr.apply(pair.pose("right").inverse().apply(Xr))[
+        ..., 2
+    ]  # the source view's own z-depth
     disp = depth_to_rectified_disparity(z_src, xy, cr, pr, pair)
     np.testing.assert_allclose(disp, pair.focal_px * pair.baseline_m / z_rect, rtol=1e-5)
 
@@ -77,7 +88,10 @@ def test_resample_depth_keeps_edges():
     depth[:, 5:] = 10.0
     xy = np.stack(np.meshgrid(np.linspace(0, 9, 37), np.linspace(0, 9, 13)), -1).astype(np.float32)
     d, idx = resample_depth(depth, xy)
-    assert set(np.unique(np.round(d, 5))) <= {1.0, 10.0}  # no depth invented between the two surfaces
+    assert set(np.unique(np.round(d, 5))) <= {
+        1.0,
+        10.0,
+    }  # no depth invented between the two surfaces
     # a smooth ramp in inverse depth is interpolated
     ramp = (1 / np.linspace(1.0, 1.01, 10)[None, :].repeat(4, 0)).astype(np.float32)
     d2, _ = resample_depth(ramp, np.array([[[4.5, 1.5]]], np.float32))
@@ -92,8 +106,17 @@ def test_cross_check_against_opencv_stereo_rectify():
     R = small_rotation(rng, 2.0)
     c_r = np.array([0.1, 0.004, -0.003])
     pose_r = Pose(R, -R @ c_r)
-    R1, R2, P1, P2, *_ = cv2.stereoRectify(cam.K, np.zeros(5), cam.K, np.zeros(5), (640, 480), pose_r.R, pose_r.t.reshape(3, 1),
-                                           flags=cv2.CALIB_ZERO_DISPARITY, alpha=-1)
+    R1, R2, P1, P2, *_ = cv2.stereoRectify(
+        cam.K,
+        np.zeros(5),
+        cam.K,
+        np.zeros(5),
+        (640, 480),
+        pose_r.R,
+        pose_r.t.reshape(3, 1),
+        flags=cv2.CALIB_ZERO_DISPARITY,
+        alpha=-1,
+    )
     pair = rectify_pair(cam, pose_l, cam, pose_r, 640, 480, 600.0)
     ours_l, ours_r = pair.rotation_from_source(pose_l), pair.rotation_from_source(pose_r)
     # both put the rectified x axis along the baseline ...
@@ -118,11 +141,13 @@ def test_cross_check_against_opencv_stereo_rectify():
 def _chessboards():
     lefts = sorted(glob.glob(str(CHESS / "left[0-9][0-9].jpg")))
     if not lefts:
-        pytest.skip(f"opencv-doc sample chessboards not found in {CHESS} (apt-get install opencv-doc; scripts/setup.sh does)")
+        pytest.skip(
+            f"opencv-doc sample chessboards not found in {CHESS} (apt-get install opencv-doc; scripts/setup.sh does)"
+        )
     pattern = (9, 6)
     obj = np.zeros((9 * 6, 3), np.float32)
     obj[:, :2] = np.mgrid[0:9, 0:6].T.reshape(-1, 2)
-    O, L, R = [], [], []
+    objs, L, R = [], [], []
     for lp in lefts:
         rp = lp.replace("left", "right")
         gl = cv2.imread(lp, cv2.IMREAD_GRAYSCALE)
@@ -134,21 +159,22 @@ def _chessboards():
         if not (okl and okr):
             continue
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
-        O.append(obj)
+        objs.append(obj)
         L.append(cv2.cornerSubPix(gl, cl, (11, 11), (-1, -1), crit))
         R.append(cv2.cornerSubPix(gr, cr, (11, 11), (-1, -1), crit))
-    return O, L, R, gl.shape[::-1]
+    return objs, L, R, gl.shape[::-1]
 
 
 def test_real_chessboard_pairs_against_stereo_rectify():
     """A real stereo rig (opencv-doc's left/right chessboards): rigdata's rectification leaves
     no more vertical disparity on the corners than cv2.stereoRectify does."""
-    O, L, R, size = _chessboards()
-    assert len(O) >= 8
-    flags = 0
-    _, K1, D1, _, _ = cv2.calibrateCamera(O, L, size, None, None)
-    _, K2, D2, _, _ = cv2.calibrateCamera(O, R, size, None, None)
-    rms, K1, D1, K2, D2, Rm, T, _, _ = cv2.stereoCalibrate(O, L, R, K1, D1, K2, D2, size, flags=cv2.CALIB_FIX_INTRINSIC)
+    objs, L, R, size = _chessboards()
+    assert len(objs) >= 8
+    _, K1, D1, _, _ = cv2.calibrateCamera(objs, L, size, None, None)
+    _, K2, D2, _, _ = cv2.calibrateCamera(objs, R, size, None, None)
+    rms, K1, D1, K2, D2, Rm, T, _, _ = cv2.stereoCalibrate(
+        objs, L, R, K1, D1, K2, D2, size, flags=cv2.CALIB_FIX_INTRINSIC
+    )
     assert rms < 1.0
     R1, R2, P1, P2, *_ = cv2.stereoRectify(K1, D1, K2, D2, size, Rm, T, alpha=0)
     cv_l = np.concatenate([cv2.undistortPoints(c, K1, D1, R=R1, P=P1).reshape(-1, 2) for c in L])
@@ -169,8 +195,10 @@ def test_real_chessboard_pairs_against_stereo_rectify():
     our_l = np.concatenate([ours(c, K1, D1, pair.H_left) for c in L])
     our_r = np.concatenate([ours(c, K2, D2, pair.H_right) for c in R])
     our_vert = float(np.sqrt(np.mean((our_l[:, 1] - our_r[:, 1]) ** 2)))
-    print(f"chessboards: {len(O)} pairs, vertical disparity RMS rigdata {our_vert:.4f} px, "
-          f"stereoRectify {cv_vert:.4f} px (stereoCalibrate RMS {rms:.3f} px)")
+    print(
+        f"chessboards: {len(objs)} pairs, vertical disparity RMS rigdata {our_vert:.4f} px, "
+        f"stereoRectify {cv_vert:.4f} px (stereoCalibrate RMS {rms:.3f} px)"
+    )
     assert our_vert <= 1.05 * cv_vert + 0.01
     assert np.median(our_l[:, 0] - our_r[:, 0]) > 0  # the left camera is on the left
 

@@ -12,7 +12,9 @@ from rigdata.geometry.rig_ba import RigBAProblem, project, rig_bundle_adjust
 from rigdata.sim.rig import make_rig, small_rotation
 
 
-def _truth_problem(seed: int = 0, n_points: int = 600, noise_px: float = 0.3, outliers: float = 0.0):
+def _truth_problem(
+    seed: int = 0, n_points: int = 600, noise_px: float = 0.3, outliers: float = 0.0
+):
     rng = np.random.default_rng(seed)
     rig = make_rig(rng, 448, 336)
     phones = sorted({c.phone for c in rig.cameras})
@@ -26,8 +28,12 @@ def _truth_problem(seed: int = 0, n_points: int = 600, noise_px: float = 0.3, ou
     X = centre.inverse().apply(Xc)
     oc, op, ouv = [], [], []
     for i, c in enumerate(cams):
-        uv = project(np.repeat(c.cam_from_world.R[None], n_points, 0), np.repeat(c.cam_from_world.t[None], n_points, 0),
-                     np.repeat([[c.cam.fx, c.cam.cx, c.cam.cy]], n_points, 0), X)
+        uv = project(
+            np.repeat(c.cam_from_world.R[None], n_points, 0),
+            np.repeat(c.cam_from_world.t[None], n_points, 0),
+            np.repeat([[c.cam.fx, c.cam.cx, c.cam.cy]], n_points, 0),
+            X,
+        )
         ok = np.flatnonzero((uv[:, 0] > 0) & (uv[:, 0] < 447) & (uv[:, 1] > 0) & (uv[:, 1] < 335))
         oc += [i] * len(ok)
         op += ok.tolist()
@@ -37,14 +43,27 @@ def _truth_problem(seed: int = 0, n_points: int = 600, noise_px: float = 0.3, ou
         bad = rng.uniform(size=len(ouv)) < outliers
         ouv[bad] += rng.uniform(-30, 30, (bad.sum(), 2))
     truth = RigBAProblem(
-        obs_cam=np.array(oc), obs_point=np.array(op), obs_uv=ouv,
+        obs_cam=np.array(oc),
+        obs_point=np.array(op),
+        obs_uv=ouv,
         cam_phone=np.array([phones.index(c.phone) for c in cams]),
-        cam_from_rig_R=np.array([c.cam_from_rig.R for c in cams]), cam_from_rig_t=np.array([c.cam_from_rig.t for c in cams]),
-        rig_R=np.array([ref[p].cam_from_world.R for p in phones]), rig_t=np.array([ref[p].cam_from_world.t for p in phones]),
+        cam_from_rig_R=np.array([c.cam_from_rig.R for c in cams]),
+        cam_from_rig_t=np.array([c.cam_from_rig.t for c in cams]),
+        rig_R=np.array([ref[p].cam_from_world.R for p in phones]),
+        rig_t=np.array([ref[p].cam_from_world.t for p in phones]),
         intr=np.array([[c.cam.fx, c.cam.cx, c.cam.cy] for c in cams]),
-        prior=np.array([[c.cam.fx * (1 + rng.normal(0, 0.002)), c.cam.cx + rng.normal(0, 0.5), c.cam.cy + rng.normal(0, 0.5)]
-                        for c in cams]),
-        points=X, fixed_phone=phones.index("p2"),
+        prior=np.array(
+            [
+                [
+                    c.cam.fx * (1 + rng.normal(0, 0.002)),
+                    c.cam.cx + rng.normal(0, 0.5),
+                    c.cam.cy + rng.normal(0, 0.5),
+                ]
+                for c in cams
+            ]
+        ),
+        points=X,
+        fixed_phone=phones.index("p2"),
     )
     return truth, rng
 
@@ -59,7 +78,12 @@ def _perturbed(truth: RigBAProblem, rng) -> RigBAProblem:
     intr = truth.prior.copy()
     intr[:, 0] *= 1 + rng.normal(0, 0.005, len(intr))
     intr[:, 1:] += rng.normal(0, 3, (len(intr), 2))
-    X = truth.points + rng.normal(0, 0.01, truth.points.shape) * np.linalg.norm(truth.points, axis=1, keepdims=True) / 5
+    X = (
+        truth.points
+        + rng.normal(0, 0.01, truth.points.shape)
+        * np.linalg.norm(truth.points, axis=1, keepdims=True)
+        / 5
+    )
     return dataclasses.replace(truth, rig_R=R, rig_t=t, intr=intr, points=X)
 
 
@@ -86,7 +110,9 @@ def test_recovers_a_perturbed_rig():
     assert rot < 0.05 and centre < 1.0 and focal < 0.2 and pp < 2.0, (rot, centre, focal, pp)
     # the same minimum as when started at the truth: the errors left are the noise's
     ref = rig_bundle_adjust(truth, focal_sigma=0.01, principal_point_sigma_px=4.0)
-    assert np.allclose(res.intr, ref.intr, atol=1e-3) and np.allclose(res.rig_t, ref.rig_t, atol=1e-6)
+    assert np.allclose(res.intr, ref.intr, atol=1e-3) and np.allclose(
+        res.rig_t, ref.rig_t, atol=1e-6
+    )
 
 
 def test_soft_l1_resists_gross_outliers():
@@ -106,7 +132,9 @@ def test_tight_priors_hold_the_intrinsics():
 def test_fixed_cameras_only_triangulate():
     truth, rng = _truth_problem(seed=3, noise_px=0.0)
     start = dataclasses.replace(truth, points=truth.points * 1.01)
-    res = rig_bundle_adjust(start, refine_focal=False, refine_principal_point=False, refine_poses=False)
+    res = rig_bundle_adjust(
+        start, refine_focal=False, refine_principal_point=False, refine_poses=False
+    )
     assert np.array_equal(res.rig_R, truth.rig_R) and np.array_equal(res.intr, truth.intr)
     assert np.abs(res.points - truth.points).max() < 1e-6
     assert res.residuals_px.max() < 1e-6

@@ -22,9 +22,13 @@ def test_valid_examples(path):
     assert schema_errors(json.loads(path.read_text()), _schema_of(path)) == []
 
 
-@pytest.mark.parametrize("path", sorted((EXAMPLES / "invalid").glob("*.json")), ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "path", sorted((EXAMPLES / "invalid").glob("*.json")), ids=lambda p: p.name
+)
 def test_invalid_examples(path):
-    assert schema_errors(json.loads(path.read_text()), _schema_of(path)), f"{path.name} should be rejected"
+    assert schema_errors(json.loads(path.read_text()), _schema_of(path)), (
+        f"{path.name} should be rejected"
+    )
 
 
 def test_every_schema_has_examples_and_a_version():

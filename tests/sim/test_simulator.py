@@ -21,10 +21,15 @@ from rigdata.sim.textures import TextureKind, make_atlas
 
 def _calib(cap: Path):
     doc = read_json(cap / "truth/calibration.json")
-    return {v: (PinholeCamera.from_json(d["intrinsics"]), Pose.from_json(d["cam_from_world"])) for v, d in doc["views"].items()}
+    return {
+        v: (PinholeCamera.from_json(d["intrinsics"]), Pose.from_json(d["cam_from_world"]))
+        for v, d in doc["views"].items()
+    }
 
 
-@pytest.mark.parametrize("src,dst", [("p2_wide", "p0_wide"), ("p2_wide", "p2_tele"), ("p1_tele", "p3_wide")])
+@pytest.mark.parametrize(
+    "src,dst", [("p2_wide", "p0_wide"), ("p2_wide", "p2_tele"), ("p1_tele", "p3_wide")]
+)
 def test_truth_depth_reprojects_consistently(small_capture, src, dst):
     """Truth depth of one view, re-projected into another, agrees with that view's truth
     wherever the point is visible there, and never lies in front of what that view sees."""
@@ -47,7 +52,9 @@ def test_truth_depth_reprojects_consistently(small_capture, src, dst):
     # a point can be hidden (behind), never in front of the surface the other view sees,
     # except within a pixel of depth edges
     in_front = rel < -0.02
-    assert in_front.mean() < 0.02, f"{in_front.mean():.2%} of points lie in front of the visible surface"
+    assert in_front.mean() < 0.02, (
+        f"{in_front.mean():.2%} of points lie in front of the visible surface"
+    )
 
 
 def test_dual_pixel_sum_is_the_wide_image(tiny_capture):
@@ -70,7 +77,9 @@ def test_dual_pixel_sum_is_the_wide_image(tiny_capture):
         dpsum = (a + b) / optics["dp_full_scale"] / (o["dp_gain"] * o["exposure"])
         ok = lin > 0.05
         rel = np.abs(dpsum[ok] - lin[ok]) / lin[ok]
-        assert np.median(rel) < 0.03, f"{v['id']}: median |a+b - wide| / wide = {np.median(rel):.3f}"
+        assert np.median(rel) < 0.03, (
+            f"{v['id']}: median |a+b - wide| / wide = {np.median(rel):.3f}"
+        )
         assert np.corrcoef(dpsum[ok], lin[ok])[0, 1] > 0.98
         # the halves really differ (they are not two copies of one image)
         assert np.abs(a - b).mean() > 0
@@ -93,15 +102,24 @@ def test_dual_pixel_disparity_changes_sign_at_focus():
     shifts = {}
     for z in (0.4, 1.0, 6.0):
         w = z * 0.6
-        scene = Scene([quad([-w, -w, z], [2 * w, 0, 0], [0, 2 * w, 0], texel_m=w / 3, tile=0, name="plane")], atlas)
-        r = render_thin_lens(scene, cam, Pose.identity(), aperture, focus, 8, "y", np.random.default_rng(1))
+        scene = Scene(
+            [quad([-w, -w, z], [2 * w, 0, 0], [0, 2 * w, 0], texel_m=w / 3, tile=0, name="plane")],
+            atlas,
+        )
+        r = render_thin_lens(
+            scene, cam, Pose.identity(), aperture, focus, 8, "y", np.random.default_rng(1)
+        )
         shifts[z] = _dp_shift(r.a[..., 1], r.b[..., 1])
     # thin lens: the two half-aperture centroids are 8r/(3 pi) apart, r = aperture/2
     expect = {z: 600 * aperture * (8 / (3 * np.pi)) / 2 * (1 / z - 1 / focus) for z in shifts}
     assert abs(shifts[1.0]) < 0.1
     assert np.sign(shifts[0.4]) == -np.sign(shifts[6.0]) != 0
     for z in (0.4, 6.0):
-        assert abs(abs(shifts[z]) - abs(expect[z])) < 0.35 * abs(expect[z]), (z, shifts[z], expect[z])
+        assert abs(abs(shifts[z]) - abs(expect[z])) < 0.35 * abs(expect[z]), (
+            z,
+            shifts[z],
+            expect[z],
+        )
 
 
 @pytest.mark.parametrize("n", [2, 3, 4, 5, 8])
@@ -122,10 +140,15 @@ def test_defocused_full_image_is_centred_on_the_lens():
     cam = PinholeCamera(240, 240, 600.0, 600.0, 119.5, 119.5)
     z, focus, aperture = 0.4, 1.0, 0.006
     w = z * 0.6
-    scene = Scene([quad([-w, -w, z], [2 * w, 0, 0], [0, 2 * w, 0], texel_m=w / 3, tile=0, name="plane")], atlas)
+    scene = Scene(
+        [quad([-w, -w, z], [2 * w, 0, 0], [0, 2 * w, 0], texel_m=w / 3, tile=0, name="plane")],
+        atlas,
+    )
     pin, _ = render_pinhole(scene, cam, Pose.identity(), 8, np.random.default_rng(1))
     for n in (3, 4):
-        r = render_thin_lens(scene, cam, Pose.identity(), aperture, focus, n, "y", np.random.default_rng(1))
+        r = render_thin_lens(
+            scene, cam, Pose.identity(), aperture, focus, n, "y", np.random.default_rng(1)
+        )
         dx, dy = _centroid_shift(pin[..., 1], r.full[..., 1])
         assert abs(dx) < 0.05 and abs(dy) < 0.05, (n, dx, dy)
 
@@ -138,7 +161,9 @@ def _centroid_shift(ref: np.ndarray, img: np.ndarray) -> tuple[float, float]:
     a, b = a / a.mean(), b / b.mean()
     gy, gx = np.gradient(a)
     m = (slice(20, -20), slice(20, -20))
-    A = np.array([[np.sum(gx[m] ** 2), np.sum(gx[m] * gy[m])], [np.sum(gx[m] * gy[m]), np.sum(gy[m] ** 2)]])
+    A = np.array(
+        [[np.sum(gx[m] ** 2), np.sum(gx[m] * gy[m])], [np.sum(gx[m] * gy[m]), np.sum(gy[m] ** 2)]]
+    )
     d = np.linalg.solve(A, [np.sum(gx[m] * (a - b)[m]), np.sum(gy[m] * (a - b)[m])])
     return float(d[0]), float(d[1])
 
@@ -205,7 +230,10 @@ def test_simulate_cli(tmp_path):
 
     from rigdata.cli import main
 
-    r = CliRunner().invoke(main, ["-q", "simulate", str(tmp_path / "o"), "--count", "2", "--seed", "1", "--preset", "tiny"])
+    r = CliRunner().invoke(
+        main,
+        ["-q", "simulate", str(tmp_path / "o"), "--count", "2", "--seed", "1", "--preset", "tiny"],
+    )
     assert r.exit_code == 0, r.output
     dirs = sorted((tmp_path / "o").iterdir())
     assert [d.name for d in dirs] == ["sim-tiny-s1-0000", "sim-tiny-s1-0001"]

@@ -25,7 +25,13 @@ FAST = ROOT / "pipelines" / "fast.toml"
 def built(tmp_path_factory, small_capture):
     work = tmp_path_factory.mktemp("bgt") / "work"
     cfgs = config.build(FAST)
-    r = build_gt.run(cfgs, small_capture, work, calibration=small_capture / "truth/calibration.json", progress=False)
+    r = build_gt.run(
+        cfgs,
+        small_capture,
+        work,
+        calibration=small_capture / "truth/calibration.json",
+        progress=False,
+    )
     return small_capture, work, r
 
 
@@ -35,7 +41,7 @@ def test_outputs_and_records(built):
         rec = read_json(work / stage / "stage.json")
         assert schema_errors(rec, "stage-record") == []
         assert (work / stage / "preview.png").is_file()
-        for rel, digest in rec["outputs"].items():
+        for rel in rec["outputs"]:
             assert (work / rel).is_file(), rel
     man = read_json(cap / "capture.json")
     for v in man["views"]:
@@ -63,10 +69,18 @@ def test_rerun_skips_and_config_change_redoes_later_stages(built, tmp_path):
     calib = cap / "truth/calibration.json"
     r = build_gt.run(config.build(FAST), cap, work, calibration=calib, progress=False)
     assert r.sfm.reused and r.mvs.reused and r.confidence.reused
-    r = build_gt.run(config.build(FAST, ["mvs.num_planes=48"]), cap, work, calibration=calib, progress=False)
+    r = build_gt.run(
+        config.build(FAST, ["mvs.num_planes=48"]), cap, work, calibration=calib, progress=False
+    )
     assert r.sfm.reused and not r.mvs.reused and not r.confidence.reused
     assert read_json(work / "mvs/stage.json")["config"]["num_planes"] == 48
-    r = build_gt.run(config.build(FAST, ["mvs.num_planes=48", "confidence.sigma_px=2"]), cap, work, calibration=calib, progress=False)
+    r = build_gt.run(
+        config.build(FAST, ["mvs.num_planes=48", "confidence.sigma_px=2"]),
+        cap,
+        work,
+        calibration=calib,
+        progress=False,
+    )
     assert r.sfm.reused and r.mvs.reused and not r.confidence.reused
 
 
@@ -88,8 +102,20 @@ def test_wrong_image_size_is_a_clear_error(tiny_copy, tmp_path):
     p = tiny_copy / "images/p2_tele.png"
     img = read_png(p)
     write_png(p, np.ascontiguousarray(img[:-10]))
-    r = CliRunner().invoke(main, ["-q", "build-gt", str(tiny_copy), "-o", str(tmp_path / "w"),
-                                  "--calibration", str(tiny_copy / "truth/calibration.json"), "--pipeline", str(FAST)])
+    r = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "build-gt",
+            str(tiny_copy),
+            "-o",
+            str(tmp_path / "w"),
+            "--calibration",
+            str(tiny_copy / "truth/calibration.json"),
+            "--pipeline",
+            str(FAST),
+        ],
+    )
     assert r.exit_code == 2 and "p2_tele.png" in r.output and "160x110" in r.output
     assert not (tmp_path / "w/mvs").exists()
 
@@ -107,19 +133,26 @@ def test_bad_overrides_are_rejected():
 
 def test_exact_and_fast_filters_agree_on_a_small_sweep(tiny_capture):
     """The shipped fast filter against the exact reference, same inputs (few planes)."""
-    from rigdata.io.capture import load_capture
     from rigdata.io.calibration import load_calibration
+    from rigdata.io.capture import load_capture
 
     cap = load_capture(tiny_capture)
     calib = load_calibration(tiny_capture / "truth/calibration.json", cap)
     base = config.build(FAST, ["mvs.num_planes=32", "mvs.subplane=false"])["mvs"]
     cams = mvs.mvs_cameras(cap, calib, base)
-    gray = {v.id: mvs.prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)) for v in cap.views}
+    gray = {
+        v.id: mvs.prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height))
+        for v in cap.views
+    }
     srcs = [(gray[s], cams[s], calib[s][1]) for s in gray if s != "p2_wide"]
     idx = {}
     for f in ("fast", "exact"):
-        cfg = config.build(FAST, ["mvs.num_planes=32", "mvs.subplane=false", f"mvs.filter={f}"])["mvs"]
-        _, _, idx[f] = mvs.sweep_view(gray["p2_wide"], cams["p2_wide"], calib["p2_wide"][1], srcs, cfg)
+        cfg = config.build(FAST, ["mvs.num_planes=32", "mvs.subplane=false", f"mvs.filter={f}"])[
+            "mvs"
+        ]
+        _, _, idx[f] = mvs.sweep_view(
+            gray["p2_wide"], cams["p2_wide"], calib["p2_wide"][1], srcs, cfg
+        )
     assert np.mean(np.abs(idx["fast"] - idx["exact"]) <= 1) > 0.9
 
 
@@ -128,5 +161,11 @@ def test_pipeline_files_are_valid():
         cfgs = config.build(p)
         assert set(cfgs) >= {"sfm", "mvs", "confidence"}
     paper = config.build(ROOT / "pipelines/du2net.toml")["mvs"]
-    assert (paper.width, paper.height, paper.num_planes, paper.near_m, paper.far_m) == (1008, 756, 256, 0.2, 100.0)
+    assert (paper.width, paper.height, paper.num_planes, paper.near_m, paper.far_m) == (
+        1008,
+        756,
+        256,
+        0.2,
+        100.0,
+    )
     assert (paper.sigma_spatial, paper.sigma_range, paper.subplane) == (3.0, 12.5, False)

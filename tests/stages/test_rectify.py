@@ -27,7 +27,13 @@ FAST = ROOT / "pipelines" / "fast.toml"
 def rectified(tmp_path_factory, small_capture):
     work = tmp_path_factory.mktemp("rect") / "work"
     cfgs = config.build(FAST)
-    build_gt.run(cfgs, small_capture, work, calibration=small_capture / "truth/calibration.json", progress=False)
+    build_gt.run(
+        cfgs,
+        small_capture,
+        work,
+        calibration=small_capture / "truth/calibration.json",
+        progress=False,
+    )
     r = rectify.run(cfgs["rectify"], work)
     o = occlusion.run(cfgs["occlusion"], work)
     return small_capture, work, r, o
@@ -42,7 +48,9 @@ def test_outputs(rectified):
         assert read_png(rd / name).shape == (H, W, 3)
     for name in ("disp_left", "disp_right", "conf_left", "conf_right"):
         a = read_exr(rd / f"{name}.exr")
-        assert a.shape == (H, W) and a.dtype == np.float32 and np.all(np.isfinite(a)) and a.min() >= 0
+        assert (
+            a.shape == (H, W) and a.dtype == np.float32 and np.all(np.isfinite(a)) and a.min() >= 0
+        )
     for name in ("warp_left", "warp_right", "warp_right_dp"):
         assert read_exr(rd / f"{name}.exr").shape == (H, W, 2)
     for s in ("left", "right"):
@@ -96,9 +104,14 @@ def test_true_disparity_gives_precise_occlusion(rectified):
         s, o = doc[side], doc[other]
         xy = read_exr(WorkLayout(work).rectified(f"warp_{side}"))
         z, _ = resample_depth(read_exr(cap / f"truth/depth/{s['view']}.exr"), xy)
-        p, vis, _ = audit._truth_correspondence(xy, z, *truth[s["view"]], *truth[o["view"]],
-                                                read_exr(cap / f"truth/depth/{o['view']}.exr"),
-                                                np.asarray(o["rect_to_source_homography"]))
+        p, vis, _ = audit._truth_correspondence(
+            xy,
+            z,
+            *truth[s["view"]],
+            *truth[o["view"]],
+            read_exr(cap / f"truth/depth/{o['view']}.exr"),
+            np.asarray(o["rect_to_source_homography"]),
+        )
         x = np.arange(W)[None, :]
         d[side] = np.where(z > 0, (p[..., 0] - x) * (1 if side == "right" else -1), 0)
         t[side] = (p[..., 0] >= 0) & (p[..., 0] < W) & ~vis & (z > 0)

@@ -57,12 +57,24 @@ def test_sfm_rerun_is_skipped(sfm_capture):
 
 
 def test_calibration_path(tiny_capture, tmp_path):
-    r = CliRunner().invoke(main, ["-q", "sfm", str(tiny_capture), "-o", str(tmp_path / "w"),
-                                  "--calibration", str(tiny_capture / "truth/calibration.json")])
+    r = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "sfm",
+            str(tiny_capture),
+            "-o",
+            str(tmp_path / "w"),
+            "--calibration",
+            str(tiny_capture / "truth/calibration.json"),
+        ],
+    )
     assert r.exit_code == 0, r.output
     rep = audit.run(tmp_path / "w", tiny_capture / "truth")
     s = rep.sections["sfm"]["summary"]
-    assert s["max_rotation_deg"] < 1e-6 and s["max_centre_mm"] < 1e-6 and s["max_abs_focal_pct"] < 1e-9
+    assert (
+        s["max_rotation_deg"] < 1e-6 and s["max_centre_mm"] < 1e-6 and s["max_abs_focal_pct"] < 1e-9
+    )
     rec = read_json(tmp_path / "w/sfm/stage.json")
     assert rec["stats"]["source"] == "given calibration"
     import pycolmap
@@ -80,8 +92,18 @@ def test_bad_calibration_file_is_rejected(tiny_capture, tmp_path):
     partial = copy.deepcopy(doc)
     del partial["views"]["p3_wide"]
     (tmp_path / "partial.json").write_text(json.dumps(partial))
-    r = CliRunner().invoke(main, ["-q", "sfm", str(tiny_capture), "-o", str(tmp_path / "w"),
-                                  "--calibration", str(tmp_path / "partial.json")])
+    r = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "sfm",
+            str(tiny_capture),
+            "-o",
+            str(tmp_path / "w"),
+            "--calibration",
+            str(tmp_path / "partial.json"),
+        ],
+    )
     assert r.exit_code == 2 and "p3_wide" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "w/sfm").exists()
 
@@ -103,8 +125,14 @@ def test_shuffled_manifest_fails_naming_views(sfm_capture, tmp_path):
     shutil.copytree(cap, bad)
     m = json.loads((bad / "capture.json").read_text())
     ims = {v["id"]: v for v in m["views"]}
-    ims["p0_wide"]["image"], ims["p4_tele"]["image"] = ims["p4_tele"]["image"], ims["p0_wide"]["image"]
-    ims["p1_wide"]["image"], ims["p3_tele"]["image"] = ims["p3_tele"]["image"], ims["p1_wide"]["image"]
+    ims["p0_wide"]["image"], ims["p4_tele"]["image"] = (
+        ims["p4_tele"]["image"],
+        ims["p0_wide"]["image"],
+    )
+    ims["p1_wide"]["image"], ims["p3_tele"]["image"] = (
+        ims["p3_tele"]["image"],
+        ims["p1_wide"]["image"],
+    )
     (bad / "capture.json").write_text(json.dumps(m))
     with pytest.raises(StageError) as ei:
         sfm.run(sfm.SfmConfig(attempts=2), bad, tmp_path / "w")
@@ -115,7 +143,11 @@ def test_shuffled_manifest_fails_naming_views(sfm_capture, tmp_path):
     log_text = WorkLayout(tmp_path / "w").sfm_log.read_text()
     assert "attempt 1" in log_text and len(log_text.splitlines()) > 10  # COLMAP's own lines too
     summary = read_json(WorkLayout(tmp_path / "w").sfm_attempts)
-    assert summary["capture_id"] and len(summary["attempts"]) >= 1 and all("result" in a for a in summary["attempts"])
+    assert (
+        summary["capture_id"]
+        and len(summary["attempts"]) >= 1
+        and all("result" in a for a in summary["attempts"])
+    )
     assert str(WorkLayout(tmp_path / "w").sfm_log) in msg
 
 
@@ -128,8 +160,11 @@ def test_sfm_gives_up_within_its_time_budget(sfm_capture, tmp_path):
     with pytest.raises(StageError, match="max_seconds"):
         sfm.run(sfm.SfmConfig(max_seconds=1.0, attempts=8), cap, tmp_path / "w")
     assert time.perf_counter() - t0 < 60
-    assert "not started" in WorkLayout(tmp_path / "w").sfm_log.read_text() or \
-        "max_seconds" in json.dumps(read_json(WorkLayout(tmp_path / "w").sfm_attempts))
+    assert "not started" in WorkLayout(
+        tmp_path / "w"
+    ).sfm_log.read_text() or "max_seconds" in json.dumps(
+        read_json(WorkLayout(tmp_path / "w").sfm_attempts)
+    )
 
 
 def test_sfm_success_removes_stale_failure_evidence(sfm_capture, tmp_path):
@@ -153,14 +188,18 @@ def test_audit_reports_a_known_perturbation(tiny_capture):
     est = copy.deepcopy(truth)
     # rotate p3_tele by 0.5 deg about its own y axis, move p0_wide 3 mm along x, +1 % focal on p1_wide
     p = Pose.from_json(est["views"]["p3_tele"]["cam_from_world"])
-    est["views"]["p3_tele"]["cam_from_world"] = Pose(_rot([0, 1, 0], 0.5) @ p.R, _rot([0, 1, 0], 0.5) @ p.t).to_json()
+    est["views"]["p3_tele"]["cam_from_world"] = Pose(
+        _rot([0, 1, 0], 0.5) @ p.R, _rot([0, 1, 0], 0.5) @ p.t
+    ).to_json()
     p = Pose.from_json(est["views"]["p0_wide"]["cam_from_world"])
     c = p.center + p.R.T @ np.array([0.003, 0, 0])
     est["views"]["p0_wide"]["cam_from_world"] = Pose(p.R, -p.R @ c).to_json()
     est["views"]["p1_wide"]["intrinsics"]["params"][0] *= 1.01
     est["views"]["p1_wide"]["intrinsics"]["params"][1] *= 1.01
     # the estimate lives in another frame: apply one similarity-free rigid change to every view
-    G = Pose(_rot([0.3, 0.5, 0.8] / np.linalg.norm([0.3, 0.5, 0.8]), 20), np.array([1.0, -2.0, 0.5]))
+    G = Pose(
+        _rot([0.3, 0.5, 0.8] / np.linalg.norm([0.3, 0.5, 0.8]), 20), np.array([1.0, -2.0, 0.5])
+    )
     for v in est["views"].values():
         v["cam_from_world"] = (Pose.from_json(v["cam_from_world"]) @ G.inverse()).to_json()
     res = audit.sfm_errors(est, truth, "p2_wide")["views"]
@@ -172,7 +211,9 @@ def test_audit_reports_a_known_perturbation(tiny_capture):
 
 
 def test_audit_without_stages_fails(tmp_path, tiny_capture):
-    r = CliRunner().invoke(main, ["-q", "audit", str(tmp_path), "--truth", str(tiny_capture / "truth")])
+    r = CliRunner().invoke(
+        main, ["-q", "audit", str(tmp_path), "--truth", str(tiny_capture / "truth")]
+    )
     assert r.exit_code == 2 and "no finished stage" in r.output
 
 
@@ -182,7 +223,9 @@ def test_sfm_paper_targets(tmp_path, seed):
     cap = sim.run(tmp_path / "caps", count=1, seed=seed, preset="paper", progress=False)[0]
     res = sfm.run(sfm.SfmConfig(), cap, tmp_path / "work")
     s = audit.run(res.work, cap / "truth").sections["sfm"]["summary"]
-    assert s["max_rotation_deg"] <= 0.1 and s["max_centre_mm"] <= 2.0 and s["max_abs_focal_pct"] <= 0.5, s
+    assert (
+        s["max_rotation_deg"] <= 0.1 and s["max_centre_mm"] <= 2.0 and s["max_abs_focal_pct"] <= 0.5
+    ), s
 
 
 def test_a_view_mapping_missed_is_registered_through_the_rig(sfm_capture, tmp_path):
@@ -201,7 +244,10 @@ def test_a_view_mapping_missed_is_registered_through_the_rig(sfm_capture, tmp_pa
     iid = next(i for i in rec.reg_image_ids() if names[rec.image(i).name] == "p1_tele")
     rec.deregister_frame(rec.image(iid).frame_id)
     colmap.scale_to_metric(rec, cap, names)
-    assert colmap.register_through_rig(rec, cap, names, db) == ["p1_tele"] and rec.num_reg_images() == 10
+    assert (
+        colmap.register_through_rig(rec, cap, names, db) == ["p1_tele"]
+        and rec.num_reg_images() == 10
+    )
     colmap.refine_with_priors(rec, cap, cfg, names, True, passes=1, max_iterations=15)
     rec = colmap.retriangulate(rec, db, img, tmp_path, cfg, clog)
     colmap.refine_with_priors(rec, cap, cfg, names, True)
@@ -210,4 +256,6 @@ def test_a_view_mapping_missed_is_registered_through_the_rig(sfm_capture, tmp_pa
     # the tele's pose is its wide's through the prior cam_from_rig
     views = colmap.views_from_rec(rec, names)
     want = colmap.tele_from_wide(cap, cap.view("p1_tele")) @ views["p1_wide"][1]
-    assert np.allclose(views["p1_tele"][1].R, want.R, atol=1e-9) and np.allclose(views["p1_tele"][1].t, want.t, atol=1e-9)
+    assert np.allclose(views["p1_tele"][1].R, want.R, atol=1e-9) and np.allclose(
+        views["p1_tele"][1].t, want.t, atol=1e-9
+    )

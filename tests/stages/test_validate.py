@@ -36,7 +36,9 @@ def test_missing_file(tiny_copy):
 def test_missing_dual_pixel_half(tiny_copy):
     (tiny_copy / "dp/p1_wide_b.png").unlink()
     rep = validate.run(tiny_copy)
-    assert any("p1_wide_b.png" in p.path and "declared but missing" in p.message for p in rep.errors)
+    assert any(
+        "p1_wide_b.png" in p.path and "declared but missing" in p.message for p in rep.errors
+    )
 
 
 def test_corrupt_png(tiny_copy):

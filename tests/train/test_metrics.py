@@ -45,9 +45,11 @@ def test_affine_fit_minimises_the_c_squared_weighted_error_not_the_mae():
         pred = gt + rng.standard_t(1.5, n)  # heavy-tailed errors: the L2 fit chases outliers
         w = rng.uniform(0, 1, n)
         a, b = weighted_affine_fit(pred, gt, w)
-        sq = lambda p: float(np.sum(w**2 * (p - gt) ** 2))  # noqa: E731
+        sq = lambda p, w=w, gt=gt: float(np.sum(w**2 * (p - gt) ** 2))
         assert sq(a + b * pred) <= sq(pred) * (1 + 1e-12)
         for da, db in rng.normal(0, 0.1, (5, 2)):
             assert sq(a + b * pred) <= sq((a + da) + (b + db) * pred) * (1 + 1e-12)
-        worse_mae += weighted_metrics(a + b * pred, gt, w)["mae"] > weighted_metrics(pred, gt, w)["mae"]
+        worse_mae += (
+            weighted_metrics(a + b * pred, gt, w)["mae"] > weighted_metrics(pred, gt, w)["mae"]
+        )
     assert worse_mae > 0

@@ -18,14 +18,18 @@ def test_affine_fit_matches_lstsq_on_the_augmented_system():
     a, b = affine_fit(torch.tensor(x), torch.tensor(y), g)
     for i in range(2):
         # rows [1, d_i] -> y_i, plus sqrt(g) [1, 0] -> 0 and sqrt(g) [0, 1] -> sqrt(g)
-        A = np.concatenate([np.stack([np.ones(300), x[i]], 1), [[np.sqrt(g), 0]], [[0, np.sqrt(g)]]])
+        A = np.concatenate(
+            [np.stack([np.ones(300), x[i]], 1), [[np.sqrt(g), 0]], [[0, np.sqrt(g)]]]
+        )
         rhs = np.concatenate([y[i], [0, np.sqrt(g)]])
         ref = np.linalg.lstsq(A, rhs, rcond=None)[0]
         np.testing.assert_allclose([a[i].item(), b[i].item()], ref, rtol=1e-9)
 
 
 def test_affine_fit_is_differentiable_and_regularised():
-    x = torch.zeros(1, 10, dtype=torch.float64, requires_grad=True)  # no information: stays near (0, 1)
+    x = torch.zeros(
+        1, 10, dtype=torch.float64, requires_grad=True
+    )  # no information: stays near (0, 1)
     y = torch.zeros(1, 10, dtype=torch.float64)
     a, b = affine_fit(x, y, 0.1)
     assert abs(a.item()) < 1e-9 and abs(b.item() - 1) < 1e-9
@@ -39,7 +43,9 @@ def _vol(B=1, D=17, H=6, W=7, seed=0):
 
 
 def _grid(B, H, W, dx=0.0, dy=0.0):
-    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    ys, xs = torch.meshgrid(
+        torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij"
+    )
     return torch.stack([xs + dx, ys + dy], -1).expand(B, H, W, 2)
 
 
@@ -54,7 +60,9 @@ def test_dp_volume_warp_identity_and_shift():
     torch.testing.assert_close(sh[..., :5], vol[..., 2:], rtol=1e-12, atol=1e-12)
     assert torch.all(sh[..., 5:] == 0)
     # the affine moves it along disparity: alpha = 1 DC px with beta = 1 is 2 hypotheses (0.5 apart)
-    al = warp_dp_volume(vol, _grid(1, 6, 7), dp_values, torch.ones(1, dtype=torch.float64), b1, dp_values)
+    al = warp_dp_volume(
+        vol, _grid(1, 6, 7), dp_values, torch.ones(1, dtype=torch.float64), b1, dp_values
+    )
     torch.testing.assert_close(al[:, 2:], vol[:, :-2], rtol=1e-12, atol=1e-12)
     assert torch.all(al[:, :2] == 0)
 
@@ -89,7 +97,14 @@ def test_variants_shapes_and_gradients(variant):
     if variant != "dc-only":
         assert any(n.startswith("dp_cost") for n in grads)  # and the fused volume
     with pytest.raises(ValueError):
-        m({"left": torch.rand(1, 3, 30, 48), "right": torch.rand(1, 3, 30, 48), "dp": dp, "w_r": w_r})
+        m(
+            {
+                "left": torch.rand(1, 3, 30, 48),
+                "right": torch.rand(1, 3, 30, 48),
+                "dp": dp,
+                "w_r": w_r,
+            }
+        )
     # the model takes what it declares, and says what is missing
     assert m.inputs[:2] == ("left", "right") and (("dp" in m.inputs) == (variant != "dc-only"))
     if variant != "dc-only":
