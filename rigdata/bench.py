@@ -50,13 +50,13 @@ def bench_mvs(
     from rigdata import config
     from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral
     from rigdata.geometry.planesweep import inverse_depth_planes, plane_homography
+    from rigdata.geometry.sad import accumulate_sad, mean_cost
     from rigdata.io.calibration import load_calibration
     from rigdata.io.capture import load_capture
     from rigdata.io.images import read_png
     from rigdata.sim import simulate as sim
     from rigdata.stages import build_gt as bgt
     from rigdata.stages import mvs
-    from rigdata.stages.mvs import _accumulate, _finish
 
     tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-"))
     if capture is None:
@@ -101,8 +101,8 @@ def bench_mvs(
             w = cv2.warpPerspective(
                 img, Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0
             )
-            _accumulate(ref, w, acc, cnt)
-        _finish(
+            accumulate_sad(ref, w, acc, cnt)
+        mean_cost(
             acc,
             cnt,
             np.float32(cfg.invalid_cost),

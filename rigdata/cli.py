@@ -10,7 +10,7 @@ import click
 
 from rigdata import __version__
 from rigdata.errors import RigdataError
-from rigdata.io.layout import WorkLayout
+from rigdata.io.layout import ShardsLayout, WorkLayout
 
 log = logging.getLogger("rigdata")
 
@@ -74,6 +74,9 @@ def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     logging.basicConfig(
         level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
     )
+    logging.getLogger().setLevel(
+        level
+    )  # also when a handler was installed before (an embedding program)
     for noisy in ("distributed", "dask", "tornado", "bokeh"):  # Dask's chatter only with -vv
         logging.getLogger(noisy).setLevel(logging.DEBUG if verbose >= 2 else logging.ERROR)
     ctx.obj = {"debug": debug, "progress": not quiet and sys.stderr.isatty()}
@@ -391,7 +394,7 @@ def verify(obj, shards: Path) -> None:
         sys.exit(2)
     from rigdata.io.jsonio import read_json
 
-    idx = read_json(shards / "index.json")
+    idx = read_json(ShardsLayout(shards).index)
     click.echo(
         f"verify: ok, {len(idx['shards'])} shards, {idx['samples']} samples, all checksums match"
     )

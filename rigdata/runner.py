@@ -29,6 +29,7 @@ from pathlib import Path
 
 from rigdata.errors import InputError, RigdataError
 from rigdata.io.atomic import claim_output_dir, clean_tree, describe_os_error
+from rigdata.io.capture import MANIFEST
 from rigdata.io.layout import RunLayout
 
 __all__ = ["CaptureOutcome", "RunResult", "find_captures", "process_capture", "run", "RunLock"]
@@ -106,14 +107,14 @@ def find_captures(paths: list[str | Path]) -> list[Path]:
     """Capture directories among ``paths``: each is one (has capture.json) or holds them."""
     out: list[Path] = []
     for p in map(Path, paths):
-        if (p / "capture.json").is_file():
+        if (p / MANIFEST).is_file():
             out.append(p)
         elif p.is_dir():
             # a killed `rigdata simulate` leaves .rigdata-tmp-<capture>-<pid>: never a capture
             subs = sorted(
                 d
                 for d in p.iterdir()
-                if (d / "capture.json").is_file() and not d.name.startswith(".rigdata-")
+                if (d / MANIFEST).is_file() and not d.name.startswith(".rigdata-")
             )
             if not subs:
                 raise InputError(

@@ -13,14 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rigdata import runner
+from rigdata import config, runner
 from rigdata.errors import InputError
 from rigdata.io import shards as shards_io
 from rigdata.io.images import read_exr, read_png
 from rigdata.io.jsonio import read_json, schema_errors
-from rigdata.io.layout import WorkLayout
+from rigdata.io.layout import ShardsLayout, WorkLayout
 from rigdata.sim import simulate as sim
-from rigdata.stages import pack
+from rigdata.stages import occlusion, pack
 from tests.pipelines import TINY_CALIBRATED
 
 PIPE = TINY_CALIBRATED.format(test_fraction=0.4)
@@ -260,3 +260,41 @@ def test_split_is_deterministic_by_hash():
     frac = s1.count("test") / len(ids)
     assert 0.22 < frac < 0.28
     assert pack.sample_key("a.b.c") == "a_b_c"
+
+
+def test_index_pipeline_is_a_pipeline_file_that_reproduces_the_build(reference, captures, tmp_path):
+    import tomllib
+
+    from rigdata.stages.common import config_dict
+
+    shards = reference.out / "shards"
+    index = read_json(shards / "index.json")
+    toml_text = ShardsLayout(shards).pipeline.read_text()
+    doc = tomllib.loads(toml_text)
+    assert schema_errors(doc, "pipeline") == []
+    assert {k: v for k, v in doc.items() if k != "pipeline"} == index["pipeline"]
+    # the pipeline file gives the very configuration the captures were built with
+    (tmp_path / "p.toml").write_text(toml_text)
+    rebuilt = config.build(tmp_path / "p.toml")
+    used = config.build(captures / "pipe.toml")
+    assert {s: config_dict(c) for s, c in rebuilt.items()} == {
+        s: config_dict(c) for s, c in used.items()
+    }
+    assert set(index["pipeline"]) == {"sfm", "mvs", "confidence", "rectify", "occlusion", "pack"}
+    # verify notices a pipeline.toml that no longer says what the index says
+    copy = tmp_path / "shards"
+    shutil.copytree(shards, copy)
+    ShardsLayout(copy).pipeline.write_text(toml_text.replace("delta_px = 1.0", "delta_px = 3.0"))
+    assert any("pipeline" in p for p in pack.verify(copy, progress=False))
+
+
+def test_pack_refuses_work_folders_built_with_different_settings(reference, tmp_path):
+    works = sorted(p for p in (reference.out / "work").iterdir() if p.is_dir())
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(works[0], a)
+    shutil.copytree(works[1], b)
+    occlusion.run(occlusion.OcclusionConfig(delta_px=2.0), b)  # b's occlusion/ with another Delta
+    with pytest.raises(InputError, match=r"occlusion\.delta_px") as ei:
+        pack.run(pack.PackConfig(), [a, b], tmp_path / "s", progress=False)
+    assert str(a) in str(ei.value) and str(b) in str(ei.value)
+    assert not (tmp_path / "s").exists()  # refused before anything was written

@@ -27,7 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["WorkLayout", "TruthLayout", "RunLayout", "STAGES", "RECTIFIED_FILES"]
+__all__ = ["WorkLayout", "TruthLayout", "RunLayout", "ShardsLayout", "STAGES", "RECTIFIED_FILES"]
 
 #: the stages that write a folder of a work folder, in pipeline order
 STAGES: tuple[str, ...] = ("sfm", "mvs", "confidence", "rectify", "occlusion")
@@ -220,3 +220,26 @@ class RunLayout:
     @property
     def lock(self) -> Path:
         return self.root / ".lock"
+
+
+@dataclass(frozen=True)
+class ShardsLayout:
+    """The paths of a shard folder (``rigdata pack -o SHARDS``)."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def index(self) -> Path:
+        """``SHARDS/index.json`` (schema ``shard-index``), written last."""
+        return self.root / "index.json"
+
+    @property
+    def pipeline(self) -> Path:
+        """``SHARDS/pipeline.toml``: the index's pipeline block as a pipeline file."""
+        return self.root / "pipeline.toml"
+
+    def shard(self, name: str) -> Path:
+        return self.root / name

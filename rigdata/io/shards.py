@@ -18,7 +18,7 @@ import numpy as np
 from rigdata.errors import InputError
 from rigdata.io.files import sha256_file
 from rigdata.io.jsonio import read_json, schema_errors
-from rigdata.io.layout import WorkLayout
+from rigdata.io.layout import ShardsLayout, WorkLayout
 
 __all__ = [
     "load_index",
@@ -76,7 +76,7 @@ def member_problems(where: str, key: str, names: list[str]) -> list[str]:
 
 
 def load_index(shards_dir: str | Path) -> dict:
-    p = Path(shards_dir) / "index.json"
+    p = ShardsLayout(shards_dir).index
     if not p.is_file():
         raise InputError("no shard index (run `rigdata pack`, or packing did not finish)", p)
     doc = read_json(p)
@@ -154,7 +154,7 @@ def webdataset(
         check_shards(shards_dir, split)
     urls = [str(p) for p in shard_paths(shards_dir, split)]
     if not urls:
-        raise InputError(f"no {split} shards", Path(shards_dir) / "index.json")
+        raise InputError(f"no {split} shards", ShardsLayout(shards_dir).index)
     ds = wds.WebDataset(urls, shardshuffle=False, empty_check=False, **kw)
     if shuffle:
         ds = ds.shuffle(shuffle)

@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from rigdata.errors import InputError
 from rigdata.io.atomic import clean_leftovers, replace_dir, tmp_path
+from rigdata.io.capture import MANIFEST
 from rigdata.io.images import write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import TruthLayout
@@ -287,7 +288,7 @@ def simulate_capture(
             ),
         },
     }
-    write_json(tmp / "capture.json", manifest)
+    write_json(tmp / MANIFEST, manifest)
     write_json(truth.calibration, truth_calibration(rig, capture_id))
     write_json(truth.optics, optics)
     write_json(
@@ -316,7 +317,7 @@ def simulate_capture(
 def _is_simulated(path: Path, capture_id: str) -> bool:
     """True when ``path`` is a capture this simulator wrote (its manifest and truth say so)."""
     try:
-        doc = json.loads((path / "capture.json").read_text())
+        doc = json.loads((path / MANIFEST).read_text())
         truth = json.loads(TruthLayout.of_capture(path).calibration.read_text())
     except (OSError, ValueError):
         return False

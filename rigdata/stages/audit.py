@@ -19,6 +19,7 @@ import numpy as np
 
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera, Pose, rotation_angle_deg
+from rigdata.io.capture import MANIFEST
 from rigdata.io.jsonio import read_json, write_json
 from rigdata.io.layout import STAGES, TruthLayout, WorkLayout
 
@@ -99,7 +100,7 @@ def run(work: str | Path, truth_dir: str | Path) -> AuditReport:
             "no truth calibration here (is this a simulated capture's truth/ folder?)", tcal
         )
     truth = read_json(tcal)
-    man_path = truth_dir.parent / "capture.json"
+    man_path = truth_dir.parent / MANIFEST
     manifest = read_json(man_path) if man_path.is_file() else None
     rep = AuditReport(work)
     done = [s for s in STAGES if lay.record(s).is_file()]

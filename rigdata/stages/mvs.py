@@ -30,7 +30,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from numba import njit, prange
 from tqdm import tqdm
 
 from rigdata.config import check_range, config_error
@@ -38,6 +37,7 @@ from rigdata.errors import InputError, StageError
 from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral, update_argmin
 from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.geometry.planesweep import index_to_depth, inverse_depth_planes, plane_homography
+from rigdata.geometry.sad import accumulate_sad, mean_cost
 from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import read_png, write_exr, write_png
@@ -122,34 +122,6 @@ class MvsResult:
     reused: bool = False
 
 
-@njit(parallel=True, cache=True)
-def _accumulate(ref, warped, acc, cnt):
-    """acc += |ref - warped|, cnt += 1 where warped > 0 (0 = outside the source view)."""
-    H, W = ref.shape
-    for i in prange(H):
-        for j in range(W):
-            w = warped[i, j]
-            if w > 0:
-                r = ref[i, j]
-                acc[i, j] += r - w if r > w else w - r
-                cnt[i, j] += 1
-
-
-@njit(parallel=True, cache=True)
-def _finish(acc, cnt, invalid, out, seen, min_views):
-    H, W = acc.shape
-    for i in prange(H):
-        for j in range(W):
-            c = cnt[i, j]
-            if c >= min_views:
-                out[i, j] = acc[i, j] / c
-                seen[i, j] = True
-            else:
-                out[i, j] = invalid
-            acc[i, j] = 0
-            cnt[i, j] = 0
-
-
 def prepare_gray(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """RGB image -> resized grayscale uint8 in 1..255 (0 is kept for 'outside'), median 128."""
     if rgb.dtype == np.uint16:
@@ -226,8 +198,8 @@ def sweep_view(
                 borderMode=cv2.BORDER_CONSTANT,
                 borderValue=0,
             )
-            _accumulate(ref, warped, acc, cnt)
-        _finish(
+            accumulate_sad(ref, warped, acc, cnt)
+        mean_cost(
             acc, cnt, np.float32(cfg.invalid_cost), cost, seen, max(1, min(cfg.min_views, len(rel)))
         )
         if cfg.filter == CostFilter.FAST:

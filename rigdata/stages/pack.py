@@ -47,7 +47,7 @@ from rigdata.io.atomic import claim_output_dir, clean_leftovers, replace_dir, tm
 from rigdata.io.files import sha256_file
 from rigdata.io.images import read_exr
 from rigdata.io.jsonio import read_json, schema_errors, write_json
-from rigdata.io.layout import STAGES, WorkLayout
+from rigdata.io.layout import STAGES, ShardsLayout, WorkLayout
 from rigdata.io.shards import FEATURES, NPY_MEMBERS, PNG_MEMBERS, member_problems
 from rigdata.stages.common import ALGORITHMS, config_dict
 
@@ -65,9 +65,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 MTIME = 1577836800  # 2020-01-01T00:00:00Z, fixed for reproducible tars
-PIPELINE_NAME = (
-    "pipeline.toml"  # SHARDS/pipeline.toml: the index's pipeline block as a pipeline file
-)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -390,7 +387,7 @@ def run(
             Path(works[0]),
         )
     digest = _digest(config, ok)
-    idx_path = out / "index.json"
+    idx_path = ShardsLayout(out).index
     if not force and idx_path.is_file():
         try:
             old = read_json(idx_path)
@@ -448,8 +445,8 @@ def run(
         errs = schema_errors(index, "shard-index")
         if errs:  # pragma: no cover - a bug, not bad input
             raise RuntimeError(f"index does not match its schema: {errs[:3]}")
-        (tmp / PIPELINE_NAME).write_text(pipeline_toml(pipeline))
-        write_json(tmp / "index.json", index)
+        (tmp / ShardsLayout(out).pipeline.name).write_text(pipeline_toml(pipeline))
+        write_json(tmp / ShardsLayout(out).index.name, index)
         replace_dir(tmp, out)  # out was claimed above: empty, missing or rigdata's shards
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -465,7 +462,7 @@ def run(
     )
     return PackResult(
         out,
-        out / "index.json",
+        ShardsLayout(out).index,
         [out / s["name"] for s in shards],
         len(keys),
         total,
@@ -480,7 +477,7 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
     import cv2
 
     d = Path(shards_dir)
-    idx_path = d / "index.json"
+    idx_path = ShardsLayout(d).index
     if not idx_path.is_file():
         return [f"{idx_path}: no index (not a rigdata shard folder, or packing did not finish)"]
     try:
@@ -496,6 +493,17 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
     indexed = {s["name"] for s in index["shards"]}
     for stray in sorted(p.name for p in d.glob("*.tar") if p.name not in indexed):
         problems.append(f"{d / stray}: a shard that index.json does not list")
+    toml_path = ShardsLayout(d).pipeline
+    if toml_path.is_file():  # a shard folder from before pipeline.toml existed has none
+        import tomllib
+
+        try:
+            doc = tomllib.loads(toml_path.read_text())
+            doc.pop("pipeline", None)
+            if doc != index["pipeline"]:
+                problems.append(f"{toml_path}: differs from index.json's pipeline block")
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError) as e:
+            problems.append(f"{toml_path}: unreadable ({e})")
     in_both = sorted(set(index["split"]["train"]) & set(index["split"]["test"]))
     if in_both:
         problems.append(

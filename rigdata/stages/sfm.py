@@ -61,9 +61,8 @@ class FinalAdjustment(StrEnum):
     """The bundle adjustment after mapping."""
 
     PRIORS = "priors"  # rigdata's rig adjustment with Gaussian priors on the intrinsics
-    COLMAP = (
-        "colmap"  # pycolmap's: per view, intrinsics free, no prior term; scaled by the rig prior
-    )
+    # pycolmap's: per view, intrinsics free, no prior term; scaled by the rig prior
+    COLMAP = "colmap"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -80,17 +79,15 @@ class SfmConfig:
     # is below this: small images need it for enough features; at 1344x1008 it took 20 of 57 s of
     # SfM (4x the pixels) for twice the tracks but no better poses (0 = always upsample)
     sift_upsample_below_px: int = 1024
-    use_rig: bool = (
-        True  # impose each phone's prior wide<->tele cam_from_rig in the final adjustment
-    )
+    # impose each phone's prior wide<->tele cam_from_rig in the final adjustment
+    use_rig: bool = True
     refine_focal_length: bool = True
     refine_principal_point: bool = True
     min_registered: int = 0  # views that must be registered; 0 = all of them
     max_mean_reproj_error: float = 1.0  # px
     max_image_reproj_error: float = 2.0  # px, per view
-    min_image_observations: int = (
-        40  # a view whose pose is its own (a wide, or any view without a rig prior)
-    )
+    # a view whose pose is its own (a wide, or any view without a rig prior)
+    min_image_observations: int = 40
     # a view posed through the rig (a tele, with the prior cam_from_rig imposed): its pose follows
     # from its phone's wide, its own observations only refine its intrinsics against their priors
     min_rig_view_observations: int = 10
@@ -101,12 +98,10 @@ class SfmConfig:
     max_principal_point_deviation_deg: float = 0.75
     max_rig_extent_m: float = 5.0  # camera centres farther apart than this = degenerate
     max_median_point_depth_m: float = 1000.0  # sparse points farther than this = degenerate
-    min_baseline_m: float = (
-        0.005  # every camera centre closer than this to every other = degenerate
-    )
-    attempts: int = (
-        4  # mapping attempts (other seeds and initial pairs) when a solution fails a check
-    )
+    # every camera centre closer than this to every other = degenerate
+    min_baseline_m: float = 0.005
+    # mapping attempts (other seeds and initial pairs) when a solution fails a check
+    attempts: int = 4
     max_attempt_seconds: float = 60.0  # one mapping attempt that runs longer is abandoned
     max_seconds: float = 110.0  # the whole solve (features, matching, every attempt); then it fails
     init_min_tri_angle: float = 4.0  # deg; COLMAP's 16 is too strict for a 10-30 cm rig
@@ -136,9 +131,8 @@ class SfmConfig:
     prior_principal_point_sigma_px: float = 4.0
     # soft-L1 scale of the reprojection residuals (px); 1.0 left 2-3 mm centre errors on seeds 3, 4
     loss_scale_px: float = 0.3
-    filter_max_reproj_error_px: float = (
-        2.0  # after the adjustment, points reprojecting worse are dropped
-    )
+    # after the adjustment, points reprojecting worse are dropped
+    filter_max_reproj_error_px: float = 2.0
     ba_max_iterations: int = 50
     # the prior adjustment stops when an iteration lowers the cost by less than this (relative):
     # 1e-9 took 60-110 iterations a pass on paper captures for changes far below the audit's precision

@@ -131,8 +131,9 @@ def stream(
     n = split_size(shards_dir, split)
     if n == 0:
         from rigdata.errors import InputError
+        from rigdata.io.layout import ShardsLayout
 
-        raise InputError(f"no {split} samples", Path(shards_dir) / "index.json")
+        raise InputError(f"no {split} samples", ShardsLayout(shards_dir).index)
     epoch, skip = divmod(consumed, n)
     while True:
         yield from loader(shards_dir, split, batch_size, workers, seed, epoch, shuffle, skip)

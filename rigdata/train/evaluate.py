@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from rigdata.errors import InputError
+from rigdata.io.layout import ShardsLayout
 from rigdata.train.data import loader
 from rigdata.train.metrics import THRESHOLDS, weighted_affine_fit, weighted_metrics
 from rigdata.train.model import Du2Net
@@ -104,7 +105,7 @@ def run(
     model.load_state_dict(ck["model"])
     per, keys = evaluate_model(model, shards, split, prediction_dir, progress)
     if not keys:
-        raise InputError(f"no {split} samples to evaluate", Path(shards) / "index.json")
+        raise InputError(f"no {split} samples to evaluate", ShardsLayout(shards).index)
     res = {
         "checkpoint": str(checkpoint),
         "variant": ck["variant"],

@@ -52,3 +52,27 @@ def test_streaming_argmin_matches_numpy():
     cols = np.arange(50)
     assert np.allclose(state["prev"][inner], vol[idx[inner] - 1, cols[inner]])
     assert np.allclose(state["next"][inner], vol[idx[inner] + 1, cols[inner]])
+
+
+def test_grid_error_bound_is_tight_enough_to_catch_wrong_sigmas():
+    """The grid's RMS error against the exact filter (same sigmas) is bounded at 0.3 cost units
+    (a tenth of the input noise): tight enough that a grid built with sigma_s = 1 instead of 3,
+    or sigma_r = 50 instead of 12.5, is outside it. Guide: steps of 35 grey levels, which
+    sigma_r = 12.5 keeps apart and sigma_r = 50 does not."""
+    rng = np.random.default_rng(0)
+    h, w = 90, 120
+    g = np.full((h, w), 60.0, np.float32)
+    g[:, w // 3 :] = 95.0
+    g[:, 2 * w // 3 :] = 130.0
+    g[h // 2 :, :] += 40
+    g += rng.normal(0, 2, (h, w)).astype(np.float32)
+    cost = (0.3 * g + rng.normal(0, 3, g.shape)).astype(np.float32)
+    exact = exact_joint_bilateral(cost, g, 3.0, 12.5)
+
+    def rms(a):
+        return float(np.sqrt(np.mean((a - exact) ** 2)))
+
+    bound = 0.3
+    assert rms(BilateralGrid(g, 3.0, 12.5).filter(cost)) < bound  # measured 0.125
+    assert rms(BilateralGrid(g, 1.0, 12.5).filter(cost)) > bound  # measured 0.72
+    assert rms(BilateralGrid(g, 3.0, 50.0).filter(cost)) > bound  # measured 1.40

@@ -1,0 +1,71 @@
+"""The command line's conventions: log levels, per-benchmark help, one name per stage."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+from click.testing import CliRunner
+
+from rigdata.cli import main
+
+
+@pytest.fixture
+def root_level():
+    root = logging.getLogger()
+    before = root.level
+    yield root
+    root.setLevel(before)
+
+
+@pytest.mark.parametrize(
+    ("flags", "level"), [([], logging.INFO), (["-v"], logging.DEBUG), (["-q"], logging.WARNING)]
+)
+def test_verbosity_flags_set_the_log_level(flags, level, tiny_capture, root_level):
+    r = CliRunner().invoke(main, [*flags, "validate", str(tiny_capture)])
+    assert r.exit_code == 0, r.output
+    assert root_level.level == level
+
+
+@pytest.mark.parametrize(
+    ("sub", "option"),
+    [
+        ("mvs", "--planes"),
+        ("sfm", "--pipeline"),
+        ("pack", "--copies"),
+        ("train", "--steps"),
+        ("run", "--workers"),
+    ],
+)
+def test_each_benchmark_lists_its_own_options(sub, option):
+    r = CliRunner().invoke(main, ["bench", sub, "--help"])
+    assert r.exit_code == 0, r.output
+    assert option in r.output and f"bench {sub}" in r.output
+
+
+def test_the_occlusion_stage_answers_to_its_name_and_to_its_alias(tmp_path):
+    helps = CliRunner().invoke(main, ["--help"]).output
+    assert "occlusion " in helps and "occlusion-mask" in helps
+    outs = [
+        CliRunner().invoke(main, [name, str(tmp_path)]) for name in ("occlusion", "occlusion-mask")
+    ]
+    assert all(o.exit_code == 2 for o in outs)
+    assert outs[0].output == outs[1].output and "rigdata rectify" in outs[0].output
+
+
+def test_run_takes_the_pipeline_as_an_option(tiny_capture, tmp_path):
+    r = CliRunner().invoke(main, ["run", "--help"])
+    assert "--pipeline" in r.output
+    # a missing pipeline file is named, as with every other command
+    r = CliRunner().invoke(
+        main,
+        [
+            "run",
+            "--pipeline",
+            str(tmp_path / "nope.toml"),
+            str(tiny_capture),
+            "-o",
+            str(tmp_path / "o"),
+        ],
+    )
+    assert r.exit_code == 2 and "nope.toml" in r.output
