@@ -1,4 +1,6 @@
-"""Benchmarks: ``python -m rigdata.bench mvs|run|pack`` (or ``rigdata bench ...``).
+"""Benchmarks: ``python -m rigdata.bench mvs|sfm|gt|run|pack|train`` (or ``rigdata bench ...``).
+
+``gt`` is in :mod:`rigdata.bench_gt`.
 
 ``run`` measures the scaling of ``rigdata run`` (workers 2 vs 1); ``pack`` the
 packing throughput. See their docstrings.
@@ -539,6 +541,37 @@ def main(argv: list[str] | None = None) -> int:
             )
         res = bench_sfm(caps, pipeline, tuple(overrides), echo=lambda m: click.echo(m, err=True))
         click.echo(json.dumps(res))
+
+    from rigdata import bench_gt as bgt_mod
+
+    @cli.command("gt")
+    @bgt_mod.main_options
+    def gt_cmd(out, seeds, preset, pipeline, calibration, workers, textures, overrides):
+        """Ground-truth quality on simulated captures: coverage, disparity errors, occlusion
+        precision/recall, sparsification, time per stage; per capture and the mean (last line JSON).
+        See rigdata/bench_gt.py for the figures' definitions."""
+        try:
+            seed_list = tuple(int(x) for x in seeds.split(",") if x.strip())
+        except ValueError:
+            raise click.BadParameter(
+                f"not a comma-separated list of integers: {seeds!r}", param_hint="--seeds"
+            ) from None
+        kinds = ("noise", "natural") if textures == "both" else (textures,)
+        results = [
+            bgt_mod.bench_gt(
+                out,
+                seed_list,
+                preset,
+                pipeline,
+                calibration,
+                workers,
+                kind,
+                tuple(overrides),
+                echo=lambda m: click.echo(m, err=True),
+            )
+            for kind in kinds
+        ]
+        click.echo(json.dumps(results[0] if len(results) == 1 else {"runs": results}))
 
     @cli.command("train")
     @click.option(

@@ -165,6 +165,7 @@ def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict
         )
         rows[v] = {
             "coverage": float(m.mean()),
+            "coverage_of_truth": float(m.sum() / max(1, (t > 0).sum())),
             "within_plane": float(np.mean(inv_err[m] <= spacing)) if m.any() else 0.0,
             "absrel": float(np.mean(rel[m])) if m.any() else float("nan"),
             "absrel_all": float(np.nanmean(rel)),
@@ -172,7 +173,14 @@ def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict
             "absrel_other_half": rest,
             "informativeness_ratio": top / rest if rest else float("nan"),
         }
-    keys = ["coverage", "within_plane", "absrel", "absrel_all", "informativeness_ratio"]
+    keys = [
+        "coverage",
+        "coverage_of_truth",
+        "within_plane",
+        "absrel",
+        "absrel_all",
+        "informativeness_ratio",
+    ]
     summary = {k: float(np.nanmean([r[k] for r in rows.values()])) for k in keys}
     return {"plane_spacing_inv_m": spacing, "views": rows, "summary": summary}
 
@@ -312,6 +320,35 @@ def _weighted(err: np.ndarray, w: np.ndarray) -> dict:
     }
 
 
+SPARSIFICATION_LEVELS = (0.99, 0.98, 0.95)
+
+
+def sparsification(
+    err: np.ndarray,
+    conf: np.ndarray,
+    n_truth: int,
+    tol_px: float = 1.0,
+    levels: tuple[float, ...] = SPARSIFICATION_LEVELS,
+) -> dict[str, float]:
+    """How much usable ground truth there is at a given trust: for each level ``a``, the
+    largest coverage (fraction of the ``n_truth`` pixels with truth) whose most confident
+    pixels are at least ``a`` within ``tol_px``. ``err`` (N,) and ``conf`` (N,) are the pixels
+    with a disparity (conf > 0); the order is by confidence, most confident first (ties by
+    position). 0 when even the most confident pixel is wrong."""
+    out = {}
+    keep = conf > 0
+    err, conf = err[keep], conf[keep]
+    order = np.argsort(-conf, kind="stable")
+    good = np.cumsum(np.abs(err[order]) <= tol_px)
+    frac = good / np.arange(1, len(order) + 1)
+    for a in levels:
+        ok = np.flatnonzero(frac >= a)
+        out[f"coverage_at_{round(100 * a)}"] = (
+            float((ok[-1] + 1) / n_truth) if len(ok) and n_truth else 0.0
+        )
+    return out
+
+
 def rectified_errors(work: Path, truth_dir: Path) -> dict:
     """The rectified pair, its disparity, dual-pixel alignment and occlusion against truth.
 
@@ -378,6 +415,9 @@ def rectified_errors(work: Path, truth_dir: Path) -> dict:
         row |= {
             "conf_weighted": _weighted(disp - d_true, np.where(known, conf, 0)),
             "confident": _weighted(disp - d_true, (known & (conf >= 0.5)).astype(np.float64)),
+            # coverage: of the pixels with truth, those with a disparity at C >= 0.5
+            "coverage": float((known & (conf >= 0.5)).sum() / max(1, valid.sum())),
+            "sparsification": sparsification((disp - d_true)[known], conf[known], int(valid.sum())),
         }
         out["views"][side] = row
         occ_true[side] = in_other & ~vis
@@ -412,6 +452,7 @@ def rectified_errors(work: Path, truth_dir: Path) -> dict:
                 if c.sum() > 0
                 else float("nan"),
                 "recall": float(pred[t].mean()) if t.any() else float("nan"),
+                "recall_c025": float((c >= 0.25)[t].mean()) if t.any() else float("nan"),
             }
         out["occlusion"] = occ
     out["summary"] = {

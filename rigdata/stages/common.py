@@ -49,7 +49,7 @@ log = logging.getLogger(__name__)
 ALGORITHMS: dict[str, str] = {
     "sfm": "2",  # 2: mapping without COLMAP rigs, the rig imposed in the prior adjustment
     "mvs": "2",  # 2: non-finite depth refused; blank views left out
-    "confidence": "1",
+    "confidence": "2",  # 2: a view with one partner gets the square of its consistency (was 0)
     "rectify": "1",
     "occlusion": "1",
 }

@@ -23,7 +23,7 @@ from rigdata.io.jsonio import read_json
 from rigdata.io.layout import WorkLayout
 from rigdata.stages.common import StageWriter, cached_record
 
-__all__ = ["ConfidenceConfig", "ConfidenceResult", "run"]
+__all__ = ["ConfidenceConfig", "ConfidenceResult", "run", "view_confidence"]
 
 log = logging.getLogger(__name__)
 STAGE = "confidence"
@@ -96,12 +96,28 @@ def run(
                 )
                 for o in others
             ]
-            conf = top2_product_diverse(
-                cs, [calib[o][1].center - c0 for o in others], config.min_baseline_angle_deg
+            conf, rule = view_confidence(
+                cs,
+                [calib[o][1].center - c0 for o in others],
+                config.min_baseline_angle_deg,
+                depth[v].shape,
             )
+            if len(others) < 2:
+                log.warning(
+                    "confidence: view %s has %d partner view(s) (the rule needs 2%s): %s",
+                    v,
+                    len(others),
+                    f" at least {config.min_baseline_m} m away" if config.min_baseline_m else "",
+                    rule,
+                )
             write_exr(w.out(lay.conf(v)), conf)
             out[v] = conf
-            per_view[v] = {"coverage_0.5": float((conf >= 0.5).mean()), "mean": float(conf.mean())}
+            per_view[v] = {
+                "coverage_0.5": float((conf >= 0.5).mean()),
+                "mean": float(conf.mean()),
+                "partners": len(others),
+                "rule": rule,
+            }
         write_png(w.out(lay.preview(STAGE)), _preview(out, depth))
         rec = w.commit(
             {
@@ -110,6 +126,30 @@ def run(
             }
         )
     return ConfidenceResult(work, {v: lay.conf(v) for v in out}, rec["stats"])
+
+
+def view_confidence(
+    cs: list[np.ndarray], baselines: list[np.ndarray], min_angle_deg: float, shape: tuple[int, int]
+) -> tuple[np.ndarray, str]:
+    """The confidence of one view from its consistencies ``cs`` with its partner views, and
+    the rule used.
+
+    * two partners or more: the product of the two largest consistencies (paper A.2), with
+      ``min_angle_deg`` the second from a differently directed baseline;
+    * one partner (a two-view capture): the square of its consistency. That is the
+      left-right check of two-view stereo, held to the same bar as two partners that agree
+      equally well: C >= 0.5 needs a reprojection within 0.83 sigma, as two partners each
+      within 0.83 sigma would give. A single check is weaker evidence than two: the rule is
+      recorded per view (``stats.per_view.<view>.rule``) and a warning names the view;
+    * no partner: 0 everywhere (unknown).
+    """
+    if len(cs) >= 2:
+        return top2_product_diverse(
+            cs, baselines, min_angle_deg
+        ), "product of the two largest consistencies"
+    if len(cs) == 1:
+        return (cs[0] * cs[0]).astype(np.float32), "one partner: the square of its consistency"
+    return np.zeros(shape, np.float32), "no partner: confidence 0 (unknown)"
 
 
 def _preview(conf: dict, depth: dict) -> np.ndarray:
