@@ -108,8 +108,16 @@ def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     type=click.Choice(["paper", "small", "tiny"]),
     help="paper: 1344x1008 views, 1250x1000 DP (W x H); small: 448x336; tiny: 160x120.",
 )
+@click.option(
+    "--textures",
+    default="noise",
+    show_default=True,
+    type=click.Choice(["noise", "natural"]),
+    help="noise: procedural tiles; natural: photographs (opencv-doc's sample data) in their place. "
+    "Both keep the flat, stripe and repeated surfaces.",
+)
 @click.pass_obj
-def simulate(obj, out: Path, count: int, seed: int, preset: str) -> None:
+def simulate(obj, out: Path, count: int, seed: int, preset: str, textures: str) -> None:
     """Render synthetic rig captures with exact truth into OUT/<capture_id>/.
 
     Each capture is a directory exactly as a rig writes it (capture.json, images/, dp/) plus
@@ -118,7 +126,9 @@ def simulate(obj, out: Path, count: int, seed: int, preset: str) -> None:
     """
     from rigdata.sim import simulate as sim
 
-    for p in sim.run(out, count=count, seed=seed, preset=preset, progress=obj["progress"]):
+    for p in sim.run(
+        out, count=count, seed=seed, preset=preset, progress=obj["progress"], textures=textures
+    ):
         click.echo(str(p))
 
 

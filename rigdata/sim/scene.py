@@ -9,6 +9,7 @@ metres; the world frame is the OpenCV-style frame of the rig (y down).
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -216,7 +217,11 @@ def _in_view(rng, z: float, half_fov: float, frac: float = 0.8) -> np.ndarray:
 
 
 def random_scene(
-    rng: np.random.Generator, tile_size: int, half_fov: float, n_objects: int
+    rng: np.random.Generator,
+    tile_size: int,
+    half_fov: float,
+    n_objects: int,
+    textures: str = "noise",
 ) -> Scene:
     """A random scene exercising what the paper cares about.
 
@@ -227,7 +232,13 @@ def random_scene(
     * stripes parallel to the horizontal and vertical baselines (aperture problem);
     * repeated textures (checker, dots) and textureless (flat) surfaces; the noise
       textures everywhere else do not repeat (``aperiodic_tiles``).
+
+    ``textures = "natural"``: photographs (:func:`~rigdata.sim.textures.photo_tile`) take the
+    place of the six noise tiles, so that matching is measured on natural image statistics;
+    the flat, stripe and repeated surfaces stay.
     """
+    if textures not in ("noise", "natural"):
+        raise ValueError(f"textures must be noise or natural, not {textures!r}")
     kinds = [TextureKind.NOISE] * 6 + [
         TextureKind.CHECKER,
         TextureKind.DOTS,
@@ -239,6 +250,14 @@ def random_scene(
     atlas = make_atlas(kinds, tile_size, rng)
     noise_tiles = [i for i, k in enumerate(kinds) if k == TextureKind.NOISE]
     special = {k: i for i, k in enumerate(kinds) if k != TextureKind.NOISE}
+    if textures == "natural":
+        # photographs in the noise tiles' place, drawn from a generator of their own (seeded by
+        # the scene's noise atlas), so that the geometry below is the noise scene's exactly
+        photo_rng = np.random.default_rng(
+            int.from_bytes(hashlib.sha256(atlas.tobytes()).digest()[:8], "little")
+        )
+        photos = make_atlas([TextureKind.PHOTO] * len(noise_tiles), tile_size, photo_rng)
+        atlas[noise_tiles] = photos
     flat_tiles = [i for i, k in enumerate(kinds) if k == TextureKind.FLAT]
     objs: list[SceneObject] = []
 

@@ -143,7 +143,13 @@ def _encode_rgb8(
 
 
 def simulate_capture(
-    out: Path, capture_id: str, cfg: SimConfig, seed: int, preset: str, progress: bool = True
+    out: Path,
+    capture_id: str,
+    cfg: SimConfig,
+    seed: int,
+    preset: str,
+    progress: bool = True,
+    textures: str = "noise",
 ) -> Path:
     """Render one capture into ``out/capture_id`` (written to a temp dir, then renamed)."""
     final = out / capture_id
@@ -167,7 +173,7 @@ def simulate_capture(
 
     rig: VirtualRig = make_rig(rng_rig, cfg.width, cfg.height, cfg.wide_hfov_deg, cfg.tele_ratio)
     scene = random_scene(
-        rng_scene, cfg.texture_size, np.radians(cfg.wide_hfov_deg) / 2, cfg.n_objects
+        rng_scene, cfg.texture_size, np.radians(cfg.wide_hfov_deg) / 2, cfg.n_objects, textures
     )
     gamma = 2.2
     optics: dict = {"gamma": gamma, "views": {}, "dp_full_scale": 65535}
@@ -282,6 +288,7 @@ def simulate_capture(
             "source": "simulator",
             "seed": int(seed),
             "preset": preset,
+            **({"textures": textures} if textures != "noise" else {}),
             "device": "rigdata virtual rig",
             "timestamp": time.strftime(
                 "%Y-%m-%dT%H:%M:%SZ", time.gmtime(1577836800 + (seed % 10**8))
@@ -350,11 +357,16 @@ def run(
     seed: int = 0,
     preset: str | Preset = Preset.SMALL,
     progress: bool = True,
+    textures: str = "noise",
 ) -> list[Path]:
     """Simulate ``count`` captures into ``out``; capture i uses seed ``(seed, i)``.
 
-    Returns the capture directories. Same seed -> byte-identical files.
+    ``textures``: ``noise`` (procedural tiles) or ``natural`` (photographs from opencv-doc in
+    their place; capture ids ``sim-<preset>-natural-s<seed>-<i>``). Returns the capture
+    directories. Same seed -> byte-identical files.
     """
+    if textures not in ("noise", "natural"):
+        raise InputError(f"textures must be noise or natural, not {textures!r}")
     preset = Preset(preset)
     cfg = PRESETS[preset]
     out = Path(out)
@@ -364,8 +376,9 @@ def run(
         range(count), desc="simulate", unit="capture", disable=not progress or count == 1
     ):
         cap_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
-        cid = f"sim-{preset.value}-s{seed}-{i:04d}"
+        kind = "" if textures == "noise" else f"{textures}-"
+        cid = f"sim-{preset.value}-{kind}s{seed}-{i:04d}"
         t0 = time.perf_counter()
-        paths.append(simulate_capture(out, cid, cfg, cap_seed, preset.value, progress))
+        paths.append(simulate_capture(out, cid, cfg, cap_seed, preset.value, progress, textures))
         log.info("simulated %s in %.1f s", paths[-1], time.perf_counter() - t0)
     return paths

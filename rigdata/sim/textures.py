@@ -7,10 +7,42 @@ tile by using texture coordinates beyond 1. Tiles are linear RGB in [0, 1].
 from __future__ import annotations
 
 from enum import StrEnum
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TextureKind", "make_tile", "make_atlas", "sample_atlas"]
+__all__ = [
+    "TextureKind",
+    "make_tile",
+    "make_atlas",
+    "sample_atlas",
+    "photo_tile",
+    "PHOTO_DIR",
+    "PHOTOS",
+]
+
+#: Debian's opencv-doc sample photographs (``scripts/setup.sh`` installs the package)
+PHOTO_DIR = "/usr/share/doc/opencv-doc/examples/data"
+#: the photographs used as natural textures: scenes and objects with natural image statistics
+#: (no charts, logos, text or stereo pairs the benchmark scores against)
+PHOTOS = (
+    "baboon.jpg",
+    "building.jpg",
+    "fruits.jpg",
+    "home.jpg",
+    "messi5.jpg",
+    "aero1.jpg",
+    "graf1.png",
+    "leuvenA.jpg",
+    "orange.jpg",
+    "apple.jpg",
+    "butterfly.jpg",
+    "board.jpg",
+    "lena.jpg",
+    "starry_night.jpg",
+    "basketball1.png",
+    "pic1.png",
+)
 
 
 class TextureKind(StrEnum):
@@ -20,6 +52,7 @@ class TextureKind(StrEnum):
     HSTRIPES = "hstripes"  # lines parallel to the texture's u axis (aperture problem)
     VSTRIPES = "vstripes"  # lines parallel to the texture's v axis
     FLAT = "flat"  # textureless
+    PHOTO = "photo"  # a photograph (natural image statistics), see photo_tile
 
 
 def _fractal_noise(rng: np.random.Generator, size: int, beta: float) -> np.ndarray:
@@ -75,11 +108,57 @@ def make_tile(kind: TextureKind, size: int, rng: np.random.Generator) -> np.ndar
     return np.clip(tile, 0.0, 1.0).astype(np.float32)
 
 
-def make_atlas(kinds: list[TextureKind], size: int, rng: np.random.Generator) -> np.ndarray:
-    """Stack of tiles (K, size, size, 3) float32; ``size`` must be a power of two."""
+def available_photos(photo_dir: str | Path = PHOTO_DIR) -> list[Path]:
+    """The photographs of :data:`PHOTOS` present in ``photo_dir``."""
+    return [Path(photo_dir) / n for n in PHOTOS if (Path(photo_dir) / n).is_file()]
+
+
+def photo_tile(path: Path, size: int, rng: np.random.Generator, gamma: float = 2.2) -> np.ndarray:
+    """A (size, size, 3) float32 linear-RGB tile from a photograph: a random square crop of
+    at least half its shorter side, resized (area filter), decoded from sRGB-like gamma.
+    The tile is not periodic: surfaces show it at a random offset per cell (see
+    :func:`sample_atlas`), so its edges appear as seams, as edges do in real scenes."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"cannot read the photograph {path}")
+    h, w = img.shape[:2]
+    s = int(rng.uniform(0.5, 1.0) * min(h, w))
+    y0, x0 = int(rng.integers(0, h - s + 1)), int(rng.integers(0, w - s + 1))
+    crop = cv2.resize(img[y0 : y0 + s, x0 : x0 + s], (size, size), interpolation=cv2.INTER_AREA)
+    rgb = crop[..., ::-1].astype(np.float32) / 255.0
+    return np.clip(rgb**gamma, 0.0, 1.0).astype(np.float32)
+
+
+def make_atlas(
+    kinds: list[TextureKind], size: int, rng: np.random.Generator, photo_dir: str | Path = PHOTO_DIR
+) -> np.ndarray:
+    """Stack of tiles (K, size, size, 3) float32; ``size`` must be a power of two. PHOTO
+    tiles use distinct photographs of ``photo_dir`` (as many as there are)."""
     if size & (size - 1):
         raise ValueError(f"texture size must be a power of two, got {size}")
-    return np.stack([make_tile(k, size, rng) for k in kinds])
+    n_photo = sum(k == TextureKind.PHOTO for k in kinds)
+    photos: list[Path] = []
+    if n_photo:
+        avail = available_photos(photo_dir)
+        if not avail:
+            from rigdata.errors import InputError
+
+            raise InputError(
+                "natural textures need the opencv-doc sample photographs (apt-get install opencv-doc; "
+                "scripts/setup.sh does)",
+                Path(photo_dir),
+            )
+        order = rng.permutation(len(avail))
+        photos = [avail[order[i % len(avail)]] for i in range(n_photo)]
+    it = iter(photos)
+    return np.stack(
+        [
+            photo_tile(next(it), size, rng) if k == TextureKind.PHOTO else make_tile(k, size, rng)
+            for k in kinds
+        ]
+    )
 
 
 def _cell_hash(ix: np.ndarray, iy: np.ndarray, tile: np.ndarray) -> np.ndarray:

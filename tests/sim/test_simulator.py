@@ -240,3 +240,39 @@ def test_simulate_cli(tmp_path):
     assert not list((tmp_path / "o").glob(".*tmp"))
     r = CliRunner().invoke(main, ["simulate", str(tmp_path / "o"), "--preset", "huge"])
     assert r.exit_code == 2 and "huge" in r.output
+
+
+def test_natural_textures_render_photographs_and_keep_the_special_surfaces(tmp_path):
+    from rigdata.sim import textures as tx
+
+    if not tx.available_photos():
+        pytest.skip(f"opencv-doc sample photographs not found in {tx.PHOTO_DIR}")
+    nat = sim.run(
+        tmp_path / "n", count=1, seed=11, preset="tiny", progress=False, textures="natural"
+    )[0]
+    noise = sim.run(tmp_path / "p", count=1, seed=11, preset="tiny", progress=False)[0]
+    assert nat.name == "sim-tiny-natural-s11-0000" and noise.name == "sim-tiny-s11-0000"
+    man = json.loads((nat / "capture.json").read_text())
+    assert schema_errors(man, "capture") == [] and man["metadata"]["textures"] == "natural"
+    assert "textures" not in json.loads((noise / "capture.json").read_text())["metadata"]
+    # the same geometry (same seed): only the textures differ
+    for v in ("p2_wide", "p0_tele"):
+        assert np.array_equal(
+            read_exr(nat / f"truth/depth/{v}.exr"), read_exr(noise / f"truth/depth/{v}.exr")
+        )
+    assert (nat / "images/p2_wide.png").read_bytes() != (noise / "images/p2_wide.png").read_bytes()
+    # a photo tile is a photograph: natural images' gradients are heavy-tailed, unlike smooth noise
+    rng = np.random.default_rng(0)
+    tile = tx.photo_tile(tx.available_photos()[0], 128, rng)
+    assert (
+        tile.shape == (128, 128, 3)
+        and tile.dtype == np.float32
+        and 0 <= tile.min()
+        and tile.max() <= 1
+    )
+    kinds = [tx.TextureKind.PHOTO] * 6 + [tx.TextureKind.CHECKER, tx.TextureKind.FLAT]
+    atlas = tx.make_atlas(kinds, 64, np.random.default_rng(1))
+    assert (
+        atlas.shape == (8, 64, 64, 3) and np.ptp(atlas[-1].reshape(-1, 3), axis=0).max() == 0
+    )  # flat stays flat
+    assert len({atlas[i].tobytes() for i in range(6)}) == 6  # six different photographs
