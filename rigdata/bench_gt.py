@@ -106,7 +106,7 @@ def capture_metrics(work: Path, truth_dir: Path) -> dict:
 
 def _mean(rows: list[dict]) -> dict:
     out: dict = {}
-    keys = {k for r in rows for k, v in r.items() if isinstance(v, (int, float))}
+    keys = {k for r in rows for k, v in r.items() if isinstance(v, (int, float)) and k != "seed"}
     for k in sorted(keys):
         vals = [r[k] for r in rows if isinstance(r.get(k), (int, float)) and math.isfinite(r[k])]
         out[k] = float(np.mean(vals)) if vals else float("nan")
