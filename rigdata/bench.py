@@ -573,6 +573,32 @@ def main(argv: list[str] | None = None) -> int:
         ]
         click.echo(json.dumps(results[0] if len(results) == 1 else {"runs": results}))
 
+    @cli.command("real")
+    @click.option(
+        "--out",
+        type=click.Path(file_okay=False, path_type=Path),
+        required=True,
+        help="Folder for the capture, its work folder and real.json (replaced).",
+    )
+    @click.option("--pipeline", type=click.Path(dir_okay=False, path_type=Path), default=None)
+    @click.option("--set", "overrides", multiple=True, metavar="STAGE.KEY=VALUE")
+    @click.option(
+        "--scale",
+        default=0.5,
+        show_default=True,
+        type=click.FloatRange(0.1, 1.0),
+        help="Evaluation size relative to the full 1282x1110 pair.",
+    )
+    def real_cmd(out, pipeline, overrides, scale):
+        """A real pair with real ground truth (Middlebury Aloe, opencv-doc) beside OpenCV SGBM:
+        density, bad-2, MAE at SGBM's density and at C >= 0.5 (see rigdata/bench_real.py)."""
+        from rigdata.bench_real import bench_real
+
+        res = bench_real(
+            out, pipeline, tuple(overrides), scale, echo=lambda m: click.echo(m, err=True)
+        )
+        click.echo(json.dumps(res))
+
     @cli.command("train")
     @click.option(
         "--size",

@@ -693,7 +693,7 @@ def audit(work: Path, truth: Path) -> None:
 )
 @click.argument("args", nargs=-1, type=click.UNPROCESSED)
 def bench(args) -> None:
-    """Benchmarks: mvs | sfm | gt | run | pack | train (same as `python -m rigdata.bench ...`);
+    """Benchmarks: mvs | sfm | gt | real | run | pack | train (same as `python -m rigdata.bench ...`);
     `rigdata bench SUB --help` lists each one's options.
 
     The last line printed is a JSON object with the figures.

@@ -1,0 +1,287 @@
+"""``rigdata bench real``: rigdata's matcher and confidence on a real stereo pair with real ground truth.
+
+The pair is Middlebury's *Aloe* (2006) as Debian's ``opencv-doc`` ships it: ``aloeL.jpg``,
+``aloeR.jpg`` (1282x1110, rectified) and ``aloeGT.png`` (the left view's disparity in pixels,
+0 = unknown). It becomes a two-view rigdata capture (phone ``p0``: the left image as its tele,
+the right as its wide, no dual pixels) with a calibration (identity rotations, the right camera
+``baseline_m`` to the right; Middlebury's focal 3740 px and baseline 160 mm, so that depth
+and disparity convert as ``d = f B / z``), built with ``rigdata build-gt --calibration``
+(MVS and confidence; a view with one partner gets the square of its consistency, see
+:func:`rigdata.stages.confidence.view_confidence`) at the evaluation size (``--scale``, half
+size by default: 641x555), its depth planes spanning the pair's disparities.
+
+Scored on the left view, against the ground truth at the same size (nearest sample,
+disparities scaled), beside OpenCV's semi-global matcher on the same images:
+
+* ``cv2.StereoSGBM_create`` with the parameters of OpenCV's own ``stereo_match.py`` sample
+  for this pair, scaled to the evaluation size: ``minDisparity`` and ``numDisparities``
+  covering the ground truth's range, ``blockSize`` 5, ``P1 = 8 * 3 * 5^2``,
+  ``P2 = 32 * 3 * 5^2``, ``disp12MaxDiff`` 1, ``uniquenessRatio`` 10,
+  ``speckleWindowSize`` 100, ``speckleRange`` 32 (its left-right check and speckle filter
+  leave holes; a hole is "unknown");
+* density: the fraction of the pixels with ground truth that have an estimate; bad-2: the
+  fraction of those estimates more than 2 px (at the evaluation size) off; MAE;
+* rigdata at SGBM's density (its most confident pixels, as many as SGBM estimates) and at
+  its own C >= 0.5.
+
+Targets (issue 9): at SGBM's density, bad-2 no worse than SGBM's; at C >= 0.5, bad-2 at
+most half of SGBM's at a density of at least half of SGBM's.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rigdata.io.layout import WorkLayout
+
+__all__ = ["bench_real", "make_capture", "sgbm", "score"]
+
+log = logging.getLogger(__name__)
+
+DATA = Path("/usr/share/doc/opencv-doc/examples/data")
+FOCAL_PX = 3740.0  # Middlebury 2005/2006 full-size focal length
+BASELINE_M = 0.16  # and baseline
+
+
+def make_capture(dest: Path, data: Path = DATA) -> tuple[Path, Path, np.ndarray]:
+    """The Aloe pair as a two-view capture in ``dest`` and its calibration file. Returns
+    (capture, calibration.json, ground-truth disparity (H, W) float32 px, 0 = unknown)."""
+    import cv2
+
+    from rigdata.errors import InputError
+    from rigdata.io.jsonio import write_json
+
+    files = [data / n for n in ("aloeL.jpg", "aloeR.jpg", "aloeGT.png")]
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        raise InputError(
+            "the real pair needs opencv-doc's sample data (apt-get install opencv-doc; scripts/setup.sh "
+            f"does): missing {', '.join(missing)}",
+            data,
+        )
+    left, right = cv2.imread(str(files[0])), cv2.imread(str(files[1]))
+    gt = cv2.imread(str(files[2]), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    H, W = gt.shape
+    if dest.exists():
+        shutil.rmtree(dest)
+    (dest / "images").mkdir(parents=True)
+    cv2.imwrite(str(dest / "images/p0_tele.png"), left)
+    cv2.imwrite(str(dest / "images/p0_wide.png"), right)
+    intr = {
+        "model": "PINHOLE",
+        "width": W,
+        "height": H,
+        "params": [FOCAL_PX, FOCAL_PX, (W - 1) / 2, (H - 1) / 2],
+    }
+    views = [
+        {
+            "id": "p0_tele",
+            "phone": "p0",
+            "camera": "tele",
+            "image": "images/p0_tele.png",
+            "width": W,
+            "height": H,
+            "bit_depth": 8,
+            "prior_intrinsics": intr,
+        },
+        {
+            "id": "p0_wide",
+            "phone": "p0",
+            "camera": "wide",
+            "image": "images/p0_wide.png",
+            "width": W,
+            "height": H,
+            "bit_depth": 8,
+            "prior_intrinsics": intr,
+        },
+    ]
+    ident = {"rotation": [1.0, 0.0, 0.0, 0.0], "translation": [0.0, 0.0, 0.0]}
+    # the tele (left camera) sits BASELINE_M to the left of the wide (right camera), the rig frame
+    tele_from_rig = {"rotation": [1.0, 0.0, 0.0, 0.0], "translation": [BASELINE_M, 0.0, 0.0]}
+    cid = "real-aloe"
+    write_json(
+        dest / "capture.json",
+        {
+            "schema_version": "1.0",
+            "capture_id": cid,
+            "views": views,
+            "rig": {
+                "center_phone": "p0",
+                "phones": [{"id": "p0", "cam_from_rig": {"wide": ident, "tele": tele_from_rig}}],
+            },
+            "metadata": {
+                "source": "rig",
+                "device": "Middlebury 2006 Aloe (opencv-doc sample data)",
+            },
+        },
+    )
+    calib = {
+        "schema_version": "1.0",
+        "capture_id": cid,
+        "source": "user",
+        "views": {
+            # left camera at the world origin; the right one BASELINE_M to its right
+            "p0_tele": {
+                "phone": "p0",
+                "camera": "tele",
+                "intrinsics": intr,
+                "cam_from_world": ident,
+            },
+            "p0_wide": {
+                "phone": "p0",
+                "camera": "wide",
+                "intrinsics": intr,
+                "cam_from_world": {
+                    "rotation": [1.0, 0.0, 0.0, 0.0],
+                    "translation": [-BASELINE_M, 0.0, 0.0],
+                },
+            },
+        },
+        "rig": {"cam_from_rig": {"p0": {"wide": ident, "tele": tele_from_rig}}},
+    }
+    write_json(dest / "calibration.json", calib)
+    return dest, dest / "calibration.json", gt
+
+
+def sgbm(
+    left: np.ndarray, right: np.ndarray, d_min: float, d_max: float
+) -> tuple[np.ndarray, dict]:
+    """OpenCV SGBM disparity of the left view (float32 px, 0 = no estimate) and its parameters."""
+    import cv2
+
+    block = 5
+    min_disp = int(np.floor(d_min / 16) * 16)
+    num = int(np.ceil((d_max + 2 - min_disp) / 16) * 16)
+    params = {
+        "minDisparity": min_disp,
+        "numDisparities": num,
+        "blockSize": block,
+        "P1": 8 * 3 * block**2,
+        "P2": 32 * 3 * block**2,
+        "disp12MaxDiff": 1,
+        "uniquenessRatio": 10,
+        "speckleWindowSize": 100,
+        "speckleRange": 32,
+    }
+    m = cv2.StereoSGBM_create(**params)
+    d = m.compute(left, right).astype(np.float32) / 16.0
+    d[d < min_disp] = 0  # SGBM marks "no estimate" below minDisparity
+    return d, params
+
+
+def score(est: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> dict:
+    """density, bad-2 and MAE of ``est`` (0 = none) where ``gt > 0`` (and ``mask``)."""
+    valid = gt > 0
+    have = valid & (est > 0) & (mask if mask is not None else True)
+    err = np.abs(est - gt)[have]
+    return {
+        "density": float(have.sum() / max(1, valid.sum())),
+        "bad2": float(np.mean(err > 2)) if err.size else float("nan"),
+        "bad1": float(np.mean(err > 1)) if err.size else float("nan"),
+        "mae_px": float(np.mean(err)) if err.size else float("nan"),
+        "pixels": int(have.sum()),
+    }
+
+
+def bench_real(
+    out: Path,
+    pipeline: Path | None = None,
+    overrides: tuple[str, ...] = (),
+    scale: float = 0.5,
+    echo=print,
+) -> dict:
+    """Build the real pair with ``pipeline`` into ``out`` and score it beside SGBM."""
+    import cv2
+
+    from rigdata import config
+    from rigdata.io.images import read_exr
+    from rigdata.io.jsonio import read_json
+    from rigdata.stages import build_gt
+
+    out = Path(out)
+    cap, calib, gt_full = make_capture(out / "capture")
+    H, W = gt_full.shape
+    w, h = int(round(W * scale)), int(round(H * scale))
+    # ground truth at the evaluation size: nearest sample at the pixel centres, disparities scaled
+    ys = np.clip(np.rint((np.arange(h) + 0.5) * H / h - 0.5), 0, H - 1).astype(int)
+    xs = np.clip(np.rint((np.arange(w) + 0.5) * W / w - 0.5), 0, W - 1).astype(int)
+    gt = gt_full[np.ix_(ys, xs)] * (w / W)
+    d_lo, d_hi = float(gt[gt > 0].min()), float(gt[gt > 0].max())
+    f = FOCAL_PX * w / W
+    # depth planes spanning the pair's disparities with a margin: z = f B / d
+    near, far = f * BASELINE_M / (d_hi * 1.15), f * BASELINE_M / (d_lo * 0.85)
+    ov = (
+        f"mvs.width={w}",
+        f"mvs.height={h}",
+        f"mvs.near_m={near:.4f}",
+        f"mvs.far_m={far:.4f}",
+    ) + tuple(overrides)
+    cfgs = config.build(pipeline, ov)
+    work = out / "work"
+    if work.exists():
+        shutil.rmtree(work)
+    t0 = time.perf_counter()
+    build_gt.run(cfgs, cap, work, calibration=calib, progress=False)
+    secs = time.perf_counter() - t0
+    lay = WorkLayout(work)
+    cams = read_json(lay.mvs_cameras)
+    fx = cams["p0_tele"]["params"][0] if "params" in cams["p0_tele"] else cams["p0_tele"]["fx"]
+    z = read_exr(lay.depth("p0_tele"))
+    conf = read_exr(lay.conf("p0_tele"))
+    disp = np.where(z > 0, fx * BASELINE_M / np.where(z > 0, z, 1), 0).astype(np.float32)
+
+    small = [
+        cv2.resize(cv2.imread(str(cap / f"images/{v}.png")), (w, h), interpolation=cv2.INTER_AREA)
+        for v in ("p0_tele", "p0_wide")
+    ]
+    t1 = time.perf_counter()
+    d_sgbm, params = sgbm(small[0], small[1], d_lo * 0.85, d_hi * 1.15)
+    s_secs = time.perf_counter() - t1
+    s = score(d_sgbm, gt)
+    # rigdata at SGBM's density: its most confident pixels among those with ground truth
+    valid = (gt > 0) & (disp > 0)
+    n = int(round(s["density"] * (gt > 0).sum()))
+    order = np.argsort(-np.where(valid, conf, -1).ravel(), kind="stable")[:n]
+    top = np.zeros(gt.size, bool)
+    top[order] = True
+    at_sgbm = score(disp, gt, top.reshape(gt.shape) & valid)
+    at_05 = score(disp, gt, conf >= 0.5)
+    rows = {
+        "sgbm": s,
+        "rigdata_at_sgbm_density": at_sgbm,
+        "rigdata_c05": at_05,
+        "rigdata_all": score(disp, gt),
+    }
+    targets = {
+        "at_sgbm_density_bad2_le_sgbm": at_sgbm["bad2"] <= s["bad2"],
+        "c05_bad2_le_half_sgbm": at_05["bad2"] <= 0.5 * s["bad2"],
+        "c05_density_ge_half_sgbm": at_05["density"] >= 0.5 * s["density"],
+    }
+    echo(
+        f"real pair: Middlebury Aloe at {w}x{h} (left view), disparities {d_lo:.1f}..{d_hi:.1f} px"
+    )
+    echo(f"{'':28s} {'density':>8s} {'bad-2':>7s} {'bad-1':>7s} {'MAE px':>7s}")
+    for k, r in rows.items():
+        echo(
+            f"{k:28s} {r['density']:>8.3f} {r['bad2']:>7.3f} {r['bad1']:>7.3f} {r['mae_px']:>7.3f}"
+        )
+    echo("targets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in targets.items()))
+    echo(f"rigdata build-gt {secs:.1f} s, SGBM {s_secs:.2f} s")
+    res = {
+        "size": [w, h],
+        "disparity_range_px": [d_lo, d_hi],
+        "sgbm_params": params,
+        "rows": rows,
+        "targets": targets,
+        "pipeline": str(pipeline) if pipeline else None,
+        "overrides": list(overrides),
+        "seconds": {"rigdata": round(secs, 1), "sgbm": round(s_secs, 2)},
+    }
+    (out / "real.json").write_text(json.dumps(res, indent=1))
+    return res
