@@ -39,19 +39,25 @@ class ConfidenceConfig:
     every view, as the paper does. ``min_baseline_angle_deg``: the two consistencies whose
     product is the confidence must come from views with baselines at least this far apart
     in direction (:func:`~rigdata.geometry.consistency.top2_product_diverse`); 0 = the
-    paper's two largest, whatever their direction.
+    paper's two largest, whatever their direction. ``min_distinctiveness``: a pixel whose
+    cost curve has a second minimum nearly as low as the winner's is not trusted: the
+    confidence is multiplied by ``min(1, d / min_distinctiveness)``, ``d = 1 - m1 / m2`` from
+    the MVS's two smallest local minima (Hu & Mordohai, PAMI 2012, the peak ratio; needs
+    ``mvs.distinctiveness``). Views can agree on the same wrong plane on a textureless or
+    repeated surface; its cost curve is flat or has several equal minima. 0 = off (the paper).
     """
 
     sigma_px: float = 1.0
     min_baseline_m: float = 0.0
     min_baseline_angle_deg: float = 0.0
+    min_distinctiveness: float = 0.0
 
     def __post_init__(self) -> None:
         check_range(
             "confidence",
             self,
             positive=("sigma_px",),
-            non_negative=("min_baseline_m",),
+            non_negative=("min_baseline_m", "min_distinctiveness"),
             at_least={"min_baseline_angle_deg": 0},
             at_most={"min_baseline_angle_deg": 90},
         )
@@ -75,6 +81,15 @@ def run(
         raise InputError("no MVS result: run build-gt first", mvs_rec)
     views = read_json(mvs_rec)["stats"]["views"]
     inputs = lay.keyed(lay.calibration, lay.mvs_cameras, *(lay.depth(v) for v in views))
+    if config.min_distinctiveness > 0:
+        missing = [lay.distinct(v) for v in views if not lay.distinct(v).is_file()]
+        if missing:
+            raise InputError(
+                "confidence.min_distinctiveness needs the MVS's distinctiveness maps: set "
+                "mvs.distinctiveness = true and rebuild",
+                missing[0],
+            )
+        inputs |= lay.keyed(*(lay.distinct(v) for v in views))
     if not force and (rec := cached_record(work, STAGE, config, inputs)):
         log.info("confidence: %s is up to date, skipping", lay.stage(STAGE))
         return ConfidenceResult(work, {v: lay.conf(v) for v in views}, rec["stats"], True)
@@ -110,6 +125,9 @@ def run(
                     f" at least {config.min_baseline_m} m away" if config.min_baseline_m else "",
                     rule,
                 )
+            if config.min_distinctiveness > 0:
+                d = read_exr(lay.distinct(v))
+                conf = (conf * np.clip(d / config.min_distinctiveness, 0, 1)).astype(np.float32)
             write_exr(w.out(lay.conf(v)), conf)
             out[v] = conf
             per_view[v] = {

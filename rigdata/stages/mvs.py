@@ -37,7 +37,13 @@ from rigdata.errors import InputError, StageError
 from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral, update_argmin
 from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.geometry.planesweep import index_to_depth, inverse_depth_planes, plane_homography
-from rigdata.geometry.sad import accumulate_sad, mean_cost
+from rigdata.geometry.sad import (
+    accumulate_sad,
+    best_fraction_cost,
+    mean_cost,
+    store_abs_diff,
+    update_local_minima,
+)
 from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import read_png, write_exr, write_png
@@ -85,6 +91,15 @@ class MvsConfig:
     # any view counts); near planes warp most views out of frame, and a mean over one or
     # two views is a noisy, spuriously low cost
     min_views: int = 1
+    # the fraction of the source views whose costs are averaged at a pixel, lowest first: 1 =
+    # the mean over every view that sees it (the paper); 0.5 = the best half, so that views in
+    # which the point is occluded do not raise the true plane's cost (Kang, Szeliski & Chai,
+    # "Handling occlusions in dense multi-view stereo", CVPR 2001)
+    best_views_fraction: float = 1.0
+    # also write distinct_<view>.exr: 1 - m1 / m2 of the two smallest local minima of each
+    # pixel's filtered cost curve (the peak ratio of Hu & Mordohai, PAMI 2012): 0 = another
+    # plane fits as well (textureless, repeated), 1 = one clear minimum
+    distinctiveness: bool = False
 
     def __post_init__(self) -> None:
         check_range(
@@ -96,10 +111,11 @@ class MvsConfig:
                 "grid_oversample": 1,
                 "min_views": 1,
                 "max_neighbors": 0,
+                "best_views_fraction": 0.01,
                 "width": 0,
                 "height": 0,
             },
-            at_most={"width": 16384, "height": 16384, "num_planes": 4096},
+            at_most={"width": 16384, "height": 16384, "num_planes": 4096, "best_views_fraction": 1},
         )
         if not self.far_m > self.near_m:
             raise config_error(
@@ -158,13 +174,15 @@ def sweep_view(
     sources: list[tuple[np.ndarray, PinholeCamera, Pose]],
     cfg: MvsConfig,
     slice_hook=None,
+    extras: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Plane sweep for one reference view.
 
     ref (H, W) uint8 gray; sources: (gray, camera, cam_from_world) each.
     ``slice_hook(k, filtered_slice)`` is called per plane (benchmarks, tests).
     Returns depth (H, W) float32 m (0 = seen by no other view), best filtered cost
-    (H, W) float32, fractional plane index (H, W) float32.
+    (H, W) float32, fractional plane index (H, W) float32. With ``cfg.distinctiveness`` and an
+    ``extras`` dict, ``extras["distinct"]`` is the (H, W) float32 distinctiveness (0..1).
     """
     H, W = ref.shape
     depths = inverse_depth_planes(cfg.num_planes, cfg.near_m, cfg.far_m)
@@ -187,8 +205,14 @@ def sweep_view(
     }
     prev = np.full((H, W), np.inf, np.float32)
     rel = [(img, cam, pose @ ref_pose.inverse()) for img, cam, pose in sources]
+    robust = cfg.best_views_fraction < 1
+    buf = np.empty((len(rel), H, W), np.float32) if robust else None
+    if cfg.distinctiveness:
+        prev2 = np.full(n, np.inf, np.float32)
+        m1 = np.full(n, np.inf, np.float32)
+        m2 = np.full(n, np.inf, np.float32)
     for k, d in enumerate(depths):
-        for img, cam, src_from_ref in rel:
+        for v, (img, cam, src_from_ref) in enumerate(rel):
             Hm = plane_homography(ref_cam, cam, src_from_ref, float(d))
             warped = cv2.warpPerspective(
                 img,
@@ -198,10 +222,23 @@ def sweep_view(
                 borderMode=cv2.BORDER_CONSTANT,
                 borderValue=0,
             )
-            accumulate_sad(ref, warped, acc, cnt)
-        mean_cost(
-            acc, cnt, np.float32(cfg.invalid_cost), cost, seen, max(1, min(cfg.min_views, len(rel)))
-        )
+            if robust:
+                store_abs_diff(ref, warped, v, buf)
+            else:
+                accumulate_sad(ref, warped, acc, cnt)
+        need = max(1, min(cfg.min_views, len(rel)))
+        if robust:
+            best_fraction_cost(
+                buf,
+                len(rel),
+                cfg.best_views_fraction,
+                np.float32(cfg.invalid_cost),
+                cost,
+                seen,
+                need,
+            )
+        else:
+            mean_cost(acc, cnt, np.float32(cfg.invalid_cost), cost, seen, need)
         if cfg.filter == CostFilter.FAST:
             f = grid.filter(cost)
         elif cfg.filter == CostFilter.EXACT:
@@ -211,6 +248,10 @@ def sweep_view(
         if slice_hook is not None:
             slice_hook(k, f)
         update_argmin(f, prev, k, state)
+        if cfg.distinctiveness:
+            ff = np.ascontiguousarray(f, np.float32).ravel()
+            update_local_minima(ff, prev.ravel(), prev2, m1, m2)
+            prev2 = prev.ravel().copy()
         prev = f
     idx = state["idx"].astype(np.float32)
     if cfg.subplane:
@@ -226,6 +267,19 @@ def sweep_view(
         index_to_depth(idx, cfg.near_m, cfg.far_m, cfg.num_planes).astype(np.float32).reshape(H, W)
     )
     depth[~seen] = 0.0
+    if cfg.distinctiveness and extras is not None:
+        update_local_minima(
+            np.full(n, np.inf, np.float32),
+            np.ascontiguousarray(prev, np.float32).ravel(),
+            prev2,
+            m1,
+            m2,
+        )
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dist = np.where(np.isfinite(m2) & (m2 > 0), 1 - m1 / np.where(m2 > 0, m2, 1), 1.0)
+        dist = np.clip(np.nan_to_num(dist, nan=0.0), 0, 1).astype(np.float32).reshape(H, W)
+        dist[~seen] = 0.0
+        extras["distinct"] = dist
     return depth, state["best"].reshape(H, W), idx.reshape(H, W)
 
 
@@ -284,7 +338,10 @@ def run(
                 c0 = calib[v.id][1].center
                 srcs.sort(key=lambda s: np.linalg.norm(s[2].center - c0))
                 srcs = srcs[: config.max_neighbors]
-            depth, best, _ = sweep_view(gray[v.id], cams[v.id], calib[v.id][1], srcs, config)
+            extras: dict = {}
+            depth, best, _ = sweep_view(
+                gray[v.id], cams[v.id], calib[v.id][1], srcs, config, extras=extras
+            )
             if not np.all(
                 np.isfinite(depth)
             ):  # a sanity check of the result: never written, never packed
@@ -295,6 +352,8 @@ def run(
                 )
             write_exr(w.out(lay.depth(v.id)), depth)
             write_exr(w.out(lay.cost(v.id)), best)
+            if "distinct" in extras:
+                write_exr(w.out(lay.distinct(v.id)), extras["distinct"])
             out[v.id] = depth
             per_view[v.id] = {
                 "known_fraction": float((depth > 0).mean()),
