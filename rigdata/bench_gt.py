@@ -279,6 +279,11 @@ def main_options(fn):
             metavar="STAGE.KEY=VALUE",
             help="Override a pipeline value.",
         ),
+        click.option(
+            "--label",
+            default=None,
+            help="Name of this build's folder in OUT (default: pipeline-calibration-textures).",
+        ),
     ]
     for o in reversed(opts):
         fn = o(fn)
