@@ -297,4 +297,5 @@ def test_pack_refuses_work_folders_built_with_different_settings(reference, tmp_
     with pytest.raises(InputError, match=r"occlusion\.delta_px") as ei:
         pack.run(pack.PackConfig(), [a, b], tmp_path / "s", progress=False)
     assert str(a) in str(ei.value) and str(b) in str(ei.value)
-    assert not (tmp_path / "s").exists()  # refused before anything was written
+    # refused before any shard: at most the claimed, empty output folder is there
+    assert not (tmp_path / "s" / "index.json").exists() and not list((tmp_path / "s").glob("*.tar"))
