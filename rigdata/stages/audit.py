@@ -349,7 +349,7 @@ def sparsification(
     return out
 
 
-def rectified_errors(work: Path, truth_dir: Path) -> dict:
+def rectified_errors(work: Path, truth_dir: Path, maps: dict | None = None) -> dict:
     """The rectified pair, its disparity, dual-pixel alignment and occlusion against truth.
 
     For every rectified pixel of one view, the true 3D point seen at its source pixel
@@ -361,6 +361,9 @@ def rectified_errors(work: Path, truth_dir: Path) -> dict:
     the rectified right image (normalised cross-correlation, and the residual shift: the
     sub-pixel peak of the NCC over small integer shifts, px), and the occlusion masks against true occlusion (points
     inside the other rectified view but hidden there by a closer surface).
+
+    ``maps``, when given, receives per side the (H, W) arrays ``err`` (disparity error, px),
+    ``known`` (truth and an estimate), ``conf`` and ``occluded`` (true occlusion).
     """
 
     from rigdata.io.images import read_exr, read_png
@@ -421,6 +424,13 @@ def rectified_errors(work: Path, truth_dir: Path) -> dict:
         }
         out["views"][side] = row
         occ_true[side] = in_other & ~vis
+        if maps is not None:
+            maps[side] = {
+                "err": (disp - d_true).astype(np.float32),
+                "known": known,
+                "conf": conf,
+                "occluded": occ_true[side],
+            }
     # dual-pixel alignment
     if doc.get("dual_pixel"):
         a = read_png(lay.rectified("dp_a")).astype(np.float32)

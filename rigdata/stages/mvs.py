@@ -44,6 +44,7 @@ from rigdata.geometry.sad import (
     store_abs_diff,
     update_local_minima,
 )
+from rigdata.geometry.zncc import ZnccReference, zncc_cost
 from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import read_png, write_exr, write_png
@@ -63,6 +64,11 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 STAGE = "mvs"
+
+
+class MatchCost(StrEnum):
+    SAD = "sad"  # absolute difference of intensities (the paper)
+    ZNCC = "zncc"  # 128 (1 - ZNCC) over a small window: gain and offset invariant
 
 
 class CostFilter(StrEnum):
@@ -96,6 +102,12 @@ class MvsConfig:
     # which the point is occluded do not raise the true plane's cost (Kang, Szeliski & Chai,
     # "Handling occlusions in dense multi-view stereo", CVPR 2001)
     best_views_fraction: float = 1.0
+    # the per-view matching cost: "sad" (the paper) or "zncc" over a zncc_window x zncc_window
+    # window (rigdata.geometry.zncc: exposure, white balance and defocus do not count as
+    # mismatch); zncc_eps is its variance floor (grey levels^2)
+    cost: MatchCost = MatchCost.SAD
+    zncc_window: int = 5
+    zncc_eps: float = 4.0
     # also write distinct_<view>.exr: 1 - m1 / m2 of the two smallest local minima of each
     # pixel's filtered cost curve (the peak ratio of Hu & Mordohai, PAMI 2012): 0 = another
     # plane fits as well (textureless, repeated), 1 = one clear minimum
@@ -105,13 +117,21 @@ class MvsConfig:
         check_range(
             "mvs",
             self,
-            positive=("near_m", "far_m", "sigma_spatial", "sigma_range", "invalid_cost"),
+            positive=(
+                "near_m",
+                "far_m",
+                "sigma_spatial",
+                "sigma_range",
+                "invalid_cost",
+                "zncc_eps",
+            ),
             at_least={
                 "num_planes": 2,
                 "grid_oversample": 1,
                 "min_views": 1,
                 "max_neighbors": 0,
                 "best_views_fraction": 0.01,
+                "zncc_window": 3,
                 "width": 0,
                 "height": 0,
             },
@@ -121,6 +141,8 @@ class MvsConfig:
             raise config_error(
                 "mvs", "near_m", self.near_m, f"must be below mvs.far_m = {self.far_m!r}"
             )
+        if self.zncc_window % 2 == 0:
+            raise config_error("mvs", "zncc_window", self.zncc_window, "must be odd")
         if (self.width == 0) != (self.height == 0):
             raise config_error(
                 "mvs",
@@ -205,8 +227,10 @@ def sweep_view(
     }
     prev = np.full((H, W), np.inf, np.float32)
     rel = [(img, cam, pose @ ref_pose.inverse()) for img, cam, pose in sources]
-    robust = cfg.best_views_fraction < 1
+    zncc = cfg.cost == MatchCost.ZNCC
+    robust = cfg.best_views_fraction < 1 or zncc  # per-view costs kept: aggregated per pixel
     buf = np.empty((len(rel), H, W), np.float32) if robust else None
+    zref = ZnccReference(guide, cfg.zncc_window, cfg.zncc_eps) if zncc else None
     if cfg.distinctiveness:
         prev2 = np.full(n, np.inf, np.float32)
         m1 = np.full(n, np.inf, np.float32)
@@ -222,7 +246,9 @@ def sweep_view(
                 borderMode=cv2.BORDER_CONSTANT,
                 borderValue=0,
             )
-            if robust:
+            if zncc:
+                zncc_cost(zref, warped, buf[v])
+            elif robust:
                 store_abs_diff(ref, warped, v, buf)
             else:
                 accumulate_sad(ref, warped, acc, cnt)
