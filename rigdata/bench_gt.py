@@ -60,11 +60,40 @@ COLUMNS = [
 ]
 
 
-def capture_metrics(work: Path, truth_dir: Path) -> dict:
-    """The benchmark's figures of one finished work folder (see the module docstring)."""
+def error_preview(work: Path, maps: dict) -> np.ndarray:
+    """The rectified right view with its ground truth judged: green = C >= 0.5 and within 2 px,
+    red = C >= 0.5 and more than 2 px off, dark = unknown (C < 0.5). RGB uint8."""
+    from rigdata.io.images import read_png
+    from rigdata.viz.previews import label
+
+    img = read_png(WorkLayout(work).rectified("right"))
+    img = img[..., :3] if img.ndim == 3 else np.repeat(img[..., None], 3, 2)
+    m = maps["right"]
+    conf_ok = m["known"] & (m["conf"] >= 0.5)
+    bad = conf_ok & (np.abs(m["err"]) > 2)
+    out = (img.astype(np.float32) * 0.35).astype(np.uint8)
+    good = conf_ok & ~bad
+    out[good] = (0.5 * img[good] + np.array([0, 110, 0])).clip(0, 255).astype(np.uint8)
+    out[bad] = (255, 30, 30)
+    return label(
+        out,
+        f"right view: green = confident and within 2 px, red = confident and > 2 px off ({bad.sum()} px)",
+    )
+
+
+def capture_metrics(work: Path, truth_dir: Path, preview: Path | None = None) -> dict:
+    """The benchmark's figures of one finished work folder (see the module docstring); with
+    ``preview``, the right view's error picture (:func:`error_preview`) is written there."""
     from rigdata.stages import audit
 
     rep = audit.run(work, truth_dir).sections
+    if preview is not None and "rectified" in rep:
+        from rigdata.io.images import write_png
+
+        maps: dict = {}
+        audit.rectified_errors(work, truth_dir, maps)
+        preview.parent.mkdir(parents=True, exist_ok=True)
+        write_png(preview, error_preview(work, maps))
     m: dict = {}
     mv = rep["mvs"]["summary"]
     m |= {
