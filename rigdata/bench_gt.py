@@ -12,7 +12,9 @@ the simulator's truth (:mod:`rigdata.stages.audit`). Per capture, then the mean:
 * occlusion masks: precision and recall at C_occ >= 0.25 (mean of the two views);
 * sparsification of the right view: the coverage at which its most confident pixels are
   99 %, 98 %, 95 % within 1 px (:func:`rigdata.stages.audit.sparsification`);
-* wall time per stage (from the stage records).
+* wall time per stage (from the stage records);
+* a picture per capture, ``OUT/<label>/errors/<capture>.png``: the right view's confident
+  pixels, green within 2 px of the truth, red beyond.
 
 The last line printed is JSON. The default seeds (9000..9007, capture 0 of each) were never
 used for tuning; pass ``--seeds`` to measure others.
@@ -225,7 +227,9 @@ def bench_gt(
             row["failed"] = o.reason if o else "not run"
         else:
             row |= capture_metrics(
-                RunLayout(run_out).work(cap.name).root, TruthLayout.of_capture(cap).root
+                RunLayout(run_out).work(cap.name).root,
+                TruthLayout.of_capture(cap).root,
+                preview=run_out / "errors" / f"{cap.name}.png",
             )
         rows.append(row)
     ok = [r for r in rows if not r.get("failed")]
