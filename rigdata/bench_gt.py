@@ -79,7 +79,7 @@ def error_preview(work: Path, maps: dict) -> np.ndarray:
     out[bad] = (255, 30, 30)
     return label(
         out,
-        f"right view: green = confident and within 2 px, red = confident and > 2 px off ({bad.sum()} px)",
+        f"C>=0.5: green <= 2 px, red > 2 px off ({int(bad.sum())} px)",
     )
 
 
