@@ -75,18 +75,21 @@ def best_fraction_cost(buf, n, fraction, invalid, out, seen, min_views):
         vals = np.empty(n, np.float32)
         for j in range(W):
             m = 0
-            for k in range(n):
+            for k in range(n):  # insertion sort of the finite costs (n is small: the views)
                 c = buf[k, i, j]
                 if c < np.inf:
-                    vals[m] = c
+                    t = m
+                    while t > 0 and vals[t - 1] > c:
+                        vals[t] = vals[t - 1]
+                        t -= 1
+                    vals[t] = c
                     m += 1
             if m >= min_views and m > 0:
-                s = np.sort(vals[:m])
                 keep = int(np.ceil(fraction * m))
                 keep = max(1, min(m, keep))
                 acc = 0.0
                 for t in range(keep):
-                    acc += s[t]
+                    acc += vals[t]
                 out[i, j] = acc / keep
                 seen[i, j] = True
             else:
