@@ -52,9 +52,11 @@ def pair_consistency(
     vi = np.where(inside, v, 0).astype(np.int64)
     dj = np.where(inside, depth_j[vi, ui], 0.0)
     ok = inside & (dj > 0)
-    Xj = cam_j.unproject(uv_j, dj)
-    uv_back, z_back = cam_i.project(j_from_i.inverse().apply(Xj))
-    with np.errstate(invalid="ignore"):
+    with np.errstate(
+        invalid="ignore"
+    ):  # uv_j is NaN where the point is behind view j: masked by ok
+        Xj = cam_j.unproject(uv_j, dj)
+        uv_back, z_back = cam_i.project(j_from_i.inverse().apply(Xj))
         d2 = np.sum((uv_back - grid) ** 2, axis=-1)
         c = np.where(ok & (z_back > 0), np.exp(-d2 / (2 * sigma_px**2)), 0.0)
     return np.nan_to_num(c, nan=0.0).astype(np.float32)
