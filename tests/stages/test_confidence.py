@@ -7,6 +7,7 @@ import logging
 import shutil
 
 import numpy as np
+import pytest
 
 from rigdata import config
 from rigdata.io.layout import TruthLayout
@@ -56,3 +57,53 @@ def test_a_two_view_capture_gets_confidence_and_a_warning(small_capture, tmp_pat
     # and what it calls confident is right: within one plane of the truth
     s = audit.mvs_errors(tmp_path / "w", TruthLayout.of_capture(cap).root)["summary"]
     assert s["within_plane"] > 0.85, s  # measured 0.89 (the ten-view build's wide views: 0.93-0.96)
+
+
+def test_quality_candidates_run_end_to_end_and_can_be_told_apart(tiny_capture, tmp_path):
+    """mvs.cost = zncc, mvs.best_views_fraction, mvs.distinctiveness and
+    confidence.min_distinctiveness: each runs through build-gt, writes what it says, and the
+    distinctiveness gate only ever lowers the confidence."""
+    from rigdata.errors import InputError
+    from rigdata.io.images import read_exr
+    from rigdata.io.layout import WorkLayout
+    from rigdata.stages import confidence
+
+    calib = TruthLayout.of_capture(tiny_capture).calibration
+    small = ["mvs.width=160", "mvs.height=120", "mvs.num_planes=48"]
+    base = build_gt.run(
+        config.build(None, small), tiny_capture, tmp_path / "sad", calibration=calib, progress=False
+    )
+    ov = small + ["mvs.cost=zncc", "mvs.best_views_fraction=0.5", "mvs.distinctiveness=true"]
+    cand = build_gt.run(
+        config.build(None, ov), tiny_capture, tmp_path / "zncc", calibration=calib, progress=False
+    )
+    lay = WorkLayout(tmp_path / "zncc")
+    views = cand.mvs.stats["views"]
+    assert all(lay.distinct(v).is_file() for v in views)
+    d = read_exr(lay.distinct(views[0]))
+    assert d.min() >= 0 and d.max() <= 1 and 0.05 < d.mean() < 0.95
+    # another cost: other depth maps (the option is not ignored)
+    assert not np.array_equal(
+        read_exr(lay.depth(views[0])), read_exr(WorkLayout(tmp_path / "sad").depth(views[0]))
+    )
+    s = audit.mvs_errors(tmp_path / "zncc", TruthLayout.of_capture(tiny_capture).root)["summary"]
+    assert s["within_plane"] > 0.85 and s["coverage"] > 0.3, s
+    before = {v: read_exr(lay.conf(v)) for v in views}
+    gated = confidence.run(
+        config.build(None, ov + ["confidence.min_distinctiveness=0.5"])["confidence"],
+        tmp_path / "zncc",
+    )
+    after = {v: read_exr(lay.conf(v)) for v in views}
+    assert all(np.all(after[v] <= before[v] + 1e-6) for v in views)
+    assert (
+        sum(float((after[v] < before[v] - 1e-3).mean()) for v in views) > 0
+    )  # it does gate some pixels
+    assert gated.stats["mean_coverage_0.5"] < cand.confidence.stats["mean_coverage_0.5"]
+    # without the maps the gate is refused, naming the setting to turn on
+
+    with pytest.raises(InputError, match="mvs.distinctiveness"):
+        confidence.run(
+            config.build(None, small + ["confidence.min_distinctiveness=0.5"])["confidence"],
+            tmp_path / "sad",
+        )
+    assert base.confidence.stats["mean_coverage_0.5"] > 0
