@@ -51,17 +51,17 @@ def zncc_cost(r: ZnccReference, warped: np.ndarray, out: np.ndarray) -> None:
     _combine(r.mean, r.var, mw, mww, mrw, valid, np.float32(r.eps), out)
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, fastmath=True)
 def _combine(mr, vr, mw, mww, mrw, valid, eps, out):
     H, W = out.shape
+    one, scale, zero = np.float32(1.0), np.float32(128.0), np.float32(0.0)
     for i in prange(H):
         for j in range(W):
-            if valid[i, j] < 0.999:
+            if valid[i, j] < np.float32(0.999):
                 out[i, j] = np.inf
                 continue
             vw = mww[i, j] - mw[i, j] * mw[i, j]
-            if vw < 0:
-                vw = 0
+            if vw < zero:
+                vw = zero
             cov = mrw[i, j] - mr[i, j] * mw[i, j]
-            ncc = cov / np.sqrt((vr[i, j] + eps) * (vw + eps))
-            out[i, j] = 128.0 * (1.0 - ncc)
+            out[i, j] = scale * (one - cov / np.sqrt((vr[i, j] + eps) * (vw + eps)))
