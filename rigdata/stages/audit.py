@@ -118,8 +118,19 @@ def run(work: str | Path, truth_dir: str | Path) -> AuditReport:
         rep.sections["mvs"] = mvs_errors(work, truth_dir)
     if "rectify" in done:
         rep.sections["rectified"] = rectified_errors(work, truth_dir)
-    write_json(lay.audit, rep.to_json())
+    write_json(lay.audit, _no_nan(rep.to_json()))
     return rep
+
+
+def _no_nan(x):
+    """JSON has no NaN: a figure that is undefined (no pixel to measure it on) is written null."""
+    if isinstance(x, dict):
+        return {k: _no_nan(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_no_nan(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
 
 
 def _truth_at(truth_depth: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

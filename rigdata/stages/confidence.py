@@ -51,13 +51,20 @@ class ConfidenceConfig:
     min_baseline_m: float = 0.0
     min_baseline_angle_deg: float = 0.0
     min_distinctiveness: float = 0.0
+    # a band of edge_band_px pixels around each depth discontinuity of the view's own depth map
+    # (inverse depth jumping by more than edge_jump_planes planes within the band) is unknown:
+    # a window cost and the bilateral aggregation spread the nearer surface over the farther
+    # one there ("foreground fattening", Scharstein & Szeliski 2002), and the views agree on it.
+    # 0 = off (the paper)
+    edge_band_px: int = 0
+    edge_jump_planes: float = 4.0
 
     def __post_init__(self) -> None:
         check_range(
             "confidence",
             self,
             positive=("sigma_px",),
-            non_negative=("min_baseline_m", "min_distinctiveness"),
+            non_negative=("min_baseline_m", "min_distinctiveness", "edge_band_px"),
             at_least={"min_baseline_angle_deg": 0},
             at_most={"min_baseline_angle_deg": 90},
         )
@@ -79,7 +86,9 @@ def run(
     mvs_rec = lay.record("mvs")
     if not mvs_rec.is_file():
         raise InputError("no MVS result: run build-gt first", mvs_rec)
-    views = read_json(mvs_rec)["stats"]["views"]
+    mvs_doc = read_json(mvs_rec)
+    views = mvs_doc["stats"]["views"]
+    mvs_cfg = mvs_doc["config"]
     inputs = lay.keyed(lay.calibration, lay.mvs_cameras, *(lay.depth(v) for v in views))
     if config.min_distinctiveness > 0:
         missing = [lay.distinct(v) for v in views if not lay.distinct(v).is_file()]
@@ -125,6 +134,10 @@ def run(
                     f" at least {config.min_baseline_m} m away" if config.min_baseline_m else "",
                     rule,
                 )
+            if config.edge_band_px > 0:
+                conf = conf * ~near_depth_edge(
+                    depth[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes
+                )
             if config.min_distinctiveness > 0:
                 d = read_exr(lay.distinct(v))
                 conf = (conf * np.clip(d / config.min_distinctiveness, 0, 1)).astype(np.float32)
@@ -144,6 +157,23 @@ def run(
             }
         )
     return ConfidenceResult(work, {v: lay.conf(v) for v in out}, rec["stats"])
+
+
+def near_depth_edge(
+    depth: np.ndarray, mvs_cfg: dict, band_px: int, jump_planes: float
+) -> np.ndarray:
+    """(H, W) bool: pixels within ``band_px`` of a place where the view's inverse depth jumps by
+    more than ``jump_planes`` plane spacings (the MVS's planes: ``mvs_cfg`` near_m, far_m,
+    num_planes), or of unknown depth next to known depth."""
+    import cv2
+
+    spacing = (1 / mvs_cfg["near_m"] - 1 / mvs_cfg["far_m"]) / (mvs_cfg["num_planes"] - 1)
+    known = depth > 0
+    inv = np.where(known, 1 / np.where(known, depth, 1), 0).astype(np.float32) / spacing
+    k = np.ones((2 * band_px + 1, 2 * band_px + 1), np.uint8)
+    hi = cv2.dilate(np.where(known, inv, -1e9).astype(np.float32), k)
+    lo = cv2.erode(np.where(known, inv, 1e9).astype(np.float32), k)
+    return known & ((hi - lo) > jump_planes)
 
 
 def view_confidence(
