@@ -107,3 +107,18 @@ def test_quality_candidates_run_end_to_end_and_can_be_told_apart(tiny_capture, t
             tmp_path / "sad",
         )
     assert base.confidence.stats["mean_coverage_0.5"] > 0
+
+
+def test_the_edge_band_covers_both_sides_of_a_depth_jump_and_nothing_else():
+    from rigdata.stages.confidence import near_depth_edge
+
+    mvs_cfg = {"near_m": 0.2, "far_m": 100.0, "num_planes": 256}
+    depth = np.full((40, 60), 10.0, np.float32)
+    depth[:, 30:] = 1.0  # a jump of (1 - 0.1) / 0.0196 = 46 planes at x = 30
+    depth[5:8, 5:8] = 10.2  # a small step of 0.1 plane: not an edge
+    band = near_depth_edge(depth, mvs_cfg, 3, 4.0)
+    cols = np.flatnonzero(band.any(0))
+    assert cols.min() == 27 and cols.max() == 32 and band[:, 27:33].all()  # 3 px each side
+    assert not band[:, :27].any() and not band[:, 33:].any()
+    depth[20, 10] = 0  # unknown depth is not an edge by itself
+    assert not near_depth_edge(depth, mvs_cfg, 3, 4.0)[18:23, 8:13].any()
