@@ -201,15 +201,19 @@ def bench_gt(
 
     if calibration not in ("sfm", "truth"):
         raise ValueError(f"calibration must be sfm or truth, not {calibration!r}")
+    from rigdata.io.atomic import claim_output_dir, is_rigdata_output
+
     config.build(pipeline, overrides)  # configuration errors before any work
     out = Path(out)
+    # a new or empty folder, or one this benchmark made: nothing of a user's is ever removed
+    claim_output_dir(out, "bench-gt", "the benchmark folder (bench gt --out)")
     label = label or f"{Path(pipeline).stem if pipeline else 'defaults'}-{calibration}-{textures}"
     t0 = time.perf_counter()
     caps = [simulate_once(out / "captures", preset, s, textures) for s in seeds]
     log.info("bench gt: %d %s captures ready (%.0f s)", len(caps), preset, time.perf_counter() - t0)
     run_out = out / label
-    if run_out.exists():
-        shutil.rmtree(run_out)  # rigdata's own benchmark folder: always a fresh build
+    if is_rigdata_output(run_out, "run"):
+        shutil.rmtree(run_out)  # this benchmark's own earlier build: always a fresh one
     ov = tuple(overrides) + (
         ("sfm.calibration_file=truth/calibration.json",) if calibration == "truth" else ()
     )

@@ -69,6 +69,16 @@ def make_capture(dest: Path, data: Path = DATA) -> tuple[Path, Path, np.ndarray]
     gt = cv2.imread(str(files[2]), cv2.IMREAD_UNCHANGED).astype(np.float32)
     H, W = gt.shape
     if dest.exists():
+        try:
+            ours = json.loads((dest / "capture.json").read_text()).get("capture_id") == "real-aloe"
+        except (OSError, ValueError):
+            ours = False
+        if not ours and any(dest.iterdir()):
+            raise InputError(
+                "exists and is not this benchmark's capture: rigdata never replaces what it did not "
+                "write; give another --out",
+                dest,
+            )
         shutil.rmtree(dest)
     (dest / "images").mkdir(parents=True)
     cv2.imwrite(str(dest / "images/p0_tele.png"), left)
@@ -200,11 +210,14 @@ def bench_real(
     import cv2
 
     from rigdata import config
+    from rigdata.io.atomic import claim_output_dir
     from rigdata.io.images import read_exr
     from rigdata.io.jsonio import read_json
     from rigdata.stages import build_gt
 
     out = Path(out)
+    # a new or empty folder, or one this benchmark made: its capture/ and work/ are rigdata's
+    claim_output_dir(out, "bench-real", "the benchmark folder (bench real --out)")
     cap, calib, gt_full = make_capture(out / "capture")
     H, W = gt_full.shape
     w, h = int(round(W * scale)), int(round(H * scale))

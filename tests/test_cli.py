@@ -69,3 +69,18 @@ def test_run_takes_the_pipeline_as_an_option(tiny_capture, tmp_path):
         ],
     )
     assert r.exit_code == 2 and "nope.toml" in r.output
+
+
+@pytest.mark.parametrize("sub", ["gt", "real"])
+def test_benchmarks_never_fill_a_users_folder(sub, tmp_path):
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "thesis.txt").write_text("keep")
+    args = ["-q", "bench", sub, "--out", str(user)] + (
+        ["--preset", "tiny", "--seeds", "1"] if sub == "gt" else []
+    )
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 2 and "never overwrites" in r.output, r.output
+    assert [p.name for p in user.iterdir()] == ["thesis.txt"] and (
+        user / "thesis.txt"
+    ).read_text() == "keep"
