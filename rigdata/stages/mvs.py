@@ -44,7 +44,7 @@ from rigdata.geometry.sad import (
     store_abs_diff,
     update_local_minima,
 )
-from rigdata.geometry.zncc import ZnccReference, zncc_cost
+from rigdata.geometry.zncc import ZnccReference, zncc_accumulate, zncc_cost
 from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import read_png, write_exr, write_png
@@ -228,7 +228,7 @@ def sweep_view(
     prev = np.full((H, W), np.inf, np.float32)
     rel = [(img, cam, pose @ ref_pose.inverse()) for img, cam, pose in sources]
     zncc = cfg.cost == MatchCost.ZNCC
-    robust = cfg.best_views_fraction < 1 or zncc  # per-view costs kept: aggregated per pixel
+    robust = cfg.best_views_fraction < 1  # per-view costs kept: aggregated per pixel
     buf = np.empty((len(rel), H, W), np.float32) if robust else None
     zref = ZnccReference(guide, cfg.zncc_window, cfg.zncc_eps) if zncc else None
     if cfg.distinctiveness:
@@ -246,8 +246,10 @@ def sweep_view(
                 borderMode=cv2.BORDER_CONSTANT,
                 borderValue=0,
             )
-            if zncc:
+            if zncc and robust:
                 zncc_cost(zref, warped, buf[v])
+            elif zncc:
+                zncc_accumulate(zref, warped, acc, cnt)
             elif robust:
                 store_abs_diff(ref, warped, v, buf)
             else:

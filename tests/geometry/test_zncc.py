@@ -1,0 +1,72 @@
+"""The fused ZNCC kernels against a plain cv2.boxFilter computation of the same formula."""
+
+import cv2
+import numpy as np
+import pytest
+
+from rigdata.geometry.zncc import ZnccReference, zncc_accumulate, zncc_cost
+
+
+def _reference(ref: np.ndarray, warped: np.ndarray, window: int, eps: float) -> np.ndarray:
+    def box(a):
+        return cv2.boxFilter(a, cv2.CV_64F, (window, window), borderType=cv2.BORDER_REFLECT)
+
+    r, w = ref.astype(np.float64), warped.astype(np.float64)
+    mr, mw = box(r), box(w)
+    vr = np.maximum(box(r * r) - mr * mr, 0)
+    vw = np.maximum(box(w * w) - mw * mw, 0)
+    ncc = (box(r * w) - mr * mw) / np.sqrt((vr + eps) * (vw + eps))
+    out = 128 * (1 - ncc)
+    out[box((w > 0).astype(np.float64)) < 0.999] = np.inf
+    return out
+
+
+def _pair(seed: int, shape=(61, 83)):
+    rng = np.random.default_rng(seed)
+    ref = cv2.GaussianBlur((rng.random(shape) * 254 + 1).astype(np.uint8), (3, 3), 0.8)
+    # the source: the reference under a gain and offset, plus noise, with a region outside
+    # the source view (0) that touches the border
+    warped = np.clip(0.7 * ref + 30 + rng.normal(0, 3, shape), 1, 255).astype(np.uint8)
+    warped[:9, -14:] = 0
+    warped[30:33, 40:42] = 0
+    return ref, warped
+
+
+@pytest.mark.parametrize("window", [3, 5, 7])
+def test_zncc_cost_matches_the_box_filter_formula_borders_and_holes_included(window):
+    ref, warped = _pair(window)
+    r = ZnccReference(ref.astype(np.float32), window, 4.0)
+    out = np.empty(ref.shape, np.float32)
+    zncc_cost(r, warped, out)
+    want = _reference(ref, warped, window, 4.0)
+    assert np.array_equal(np.isinf(out), np.isinf(want))
+    assert np.isinf(out).sum() > 9 * 14  # the hole grows by the window
+    f = np.isfinite(want)
+    assert np.abs(out[f] - want[f]).max() < 0.05  # on 0..256
+    # gain and offset do not count: a well-textured match costs far less than a random one
+    assert np.median(out[f]) < 20
+    rand = np.random.default_rng(9).integers(1, 256, ref.shape).astype(np.uint8)
+    zncc_cost(r, rand, out)
+    assert np.median(out) > 100
+
+
+def test_zncc_accumulate_adds_the_cost_and_counts_the_views():
+    ref, warped = _pair(3)
+    r = ZnccReference(ref.astype(np.float32), 5, 4.0)
+    one = np.empty(ref.shape, np.float32)
+    zncc_cost(r, warped, one)
+    acc = np.full(ref.shape, 10.0, np.float32)
+    cnt = np.ones(ref.shape, np.int32)
+    zncc_accumulate(r, warped, acc, cnt)
+    zncc_accumulate(r, warped, acc, cnt)
+    f = np.isfinite(one)
+    assert np.array_equal(cnt, 1 + 2 * f)
+    np.testing.assert_allclose(acc[f], 10 + 2 * one[f], rtol=1e-5)
+    assert (acc[~f] == 10).all()
+
+
+def test_even_or_tiny_windows_are_refused():
+    with pytest.raises(ValueError):
+        ZnccReference(np.zeros((8, 8), np.float32), 4)
+    with pytest.raises(ValueError):
+        ZnccReference(np.zeros((8, 8), np.float32), 1)
