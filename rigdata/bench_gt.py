@@ -16,8 +16,9 @@ the simulator's truth (:mod:`rigdata.stages.audit`). Per capture, then the mean:
 * a picture per capture, ``OUT/<label>/errors/<capture>.png``: the right view's confident
   pixels, green within 2 px of the truth, red beyond.
 
-The last line printed is JSON. The default seeds (9000..9007, capture 0 of each) were never
-used for tuning; pass ``--seeds`` to measure others.
+The last line printed is JSON. The default seeds (9002..9009, capture 0 of each) were never
+used for tuning (9000 and 9001 were, for the occlusion margin); pass ``--seeds`` to measure
+others.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ __all__ = ["DEFAULT_SEEDS", "bench_gt", "capture_metrics", "format_rows"]
 
 log = logging.getLogger(__name__)
 
-DEFAULT_SEEDS: tuple[int, ...] = tuple(range(9000, 9008))
+DEFAULT_SEEDS: tuple[int, ...] = tuple(range(9002, 9010))
 
 # (column, key, format) of the printed table; keys of capture_metrics()
 COLUMNS = [

@@ -23,6 +23,15 @@ and, mirrored, the left view's set (pixels of the left view hidden in the right 
 ``C_occ(x, y) = C_self(x, y) * C_other(x', y)`` on the set, 0 elsewhere. Fractional
 ``x'`` are rounded to the nearest pixel. A disparity of 0 means unknown: such a
 pixel is never in a set (its confidence is 0 anyway), nor can it be an occluder.
+
+``margin`` (rigdata's addition, 0 = the paper): the last two conditions must also hold
+at ``x' + s``, ``x' + 2s`` ... ``x' + margin s`` (``s`` = +1 for the right view, -1 for the
+left), i.e. the occluder must stay in front for ``margin`` pixels beyond ``x'`` away from
+the occluded side. Why: a plane sweep fattens a foreground object by a pixel or two
+into its background (the cost window straddles the edge), and the other view's fattened
+border then "occludes" visible pixels at the far end of each occluded strip: on held-out
+simulated captures those were most of the false occlusions (README, occlusion ablation).
+The price is ``margin`` pixels of recall at that end of every strip.
 """
 
 from __future__ import annotations
@@ -33,11 +42,12 @@ __all__ = ["occlusion_set", "occlusion_confidence"]
 
 
 def occlusion_set(
-    d_self: np.ndarray, d_other: np.ndarray, side: str, delta: float = 1.0
+    d_self: np.ndarray, d_other: np.ndarray, side: str, delta: float = 1.0, margin: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pixels of view ``side`` ('right' | 'left') that the other view cannot see (B.2).
 
-    ``d_self``, ``d_other`` (H, W) positive disparities, px (0 = unknown).
+    ``d_self``, ``d_other`` (H, W) positive disparities, px (0 = unknown); ``margin``
+    pixels the occluder must extend beyond ``x'`` (module docstring; 0 = the paper).
     Returns the mask (H, W) bool and ``x'`` (H, W) int, the column of each pixel in
     the other view (-1 where it falls outside).
     """
@@ -51,14 +61,24 @@ def occlusion_set(
     in_view = (xp >= 0) & (xp < W) & (d_self > 0)
     xpc = np.clip(xp, 0, W - 1)
     d_o = d_other[rows, xpc]  # the other view's disparity at x'
-    back = np.rint(xpc - sgn * d_o).astype(np.int64)  # where x' maps back into this view
+    fails = np.abs(d_self - d_o) > delta
+    mask = in_view & fails & _occluder(d_self, d_other, xp, sgn, delta)
+    for k in range(1, int(margin) + 1):
+        xk = xp + int(sgn) * k
+        mask &= (xk >= 0) & (xk < W) & _occluder(d_self, d_other, xk, sgn, delta)
+    return mask, np.where(in_view, xp, -1)
+
+
+def _occluder(d_self, d_other, xp, sgn, delta) -> np.ndarray:
+    """(H, W) bool: the other view's pixel at column ``xp`` is consistent (where it maps back
+    into this view, the disparity agrees within ``delta``) and in front of this view's pixel."""
+    H, W = d_self.shape
+    rows = np.arange(H)[:, None]
+    d_o = d_other[rows, np.clip(xp, 0, W - 1)]
+    back = np.rint(np.clip(xp, 0, W - 1) - sgn * d_o).astype(np.int64)
     back_ok = (back >= 0) & (back < W)
     d_back = d_self[rows, np.clip(back, 0, W - 1)]
-    fails = np.abs(d_self - d_o) > delta
-    occluder_consistent = back_ok & (d_o > 0) & (np.abs(d_o - d_back) <= delta)
-    in_front = d_o > d_self
-    mask = in_view & fails & occluder_consistent & in_front
-    return mask, np.where(in_view, xp, -1)
+    return back_ok & (d_o > 0) & (np.abs(d_o - d_back) <= delta) & (d_o > d_self)
 
 
 def occlusion_confidence(
@@ -68,9 +88,10 @@ def occlusion_confidence(
     c_other: np.ndarray,
     side: str,
     delta: float = 1.0,
+    margin: int = 0,
 ) -> np.ndarray:
     """C_occ (H, W) float32 in 0..1 of view ``side``: ``C_self(x, y) * C_other(x', y)`` on Occ, else 0."""
-    mask, xp = occlusion_set(d_self, d_other, side, delta)
+    mask, xp = occlusion_set(d_self, d_other, side, delta, margin)
     rows = np.arange(d_self.shape[0])[:, None]
     c_o = c_other[rows, np.clip(xp, 0, d_self.shape[1] - 1)]
     return np.where(mask, c_self * c_o, 0.0).astype(np.float32)

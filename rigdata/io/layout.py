@@ -41,6 +41,10 @@ RECTIFIED_FILES: dict[str, str] = {
     "disp_right": "disp_right.exr",
     "conf_left": "conf_left.exr",
     "conf_right": "conf_right.exr",
+    # the confidence before confidence.edge_band_px (written only with a band): what the
+    # occlusion stage uses, because every occluded pixel lies next to a depth edge
+    "conf_preband_left": "conf_preband_left.exr",
+    "conf_preband_right": "conf_preband_right.exr",
     "warp_left": "warp_left.exr",
     "warp_right": "warp_right.exr",
     "warp_right_dp": "warp_right_dp.exr",
@@ -138,6 +142,11 @@ class WorkLayout:
     def conf(self, view: str) -> Path:
         """``WORK/confidence/conf_<view>.exr``: multi-view consistency confidence, 0..1."""
         return self.stage("confidence") / f"conf_{view}.exr"
+
+    def conf_preband(self, view: str) -> Path:
+        """``WORK/confidence/conf_preband_<view>.exr``: the confidence before the band around
+        depth edges (``confidence.edge_band_px``) set it to 0; written only with a band."""
+        return self.stage("confidence") / f"conf_preband_{view}.exr"
 
     # --- rectify, occlusion ------------------------------------------------------------------
     def rectified(self, name: str) -> Path:

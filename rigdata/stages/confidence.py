@@ -48,15 +48,15 @@ class ConfidenceConfig:
     """
 
     sigma_px: float = 1.0
-    min_baseline_m: float = 0.0
+    min_baseline_m: float = 0.05  # rigdata default (the same phone's other camera); paper: 0
     min_baseline_angle_deg: float = 0.0
     min_distinctiveness: float = 0.0
     # a band of edge_band_px pixels around each depth discontinuity of the view's own depth map
     # (inverse depth jumping by more than edge_jump_planes planes within the band) is unknown:
     # a window cost and the bilateral aggregation spread the nearer surface over the farther
     # one there ("foreground fattening", Scharstein & Szeliski 2002), and the views agree on it.
-    # 0 = off (the paper)
-    edge_band_px: int = 0
+    # 0 = off (the paper); rigdata's default 5
+    edge_band_px: int = 5
     edge_jump_planes: float = 4.0
 
     def __post_init__(self) -> None:
@@ -134,13 +134,14 @@ def run(
                     f" at least {config.min_baseline_m} m away" if config.min_baseline_m else "",
                     rule,
                 )
-            if config.edge_band_px > 0:
-                conf = conf * ~near_depth_edge(
-                    depth[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes
-                )
             if config.min_distinctiveness > 0:
                 d = read_exr(lay.distinct(v))
                 conf = (conf * np.clip(d / config.min_distinctiveness, 0, 1)).astype(np.float32)
+            if config.edge_band_px > 0:
+                write_exr(w.out(lay.conf_preband(v)), conf)
+                conf = conf * ~near_depth_edge(
+                    depth[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes
+                )
             write_exr(w.out(lay.conf(v)), conf)
             out[v] = conf
             per_view[v] = {

@@ -28,12 +28,21 @@ STAGE = "occlusion"
 
 @dataclass(frozen=True, kw_only=True)
 class OcclusionConfig:
-    """``[occlusion]``: ``delta_px`` is the paper's Delta, the left/right consistency tolerance (px)."""
+    """``[occlusion]``: ``delta_px`` is the paper's Delta, the left/right consistency tolerance (px);
+    ``occluder_margin_px`` how many pixels beyond ``x'`` the occluder must also be consistent
+    and in front (:mod:`rigdata.geometry.occlusion`; 0 = the paper's test)."""
 
     delta_px: float = 1.0
+    occluder_margin_px: int = 2  # rigdata default; the paper (du2net.toml): 0
 
     def __post_init__(self) -> None:
-        check_range("occlusion", self, positive=("delta_px",))
+        check_range(
+            "occlusion",
+            self,
+            positive=("delta_px",),
+            non_negative=("occluder_margin_px",),
+            at_most={"occluder_margin_px": 64},
+        )
 
 
 @dataclass(frozen=True)
@@ -49,7 +58,12 @@ def run(config: OcclusionConfig, work: str | Path, force: bool = False) -> Occlu
     lay = WorkLayout(work)
     if not lay.record("rectify").is_file():
         raise InputError("no rectified pair: run `rigdata rectify` first", lay.record("rectify"))
-    names = ["disp_left", "disp_right", "conf_left", "conf_right"]
+    # the confidence before the band around depth edges where the pipeline has one: every
+    # occluded pixel lies next to a depth edge, so the band would leave no occlusion at all
+    # (C_occ is its own confidence, measured against true occlusion by the audit)
+    pre = all(lay.rectified(f"conf_preband_{s}").is_file() for s in ("left", "right"))
+    cn = "conf_preband" if pre else "conf"
+    names = ["disp_left", "disp_right", f"{cn}_left", f"{cn}_right"]
     inputs = lay.keyed(*(lay.rectified(n) for n in names))
     paths = {s: lay.occlusion(s) for s in ("left", "right")}
     if not force and (rec := cached_record(work, STAGE, config, inputs)):
@@ -58,8 +72,12 @@ def run(config: OcclusionConfig, work: str | Path, force: bool = False) -> Occlu
     d_l, d_r, c_l, c_r = (read_exr(lay.rectified(n)) for n in names)
     with StageWriter(work, STAGE, config, inputs) as w:
         occ = {
-            "right": occlusion_confidence(d_r, d_l, c_r, c_l, "right", config.delta_px),
-            "left": occlusion_confidence(d_l, d_r, c_l, c_r, "left", config.delta_px),
+            "right": occlusion_confidence(
+                d_r, d_l, c_r, c_l, "right", config.delta_px, config.occluder_margin_px
+            ),
+            "left": occlusion_confidence(
+                d_l, d_r, c_l, c_r, "left", config.delta_px, config.occluder_margin_px
+            ),
         }
         for s, m in occ.items():
             write_exr(w.out(paths[s]), m)

@@ -144,6 +144,8 @@ def _inputs(cap: Capture, lay: WorkLayout, tele, wide) -> dict[str, Path]:
     for v in (tele, wide):
         d[f"capture/{v.image.relative_to(cap.root).as_posix()}"] = v.image
         d |= lay.keyed(lay.depth(v.id), lay.conf(v.id))
+        if lay.conf_preband(v.id).is_file():
+            d |= lay.keyed(lay.conf_preband(v.id))
     if wide.dual_pixel is not None:
         for p in (wide.dual_pixel.a, wide.dual_pixel.b):
             d[f"capture/{p.relative_to(cap.root).as_posix()}"] = p
@@ -251,13 +253,13 @@ def run(
             conf = read_exr(lay.conf(view.id))
             xy_mvs = _to_grid(xy, cam, mvs_cams[view.id])
             d_s, idx = resample_depth(depth, xy_mvs, config.depth_edge_tol)
-            c_s = np.where(
-                idx[..., 0] >= 0,
-                conf[np.clip(idx[..., 1], 0, None), np.clip(idx[..., 0], 0, None)],
-                0,
-            )
             disp = depth_to_rectified_disparity(d_s, xy, cam, pose, pair)
-            c_s = np.where(disp > 0, c_s, 0).astype(np.float32)
+            c_s = _resample_conf(conf, idx, disp)
+            if lay.conf_preband(view.id).is_file():
+                write_exr(
+                    w.out(lay.rectified(f"conf_preband_{side}")),
+                    _resample_conf(read_exr(lay.conf_preband(view.id)), idx, disp),
+                )
             write_png(w.out(lay.rectified(side)), img)
             write_exr(w.out(lay.rectified(f"disp_{side}")), disp)
             write_exr(w.out(lay.rectified(f"conf_{side}")), c_s)
@@ -299,6 +301,17 @@ def run(
         stats["disparity_px"][1],
     )
     return RectifyResult(work, lay.stage(STAGE), rec["stats"])
+
+
+def _resample_conf(conf: np.ndarray, idx: np.ndarray, disp: np.ndarray) -> np.ndarray:
+    """The confidence (MVS grid) at each rectified pixel's depth source pixel ``idx`` (H, W, 2)
+    (x, y; -1 = none, from ``resample_depth``), 0 where there is no disparity."""
+    c = np.where(
+        idx[..., 0] >= 0,
+        conf[np.clip(idx[..., 1], 0, None), np.clip(idx[..., 0], 0, None)],
+        0,
+    )
+    return np.where(disp > 0, c, 0).astype(np.float32)
 
 
 def _stats(pair: RectifiedPair, out: dict, cov: dict, left: str, right: str) -> dict:

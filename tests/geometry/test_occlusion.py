@@ -75,3 +75,25 @@ def test_side_is_checked():
     d = np.ones((2, 2))
     with pytest.raises(ValueError):
         occlusion_set(d, d, "up")
+
+
+def test_occluder_margin_removes_the_false_occlusions_of_a_fattened_foreground():
+    """Both views' foreground one pixel too wide toward the occluded side (foreground fattening):
+    the paper's test then marks one visible background pixel at the far end of the strip as
+    occluded; ``margin = 1`` removes it and keeps only truly occluded pixels."""
+    d_r, d_l = _scene()
+    true = occlusion_set(d_r, d_l, "right")[0][0]  # [25, 31)
+    d_r[:, FG_RIGHT[1]] = FG  # right: the foreground spreads over column 25
+    d_l[:, FG_RIGHT[1] + int(FG)] = FG  # left: over column 35
+    paper = occlusion_set(d_r, d_l, "right")[0][0]
+    assert paper[31] and not true[31]  # a visible pixel marked occluded
+    for margin in (1, 2):
+        m = occlusion_set(d_r, d_l, "right", margin=margin)[0][0]
+        assert not (m & ~true).any()  # every pixel it marks is truly occluded
+        assert m.sum() == true.sum() - margin  # at the price of margin px of the strip
+    # the clean scene keeps all but `margin` pixels of the strip, at its far end
+    d_r, d_l = _scene()
+    m = occlusion_set(d_r, d_l, "right", margin=2)[0][0]
+    np.testing.assert_array_equal(np.flatnonzero(m), np.arange(25, 29))
+    ml = occlusion_set(d_l, d_r, "left", margin=2)[0][0]
+    np.testing.assert_array_equal(np.flatnonzero(ml), np.arange(21, 25))

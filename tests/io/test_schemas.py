@@ -62,3 +62,22 @@ def test_pipeline_files_are_checked_against_the_schema(tmp_path):
     bad.write_text("[mvs]\nnum_planes = 'many'\n")
     with pytest.raises(InputError, match="pipeline.schema.json"):
         build(bad)
+
+
+def test_code_defaults_are_rigdata_toml_and_du2net_toml_is_the_paper():
+    """`pipelines/rigdata.toml` is the code defaults (issue 9); `du2net.toml` states the paper's
+    method over them: SAD, argmin plane, every view a partner, no edge band, B.2's occluder test."""
+    from rigdata.config import build
+
+    root = EXAMPLES.parents[1] / "pipelines"
+    defaults, quality, paper = (
+        build(None),
+        build(root / "rigdata.toml"),
+        build(root / "du2net.toml"),
+    )
+    assert defaults == quality
+    assert defaults["mvs"].cost.value == "zncc" and paper["mvs"].cost.value == "sad"
+    assert not paper["mvs"].subplane and paper["mvs"].best_views_fraction == 1
+    assert paper["confidence"].min_baseline_m == 0 and paper["confidence"].edge_band_px == 0
+    assert paper["confidence"].min_distinctiveness == 0
+    assert paper["occlusion"].occluder_margin_px == 0 and paper["occlusion"].delta_px == 1

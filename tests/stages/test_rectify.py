@@ -56,8 +56,11 @@ def test_outputs(rectified):
     for s in ("left", "right"):
         occ = read_exr(work / "occlusion" / f"occ_{s}.exr")
         assert occ.shape == (H, W) and 0 <= occ.min() and occ.max() <= 1
-        # C_occ is a product of confidences: never above the pixel's own
-        assert np.all(occ <= read_exr(rd / f"conf_{s}.exr") + 1e-6)
+        # C_occ is a product of confidences: never above the pixel's own before the band
+        # around depth edges (which would hide every occluded pixel); the band only lowers it
+        pre = read_exr(rd / f"conf_preband_{s}.exr")
+        assert np.all(occ <= pre + 1e-6)
+        assert np.all(read_exr(rd / f"conf_{s}.exr") <= pre + 1e-6)
     for stage in ("rectify", "occlusion"):
         rec = read_json(work / stage / "stage.json")
         assert schema_errors(rec, "stage-record") == []
