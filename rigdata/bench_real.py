@@ -21,8 +21,9 @@ disparities scaled), beside OpenCV's semi-global matcher on the same images:
   leave holes; a hole is "unknown");
 * density: the fraction of the pixels with ground truth that have an estimate; bad-2: the
   fraction of those estimates more than 2 px (at the evaluation size) off; MAE;
-* rigdata at SGBM's density (its most confident pixels, as many as SGBM estimates) and at
-  its own C >= 0.5.
+* rigdata at SGBM's density (its most confident pixels, as many as SGBM estimates; pixels of
+  equal C, e.g. the 0 of the band around depth edges, ordered by their confidence before
+  that band) and at its own C >= 0.5.
 
 Targets (issue 9): at SGBM's density, bad-2 no worse than SGBM's; at C >= 0.5, bad-2 at
 most half of SGBM's at a density of at least half of SGBM's.
@@ -247,6 +248,11 @@ def bench_real(
     fx = cams["p0_tele"]["params"][0] if "params" in cams["p0_tele"] else cams["p0_tele"]["fx"]
     z = read_exr(lay.depth("p0_tele"))
     conf = read_exr(lay.conf("p0_tele"))
+    # the confidence before the band around depth edges (where the pipeline has one) orders
+    # the pixels that the band made unknown among themselves: they rank below every pixel
+    # with C > 0, and among themselves by the multi-view consistency they had
+    pre_path = lay.conf_preband("p0_tele")
+    pre = read_exr(pre_path) if pre_path.is_file() else np.zeros_like(conf)
     disp = np.where(z > 0, fx * BASELINE_M / np.where(z > 0, z, 1), 0).astype(np.float32)
 
     small = [
@@ -260,7 +266,8 @@ def bench_real(
     # rigdata at SGBM's density: its most confident pixels among those with ground truth
     valid = (gt > 0) & (disp > 0)
     n = int(round(s["density"] * (gt > 0).sum()))
-    order = np.argsort(-np.where(valid, conf, -1).ravel(), kind="stable")[:n]
+    key = np.where(valid, conf, -1).ravel()
+    order = np.lexsort((-pre.ravel(), -key))[:n]  # by C, then by the pre-band C
     top = np.zeros(gt.size, bool)
     top[order] = True
     at_sgbm = score(disp, gt, top.reshape(gt.shape) & valid)
