@@ -546,7 +546,9 @@ def main(argv: list[str] | None = None) -> int:
 
     @cli.command("gt")
     @bgt_mod.main_options
-    def gt_cmd(out, seeds, preset, pipeline, calibration, workers, textures, overrides, label):
+    def gt_cmd(
+        out, seeds, preset, pipeline, calibration, workers, textures, distortion, overrides, label
+    ):
         """Ground-truth quality on simulated captures: coverage, disparity errors, occlusion
         precision/recall, sparsification, time per stage; per capture and the mean (last line JSON).
         See rigdata/bench_gt.py for the figures' definitions."""
@@ -569,6 +571,7 @@ def main(argv: list[str] | None = None) -> int:
                 tuple(overrides),
                 label=f"{label}-{kind}" if label and len(kinds) > 1 else label,
                 echo=lambda m: click.echo(m, err=True),
+                distortion=distortion,
             )
             for kind in kinds
         ]

@@ -172,15 +172,20 @@ def format_rows(rows: list[dict], mean: dict) -> list[str]:
     return lines
 
 
-def simulate_once(root: Path, preset: str, seed: int, textures: str) -> Path:
+def simulate_once(
+    root: Path, preset: str, seed: int, textures: str, distortion: str = "none"
+) -> Path:
     """Capture 0 of ``seed`` under ``root`` (rendered once; reused afterwards)."""
     from rigdata.sim import simulate as sim
 
-    dest = root / f"{preset}-{textures}-s{seed}"
+    lens = "" if distortion == "none" else f"-{distortion}"
+    dest = root / f"{preset}-{textures}{lens}-s{seed}"
     found = [p for p in dest.glob("*") if (p / "capture.json").is_file()] if dest.is_dir() else []
     if found:
         return found[0]
     kw = {} if textures == "noise" else {"textures": textures}
+    if distortion != "none":
+        kw["distortion"] = distortion
     return sim.run(dest, count=1, seed=seed, preset=preset, progress=False, **kw)[0]
 
 
@@ -195,6 +200,7 @@ def bench_gt(
     overrides: tuple[str, ...] = (),
     label: str | None = None,
     echo=print,
+    distortion: str = "none",
 ) -> dict:
     """Build and audit capture 0 of every seed of ``seeds`` (see the module docstring) into
     ``out/<label>/``; the captures are kept in ``out/captures/``. Returns the figures."""
@@ -208,9 +214,12 @@ def bench_gt(
     out = Path(out)
     # a new or empty folder, or one this benchmark made: nothing of a user's is ever removed
     claim_output_dir(out, "bench-gt", "the benchmark folder (bench gt --out)")
-    label = label or f"{Path(pipeline).stem if pipeline else 'defaults'}-{calibration}-{textures}"
+    label = label or (
+        f"{Path(pipeline).stem if pipeline else 'defaults'}-{calibration}-{textures}"
+        + ("" if distortion == "none" else f"-{distortion}")
+    )
     t0 = time.perf_counter()
-    caps = [simulate_once(out / "captures", preset, s, textures) for s in seeds]
+    caps = [simulate_once(out / "captures", preset, s, textures, distortion) for s in seeds]
     log.info("bench gt: %d %s captures ready (%.0f s)", len(caps), preset, time.perf_counter() - t0)
     run_out = out / label
     if is_rigdata_output(run_out, "run"):
@@ -249,6 +258,7 @@ def bench_gt(
         "pipeline": str(pipeline) if pipeline else None,
         "calibration": calibration,
         "textures": textures,
+        "distortion": distortion,
         "overrides": list(overrides),
         "workers": workers,
         "built": len(ok),
@@ -309,6 +319,13 @@ def main_options(fn):
             show_default=True,
             type=click.Choice(["noise", "natural", "both"]),
             help="Scene textures: procedural noise tiles, photographs (opencv-doc), or both kinds.",
+        ),
+        click.option(
+            "--distortion",
+            default="none",
+            show_default=True,
+            type=click.Choice(["none", "phone"]),
+            help="Lens distortion of the simulated cameras (rigdata simulate --distortion).",
         ),
         click.option(
             "--set",

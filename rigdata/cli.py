@@ -116,8 +116,19 @@ def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     help="noise: procedural tiles; natural: photographs (opencv-doc's sample data) in their place. "
     "Both keep the flat, stripe and repeated surfaces.",
 )
+@click.option(
+    "--distortion",
+    default="none",
+    show_default=True,
+    type=click.Choice(["none", "phone"]),
+    help="phone: every camera behind a lens with radial distortion (COLMAP RADIAL k1, k2) of the "
+    "order of phone lenses, different per camera; truth/calibration.json carries it, the "
+    "manifest's prior intrinsics a factory-calibration estimate of it. Same geometry and scene.",
+)
 @click.pass_obj
-def simulate(obj, out: Path, count: int, seed: int, preset: str, textures: str) -> None:
+def simulate(
+    obj, out: Path, count: int, seed: int, preset: str, textures: str, distortion: str
+) -> None:
     """Render synthetic rig captures with exact truth into OUT/<capture_id>/.
 
     Each capture is a directory exactly as a rig writes it (capture.json, images/, dp/) plus
@@ -127,7 +138,13 @@ def simulate(obj, out: Path, count: int, seed: int, preset: str, textures: str) 
     from rigdata.sim import simulate as sim
 
     for p in sim.run(
-        out, count=count, seed=seed, preset=preset, progress=obj["progress"], textures=textures
+        out,
+        count=count,
+        seed=seed,
+        preset=preset,
+        progress=obj["progress"],
+        textures=textures,
+        distortion=distortion,
     ):
         click.echo(str(p))
 
@@ -186,9 +203,12 @@ def _capture_work_opts(fn):
             ),
             click.option(
                 "--calibration",
-                type=click.Path(dir_okay=False, path_type=Path),
+                type=click.Path(exists=True, path_type=Path),
                 default=None,
-                help="Calibration file (schemas/calibration.schema.json) of a rig calibrated beforehand: skips SfM.",
+                help="A rig calibrated beforehand, which skips SfM: a calibration.json "
+                "(schemas/calibration.schema.json) or a COLMAP sparse model folder (cameras/images "
+                ".bin or .txt; images matched to views by name, scaled metric by the manifest's "
+                "prior cam_from_rig).",
             ),
             click.option(
                 "--force",

@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.errors import InputError
+from rigdata.geometry.camera import Camera, Pose, camera_from_json
 from rigdata.io.capture import Capture, View
 
 __all__ = [
@@ -185,7 +186,11 @@ def prepare_database(
     with pycolmap.Database.open(db_path) as db:
         for im in db.read_all_images():
             v = cap.view(names[im.name])
-            if v.prior is not None:
+            if v.prior is not None and v.prior.is_distorted:  # the prior's own lens model
+                cam = camera_to_colmap(v.prior, im.camera_id)
+                cam.has_prior_focal_length = True
+                db.update_camera(cam)
+            elif v.prior is not None:
                 cam = db.read_camera(im.camera_id)
                 f = 0.5 * (v.prior.fx + v.prior.fy)
                 cam.params = [f, v.prior.cx + 0.5, v.prior.cy + 0.5]  # COLMAP: corner at (0, 0)
@@ -255,7 +260,10 @@ def map_once(
     opts.ba_refine_principal_point = (
         cfg.refine_principal_point and cfg.refine_intrinsics_while_mapping
     )
+    # lens distortion is held at the prior while the model grows, as the other intrinsics
+    opts.ba_refine_extra_params = cfg.refine_distortion and cfg.refine_intrinsics_while_mapping
     opts.mapper.abs_pose_refine_focal_length = False
+    opts.mapper.abs_pose_refine_extra_params = False
     opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle
     opts.mapper.init_min_num_inliers = cfg.init_min_num_inliers
     opts.init_num_trials = cfg.init_num_trials
@@ -283,6 +291,7 @@ def retriangulate(rec, db_path: Path, img_dir: Path, tmp: Path, cfg, clog: Colma
     opts.num_threads = cfg.num_threads
     opts.ba_refine_focal_length = False
     opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = False
     out = tmp / "retriangulated"
     out.mkdir(exist_ok=True)
     with clog.capture():
@@ -298,6 +307,7 @@ def colmap_adjust(rec, cfg, ref_cam: int | None, clog: ColmapLog) -> None:
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_focal_length = cfg.refine_focal_length
     ba.refine_principal_point = cfg.refine_principal_point
+    ba.refine_extra_params = cfg.refine_distortion
     ba.refine_sensor_from_rig = False
     ba.print_summary = False
     ba.ceres.loss_function_type = pycolmap.LossFunctionType.SOFT_L1
@@ -403,12 +413,30 @@ def _ba_problem(rec, cap: Capture, names: dict[str, str], use_rig: bool):
                 oc.append(i)
                 op.append(pindex[p2.point3D_id])
                 ouv.append(np.asarray(p2.xy, float) - 0.5)
+
+    def intr5(c: Camera) -> list[float]:
+        p = c.pinhole
+        return [p.fx, p.cx, p.cy, float(getattr(c, "k1", 0.0)), float(getattr(c, "k2", 0.0))]
+
     prior = np.array(
         [
-            [v.prior.fx, v.prior.cx, v.prior.cy] if v.prior is not None else [np.nan] * 3
+            (intr5(v.prior) if v.prior.is_distorted else intr5(v.prior)[:3] + [np.nan] * 2)
+            if v.prior is not None
+            else [np.nan] * 5
             for v in map(cap.view, vids)
         ],
         float,
+    )
+    cams = [views[v][0] for v in vids]
+    # which radial terms each camera's model has (SIMPLE_RADIAL: k1 only)
+    radial = np.array(
+        [
+            [getattr(c, "model", "") in ("SIMPLE_RADIAL", "RADIAL", "OPENCV")] * 2
+            if getattr(c, "model", "") != "SIMPLE_RADIAL"
+            else [True, False]
+            for c in cams
+        ],
+        bool,
     )
     centre = cap.phone_view(cap.center_phone, "wide")
     fixed = group[centre.id] if centre is not None and centre.id in group else groups[0]
@@ -421,10 +449,13 @@ def _ba_problem(rec, cap: Capture, names: dict[str, str], use_rig: bool):
         cam_from_rig_t=np.array([c.t for c in cfr]),
         rig_R=np.array([rig[g].R for g in groups]),
         rig_t=np.array([rig[g].t for g in groups]),
-        intr=np.array([[views[v][0].fx, views[v][0].cx, views[v][0].cy] for v in vids], float),
+        intr=np.array([intr5(c) for c in cams], float),
         prior=prior,
         points=np.array([rec.point3D(pid).xyz for pid in pids], float).reshape(-1, 3),
         fixed_phone=groups.index(fixed),
+        distorted=radial,
+        aspect=np.array([c.pinhole.fy / c.pinhole.fx for c in cams]),
+        tangential=np.array([[getattr(c, "p1", 0.0), getattr(c, "p2", 0.0)] for c in cams]),
     )
     return prob, vids, iids, pids, cfr
 
@@ -456,6 +487,8 @@ def refine_with_priors(
             principal_point_sigma_px=cfg.prior_principal_point_sigma_px,
             refine_focal=cfg.refine_focal_length,
             refine_principal_point=cfg.refine_principal_point,
+            refine_distortion=cfg.refine_distortion,
+            distortion_sigma=cfg.prior_distortion_sigma,
             loss_scale_px=cfg.loss_scale_px,
             max_iterations=max_iterations or cfg.ba_max_iterations,
             tol=cfg.ba_tolerance,
@@ -464,12 +497,7 @@ def refine_with_priors(
         for i, v in enumerate(vids):
             im = rec.image(iids[v])
             cam = rec.camera(im.camera_id)
-            f, cx, cy = res.intr[i]
-            cam.params = (
-                [f, cx + 0.5, cy + 0.5]
-                if cam.model_name == "SIMPLE_PINHOLE"
-                else [f, f, cx + 0.5, cy + 0.5]
-            )
+            cam.params = _colmap_params(cam.model_name, res.intr[i], prob, i)
             g = int(prob.cam_phone[i])
             # trivial rigs: the frame's pose is the camera's own
             rec.frame(im.frame_id).rig_from_world = rigid(cfr[i] @ Pose(res.rig_R[g], res.rig_t[g]))
@@ -502,6 +530,22 @@ def refine_with_priors(
     }
 
 
+def _colmap_params(model: str, intr: np.ndarray, prob, i: int) -> list[float]:
+    """COLMAP parameters of camera ``i`` after the adjustment: ``intr`` (f, cx, cy, k1, k2) in
+    rigdata's convention, the held aspect ratio and tangential terms from ``prob``."""
+    f, cx, cy, k1, k2 = (float(v) for v in intr)
+    fy = f * float(prob.aspect[i])
+    p1, p2 = (float(v) for v in prob.tangential[i])
+    cx, cy = cx + 0.5, cy + 0.5
+    return {
+        "SIMPLE_PINHOLE": [f, cx, cy],
+        "PINHOLE": [f, fy, cx, cy],
+        "SIMPLE_RADIAL": [f, cx, cy, k1],
+        "RADIAL": [f, cx, cy, k1, k2],
+        "OPENCV": [f, fy, cx, cy, k1, k2, p1, p2],
+    }[model]
+
+
 def image_errors(rec) -> dict[int, tuple[float, int]]:
     """Per registered image: (mean reprojection error px, number of observations)."""
     out = {}
@@ -521,19 +565,39 @@ def image_errors(rec) -> dict[int, tuple[float, int]]:
     return out
 
 
-def camera_from_colmap(c) -> PinholeCamera:
-    """A pycolmap ``SIMPLE_PINHOLE`` / ``PINHOLE`` camera in rigdata's convention (-0.5)."""
-    if c.model_name == "SIMPLE_PINHOLE":
-        f, cx, cy = c.params
-        fx = fy = f
-    elif c.model_name == "PINHOLE":
-        fx, fy, cx, cy = c.params
-    else:
-        raise ValueError(f"camera model {c.model_name} is not supported (SIMPLE_PINHOLE, PINHOLE)")
-    return PinholeCamera(c.width, c.height, float(fx), float(fy), float(cx) - 0.5, float(cy) - 0.5)
+#: where each camera model keeps its principal point among COLMAP's parameters
+_PP_INDEX = {"SIMPLE_PINHOLE": 1, "PINHOLE": 2, "SIMPLE_RADIAL": 1, "RADIAL": 1, "OPENCV": 2}
 
 
-def views_from_rec(rec, names: dict[str, str]) -> dict[str, tuple[PinholeCamera, Pose]]:
+def camera_from_colmap(c) -> Camera:
+    """A pycolmap camera (``SIMPLE_PINHOLE``, ``PINHOLE``, ``SIMPLE_RADIAL``, ``RADIAL``,
+    ``OPENCV``) in rigdata's convention: the principal point -0.5, the rest as COLMAP's."""
+    if c.model_name not in _PP_INDEX:
+        raise ValueError(f"camera model {c.model_name} is not supported ({', '.join(_PP_INDEX)})")
+    p = [float(v) for v in c.params]
+    i = _PP_INDEX[c.model_name]
+    p[i] -= 0.5
+    p[i + 1] -= 0.5
+    return camera_from_json(
+        {"model": c.model_name, "width": int(c.width), "height": int(c.height), "params": p}
+    )
+
+
+def camera_to_colmap(cam: Camera, camera_id: int):
+    """A pycolmap camera of rigdata camera ``cam`` (the principal point +0.5)."""
+    import pycolmap
+
+    d = cam.to_json()
+    p = list(d["params"])
+    i = _PP_INDEX[d["model"]]
+    p[i] += 0.5
+    p[i + 1] += 0.5
+    c = pycolmap.Camera.create_from_model_name(camera_id, d["model"], p[0], d["width"], d["height"])
+    c.params = p
+    return c
+
+
+def views_from_rec(rec, names: dict[str, str]) -> dict[str, tuple[Camera, Pose]]:
     """``{view id: (camera, cam_from_world)}`` of every registered image."""
     out = {}
     for iid in rec.reg_image_ids():
@@ -546,7 +610,7 @@ def views_from_rec(rec, names: dict[str, str]) -> dict[str, tuple[PinholeCamera,
 
 
 def write_model_from_calibration(
-    cap: Capture, views: dict[str, tuple[PinholeCamera, Pose]], out: Path
+    cap: Capture, views: dict[str, tuple[Camera, Pose]], out: Path
 ) -> None:
     """A COLMAP model (cameras + posed images, no points) for a given calibration."""
     import pycolmap
@@ -554,10 +618,117 @@ def write_model_from_calibration(
     rec = pycolmap.Reconstruction()
     for i, v in enumerate(cap.views, start=1):
         cam, p = views[v.id]
-        c = pycolmap.Camera.create_from_model_name(i, "PINHOLE", cam.fx, cam.width, cam.height)
-        c.params = [cam.fx, cam.fy, cam.cx + 0.5, cam.cy + 0.5]
-        rec.add_camera_with_trivial_rig(c)
+        rec.add_camera_with_trivial_rig(camera_to_colmap(cam, i))
         im = pycolmap.Image(image_id=i, name=colmap_name(v), camera_id=i)
         rec.add_image_with_trivial_frame(im, rigid(p))
     out.mkdir(parents=True, exist_ok=True)
     rec.write(str(out))
+
+
+#: the files of a COLMAP sparse model that a calibration needs, binary or text
+MODEL_FILES = (("cameras.bin", "images.bin"), ("cameras.txt", "images.txt"))
+
+
+def model_files(folder: Path) -> list[Path]:
+    """The camera and image files of the COLMAP sparse model in ``folder`` (binary first);
+    raises :class:`InputError` when it has neither pair."""
+    for pair in MODEL_FILES:
+        files = [folder / n for n in pair]
+        if all(f.is_file() for f in files):
+            return files
+    raise InputError(
+        "not a COLMAP sparse model: it needs cameras.bin + images.bin (or cameras.txt + "
+        "images.txt), as `colmap mapper` or `rigdata sfm` (WORK/sfm/model) write them",
+        folder,
+    )
+
+
+def _name_keys(cap: Capture) -> dict[str, str]:
+    """Every name by which a COLMAP model may call a capture's image -> its view id: the path
+    in the capture (``images/p0_wide.png``), its file name, its stem (the view id) and
+    rigdata's own ``<phone>/<role>/frame.png``."""
+    keys: dict[str, str] = {}
+    for v in cap.views:
+        rel = v.image.relative_to(cap.root).as_posix()
+        for k in (rel, v.image.name, v.image.stem, v.id, colmap_name(v)):
+            keys.setdefault(k, v.id)
+    return keys
+
+
+def calibration_from_model(
+    folder: str | Path, cap: Capture
+) -> tuple[dict[str, tuple[Camera, Pose]], dict]:
+    """A calibration of ``cap`` from a COLMAP sparse model folder (read with
+    ``pycolmap.Reconstruction``): every registered image matched to a view by name
+    (:func:`_name_keys`), its camera converted to rigdata's pixel convention (any of
+    :data:`_PP_INDEX`'s models, distortion kept), its pose ``cam_from_world``.
+
+    COLMAP's scale is arbitrary: the model is scaled so that each phone's wide<->tele centre
+    distance equals the manifest's prior ``cam_from_rig`` (the median of the phones' ratios,
+    as SfM scales its own model). Without such a prior the model is refused as non-metric.
+    Returns the views and stats (``scale`` applied, ``scale_spread`` across phones, matched
+    names). Raises :class:`InputError` naming the folder."""
+    import pycolmap
+
+    folder = Path(folder)
+    model_files(folder)
+    try:
+        rec = pycolmap.Reconstruction(str(folder))
+    except Exception as e:  # pycolmap raises bare RuntimeErrors on unreadable files
+        raise InputError(f"COLMAP could not read this model: {e}", folder) from None
+    keys = _name_keys(cap)
+    views: dict[str, tuple[Camera, Pose]] = {}
+    unknown = []
+    for iid in rec.reg_image_ids():
+        im = rec.image(iid)
+        name = im.name
+        vid = keys.get(name) or keys.get(Path(name).name) or keys.get(Path(name).stem)
+        if vid is None:
+            unknown.append(name)
+            continue
+        if vid in views:
+            raise InputError(f"two model images match view {vid} (one is {name!r})", folder)
+        try:
+            cam = camera_from_colmap(rec.camera(im.camera_id))
+        except ValueError as e:
+            raise InputError(f"image {name!r}: {e}", folder) from None
+        views[vid] = (cam, pose(im.cam_from_world()))
+    missing = [v.id for v in cap.views if v.id not in views]
+    if missing:
+        raise InputError(
+            f"the COLMAP model has no registered image for views {', '.join(missing)} (its "
+            f"images: {', '.join(sorted(rec.image(i).name for i in rec.reg_image_ids())[:6])}"
+            f"{' ...' if rec.num_reg_images() > 6 else ''}); name them as the capture's image "
+            "paths, file names or view ids",
+            folder,
+        )
+    if not has_rig_prior(cap):
+        raise InputError(
+            "a COLMAP model's scale is arbitrary, and this capture's manifest has no prior "
+            "cam_from_rig to make it metric: add each phone's tele cam_from_rig (metres) to "
+            "capture.json's rig.phones, or give a calibration.json in metres",
+            folder,
+        )
+    ratios = []
+    for v in cap.views:
+        w = cap.phone_view(v.phone, "wide")
+        if v.camera != "tele" or w is None:
+            continue
+        metric = float(np.linalg.norm(tele_from_wide(cap, v).center))
+        model = float(np.linalg.norm(views[v.id][1].center - views[w.id][1].center))
+        if metric > 0 and model > 0:
+            ratios.append(metric / model)
+    if not ratios:
+        raise InputError(
+            "no phone's wide and tele are apart in the model: its metric scale is unknown", folder
+        )
+    s = float(np.median(ratios))
+    views = {k: (c, Pose(p.R, p.t * s)) for k, (c, p) in views.items()}
+    stats = {
+        "source": "COLMAP model",
+        "scale": s,
+        "scale_phones": len(ratios),
+        "scale_spread": float(np.max(np.abs(np.asarray(ratios) / s - 1))),
+        "ignored_images": sorted(unknown),
+    }
+    return views, stats

@@ -94,6 +94,8 @@ def _cfg(**kw):
         prior_principal_point_sigma_px=2.0,
         refine_focal_length=True,
         refine_principal_point=True,
+        refine_distortion=True,
+        prior_distortion_sigma=0.01,
         loss_scale_px=1.0,
         ba_max_iterations=50,
         ba_tolerance=1e-10,
@@ -120,10 +122,26 @@ def test_camera_conversion_is_the_half_pixel_and_nothing_else():
     c2.params = [100.0, 101.0, 10.0, 20.0]
     cam2 = colmap.camera_from_colmap(c2)
     assert (cam2.fx, cam2.fy, cam2.cx, cam2.cy) == (100.0, 101.0, 9.5, 19.5)
-    with pytest.raises(ValueError, match="SIMPLE_RADIAL"):
+    with pytest.raises(ValueError, match="FISHEYE"):
         colmap.camera_from_colmap(
-            pycolmap.Camera.create_from_model_name(3, "SIMPLE_RADIAL", 100.0, 64, 48)
+            pycolmap.Camera.create_from_model_name(3, "SIMPLE_RADIAL_FISHEYE", 100.0, 64, 48)
         )
+    # the lens models: the principal point moves by 0.5, the distortion is COLMAP's
+    for model, params in (
+        ("SIMPLE_RADIAL", [100.0, 32.0, 24.0, -0.05]),
+        ("RADIAL", [100.0, 32.0, 24.0, -0.05, 0.01]),
+        ("OPENCV", [100.0, 101.0, 32.0, 24.0, -0.05, 0.01, 1e-3, -2e-3]),
+    ):
+        c3 = pycolmap.Camera.create_from_model_name(4, model, 100.0, 64, 48)
+        c3.params = params
+        lens = colmap.camera_from_colmap(c3)
+        assert lens.model == model and (lens.pinhole.cx, lens.pinhole.cy) == (31.5, 23.5)
+        assert list(colmap.camera_to_colmap(lens, 4).params) == params
+        # rigdata's lens projects as COLMAP's camera (pixel centres differ by the 0.5)
+        xy = np.array([[0.31, -0.22], [-0.4, 0.35]])
+        want = np.array([c3.img_from_cam(np.array([x, y, 1.0])) for x, y in xy]) - 0.5
+        got = lens.project(np.column_stack([xy, np.ones(2)]))[0]
+        np.testing.assert_allclose(got, want, atol=1e-9)
 
 
 def test_model_writer_round_trips_a_calibration(truth, tmp_path):

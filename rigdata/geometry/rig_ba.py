@@ -11,10 +11,14 @@ of 0.5 px). A Gaussian prior from the manifest's prior intrinsics closes the val
 Model: each phone ``p`` has a pose ``rig_from_world`` (its wide camera's frame);
 camera ``c`` of phone ``p`` sees ``cam_from_world = cam_from_rig[c] @ rig_from_world[p]``
 with ``cam_from_rig`` held constant (the known metric wide<->tele offset that fixes the
-scale). Intrinsics are ``(f, cx, cy)`` per camera (square pixels, pixel centres at
-integer coordinates). Residuals: reprojection errors in pixels (soft-L1 robust loss,
-scale ``loss_scale_px``) and the priors ``(f - f0) / (sigma_f f0)``,
-``(c - c0) / sigma_c``. The gauge is fixed by holding one phone's pose constant.
+scale). Intrinsics are ``(f, cx, cy, k1, k2)`` per camera (pixel centres at integer
+coordinates): focal length, principal point and COLMAP's radial distortion
+(``x_d = x (1 + k1 r^2 + k2 r^4) + tangential``, on normalised coordinates); a camera's
+aspect ratio ``fy / fx`` and tangential terms ``p1, p2`` (COLMAP's OPENCV model) are held
+at their initial values, and a camera without distortion keeps ``k1 = k2 = 0``.
+Residuals: reprojection errors in pixels (soft-L1 robust loss, scale ``loss_scale_px``)
+and the priors ``(f - f0) / (sigma_f f0)``, ``(c - c0) / sigma_c``, ``(k - k0) / sigma_k``.
+The gauge is fixed by holding one phone's pose constant.
 """
 
 from __future__ import annotations
@@ -34,9 +38,11 @@ class RigBAProblem:
     obs_cam (N,) int camera of each observation; obs_point (N,) int point index;
     obs_uv (N, 2) observed pixel (x, y), pixel centres at integers;
     cam_phone (C,) int phone of each camera; cam_from_rig_R (C, 3, 3), cam_from_rig_t (C, 3);
-    rig_R (P, 3, 3), rig_t (P, 3): initial ``rig_from_world``; intr (C, 3): initial (f, cx, cy) px;
-    prior (C, 3): prior (f, cx, cy) px, NaN row = no prior; points (M, 3) initial, metres;
-    fixed_phone: the phone whose pose is held constant (gauge).
+    rig_R (P, 3, 3), rig_t (P, 3): initial ``rig_from_world``; intr (C, 3) or (C, 5): initial
+    (f, cx, cy[, k1, k2]) px (k unitless); prior the same shape, NaN = no prior on that value;
+    points (M, 3) initial, metres; fixed_phone: the phone whose pose is held constant (gauge);
+    distorted (C,) or (C, 2) bool: the cameras (or their k1, k2 each) that may move (None = none);
+    aspect (C,) fy / fx and tangential (C, 2) p1, p2, held (None = 1 and 0).
     """
 
     obs_cam: np.ndarray
@@ -51,13 +57,23 @@ class RigBAProblem:
     prior: np.ndarray
     points: np.ndarray
     fixed_phone: int
+    distorted: np.ndarray | None = None
+    aspect: np.ndarray | None = None
+    tangential: np.ndarray | None = None
+
+
+def _pad5(a: np.ndarray, fill: float) -> np.ndarray:
+    a = np.asarray(a, float)
+    if a.shape[1] == 5:
+        return a.copy()
+    return np.concatenate([a, np.full((len(a), 5 - a.shape[1]), fill)], axis=1)
 
 
 @dataclass(frozen=True)
 class RigBAResult:
     rig_R: np.ndarray  # (P, 3, 3)
     rig_t: np.ndarray  # (P, 3)
-    intr: np.ndarray  # (C, 3)
+    intr: np.ndarray  # (C, 3) or (C, 5) as the problem's: f, cx, cy[, k1, k2]
     points: np.ndarray  # (M, 3)
     residuals_px: np.ndarray  # (N,) reprojection error norms at the solution
     cost: float
@@ -97,6 +113,8 @@ def rig_bundle_adjust(
     principal_point_sigma_px: float = 4.0,
     refine_focal: bool = True,
     refine_principal_point: bool = True,
+    refine_distortion: bool = True,
+    distortion_sigma: float = 0.02,
     refine_poses: bool = True,
     loss_scale_px: float = 1.0,
     max_iterations: int = 50,
@@ -105,37 +123,48 @@ def rig_bundle_adjust(
     """Minimise reprojection error + intrinsic priors over phone poses, intrinsics and points.
 
     Levenberg-Marquardt with the points eliminated by the Schur complement (the reduced
-    camera system has at most 6 (P - 1) + 3 C unknowns, solved densely), and the soft-L1
+    camera system has at most 6 (P - 1) + 5 C unknowns, solved densely), and the soft-L1
     loss by iteratively reweighted least squares. ``focal_sigma`` is relative
-    (0.01 = 1 %), ``principal_point_sigma_px`` in pixels; ``inf`` (or ``<= 0``) switches that
-    prior off. ``refine_poses = False`` (with both ``refine_*`` False) only re-triangulates
-    the points. Stops when the relative cost decrease falls below ``tol``.
+    (0.01 = 1 %), ``principal_point_sigma_px`` in pixels, ``distortion_sigma`` absolute (on k1
+    and k2 of the ``distorted`` cameras); ``inf`` (or ``<= 0``) switches that prior off.
+    ``refine_poses = False`` (with every ``refine_*`` False) only re-triangulates the points.
+    Stops when the relative cost decrease falls below ``tol``.
     """
     C, P, M, N = len(prob.intr), len(prob.rig_R), len(prob.points), len(prob.obs_cam)
     cam_phone = np.asarray(prob.cam_phone)
     free = [p for p in range(P) if p != prob.fixed_phone] if refine_poses else []
     slot = -np.ones(P, int)
     slot[free] = np.arange(len(free))
-    mask = np.zeros((C, 3), bool)
+    distorted = (
+        np.zeros((C, 2), bool) if prob.distorted is None else np.asarray(prob.distorted, bool)
+    )
+    if distorted.ndim == 1:  # (C,): both radial terms
+        distorted = np.repeat(distorted[:, None], 2, axis=1)
+    aspect = np.ones(C) if prob.aspect is None else np.asarray(prob.aspect, float)
+    tang = np.zeros((C, 2)) if prob.tangential is None else np.asarray(prob.tangential, float)
+    mask = np.zeros((C, 5), bool)
     mask[:, 0] = refine_focal
-    mask[:, 1:] = refine_principal_point
+    mask[:, 1:3] = refine_principal_point
+    mask[:, 3:5] = refine_distortion & distorted
     n_pose = 6 * len(free)
-    intr_col = -np.ones((C, 3), int)
+    intr_col = -np.ones((C, 5), int)
     intr_col[mask] = n_pose + np.arange(int(mask.sum()))
     K = n_pose + int(mask.sum())
 
-    has_prior = np.all(np.isfinite(prob.prior), axis=1)
+    prior5 = _pad5(prob.prior, np.nan)
     sig = np.stack(
         [
-            focal_sigma * np.abs(np.nan_to_num(prob.prior[:, 0], nan=1.0)),
+            focal_sigma * np.abs(np.nan_to_num(prior5[:, 0], nan=1.0)),
             np.full(C, principal_point_sigma_px, float),
             np.full(C, principal_point_sigma_px, float),
+            np.full(C, distortion_sigma, float),
+            np.full(C, distortion_sigma, float),
         ],
         1,
     )
-    use_prior = mask & has_prior[:, None] & np.isfinite(sig) & (sig > 0)
+    use_prior = mask & np.isfinite(prior5) & np.isfinite(sig) & (sig > 0)
     prior_col = intr_col[use_prior]
-    prior_val = np.nan_to_num(prob.prior)[use_prior]
+    prior_val = np.nan_to_num(prior5)[use_prior]
     prior_sig = sig[use_prior]
 
     # observations sorted by point, for segment sums
@@ -149,15 +178,33 @@ def rig_bundle_adjust(
     s0 = loss_scale_px**2
 
     rig_R, rig_t = prob.rig_R.astype(float).copy(), prob.rig_t.astype(float).copy()
-    intr, X = prob.intr.astype(float).copy(), prob.points.astype(float).copy()
+    intr, X = _pad5(prob.intr, 0.0), prob.points.astype(float).copy()
+    o_aspect, o_p = aspect[oc], tang[oc]
+
+    def lens(ic, Xc, zs):
+        """Normalised xn, r2, distorted xd (N, 2) and the predicted pixels (N, 2)."""
+        xn = Xc[:, :2] / zs[:, None]
+        r2 = np.sum(xn * xn, 1)
+        radial = ic[:, 3] * r2 + ic[:, 4] * r2 * r2
+        x, y = xn[:, 0], xn[:, 1]
+        p1, p2 = o_p[:, 0], o_p[:, 1]
+        xd = np.stack(
+            [
+                x * (1 + radial) + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                y * (1 + radial) + 2 * p2 * x * y + p1 * (r2 + 2 * y * y),
+            ],
+            1,
+        )
+        f = ic[:, 0]
+        pred = np.stack([f * xd[:, 0] + ic[:, 1], o_aspect * f * xd[:, 1] + ic[:, 2]], 1)
+        return xn, r2, radial, xd, pred
 
     def evaluate(rig_R, rig_t, intr, X):
         Y = np.einsum("nij,nj->ni", rig_R[ophone], X[op]) + rig_t[ophone]
         Xc = np.einsum("nij,nj->ni", prob.cam_from_rig_R[oc], Y) + prob.cam_from_rig_t[oc]
         z = Xc[:, 2]
         zs = np.where(z > 1e-6, z, 1e-6)
-        ic = intr[oc]
-        r = ic[:, :1] * Xc[:, :2] / zs[:, None] + ic[:, 1:3] - uv
+        r = lens(intr[oc], Xc, zs)[4] - uv
         r[z <= 1e-6] = 1e3  # behind the camera: a large, bounded penalty
         s = np.sum(r * r, 1)
         pr = (intr[use_prior] - prior_val) / prior_sig
@@ -168,13 +215,25 @@ def rig_bundle_adjust(
     lam, it, success, message = 1e-4, 0, False, "max iterations reached"
     for it in range(1, max_iterations + 1):  # noqa: B007 - `it` is the count reported after the loop
         w = 1 / np.sqrt(1 + s / s0)  # IRLS weight of soft-L1
-        f = intr[oc, 0]
+        ic = intr[oc]
+        f = ic[:, 0]
         iz = 1 / zs
-        A = np.zeros((N, 2, 3))
-        A[:, 0, 0] = f * iz
-        A[:, 1, 1] = f * iz
-        A[:, 0, 2] = -f * Xc[:, 0] * iz * iz
-        A[:, 1, 2] = -f * Xc[:, 1] * iz * iz
+        xn, r2, radial, xd, _ = lens(ic, Xc, zs)
+        x, y = xn[:, 0], xn[:, 1]
+        g = ic[:, 3] + 2 * ic[:, 4] * r2  # d radial / d r2
+        p1, p2 = o_p[:, 0], o_p[:, 1]
+        Dd = np.empty((N, 2, 2))  # d x_d / d x_n
+        Dd[:, 0, 0] = 1 + radial + 2 * x * x * g + 2 * p1 * y + 6 * p2 * x
+        Dd[:, 0, 1] = 2 * x * y * g + 2 * p1 * x + 2 * p2 * y
+        Dd[:, 1, 0] = Dd[:, 0, 1]
+        Dd[:, 1, 1] = 1 + radial + 2 * y * y * g + 2 * p2 * x + 6 * p1 * y
+        Dn = np.zeros((N, 2, 3))  # d x_n / d Xc
+        Dn[:, 0, 0] = iz
+        Dn[:, 1, 1] = iz
+        Dn[:, 0, 2] = -x * iz
+        Dn[:, 1, 2] = -y * iz
+        Fd = np.stack([f, o_aspect * f], 1)[:, :, None]  # diag(f, a f)
+        A = Fd * (Dd @ Dn)  # (N, 2, 3) d r / d Xc
         AR = A @ prob.cam_from_rig_R[oc]  # (N, 2, 3) d r / d Y
         JX = AR @ rig_R[ophone]  # d r / d X
         Jc = np.zeros((N, 2, K))
@@ -187,12 +246,14 @@ def rig_bundle_adjust(
             for a in range(3):
                 Jc[idx, :, base + a] = Jw[idx, :, a]
                 Jc[idx, :, base + 3 + a] = AR[idx, :, a]
-        Ji = np.zeros((N, 2, 3))
-        Ji[:, 0, 0] = Xc[:, 0] * iz
-        Ji[:, 1, 0] = Xc[:, 1] * iz
+        Ji = np.zeros((N, 2, 5))
+        Ji[:, 0, 0] = xd[:, 0]
+        Ji[:, 1, 0] = o_aspect * xd[:, 1]
         Ji[:, 0, 1] = 1
         Ji[:, 1, 2] = 1
-        for a in range(3):
+        Ji[:, :, 3] = Fd[:, :, 0] * xn * r2[:, None]
+        Ji[:, :, 4] = Fd[:, :, 0] * xn * (r2 * r2)[:, None]
+        for a in range(5):
             col = intr_col[oc, a]
             ok = np.flatnonzero(col >= 0)
             Jc[ok, :, col[ok]] = Ji[ok, :, a]
@@ -245,4 +306,6 @@ def rig_bundle_adjust(
             break
     res_px = np.empty(N)
     res_px[order] = np.sqrt(s)
-    return RigBAResult(rig_R, rig_t, intr, X, res_px, float(cost), it, success, message)
+    # the intrinsics in the shape they came in: (C, 3) without distortion columns
+    intr_out = intr[:, : np.asarray(prob.intr).shape[1]]
+    return RigBAResult(rig_R, rig_t, intr_out, X, res_px, float(cost), it, success, message)

@@ -11,11 +11,17 @@ from pathlib import Path
 import numpy as np
 
 from rigdata.errors import InputError
-from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.geometry.camera import Camera, Pose, camera_from_json
 from rigdata.io.capture import Capture
 from rigdata.io.jsonio import read_json, validate_or_raise
 
-__all__ = ["load_calibration", "calibration_doc", "check_baselines", "MIN_BASELINE_M"]
+__all__ = [
+    "load_calibration",
+    "calibration_doc",
+    "check_baselines",
+    "check_calibration_views",
+    "MIN_BASELINE_M",
+]
 
 # a calibration whose cameras are all closer together than this cannot triangulate anything:
 # every depth looks consistent (a calibration with every camera at one pose gave 98.5 %
@@ -24,7 +30,7 @@ MIN_BASELINE_M = 0.005
 
 
 def check_baselines(
-    views: dict[str, tuple[PinholeCamera, Pose]], min_baseline_m: float = MIN_BASELINE_M
+    views: dict[str, tuple[Camera, Pose]], min_baseline_m: float = MIN_BASELINE_M
 ) -> str | None:
     """Why the camera centres cannot support multi-view stereo (all pairwise baselines below
     ``min_baseline_m``), or None."""
@@ -46,7 +52,7 @@ def load_calibration(
     cap: Capture | None = None,
     check_capture_id: bool = True,
     min_baseline_m: float = MIN_BASELINE_M,
-) -> dict[str, tuple[PinholeCamera, Pose]]:
+) -> dict[str, tuple[Camera, Pose]]:
     """Read and check a calibration file; returns ``{view_id: (camera, cam_from_world)}``.
 
     Raises :class:`InputError` on schema violations, NaNs, non-unit quaternions, non-positive
@@ -64,8 +70,11 @@ def load_calibration(
             raise InputError(
                 f"view {vid}: rotation quaternion has norm {np.linalg.norm(q):.4f}", path
             )
-        cam = PinholeCamera.from_json(d["intrinsics"])
-        if cam.fx <= 0 or cam.fy <= 0:
+        try:
+            cam = camera_from_json(d["intrinsics"])
+        except ValueError as e:
+            raise InputError(f"view {vid}: {e}", path) from None
+        if cam.pinhole.fx <= 0 or cam.pinhole.fy <= 0:
             raise InputError(f"view {vid}: focal length must be positive", path)
         out[vid] = (cam, Pose.from_json(d["cam_from_world"]))
     if cap is not None:
@@ -76,26 +85,39 @@ def load_calibration(
                 "and was not moved, set sfm.calibration_any_capture = true",
                 path,
             )
-        missing = [v.id for v in cap.views if v.id not in out]
+    return check_calibration_views(out, cap, path, min_baseline_m)
+
+
+def check_calibration_views(
+    views: dict[str, tuple[Camera, Pose]],
+    cap: Capture | None,
+    path: Path,
+    min_baseline_m: float = MIN_BASELINE_M,
+) -> dict[str, tuple[Camera, Pose]]:
+    """The checks every calibration passes, whatever its file format: with ``cap``, a camera
+    for every view at the image's size (returned in the capture's view order); and a baseline
+    to triangulate with. Raises :class:`InputError` naming ``path``."""
+    if cap is not None:
+        missing = [v.id for v in cap.views if v.id not in views]
         if missing:
             raise InputError(f"no calibration for views {', '.join(missing)}", path)
         for v in cap.views:
-            c = out[v.id][0]
+            c = views[v.id][0]
             if (c.width, c.height) != (v.width, v.height):
                 raise InputError(
                     f"view {v.id}: calibration is for {c.width}x{c.height}, the image is {v.width}x{v.height}",
                     path,
                 )
-        out = {v.id: out[v.id] for v in cap.views}
-    why = check_baselines(out, min_baseline_m)
+        views = {v.id: views[v.id] for v in cap.views}
+    why = check_baselines(views, min_baseline_m)
     if why:
         raise InputError(why, path)
-    return out
+    return views
 
 
 def calibration_doc(
     cap: Capture,
-    views: dict[str, tuple[PinholeCamera, Pose]],
+    views: dict[str, tuple[Camera, Pose]],
     source: str,
     stats: dict | None = None,
 ) -> dict:

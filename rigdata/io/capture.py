@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from rigdata.errors import InputError
-from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.geometry.camera import Camera, Pose, camera_from_json
 from rigdata.io.images import read_png
 from rigdata.io.jsonio import read_json, schema_errors
 
@@ -69,7 +69,7 @@ class View:
     height: int
     bit_depth: int | None = None
     dual_pixel: DualPixel | None = None
-    prior: PinholeCamera | None = None
+    prior: Camera | None = None
 
 
 @dataclass(frozen=True)
@@ -137,7 +137,7 @@ def _parse(root: Path, doc: dict) -> Capture:
                 scale=tuple(d["to_image"]["scale"]),
                 offset=tuple(d["to_image"]["offset"]),
             )
-        prior = PinholeCamera.from_json(v["prior_intrinsics"]) if "prior_intrinsics" in v else None
+        prior = camera_from_json(v["prior_intrinsics"]) if "prior_intrinsics" in v else None
         views.append(
             View(
                 v["id"],

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.geometry.camera import Camera, Pose
 from rigdata.sim.scene import Scene
 
 __all__ = ["half_aperture_samples", "render_pinhole", "render_thin_lens", "DPRender"]
@@ -59,9 +59,14 @@ def half_aperture_samples(n: int, radius: float, split_axis: str) -> tuple[np.nd
     return a, b
 
 
-def _chief_dirs(cam: PinholeCamera, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Camera-frame directions with z = 1 for pixel coordinates (N,) -> (N, 3)."""
-    return np.stack([(xs - cam.cx) / cam.fx, (ys - cam.cy) / cam.fy, np.ones_like(xs)], -1)
+def _chief_dirs(cam: Camera, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Camera-frame directions with z = 1 for pixel coordinates (N,) -> (N, 3); through the
+    lens's distortion for a :class:`LensCamera` (the rays of the distorted pixel grid)."""
+    if cam.is_distorted:
+        uv = cam.undistort_pixels(np.stack([xs, ys], -1))
+        xs, ys = uv[..., 0], uv[..., 1]
+    p = cam.pinhole
+    return np.stack([(xs - p.cx) / p.fx, (ys - p.cy) / p.fy, np.ones_like(xs)], -1)
 
 
 def _to_world(
@@ -80,7 +85,7 @@ def _row_chunks(height: int, width: int, rays_per_px: int):
         yield r0, min(height, r0 + rows)
 
 
-def _depth_rows(scene: Scene, cam: PinholeCamera, pose: Pose, r0: int, r1: int) -> np.ndarray:
+def _depth_rows(scene: Scene, cam: Camera, pose: Pose, r0: int, r1: int) -> np.ndarray:
     ys, xs = np.mgrid[r0:r1, 0 : cam.width]
     d = _chief_dirs(cam, xs.ravel().astype(np.float64), ys.ravel().astype(np.float64))
     o, dw = _to_world(pose, np.zeros_like(d), d)
@@ -91,7 +96,7 @@ def _depth_rows(scene: Scene, cam: PinholeCamera, pose: Pose, r0: int, r1: int) 
 
 
 def render_pinhole(
-    scene: Scene, cam: PinholeCamera, pose: Pose, supersample: int, rng: np.random.Generator
+    scene: Scene, cam: Camera, pose: Pose, supersample: int, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pinhole render with ``supersample`` jittered rays a pixel.
 
@@ -131,7 +136,7 @@ class DPRender:
 
 def render_thin_lens(
     scene: Scene,
-    cam: PinholeCamera,
+    cam: Camera,
     pose: Pose,
     aperture_m: float,
     focus_m: float,

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rigdata.geometry.camera import PinholeCamera, Pose, look_at_rotation
+from rigdata.geometry.camera import Camera, PinholeCamera, Pose, look_at_rotation
 
 __all__ = ["RigCamera", "VirtualRig", "make_rig", "small_rotation", "PHONES", "CENTER_PHONE"]
 
@@ -38,7 +38,7 @@ class RigCamera:
     view_id: str
     phone: str
     role: str  # "wide" | "tele"
-    cam: PinholeCamera
+    cam: Camera  # pinhole, or behind a lens (simulate --distortion phone)
     cam_from_world: Pose
     cam_from_rig: Pose
 

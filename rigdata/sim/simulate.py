@@ -11,6 +11,7 @@ Sizes are written ``width x height`` (pixels) everywhere in this module.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import shutil
@@ -23,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rigdata.errors import InputError
+from rigdata.geometry.camera import LensCamera
 from rigdata.io.atomic import clean_leftovers, replace_dir, tmp_path
 from rigdata.io.capture import MANIFEST
 from rigdata.io.images import write_exr, write_png
@@ -150,6 +152,7 @@ def simulate_capture(
     preset: str,
     progress: bool = True,
     textures: str = "noise",
+    distortion: str = "none",
 ) -> Path:
     """Render one capture into ``out/capture_id`` (written to a temp dir, then renamed)."""
     final = out / capture_id
@@ -172,6 +175,8 @@ def simulate_capture(
     )
 
     rig: VirtualRig = make_rig(rng_rig, cfg.width, cfg.height, cfg.wide_hfov_deg, cfg.tele_ratio)
+    if distortion == "phone":  # its own random stream: the geometry and scene stay the same
+        rig = with_phone_lenses(rig, np.random.default_rng(ss.spawn(1)[0]))
     scene = random_scene(
         rng_scene, cfg.texture_size, np.radians(cfg.wide_hfov_deg) / 2, cfg.n_objects, textures
     )
@@ -180,6 +185,7 @@ def simulate_capture(
     focus_m = float(np.exp(rng_optics.uniform(*np.log(cfg.focus_m))))
     aperture_m = float(rng_optics.uniform(*cfg.aperture_mm)) / 1000
     views_json, depths, images, dps = [], {}, {}, {}
+    rng_distortion_prior = np.random.default_rng(ss.spawn(1)[0])
 
     bar = tqdm(
         rig.cameras, desc=f"render {capture_id}", unit="view", disable=not progress, leave=False
@@ -251,7 +257,8 @@ def simulate_capture(
         images[rc.view_id], depths[rc.view_id] = img, depth
         # prior intrinsics as a per-unit factory calibration gives them: focal length
         # within ~0.2 %, principal point within ~0.1 % of the width
-        f_prior = rc.cam.fx * (1 + rng_optics.normal(0, cfg.prior_focal_sigma))
+        pin = rc.cam.pinhole
+        f_prior = pin.fx * (1 + rng_optics.normal(0, cfg.prior_focal_sigma))
         pp_sigma = cfg.prior_pp_sigma * cfg.width
         view["prior_intrinsics"] = {
             "model": "PINHOLE",
@@ -260,10 +267,24 @@ def simulate_capture(
             "params": [
                 f_prior,
                 f_prior,
-                rc.cam.cx + rng_optics.normal(0, pp_sigma),
-                rc.cam.cy + rng_optics.normal(0, pp_sigma),
+                pin.cx + rng_optics.normal(0, pp_sigma),
+                pin.cy + rng_optics.normal(0, pp_sigma),
             ],
         }
+        if rc.cam.is_distorted:  # a factory calibration's lens: k1, k2 within ~0.005
+            p = view["prior_intrinsics"]["params"]
+            view["prior_intrinsics"] = {
+                "model": "RADIAL",
+                "width": cfg.width,
+                "height": cfg.height,
+                "params": [
+                    p[0],
+                    p[2],
+                    p[3],
+                    rc.cam.k1 + rng_distortion_prior.normal(0, 0.005),
+                    rc.cam.k2 + rng_distortion_prior.normal(0, 0.003),
+                ],
+            }
         views_json.append(view)
         optics["views"][rc.view_id] = vopt
 
@@ -289,6 +310,7 @@ def simulate_capture(
             "seed": int(seed),
             "preset": preset,
             **({"textures": textures} if textures != "noise" else {}),
+            **({"distortion": distortion} if distortion != "none" else {}),
             "device": "rigdata virtual rig",
             "timestamp": time.strftime(
                 "%Y-%m-%dT%H:%M:%SZ", time.gmtime(1577836800 + (seed % 10**8))
@@ -331,6 +353,22 @@ def _is_simulated(path: Path, capture_id: str) -> bool:
     return doc.get("capture_id") == capture_id and truth.get("source") == "simulator"
 
 
+def with_phone_lenses(rig: VirtualRig, rng: np.random.Generator) -> VirtualRig:
+    """``rig`` with every camera behind a lens with radial distortion (COLMAP's ``RADIAL``),
+    of the order of phone lenses and different per camera: the wide (66 deg field) barrel,
+    k1 in -0.10..-0.03 and k2 in 0..0.04 (at the corner, r^2 = 0.66, 2-6 % of the radius);
+    the tele (half the field) milder, k1 in -0.03..0.03, k2 in -0.01..0.01."""
+    cams = []
+    for c in rig.cameras:
+        if c.role == "wide":
+            k1, k2 = rng.uniform(-0.10, -0.03), rng.uniform(0.0, 0.04)
+        else:
+            k1, k2 = rng.uniform(-0.03, 0.03), rng.uniform(-0.01, 0.01)
+        lens = LensCamera(c.cam.pinhole, "RADIAL", float(k1), float(k2))
+        cams.append(dataclasses.replace(c, cam=lens))
+    return dataclasses.replace(rig, cameras=tuple(cams))
+
+
 def truth_calibration(rig: VirtualRig, capture_id: str) -> dict:
     """The rig's exact calibration in ``schemas/calibration.schema.json`` form."""
     views, cfr = {}, {}
@@ -358,15 +396,21 @@ def run(
     preset: str | Preset = Preset.SMALL,
     progress: bool = True,
     textures: str = "noise",
+    distortion: str = "none",
 ) -> list[Path]:
     """Simulate ``count`` captures into ``out``; capture i uses seed ``(seed, i)``.
 
     ``textures``: ``noise`` (procedural tiles) or ``natural`` (photographs from opencv-doc in
-    their place; capture ids ``sim-<preset>-natural-s<seed>-<i>``). Returns the capture
-    directories. Same seed -> byte-identical files.
+    their place; capture ids ``sim-<preset>-natural-s<seed>-<i>``). ``distortion``: ``none``
+    or ``phone`` (every camera behind a lens with radial distortion of the order of phone
+    lenses, different per camera: :func:`with_phone_lenses`; ids ``...-phone-s<seed>-<i>``;
+    the same geometry and scene as without). Returns the capture directories. Same seed ->
+    byte-identical files.
     """
     if textures not in ("noise", "natural"):
         raise InputError(f"textures must be noise or natural, not {textures!r}")
+    if distortion not in ("none", "phone"):
+        raise InputError(f"distortion must be none or phone, not {distortion!r}")
     preset = Preset(preset)
     cfg = PRESETS[preset]
     out = Path(out)
@@ -377,8 +421,11 @@ def run(
     ):
         cap_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
         kind = "" if textures == "noise" else f"{textures}-"
+        kind += "" if distortion == "none" else f"{distortion}-"
         cid = f"sim-{preset.value}-{kind}s{seed}-{i:04d}"
         t0 = time.perf_counter()
-        paths.append(simulate_capture(out, cid, cfg, cap_seed, preset.value, progress, textures))
+        paths.append(
+            simulate_capture(out, cid, cfg, cap_seed, preset.value, progress, textures, distortion)
+        )
         log.info("simulated %s in %.1f s", paths[-1], time.perf_counter() - t0)
     return paths

@@ -18,7 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from rigdata.errors import InputError
-from rigdata.geometry.camera import PinholeCamera, Pose, rotation_angle_deg
+from rigdata.geometry.camera import (
+    Camera,
+    PinholeCamera,
+    Pose,
+    camera_from_json,
+    rotation_angle_deg,
+)
 from rigdata.io.capture import MANIFEST
 from rigdata.io.jsonio import read_json, write_json
 from rigdata.io.layout import STAGES, TruthLayout, WorkLayout
@@ -37,9 +43,9 @@ class AuditReport:
         return {"work": str(self.work), "sections": self.sections}
 
 
-def _calib_views(doc: dict) -> dict[str, tuple[PinholeCamera, Pose]]:
+def _calib_views(doc: dict) -> dict[str, tuple[Camera, Pose]]:
     return {
-        v: (PinholeCamera.from_json(d["intrinsics"]), Pose.from_json(d["cam_from_world"]))
+        v: (camera_from_json(d["intrinsics"]), Pose.from_json(d["cam_from_world"]))
         for v, d in doc["views"].items()
     }
 
@@ -62,7 +68,7 @@ def sfm_errors(est: dict, truth: dict, ref_view: str) -> dict:
         rel_t = T[vid][1] @ T[ref_view][1].inverse()
         rot = rotation_angle_deg(rel_e.R @ rel_t.R.T)
         centre = float(np.linalg.norm(rel_e.center - rel_t.center) * 1000)
-        fe, ft = E[vid][0], T[vid][0]
+        fe, ft = E[vid][0].pinhole, T[vid][0].pinhole
         focal = 100 * (0.5 * (fe.fx + fe.fy) - 0.5 * (ft.fx + ft.fy)) / (0.5 * (ft.fx + ft.fy))
         pp = float(np.hypot(fe.cx - ft.cx, fe.cy - ft.cy))
         rows[vid] = {
@@ -71,7 +77,7 @@ def sfm_errors(est: dict, truth: dict, ref_view: str) -> dict:
             "centre_mm": centre,
             "focal_pct": focal,
             "principal_point_px": pp,
-        }
+        } | _distortion_errors(E[vid][0], T[vid][0])
     reg = [r for r in rows.values() if r["registered"]]
     others = [r for v, r in rows.items() if r["registered"] and v != ref_view]
     summary = {
@@ -81,7 +87,40 @@ def sfm_errors(est: dict, truth: dict, ref_view: str) -> dict:
         "max_abs_focal_pct": max((abs(r["focal_pct"]) for r in reg), default=0.0),
         "max_principal_point_px": max((r["principal_point_px"] for r in reg), default=0.0),
     }
+    if any("distortion" in r for r in reg):
+        summary["max_distortion_error"] = max(
+            (r["distortion"]["max_error"] for r in reg if "distortion" in r), default=0.0
+        )
+        summary["distortion_within_target"] = all(
+            r["distortion"]["within_target"] for r in reg if "distortion" in r
+        )
     return {"reference": ref_view, "views": rows, "summary": summary}
+
+
+def _distortion_errors(est: Camera, truth: Camera) -> dict:
+    """``{"distortion": {...}}`` where either camera has lens distortion, else ``{}``: per
+    coefficient (k1, k2, p1, p2) the estimate, the truth and the error; ``max_error`` the
+    largest absolute error; ``within_target`` every coefficient within 10 % of the truth or
+    0.005 absolute (issue 11's target)."""
+    if not (est.is_distorted or truth.is_distorted):
+        return {}
+
+    def coeffs(c: Camera) -> dict[str, float]:
+        return {n: float(getattr(c, n, 0.0)) for n in ("k1", "k2", "p1", "p2")}
+
+    e, t = coeffs(est), coeffs(truth)
+    err = {n: e[n] - t[n] for n in e}
+    ok = all(abs(err[n]) <= max(0.005, 0.1 * abs(t[n])) for n in e)
+    return {
+        "distortion": {
+            "model": getattr(est, "model", "PINHOLE"),
+            "estimate": e,
+            "truth": t,
+            "error": err,
+            "max_error": float(max(abs(v) for v in err.values())),
+            "within_target": bool(ok),
+        }
+    }
 
 
 def _ref_view(truth: dict, manifest: dict | None) -> str:
@@ -142,6 +181,24 @@ def _truth_at(truth_depth: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return truth_depth[np.ix_(ys, xs)]
 
 
+def _truth_at_mvs(truth_depth: np.ndarray, mvs_cam: dict, shape: tuple[int, int]) -> np.ndarray:
+    """Truth z-depth (on the image's own, distorted grid) at the pixels of an MVS depth map:
+    where the MVS undistorted the view (``undistorted_from`` in ``mvs/cameras.json``), through
+    that lens, as the MVS sampled the image; else :func:`_truth_at` (a resize). Nearest."""
+    if "undistorted_from" not in mvs_cam:
+        return _truth_at(truth_depth, shape)
+    lens = camera_from_json(mvs_cam["undistorted_from"])
+    mvs = PinholeCamera.from_json(mvs_cam)
+    s = np.array([lens.width / mvs.width, lens.height / mvs.height])
+    native_pin = (mvs.pixel_grid() + 0.5) * s - 0.5
+    xy = lens.distort_pixels(native_pin)
+    h, w = truth_depth.shape
+    xi = np.rint(xy[..., 0]).astype(np.int64)
+    yi = np.rint(xy[..., 1]).astype(np.int64)
+    inside = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    return np.where(inside, truth_depth[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)], 0.0)
+
+
 def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict:
     """MVS + confidence against truth depth, per view and averaged.
 
@@ -157,10 +214,11 @@ def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict
     c = rec["config"]
     spacing = (1 / c["near_m"] - 1 / c["far_m"]) / (c["num_planes"] - 1)
     rows = {}
+    mvs_cams = read_json(lay.mvs_cameras) if lay.mvs_cameras.is_file() else {}
     for v in rec["stats"]["views"]:
         d = read_exr(lay.depth(v))
         conf = read_exr(lay.conf(v))
-        t = _truth_at(read_exr(truth.depth(v)), d.shape)
+        t = _truth_at_mvs(read_exr(truth.depth(v)), mvs_cams.get(v, {}), d.shape)
         valid = (t > 0) & (d > 0)
         rel = np.where(valid, np.abs(d - t) / np.where(t > 0, t, 1), np.nan)
         inv_err = np.where(
@@ -259,16 +317,21 @@ def _sample_bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
 def _truth_correspondence(
     xy_src: np.ndarray,
     z_src_truth: np.ndarray,
-    cam_s: PinholeCamera,
+    cam_s: Camera,
     pose_s: Pose,
-    cam_o: PinholeCamera,
+    cam_o: Camera,
     pose_o: Pose,
     depth_o_truth: np.ndarray,
     H_o: np.ndarray,
     vis_tol: float = 0.01,
+    est_cam_o: Camera | None = None,
 ):
     """Follow the true 3D point seen at source pixels ``xy_src`` into the other view.
 
+    ``cam_s``, ``cam_o`` are the true cameras (lens distortion included: ``xy_src`` and the
+    other view's pixels are on the images' own, distorted grids); ``est_cam_o`` the camera the
+    rectification used for the other view (its undistortion precedes ``H_o^-1``; None = the
+    source pixels are already pinhole pixels of ``H_o``).
     Returns the other view's rectified pixel (H, W, 2), whether the point is visible there
     (inside, and not behind a closer surface by more than ``vis_tol`` relative depth), and
     whether it is inside the other source image at all.
@@ -288,7 +351,8 @@ def _truth_correspondence(
     )
     z_there, _ = resample_depth(depth_o_truth, uv.astype(np.float32))
     visible = inside & (z_there > 0) & (z_there >= (1 - vis_tol) * z)
-    p = np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], axis=-1) @ np.linalg.inv(H_o).T
+    uv_p = est_cam_o.undistort_pixels(uv) if est_cam_o is not None else uv
+    p = np.concatenate([uv_p, np.ones(uv.shape[:-1] + (1,))], axis=-1) @ np.linalg.inv(H_o).T
     with np.errstate(divide="ignore", invalid="ignore"):
         p_rect = p[..., :2] / p[..., 2:3]
     return p_rect, visible, inside
@@ -403,6 +467,9 @@ def rectified_errors(work: Path, truth_dir: Path, maps: dict | None = None) -> d
             pose_o,
             read_exr(tl.depth(o["view"])),
             np.asarray(o["rect_to_source_homography"]),
+            est_cam_o=camera_from_json(o["source_intrinsics"])
+            if "source_intrinsics" in o
+            else None,
         )
         grid = np.stack(
             np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), axis=-1

@@ -36,7 +36,7 @@ from tqdm import tqdm
 from rigdata.config import check_range, config_error
 from rigdata.errors import InputError, StageError
 from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral, update_argmin
-from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.geometry.camera import Camera, PinholeCamera, Pose
 from rigdata.geometry.planesweep import index_to_depth, inverse_depth_planes, plane_homography
 from rigdata.geometry.sad import (
     accumulate_sad,
@@ -176,9 +176,10 @@ def prepare_gray(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def mvs_cameras(
-    cap: Capture, calib: dict[str, tuple[PinholeCamera, Pose]], cfg: MvsConfig
+    cap: Capture, calib: dict[str, tuple[Camera, Pose]], cfg: MvsConfig
 ) -> dict[str, PinholeCamera]:
-    """Intrinsics at the MVS resolution for each calibrated view."""
+    """Intrinsics at the MVS resolution for each calibrated view: the *undistorted* (pinhole)
+    camera of each; a view with lens distortion is undistorted onto it (:func:`undistort_map`)."""
     out = {}
     for v in cap.views:
         if v.id not in calib:
@@ -186,8 +187,32 @@ def mvs_cameras(
         cam = calib[v.id][0]
         w = cfg.width or cam.width
         h = cfg.height or cam.height
-        out[v.id] = cam.scaled(w / cam.width, h / cam.height)
+        out[v.id] = cam.pinhole.scaled(w / cam.width, h / cam.height)
     return out
+
+
+def undistort_map(cam: Camera, mvs_cam: PinholeCamera) -> np.ndarray | None:
+    """For every pixel of the undistorted MVS camera, its pixel (x, y) in the image resized to
+    the MVS size (H, W, 2) float32, for one ``cv2.remap``; None for a pinhole camera."""
+    if not cam.is_distorted:
+        return None
+    lens = cam.scaled(mvs_cam.width / cam.width, mvs_cam.height / cam.height)
+    return lens.distort_pixels(mvs_cam.pixel_grid()).astype(np.float32)
+
+
+def undistort_gray(gray: np.ndarray, xy: np.ndarray | None) -> np.ndarray:
+    """``prepare_gray``'s image (H, W) uint8 remapped onto the undistorted camera (bilinear);
+    0 (outside) where the lens maps outside the image."""
+    if xy is None:
+        return gray
+    return cv2.remap(
+        gray,
+        xy[..., 0],
+        xy[..., 1],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
 
 
 def scaled_window(cfg: MvsConfig, upsampling: float) -> MvsConfig:
@@ -369,7 +394,10 @@ def run(
                 f"MVS needs at least 2 registered views, have {len(views)}", calib_path
             )
         gray = {
-            v.id: prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height))
+            v.id: undistort_gray(
+                prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)),
+                undistort_map(calib[v.id][0], cams[v.id]),
+            )
             for v in views
         }
         out, per_view = {}, {}
@@ -408,7 +436,15 @@ def run(
                 if (depth > 0).any()
                 else None,
             }
-        write_json(w.out(lay.mvs_cameras), {v: c.to_json() for v, c in cams.items()})
+        write_json(
+            w.out(lay.mvs_cameras),
+            {
+                # a distorted view's entry names the lens model its image was undistorted from
+                v: c.to_json()
+                | ({"undistorted_from": calib[v][0].to_json()} if calib[v][0].is_distorted else {})
+                for v, c in cams.items()
+            },
+        )
         write_png(w.out(lay.preview(STAGE)), _preview(out, cap.capture_id))
         stats = {
             "views": [v.id for v in views],

@@ -61,8 +61,12 @@ STAGE = "rectify"
 MAP_CONVENTIONS = {
     "warp": "W(x, y) = (X, Y) channels: the source pixel of rectified pixel (x, y); pixel centres at "
     "integer coordinates; outside the source image the value lies outside [0, width-1] x [0, height-1]",
-    "warp_left": "W_l into the left (tele) image images/<left view>.png",
-    "warp_right": "W_r into the right (wide) image images/<right view>.png",
+    "warp_left": "W_l into the left (tele) image images/<left view>.png, as captured (with its "
+    "lens distortion)",
+    "warp_right": "W_r into the right (wide) image images/<right view>.png, as captured (with its "
+    "lens distortion)",
+    "rect_to_source_homography": "rectified pixel -> pixel of the undistorted source camera (the "
+    "pinhole part of source_intrinsics); W = the lens's distortion of it",
     "warp_right_dp": "W_r into the right view's dual-pixel half images (dp_a.png / dp_b.png grid); "
     "dp_xy = (image_xy - offset) / scale from the manifest",
     "disparity": "positive px; x_left = x_right + disp_right, x_right = x_left - disp_left; 0 = unknown",
@@ -159,13 +163,31 @@ def _to_grid(xy: np.ndarray, src: PinholeCamera, dst: PinholeCamera) -> np.ndarr
 
 
 def _geometry(cam_l, pose_l, cam_r, pose_r, W: int, H: int, focal: float):
-    pair = rectify_pair(cam_l, pose_l, cam_r, pose_r, W, H, focal)
-    maps = {"left": warp_map(pair.H_left, W, H), "right": warp_map(pair.H_right, W, H)}
+    """The rectified pair of the undistorted cameras; per side the map into the undistorted
+    source camera (``pinhole``) and W, the same through the lens into the image as captured
+    (``maps``); and each W's coverage of its image."""
+    pair = rectify_pair(cam_l.pinhole, pose_l, cam_r.pinhole, pose_r, W, H, focal)
+    pinhole = {"left": warp_map(pair.H_left, W, H), "right": warp_map(pair.H_right, W, H)}
+    maps = {
+        "left": _through_lens(pinhole["left"], cam_l),
+        "right": _through_lens(pinhole["right"], cam_r),
+    }
     return (
         pair,
         maps,
         {"left": _coverage(maps["left"], cam_l), "right": _coverage(maps["right"], cam_r)},
+        pinhole,
     )
+
+
+def _through_lens(xy: np.ndarray, cam) -> np.ndarray:
+    """Pixels (H, W, 2) of ``cam``'s undistorted camera -> its image's own pixels (float32);
+    points behind the camera (``warp_map``'s -1e6) stay outside."""
+    if not cam.is_distorted:
+        return xy
+    out = cam.distort_pixels(xy.astype(np.float64)).astype(np.float32)
+    out[(xy[..., 0] <= -1e5) | ~np.isfinite(out).all(-1)] = -1e6
+    return out
 
 
 def _coverage(xy: np.ndarray, cam: PinholeCamera) -> float:
@@ -206,17 +228,17 @@ def run(
 
     mvs_cams = {k: PinholeCamera.from_json(d) for k, d in read_json(lay.mvs_cameras).items()}
     (cam_l, pose_l), (cam_r, pose_r) = calib[tele.id], calib[wide.id]
-    f_tele = 0.5 * (cam_l.fx + cam_l.fy)
+    f_tele = 0.5 * (cam_l.pinhole.fx + cam_l.pinhole.fy)
     scale = config.focal_scale or mvs_cams[tele.id].width / cam_l.width
     focal = scale * f_tele
     if config.width and config.height:
         W, H = config.width, config.height
-        pair, maps, cov = _geometry(cam_l, pose_l, cam_r, pose_r, W, H, focal)
+        pair, maps, cov, pin = _geometry(cam_l, pose_l, cam_r, pose_r, W, H, focal)
     else:  # auto: the largest centred crop of the tele's field (its aspect) inside both views
         for shrink in np.arange(1.0, 0.5, -0.02):
             W = 2 * int(round(cam_l.width * scale * shrink / 2))
             H = 2 * int(round(cam_l.height * scale * shrink / 2))
-            pair, maps, cov = _geometry(cam_l, pose_l, cam_r, pose_r, W, H, focal)
+            pair, maps, cov, pin = _geometry(cam_l, pose_l, cam_r, pose_r, W, H, focal)
             if min(cov.values()) >= 1.0:
                 break
     for side, c in cov.items():
@@ -251,9 +273,11 @@ def run(
             )
             depth = read_exr(lay.depth(view.id))
             conf = read_exr(lay.conf(view.id))
-            xy_mvs = _to_grid(xy, cam, mvs_cams[view.id])
+            # depth and confidence live on the undistorted MVS camera: sample them through
+            # the pinhole map, not through W
+            xy_mvs = _to_grid(pin[side], cam, mvs_cams[view.id])
             d_s, idx = resample_depth(depth, xy_mvs, config.depth_edge_tol)
-            disp = depth_to_rectified_disparity(d_s, xy, cam, pose, pair)
+            disp = depth_to_rectified_disparity(d_s, pin[side], cam.pinhole, pose, pair)
             c_s = _resample_conf(conf, idx, disp)
             if lay.conf_preband(view.id).is_file():
                 write_exr(

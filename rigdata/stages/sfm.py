@@ -43,7 +43,12 @@ from rigdata import colmap
 from rigdata.config import check_range, config_error
 from rigdata.errors import InputError, StageError
 from rigdata.geometry.camera import PinholeCamera, Pose
-from rigdata.io.calibration import calibration_doc, check_baselines, load_calibration
+from rigdata.io.calibration import (
+    calibration_doc,
+    check_baselines,
+    check_calibration_views,
+    load_calibration,
+)
 from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import write_png
 from rigdata.io.jsonio import write_json
@@ -129,6 +134,12 @@ class SfmConfig:
     # point in pixels; 0 = no prior on that parameter. Looser than a factory calibration on purpose
     prior_focal_sigma: float = 0.01
     prior_principal_point_sigma_px: float = 4.0
+    # lens distortion (a manifest prior of model SIMPLE_RADIAL, RADIAL or OPENCV): SfM holds it
+    # at the prior while mapping and refines the radial terms k1, k2 in the final adjustment
+    # with this prior standard deviation (absolute; OPENCV's tangential p1, p2 stay at the
+    # prior); refine_distortion = false holds all of it
+    refine_distortion: bool = True
+    prior_distortion_sigma: float = 0.01
     # soft-L1 scale of the reprojection residuals (px); 1.0 left 2-3 mm centre errors on seeds 3, 4
     loss_scale_px: float = 0.3
     # after the adjustment, points reprojecting worse are dropped
@@ -174,6 +185,7 @@ class SfmConfig:
                 "init_min_tri_angle",
                 "prior_focal_sigma",
                 "prior_principal_point_sigma_px",
+                "prior_distortion_sigma",
             ),
         )
         if self.max_image_size == 0 or self.max_image_size < -1:
@@ -208,12 +220,27 @@ def run(
     inputs = capture_inputs(cap)
     if calibration is None and config.calibration_file:
         calibration = cap.root / config.calibration_file
-        if not calibration.is_file():
+        if not calibration.exists():
             raise InputError(
-                f"sfm.calibration_file = {config.calibration_file!r}: no such file in the capture",
+                f"sfm.calibration_file = {config.calibration_file!r}: no such file or COLMAP "
+                "model folder in the capture",
                 calibration,
             )
-    if calibration is not None:
+    colmap_stats: dict = {}
+    if calibration is not None and Path(calibration).is_dir():  # a COLMAP sparse model
+        calibration = Path(calibration)
+        views_c, colmap_stats = colmap.calibration_from_model(calibration, cap)
+        calib_views = check_calibration_views(
+            views_c, cap, calibration, config.min_baseline_m
+        )  # validate before any work
+        for f in colmap.model_files(calibration):
+            inputs[f"calibration/{f.name}"] = f
+        log.info(
+            "sfm: calibration from the COLMAP model %s, scaled by %.6g to the rig prior",
+            calibration,
+            colmap_stats["scale"],
+        )
+    elif calibration is not None:
         calib_views = load_calibration(
             calibration,
             cap,
@@ -228,12 +255,14 @@ def run(
     with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
         if calibration is not None:
             stats = {
-                "source": "given calibration",
+                "source": "given calibration" if not colmap_stats else "given COLMAP model",
                 "registered_views": len(cap.views),
                 "views": len(cap.views),
                 "metric": True,
-                "scale_source": "given calibration",
-            }
+                "scale_source": "given calibration"
+                if not colmap_stats
+                else f"prior wide<->tele cam_from_rig (x {colmap_stats['scale']:.6g})",
+            } | ({"colmap_model": colmap_stats} if colmap_stats else {})
             colmap.write_model_from_calibration(cap, calib_views, w.out(lay.sfm_model))
             views = calib_views
             source = "user"
@@ -303,16 +332,15 @@ def _check(
             and np.all(np.isfinite(cam.params))
         ):
             problems.append(f"view {vid}: non-finite pose or intrinsics")
-        if v.prior is not None:
-            dev = cam.params[0] / (0.5 * (v.prior.fx + v.prior.fy)) - 1
+        if v.prior is not None and np.all(np.isfinite(cam.params)):
+            est, pr = colmap.camera_from_colmap(cam).pinhole, v.prior.pinhole
+            dev = (est.fx + est.fy) / (pr.fx + pr.fy) - 1
             if abs(dev) > cfg.max_focal_deviation:
                 problems.append(
                     f"view {vid}: focal length {100 * dev:+.1f}% from its prior (degenerate solution)"
                 )
-            dpp = float(
-                np.hypot(cam.params[1] - (v.prior.cx + 0.5), cam.params[2] - (v.prior.cy + 0.5))
-            )
-            ang = float(np.degrees(np.arctan2(dpp, 0.5 * (v.prior.fx + v.prior.fy))))
+            dpp = float(np.hypot(est.cx - pr.cx, est.cy - pr.cy))
+            ang = float(np.degrees(np.arctan2(dpp, 0.5 * (pr.fx + pr.fy))))
             if (
                 cfg.max_principal_point_deviation_deg > 0
                 and ang > cfg.max_principal_point_deviation_deg

@@ -77,7 +77,7 @@ def _perturbed(truth: RigBAProblem, rng) -> RigBAProblem:
             t[p] = t[p] + rng.normal(0, 0.005, 3)
     intr = truth.prior.copy()
     intr[:, 0] *= 1 + rng.normal(0, 0.005, len(intr))
-    intr[:, 1:] += rng.normal(0, 3, (len(intr), 2))
+    intr[:, 1:3] += rng.normal(0, 3, (len(intr), 2))
     X = (
         truth.points
         + rng.normal(0, 0.01, truth.points.shape)
@@ -97,7 +97,7 @@ def _errors(res, truth: RigBAProblem):
         ct = -(truth.rig_R[p].T @ truth.rig_t[p]) + truth.rig_R[f].T @ truth.rig_t[f]
         centre.append(np.linalg.norm(ce - ct) * 1000)
     focal = np.abs(res.intr[:, 0] / truth.intr[:, 0] - 1) * 100
-    pp = np.hypot(*(res.intr[:, 1:] - truth.intr[:, 1:]).T)
+    pp = np.hypot(*(res.intr[:, 1:3] - truth.intr[:, 1:3]).T)
     return max(rot), max(centre), focal.max(), pp.max()
 
 
@@ -145,3 +145,78 @@ def test_rejects_a_point_without_observations():
     extra = dataclasses.replace(truth, points=np.vstack([truth.points, [[0, 0, 5.0]]]))
     with pytest.raises(ValueError, match="observation"):
         rig_bundle_adjust(extra)
+
+
+def _distorted_problem(seed: int = 3, n_points: int = 1500, noise_px: float = 0.3):
+    """A rig of RADIAL cameras (the simulator's phone lenses): observations through the
+    lenses, priors of k1, k2 off by about a factory calibration's error."""
+    from rigdata.sim.simulate import with_phone_lenses
+
+    rng = np.random.default_rng(seed)
+    rig = with_phone_lenses(make_rig(rng, 448, 336), rng)
+    phones = sorted({c.phone for c in rig.cameras})
+    cams = list(rig.cameras)
+    ref = {c.phone: c for c in cams if c.role == "wide"}
+    z = np.exp(rng.uniform(np.log(1.5), np.log(20), n_points))
+    xy = rng.uniform(-0.6, 0.6, (n_points, 2)) * z[:, None]  # out to the image corners
+    X = ref["p2"].cam_from_world.inverse().apply(np.column_stack([xy, z]))
+    oc, op, ouv = [], [], []
+    for i, c in enumerate(cams):
+        uv, zc = c.cam.project(c.cam_from_world.apply(X))
+        ok = np.flatnonzero(
+            (zc > 0) & (uv[:, 0] > 0) & (uv[:, 0] < 447) & (uv[:, 1] > 0) & (uv[:, 1] < 335)
+        )
+        oc += [i] * len(ok)
+        op += ok.tolist()
+        ouv.append(uv[ok] + rng.normal(0, noise_px, (len(ok), 2)))
+    oc, op, ouv = np.array(oc), np.array(op), np.concatenate(ouv)
+    seen = np.bincount(op, minlength=n_points) >= 2  # keep points seen twice, renumbered
+    keep = seen[op]
+    oc, op, ouv = oc[keep], (np.cumsum(seen) - 1)[op[keep]], ouv[keep]
+    X = X[seen]
+    intr = np.array(
+        [[c.cam.pinhole.fx, c.cam.pinhole.cx, c.cam.pinhole.cy, c.cam.k1, c.cam.k2] for c in cams]
+    )
+    prior = intr.copy()
+    prior[:, 0] *= 1 + rng.normal(0, 0.002, len(cams))
+    prior[:, 1:3] += rng.normal(0, 0.5, (len(cams), 2))
+    prior[:, 3] += rng.normal(0, 0.005, len(cams))
+    prior[:, 4] += rng.normal(0, 0.003, len(cams))
+    truth = RigBAProblem(
+        obs_cam=oc,
+        obs_point=op,
+        obs_uv=ouv,
+        cam_phone=np.array([phones.index(c.phone) for c in cams]),
+        cam_from_rig_R=np.array([c.cam_from_rig.R for c in cams]),
+        cam_from_rig_t=np.array([c.cam_from_rig.t for c in cams]),
+        rig_R=np.array([ref[p].cam_from_world.R for p in phones]),
+        rig_t=np.array([ref[p].cam_from_world.t for p in phones]),
+        intr=intr,
+        prior=prior,
+        points=X,
+        fixed_phone=phones.index("p2"),
+        distorted=np.ones(len(cams), bool),
+    )
+    return truth, rng
+
+
+def test_radial_distortion_is_recovered_from_its_prior():
+    truth, rng = _distorted_problem()
+    start = dataclasses.replace(_perturbed(truth, rng), intr=truth.prior.copy())
+    res = rig_bundle_adjust(start, loss_scale_px=1.0, max_iterations=100, distortion_sigma=0.01)
+    assert res.success and np.median(res.residuals_px) < 0.5
+    err = np.abs(res.intr[:, 3:] - truth.intr[:, 3:])
+    # the wide cameras' k1 (a 66 deg field: up to 6 % of the radius at the corners) within
+    # issue 11's target (10 % or 0.005), and k1 over all cameras closer to the truth than the
+    # prior it started from. A tele's half field shows a quarter of the distortion, and k2
+    # trades against k1 and the focal length on 448 x 336 images (with 0.02 px noise and no
+    # prior it still ends 0.012 off): their mean error stays at the prior's level, below 0.005
+    wide = np.arange(len(err)) % 2 == 0  # p0_wide, p0_tele, p1_wide, ...
+    assert (err[wide, 0] <= np.maximum(0.005, 0.1 * np.abs(truth.intr[wide, 3]))).all(), err
+    assert err[:, 0].mean() < np.abs(truth.prior[:, 3] - truth.intr[:, 3]).mean()
+    assert err[:, 1].mean() < 0.005, err
+    rot, centre, focal, _ = _errors(res, truth)
+    assert rot < 0.1 and centre < 2 and focal < 0.5, (rot, centre, focal)
+    # held distortion stays put; a pinhole problem keeps its (C, 3) shape
+    held = rig_bundle_adjust(start, refine_distortion=False, max_iterations=5)
+    assert np.array_equal(held.intr[:, 3:], truth.prior[:, 3:])
