@@ -72,8 +72,11 @@ def bench_mvs(
     )["mvs"]
     cams = mvs.mvs_cameras(cap, calib, cfg)
     ref_id = f"{cap.center_phone}_wide"
-    gray = {
-        v.id: mvs.prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height))
+    gray = {  # onto the undistorted MVS cameras, as the MVS stage
+        v.id: mvs.undistort_gray(
+            mvs.prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)),
+            mvs.undistort_map(calib[v.id][0], cams[v.id]),
+        )
         for v in cap.views
     }
     ref, rc, rp = gray[ref_id], cams[ref_id], calib[ref_id][1]

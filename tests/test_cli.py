@@ -35,6 +35,8 @@ def test_verbosity_flags_set_the_log_level(flags, level, tiny_capture, root_leve
         ("pack", "--copies"),
         ("train", "--steps"),
         ("run", "--workers"),
+        ("gt", "--distortion"),
+        ("real", "--scale"),
     ],
 )
 def test_each_benchmark_lists_its_own_options(sub, option):
@@ -84,3 +86,21 @@ def test_benchmarks_never_fill_a_users_folder(sub, tmp_path):
     assert [p.name for p in user.iterdir()] == ["thesis.txt"] and (
         user / "thesis.txt"
     ).read_text() == "keep"
+
+
+def test_simulate_and_sfm_take_lenses_and_colmap_models(tmp_path):
+    """`simulate --distortion phone` writes a capture behind lenses; `--calibration` takes a
+    COLMAP model folder as well as a calibration.json, and names what is wrong with one."""
+    r = CliRunner().invoke(
+        main, ["-q", "simulate", str(tmp_path), "--preset", "tiny", "--distortion", "phone"]
+    )
+    assert r.exit_code == 0, r.output
+    cap = tmp_path / "sim-tiny-phone-s0-0000"
+    assert (cap / "capture.json").is_file()
+    assert "COLMAP sparse model" in CliRunner().invoke(main, ["sfm", "--help"]).output
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    r = CliRunner().invoke(
+        main, ["sfm", str(cap), "-o", str(tmp_path / "w"), "--calibration", str(empty)]
+    )
+    assert r.exit_code == 2 and "not a COLMAP sparse model" in r.output and "empty" in r.output

@@ -6,14 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
-from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.geometry.camera import Camera, Pose
 from rigdata.io.capture import Capture
 
 __all__ = ["sfm_preview"]
 
 
 def sfm_preview(
-    cap: Capture, views: dict[str, tuple[PinholeCamera, Pose]], model_dir: Path
+    cap: Capture, views: dict[str, tuple[Camera, Pose]], model_dir: Path
 ) -> np.ndarray:
     """Left: camera layout seen from the front (x-y, mm) with viewing directions; right: the
     sparse points from above (x-z). RGB uint8."""
