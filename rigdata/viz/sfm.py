@@ -12,9 +12,7 @@ from rigdata.io.capture import Capture
 __all__ = ["sfm_preview"]
 
 
-def sfm_preview(
-    cap: Capture, views: dict[str, tuple[Camera, Pose]], model_dir: Path
-) -> np.ndarray:
+def sfm_preview(cap: Capture, views: dict[str, tuple[Camera, Pose]], model_dir: Path) -> np.ndarray:
     """Left: camera layout seen from the front (x-y, mm) with viewing directions; right: the
     sparse points from above (x-z). RGB uint8."""
     import cv2
