@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -274,8 +275,12 @@ def sweep_view(
         prev2 = np.full(n, np.inf, np.float32)
         m1 = np.full(n, np.inf, np.float32)
         m2 = np.full(n, np.inf, np.float32)
+    # seconds per phase, summed over the planes (the profile in mvs/stage.json's stats)
+    tm = dict.fromkeys(("warp", "cost", "aggregate", "filter", "argmin"), 0.0)
+    clock = time.perf_counter
     for k, d in enumerate(depths):
         for v, (img, cam, src_from_ref) in enumerate(rel):
+            t0 = clock()
             Hm = plane_homography(ref_cam, cam, src_from_ref, float(d))
             warped = cv2.warpPerspective(
                 img,
@@ -285,6 +290,8 @@ def sweep_view(
                 borderMode=cv2.BORDER_CONSTANT,
                 borderValue=0,
             )
+            t1 = clock()
+            tm["warp"] += t1 - t0
             if zncc and robust:
                 zncc_cost(zref, warped, buf[v])
             elif zncc:
@@ -293,6 +300,8 @@ def sweep_view(
                 store_abs_diff(ref, warped, v, buf)
             else:
                 accumulate_sad(ref, warped, acc, cnt)
+            tm["cost"] += clock() - t1
+        t0 = clock()
         need = max(1, min(cfg.min_views, len(rel)))
         if robust:
             best_fraction_cost(
@@ -306,12 +315,16 @@ def sweep_view(
             )
         else:
             mean_cost(acc, cnt, np.float32(cfg.invalid_cost), cost, seen, need)
+        t1 = clock()
+        tm["aggregate"] += t1 - t0
         if cfg.filter == CostFilter.FAST:
             f = grid.filter(cost)
         elif cfg.filter == CostFilter.EXACT:
             f = exact_joint_bilateral(cost, guide, cfg.sigma_spatial, cfg.sigma_range)
         else:
             f = cost.copy()
+        t0 = clock()
+        tm["filter"] += t0 - t1
         if slice_hook is not None:
             slice_hook(k, f)
         update_argmin(f, prev, k, state)
@@ -320,6 +333,7 @@ def sweep_view(
             update_local_minima(ff, prev.ravel(), prev2, m1, m2)
             prev2 = prev.ravel().copy()
         prev = f
+        tm["argmin"] += clock() - t0
     idx = state["idx"].astype(np.float32)
     if cfg.subplane:
         c0, c1, c2 = state["prev"], state["best"], state["next"]
@@ -347,6 +361,8 @@ def sweep_view(
         dist = np.clip(np.nan_to_num(dist, nan=0.0), 0, 1).astype(np.float32).reshape(H, W)
         dist[~seen] = 0.0
         extras["distinct"] = dist
+    if extras is not None:
+        extras["timings"] = tm
     return depth, state["best"].reshape(H, W), idx.reshape(H, W)
 
 
@@ -393,6 +409,7 @@ def run(
             raise InputError(
                 f"MVS needs at least 2 registered views, have {len(views)}", calib_path
             )
+        t_start = time.perf_counter()
         gray = {
             v.id: undistort_gray(
                 prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)),
@@ -401,6 +418,8 @@ def run(
             for v in views
         }
         out, per_view = {}, {}
+        t_prep = time.perf_counter() - t_start
+        profile = dict.fromkeys(("warp", "cost", "aggregate", "filter", "argmin"), 0.0)
         bar = tqdm(views, desc=f"mvs {cap.capture_id}", unit="view", disable=not progress)
         for v in bar:
             srcs = [(gray[s.id], cams[s.id], calib[s.id][1]) for s in views if s.id != v.id]
@@ -425,6 +444,8 @@ def run(
                     f"({int((~np.isfinite(depth)).sum())} pixels); check the [mvs] settings",
                     calib_path,
                 )
+            for phase, sec in extras.get("timings", {}).items():
+                profile[phase] += sec
             write_exr(w.out(lay.depth(v.id)), depth)
             write_exr(w.out(lay.cost(v.id)), best)
             if "distinct" in extras:
@@ -450,6 +471,11 @@ def run(
             "views": [v.id for v in views],
             "per_view": per_view,
             "size": [config.width or None, config.height or None],
+            # seconds per phase of the sweep over every view and plane (warp: the homography
+            # warps; cost: SAD or ZNCC per source view; aggregate: the mean or best-fraction
+            # over the views; filter: the bilateral filter; argmin: the running minimum and
+            # the distinctiveness), and reading + undistorting the images
+            "profile_s": {"read": round(t_prep, 2)} | {k: round(v, 2) for k, v in profile.items()},
         }
         rec = w.commit(stats)
     return MvsResult(work, {v: lay.depth(v) for v in out}, rec["stats"])
