@@ -259,21 +259,37 @@ def format_table(rep: AuditReport) -> str:
     if "sfm" in rep.sections:
         s = rep.sections["sfm"]
         lines.append(f"SfM vs truth (relative to {s['reference']})")
+        lens = any("distortion" in r for r in s["views"].values())
         lines.append(
             f"{'view':<10} {'rot [deg]':>10} {'centre [mm]':>12} {'focal [%]':>10} {'pp [px]':>8}"
+            + (f" {'k1 est/true':>17} {'k2 est/true':>17} {'ok':>3}" if lens else "")
         )
         for v, r in s["views"].items():
             if not r["registered"]:
                 lines.append(f"{v:<10} {'not registered':>42}")
                 continue
-            lines.append(
+            row = (
                 f"{v:<10} {r['rotation_deg']:>10.4f} {r['centre_mm']:>12.3f} {r['focal_pct']:>+10.3f} "
                 f"{r['principal_point_px']:>8.2f}"
             )
+            if "distortion" in r:
+                d = r["distortion"]
+                row += (
+                    "".join(
+                        f" {d['estimate'][k]:>+8.4f}/{d['truth'][k]:<+8.4f}" for k in ("k1", "k2")
+                    )
+                    + f" {'yes' if d['within_target'] else 'NO':>3}"
+                )
+            lines.append(row)
         m = s["summary"]
         lines.append(
             f"{'max':<10} {m['max_rotation_deg']:>10.4f} {m['max_centre_mm']:>12.3f} {m['max_abs_focal_pct']:>10.3f} "
             f"{m['max_principal_point_px']:>8.2f}   registered {m['registered']}"
+            + (
+                f"; distortion max error {m['max_distortion_error']:.4f}"
+                if "max_distortion_error" in m
+                else ""
+            )
         )
         st = s.get("stats", {})
         if st:
