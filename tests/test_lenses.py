@@ -111,8 +111,14 @@ def test_ground_truth_with_lenses_is_as_good_as_without(pair):
     caps, works = pair
     rows = {}
     for d in ("none", "phone"):
-        r = audit.run(works[d], TruthLayout.of_capture(caps[d]).root).sections
+        report = audit.run(works[d], TruthLayout.of_capture(caps[d]).root)
+        r = report.sections
         rows[d] = (r["mvs"]["summary"], r["rectified"])
+        # the truth calibration: the SfM rows' lens is exact, and the table shows it
+        if d == "phone":
+            assert r["sfm"]["summary"]["max_distortion_error"] == 0.0
+            assert r["sfm"]["summary"]["distortion_within_target"]
+            assert "k1 est/true" in audit.format_table(report)
     mvs_n, mvs_p = rows["none"][0], rows["phone"][0]
     rect_n, rect_p = rows["none"][1], rows["phone"][1]
     # the truth calibration: rectification exact through the distorted truth (issue target 0.02)
