@@ -320,24 +320,28 @@ def colmap_adjust(rec, cfg, ref_cam: int | None, clog: ColmapLog) -> None:
         pycolmap.create_default_bundle_adjuster(ba, conf, rec).solve()
 
 
+def rig_scale_ratios(cap: Capture, views: dict[str, tuple[Camera, Pose]]) -> list[float]:
+    """Per phone with both cameras in ``views``: the prior wide<->tele distance over the one in
+    ``views`` (the factor that makes ``views`` metric)."""
+    ratios = []
+    for v in cap.views:
+        w = cap.phone_view(v.phone, "wide")
+        if v.camera != "tele" or v.id not in views or w is None or w.id not in views:
+            continue
+        metric = float(np.linalg.norm(tele_from_wide(cap, v).center))
+        model = float(np.linalg.norm(views[v.id][1].center - views[w.id][1].center))
+        if metric > 0 and model > 0 and np.isfinite(model):
+            ratios.append(metric / model)
+    return ratios
+
+
 def scale_to_metric(rec, cap: Capture, names: dict[str, str]) -> dict:
     """Scale a rig-free model so that each phone's wide<->tele centre distance equals the prior
     ``cam_from_rig`` offset (median of the phones' ratios). Returns stats; raises ValueError when
     no phone has both views registered (no scale)."""
     import pycolmap
 
-    views = views_from_rec(rec, names)
-    ratios = []
-    for v in cap.views:
-        if v.camera != "tele" or v.id not in views:
-            continue
-        w = cap.phone_view(v.phone, "wide")
-        if w is None or w.id not in views:
-            continue
-        metric = float(np.linalg.norm(tele_from_wide(cap, v).center))
-        model = float(np.linalg.norm(views[v.id][1].center - views[w.id][1].center))
-        if metric > 0 and model > 0 and np.isfinite(model):
-            ratios.append(metric / model)
+    ratios = rig_scale_ratios(cap, views_from_rec(rec, names))
     if not ratios:
         raise ValueError(
             "no phone has both its wide and tele registered: the metric scale is unknown"
@@ -428,16 +432,9 @@ def _ba_problem(rec, cap: Capture, names: dict[str, str], use_rig: bool):
         float,
     )
     cams = [views[v][0] for v in vids]
-    # which radial terms each camera's model has (SIMPLE_RADIAL: k1 only)
-    radial = np.array(
-        [
-            [getattr(c, "model", "") in ("SIMPLE_RADIAL", "RADIAL", "OPENCV")] * 2
-            if getattr(c, "model", "") != "SIMPLE_RADIAL"
-            else [True, False]
-            for c in cams
-        ],
-        bool,
-    )
+    # which radial terms (k1, k2) each camera's model has
+    terms = {"SIMPLE_RADIAL": [True, False], "RADIAL": [True, True], "OPENCV": [True, True]}
+    radial = np.array([terms.get(getattr(c, "model", ""), [False, False]) for c in cams], bool)
     centre = cap.phone_view(cap.center_phone, "wide")
     fixed = group[centre.id] if centre is not None and centre.id in group else groups[0]
     prob = RigBAProblem(
@@ -709,15 +706,7 @@ def calibration_from_model(
             "capture.json's rig.phones, or give a calibration.json in metres",
             folder,
         )
-    ratios = []
-    for v in cap.views:
-        w = cap.phone_view(v.phone, "wide")
-        if v.camera != "tele" or w is None:
-            continue
-        metric = float(np.linalg.norm(tele_from_wide(cap, v).center))
-        model = float(np.linalg.norm(views[v.id][1].center - views[w.id][1].center))
-        if metric > 0 and model > 0:
-            ratios.append(metric / model)
+    ratios = rig_scale_ratios(cap, views)
     if not ratios:
         raise InputError(
             "no phone's wide and tele are apart in the model: its metric scale is unknown", folder

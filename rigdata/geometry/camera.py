@@ -340,21 +340,22 @@ class LensCamera:
                 break
         return xy
 
-    def distort_pixels(self, uv: np.ndarray) -> np.ndarray:
-        """Pixels (..., 2) of the undistorted camera :attr:`pinhole` -> this camera's pixels."""
+    def _normalized(self, uv: np.ndarray) -> np.ndarray:
         p = self.pinhole
         uv = np.asarray(uv, np.float64)
-        xy = np.stack([(uv[..., 0] - p.cx) / p.fx, (uv[..., 1] - p.cy) / p.fy], axis=-1)
-        d = self.distort_normalized(xy)
-        return np.stack([d[..., 0] * p.fx + p.cx, d[..., 1] * p.fy + p.cy], axis=-1)
+        return np.stack([(uv[..., 0] - p.cx) / p.fx, (uv[..., 1] - p.cy) / p.fy], axis=-1)
+
+    def _pixels(self, xy: np.ndarray) -> np.ndarray:
+        p = self.pinhole
+        return np.stack([xy[..., 0] * p.fx + p.cx, xy[..., 1] * p.fy + p.cy], axis=-1)
+
+    def distort_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels (..., 2) of the undistorted camera :attr:`pinhole` -> this camera's pixels."""
+        return self._pixels(self.distort_normalized(self._normalized(uv)))
 
     def undistort_pixels(self, uv: np.ndarray) -> np.ndarray:
         """This camera's pixels (..., 2) -> pixels of the undistorted camera :attr:`pinhole`."""
-        p = self.pinhole
-        uv = np.asarray(uv, np.float64)
-        xy = np.stack([(uv[..., 0] - p.cx) / p.fx, (uv[..., 1] - p.cy) / p.fy], axis=-1)
-        u = self.undistort_normalized(xy)
-        return np.stack([u[..., 0] * p.fx + p.cx, u[..., 1] * p.fy + p.cy], axis=-1)
+        return self._pixels(self.undistort_normalized(self._normalized(uv)))
 
     def project(self, X_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Camera-frame points (..., 3) -> distorted pixel coords (..., 2) and z-depth (...)."""
