@@ -193,3 +193,140 @@ def update_argmin(f: np.ndarray, prev: np.ndarray, k: int, state: dict) -> None:
     _update_argmin(
         f.ravel(), prev.ravel(), k, state["best"], state["idx"], state["prev"], state["next"]
     )
+
+
+@njit(cache=True)
+def _hull(lo, hi, r, axis):
+    """Per cell, the hull of the ranges [lo, hi] over the cells within ``r`` along ``axis``
+    (0 = y, 1 = x) of a (Hg, Wg) grid: the support of a blur of radius r along that axis."""
+    Hg, Wg = lo.shape
+    olo = np.full((Hg, Wg), np.iinfo(np.int32).max, np.int32)
+    ohi = np.full((Hg, Wg), -1, np.int32)
+    for i in range(Hg):
+        for j in range(Wg):
+            for t in range(-r, r + 1):
+                ii, jj = (i + t, j) if axis == 0 else (i, j + t)
+                if 0 <= ii < Hg and 0 <= jj < Wg and hi[ii, jj] >= lo[ii, jj]:
+                    olo[i, j] = min(olo[i, j], lo[ii, jj])
+                    ohi[i, j] = max(ohi[i, j], hi[ii, jj])
+    return olo, ohi
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _range_filter(values, cell, sx_lo, sx_hi, sy_lo, sy_hi, nd_lo, nd_hi, taps, g, t1, t2):
+    """Splat, blur along x, y and z, each pass only over the range cells of each (y, x) grid
+    column where its result can be non-zero (the last pass: where the slice reads it); grids
+    (Hg, Wg, D) z-contiguous, zero outside those fixed ranges. The result is left in ``g``."""
+    Hg, Wg, D = g.shape
+    r = taps.shape[0] // 2
+    n = taps.shape[0]
+    # g holds the last slice's result on the slice's ranges, which hold the splat's cells
+    for i in prange(Hg):
+        for j in range(Wg):
+            for z in range(nd_lo[i, j], nd_hi[i, j] + 1):
+                g[i, j, z] = 0.0
+    flat = g.ravel()
+    v = values.ravel()
+    for p in range(v.shape[0]):
+        flat[cell[p]] += v[p]
+    for i in prange(Hg):
+        for j in range(r, Wg - r):
+            for z in range(sx_lo[i, j], sx_hi[i, j] + 1):
+                s = 0.0
+                for t in range(n):
+                    s += taps[t] * g[i, j + t - r, z]
+                t1[i, j, z] = s
+    for i in prange(r, Hg - r):
+        for j in range(Wg):
+            for z in range(sy_lo[i, j], sy_hi[i, j] + 1):
+                s = 0.0
+                for t in range(n):
+                    s += taps[t] * t1[i + t - r, j, z]
+                t2[i, j, z] = s
+    for i in prange(Hg):
+        for j in range(Wg):
+            for z in range(nd_lo[i, j], nd_hi[i, j] + 1):
+                s = 0.0
+                for t in range(n):
+                    s += taps[t] * t2[i, j, z + t - r]
+                g[i, j, z] = s
+
+
+class RangeBilateralGrid(BilateralGrid):
+    """:class:`BilateralGrid` computed only where it matters: the same splat, blur and slice,
+    but each blur pass runs over the range-axis cells of each spatial cell where its result
+    can be non-zero (the last pass: where the slice reads it). The guide fixes those ranges
+    for every slice; on a `paper` capture they are 7-25 % of the grid's cells. The grid is
+    stored (y, x, range), range-contiguous. The same result as :class:`BilateralGrid` to float
+    rounding (tested); measured 1.7-2.2x faster a slice (1008 x 756, this 2-core machine).
+    Batching 8 slices through it (the slices innermost) was measured too: no faster."""
+
+    def __init__(self, guide: np.ndarray, sigma_s: float, sigma_r: float, oversample: int = 1):
+        H, W = guide.shape
+        self.shape = (H, W)
+        q = int(oversample)
+        cs, cr = sigma_s / q, sigma_r / q
+        pad = 2 * q * q + 1
+        D = int(math.ceil(255.0 / cr)) + 1 + 2 * pad
+        Hg = int(math.ceil((H - 1) / cs)) + 1 + 2 * pad
+        Wg = int(math.ceil((W - 1) / cs)) + 1 + 2 * pad
+        self.dims = (Hg, Wg, D)
+        ys, xs = np.mgrid[0:H, 0:W]
+        gz = guide.astype(np.float64) / cr + pad
+        gy = ys / cs + pad
+        gx = xs / cs + pad
+        cz, cy, cx = (np.rint(a).astype(np.int64).ravel() for a in (gz, gy, gx))
+        self.cell = (cy * Wg + cx) * D + cz
+        z0, y0, x0 = (np.floor(a).astype(np.int64).ravel() for a in (gz, gy, gx))
+        # _slice's corners: +1 (contiguous, here the range axis) with frac[:, 2],
+        # strides[1] with frac[:, 1] and strides[0] with frac[:, 0]: (y, x, z) -> (fy, fx, fz)
+        self.frac = np.stack([(gy.ravel() - y0), (gx.ravel() - x0), (gz.ravel() - z0)], -1).astype(
+            np.float32
+        )
+        self.strides = np.array([Wg * D, D], np.int64)
+        self.base = ((y0 * Wg + x0) * D + z0).astype(np.int32)
+        n = 4 * q * q
+        taps = np.array([math.comb(n, i) for i in range(n + 1)], np.float64)
+        self.taps = (taps / taps.sum()).astype(np.float32)
+        r = n // 2
+        big = np.iinfo(np.int32).max
+
+        def ranges(keys, lo_vals, hi_vals):
+            lo = np.full(Hg * Wg, big, np.int64)
+            hi = np.full(Hg * Wg, -1, np.int64)
+            for k, a, b in zip(keys, lo_vals, hi_vals, strict=True):
+                np.minimum.at(lo, k, a)
+                np.maximum.at(hi, k, b)
+            return lo.reshape(Hg, Wg).astype(np.int32), hi.reshape(Hg, Wg).astype(np.int32)
+
+        self.occ = ranges([cy * Wg + cx], [cz], [cz])
+        self.sxr = _hull(*self.occ, r, 1)
+        self.syr = _hull(*self.sxr, r, 0)
+        # the cells the trilinear slice reads: (z0 | z0 + 1) at (y0 | y0 + 1, x0 | x0 + 1)
+        corners = [(y0 + dy) * Wg + (x0 + dx) for dy in (0, 1) for dx in (0, 1)]
+        self.need = ranges(corners, [z0] * 4, [z0 + 1] * 4)
+        # np.zeros maps pages lazily: only the cells in the ranges ever become resident
+        self._g, self._t1, self._t2 = (np.zeros(self.dims, np.float32) for _ in range(3))
+        ones = np.ones(H * W, np.float32)
+        raw = np.empty(H * W, np.float32)
+        _slice(self._filter_grid(ones), self.base, self.frac, self.strides, ones, raw)
+        self.norm = (1.0 / np.maximum(raw, 1e-12)).astype(np.float32)
+
+    def _filter_grid(self, values: np.ndarray) -> np.ndarray:
+        _range_filter(
+            np.ascontiguousarray(values, np.float32),
+            self.cell,
+            *self.sxr,
+            *self.syr,
+            *self.need,
+            self.taps,
+            self._g,
+            self._t1,
+            self._t2,
+        )
+        return self._g.ravel()
+
+    def cell_fraction(self) -> float:
+        """The fraction of the grid's cells that the last blur pass computes."""
+        lo, hi = self.need
+        return float(np.clip(hi - lo + 1, 0, None).sum() / np.prod(self.dims))

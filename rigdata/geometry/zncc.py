@@ -25,7 +25,12 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["ZnccReference", "zncc_cost", "zncc_accumulate"]
+__all__ = [
+    "ZnccReference",
+    "zncc_cost",
+    "zncc_accumulate",
+    "zncc_box_accumulate",
+]
 
 
 class ZnccReference:
@@ -46,26 +51,93 @@ class ZnccReference:
         )
         H, W = self.ref.shape
         self._tmp = np.empty((4, H, W), np.float32)
+        # for the fused kernel: the reference as integers, and 1 / sqrt(var + eps)
+        self.ref_u8 = np.clip(np.rint(self.ref), 0, 255).astype(np.uint8)
+        self.rsqrt = (1.0 / np.sqrt(self.var.astype(np.float64) + self.eps)).astype(np.float32)
 
     def _box(self, a: np.ndarray) -> np.ndarray:
         return cv2.boxFilter(a, cv2.CV_32F, self.k, normalize=True, borderType=cv2.BORDER_REFLECT)
 
 
-def zncc_cost(r: ZnccReference, warped: np.ndarray, out: np.ndarray) -> None:
+def _sub(r: ZnccReference, box: tuple[int, int, int, int] | None):
+    if box is None:
+        return r.ref, r.mean, r.var, r._tmp
+    x0, y0, x1, y1 = box
+    return (
+        r.ref[y0:y1, x0:x1],
+        r.mean[y0:y1, x0:x1],
+        r.var[y0:y1, x0:x1],
+        r._tmp[:, : y1 - y0, : x1 - x0],
+    )
+
+
+def zncc_cost(
+    r: ZnccReference,
+    warped: np.ndarray,
+    out: np.ndarray,
+    box: tuple[int, int, int, int] | None = None,
+) -> None:
     """``out`` (H, W) float32 = ``128 (1 - ncc)`` of the warped view against the reference,
     ``inf`` where any pixel of the window lies outside the source view (``warped == 0``).
 
-    warped (H, W) uint8 or float32 grey levels."""
+    warped (H, W) uint8 or float32 grey levels. With ``box = (x0, y0, x1, y1)``, ``warped``
+    and ``out`` are that part of the reference frame only (the window's borders reflect at the
+    box's edges: exact wherever the box holds every pixel that sees the source view, plus the
+    window's half width; ``rigdata.geometry.planesweep.source_footprint``)."""
     dummy = np.empty((1, 1), np.int32)
-    _horizontal(r.ref, warped, r.window // 2, r._tmp)
-    _vertical(r.mean, r.var, r._tmp, r.window // 2, np.float32(r.eps), out, dummy, False)
+    ref, mean, var, tmp = _sub(r, box)
+    _horizontal(ref, warped, r.window // 2, tmp)
+    _vertical(mean, var, tmp, r.window // 2, np.float32(r.eps), out, dummy, False)
 
 
-def zncc_accumulate(r: ZnccReference, warped: np.ndarray, acc: np.ndarray, cnt: np.ndarray) -> None:
+def zncc_accumulate(
+    r: ZnccReference,
+    warped: np.ndarray,
+    acc: np.ndarray,
+    cnt: np.ndarray,
+    box: tuple[int, int, int, int] | None = None,
+) -> None:
     """``acc += 128 (1 - ncc)``, ``cnt += 1`` where the whole window lies inside the source view:
-    :func:`zncc_cost` summed into a plane's mean (``rigdata.geometry.sad.mean_cost``) in place."""
-    _horizontal(r.ref, warped, r.window // 2, r._tmp)
-    _vertical(r.mean, r.var, r._tmp, r.window // 2, np.float32(r.eps), acc, cnt, True)
+    :func:`zncc_cost` summed into a plane's mean (``rigdata.geometry.sad.mean_cost``) in place;
+    ``box`` as there."""
+    ref, mean, var, tmp = _sub(r, box)
+    _horizontal(ref, warped, r.window // 2, tmp)
+    _vertical(mean, var, tmp, r.window // 2, np.float32(r.eps), acc, cnt, True)
+
+
+def zncc_box_accumulate(
+    r: ZnccReference,
+    warped: np.ndarray,
+    box: tuple[int, int, int, int],
+    acc: np.ndarray,
+    cnt: np.ndarray,
+) -> None:
+    """:func:`zncc_accumulate` of a warped view that covers only ``box = (x0, y0, x1, y1)`` of
+    the reference (``warped`` (y1 - y0, x1 - x0) uint8, e.g. the source's footprint), into the
+    whole-frame ``acc`` (H, W) float32 and ``cnt`` (H, W) int32.
+
+    The fast path of the sweep: the window sums are exact integers (uint8 grey levels; the
+    reference is rounded to them), so they are summed in int32, a row-block at a time; the
+    borders reflect at the box's edges (exact where the box holds every pixel that sees the
+    source, grown by the window's half width). Agrees with :func:`zncc_accumulate` to float
+    rounding (tested)."""
+    if warped.dtype != np.uint8:
+        raise TypeError(f"warped must be uint8 grey levels, got {warped.dtype}")
+    x0, y0, x1, y1 = box
+    if warped.shape != (y1 - y0, x1 - x0):
+        raise ValueError(f"warped {warped.shape} does not match box {box}")
+    _box_accumulate(
+        r.ref_u8,
+        r.mean,
+        r.rsqrt,
+        np.ascontiguousarray(warped),
+        int(x0),
+        int(y0),
+        r.window // 2,
+        np.float32(r.eps),
+        acc,
+        cnt,
+    )
 
 
 @njit(inline="always")
@@ -150,3 +222,60 @@ def _vertical(mr, vr, tmp, h, eps, out, cnt, accumulate):
                 for q in range(4):
                     for j in range(W):
                         col[q, j] += tmp[q, ia, j] - tmp[q, ir, j]
+
+
+@njit(parallel=True, cache=True, fastmath=True)
+def _box_accumulate(ref, mr, rs, warped, x0, y0, h, eps, acc, cnt):
+    # the fused kernel of zncc_box_accumulate: exact integer window sums (int32) of w, w^2,
+    # ref*w and [w == 0] over the box, vertical (sliding down blocks of rows) then horizontal
+    # (direct taps over a reflect-padded row), then the ZNCC, summed into acc/cnt; the loops
+    # over j are branch-free so that they vectorise
+    hb, wb = warped.shape
+    n = 2 * h + 1
+    inv = np.float32(1.0 / (n * n))
+    block = 24
+    nb = (hb + block - 1) // block
+    for b in prange(nb):
+        i0 = b * block
+        i1 = min(hb, i0 + block)
+        col = np.zeros((4, wb + 2 * h), np.int32)  # column sums, reflect-padded by h
+        hs = np.empty((4, wb), np.int32)
+        for di in range(-h, h + 1):
+            ii = _reflect(i0 + di, hb)
+            for j in range(wb):
+                w = np.int32(warped[ii, j])
+                col[0, j + h] += w
+                col[1, j + h] += w * w
+                col[2, j + h] += np.int32(ref[y0 + ii, x0 + j]) * w
+                col[3, j + h] += np.int32(w == 0)
+        for i in range(i0, i1):
+            yi = y0 + i
+            for q in range(4):
+                for d in range(h):
+                    col[q, h - 1 - d] = col[q, h + min(d, wb - 1)]
+                    col[q, wb + h + d] = col[q, h + max(wb - 1 - d, 0)]
+                for j in range(wb):
+                    hs[q, j] = col[q, j]
+                for t in range(1, n):
+                    for j in range(wb):
+                        hs[q, j] += col[q, j + t]
+            for j in range(wb):
+                mw = np.float32(hs[0, j]) * inv
+                vw = max(np.float32(hs[1, j]) * inv - mw * mw, np.float32(0.0))
+                cov = np.float32(hs[2, j]) * inv - mr[yi, x0 + j] * mw
+                c = np.float32(128.0) * (np.float32(1.0) - cov * rs[yi, x0 + j] / np.sqrt(vw + eps))
+                ok = hs[3, j] == 0
+                acc[yi, x0 + j] += c if ok else np.float32(0.0)
+                cnt[yi, x0 + j] += np.int32(ok)
+            if i + 1 < i1:
+                ia = _reflect(i + h + 1, hb)
+                ir = _reflect(i - h, hb)
+                for j in range(wb):
+                    wa = np.int32(warped[ia, j])
+                    wr = np.int32(warped[ir, j])
+                    col[0, j + h] += wa - wr
+                    col[1, j + h] += wa * wa - wr * wr
+                    col[2, j + h] += (
+                        np.int32(ref[y0 + ia, x0 + j]) * wa - np.int32(ref[y0 + ir, x0 + j]) * wr
+                    )
+                    col[3, j + h] += np.int32(wa == 0) - np.int32(wr == 0)

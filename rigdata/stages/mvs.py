@@ -36,9 +36,19 @@ from tqdm import tqdm
 
 from rigdata.config import check_range, config_error
 from rigdata.errors import InputError, StageError
-from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral, update_argmin
+from rigdata.geometry.bilateral import (
+    BilateralGrid,
+    RangeBilateralGrid,
+    exact_joint_bilateral,
+    update_argmin,
+)
 from rigdata.geometry.camera import Camera, PinholeCamera, Pose
-from rigdata.geometry.planesweep import index_to_depth, inverse_depth_planes, plane_homography
+from rigdata.geometry.planesweep import (
+    index_to_depth,
+    inverse_depth_planes,
+    plane_homography,
+    source_footprint,
+)
 from rigdata.geometry.sad import (
     accumulate_sad,
     best_fraction_cost,
@@ -46,7 +56,12 @@ from rigdata.geometry.sad import (
     store_abs_diff,
     update_local_minima,
 )
-from rigdata.geometry.zncc import ZnccReference, zncc_accumulate, zncc_cost
+from rigdata.geometry.zncc import (
+    ZnccReference,
+    zncc_accumulate,
+    zncc_box_accumulate,
+    zncc_cost,
+)
 from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import read_png, write_exr, write_png
@@ -71,6 +86,12 @@ STAGE = "mvs"
 class MatchCost(StrEnum):
     SAD = "sad"  # absolute difference of intensities (the paper)
     ZNCC = "zncc"  # 128 (1 - ZNCC) over a small window: gain and offset invariant
+
+
+class Backend(StrEnum):
+    NUMBA = "numba"  # the optimised CPU kernels (the default)
+    REFERENCE = "reference"  # the path before the speed work: whole-frame warps, dense grid
+    TORCH = "torch"  # rigdata.geometry.torch_sweep on mvs.device ("cpu" or "cuda")
 
 
 class CostFilter(StrEnum):
@@ -114,6 +135,12 @@ class MvsConfig:
     # pixel's filtered cost curve (the peak ratio of Hu & Mordohai, PAMI 2012): 0 = another
     # plane fits as well (textureless, repeated), 1 = one clear minimum
     distinctiveness: bool = False
+    # how the sweep is computed: "numba" (the optimised CPU kernels), "reference" (the
+    # unoptimised path, kept to measure against: `rigdata bench gt --time`), or "torch" on
+    # ``device`` ("cpu" or "cuda"), batched over planes and chunked to ``torch_memory_gb``
+    backend: Backend = Backend.NUMBA
+    device: str = "cpu"
+    torch_memory_gb: float = 4.0
 
     def __post_init__(self) -> None:
         check_range(
@@ -126,6 +153,7 @@ class MvsConfig:
                 "sigma_range",
                 "invalid_cost",
                 "zncc_eps",
+                "torch_memory_gb",
             ),
             at_least={
                 "num_planes": 2,
@@ -142,6 +170,12 @@ class MvsConfig:
         if not self.far_m > self.near_m:
             raise config_error(
                 "mvs", "near_m", self.near_m, f"must be below mvs.far_m = {self.far_m!r}"
+            )
+        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise config_error("mvs", "device", self.device, 'must be "cpu", "cuda" or "cuda:N"')
+        if self.device != "cpu" and self.backend != Backend.TORCH:
+            raise config_error(
+                "mvs", "device", self.device, 'runs the torch backend: set mvs.backend = "torch"'
             )
         if self.zncc_window % 2 == 0:
             raise config_error("mvs", "zncc_window", self.zncc_window, "must be odd")
@@ -249,8 +283,11 @@ def sweep_view(
     H, W = ref.shape
     depths = inverse_depth_planes(cfg.num_planes, cfg.near_m, cfg.far_m)
     guide = ref.astype(np.float32)
+    fast = cfg.backend == Backend.NUMBA
     grid = (
-        BilateralGrid(guide, cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample)
+        (RangeBilateralGrid if fast else BilateralGrid)(
+            guide, cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample
+        )
         if cfg.filter == CostFilter.FAST
         else None
     )
@@ -278,28 +315,50 @@ def sweep_view(
     # seconds per phase, summed over the planes (the profile in mvs/stage.json's stats)
     tm = dict.fromkeys(("warp", "cost", "aggregate", "filter", "argmin"), 0.0)
     clock = time.perf_counter
+    # the footprint's margin: the ZNCC window, and one pixel of bilinear blending at the edge
+    margin = (cfg.zncc_window // 2 if zncc else 0) + 2
+    full = (0, 0, W, H)
     for k, d in enumerate(depths):
         for v, (img, cam, src_from_ref) in enumerate(rel):
             t0 = clock()
-            Hm = plane_homography(ref_cam, cam, src_from_ref, float(d))
+            Hm = plane_homography(ref_cam, cam, src_from_ref, float(d), normalize=not fast)
+            box = full
+            if fast:
+                # only the reference pixels that see the source view at this plane are warped
+                # and costed (on average 43 % of them on a `paper` capture); the costs are the
+                # same as over the whole frame (planesweep.source_footprint)
+                box = source_footprint(Hm, (W, H), (img.shape[1], img.shape[0]), margin)
+                if box is None:
+                    if robust:
+                        buf[v].fill(np.inf)
+                    tm["warp"] += clock() - t0
+                    continue
+            x0, y0, x1, y1 = box
+            if box != full:
+                Hm = Hm @ np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
             warped = cv2.warpPerspective(
                 img,
                 Hm,
-                (W, H),
+                (x1 - x0, y1 - y0),
                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                 borderMode=cv2.BORDER_CONSTANT,
                 borderValue=0,
             )
             t1 = clock()
             tm["warp"] += t1 - t0
+            sl = (slice(y0, y1), slice(x0, x1))
+            if robust and box != full:
+                buf[v].fill(np.inf)
             if zncc and robust:
-                zncc_cost(zref, warped, buf[v])
+                zncc_cost(zref, warped, buf[v][sl], box)
+            elif zncc and fast:
+                zncc_box_accumulate(zref, warped, box, acc, cnt)
             elif zncc:
-                zncc_accumulate(zref, warped, acc, cnt)
+                zncc_accumulate(zref, warped, acc[sl], cnt[sl], box)
             elif robust:
-                store_abs_diff(ref, warped, v, buf)
+                store_abs_diff(ref[sl], warped, v, buf[(slice(None), *sl)])
             else:
-                accumulate_sad(ref, warped, acc, cnt)
+                accumulate_sad(ref[sl], warped, acc[sl], cnt[sl])
             tm["cost"] += clock() - t1
         t0 = clock()
         need = max(1, min(cfg.min_views, len(rel)))

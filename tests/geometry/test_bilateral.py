@@ -76,3 +76,22 @@ def test_grid_error_bound_is_tight_enough_to_catch_wrong_sigmas():
     assert rms(BilateralGrid(g, 3.0, 12.5).filter(cost)) < bound  # measured 0.125
     assert rms(BilateralGrid(g, 1.0, 12.5).filter(cost)) > bound  # measured 0.72
     assert rms(BilateralGrid(g, 3.0, 50.0).filter(cost)) > bound  # measured 1.40
+
+
+def test_range_grid_equals_the_dense_grid():
+    from rigdata.geometry.bilateral import RangeBilateralGrid
+
+    rng = np.random.default_rng(4)
+    g = _guide(70, 95)
+    g[20:40, 10:30] = rng.uniform(0, 255, (20, 20))  # a patch with every range cell in use
+    dense, ranged = BilateralGrid(g, 3.0, 12.5), RangeBilateralGrid(g, 3.0, 12.5)
+    assert 0 < ranged.cell_fraction() < 0.6
+    for _ in range(3):  # several slices: each starts from a clean grid
+        cost = rng.uniform(0, 100, g.shape).astype(np.float32)
+        np.testing.assert_allclose(ranged.filter(cost), dense.filter(cost), atol=1e-3)
+    np.testing.assert_allclose(ranged.filter(np.full(g.shape, 7.0, np.float32)), 7.0, atol=1e-3)
+    two = RangeBilateralGrid(g, 3.0, 12.5, oversample=2)
+    cost = rng.uniform(0, 100, g.shape).astype(np.float32)
+    np.testing.assert_allclose(
+        two.filter(cost), BilateralGrid(g, 3.0, 12.5, oversample=2).filter(cost), atol=1e-3
+    )

@@ -26,3 +26,38 @@ def test_homography_maps_points_on_the_plane():
     H = plane_homography(K1, K2, rel, z)
     p = np.c_[uv, np.ones(3)] @ H.T
     assert np.allclose(p[:, :2] / p[:, 2:], expect, atol=1e-9)
+
+
+def test_source_footprint_holds_every_pixel_that_sees_the_source():
+    from rigdata.geometry.planesweep import source_footprint
+
+    rng = np.random.default_rng(1)
+    K1 = PinholeCamera(200, 150, 160, 160, 100, 75)
+    K2 = PinholeCamera(180, 140, 150, 150, 92, 70)
+    ys, xs = np.mgrid[0:150, 0:200]
+    p = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
+    seen_some = False
+    for k in range(40):
+        rel = Pose(small_rotation(rng, 8), rng.normal(0, 0.15, 3))
+        z = float(rng.uniform(0.2, 5))
+        H = plane_homography(K1, K2, rel, z, normalize=False)
+        q = H @ p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x, y = q[0] / q[2], q[1] / q[2]
+        ins = (q[2] > 0) & (x > -1) & (x < 180) & (y > -1) & (y < 140)
+        box = source_footprint(H, (200, 150), (180, 140), 0)
+        if box is None:
+            assert not ins.any()
+            continue
+        x0, y0, x1, y1 = box
+        inb = (xs.ravel() >= x0) & (xs.ravel() < x1) & (ys.ravel() >= y0) & (ys.ravel() < y1)
+        assert not (ins & ~inb).any()  # nothing that sees the source is left out
+        assert ins.any()
+        # and the box is tight: within two pixels of the pixels that see the source
+        assert xs.ravel()[ins].min() - x0 <= 2 and x1 - 1 - xs.ravel()[ins].max() <= 2
+        seen_some |= 0 < ins.mean() < 1
+    assert seen_some
+    # a plane behind the source camera: nothing
+    far = Pose(np.eye(3), np.array([0.0, 0.0, -10.0]))
+    behind = plane_homography(K1, K2, far, 1.0, normalize=False)
+    assert source_footprint(behind, (200, 150), (180, 140), 3) is None

@@ -70,3 +70,31 @@ def test_even_or_tiny_windows_are_refused():
         ZnccReference(np.zeros((8, 8), np.float32), 4)
     with pytest.raises(ValueError):
         ZnccReference(np.zeros((8, 8), np.float32), 1)
+
+
+@pytest.mark.parametrize("window", [3, 5, 11])
+def test_box_kernel_matches_the_whole_frame_kernel_inside_and_at_the_frame_edges(window):
+    from rigdata.geometry.zncc import zncc_box_accumulate
+
+    ref, warped = _pair(window, shape=(70, 90))
+    r = ZnccReference(ref.astype(np.float32), window, 4.0)
+    want, wcnt = np.zeros(ref.shape, np.float32), np.zeros(ref.shape, np.int32)
+    zncc_accumulate(r, warped, want, wcnt)
+    got, gcnt = np.zeros(ref.shape, np.float32), np.zeros(ref.shape, np.int32)
+    zncc_box_accumulate(r, warped, (0, 0, 90, 70), got, gcnt)
+    assert np.array_equal(gcnt, wcnt)
+    assert np.abs(got - want).max() < 0.05
+    # a box holding every non-zero warped pixel plus the half window gives the same costs
+    # (its edges reflect, but no valid window reaches them)
+    part = np.zeros_like(warped)
+    part[10:50, 20:75] = warped[10:50, 20:75]
+    want, wcnt = np.zeros(ref.shape, np.float32), np.zeros(ref.shape, np.int32)
+    zncc_accumulate(r, part, want, wcnt)
+    h = window // 2 + 1
+    box = (20 - h, 10 - h, 75 + h, 50 + h)
+    got, gcnt = np.zeros(ref.shape, np.float32), np.zeros(ref.shape, np.int32)
+    zncc_box_accumulate(r, part[box[1] : box[3], box[0] : box[2]], box, got, gcnt)
+    assert np.array_equal(gcnt, wcnt) and wcnt.sum() > 0
+    assert np.abs(got - want).max() < 0.05
+    with pytest.raises(ValueError):
+        zncc_box_accumulate(r, part[:5, :5], box, got, gcnt)
