@@ -550,7 +550,17 @@ def main(argv: list[str] | None = None) -> int:
     @cli.command("gt")
     @bgt_mod.main_options
     def gt_cmd(
-        out, seeds, preset, pipeline, calibration, workers, textures, distortion, overrides, label
+        out,
+        seeds,
+        preset,
+        pipeline,
+        calibration,
+        workers,
+        textures,
+        distortion,
+        overrides,
+        time_against,
+        label,
     ):
         """Ground-truth quality on simulated captures: coverage, disparity errors, occlusion
         precision/recall, sparsification, time per stage; per capture and the mean (last line JSON).
@@ -575,6 +585,7 @@ def main(argv: list[str] | None = None) -> int:
                 label=f"{label}-{kind}" if label and len(kinds) > 1 else label,
                 echo=lambda m: click.echo(m, err=True),
                 distortion=distortion,
+                time_against=time_against,
             )
             for kind in kinds
         ]

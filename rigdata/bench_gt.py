@@ -31,10 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
+from rigdata.io.atomic import is_rigdata_output
 from rigdata.io.jsonio import read_json
 from rigdata.io.layout import STAGES, RunLayout, TruthLayout, WorkLayout
 
-__all__ = ["DEFAULT_SEEDS", "bench_gt", "capture_metrics", "format_rows"]
+__all__ = ["DEFAULT_SEEDS", "agreement", "bench_gt", "capture_metrics", "format_rows"]
 
 log = logging.getLogger(__name__)
 
@@ -201,14 +202,19 @@ def bench_gt(
     label: str | None = None,
     echo=print,
     distortion: str = "none",
+    time_against: str | None = None,
 ) -> dict:
     """Build and audit capture 0 of every seed of ``seeds`` (see the module docstring) into
-    ``out/<label>/``; the captures are kept in ``out/captures/``. Returns the figures."""
-    from rigdata import config, runner
+    ``out/<label>/``; the captures are kept in ``out/captures/``. Returns the figures.
+
+    ``time_against`` (an ``mvs.backend``, e.g. "reference"): also build them with that
+    backend into ``out/<label>-<backend>/`` and report the time ratio and the agreement
+    (:func:`_time_against`)."""
+    from rigdata import config
 
     if calibration not in ("sfm", "truth"):
         raise ValueError(f"calibration must be sfm or truth, not {calibration!r}")
-    from rigdata.io.atomic import claim_output_dir, is_rigdata_output
+    from rigdata.io.atomic import claim_output_dir
 
     config.build(pipeline, overrides)  # configuration errors before any work
     out = Path(out)
@@ -222,36 +228,16 @@ def bench_gt(
     caps = [simulate_once(out / "captures", preset, s, textures, distortion) for s in seeds]
     log.info("bench gt: %d %s captures ready (%.0f s)", len(caps), preset, time.perf_counter() - t0)
     run_out = out / label
-    if is_rigdata_output(run_out, "run"):
-        shutil.rmtree(run_out)  # this benchmark's own earlier build: always a fresh one
     ov = tuple(overrides) + (
         ("sfm.calibration_file=truth/calibration.json",) if calibration == "truth" else ()
     )
-    t1 = time.perf_counter()
-    res = runner.run(
-        pipeline, caps, run_out, workers=workers, overrides=ov, progress=False, pack=False
-    )
-    wall = time.perf_counter() - t1
-    by_id = {o.capture_id: o for o in res.outcomes}
-    rows = []
-    for cap, seed in zip(caps, seeds):
-        o = by_id.get(cap.name)
-        row: dict = {"capture": cap.name, "seed": seed}
-        if o is None or o.status == "failed":
-            row["failed"] = o.reason if o else "not run"
-        else:
-            row |= capture_metrics(
-                RunLayout(run_out).work(cap.name).root,
-                TruthLayout.of_capture(cap).root,
-                preview=run_out / "errors" / f"{cap.name}.png",
-            )
-        rows.append(row)
+    rows, wall = _build(caps, seeds, run_out, pipeline, ov, workers)
     ok = [r for r in rows if not r.get("failed")]
     mean = _mean(ok)
     for line in format_rows(rows, mean):
         echo(line)
     echo(f"{len(ok)}/{len(rows)} captures built; {wall:.0f} s on {workers} worker(s) ({label})")
-    return {
+    result = {
         "label": label,
         "preset": preset,
         "seeds": list(seeds),
@@ -267,6 +253,159 @@ def bench_gt(
         "mean": mean,
         "rows": rows,
     }
+    if time_against:
+        result["time"] = _time_against(
+            caps, seeds, run_out, pipeline, ov, workers, time_against, rows, echo
+        )
+    return result
+
+
+def _build(caps, seeds, run_out: Path, pipeline, ov, workers) -> tuple[list[dict], float]:
+    """``rigdata run`` of ``caps`` into ``run_out`` and each capture's figures; the wall time."""
+    from rigdata import runner
+
+    if is_rigdata_output(run_out, "run"):
+        shutil.rmtree(run_out)  # this benchmark's own earlier build: always a fresh one
+    t1 = time.perf_counter()
+    res = runner.run(
+        pipeline, caps, run_out, workers=workers, overrides=ov, progress=False, pack=False
+    )
+    wall = time.perf_counter() - t1
+    by_id = {o.capture_id: o for o in res.outcomes}
+    rows = []
+    for cap, seed in zip(caps, seeds, strict=True):
+        o = by_id.get(cap.name)
+        row: dict = {"capture": cap.name, "seed": seed}
+        if o is None or o.status == "failed":
+            row["failed"] = o.reason if o else "not run"
+        else:
+            row |= capture_metrics(
+                RunLayout(run_out).work(cap.name).root,
+                TruthLayout.of_capture(cap).root,
+                preview=run_out / "errors" / f"{cap.name}.png",
+            )
+        rows.append(row)
+    return rows, wall
+
+
+def agreement(work: Path, ref_work: Path, num_planes: int, near_m: float, far_m: float) -> dict:
+    """How far two builds of one capture agree, over every view both have (all pixels):
+
+    * ``plane``: the fraction whose MVS depth is within one plane of the other's (both
+      unknown counts as agreeing, one unknown as not);
+    * ``conf_class``: the fraction on the same side of confidence 0.5;
+    * ``both``: the fraction with both (the target: >= 0.995);
+    * ``max_plane_diff``: the largest plane difference among pixels both know."""
+    from rigdata.io.images import read_exr
+
+    a, b = WorkLayout(work), WorkLayout(ref_work)
+    views = read_json(a.record("mvs"))["stats"]["views"]
+    plane = conf = both = 0.0
+    n = 0
+    worst = 0.0
+    inv_n, inv_f = 1.0 / near_m, 1.0 / far_m
+
+    def index(z):
+        with np.errstate(divide="ignore"):
+            return np.where(z > 0, (1.0 / z - inv_n) / (inv_f - inv_n) * (num_planes - 1), -1)
+
+    for v in views:
+        if not (b.depth(v).is_file() and a.conf(v).is_file() and b.conf(v).is_file()):
+            continue
+        za, zb = read_exr(a.depth(v)), read_exr(b.depth(v))
+        ia, ib = index(za), index(zb)
+        known = (za > 0) & (zb > 0)
+        same_plane = np.where(known, np.abs(ia - ib) <= 1.0 + 1e-6, (za > 0) == (zb > 0))
+        same_conf = (read_exr(a.conf(v)) >= 0.5) == (read_exr(b.conf(v)) >= 0.5)
+        plane += same_plane.sum()
+        conf += same_conf.sum()
+        both += (same_plane & same_conf).sum()
+        n += same_plane.size
+        if known.any():
+            worst = max(worst, float(np.abs(ia - ib)[known].max()))
+    if n == 0:
+        return {"views": 0}
+    return {
+        "views": len(views),
+        "plane": plane / n,
+        "conf_class": conf / n,
+        "both": both / n,
+        "max_plane_diff": worst,
+    }
+
+
+def _time_against(caps, seeds, run_out, pipeline, ov, workers, backend, rows, echo) -> dict:
+    """Build the same captures again with ``mvs.backend = backend`` (one after the other,
+    same workers), then print and return the time ratio (per stage and whole build-gt) and
+    the agreement of every capture (:func:`agreement`)."""
+    from rigdata import config
+
+    ref_out = run_out.with_name(run_out.name + f"-{backend}")
+    ref_rows, ref_wall = _build(
+        caps, seeds, ref_out, pipeline, ov + (f"mvs.backend={backend}",), workers
+    )
+    mvs_cfg = config.build(pipeline, ov)["mvs"]
+    per = []
+    for r, q in zip(rows, ref_rows, strict=True):
+        if r.get("failed") or q.get("failed"):
+            per.append({"capture": r["capture"], "failed": True})
+            continue
+        ag = agreement(
+            RunLayout(run_out).work(r["capture"]).root,
+            RunLayout(ref_out).work(r["capture"]).root,
+            mvs_cfg.num_planes,
+            mvs_cfg.near_m,
+            mvs_cfg.far_m,
+        )
+        per.append(
+            {
+                "capture": r["capture"],
+                "seconds": r["seconds_total"],
+                "seconds_reference": q["seconds_total"],
+                "speedup": q["seconds_total"] / max(r["seconds_total"], 1e-9),
+                "stage_speedup": {
+                    st: q["seconds"][st] / max(r["seconds"].get(st, 0.0), 1e-9)
+                    for st in q["seconds"]
+                    if st in r["seconds"]
+                },
+                "agreement": ag,
+                "reference_figures": {k: q.get(k) for _, k, _ in COLUMNS},
+            }
+        )
+    ok = [p for p in per if not p.get("failed")]
+    echo(
+        f"{'capture':26s} {'s':>7s} {'s ref':>7s} {'ratio':>6s} {'mvs x':>6s} {'plane':>7s} {'conf':>7s} {'both':>7s}"
+    )
+    for p in ok:
+        a = p["agreement"]
+        echo(
+            f"{p['capture']:26s} {p['seconds']:7.1f} {p['seconds_reference']:7.1f} "
+            f"{p['seconds'] / p['seconds_reference']:6.3f} {p['stage_speedup'].get('mvs', float('nan')):6.2f} "
+            f"{a.get('plane', float('nan')):7.4f} {a.get('conf_class', float('nan')):7.4f} "
+            f"{a.get('both', float('nan')):7.4f}"
+        )
+    out = {
+        "reference_backend": backend,
+        "reference_label": ref_out.name,
+        "reference_wall_seconds": round(ref_wall, 1),
+        "captures": per,
+    }
+    if ok:
+        secs = [p["seconds"] for p in ok]
+        ref = [p["seconds_reference"] for p in ok]
+        out |= {
+            "median_seconds": float(np.median(secs)),
+            "median_seconds_reference": float(np.median(ref)),
+            "ratio_new_over_reference": float(np.median(secs) / np.median(ref)),
+            "agreement_min": min(p["agreement"]["both"] for p in ok),
+            "agreement_mean": float(np.mean([p["agreement"]["both"] for p in ok])),
+        }
+        echo(
+            f"median build-gt {out['median_seconds']:.1f} s against {out['median_seconds_reference']:.1f} s "
+            f"({backend}): ratio {out['ratio_new_over_reference']:.3f}; agreement (plane +-1 and "
+            f"confidence class) min {out['agreement_min']:.4f}, mean {out['agreement_mean']:.4f}"
+        )
+    return out
 
 
 def main_options(fn):
@@ -333,6 +472,17 @@ def main_options(fn):
             multiple=True,
             metavar="STAGE.KEY=VALUE",
             help="Override a pipeline value.",
+        ),
+        click.option(
+            "--time",
+            "time_against",
+            is_flag=False,
+            flag_value="reference",
+            default=None,
+            metavar="BACKEND",
+            help="Also build the captures with mvs.backend = BACKEND (--time alone: reference, "
+            "the unoptimised path) and print the time ratio and the agreement: the fraction of "
+            "pixels within one plane and on the same side of confidence 0.5.",
         ),
         click.option(
             "--label",

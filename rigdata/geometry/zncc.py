@@ -254,11 +254,20 @@ def _box_accumulate(ref, mr, rs, warped, x0, y0, h, eps, acc, cnt):
                 for d in range(h):
                     col[q, h - 1 - d] = col[q, h + min(d, wb - 1)]
                     col[q, wb + h + d] = col[q, h + max(wb - 1 - d, 0)]
-                for j in range(wb):
-                    hs[q, j] = col[q, j]
-                for t in range(1, n):
+                if n <= 7:  # direct taps: vectorised
                     for j in range(wb):
-                        hs[q, j] += col[q, j + t]
+                        hs[q, j] = col[q, j]
+                    for t in range(1, n):
+                        for j in range(wb):
+                            hs[q, j] += col[q, j + t]
+                else:  # a sliding sum: O(1) a pixel for the wide windows of upsampled views
+                    acc_q = np.int32(0)
+                    for t in range(n):
+                        acc_q += col[q, t]
+                    for j in range(wb):
+                        hs[q, j] = acc_q
+                        if j + 1 < wb:
+                            acc_q += col[q, j + n] - col[q, j]
             for j in range(wb):
                 mw = np.float32(hs[0, j]) * inv
                 vw = max(np.float32(hs[1, j]) * inv - mw * mw, np.float32(0.0))

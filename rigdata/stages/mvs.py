@@ -177,6 +177,16 @@ class MvsConfig:
             raise config_error(
                 "mvs", "device", self.device, 'runs the torch backend: set mvs.backend = "torch"'
             )
+        if self.backend == Backend.TORCH:
+            for key, bad, why in (
+                ("best_views_fraction", self.best_views_fraction < 1, "must be 1"),
+                ("distinctiveness", self.distinctiveness, "must be false"),
+                ("filter", self.filter == CostFilter.EXACT, 'must be "fast" or "none"'),
+            ):
+                if bad:
+                    raise config_error(
+                        "mvs", key, getattr(self, key), f'{why} with mvs.backend = "torch"'
+                    )
         if self.zncc_window % 2 == 0:
             raise config_error("mvs", "zncc_window", self.zncc_window, "must be odd")
         if (self.width == 0) != (self.height == 0):
@@ -194,6 +204,25 @@ class MvsResult:
     depth: dict[str, Path]
     stats: dict = field(default_factory=dict)
     reused: bool = False
+
+
+def check_torch_device(device: str) -> None:
+    """Refuse, before any work, a torch backend that cannot run: torch missing (the ``train``
+    extra) or a CUDA device that this machine does not have."""
+    try:
+        import torch
+    except ImportError:
+        raise InputError(
+            'mvs.backend = "torch" needs torch: pip install torch==2.13.0 (the train extra)'
+        ) from None
+    if device.startswith("cuda"):
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        want = int(device.split(":")[1]) if ":" in device else 0
+        if want >= n:
+            raise InputError(
+                f"mvs.device = {device!r}: this machine has {n} CUDA device(s); "
+                'use mvs.device = "cpu" or the numba backend'
+            )
 
 
 def prepare_gray(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -281,6 +310,13 @@ def sweep_view(
     ``extras`` dict, ``extras["distinct"]`` is the (H, W) float32 distinctiveness (0..1).
     """
     H, W = ref.shape
+    if cfg.backend == Backend.TORCH:
+        from rigdata.geometry.torch_sweep import sweep_view_torch
+
+        best, idx, c_prev, c_next, seen = sweep_view_torch(
+            ref, ref_cam, ref_pose, sources, cfg, extras
+        )
+        return _finish(cfg, best, idx, c_prev, c_next, seen.reshape(H, W), (H, W))
     depths = inverse_depth_planes(cfg.num_planes, cfg.near_m, cfg.far_m)
     guide = ref.astype(np.float32)
     fast = cfg.backend == Backend.NUMBA
@@ -393,20 +429,11 @@ def sweep_view(
             prev2 = prev.ravel().copy()
         prev = f
         tm["argmin"] += clock() - t0
-    idx = state["idx"].astype(np.float32)
-    if cfg.subplane:
-        c0, c1, c2 = state["prev"], state["best"], state["next"]
-        ok = np.isfinite(c0) & np.isfinite(c2)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            den = c0 - 2 * c1 + c2
-            off = np.where(
-                ok & (den > 1e-6), 0.5 * (c0 - c2) / np.where(ok & (den > 1e-6), den, 1), 0.0
-            )
-        idx = idx + np.clip(off, -0.5, 0.5).astype(np.float32)
-    depth = (
-        index_to_depth(idx, cfg.near_m, cfg.far_m, cfg.num_planes).astype(np.float32).reshape(H, W)
+    if extras is not None:
+        extras["timings"] = tm
+    depth, best, idx = _finish(
+        cfg, state["best"], state["idx"], state["prev"], state["next"], seen, (H, W)
     )
-    depth[~seen] = 0.0
     if cfg.distinctiveness and extras is not None:
         update_local_minima(
             np.full(n, np.inf, np.float32),
@@ -420,9 +447,29 @@ def sweep_view(
         dist = np.clip(np.nan_to_num(dist, nan=0.0), 0, 1).astype(np.float32).reshape(H, W)
         dist[~seen] = 0.0
         extras["distinct"] = dist
-    if extras is not None:
-        extras["timings"] = tm
-    return depth, state["best"].reshape(H, W), idx.reshape(H, W)
+    return depth, best, idx
+
+
+def _finish(cfg: MvsConfig, best, idx, c0, c2, seen, shape) -> tuple:
+    """The sweep's outputs from its streaming argmin (flat arrays): depth (H, W) float32 m
+    (0 where no plane was seen by enough views), the best cost and the fractional plane;
+    with ``mvs.subplane``, a parabola through the best cost and its neighbours."""
+    H, W = shape
+    c1 = best
+    idx = idx.astype(np.float32)
+    if cfg.subplane:
+        ok = np.isfinite(c0) & np.isfinite(c2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            den = c0 - 2 * c1 + c2
+            off = np.where(
+                ok & (den > 1e-6), 0.5 * (c0 - c2) / np.where(ok & (den > 1e-6), den, 1), 0.0
+            )
+        idx = idx + np.clip(off, -0.5, 0.5).astype(np.float32)
+    depth = (
+        index_to_depth(idx, cfg.near_m, cfg.far_m, cfg.num_planes).astype(np.float32).reshape(H, W)
+    )
+    depth[~seen] = 0.0
+    return depth, best.reshape(H, W), idx.reshape(H, W)
 
 
 def _preview(depths: dict[str, np.ndarray], capture_id: str) -> np.ndarray:
@@ -456,6 +503,8 @@ def run(
     if not force and (rec := cached_record(work, STAGE, config, inputs)):
         log.info("mvs: %s is up to date, skipping", lay.stage(STAGE))
         return MvsResult(work, {v: lay.depth(v) for v in rec["stats"]["views"]}, rec["stats"], True)
+    if config.backend == Backend.TORCH:
+        check_torch_device(config.device)
     cams = mvs_cameras(cap, calib, config)
     with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
         for v in cap.views:

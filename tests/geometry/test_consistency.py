@@ -41,3 +41,19 @@ def test_top2_product():
     c = np.array([[0.7, 0.2]], np.float32)
     assert np.allclose(top2_product([a, b, c]), [[0.9 * 0.7, 0.8 * 0.2]])
     assert np.allclose(top2_product([a]), 0)
+
+
+def test_fused_kernel_equals_the_numpy_reference(tiny_capture):
+    from rigdata.geometry.consistency import pair_consistency_numpy
+
+    V = _views(tiny_capture)
+    ki, pi, di = V["p2_wide"]
+    kj, pj, dj = V["p0_tele"]
+    rng = np.random.default_rng(0)
+    noisy = (di * rng.uniform(0.97, 1.03, di.shape)).astype(np.float32)
+    noisy[::7, ::5] = 0  # unknown pixels
+    for sigma in (1.0, 2.5):
+        want = pair_consistency_numpy(noisy, ki, pi, dj, kj, pj, sigma)
+        got = pair_consistency(noisy, ki, pi, dj, kj, pj, sigma)
+        assert got.dtype == np.float32 and 0.05 < (got > 0).mean()
+        np.testing.assert_allclose(got, want, atol=1e-5)
