@@ -37,7 +37,7 @@ def test_source_footprint_holds_every_pixel_that_sees_the_source():
     ys, xs = np.mgrid[0:150, 0:200]
     p = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
     seen_some = False
-    for k in range(40):
+    for _ in range(40):
         rel = Pose(small_rotation(rng, 8), rng.normal(0, 0.15, 3))
         z = float(rng.uniform(0.2, 5))
         H = plane_homography(K1, K2, rel, z, normalize=False)
