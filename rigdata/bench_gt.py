@@ -335,15 +335,17 @@ def agreement(work: Path, ref_work: Path, num_planes: int, near_m: float, far_m:
 
 
 def _time_against(caps, seeds, run_out, pipeline, ov, workers, backend, rows, echo) -> dict:
-    """Build the same captures again with ``mvs.backend = backend`` (one after the other,
+    """Build the same captures again with ``mvs.backend = backend`` (and, for "reference",
+    ``confidence.backend = reference``: the whole unoptimised path; one after the other,
     same workers), then print and return the time ratio (per stage and whole build-gt) and
     the agreement of every capture (:func:`agreement`)."""
     from rigdata import config
 
     ref_out = run_out.with_name(run_out.name + f"-{backend}")
-    ref_rows, ref_wall = _build(
-        caps, seeds, ref_out, pipeline, ov + (f"mvs.backend={backend}",), workers
+    extra = (f"mvs.backend={backend}",) + (
+        ("confidence.backend=reference",) if backend == "reference" else ()
     )
+    ref_rows, ref_wall = _build(caps, seeds, ref_out, pipeline, ov + extra, workers)
     mvs_cfg = config.build(pipeline, ov)["mvs"]
     per = []
     for r, q in zip(rows, ref_rows, strict=True):

@@ -13,10 +13,14 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from rigdata.config import check_range
+from rigdata.config import check_range, config_error
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
-from rigdata.geometry.consistency import pair_consistency, top2_product_diverse
+from rigdata.geometry.consistency import (
+    pair_consistency,
+    pair_consistency_numpy,
+    top2_product_diverse,
+)
 from rigdata.io.calibration import load_calibration
 from rigdata.io.images import read_exr, write_exr, write_png
 from rigdata.io.jsonio import read_json
@@ -58,8 +62,15 @@ class ConfidenceConfig:
     # 0 = off (the paper); rigdata's default 5
     edge_band_px: int = 5
     edge_jump_planes: float = 4.0
+    # "numba": the fused consistency kernel; "reference": the numpy formulation it replaced
+    # (the same values to float rounding; kept to measure against, `rigdata bench gt --time`)
+    backend: str = "numba"
 
     def __post_init__(self) -> None:
+        if self.backend not in ("numba", "reference"):
+            raise config_error(
+                "confidence", "backend", self.backend, 'must be "numba" or "reference"'
+            )
         check_range(
             "confidence",
             self,
@@ -114,8 +125,9 @@ def run(
                 for o in views
                 if o != v and np.linalg.norm(calib[o][1].center - c0) >= config.min_baseline_m
             ]
+            pair = pair_consistency if config.backend == "numba" else pair_consistency_numpy
             cs = [
-                pair_consistency(
+                pair(
                     depth[v], cams[v], calib[v][1], depth[o], cams[o], calib[o][1], config.sigma_px
                 )
                 for o in others
