@@ -36,6 +36,7 @@ def test_verbosity_flags_set_the_log_level(flags, level, tiny_capture, root_leve
         ("train", "--steps"),
         ("run", "--workers"),
         ("gt", "--distortion"),
+        ("gt", "--time"),
         ("real", "--scale"),
     ],
 )

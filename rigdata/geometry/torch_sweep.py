@@ -5,7 +5,8 @@ Per chunk of planes (as many as ``mvs.torch_memory_gb`` holds, at most 64):
 
 * every source view is warped onto the reference for all the chunk's planes at once with
   ``grid_sample`` (bilinear, zeros outside; a point behind the source camera is outside);
-  a sample below 0.5 counts as outside the source view, as the uint8 warps of the numba path;
+  positions are rounded to 1/32 px and samples to grey levels, as the numba path's uint8
+  ``cv2.warpPerspective``; a sample of 0 counts as outside the source view;
 * the matching cost, SAD or ZNCC (:mod:`rigdata.geometry.zncc`'s formula, window sums by
   ``avg_pool2d`` over ``cv2.BORDER_REFLECT`` padding), is summed over the views that see the
   pixel; the plane's cost is their mean where at least ``mvs.min_views`` see it;
@@ -195,8 +196,10 @@ def sweep_view_torch(
                 z = q[..., 2]
                 front = z > 1e-9
                 zs = torch.where(front, z, torch.ones_like(z))
-                gx = torch.where(front, q[..., 0] / zs, torch.full_like(z, -10.0))
-                gy = torch.where(front, q[..., 1] / zs, torch.full_like(z, -10.0))
+                # source positions to 1/32 px and the samples rounded to grey levels, as the
+                # numba path's cv2.warpPerspective to uint8
+                gx = torch.where(front, torch.round(q[..., 0] / zs * 32) / 32, -10.0)
+                gy = torch.where(front, torch.round(q[..., 1] / zs * 32) / 32, -10.0)
                 sample = torch.stack(
                     [gx * (2.0 / max(Ws - 1, 1)) - 1, gy * (2.0 / max(Hs - 1, 1)) - 1], -1
                 ).reshape(1, p * H, W, 2)
@@ -204,6 +207,7 @@ def sweep_view_torch(
                 warped = torch.nn.functional.grid_sample(
                     img, sample, mode="bilinear", padding_mode="zeros", align_corners=True
                 ).reshape(p, 1, H, W)
+                warped = torch.round(warped)
                 del sample
                 sync()
                 t1 = clock()

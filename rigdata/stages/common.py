@@ -48,7 +48,7 @@ log = logging.getLogger(__name__)
 # stage -> version of its algorithm; bump on any change of what the stage computes
 ALGORITHMS: dict[str, str] = {
     "sfm": "2",  # 2: mapping without COLMAP rigs, the rig imposed in the prior adjustment
-    "mvs": "3",  # 3: fused ZNCC kernel; the ZNCC window scaled with the upsampling
+    "mvs": "4",  # 4: costs over source footprints, int32 ZNCC, range grid (3: fused ZNCC kernel)
     "confidence": "3",  # 3: conf_preband_<view>.exr with an edge band (2: one-partner rule)
     "rectify": "2",  # 2: conf_preband_<side>.exr
     "occlusion": "2",  # 2: the pre-band confidence; occlusion.occluder_margin_px
