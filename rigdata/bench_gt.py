@@ -260,12 +260,24 @@ def bench_gt(
     return result
 
 
-def _build(caps, seeds, run_out: Path, pipeline, ov, workers) -> tuple[list[dict], float]:
-    """``rigdata run`` of ``caps`` into ``run_out`` and each capture's figures; the wall time."""
+def _build(
+    caps, seeds, run_out: Path, pipeline, ov, workers, sfm_from: Path | None = None
+) -> tuple[list[dict], float]:
+    """``rigdata run`` of ``caps`` into ``run_out`` and each capture's figures; the wall time.
+    ``sfm_from``: another build (a run folder) whose ``sfm`` stage each capture reuses."""
     from rigdata import runner
+    from rigdata.io.atomic import claim_output_dir
 
     if is_rigdata_output(run_out, "run"):
         shutil.rmtree(run_out)  # this benchmark's own earlier build: always a fresh one
+    if sfm_from is not None:
+        claim_output_dir(run_out, "run", "the benchmark's build folder")
+        for cap in caps:
+            src = WorkLayout(RunLayout(sfm_from).work(cap.name).root).stage("sfm")
+            if src.is_dir():
+                dst = WorkLayout(RunLayout(run_out).work(cap.name).root).stage("sfm")
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copytree(src, dst)
     t1 = time.perf_counter()
     res = runner.run(
         pipeline, caps, run_out, workers=workers, overrides=ov, progress=False, pack=False
@@ -337,7 +349,7 @@ def agreement(work: Path, ref_work: Path, num_planes: int, near_m: float, far_m:
 def _time_against(caps, seeds, run_out, pipeline, ov, workers, backend, rows, echo) -> dict:
     """Build the same captures again with ``mvs.backend = backend`` (and, for "reference",
     ``confidence.backend = reference``: the whole unoptimised path; one after the other,
-    same workers), then print and return the time ratio (per stage and whole build-gt) and
+    same workers, on this build's SfM), then print and return the time ratio (per stage and whole build-gt) and
     the agreement of every capture (:func:`agreement`)."""
     from rigdata import config
 
@@ -345,7 +357,13 @@ def _time_against(caps, seeds, run_out, pipeline, ov, workers, backend, rows, ec
     extra = (f"mvs.backend={backend}",) + (
         ("confidence.backend=reference",) if backend == "reference" else ()
     )
-    ref_rows, ref_wall = _build(caps, seeds, ref_out, pipeline, ov + extra, workers)
+    # the reference reuses this build's SfM: the same code in both, and pycolmap is not
+    # deterministic (threads): its run-to-run differences (up to 1.5 mm in a camera centre on
+    # `paper` captures) would otherwise dominate the agreement. SfM's time is counted once,
+    # from this build, in both totals.
+    ref_rows, ref_wall = _build(
+        caps, seeds, ref_out, pipeline, ov + extra, workers, sfm_from=run_out
+    )
     mvs_cfg = config.build(pipeline, ov)["mvs"]
     per = []
     for r, q in zip(rows, ref_rows, strict=True):
@@ -359,16 +377,19 @@ def _time_against(caps, seeds, run_out, pipeline, ov, workers, backend, rows, ec
             mvs_cfg.near_m,
             mvs_cfg.far_m,
         )
+        ref_total = sum(v for st, v in q["seconds"].items() if st != "sfm") + r["seconds"].get(
+            "sfm", 0.0
+        )
         per.append(
             {
                 "capture": r["capture"],
                 "seconds": r["seconds_total"],
-                "seconds_reference": q["seconds_total"],
-                "speedup": q["seconds_total"] / max(r["seconds_total"], 1e-9),
+                "seconds_reference": ref_total,
+                "speedup": ref_total / max(r["seconds_total"], 1e-9),
                 "stage_speedup": {
                     st: q["seconds"][st] / max(r["seconds"].get(st, 0.0), 1e-9)
                     for st in q["seconds"]
-                    if st in r["seconds"]
+                    if st in r["seconds"] and st != "sfm"
                 },
                 "agreement": ag,
                 "reference_figures": {k: q.get(k) for _, k, _ in COLUMNS},

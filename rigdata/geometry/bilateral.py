@@ -45,7 +45,7 @@ def exact_joint_bilateral(
     )
 
 
-@njit(cache=True)
+@njit(nogil=True, cache=True)
 def _splat(values, cell, n_cells):
     grid = np.zeros(n_cells, np.float32)
     flat_v = values.ravel()
@@ -54,7 +54,7 @@ def _splat(values, cell, n_cells):
     return grid
 
 
-@njit(parallel=True, cache=True, fastmath=True)
+@njit(parallel=True, nogil=True, cache=True, fastmath=True)
 def _blur3(g, tmp, taps):
     """Separable blur of a (D, Hg, Wg) grid along all three axes, in place in ``g``.
 
@@ -94,7 +94,7 @@ def _blur3(g, tmp, taps):
                     tmp[k, i, j] += w * g[k + t - r, i, j]
 
 
-@njit(parallel=True, cache=True, fastmath=True)
+@njit(parallel=True, nogil=True, cache=True, fastmath=True)
 def _slice(grid, base, frac, strides, norm, out):
     """Trilinear slice: out[p] = norm[p] * interp(grid, corner base[p], fractions frac[p])."""
     n = out.shape[0]
@@ -111,7 +111,7 @@ def _slice(grid, base, frac, strides, norm, out):
         out[p] = (c0 * (1 - fz) + c1 * fz) * norm[p]
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True)
 def _update_argmin(f, prev, k, best, best_idx, c_prev, c_next):
     """Streaming argmin over slices with the neighbours of the best slice kept."""
     n = f.shape[0]
@@ -195,7 +195,7 @@ def update_argmin(f: np.ndarray, prev: np.ndarray, k: int, state: dict) -> None:
     )
 
 
-@njit(cache=True)
+@njit(nogil=True, cache=True)
 def _hull(lo, hi, r, axis):
     """Per cell, the hull of the ranges [lo, hi] over the cells within ``r`` along ``axis``
     (0 = y, 1 = x) of a (Hg, Wg) grid: the support of a blur of radius r along that axis."""
@@ -212,7 +212,7 @@ def _hull(lo, hi, r, axis):
     return olo, ohi
 
 
-@njit(parallel=True, cache=True, fastmath=True)
+@njit(parallel=True, nogil=True, cache=True, fastmath=True)
 def _range_filter(values, cell, sx_lo, sx_hi, sy_lo, sy_hi, nd_lo, nd_hi, taps, g, t1, t2):
     """Splat, blur along x, y and z, each pass only over the range cells of each (y, x) grid
     column where its result can be non-zero (the last pass: where the slice reads it); grids

@@ -52,7 +52,7 @@ def pair_consistency(
     return out
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True)
 def _pair_kernel(di, dj, ki, kj, R, t, sigma, out):
     Hi, Wi = di.shape
     Hj, Wj = dj.shape

@@ -16,7 +16,7 @@ __all__ = [
 ]
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True)
 def accumulate_sad(ref, warped, acc, cnt):
     """``acc += |ref - warped|``, ``cnt += 1`` where ``warped > 0`` (0 = outside the source view).
 
@@ -31,7 +31,7 @@ def accumulate_sad(ref, warped, acc, cnt):
                 cnt[i, j] += 1
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True)
 def mean_cost(acc, cnt, invalid, out, seen, min_views):
     """``out = acc / cnt`` where at least ``min_views`` views saw the pixel (and ``seen`` set
     there), else ``invalid``; ``acc`` and ``cnt`` are reset to 0 for the next plane. In place."""
@@ -48,7 +48,7 @@ def mean_cost(acc, cnt, invalid, out, seen, min_views):
             cnt[i, j] = 0
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True)
 def store_abs_diff(ref, warped, k, buf):
     """``buf[k] = |ref - warped|`` where ``warped > 0``, else ``inf`` (view k does not see the
     pixel at this plane). buf (n_views, H, W) float32, in place."""
@@ -63,7 +63,7 @@ def store_abs_diff(ref, warped, k, buf):
                 buf[k, i, j] = np.inf
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True)
 def best_fraction_cost(buf, n, fraction, invalid, out, seen, min_views):
     """Occlusion-robust aggregation (Kang, Szeliski & Chai, CVPR 2001, "Handling occlusions in
     dense multi-view stereo": the best subset of the views): per pixel, the mean of the
@@ -96,7 +96,7 @@ def best_fraction_cost(buf, n, fraction, invalid, out, seen, min_views):
                 out[i, j] = invalid
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, nogil=True, cache=True)
 def update_local_minima(f, prev, prev2, m1, m2):
     """Streaming two smallest *local minima* of each pixel's cost curve over the planes (for
     the peak-ratio distinctiveness of Hu & Mordohai, PAMI 2012): with ``prev`` the cost of

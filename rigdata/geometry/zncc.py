@@ -150,7 +150,7 @@ def _reflect(i, n):
     return i
 
 
-@njit(parallel=True, cache=True, fastmath=True)
+@njit(parallel=True, nogil=True, cache=True, fastmath=True)
 def _horizontal(ref, warped, h, tmp):
     # tmp[0..3] = row sums over 2h+1 columns of w, w^2, ref*w and [w == 0]: a sliding window
     # in float64 (exact for integer grey levels, as the pipeline's)
@@ -182,7 +182,7 @@ def _horizontal(ref, warped, h, tmp):
             bad += (1.0 if wa <= 0 else 0.0) - (1.0 if wr <= 0 else 0.0)
 
 
-@njit(parallel=True, cache=True, fastmath=True)
+@njit(parallel=True, nogil=True, cache=True, fastmath=True)
 def _vertical(mr, vr, tmp, h, eps, out, cnt, accumulate):
     # column sums over 2h+1 rows of the row sums, sliding down blocks of rows (one block a
     # thread at a time), then the ZNCC of each pixel
@@ -224,7 +224,7 @@ def _vertical(mr, vr, tmp, h, eps, out, cnt, accumulate):
                         col[q, j] += tmp[q, ia, j] - tmp[q, ir, j]
 
 
-@njit(parallel=True, cache=True, fastmath=True)
+@njit(parallel=True, nogil=True, cache=True, fastmath=True)
 def _box_accumulate(ref, mr, rs, warped, x0, y0, h, eps, acc, cnt):
     # the fused kernel of zncc_box_accumulate: exact integer window sums (int32) of w, w^2,
     # ref*w and [w == 0] over the box, vertical (sliding down blocks of rows) then horizontal

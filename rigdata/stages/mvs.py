@@ -141,6 +141,10 @@ class MvsConfig:
     backend: Backend = Backend.NUMBA
     device: str = "cpu"
     torch_memory_gb: float = 4.0
+    # reference views swept at once by the numba backend, each on one thread: 0 = as many as
+    # numba has threads (rigdata run: cores / workers); 1 = one view at a time, its kernels
+    # parallel over the threads instead
+    view_threads: int = 0
 
     def __post_init__(self) -> None:
         check_range(
@@ -161,6 +165,7 @@ class MvsConfig:
                 "min_views": 1,
                 "max_neighbors": 0,
                 "best_views_fraction": 0.01,
+                "view_threads": 0,
                 "zncc_window": 3,
                 "width": 0,
                 "height": 0,
@@ -472,6 +477,35 @@ def _finish(cfg: MvsConfig, best, idx, c0, c2, seen, shape) -> tuple:
     return depth, best.reshape(H, W), idx.reshape(H, W)
 
 
+def _sweeps(views, sweep, config: MvsConfig):
+    """``(view, sweep(view))`` in view order. The numba backend sweeps as many reference
+    views at once as numba has threads (the runner sets them per worker), each on one thread:
+    the kernels release the GIL, so the threads run on all cores with none of the per-kernel
+    fork/join of a parallel loop (2,304 small parallel regions a view) nor its serial parts
+    (the grid's splat, the footprints). The results are the same as one at a time."""
+    import numba
+
+    n = config.view_threads or numba.get_num_threads()
+    n = min(n, numba.get_num_threads()) if config.backend == Backend.NUMBA else 1
+    if n <= 1 or len(views) < 2:
+        for v in views:
+            yield v, sweep(v)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(v):
+        numba.set_num_threads(1)  # thread-local: this sweep's kernels run on its own thread
+        return sweep(v)
+
+    cv_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with ThreadPoolExecutor(max_workers=min(n, len(views))) as pool:
+            yield from zip(views, pool.map(one, views), strict=True)
+    finally:
+        cv2.setNumThreads(cv_threads)
+
+
 def _preview(depths: dict[str, np.ndarray], capture_id: str) -> np.ndarray:
     from rigdata.viz.previews import colorize_depth, fit_width, label, tile_grid, titled
 
@@ -528,8 +562,8 @@ def run(
         out, per_view = {}, {}
         t_prep = time.perf_counter() - t_start
         profile = dict.fromkeys(("warp", "cost", "aggregate", "filter", "argmin"), 0.0)
-        bar = tqdm(views, desc=f"mvs {cap.capture_id}", unit="view", disable=not progress)
-        for v in bar:
+
+        def sweep(v):
             srcs = [(gray[s.id], cams[s.id], calib[s.id][1]) for s in views if s.id != v.id]
             if config.max_neighbors:
                 c0 = calib[v.id][1].center
@@ -544,6 +578,13 @@ def run(
                 scaled_window(config, cams[v.id].width / v.width),
                 extras=extras,
             )
+            return depth, best, extras
+
+        bar = tqdm(
+            total=len(views), desc=f"mvs {cap.capture_id}", unit="view", disable=not progress
+        )
+        for v, (depth, best, extras) in _sweeps(views, sweep, config):
+            bar.update()
             if not np.all(
                 np.isfinite(depth)
             ):  # a sanity check of the result: never written, never packed
@@ -574,6 +615,7 @@ def run(
                 for v, c in cams.items()
             },
         )
+        bar.close()
         write_png(w.out(lay.preview(STAGE)), _preview(out, cap.capture_id))
         stats = {
             "views": [v.id for v in views],
@@ -582,7 +624,8 @@ def run(
             # seconds per phase of the sweep over every view and plane (warp: the homography
             # warps; cost: SAD or ZNCC per source view; aggregate: the mean or best-fraction
             # over the views; filter: the bilateral filter; argmin: the running minimum and
-            # the distinctiveness), and reading + undistorting the images
+            # the distinctiveness), and reading + undistorting the images; with views swept
+            # at once (the numba backend on several threads) the phases sum over the threads
             "profile_s": {"read": round(t_prep, 2)} | {k: round(v, 2) for k, v in profile.items()},
         }
         rec = w.commit(stats)
