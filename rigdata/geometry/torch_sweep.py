@@ -32,9 +32,11 @@ from rigdata.geometry.planesweep import inverse_depth_planes, plane_homography
 
 __all__ = ["sweep_view_torch", "TorchGrid", "chunk_planes"]
 
-# bytes of device memory per pixel and plane in a chunk: the sampling grid and warped
-# view, the four window statistics and their sums, the cost sums, the slice and the grid
-# (3.3 cells a pixel, two buffers); measured peak / (pixels x planes) on CPU, rounded up
+# bytes of device memory per pixel and plane in a chunk, counted from the tensors alive at
+# once (not measured): the projected points and sampling grid (~40), the warped view and its
+# mask (8), the four window statistics, padded and averaged (~48), the cost and its terms
+# (~20), the sums (8), the slice (4) and the grid (3.3 cells a pixel, two buffers: ~27);
+# rounded up
 BYTES_PER_PIXEL_PLANE = 160
 
 
