@@ -217,6 +217,8 @@ def bench_gt(
     from rigdata.io.atomic import claim_output_dir
 
     config.build(pipeline, overrides)  # configuration errors before any work
+    if time_against:  # and those of the second build (an unknown backend, say)
+        config.build(pipeline, tuple(overrides) + (f"mvs.backend={time_against}",))
     out = Path(out)
     # a new or empty folder, or one this benchmark made: nothing of a user's is ever removed
     claim_output_dir(out, "bench-gt", "the benchmark folder (bench gt --out)")

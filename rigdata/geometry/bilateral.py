@@ -22,12 +22,18 @@ Gaussian range kernel on ``|I(x) - I(y)|`` (``sigma_r`` intensity levels):
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["exact_joint_bilateral", "BilateralGrid"]
+__all__ = [
+    "exact_joint_bilateral",
+    "BilateralGrid",
+    "RangeBilateralGrid",
+    "grid_geometry",
+]
 
 
 def exact_joint_bilateral(
@@ -126,6 +132,41 @@ def _update_argmin(f, prev, k, best, best_idx, c_prev, c_next):
             c_next[p] = np.inf
 
 
+class GridGeometry(NamedTuple):
+    """The bilateral grid's shape for a guide (H, W): cells of ``cs`` px by ``cr`` levels,
+    ``pad`` empty cells on every side, ``D`` range x ``Hg`` x ``Wg`` cells, and the binomial
+    blur's ``taps`` (float32; standard deviation ``oversample`` cells)."""
+
+    cs: float
+    cr: float
+    pad: int
+    D: int
+    Hg: int
+    Wg: int
+    taps: np.ndarray
+
+
+def grid_geometry(
+    shape: tuple[int, int], sigma_s: float, sigma_r: float, oversample: int = 1
+) -> GridGeometry:
+    """The grid of :class:`BilateralGrid` (and of its range-restricted and torch versions)."""
+    H, W = shape
+    q = int(oversample)
+    cs, cr = sigma_s / q, sigma_r / q
+    pad = 2 * q * q + 1  # blur radius (binomial of 4 q^2 taps) + 1 for the trilinear corner
+    n = 4 * q * q  # binomial of n + 1 taps: variance n / 4 = q^2 cells
+    taps = np.array([math.comb(n, i) for i in range(n + 1)], np.float64)
+    return GridGeometry(
+        cs,
+        cr,
+        pad,
+        int(math.ceil(255.0 / cr)) + 1 + 2 * pad,
+        int(math.ceil((H - 1) / cs)) + 1 + 2 * pad,
+        int(math.ceil((W - 1) / cs)) + 1 + 2 * pad,
+        (taps / taps.sum()).astype(np.float32),
+    )
+
+
 class BilateralGrid:
     """Fast joint bilateral filter for many slices sharing one guide (see module doc).
 
@@ -136,15 +177,8 @@ class BilateralGrid:
     def __init__(self, guide: np.ndarray, sigma_s: float, sigma_r: float, oversample: int = 1):
         H, W = guide.shape
         self.shape = (H, W)
-        q = int(oversample)
-        cs, cr = sigma_s / q, sigma_r / q
-        pad = 2 * q * q + 1  # blur radius (binomial of 4 q^2 taps) + 1 for the trilinear corner
-        self.dims = (
-            int(math.ceil(255.0 / cr)) + 1 + 2 * pad,
-            int(math.ceil((H - 1) / cs)) + 1 + 2 * pad,
-            int(math.ceil((W - 1) / cs)) + 1 + 2 * pad,
-        )
-        D, Hg, Wg = self.dims
+        cs, cr, pad, D, Hg, Wg, self.taps = grid_geometry((H, W), sigma_s, sigma_r, oversample)
+        self.dims = (D, Hg, Wg)
         ys, xs = np.mgrid[0:H, 0:W]
         gz = guide.astype(np.float64) / cr + pad
         gy = ys / cs + pad
@@ -165,10 +199,6 @@ class BilateralGrid:
             .astype(np.int32)
         )
         self.strides = np.array([Hg * Wg, Wg], np.int64)
-        # binomial kernel with standard deviation q cells: (2q^2 ... ) taps, variance n/4 = q^2
-        n = 4 * q * q
-        taps = np.array([math.comb(n, i) for i in range(n + 1)], np.float64)
-        self.taps = (taps / taps.sum()).astype(np.float32)
         self._tmp = np.empty(self.dims, np.float32)
         ones = np.ones(H * W, np.float32)
         wgt = self._filter_grid(ones)
@@ -264,12 +294,7 @@ class RangeBilateralGrid(BilateralGrid):
     def __init__(self, guide: np.ndarray, sigma_s: float, sigma_r: float, oversample: int = 1):
         H, W = guide.shape
         self.shape = (H, W)
-        q = int(oversample)
-        cs, cr = sigma_s / q, sigma_r / q
-        pad = 2 * q * q + 1
-        D = int(math.ceil(255.0 / cr)) + 1 + 2 * pad
-        Hg = int(math.ceil((H - 1) / cs)) + 1 + 2 * pad
-        Wg = int(math.ceil((W - 1) / cs)) + 1 + 2 * pad
+        cs, cr, pad, D, Hg, Wg, self.taps = grid_geometry((H, W), sigma_s, sigma_r, oversample)
         self.dims = (Hg, Wg, D)
         ys, xs = np.mgrid[0:H, 0:W]
         gz = guide.astype(np.float64) / cr + pad
@@ -285,10 +310,7 @@ class RangeBilateralGrid(BilateralGrid):
         )
         self.strides = np.array([Wg * D, D], np.int64)
         self.base = ((y0 * Wg + x0) * D + z0).astype(np.int32)
-        n = 4 * q * q
-        taps = np.array([math.comb(n, i) for i in range(n + 1)], np.float64)
-        self.taps = (taps / taps.sum()).astype(np.float32)
-        r = n // 2
+        r = len(self.taps) // 2
         big = np.iinfo(np.int32).max
 
         def ranges(keys, lo_vals, hi_vals):

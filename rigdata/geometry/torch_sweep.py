@@ -27,6 +27,7 @@ import time
 
 import numpy as np
 
+from rigdata.geometry.bilateral import grid_geometry
 from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.geometry.planesweep import inverse_depth_planes, plane_homography
 
@@ -69,13 +70,9 @@ class TorchGrid:
 
         H, W = guide.shape
         dev = guide.device
-        q = int(oversample)
-        cs, cr = sigma_s / q, sigma_r / q
-        pad = 2 * q * q + 1
-        D = int(math.ceil(255.0 / cr)) + 1 + 2 * pad
-        Hg = int(math.ceil((H - 1) / cs)) + 1 + 2 * pad
-        Wg = int(math.ceil((W - 1) / cs)) + 1 + 2 * pad
+        cs, cr, pad, D, Hg, Wg, taps = grid_geometry((H, W), sigma_s, sigma_r, oversample)
         self.dims = (D, Hg, Wg)
+        self.taps = torch.as_tensor(taps, device=dev)
         gz = guide.double() / cr + pad
         gy = torch.arange(H, device=dev, dtype=torch.float64)[:, None].expand(H, W) / cs + pad
         gx = torch.arange(W, device=dev, dtype=torch.float64)[None, :].expand(H, W) / cs + pad
@@ -91,9 +88,6 @@ class TorchGrid:
                 for dx in (0, 1):
                     w = (fz if dz else 1 - fz) * (fy if dy else 1 - fy) * (fx if dx else 1 - fx)
                     self.corners.append(((dz * Hg + dy) * Wg + dx, w))
-        n = 4 * q * q
-        taps = torch.tensor([math.comb(n, i) for i in range(n + 1)], dtype=torch.float64)
-        self.taps = (taps / taps.sum()).float().to(dev)
         self.norm = torch.ones(H * W, device=dev)
         raw = self.filter(torch.ones((1, H, W), device=dev))[0].reshape(-1)
         self.norm = 1.0 / torch.clamp(raw, min=1e-12)

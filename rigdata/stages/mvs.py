@@ -394,8 +394,8 @@ def sweep_view(
                 zncc_cost(zref, warped, buf[v][sl], box)
             elif zncc and fast:
                 zncc_box_accumulate(zref, warped, box, acc, cnt)
-            elif zncc:
-                zncc_accumulate(zref, warped, acc[sl], cnt[sl], box)
+            elif zncc:  # the reference backend: whole frame
+                zncc_accumulate(zref, warped, acc, cnt)
             elif robust:
                 store_abs_diff(ref[sl], warped, v, buf[(slice(None), *sl)])
             else:
