@@ -221,8 +221,10 @@ def _vertical(mr, vr, tmp, h, eps, out, cnt, accumulate):
 def _box_accumulate(ref, mr, rs, warped, x0, y0, h, eps, acc, cnt):
     # the fused kernel of zncc_box_accumulate: exact integer window sums (int32) of w, w^2,
     # ref*w and [w == 0] over the box, vertical (sliding down blocks of rows) then horizontal
-    # (direct taps over a reflect-padded row), then the ZNCC, summed into acc/cnt; the loops
-    # over j are branch-free so that they vectorise
+    # (direct taps over a reflect-padded row), then the ZNCC, summed into acc/cnt.
+    # Every inner loop runs over 1-D views indexed by the bare loop counter: numba wraps a
+    # negative index (``a[j + h]`` with h of unknown sign is a branch a pixel), and that
+    # alone kept LLVM from vectorising the loops (3.2x slower, measured)
     hb, wb = warped.shape
     n = 2 * h + 1
     inv = np.float32(1.0 / (n * n))
@@ -231,53 +233,105 @@ def _box_accumulate(ref, mr, rs, warped, x0, y0, h, eps, acc, cnt):
     for b in prange(nb):
         i0 = b * block
         i1 = min(hb, i0 + block)
-        col = np.zeros((4, wb + 2 * h), np.int32)  # column sums, reflect-padded by h
-        hs = np.empty((4, wb), np.int32)
+        # column sums, reflect-padded by h on either side; c*h are their unpadded parts
+        c0 = np.zeros(wb + 2 * h, np.int32)
+        c1 = np.zeros(wb + 2 * h, np.int32)
+        c2 = np.zeros(wb + 2 * h, np.int32)
+        c3 = np.zeros(wb + 2 * h, np.int32)
+        c0h = c0[h : h + wb]
+        c1h = c1[h : h + wb]
+        c2h = c2[h : h + wb]
+        c3h = c3[h : h + wb]
+        h0 = np.empty(wb, np.int32)  # the window sums of one row
+        h1 = np.empty(wb, np.int32)
+        h2 = np.empty(wb, np.int32)
+        h3 = np.empty(wb, np.int32)
         for di in range(-h, h + 1):
             ii = _reflect(i0 + di, hb)
+            wrow = warped[ii]
+            rrow = ref[y0 + ii, x0 : x0 + wb]
             for j in range(wb):
-                w = np.int32(warped[ii, j])
-                col[0, j + h] += w
-                col[1, j + h] += w * w
-                col[2, j + h] += np.int32(ref[y0 + ii, x0 + j]) * w
-                col[3, j + h] += np.int32(w == 0)
+                w = np.int32(wrow[j])
+                c0h[j] += w
+                c1h[j] += w * w
+                c2h[j] += np.int32(rrow[j]) * w
+                c3h[j] += np.int32(w == 0)
         for i in range(i0, i1):
             yi = y0 + i
-            for q in range(4):
-                for d in range(h):
-                    col[q, h - 1 - d] = col[q, h + min(d, wb - 1)]
-                    col[q, wb + h + d] = col[q, h + max(wb - 1 - d, 0)]
-                if n <= 7:  # direct taps: vectorised
+            for d in range(h):
+                a = h + min(d, wb - 1)
+                z = h + max(wb - 1 - d, 0)
+                c0[h - 1 - d] = c0[a]
+                c1[h - 1 - d] = c1[a]
+                c2[h - 1 - d] = c2[a]
+                c3[h - 1 - d] = c3[a]
+                c0[wb + h + d] = c0[z]
+                c1[wb + h + d] = c1[z]
+                c2[wb + h + d] = c2[z]
+                c3[wb + h + d] = c3[z]
+            if n <= 7:  # direct taps: vectorised
+                for j in range(wb):
+                    h0[j] = c0[j]
+                    h1[j] = c1[j]
+                    h2[j] = c2[j]
+                    h3[j] = c3[j]
+                for t in range(1, n):
+                    t0 = c0[t : t + wb]
+                    t1 = c1[t : t + wb]
+                    t2 = c2[t : t + wb]
+                    t3 = c3[t : t + wb]
                     for j in range(wb):
-                        hs[q, j] = col[q, j]
-                    for t in range(1, n):
-                        for j in range(wb):
-                            hs[q, j] += col[q, j + t]
-                else:  # a sliding sum: O(1) a pixel for the wide windows of upsampled views
-                    acc_q = np.int32(0)
-                    for t in range(n):
-                        acc_q += col[q, t]
-                    for j in range(wb):
-                        hs[q, j] = acc_q
-                        if j + 1 < wb:
-                            acc_q += col[q, j + n] - col[q, j]
+                        h0[j] += t0[j]
+                        h1[j] += t1[j]
+                        h2[j] += t2[j]
+                        h3[j] += t3[j]
+            else:  # a sliding sum: O(1) a pixel for the wide windows of upsampled views
+                s0 = np.int32(0)
+                s1 = np.int32(0)
+                s2 = np.int32(0)
+                s3 = np.int32(0)
+                for t in range(n):
+                    s0 += c0[t]
+                    s1 += c1[t]
+                    s2 += c2[t]
+                    s3 += c3[t]
+                e0 = c0[n:]
+                e1 = c1[n:]
+                e2 = c2[n:]
+                e3 = c3[n:]
+                for j in range(wb):
+                    h0[j] = s0
+                    h1[j] = s1
+                    h2[j] = s2
+                    h3[j] = s3
+                    if j + 1 < wb:
+                        s0 += e0[j] - c0[j]
+                        s1 += e1[j] - c1[j]
+                        s2 += e2[j] - c2[j]
+                        s3 += e3[j] - c3[j]
+            mrow = mr[yi, x0 : x0 + wb]
+            rsrow = rs[yi, x0 : x0 + wb]
+            arow = acc[yi, x0 : x0 + wb]
+            nrow = cnt[yi, x0 : x0 + wb]
             for j in range(wb):
-                mw = np.float32(hs[0, j]) * inv
-                vw = max(np.float32(hs[1, j]) * inv - mw * mw, np.float32(0.0))
-                cov = np.float32(hs[2, j]) * inv - mr[yi, x0 + j] * mw
-                c = np.float32(128.0) * (np.float32(1.0) - cov * rs[yi, x0 + j] / np.sqrt(vw + eps))
-                ok = hs[3, j] == 0
-                acc[yi, x0 + j] += c if ok else np.float32(0.0)
-                cnt[yi, x0 + j] += np.int32(ok)
+                mw = np.float32(h0[j]) * inv
+                vw = max(np.float32(h1[j]) * inv - mw * mw, np.float32(0.0))
+                cov = np.float32(h2[j]) * inv - mrow[j] * mw
+                c = np.float32(128.0) * (np.float32(1.0) - cov * rsrow[j] / np.sqrt(vw + eps))
+                ok = h3[j] == 0
+                arow[j] += c if ok else np.float32(0.0)
+                nrow[j] += np.int32(ok)
             if i + 1 < i1:
                 ia = _reflect(i + h + 1, hb)
                 ir = _reflect(i - h, hb)
+                wa_r = warped[ia]
+                wr_r = warped[ir]
+                ra_r = ref[y0 + ia, x0 : x0 + wb]
+                rr_r = ref[y0 + ir, x0 : x0 + wb]
                 for j in range(wb):
-                    wa = np.int32(warped[ia, j])
-                    wr = np.int32(warped[ir, j])
-                    col[0, j + h] += wa - wr
-                    col[1, j + h] += wa * wa - wr * wr
-                    col[2, j + h] += (
-                        np.int32(ref[y0 + ia, x0 + j]) * wa - np.int32(ref[y0 + ir, x0 + j]) * wr
-                    )
-                    col[3, j + h] += np.int32(wa == 0) - np.int32(wr == 0)
+                    wa = np.int32(wa_r[j])
+                    wr = np.int32(wr_r[j])
+                    c0h[j] += wa - wr
+                    c1h[j] += wa * wa - wr * wr
+                    c2h[j] += np.int32(ra_r[j]) * wa - np.int32(rr_r[j]) * wr
+                    c3h[j] += np.int32(wa == 0) - np.int32(wr == 0)
