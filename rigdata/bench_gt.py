@@ -218,7 +218,7 @@ def bench_gt(
 
     config.build(pipeline, overrides)  # configuration errors before any work
     if time_against:  # and those of the second build (an unknown backend, say)
-        config.build(pipeline, tuple(overrides) + (f"mvs.backend={time_against}",))
+        config.build(pipeline, tuple(overrides) + backend_overrides(time_against))
     out = Path(out)
     # a new or empty folder, or one this benchmark made: nothing of a user's is ever removed
     claim_output_dir(out, "bench-gt", "the benchmark folder (bench gt --out)")
@@ -348,17 +348,33 @@ def agreement(work: Path, ref_work: Path, num_planes: int, near_m: float, far_m:
     }
 
 
+def backend_overrides(backend: str) -> tuple[str, ...]:
+    """The settings of ``bench gt --time BACKEND``'s second build: ``mvs.backend`` and
+    ``confidence.backend`` both ``backend`` ("reference": the whole unoptimised path); the CPU
+    backends on ``device = "cpu"`` (so that a first build on a GPU can be timed against them);
+    torch on the first build's devices. An unknown name is left to the configuration to
+    refuse."""
+    if backend in ("reference", "numba"):
+        return (
+            f"mvs.backend={backend}",
+            "mvs.device=cpu",
+            f"confidence.backend={backend}",
+            "confidence.device=cpu",
+        )
+    if backend == "torch":
+        return ("mvs.backend=torch", "confidence.backend=torch")
+    return (f"mvs.backend={backend}",)
+
+
 def _time_against(caps, seeds, run_out, pipeline, ov, workers, backend, rows, echo) -> dict:
-    """Build the same captures again with ``mvs.backend = backend`` (and, for "reference",
-    ``confidence.backend = reference``: the whole unoptimised path; one after the other,
+    """Build the same captures again with :func:`backend_overrides` (``mvs.backend`` and
+    ``confidence.backend`` = ``backend``; "reference" is the whole unoptimised path; one after the other,
     same workers, on this build's SfM), then print and return the time ratio (per stage and whole build-gt) and
     the agreement of every capture (:func:`agreement`)."""
     from rigdata import config
 
     ref_out = run_out.with_name(run_out.name + f"-{backend}")
-    extra = (f"mvs.backend={backend}",) + (
-        ("confidence.backend=reference",) if backend == "reference" else ()
-    )
+    extra = backend_overrides(backend)
     # the reference reuses this build's SfM: the same code in both, and pycolmap is not
     # deterministic (threads): its run-to-run differences (up to 1.5 mm in a camera centre on
     # `paper` captures) would otherwise dominate the agreement. SfM's time is counted once,
@@ -505,9 +521,11 @@ def main_options(fn):
             flag_value="reference",
             default=None,
             metavar="BACKEND",
-            help="Also build the captures with mvs.backend = BACKEND (--time alone: reference, "
-            "the unoptimised path) and print the time ratio and the agreement: the fraction of "
-            "pixels within one plane and on the same side of confidence 0.5.",
+            help="Also build the captures with mvs.backend and confidence.backend = BACKEND "
+            "(reference, numba or torch; --time alone: reference, the unoptimised path; "
+            "reference and numba run on the CPU, so a GPU build can be timed against them) and "
+            "print the time ratio and the agreement: the fraction of pixels within one plane "
+            "and on the same side of confidence 0.5.",
         ),
         click.option(
             "--label",

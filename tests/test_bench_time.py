@@ -45,3 +45,21 @@ def test_agreement_counts_planes_within_one_and_the_confidence_class(tmp_path):
     assert 2.9 < ag["max_plane_diff"] < 3.1
     same = agreement(a, a, 256, 0.2, 100.0)
     assert same["both"] == 1.0 and same["max_plane_diff"] == 0.0
+
+
+def test_the_second_build_runs_the_named_backend_on_the_cpu_or_the_first_devices():
+    from rigdata import config
+    from rigdata.bench_gt import backend_overrides
+
+    gpu = ("mvs.backend=torch", "mvs.device=cuda", "confidence.backend=torch")
+    gpu += ("confidence.device=cuda",)
+    for name, want in (
+        ("reference", ("reference", "cpu", "reference", "cpu")),
+        ("numba", ("numba", "cpu", "numba", "cpu")),
+        ("torch", ("torch", "cuda", "torch", "cuda")),
+    ):
+        c = config.build(None, gpu + backend_overrides(name))
+        got = (c["mvs"].backend, c["mvs"].device, c["confidence"].backend, c["confidence"].device)
+        assert got == want, name
+    c = config.build(None, backend_overrides("torch"))  # from a CPU build: torch on the CPU
+    assert (c["mvs"].device, c["confidence"].backend) == ("cpu", "torch")

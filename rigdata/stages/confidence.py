@@ -1,6 +1,7 @@
 """Confidence stage: multi-view consistency of the MVS depth (paper supplement A.2).
 
-Formula in :mod:`rigdata.geometry.consistency`. Output ``WORK/confidence/conf_<view>.exr``
+Formula in :mod:`rigdata.geometry.consistency` (``confidence.backend = "numba"`` or
+``"reference"``; ``"torch"``: :mod:`rigdata.geometry.torch_consistency`). Output ``WORK/confidence/conf_<view>.exr``
 (0..1, at the MVS resolution), ``preview.png``, ``stage.json``.
 """
 
@@ -63,13 +64,27 @@ class ConfidenceConfig:
     edge_band_px: int = 5
     edge_jump_planes: float = 4.0
     # "numba": the fused consistency kernel; "reference": the numpy formulation it replaced
-    # (the same values to float rounding; kept to measure against, `rigdata bench gt --time`)
+    # (the same values to float rounding; kept to measure against, `rigdata bench gt --time`);
+    # "torch": the same formulas in torch on ``device`` ("cpu", "cuda" or "cuda:N"), e.g.
+    # with the MVS's torch backend on a GPU (rigdata.geometry.torch_consistency)
     backend: str = "numba"
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
-        if self.backend not in ("numba", "reference"):
+        if self.backend not in ("numba", "reference", "torch"):
             raise config_error(
-                "confidence", "backend", self.backend, 'must be "numba" or "reference"'
+                "confidence", "backend", self.backend, 'must be "numba", "reference" or "torch"'
+            )
+        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise config_error(
+                "confidence", "device", self.device, 'must be "cpu", "cuda" or "cuda:N"'
+            )
+        if self.device != "cpu" and self.backend != "torch":
+            raise config_error(
+                "confidence",
+                "device",
+                self.device,
+                'runs the torch backend: set confidence.backend = "torch"',
             )
         check_range(
             "confidence",
@@ -113,9 +128,19 @@ def run(
     if not force and (rec := cached_record(work, STAGE, config, inputs)):
         log.info("confidence: %s is up to date, skipping", lay.stage(STAGE))
         return ConfidenceResult(work, {v: lay.conf(v) for v in views}, rec["stats"], True)
+    if config.backend == "torch":
+        from rigdata.stages.mvs import check_torch_device
+
+        check_torch_device(config.device, "confidence.device")
     calib = load_calibration(lay.calibration)
     cams = {v: PinholeCamera.from_json(d) for v, d in read_json(lay.mvs_cameras).items()}
     depth = {v: read_exr(lay.depth(v)) for v in views}
+    on_torch = config.backend == "torch"
+    if on_torch:
+        import torch
+
+        dev = torch.device(config.device)
+        depth_t = {v: torch.as_tensor(d, device=dev) for v, d in depth.items()}
     with StageWriter(work, STAGE, config, inputs) as w:
         out, per_view = {}, {}
         for v in tqdm(views, desc="confidence", unit="view", disable=not progress):
@@ -125,19 +150,28 @@ def run(
                 for o in views
                 if o != v and np.linalg.norm(calib[o][1].center - c0) >= config.min_baseline_m
             ]
-            pair = pair_consistency if config.backend == "numba" else pair_consistency_numpy
-            cs = [
-                pair(
-                    depth[v], cams[v], calib[v][1], depth[o], cams[o], calib[o][1], config.sigma_px
+            baselines = [calib[o][1].center - c0 for o in others]
+            if on_torch:
+                conf, rule = _view_confidence_torch(
+                    config, v, others, baselines, depth_t, cams, calib
                 )
-                for o in others
-            ]
-            conf, rule = view_confidence(
-                cs,
-                [calib[o][1].center - c0 for o in others],
-                config.min_baseline_angle_deg,
-                depth[v].shape,
-            )
+            else:
+                pair = pair_consistency if config.backend == "numba" else pair_consistency_numpy
+                cs = [
+                    pair(
+                        depth[v],
+                        cams[v],
+                        calib[v][1],
+                        depth[o],
+                        cams[o],
+                        calib[o][1],
+                        config.sigma_px,
+                    )
+                    for o in others
+                ]
+                conf, rule = view_confidence(
+                    cs, baselines, config.min_baseline_angle_deg, depth[v].shape
+                )
             if len(others) < 2:
                 log.warning(
                     "confidence: view %s has %d partner view(s) (the rule needs 2%s): %s",
@@ -151,9 +185,18 @@ def run(
                 conf = (conf * np.clip(d / config.min_distinctiveness, 0, 1)).astype(np.float32)
             if config.edge_band_px > 0:
                 write_exr(w.out(lay.conf_preband(v)), conf)
-                conf = conf * ~near_depth_edge(
-                    depth[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes
-                )
+                if on_torch:
+                    from rigdata.geometry.torch_consistency import near_depth_edge_torch
+
+                    edge = near_depth_edge_torch(
+                        depth_t[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes
+                    )
+                    edge = edge.cpu().numpy()
+                else:
+                    edge = near_depth_edge(
+                        depth[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes
+                    )
+                conf = conf * ~edge
             write_exr(w.out(lay.conf(v)), conf)
             out[v] = conf
             per_view[v] = {
@@ -189,6 +232,37 @@ def near_depth_edge(
     return known & ((hi - lo) > jump_planes)
 
 
+RULES = (
+    "no partner: confidence 0 (unknown)",
+    "one partner: the square of its consistency",
+    "product of the two largest consistencies",
+)
+
+
+def _view_confidence_torch(config, v, others, baselines, depth_t, cams, calib):
+    """:func:`view_confidence` of view ``v`` from its partners ``others`` in torch on the
+    device of ``depth_t`` (view -> (H, W) float32 depth tensor); the confidence comes back as
+    a numpy array, with the rule."""
+    import torch
+
+    from rigdata.geometry.torch_consistency import pair_consistency_torch, top2_product_torch
+
+    d = depth_t[v]
+    cs = [
+        pair_consistency_torch(
+            d, cams[v], calib[v][1], depth_t[o], cams[o], calib[o][1], config.sigma_px
+        )
+        for o in others
+    ]
+    if len(cs) >= 2:
+        conf = top2_product_torch(torch.stack(cs), baselines, config.min_baseline_angle_deg)
+    elif len(cs) == 1:
+        conf = cs[0] * cs[0]
+    else:
+        conf = torch.zeros_like(d)
+    return conf.cpu().numpy().astype(np.float32), RULES[min(len(cs), 2)]
+
+
 def view_confidence(
     cs: list[np.ndarray], baselines: list[np.ndarray], min_angle_deg: float, shape: tuple[int, int]
 ) -> tuple[np.ndarray, str]:
@@ -205,12 +279,10 @@ def view_confidence(
     * no partner: 0 everywhere (unknown).
     """
     if len(cs) >= 2:
-        return top2_product_diverse(
-            cs, baselines, min_angle_deg
-        ), "product of the two largest consistencies"
+        return top2_product_diverse(cs, baselines, min_angle_deg), RULES[2]
     if len(cs) == 1:
-        return (cs[0] * cs[0]).astype(np.float32), "one partner: the square of its consistency"
-    return np.zeros(shape, np.float32), "no partner: confidence 0 (unknown)"
+        return (cs[0] * cs[0]).astype(np.float32), RULES[1]
+    return np.zeros(shape, np.float32), RULES[0]
 
 
 def _preview(conf: dict, depth: dict) -> np.ndarray:

@@ -211,22 +211,23 @@ class MvsResult:
     reused: bool = False
 
 
-def check_torch_device(device: str) -> None:
+def check_torch_device(device: str, key: str = "mvs.device") -> None:
     """Refuse, before any work, a torch backend that cannot run: torch missing (the ``train``
-    extra) or a CUDA device that this machine does not have."""
+    extra) or a CUDA device that this machine does not have (``key``: the setting named)."""
     try:
         import torch
     except ImportError:
         raise InputError(
-            'mvs.backend = "torch" needs torch: pip install torch==2.13.0 (the train extra)'
+            f'{key.split(".")[0]}.backend = "torch" needs torch: pip install torch==2.13.0 '
+            "(the train extra)"
         ) from None
     if device.startswith("cuda"):
         n = torch.cuda.device_count() if torch.cuda.is_available() else 0
         want = int(device.split(":")[1]) if ":" in device else 0
         if want >= n:
             raise InputError(
-                f"mvs.device = {device!r}: this machine has {n} CUDA device(s); "
-                'use mvs.device = "cpu" or the numba backend'
+                f"{key} = {device!r}: this machine has {n} CUDA device(s); "
+                f'use {key} = "cpu" or the numba backend'
             )
 
 

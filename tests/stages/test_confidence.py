@@ -124,3 +124,47 @@ def test_the_edge_band_covers_both_sides_of_a_depth_jump_and_nothing_else():
     assert not band[:, :27].any() and not band[:, 33:].any()
     depth[20, 10] = 0  # unknown depth is not an edge by itself
     assert not near_depth_edge(depth, mvs_cfg, 3, 4.0)[18:23, 8:13].any()
+
+
+def test_the_torch_backend_gives_the_numba_confidence(tiny_capture, tmp_path):
+    """confidence.backend = "torch" (on the CPU) against the numba kernel, through the stage:
+    the same maps to float rounding, the same rules; a CUDA device this machine lacks, or a
+    device without the torch backend, is refused before any work."""
+    pytest.importorskip("torch")
+    from rigdata.errors import InputError
+    from rigdata.io.images import read_exr
+    from rigdata.io.layout import WorkLayout
+    from rigdata.stages import confidence
+
+    calib = TruthLayout.of_capture(tiny_capture).calibration
+    small = ["mvs.width=160", "mvs.height=120", "mvs.num_planes=48"]
+    res = build_gt.run(
+        config.build(None, small), tiny_capture, tmp_path / "w", calibration=calib, progress=False
+    )
+    lay = WorkLayout(tmp_path / "w")
+    views = res.mvs.stats["views"]
+    want = {v: read_exr(lay.conf(v)) for v in views}
+    for extra in ([], ["confidence.min_baseline_angle_deg=30"]):
+        cfg = config.build(None, small + extra)["confidence"]
+        ref = confidence.run(cfg, tmp_path / "w", force=True, progress=False)
+        want = {v: read_exr(lay.conf(v)) for v in views}
+        got = confidence.run(
+            config.build(None, small + extra + ["confidence.backend=torch"])["confidence"],
+            tmp_path / "w",
+            progress=False,
+        )
+        assert not got.reused
+        for v in views:
+            np.testing.assert_allclose(read_exr(lay.conf(v)), want[v], atol=1e-5)
+            assert got.stats["per_view"][v]["rule"] == ref.stats["per_view"][v]["rule"]
+        assert got.stats["mean_coverage_0.5"] > 0.1
+    with pytest.raises(InputError, match="confidence.backend"):
+        config.build(None, ["confidence.device=cuda"])
+    import torch
+
+    if not torch.cuda.is_available():
+        bad = config.build(None, ["confidence.backend=torch", "confidence.device=cuda"])
+        before = lay.record("confidence").read_bytes()
+        with pytest.raises(InputError, match="confidence.device"):
+            confidence.run(bad["confidence"], tmp_path / "w", force=True, progress=False)
+        assert lay.record("confidence").read_bytes() == before  # nothing was touched
