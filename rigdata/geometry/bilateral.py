@@ -214,11 +214,13 @@ class BilateralGrid:
         _blur3(g, self._tmp, self.taps)
         return self._tmp.ravel()
 
-    def filter(self, cost: np.ndarray) -> np.ndarray:
-        """Filtered slice (H, W) float32."""
-        out = np.empty(cost.size, np.float32)
-        _slice(self._filter_grid(cost), self.base, self.frac, self.strides, self.norm, out)
-        return out.reshape(self.shape)
+    def filter(self, cost: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Filtered slice (H, W) float32, into ``out`` (H, W) float32 C-contiguous if given
+        (the sweep alternates two buffers: a fresh 3 MB array a slice is a page fault every
+        4 KB, and concurrent faults serialise the view threads)."""
+        flat = np.empty(cost.size, np.float32) if out is None else out.reshape(-1)
+        _slice(self._filter_grid(cost), self.base, self.frac, self.strides, self.norm, flat)
+        return flat.reshape(self.shape)
 
 
 def update_argmin(f: np.ndarray, prev: np.ndarray, k: int, state: dict) -> None:

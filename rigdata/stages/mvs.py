@@ -310,7 +310,8 @@ def sweep_view(
     """Plane sweep for one reference view.
 
     ref (H, W) uint8 gray; sources: (gray, camera, cam_from_world) each.
-    ``slice_hook(k, filtered_slice)`` is called per plane (benchmarks, tests).
+    ``slice_hook(k, filtered_slice)`` is called per plane (benchmarks, tests); the slice is
+    a buffer the sweep reuses two planes later: copy it to keep it.
     Returns depth (H, W) float32 m (0 = seen by no other view), best filtered cost
     (H, W) float32, fractional plane index (H, W) float32. With ``cfg.distinctiveness`` and an
     ``extras`` dict, ``extras["distinct"]`` is the (H, W) float32 distinctiveness (0..1).
@@ -345,6 +346,11 @@ def sweep_view(
         "next": np.full(n, np.inf, np.float32),
     }
     prev = np.full((H, W), np.inf, np.float32)
+    # the fast path's reused buffers: the warped box and two filtered slices (this one and
+    # the previous plane's); fresh arrays each call cost a page fault every 4 KB, and the
+    # faults of concurrent view threads serialise on the process's memory map
+    warp_buf = np.empty(H * W, np.uint8)
+    f_bufs = (np.empty((H, W), np.float32), np.empty((H, W), np.float32))
     rel = [(img, cam, pose @ ref_pose.inverse()) for img, cam, pose in sources]
     zncc = cfg.cost == MatchCost.ZNCC
     robust = cfg.best_views_fraction < 1  # per-view costs kept: aggregated per pixel
@@ -378,10 +384,12 @@ def sweep_view(
             x0, y0, x1, y1 = box
             if box != full:
                 Hm = Hm @ np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
+            dst = warp_buf[: (y1 - y0) * (x1 - x0)].reshape(y1 - y0, x1 - x0) if fast else None
             warped = cv2.warpPerspective(
                 img,
                 Hm,
                 (x1 - x0, y1 - y0),
+                dst=dst,
                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                 borderMode=cv2.BORDER_CONSTANT,
                 borderValue=0,
@@ -419,7 +427,7 @@ def sweep_view(
         t1 = clock()
         tm["aggregate"] += t1 - t0
         if cfg.filter == CostFilter.FAST:
-            f = grid.filter(cost)
+            f = grid.filter(cost, out=f_bufs[k % 2] if fast else None)
         elif cfg.filter == CostFilter.EXACT:
             f = exact_joint_bilateral(cost, guide, cfg.sigma_spatial, cfg.sigma_range)
         else:
