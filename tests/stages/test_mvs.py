@@ -1,4 +1,11 @@
-"""The MVS stage's configuration helpers."""
+"""The MVS stage: its configuration helpers, and the numba backend against the reference."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from rigdata.stages import mvs
 
 
 def test_zncc_window_grows_with_the_upsampling_to_the_mvs_size():
@@ -11,3 +18,30 @@ def test_zncc_window_grows_with_the_upsampling_to_the_mvs_size():
     assert got == {0.75: 5, 1.0: 5, 1.5: 7, 2.25: 11, 3.0: 15}
     sad = config.build(None, ["mvs.cost=sad"])["mvs"]
     assert scaled_window(sad, 3.0) is sad
+
+
+@pytest.mark.parametrize("cost", ["zncc", "sad"])
+def test_the_numba_backend_computes_what_the_reference_path_computes(cost):
+    """The optimised sweep (footprint boxes, the int32 ZNCC kernel, the range grid, reused
+    buffers) against the unoptimised one: the same planes but for float rounding, the same
+    pixels seen, the same best costs to 1e-3."""
+    from tests.geometry.scenes import step_scene
+
+    cam, views, poses = step_scene()
+    ref, truth = views[0]
+    srcs = [(img, cam, pose) for (img, _), pose in zip(views[1:], poses[1:], strict=True)]
+    cfg = mvs.MvsConfig(width=0, height=0, num_planes=48, near_m=0.5, far_m=8.0, cost=cost)
+    hooked = {}
+    d_new, c_new, i_new = mvs.sweep_view(
+        ref, cam, poses[0], srcs, cfg, slice_hook=lambda k, f: hooked.setdefault(k, f.copy())
+    )
+    old = dataclasses.replace(cfg, backend="reference")
+    d_old, c_old, i_old = mvs.sweep_view(ref, cam, poses[0], srcs, old)
+    assert np.array_equal(d_new > 0, d_old > 0) and (d_new > 0).mean() > 0.5
+    known = d_new > 0
+    assert np.mean(np.abs(i_new - i_old)[known] <= 1e-3) > 0.999
+    np.testing.assert_allclose(c_new[known], c_old[known], atol=1e-3)
+    # the slices handed to slice_hook are the filtered costs whose minimum is the best cost
+    stack = np.stack([hooked[k] for k in range(cfg.num_planes)])
+    np.testing.assert_allclose(stack.min(0)[known], c_new[known], atol=1e-6)
+    assert np.mean(np.abs(d_new[known] - truth[known]) / truth[known] < 0.05) > 0.8
