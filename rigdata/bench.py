@@ -198,7 +198,8 @@ SCALING_PIPELINE = Path(__file__).resolve().parents[1] / "pipelines" / "fast-cal
 def bench_run(count: int = 4, preset: str = "small", repeat: int = 1) -> dict:
     """``rigdata run`` over ``count`` captures with 1 and with 2 workers, in one process.
 
-    Each configuration starts from an empty OUT. Measured twice: with one native thread
+    Each configuration starts from an empty OUT, after an untimed warm-up run (numba's
+    compilation). Measured twice: with one native thread
     per worker in both (the runner's own scaling), and with the default native threads
     (cores / workers, what a user gets: one worker then already uses both cores).
     """
@@ -211,6 +212,15 @@ def bench_run(count: int = 4, preset: str = "small", repeat: int = 1) -> dict:
     caps = sim.run(tmp / "caps", count=count, seed=100, preset=preset, progress=False)
     for c in caps:
         shutil.copy(TruthLayout.of_capture(c).calibration, c / "calibration.json")
+    # an untimed warm-up on one capture: on a checkout's first run numba compiles its kernels
+    # into its on-disk cache (20-30 s), which would otherwise be charged to the configuration
+    # that runs first (measured: 2.40x "scaling" cold against 1.57x warm)
+    shutil.copytree(caps[0], tmp / "warm" / caps[0].name)
+    warm = runner.run(SCALING_PIPELINE, [tmp / "warm"], tmp / "out-warm", workers=1, progress=False)
+    if warm.failed:
+        raise RuntimeError(
+            f"bench run: {warm.failed[0].capture_id} failed: {warm.failed[0].reason}"
+        )
     times: dict[str, list[float]] = {}
     for rep in range(repeat):
         for label, workers, nt in (
