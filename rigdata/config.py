@@ -25,6 +25,7 @@ __all__ = [
     "build",
     "pipeline_schema",
     "check_range",
+    "check_device",
     "config_error",
 ]
 
@@ -32,6 +33,17 @@ __all__ = [
 def config_error(stage: str, key: str, value: Any, why: str) -> InputError:
     """The error for a configuration value out of range: names the key."""
     return InputError(f"{stage}.{key} = {value!r}: {why}")
+
+
+def check_device(stage: str, device: str, backend: str) -> None:
+    """``<stage>.device``: "cpu", "cuda" or "cuda:N", and other than "cpu" only with
+    ``<stage>.backend = "torch"``. Raises :class:`InputError` naming the key."""
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        raise config_error(stage, "device", device, 'must be "cpu", "cuda" or "cuda:N"')
+    if device != "cpu" and backend != "torch":
+        raise config_error(
+            stage, "device", device, f'runs the torch backend: set {stage}.backend = "torch"'
+        )
 
 
 def check_range(

@@ -170,6 +170,14 @@ def grid_geometry(
     )
 
 
+def guide_coords(guide: np.ndarray, cs: float, cr: float, pad: int) -> tuple:
+    """Each pixel's continuous grid position (range, y, x), (H, W) float64 each, in cells
+    of ``cs`` px by ``cr`` levels with ``pad`` empty cells before the first."""
+    H, W = guide.shape
+    ys, xs = np.mgrid[0:H, 0:W]
+    return guide.astype(np.float64) / cr + pad, ys / cs + pad, xs / cs + pad
+
+
 class BilateralGrid:
     """Fast joint bilateral filter for many slices sharing one guide (see module doc).
 
@@ -182,10 +190,7 @@ class BilateralGrid:
         self.shape = (H, W)
         cs, cr, pad, D, Hg, Wg, self.taps = grid_geometry((H, W), sigma_s, sigma_r, oversample)
         self.dims = (D, Hg, Wg)
-        ys, xs = np.mgrid[0:H, 0:W]
-        gz = guide.astype(np.float64) / cr + pad
-        gy = ys / cs + pad
-        gx = xs / cs + pad
+        gz, gy, gx = guide_coords(guide, cs, cr, pad)
         # nearest-cell splat
         self.cell = (
             (np.rint(gz).astype(np.int64) * Hg + np.rint(gy).astype(np.int64)) * Wg
@@ -301,10 +306,7 @@ class RangeBilateralGrid(BilateralGrid):
         self.shape = (H, W)
         cs, cr, pad, D, Hg, Wg, self.taps = grid_geometry((H, W), sigma_s, sigma_r, oversample)
         self.dims = (Hg, Wg, D)
-        ys, xs = np.mgrid[0:H, 0:W]
-        gz = guide.astype(np.float64) / cr + pad
-        gy = ys / cs + pad
-        gx = xs / cs + pad
+        gz, gy, gx = guide_coords(guide, cs, cr, pad)
         cz, cy, cx = (np.rint(a).astype(np.int64).ravel() for a in (gz, gy, gx))
         self.cell = (cy * Wg + cx) * D + cz
         z0, y0, x0 = (np.floor(a).astype(np.int64).ravel() for a in (gz, gy, gx))

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from rigdata.config import check_range, config_error
+from rigdata.config import check_device, check_range, config_error
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
 from rigdata.geometry.consistency import (
@@ -75,17 +75,7 @@ class ConfidenceConfig:
             raise config_error(
                 "confidence", "backend", self.backend, 'must be "numba", "reference" or "torch"'
             )
-        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise config_error(
-                "confidence", "device", self.device, 'must be "cpu", "cuda" or "cuda:N"'
-            )
-        if self.device != "cpu" and self.backend != "torch":
-            raise config_error(
-                "confidence",
-                "device",
-                self.device,
-                'runs the torch backend: set confidence.backend = "torch"',
-            )
+        check_device("confidence", self.device, self.backend)
         check_range(
             "confidence",
             self,
@@ -139,6 +129,8 @@ def run(
     if on_torch:
         import torch
 
+        from rigdata.geometry.torch_consistency import near_depth_edge_torch
+
         dev = torch.device(config.device)
         depth_t = {v: torch.as_tensor(d, device=dev) for v, d in depth.items()}
     with StageWriter(work, STAGE, config, inputs) as w:
@@ -186,8 +178,6 @@ def run(
             if config.edge_band_px > 0:
                 write_exr(w.out(lay.conf_preband(v)), conf)
                 if on_torch:
-                    from rigdata.geometry.torch_consistency import near_depth_edge_torch
-
                     edge = near_depth_edge_torch(
                         depth_t[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes
                     )

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from rigdata.config import check_range, config_error
+from rigdata.config import check_device, check_range, config_error
 from rigdata.errors import InputError, StageError
 from rigdata.geometry.bilateral import (
     BilateralGrid,
@@ -176,12 +176,7 @@ class MvsConfig:
             raise config_error(
                 "mvs", "near_m", self.near_m, f"must be below mvs.far_m = {self.far_m!r}"
             )
-        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise config_error("mvs", "device", self.device, 'must be "cpu", "cuda" or "cuda:N"')
-        if self.device != "cpu" and self.backend != Backend.TORCH:
-            raise config_error(
-                "mvs", "device", self.device, 'runs the torch backend: set mvs.backend = "torch"'
-            )
+        check_device("mvs", self.device, self.backend)
         if self.backend == Backend.TORCH:
             for key, bad, why in (
                 ("best_views_fraction", self.best_views_fraction < 1, "must be 1"),
