@@ -1,4 +1,4 @@
-"""Rig bundle adjustment with priors on the intrinsics (pure numpy / scipy).
+"""Rig bundle adjustment with priors on the intrinsics (numpy / scipy; the normal equations in numba).
 
 Why hand-written: pycolmap's bundle adjuster can hold a camera's intrinsics constant
 or let them float, but it has no prior term on them (COLMAP's pose-prior adjuster is
@@ -26,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from scipy.spatial.transform import Rotation
 
 __all__ = ["RigBAProblem", "RigBAResult", "rig_bundle_adjust", "project"]
@@ -104,6 +105,66 @@ def _skew(v: np.ndarray) -> np.ndarray:
         ],
         1,
     )
+
+
+@njit(cache=True, nogil=True)
+def _normal_equations(Jv, Jcol, JX, w, r, op, M, K):
+    """The Gauss-Newton normal equations, IRLS-weighted, accumulated per observation.
+
+    Jv (N, 2, L) camera-side Jacobian values in columns Jcol (N, L) (-1 = not a column);
+    JX (N, 2, 3) d r / d point; w (N,) weights; r (N, 2) residuals px; op (N,) point index.
+    Returns Hcc (K, K), gc (K,), Hpp (M, 3, 3), gp (M, 3) and Hcp (K, M, 3): a dense (2N, K)
+    Jacobian has 11 non-zero columns a row, and building it (and its products and segment
+    sums in numpy) was 10x slower than this loop."""
+    N, _, L = Jv.shape
+    Hcc = np.zeros((K, K))
+    gc = np.zeros(K)
+    Hpp = np.zeros((M, 3, 3))
+    gp = np.zeros((M, 3))
+    Hcp = np.zeros((K, M, 3))
+    for n in range(N):
+        m = op[n]
+        wn = w[n]
+        r0 = r[n, 0]
+        r1 = r[n, 1]
+        for b in range(3):
+            x0 = wn * JX[n, 0, b]
+            x1 = wn * JX[n, 1, b]
+            gp[m, b] += x0 * r0 + x1 * r1
+            for c in range(3):
+                Hpp[m, b, c] += x0 * JX[n, 0, c] + x1 * JX[n, 1, c]
+        for a in range(L):
+            ca = Jcol[n, a]
+            if ca < 0:
+                continue
+            j0 = wn * Jv[n, 0, a]
+            j1 = wn * Jv[n, 1, a]
+            gc[ca] += j0 * r0 + j1 * r1
+            for b in range(3):
+                Hcp[ca, m, b] += j0 * JX[n, 0, b] + j1 * JX[n, 1, b]
+            for a2 in range(L):
+                cb = Jcol[n, a2]
+                if cb >= 0:
+                    Hcc[ca, cb] += j0 * Jv[n, 0, a2] + j1 * Jv[n, 1, a2]
+    return Hcc, gc, Hpp, gp, Hcp
+
+
+@njit(cache=True, nogil=True)
+def _times_point_blocks(Hcp, Hinv):
+    """T (K, M, 3) with T[k, m] = Hcp[k, m] @ Hinv[m] (Hinv (M, 3, 3)); the all-zero
+    rows (a camera column that does not see point m: most of them) are skipped."""
+    K, M, _ = Hcp.shape
+    T = np.zeros_like(Hcp)
+    for k in range(K):
+        for m in range(M):
+            a0 = Hcp[k, m, 0]
+            a1 = Hcp[k, m, 1]
+            a2 = Hcp[k, m, 2]
+            if a0 == 0.0 and a1 == 0.0 and a2 == 0.0:
+                continue
+            for c in range(3):
+                T[k, m, c] = a0 * Hinv[m, 0, c] + a1 * Hinv[m, 1, c] + a2 * Hinv[m, 2, c]
+    return T
 
 
 def rig_bundle_adjust(
@@ -236,34 +297,23 @@ def rig_bundle_adjust(
         A = Fd * (Dd @ Dn)  # (N, 2, 3) d r / d Xc
         AR = A @ prob.cam_from_rig_R[oc]  # (N, 2, 3) d r / d Y
         JX = AR @ rig_R[ophone]  # d r / d X
-        Jc = np.zeros((N, 2, K))
-        has_pose = oslot >= 0
+        # the camera-side Jacobian, compact: per observation its pose columns (6, none for
+        # the fixed phone) and its camera's intrinsic columns (5, -1 where held)
+        Jv = np.zeros((N, 2, 11))
+        Jcol = np.full((N, 11), -1, np.int64)
         if n_pose:
-            RX = Y - rig_t[ophone]  # R0 X
-            Jw = AR @ (-_skew(RX))
-            idx = np.flatnonzero(has_pose)
-            base = 6 * oslot[idx]
-            for a in range(3):
-                Jc[idx, :, base + a] = Jw[idx, :, a]
-                Jc[idx, :, base + 3 + a] = AR[idx, :, a]
-        Ji = np.zeros((N, 2, 5))
-        Ji[:, 0, 0] = xd[:, 0]
-        Ji[:, 1, 0] = o_aspect * xd[:, 1]
-        Ji[:, 0, 1] = 1
-        Ji[:, 1, 2] = 1
-        Ji[:, :, 3] = Fd[:, :, 0] * xn * r2[:, None]
-        Ji[:, :, 4] = Fd[:, :, 0] * xn * (r2 * r2)[:, None]
-        for a in range(5):
-            col = intr_col[oc, a]
-            ok = np.flatnonzero(col >= 0)
-            Jc[ok, :, col[ok]] = Ji[ok, :, a]
-        wJc = Jc * w[:, None, None]
-        Jc2, wJc2 = Jc.reshape(2 * N, K), wJc.reshape(2 * N, K)
-        Hcc = wJc2.T @ Jc2
-        gc = wJc2.T @ r.ravel()
-        Hpp = np.add.reduceat(np.einsum("nab,nac->nbc", JX * w[:, None, None], JX), seg, axis=0)
-        gp = np.add.reduceat(np.einsum("nab,na->nb", JX * w[:, None, None], r), seg, axis=0)
-        Hcp = np.add.reduceat(np.matmul(wJc.transpose(0, 2, 1), JX), seg, axis=0)  # (M, K, 3)
+            Jv[:, :, 0:3] = AR @ (-_skew(Y - rig_t[ophone]))  # rotation: d r / d rotvec at R0 X
+            Jv[:, :, 3:6] = AR
+            Jcol[:, :6] = np.where(oslot[:, None] >= 0, 6 * oslot[:, None] + np.arange(6), -1)
+        Jv[:, 0, 6] = xd[:, 0]
+        Jv[:, 1, 6] = o_aspect * xd[:, 1]
+        Jv[:, 0, 7] = 1
+        Jv[:, 1, 8] = 1
+        Jv[:, :, 9] = Fd[:, :, 0] * xn * r2[:, None]
+        Jv[:, :, 10] = Fd[:, :, 0] * xn * (r2 * r2)[:, None]
+        Jcol[:, 6:] = intr_col[oc]
+        Hcc, gc, Hpp, gp, Hcp = _normal_equations(Jv, Jcol, JX, w, r, op, M, K)
+        Hcp2 = Hcp.reshape(K, 3 * M)  # (K, M, 3): the reduced system by one matrix product
         if len(prior_col):
             Hcc[prior_col, prior_col] += 1 / prior_sig**2
             gc[prior_col] += pr / prior_sig
@@ -271,16 +321,14 @@ def rig_bundle_adjust(
             Hcc_d = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-12 * np.eye(K)
             Hpp_d = Hpp + lam * Hpp * np.eye(3)[None] + 1e-12 * np.eye(3)[None]
             Hpp_inv = np.linalg.inv(Hpp_d)
-            T = np.einsum("mkb,mbc->mkc", Hcp, Hpp_inv)
             if K:
-                S = (
-                    Hcc_d
-                    - T.transpose(1, 0, 2).reshape(K, -1) @ Hcp.transpose(1, 0, 2).reshape(K, -1).T
-                )
-                dc = np.linalg.solve(S, -gc + np.einsum("mkb,mb->k", T, gp))
+                T2 = _times_point_blocks(Hcp, Hpp_inv).reshape(K, 3 * M)
+                S = Hcc_d - T2 @ Hcp2.T
+                dc = np.linalg.solve(S, -gc + T2 @ gp.ravel())
+                back = (Hcp2.T @ dc).reshape(M, 3)
             else:
-                dc = np.zeros(0)
-            dp = np.einsum("mbc,mc->mb", Hpp_inv, -gp - np.einsum("mkb,k->mb", Hcp, dc))
+                dc, back = np.zeros(0), 0.0
+            dp = np.einsum("mbc,mc->mb", Hpp_inv, -gp - back)
             nR, nt, ni = rig_R.copy(), rig_t.copy(), intr.copy()
             for p in free:
                 d = dc[6 * slot[p] : 6 * slot[p] + 6]

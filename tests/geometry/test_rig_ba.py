@@ -220,3 +220,36 @@ def test_radial_distortion_is_recovered_from_its_prior():
     # held distortion stays put; a pinhole problem keeps its (C, 3) shape
     held = rig_bundle_adjust(start, refine_distortion=False, max_iterations=5)
     assert np.array_equal(held.intr[:, 3:], truth.prior[:, 3:])
+
+
+def test_normal_equations_match_the_dense_jacobian():
+    """The compact per-observation accumulation equals J^T W J and J^T W r of the dense
+    (2N, K) camera Jacobian, and its Schur blocks those of the point Jacobian."""
+    from rigdata.geometry.rig_ba import _normal_equations, _times_point_blocks
+
+    rng = np.random.default_rng(3)
+    N, M, K, L = 60, 15, 20, 11
+    op = np.sort(np.r_[np.arange(M), rng.integers(0, M, N - M)])
+    Jv = rng.normal(size=(N, 2, L))
+    Jcol = np.stack([rng.choice(K, L, replace=False) for _ in range(N)])
+    Jcol[rng.random((N, L)) < 0.3] = -1
+    JX, r, w = rng.normal(size=(N, 2, 3)), rng.normal(size=(N, 2)), rng.random(N)
+    Jc = np.zeros((N, 2, K))
+    for n in range(N):
+        for a in range(L):
+            if Jcol[n, a] >= 0:
+                Jc[n, :, Jcol[n, a]] = Jv[n, :, a]
+    Hcc, gc, Hpp, gp, Hcp = _normal_equations(Jv, Jcol, JX, w, r, op, M, K)
+    wJc = Jc * w[:, None, None]
+    np.testing.assert_allclose(Hcc, wJc.reshape(-1, K).T @ Jc.reshape(-1, K), atol=1e-12)
+    np.testing.assert_allclose(gc, wJc.reshape(-1, K).T @ r.ravel(), atol=1e-12)
+    for m in range(M):
+        sel = op == m
+        JXm, wm = JX[sel].reshape(-1, 3), np.repeat(w[sel], 2)
+        np.testing.assert_allclose(Hpp[m], JXm.T @ (wm[:, None] * JXm), atol=1e-12)
+        np.testing.assert_allclose(gp[m], JXm.T @ (wm * r[sel].ravel()), atol=1e-12)
+        np.testing.assert_allclose(Hcp[:, m], wJc[sel].reshape(-1, K).T @ JXm, atol=1e-12)
+    Hinv = np.linalg.inv(Hpp + np.eye(3))
+    np.testing.assert_allclose(
+        _times_point_blocks(Hcp, Hinv), np.einsum("kmb,mbc->kmc", Hcp, Hinv), atol=1e-12
+    )
