@@ -11,7 +11,13 @@ import numpy as np
 
 from rigdata.geometry.camera import PinholeCamera, Pose
 
-__all__ = ["inverse_depth_planes", "plane_homography", "index_to_depth", "source_footprint"]
+__all__ = [
+    "inverse_depth_planes",
+    "plane_homography",
+    "plane_homographies",
+    "index_to_depth",
+    "source_footprint",
+]
 
 
 def inverse_depth_planes(num: int, near_m: float, far_m: float) -> np.ndarray:
@@ -35,6 +41,25 @@ def plane_homography(
     n = np.array([0.0, 0.0, 1.0])
     H = K_src.K @ (src_from_ref.R + np.outer(src_from_ref.t, n) / depth) @ np.linalg.inv(K_ref.K)
     return H / H[2, 2] if normalize else H
+
+
+def plane_homographies(
+    K_ref: PinholeCamera,
+    K_src: PinholeCamera,
+    src_from_ref: Pose,
+    depths: np.ndarray,
+    normalize: bool = True,
+) -> np.ndarray:
+    """:func:`plane_homography` of every depth in ``depths`` (P,) metres at once: (P, 3, 3).
+    ``H(d) = A + B / d`` with ``A = K_s R K_r^-1`` and ``B = K_s t n^T K_r^-1``, so a sweep's
+    homographies are one broadcast instead of P small matrix products (2 s of Python a
+    `paper` capture)."""
+    Kr_inv = np.linalg.inv(K_ref.K)
+    A = K_src.K @ src_from_ref.R @ Kr_inv
+    B = K_src.K @ np.outer(src_from_ref.t, [0.0, 0.0, 1.0]) @ Kr_inv
+    d = np.asarray(depths, np.float64)
+    H = A[None] + B[None] / d[:, None, None]
+    return H / H[:, 2:3, 2:3] if normalize else H
 
 
 def index_to_depth(index: np.ndarray, near_m: float, far_m: float, num: int) -> np.ndarray:

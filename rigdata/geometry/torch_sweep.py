@@ -29,7 +29,7 @@ import numpy as np
 
 from rigdata.geometry.bilateral import grid_geometry
 from rigdata.geometry.camera import PinholeCamera, Pose
-from rigdata.geometry.planesweep import inverse_depth_planes, plane_homography
+from rigdata.geometry.planesweep import inverse_depth_planes, plane_homographies
 
 __all__ = ["sweep_view_torch", "TorchGrid", "chunk_planes"]
 
@@ -182,9 +182,7 @@ def sweep_view_torch(
             for img, cam, src_from_ref in rel:
                 Hs, Ws = img.shape[-2:]
                 M = torch.as_tensor(
-                    np.stack(
-                        [plane_homography(ref_cam, cam, src_from_ref, float(d), False) for d in ds]
-                    ),
+                    plane_homographies(ref_cam, cam, src_from_ref, ds, False),
                     device=dev,
                     dtype=torch.float32,
                 )  # (p, 3, 3), unnormalised: the third coordinate's sign is in front/behind

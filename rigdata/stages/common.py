@@ -66,10 +66,23 @@ def config_sha256(cfg: Any) -> str:
 
 
 def versions() -> dict[str, str]:
+    """The versions that computed a stage's outputs. A module not imported yet is read from its
+    package's metadata, not imported (importing open3d for its version took 1 s a process)."""
+    import importlib.metadata
+    import sys
+
     out = {"rigdata": __version__, "python": platform.python_version()}
-    for mod in ("numpy", "cv2", "pycolmap", "open3d"):
+    for mod, dist in (
+        ("numpy", "numpy"),
+        ("cv2", None),
+        ("pycolmap", "pycolmap"),
+        ("open3d", "open3d"),
+    ):
         try:
-            out[mod] = str(__import__(mod).__version__)
+            if mod in sys.modules or dist is None:
+                out[mod] = str(__import__(mod).__version__)
+            else:
+                out[mod] = importlib.metadata.version(dist)
         except Exception:  # pragma: no cover - optional
             pass
     return out

@@ -46,7 +46,7 @@ from rigdata.geometry.camera import Camera, PinholeCamera, Pose
 from rigdata.geometry.planesweep import (
     index_to_depth,
     inverse_depth_planes,
-    plane_homography,
+    plane_homographies,
     source_footprint,
 )
 from rigdata.geometry.sad import (
@@ -347,6 +347,7 @@ def sweep_view(
     warp_buf = np.empty(H * W, np.uint8)
     f_bufs = (np.empty((H, W), np.float32), np.empty((H, W), np.float32))
     rel = [(img, cam, pose @ ref_pose.inverse()) for img, cam, pose in sources]
+    homs = [plane_homographies(ref_cam, cam, rp, depths, normalize=not fast) for _, cam, rp in rel]
     zncc = cfg.cost == MatchCost.ZNCC
     robust = cfg.best_views_fraction < 1  # per-view costs kept: aggregated per pixel
     buf = np.empty((len(rel), H, W), np.float32) if robust else None
@@ -361,10 +362,10 @@ def sweep_view(
     # the footprint's margin: the ZNCC window, and one pixel of bilinear blending at the edge
     margin = (cfg.zncc_window // 2 if zncc else 0) + 2
     full = (0, 0, W, H)
-    for k, d in enumerate(depths):
-        for v, (img, cam, src_from_ref) in enumerate(rel):
+    for k in range(len(depths)):
+        for v, (img, _, _) in enumerate(rel):
             t0 = clock()
-            Hm = plane_homography(ref_cam, cam, src_from_ref, float(d), normalize=not fast)
+            Hm = homs[v][k]
             box = full
             if fast:
                 # only the reference pixels that see the source view at this plane are warped

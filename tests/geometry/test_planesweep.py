@@ -61,3 +61,18 @@ def test_source_footprint_holds_every_pixel_that_sees_the_source():
     far = Pose(np.eye(3), np.array([0.0, 0.0, -10.0]))
     behind = plane_homography(K1, K2, far, 1.0, normalize=False)
     assert source_footprint(behind, (200, 150), (180, 140), 3) is None
+
+
+def test_batched_homographies_equal_one_at_a_time():
+    from rigdata.geometry.planesweep import plane_homographies
+
+    rng = np.random.default_rng(2)
+    K1 = PinholeCamera(640, 480, 500, 500, 320, 240)
+    K2 = PinholeCamera(640, 480, 1000, 1000, 330, 235)
+    rel = Pose(small_rotation(rng, 3), np.array([0.12, -0.03, 0.01]))
+    d = inverse_depth_planes(16, 0.2, 100.0)
+    for norm in (True, False):
+        Hs = plane_homographies(K1, K2, rel, d, normalize=norm)
+        one = np.stack([plane_homography(K1, K2, rel, float(z), normalize=norm) for z in d])
+        assert Hs.shape == (16, 3, 3)
+        np.testing.assert_allclose(Hs, one, rtol=1e-12, atol=1e-12 * np.abs(one).max())
