@@ -31,7 +31,7 @@ from numba import njit, prange
 __all__ = [
     "exact_joint_bilateral",
     "BilateralGrid",
-    "RangeBilateralGrid",
+    "RowBilateralGrid",
     "grid_geometry",
 ]
 
@@ -242,71 +242,144 @@ def update_argmin(f: np.ndarray, prev: np.ndarray, k: int, state: dict) -> None:
     )
 
 
-@njit(nogil=True, cache=True)
-def _hull(lo, hi, r, axis):
-    """Per cell, the hull of the ranges [lo, hi] over the cells within ``r`` along ``axis``
-    (0 = y, 1 = x) of a (Hg, Wg) grid: the support of a blur of radius r along that axis."""
-    Hg, Wg = lo.shape
-    olo = np.full((Hg, Wg), np.iinfo(np.int32).max, np.int32)
-    ohi = np.full((Hg, Wg), -1, np.int32)
-    for i in range(Hg):
-        for j in range(Wg):
-            for t in range(-r, r + 1):
-                ii, jj = (i + t, j) if axis == 0 else (i, j + t)
-                if 0 <= ii < Hg and 0 <= jj < Wg and hi[ii, jj] >= lo[ii, jj]:
-                    olo[i, j] = min(olo[i, j], lo[ii, jj])
-                    ohi[i, j] = max(ohi[i, j], hi[ii, jj])
-    return olo, ohi
+@njit(nogil=True, cache=True, fastmath=True)
+def _row_filter(values, cell, taps, g, ring, ty, orow, blend, y0s, fys, fxs, D, cz, fz, norm, out):
+    """Splat, blur and slice of one slice, a grid row at a time (:class:`RowBilateralGrid`).
 
-
-@njit(parallel=True, nogil=True, cache=True, fastmath=True)
-def _range_filter(values, cell, sx_lo, sx_hi, sy_lo, sy_hi, nd_lo, nd_hi, taps, g, t1, t2):
-    """Splat, blur along x, y and z, each pass only over the range cells of each (y, x) grid
-    column where its result can be non-zero (the last pass: where the slice reads it); grids
-    (Hg, Wg, D) z-contiguous, zero outside those fixed ranges. The result is left in ``g``."""
-    Hg, Wg, D = g.shape
+    g (Hg, Wg * D) float32, all zero on entry and on return: the splat target (``cell``: flat
+    indices). ring (n, Wg * D): the last n x-blurred rows; ty (Wg * D + 2 r): one y-blurred
+    row with r zeros either side; orow (2, Wg * D): the last two final rows; blend (Wg * D,). Per image row:
+    y0s (cell row), fys; per image column: fxs; per pixel: cz (uint32: cell column times D
+    plus range cell, the lower corner's place in a row), fz, norm. values, out (H * W,) float32."""
+    Hg, L = g.shape
     r = taps.shape[0] // 2
     n = taps.shape[0]
-    # g holds the last slice's result on the slice's ranges, which hold the splat's cells
-    for i in prange(Hg):
-        for j in range(Wg):
-            for z in range(nd_lo[i, j], nd_hi[i, j] + 1):
-                g[i, j, z] = 0.0
+    H = y0s.shape[0]
+    W = fxs.shape[0]
     flat = g.ravel()
-    v = values.ravel()
-    for p in range(v.shape[0]):
-        flat[cell[p]] += v[p]
-    for i in prange(Hg):
-        for j in range(r, Wg - r):
-            for z in range(sx_lo[i, j], sx_hi[i, j] + 1):
-                s = 0.0
+    for p in range(values.shape[0]):
+        flat[cell[p]] += values[p]
+    tyc = ty[r : r + L]
+    y = 0  # the next image row to slice
+    for i in range(-r, Hg):
+        ia = i + r
+        if ia < Hg:
+            # x blur of row ia: taps over the neighbouring columns, D cells apart, as shifts
+            # of the flat row (the padding columns are empty: no shift carries data across
+            # the row's ends); then the splat row is cleared for the next slice
+            src = g[ia]
+            dst = ring[ia % n]
+            if n == 5 and L > 4 * D:  # the default: one fused pass, 5 loads a store
+                # (the 2 edge columns a side stay zero: only padding columns are left out)
+                m = L - 4 * D
+                a0 = src[0:m]
+                a1 = src[D : D + m]
+                a2 = src[2 * D : 2 * D + m]
+                a3 = src[3 * D : 3 * D + m]
+                a4 = src[4 * D : 4 * D + m]
+                dd = dst[2 * D : 2 * D + m]
+                w0, w1, w2, w3, w4 = taps[0], taps[1], taps[2], taps[3], taps[4]
+                for q in range(m):
+                    dd[q] = w0 * a0[q] + w1 * a1[q] + w2 * a2[q] + w3 * a3[q] + w4 * a4[q]
+            else:
+                w = taps[r]
+                for q in range(L):
+                    dst[q] = w * src[q]
                 for t in range(n):
-                    s += taps[t] * g[i, j + t - r, z]
-                t1[i, j, z] = s
-    for i in prange(r, Hg - r):
-        for j in range(Wg):
-            for z in range(sy_lo[i, j], sy_hi[i, j] + 1):
-                s = 0.0
-                for t in range(n):
-                    s += taps[t] * t1[i + t - r, j, z]
-                t2[i, j, z] = s
-    for i in prange(Hg):
-        for j in range(Wg):
-            for z in range(nd_lo[i, j], nd_hi[i, j] + 1):
-                s = 0.0
-                for t in range(n):
-                    s += taps[t] * t2[i, j, z + t - r]
-                g[i, j, z] = s
+                    if t != r:
+                        w = taps[t]
+                        off = (t - r) * D
+                        lo = max(0, -off)
+                        hi = min(L, L - off)
+                        d1 = dst[lo:hi]
+                        s1 = src[lo + off : hi + off]
+                        for q in range(hi - lo):
+                            d1[q] += w * s1[q]
+            for q in range(L):
+                src[q] = 0.0
+        if i < 0:
+            continue
+        # y blur of row i over the ring (rows outside the grid are zero), then the range
+        # blur: shifts of one cell along the flat row (the range padding is empty too)
+        t0 = max(0, r - i)
+        t1 = min(n, Hg - i + r)
+        o = orow[i % 2]
+        if n == 5 and t0 == 0 and t1 == 5:  # fused: 5 loads a store
+            w0, w1, w2, w3, w4 = taps[0], taps[1], taps[2], taps[3], taps[4]
+            b0 = ring[(i - 2) % n]
+            b1 = ring[(i - 1) % n]
+            b2 = ring[i % n]
+            b3 = ring[(i + 1) % n]
+            b4 = ring[(i + 2) % n]
+            for q in range(L):
+                tyc[q] = w0 * b0[q] + w1 * b1[q] + w2 * b2[q] + w3 * b3[q] + w4 * b4[q]
+        else:
+            w = taps[t0]
+            s1 = ring[(i + t0 - r) % n]
+            for q in range(L):
+                tyc[q] = w * s1[q]
+            for t in range(t0 + 1, t1):
+                w = taps[t]
+                s1 = ring[(i + t - r) % n]
+                for q in range(L):
+                    tyc[q] += w * s1[q]
+        if n == 5:
+            w0, w1, w2, w3, w4 = taps[0], taps[1], taps[2], taps[3], taps[4]
+            e0 = ty[0:L]
+            e1 = ty[1 : 1 + L]
+            e2 = ty[2 : 2 + L]
+            e3 = ty[3 : 3 + L]
+            e4 = ty[4 : 4 + L]
+            for q in range(L):
+                o[q] = w0 * e0[q] + w1 * e1[q] + w2 * e2[q] + w3 * e3[q] + w4 * e4[q]
+        else:
+            w = taps[0]
+            for q in range(L):
+                o[q] = w * ty[q]
+            for t in range(1, n):
+                w = taps[t]
+                s1 = ty[t : t + L]
+                for q in range(L):
+                    o[q] += w * s1[q]
+        if i == 0:
+            continue
+        # rows i - 1 and i are final: slice the image rows whose upper cell row is i - 1,
+        # each from the two rows blended at its fy (one dense pass: 4 gathers a pixel, not 8)
+        a = orow[(i - 1) % 2]
+        d = np.uint64(D)
+        one = np.uint64(1)
+        f1 = np.float32(1)
+        while y < H and y0s[y] == i - 1:
+            fy = fys[y]
+            gy = np.float32(1) - fy
+            for q in range(L):
+                blend[q] = a[q] * gy + o[q] * fy
+            # 1-D views indexed by the bare loop counter (no negative-index branch)
+            zr = cz[y * W : (y + 1) * W]
+            fr = fz[y * W : (y + 1) * W]
+            nr = norm[y * W : (y + 1) * W]
+            orr = out[y * W : (y + 1) * W]
+            for x in range(W):
+                c = np.uint64(zr[x])
+                fx = fxs[x]
+                f = fr[x]
+                c0 = blend[c] * (f1 - f) + blend[c + one] * f
+                c1 = blend[c + d] * (f1 - f) + blend[c + d + one] * f
+                orr[x] = (c0 * (f1 - fx) + c1 * fx) * nr[x]
+            y += 1
 
 
-class RangeBilateralGrid(BilateralGrid):
-    """:class:`BilateralGrid` computed only where it matters: the same splat, blur and slice,
-    but each blur pass runs over the range-axis cells of each spatial cell where its result
-    can be non-zero (the last pass: where the slice reads it). The guide fixes those ranges
-    for every slice; on a `paper` capture they are 7-25 % of the grid's cells. The grid is
-    stored (y, x, range), range-contiguous. The same result as :class:`BilateralGrid` to float
-    rounding (tested); measured 1.7-2.2x faster a slice (1008 x 756, this 2-core machine).
-    Batching 8 slices through it (the slices innermost) was measured too: no faster."""
+class RowBilateralGrid:
+    """:class:`BilateralGrid` computed a grid row at a time: the same splat, binomial blur and
+    trilinear slice (the same result to float rounding, tested) in one pass down the grid's
+    rows that keeps what it touches in the core's cache: the x blur of row i + r, the y blur
+    of row i over the last 2 r + 1 of those, the range blur (the grid is stored (y, x, range),
+    range contiguous) and the slice of the image rows whose cells lie in rows i - 1 and i.
+    Every blur is a dense shifted sum over a whole row, vectorised. Measured on a 1008 x 756
+    view, one thread: about 5 ms a slice against 10.2 ms for the range-restricted grid it
+    replaced (each of whose passes ran over the 2-6 used range cells of each spatial cell,
+    bound by that loop's overhead). One thread a slice: the sweep runs several views at once
+    (``mvs.view_threads``)."""
 
     def __init__(self, guide: np.ndarray, sigma_s: float, sigma_r: float, oversample: int = 1):
         H, W = guide.shape
@@ -315,54 +388,51 @@ class RangeBilateralGrid(BilateralGrid):
         self.dims = (Hg, Wg, D)
         gz, gy, gx = guide_coords(guide, cs, cr, pad)
         cz, cy, cx = (np.rint(a).astype(np.int64).ravel() for a in (gz, gy, gx))
-        self.cell = (cy * Wg + cx) * D + cz
-        z0, y0, x0 = (np.floor(a).astype(np.int64).ravel() for a in (gz, gy, gx))
-        # _slice's corners: +1 (contiguous, here the range axis) with frac[:, 2],
-        # strides[1] with frac[:, 1] and strides[0] with frac[:, 0]: (y, x, z) -> (fy, fx, fz)
-        self.frac = np.stack([(gy.ravel() - y0), (gx.ravel() - x0), (gz.ravel() - z0)], -1).astype(
-            np.float32
-        )
-        self.strides = np.array([Wg * D, D], np.int64)
-        self.base = ((y0 * Wg + x0) * D + z0).astype(np.int32)
+        # unsigned: numba wraps a signed index that may be negative, a branch a scatter
+        self.cell = ((cy * Wg + cx) * D + cz).astype(np.uint64)
+        y, x = gy[:, 0], gx[0, :]
+        self.y0s = np.floor(y).astype(np.int64)
+        self.fys = (y - self.y0s).astype(np.float32)
+        x0 = np.floor(x).astype(np.int64)
+        self.fxs = (x - x0).astype(np.float32)
+        z0 = np.floor(gz)
+        self.cz = (x0[None, :] * D + z0.astype(np.int64)).astype(np.uint32).ravel()
+        self.fz = (gz - z0).astype(np.float32).ravel()
         r = len(self.taps) // 2
-        big = np.iinfo(np.int32).max
-
-        def ranges(keys, lo_vals, hi_vals):
-            lo = np.full(Hg * Wg, big, np.int64)
-            hi = np.full(Hg * Wg, -1, np.int64)
-            for k, a, b in zip(keys, lo_vals, hi_vals, strict=True):
-                np.minimum.at(lo, k, a)
-                np.maximum.at(hi, k, b)
-            return lo.reshape(Hg, Wg).astype(np.int32), hi.reshape(Hg, Wg).astype(np.int32)
-
-        self.occ = ranges([cy * Wg + cx], [cz], [cz])
-        self.sxr = _hull(*self.occ, r, 1)
-        self.syr = _hull(*self.sxr, r, 0)
-        # the cells the trilinear slice reads: (z0 | z0 + 1) at (y0 | y0 + 1, x0 | x0 + 1)
-        corners = [(y0 + dy) * Wg + (x0 + dx) for dy in (0, 1) for dx in (0, 1)]
-        self.need = ranges(corners, [z0] * 4, [z0 + 1] * 4)
-        # np.zeros maps pages lazily: only the cells in the ranges ever become resident
-        self._g, self._t1, self._t2 = (np.zeros(self.dims, np.float32) for _ in range(3))
+        L = Wg * D
+        self._g = np.zeros((Hg, L), np.float32)
+        self._ring = np.zeros((len(self.taps), L), np.float32)
+        self._ty = np.zeros(L + 2 * r, np.float32)
+        self._orow = np.zeros((2, L), np.float32)
+        self._blend = np.zeros(L, np.float32)
         ones = np.ones(H * W, np.float32)
         raw = np.empty(H * W, np.float32)
-        _slice(self._filter_grid(ones), self.base, self.frac, self.strides, ones, raw)
+        self._run(ones, ones, raw)
         self.norm = (1.0 / np.maximum(raw, 1e-12)).astype(np.float32)
 
-    def _filter_grid(self, values: np.ndarray) -> np.ndarray:
-        _range_filter(
-            np.ascontiguousarray(values, np.float32),
+    def _run(self, values: np.ndarray, norm: np.ndarray, out: np.ndarray) -> None:
+        _row_filter(
+            values,
             self.cell,
-            *self.sxr,
-            *self.syr,
-            *self.need,
             self.taps,
             self._g,
-            self._t1,
-            self._t2,
+            self._ring,
+            self._ty,
+            self._orow,
+            self._blend,
+            self.y0s,
+            self.fys,
+            self.fxs,
+            self.dims[2],
+            self.cz,
+            self.fz,
+            norm,
+            out,
         )
-        return self._g.ravel()
 
-    def cell_fraction(self) -> float:
-        """The fraction of the grid's cells that the last blur pass computes."""
-        lo, hi = self.need
-        return float(np.clip(hi - lo + 1, 0, None).sum() / np.prod(self.dims))
+    def filter(self, cost: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Filtered slice (H, W) float32, into ``out`` (H, W) float32 C-contiguous if given (the
+        sweep alternates two buffers: a fresh 3 MB array a slice is a page fault every 4 KB)."""
+        flat = np.empty(cost.size, np.float32) if out is None else out.reshape(-1)
+        self._run(np.ascontiguousarray(cost, np.float32).reshape(-1), self.norm, flat)
+        return flat.reshape(self.shape)

@@ -38,7 +38,7 @@ from rigdata.config import check_device, check_range, config_error
 from rigdata.errors import InputError, StageError
 from rigdata.geometry.bilateral import (
     BilateralGrid,
-    RangeBilateralGrid,
+    RowBilateralGrid,
     exact_joint_bilateral,
     update_argmin,
 )
@@ -323,7 +323,7 @@ def sweep_view(
     guide = ref.astype(np.float32)
     fast = cfg.backend == Backend.NUMBA
     grid = (
-        (RangeBilateralGrid if fast else BilateralGrid)(
+        (RowBilateralGrid if fast else BilateralGrid)(
             guide, cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample
         )
         if cfg.filter == CostFilter.FAST

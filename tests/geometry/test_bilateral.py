@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral, update_argmin
 
@@ -78,20 +79,35 @@ def test_grid_error_bound_is_tight_enough_to_catch_wrong_sigmas():
     assert rms(BilateralGrid(g, 3.0, 50.0).filter(cost)) > bound  # measured 1.40
 
 
-def test_range_grid_equals_the_dense_grid():
-    from rigdata.geometry.bilateral import RangeBilateralGrid
+def test_row_grid_equals_the_dense_grid():
+    from rigdata.geometry.bilateral import RowBilateralGrid
 
     rng = np.random.default_rng(4)
     g = _guide(70, 95)
     g[20:40, 10:30] = rng.uniform(0, 255, (20, 20))  # a patch with every range cell in use
-    dense, ranged = BilateralGrid(g, 3.0, 12.5), RangeBilateralGrid(g, 3.0, 12.5)
-    assert 0 < ranged.cell_fraction() < 0.6
+    dense, ranged = BilateralGrid(g, 3.0, 12.5), RowBilateralGrid(g, 3.0, 12.5)
     for _ in range(3):  # several slices: each starts from a clean grid
         cost = rng.uniform(0, 100, g.shape).astype(np.float32)
         np.testing.assert_allclose(ranged.filter(cost), dense.filter(cost), atol=1e-3)
     np.testing.assert_allclose(ranged.filter(np.full(g.shape, 7.0, np.float32)), 7.0, atol=1e-3)
-    two = RangeBilateralGrid(g, 3.0, 12.5, oversample=2)
+    two = RowBilateralGrid(g, 3.0, 12.5, oversample=2)
     cost = rng.uniform(0, 100, g.shape).astype(np.float32)
     np.testing.assert_allclose(
         two.filter(cost), BilateralGrid(g, 3.0, 12.5, oversample=2).filter(cost), atol=1e-3
     )
+
+
+@pytest.mark.parametrize(
+    ("shape", "sigma_s", "sigma_r"), [((37, 53), 2.0, 5.0), ((64, 31), 4.5, 30.0)]
+)
+def test_row_grid_equals_the_dense_grid_at_other_sizes(shape, sigma_s, sigma_r):
+    from rigdata.geometry.bilateral import RowBilateralGrid
+
+    rng = np.random.default_rng(5)
+    g = rng.uniform(0, 255, shape).astype(np.float32)  # every range cell in use
+    cost = rng.uniform(0, 100, shape).astype(np.float32)
+    row = RowBilateralGrid(g, sigma_s, sigma_r)
+    want = BilateralGrid(g, sigma_s, sigma_r).filter(cost)
+    out = np.empty(shape, np.float32)
+    np.testing.assert_allclose(row.filter(cost, out=out), want, atol=1e-3)
+    np.testing.assert_allclose(out, want, atol=1e-3)
