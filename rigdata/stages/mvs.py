@@ -482,12 +482,36 @@ def _finish(cfg: MvsConfig, best, idx, c0, c2, seen, shape) -> tuple:
     return depth, best.reshape(H, W), idx.reshape(H, W)
 
 
-def _sweeps(views, sweep, config: MvsConfig):
+def sweep_work(
+    ref_cam: PinholeCamera,
+    ref_pose: Pose,
+    sources: list[tuple[np.ndarray, PinholeCamera, Pose]],
+    cfg: MvsConfig,
+    every: int = 16,
+) -> float:
+    """A view's sweep work, estimated: the reference pixels warped and costed (the sources'
+    footprint boxes) summed over every ``every``-th plane. The views are swept longest first
+    (``_sweeps``): on a `paper` capture a tele's sweep took 7.3-8.7 s and a wide's 5.9-7.1 s,
+    and in view order the last tele ran alone for 8 s at the end."""
+    depths = inverse_depth_planes(cfg.num_planes, cfg.near_m, cfg.far_m)[::every]
+    W, H = ref_cam.width, ref_cam.height
+    total = 0.0
+    for img, cam, pose in sources:
+        for Hm in plane_homographies(ref_cam, cam, pose @ ref_pose.inverse(), depths, False):
+            box = source_footprint(Hm, (W, H), (img.shape[1], img.shape[0]), 0)
+            if box is not None:
+                total += (box[2] - box[0]) * (box[3] - box[1])
+    return total
+
+
+def _sweeps(views, sweep, config: MvsConfig, work: list[float] | None = None):
     """``(view, sweep(view))`` in view order. The numba backend sweeps as many reference
     views at once as numba has threads (the runner sets them per worker), each on one thread:
     the kernels release the GIL, so the threads run on all cores with none of the per-kernel
     fork/join of a parallel loop (2,304 small parallel regions a view) nor its serial parts
-    (the grid's splat, the footprints). The results are the same as one at a time."""
+    (the grid's splat, the footprints). The results are the same as one at a time. With
+    ``work`` (an estimate per view, :func:`sweep_work`) the views start longest first, so
+    that no long sweep is left to run alone at the end."""
     import numba
 
     n = config.view_threads or numba.get_num_threads()
@@ -502,11 +526,16 @@ def _sweeps(views, sweep, config: MvsConfig):
         numba.set_num_threads(1)  # thread-local: this sweep's kernels run on its own thread
         return sweep(v)
 
+    order = list(range(len(views)))
+    if work is not None:
+        order.sort(key=lambda i: -work[i])
     cv_threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
         with ThreadPoolExecutor(max_workers=min(n, len(views))) as pool:
-            yield from zip(views, pool.map(one, views), strict=True)
+            futures = {i: pool.submit(one, views[i]) for i in order}
+            for i, v in enumerate(views):
+                yield v, futures[i].result()
     finally:
         cv2.setNumThreads(cv_threads)
 
@@ -568,13 +597,17 @@ def run(
         t_prep = time.perf_counter() - t_start
         profile = dict.fromkeys(("warp", "cost", "aggregate", "filter", "argmin"), 0.0)
 
-        def sweep(v):
+        def sources(v):
             srcs = [(gray[s.id], cams[s.id], calib[s.id][1]) for s in views if s.id != v.id]
             if config.max_neighbors:
                 c0 = calib[v.id][1].center
                 srcs.sort(key=lambda s: np.linalg.norm(s[2].center - c0))
                 srcs = srcs[: config.max_neighbors]
-            extras: dict = {}
+            return srcs
+
+        def sweep(v):
+            srcs = sources(v)
+            extras: dict = {"started": time.perf_counter() - t_start}
             depth, best, _ = sweep_view(
                 gray[v.id],
                 cams[v.id],
@@ -583,12 +616,18 @@ def run(
                 scaled_window(config, cams[v.id].width / v.width),
                 extras=extras,
             )
+            extras["finished"] = time.perf_counter() - t_start
             return depth, best, extras
 
         bar = tqdm(
             total=len(views), desc=f"mvs {cap.capture_id}", unit="view", disable=not progress
         )
-        for v, (depth, best, extras) in _sweeps(views, sweep, config):
+        work_est = (
+            [sweep_work(cams[v.id], calib[v.id][1], sources(v), config) for v in views]
+            if config.backend == Backend.NUMBA
+            else None
+        )
+        for v, (depth, best, extras) in _sweeps(views, sweep, config, work_est):
             bar.update()
             if not np.all(
                 np.isfinite(depth)
@@ -606,6 +645,8 @@ def run(
                 write_exr(w.out(lay.distinct(v.id)), extras["distinct"])
             out[v.id] = depth
             per_view[v.id] = {
+                # the sweep's start and end, seconds since the stage began
+                "sweep_s": [round(extras["started"], 2), round(extras["finished"], 2)],
                 "known_fraction": float((depth > 0).mean()),
                 "median_best_cost": float(np.median(best[depth > 0]))
                 if (depth > 0).any()

@@ -45,3 +45,39 @@ def test_the_numba_backend_computes_what_the_reference_path_computes(cost):
     stack = np.stack([hooked[k] for k in range(cfg.num_planes)])
     np.testing.assert_allclose(stack.min(0)[known], c_new[known], atol=1e-6)
     assert np.mean(np.abs(d_new[known] - truth[known]) / truth[known] < 0.05) > 0.8
+
+
+def test_views_are_swept_longest_first_and_yielded_in_view_order():
+    import threading
+
+    import numba
+
+    if numba.get_num_threads() < 2:
+        pytest.skip("needs two numba threads")
+    started, lock = [], threading.Lock()
+
+    def sweep(v):
+        with lock:
+            started.append(v)
+        return v * 10
+
+    views = [0, 1, 2, 3, 4]
+    work = [1.0, 5.0, 2.0, 9.0, 3.0]
+    cfg = mvs.MvsConfig(view_threads=2)
+    out = list(mvs._sweeps(views, sweep, cfg, work))
+    assert out == [(v, v * 10) for v in views]
+    assert set(started[:2]) == {3, 1}  # the two largest estimates start first
+    assert sorted(started) == views
+
+
+def test_sweep_work_counts_the_footprints():
+    from rigdata.geometry.camera import PinholeCamera, Pose
+
+    cam = PinholeCamera(64, 48, 60.0, 60.0, 31.5, 23.5)
+    img = np.zeros((48, 64), np.uint8)
+    cfg = mvs.MvsConfig(num_planes=32, near_m=0.5, far_m=50.0)
+    near = Pose(np.eye(3), np.array([0.05, 0.0, 0.0]))  # 5 cm to the side
+    far = Pose(np.eye(3), np.array([2.0, 0.0, 0.0]))  # 2 m: near planes leave its view
+    w_near = mvs.sweep_work(cam, Pose(np.eye(3), np.zeros(3)), [(img, cam, near)], cfg, every=1)
+    w_far = mvs.sweep_work(cam, Pose(np.eye(3), np.zeros(3)), [(img, cam, far)], cfg, every=1)
+    assert 0 < w_far < w_near <= 32 * 64 * 48
