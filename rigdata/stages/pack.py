@@ -37,7 +37,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import webdataset as wds
 from tqdm import tqdm
 
 from rigdata import __version__
@@ -290,6 +289,10 @@ class _Shards:
         self._n = 0
 
     def _open(self):
+        # imported here: webdataset imports torch (1.2 s), which build-gt and the runner's
+        # other stages do not need
+        import webdataset as wds
+
         name = f"{self.split}-{len(self.done):06d}.tar"
         self._path = self.dir / name
         self._f = open(self._path, "wb")
