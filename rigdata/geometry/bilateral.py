@@ -243,22 +243,25 @@ def update_argmin(f: np.ndarray, prev: np.ndarray, k: int, state: dict) -> None:
 
 
 @njit(nogil=True, cache=True, fastmath=True)
-def _row_filter(values, cell, taps, g, ring, ty, orow, blend, y0s, fys, fxs, D, cz, fz, norm, out):
+def _row_filter(
+    values, cell, cys, Hg, taps, src, ring, ty, orow, blend, y0s, fys, fxs, D, cz, fz, norm, out
+):
     """Splat, blur and slice of one slice, a grid row at a time (:class:`RowBilateralGrid`).
 
-    g (Hg, Wg * D) float32, all zero on entry and on return: the splat target (``cell``: flat
-    indices). ring (n, Wg * D): the last n x-blurred rows; ty (Wg * D + 2 r): one y-blurred
-    row with r zeros either side; orow (2, Wg * D): the last two final rows; blend (Wg * D,). Per image row:
-    y0s (cell row), fys; per image column: fxs; per pixel: cz (uint32: cell column times D
-    plus range cell, the lower corner's place in a row), fz, norm. values, out (H * W,) float32."""
-    Hg, L = g.shape
+    The splat is pipelined too: the image rows whose nearest cell row (cys, per image row) is
+    the next to blur are splatted into ``src`` (Wg * D,), all zero on entry and on return, at
+    ``cell`` (uint32 per pixel: cell column times D plus range cell). ring (n, Wg * D): the
+    last n x-blurred rows; ty (Wg * D + 2 r): one y-blurred row with r zeros either side; orow
+    (2, Wg * D): the last two final rows; blend (Wg * D,). Per image row: y0s (the slice's
+    lower cell row), fys; per image column: fxs; per pixel: cz (uint32: the slice's lower
+    corner in a row), fz, norm. values, out (H * W,) float32. Nothing it touches is larger
+    than a few grid rows: no 10 MB grid to stream through memory a slice."""
+    L = src.shape[0]
     r = taps.shape[0] // 2
     n = taps.shape[0]
     H = y0s.shape[0]
     W = fxs.shape[0]
-    flat = g.ravel()
-    for p in range(values.shape[0]):
-        flat[cell[p]] += values[p]
+    ys = 0  # the next image row to splat
     tyc = ty[r : r + L]
     y = 0  # the next image row to slice
     for i in range(-r, Hg):
@@ -266,8 +269,13 @@ def _row_filter(values, cell, taps, g, ring, ty, orow, blend, y0s, fys, fxs, D, 
         if ia < Hg:
             # x blur of row ia: taps over the neighbouring columns, D cells apart, as shifts
             # of the flat row (the padding columns are empty: no shift carries data across
-            # the row's ends); then the splat row is cleared for the next slice
-            src = g[ia]
+            # the row's ends); then the splat row is cleared for the next
+            while ys < H and cys[ys] == ia:
+                vr = values[ys * W : (ys + 1) * W]
+                cr = cell[ys * W : (ys + 1) * W]
+                for x in range(W):
+                    src[np.uint64(cr[x])] += vr[x]
+                ys += 1
             dst = ring[ia % n]
             if n == 5 and L > 4 * D:  # the default: one fused pass, 5 loads a store
                 # (the 2 edge columns a side stay zero: only padding columns are left out)
@@ -387,9 +395,11 @@ class RowBilateralGrid:
         cs, cr, pad, D, Hg, Wg, self.taps = grid_geometry((H, W), sigma_s, sigma_r, oversample)
         self.dims = (Hg, Wg, D)
         gz, gy, gx = guide_coords(guide, cs, cr, pad)
-        cz, cy, cx = (np.rint(a).astype(np.int64).ravel() for a in (gz, gy, gx))
-        # unsigned: numba wraps a signed index that may be negative, a branch a scatter
-        self.cell = ((cy * Wg + cx) * D + cz).astype(np.uint64)
+        cz, cx = (np.rint(a).astype(np.int64).ravel() for a in (gz, gx))
+        # the splat's cell in its row (unsigned: numba wraps a signed index that may be
+        # negative, a branch a scatter) and each image row's nearest cell row
+        self.cell = (cx * D + cz).astype(np.uint32)
+        self.cys = np.rint(gy[:, 0]).astype(np.int64)
         y, x = gy[:, 0], gx[0, :]
         self.y0s = np.floor(y).astype(np.int64)
         self.fys = (y - self.y0s).astype(np.float32)
@@ -400,7 +410,7 @@ class RowBilateralGrid:
         self.fz = (gz - z0).astype(np.float32).ravel()
         r = len(self.taps) // 2
         L = Wg * D
-        self._g = np.zeros((Hg, L), np.float32)
+        self._src = np.zeros(L, np.float32)
         self._ring = np.zeros((len(self.taps), L), np.float32)
         self._ty = np.zeros(L + 2 * r, np.float32)
         self._orow = np.zeros((2, L), np.float32)
@@ -414,8 +424,10 @@ class RowBilateralGrid:
         _row_filter(
             values,
             self.cell,
+            self.cys,
+            self.dims[0],
             self.taps,
-            self._g,
+            self._src,
             self._ring,
             self._ty,
             self._orow,
