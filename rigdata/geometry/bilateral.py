@@ -264,12 +264,16 @@ def _row_filter(
     ys = 0  # the next image row to splat
     tyc = ty[r : r + L]
     y = 0  # the next image row to slice
+    d = np.uint64(D)
+    one = np.uint64(1)
+    f1 = np.float32(1)
     for i in range(-r, Hg):
         ia = i + r
         if ia < Hg:
-            # x blur of row ia: taps over the neighbouring columns, D cells apart, as shifts
-            # of the flat row (the padding columns are empty: no shift carries data across
-            # the row's ends); then the splat row is cleared for the next
+            # splat the image rows nearest to cell row ia, then its x blur: taps over the
+            # neighbouring columns, D cells apart, as shifts of the flat row (the padding
+            # columns are empty: no shift carries data across the row's ends); then the
+            # splat row is cleared for the next
             while ys < H and cys[ys] == ia:
                 vr = values[ys * W : (ys + 1) * W]
                 cr = cell[ys * W : (ys + 1) * W]
@@ -354,12 +358,9 @@ def _row_filter(
         # rows i - 1 and i are final: slice the image rows whose upper cell row is i - 1,
         # each from the two rows blended at its fy (one dense pass: 4 gathers a pixel, not 8)
         a = orow[(i - 1) % 2]
-        d = np.uint64(D)
-        one = np.uint64(1)
-        f1 = np.float32(1)
         while y < H and y0s[y] == i - 1:
             fy = fys[y]
-            gy = np.float32(1) - fy
+            gy = f1 - fy
             for q in range(L):
                 blend[q] = a[q] * gy + o[q] * fy
             # 1-D views indexed by the bare loop counter (no negative-index branch)
@@ -384,7 +385,7 @@ class RowBilateralGrid:
     of row i over the last 2 r + 1 of those, the range blur (the grid is stored (y, x, range),
     range contiguous) and the slice of the image rows whose cells lie in rows i - 1 and i.
     Every blur is a dense shifted sum over a whole row, vectorised. Measured on a 1008 x 756
-    view, one thread: about 5 ms a slice against 10.2 ms for the range-restricted grid it
+    view, one thread: 4.5 ms a slice against 10.2 ms for the range-restricted grid it
     replaced (each of whose passes ran over the 2-6 used range cells of each spatial cell,
     bound by that loop's overhead). One thread a slice: the sweep runs several views at once
     (``mvs.view_threads``)."""
