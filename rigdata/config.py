@@ -99,11 +99,14 @@ def stage_configs() -> dict[str, type]:
 def load_pipeline(path: str | Path | None) -> dict[str, dict]:
     if path is None:
         return {}
+    from rigdata.io.files import TEXT_LIMIT, read_limited
+
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise InputError("pipeline file not found", path)
+    data = read_limited(path, TEXT_LIMIT, "the pipeline file")  # regular files only, bounded
     try:
-        doc = tomllib.loads(path.read_bytes().decode("utf-8"))
+        doc = tomllib.loads(data.decode("utf-8"))
     except UnicodeDecodeError:
         raise InputError("not a text file (a pipeline file is UTF-8 TOML)", path) from None
     except tomllib.TOMLDecodeError as e:

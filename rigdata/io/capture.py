@@ -17,7 +17,7 @@ import numpy as np
 
 from rigdata.errors import InputError
 from rigdata.geometry.camera import Camera, Pose, camera_from_json
-from rigdata.io.images import read_png
+from rigdata.io.images import png_size, read_png
 from rigdata.io.jsonio import read_json, schema_errors
 
 __all__ = [
@@ -299,6 +299,10 @@ def _structure_problems(root: Path, doc: dict) -> list[Problem]:
     return out
 
 
+#: the most views a capture may have (schemas/capture.schema.json says the same)
+MAX_VIEWS = 64
+
+
 def _is_blank(img: np.ndarray) -> bool:
     """Near-constant content: grey standard deviation below :data:`BLANK_STD` (8-bit units)."""
     g = img.astype(np.float32)
@@ -313,17 +317,15 @@ def _file_problems(cap: Capture, blank: list[str]) -> list[Problem]:
     out: list[Problem] = []
 
     def check_png(path: Path, w: int, h: int, what: str, bits: int | None, gray: bool | None):
-        try:
-            img = read_png(path)
+        try:  # the size from the header first: a mis-sized or oversized image is never decoded
+            hw, hh = png_size(path)
+            if (hw, hh) != (w, h):
+                out.append(Problem(str(path), f"{what} is {hw}x{hh}, the manifest says {w}x{h}"))
+                return None
+            img = read_png(path, expect=(w, h))
         except InputError as e:
             out.append(Problem(str(path), str(e).removeprefix(f"{path}: ")))
             return None
-        if (img.shape[1], img.shape[0]) != (w, h):
-            out.append(
-                Problem(
-                    str(path), f"{what} is {img.shape[1]}x{img.shape[0]}, the manifest says {w}x{h}"
-                )
-            )
         if bits is not None and img.dtype != (np.uint16 if bits == 16 else np.uint8):
             out.append(
                 Problem(
@@ -396,6 +398,11 @@ def check_capture(
         doc = read_json(mpath)
     except InputError as e:
         return None, [Problem(str(mpath), str(e).removeprefix(f"{mpath}: "))]
+    views = doc.get("views") if isinstance(doc, dict) else None
+    if isinstance(views, list) and len(views) > MAX_VIEWS:  # before the schema walks them all
+        return None, [
+            Problem(str(mpath), f"{len(views)} views: rigdata takes at most {MAX_VIEWS} a capture")
+        ]
     errs = schema_errors(doc, "capture")
     if errs:
         return None, [Problem(str(mpath), f"schema: {e}") for e in errs]

@@ -16,8 +16,24 @@ import OpenEXR
 
 from rigdata.errors import InputError
 from rigdata.io.atomic import tmp_path
+from rigdata.io.files import IMAGE_LIMIT, open_regular, read_limited
 
-__all__ = ["read_png", "write_png", "read_exr", "write_exr", "png_size"]
+__all__ = ["read_png", "write_png", "read_exr", "write_exr", "png_size", "exr_size", "MAX_PIXELS", "check_pixels"]
+
+#: the most pixels an image or map rigdata decodes may have (a 64-megapixel sensor; the paper's
+#: views have 1.35): a larger one is refused from its header, before any decoding (a
+#: decompression bomb never reaches the decoder)
+MAX_PIXELS = 64_000_000
+
+
+def check_pixels(width: int, height: int, path: str | Path) -> None:
+    """Refuse (:class:`InputError`) a size of zero or of more than :data:`MAX_PIXELS` pixels."""
+    if width <= 0 or height <= 0 or width * height > MAX_PIXELS:
+        raise InputError(
+            f"image header says {width}x{height} pixels (W x H): more than rigdata's limit of "
+            f"{MAX_PIXELS / 1e6:.0f} megapixels or empty; refused before decoding",
+            path,
+        )
 
 
 def _atomic_target(path: Path) -> Path:
@@ -45,14 +61,18 @@ def write_png(path: str | Path, img: np.ndarray) -> None:
     os.replace(tmp, path)
 
 
-def read_png(path: str | Path) -> np.ndarray:
-    """Read a PNG as RGB (H, W, 3) or gray (H, W), keeping its bit depth."""
+def read_png(path: str | Path, expect: tuple[int, int] | None = None) -> np.ndarray:
+    """Read a PNG as RGB (H, W, 3) or gray (H, W), keeping its bit depth. The header's size is
+    checked before decoding: at most :data:`MAX_PIXELS`, and ``expect`` (W, H) when given."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError("file not found", path)
-    data = np.fromfile(str(path), dtype=np.uint8)
+    raw = read_limited(path, IMAGE_LIMIT, "the PNG file")
+    data = np.frombuffer(raw, dtype=np.uint8)
     if data.size < 8 or bytes(data[:8]) != b"\x89PNG\r\n\x1a\n":
         raise InputError("not a PNG file (bad signature)", path)
+    w, h = _png_header_size(raw, path)
+    check_pixels(w, h, path)
+    if expect is not None and (w, h) != tuple(expect):
+        raise InputError(f"is {w}x{h} (W x H), expected {expect[0]}x{expect[1]}", path)
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError("corrupt PNG (cannot decode)", path)
@@ -67,13 +87,28 @@ def _png_complete(data: np.ndarray) -> bool:
     return bytes(data[-12:])[4:8] == b"IEND"
 
 
-def png_size(path: str | Path) -> tuple[int, int]:
-    """(width, height) from the PNG header, without decoding."""
-    with open(path, "rb") as f:
-        head = f.read(24)
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n":
-        raise InputError("not a PNG file (bad signature)", path)
+def _png_header_size(head: bytes, path) -> tuple[int, int]:
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        raise InputError("not a PNG file (bad signature or no IHDR header)", path)
     return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+def png_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) from the PNG header, without decoding (regular files only)."""
+    with open_regular(path) as f:
+        head = f.read(24)
+    return _png_header_size(head, path)
+
+
+def exr_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) from an OpenEXR header, without decoding the pixels."""
+    with open_regular(path):
+        pass  # a device or FIFO is refused before OpenEXR opens it
+    try:
+        (x0, y0), (x1, y1) = OpenEXR.File(str(path), header_only=True).header()["dataWindow"]
+    except Exception as e:
+        raise InputError(f"corrupt EXR ({e})", path) from None
+    return int(x1 - x0 + 1), int(y1 - y0 + 1)
 
 
 _HEADER = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
@@ -107,8 +142,7 @@ def read_exr(path: str | Path) -> np.ndarray:
     """Read an EXR written by :func:`write_exr`: (H, W) for one channel, else (H, W, C)
     with channels in the order X, Y, Z, W (or alphabetical for other names)."""
     path = Path(path)
-    if not path.is_file():
-        raise InputError("file not found", path)
+    check_pixels(*exr_size(path), path)
     try:
         f = OpenEXR.File(str(path), separate_channels=True)
         chans = f.channels()

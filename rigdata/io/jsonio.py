@@ -14,6 +14,7 @@ from referencing import Registry, Resource
 
 from rigdata.errors import InputError
 from rigdata.io.atomic import tmp_path
+from rigdata.io.files import JSON_LIMIT, read_limited
 
 __all__ = [
     "schema_dir",
@@ -71,21 +72,55 @@ def _non_finite(doc: Any, where: str):
             yield from _non_finite(v, f"{where}/{i}" if where else str(i))
 
 
-def read_json(path: str | Path) -> Any:
-    """Parse a JSON file; a missing or malformed file raises :class:`InputError` naming it."""
+#: the deepest nesting of objects and arrays a JSON document rigdata reads may have
+MAX_DEPTH = 32
+
+
+def _depth_ok(text: str, limit: int) -> bool:
+    """True when no point of ``text`` nests more than ``limit`` brackets deep (strings skipped):
+    checked before parsing, so a deeply nested document never reaches the parser's recursion."""
+    if text.count("[") + text.count("{") <= limit:
+        return True
+    depth, in_str, esc = 0, False, False
+    for ch in text:
+        if in_str:
+            if esc:
+                esc = False
+            elif ch == "\\":
+                esc = True
+            elif ch == '"':
+                in_str = False
+        elif ch == '"':
+            in_str = True
+        elif ch in "[{":
+            depth += 1
+            if depth > limit:
+                return False
+        elif ch in "]}":
+            depth -= 1
+    return True
+
+
+def read_json(path: str | Path, limit: int = JSON_LIMIT) -> Any:
+    """Parse a JSON file; a missing, malformed, oversized (``limit`` bytes), too deeply nested
+    (:data:`MAX_DEPTH`) or non-regular file (a device, a FIFO) raises :class:`InputError`
+    naming it."""
     path = Path(path)
+    data = read_limited(path, limit, "the JSON file")
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError("file not found", path) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"cannot read: {e}", path) from None
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise InputError(f"cannot read: not UTF-8 text ({e.reason} at byte {e.start})", path) from None
+    if not _depth_ok(text, MAX_DEPTH):
+        raise InputError(f"JSON nested deeper than {MAX_DEPTH} levels: refused", path)
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise InputError(
             f"invalid JSON at line {e.lineno} column {e.colno}: {e.msg}", path
         ) from None
+    except RecursionError:  # pragma: no cover - _depth_ok refuses these first
+        raise InputError(f"JSON nested deeper than {MAX_DEPTH} levels: refused", path) from None
 
 
 def validate_or_raise(doc: Any, name: str, path: str | Path) -> None:

@@ -30,6 +30,9 @@ __all__ = [
     "PNG_MEMBERS",
     "NPY_MEMBERS",
     "member_problems",
+    "member_shape",
+    "sample_problems",
+    "MEMBER_LIMIT",
 ]
 
 # sample members (``<key>.<name>``) and the work-folder file each is made from
@@ -115,6 +118,12 @@ def check_shards(shards_dir: str | Path, split: str | None = None) -> None:
                         raise InputError(
                             f"member {m.name!r} is not a regular file (run `rigdata verify`)", p
                         )
+                    if m.size > MEMBER_LIMIT:
+                        raise InputError(
+                            f"member {m.name!r} has {m.size} bytes, over the limit of "
+                            f"{MEMBER_LIMIT >> 20} MiB (run `rigdata verify`)",
+                            p,
+                        )
                     key, _, name = m.name.partition(".")
                     samples.setdefault(key, []).append(name)
         except (tarfile.TarError, OSError, EOFError) as e:
@@ -127,8 +136,74 @@ def check_shards(shards_dir: str | Path, split: str | None = None) -> None:
                 raise InputError(probs[0].removeprefix(f"{p}: ") + " (run `rigdata verify`)", p)
 
 
+#: the largest member a shard may hold, bytes (a 64-megapixel float32 warp is 512 MB)
+MEMBER_LIMIT = 512 << 20
+
+
+def member_shape(ext: str, data: bytes) -> tuple[int, ...]:
+    """The array shape a member's header states, read without decoding it: (H, W) or (H, W, C)
+    for a PNG (from IHDR), the ``.npy`` header's shape. Raises ValueError on a bad header."""
+    if ext.endswith(".png"):
+        if len(data) < 26 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+            raise ValueError("not a PNG (bad signature or no IHDR)")
+        w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        colour = data[25]
+        return (h, w) if colour in (0, 4) else (h, w, 3)
+    if ext.endswith(".npy"):
+        f = io.BytesIO(data)
+        version = np.lib.format.read_magic(f)
+        read = (
+            np.lib.format.read_array_header_1_0
+            if version == (1, 0)
+            else np.lib.format.read_array_header_2_0
+        )
+        shape, _, dtype = read(f)  # the header only: nothing is unpickled or allocated
+        if dtype.hasobject:
+            raise ValueError("an object array (rigdata never unpickles)")
+        return tuple(int(n) for n in shape)
+    raise ValueError(f"no array in a {ext} member")
+
+
+def sample_problems(raw: dict) -> list[str]:
+    """What keeps a raw sample from being decoded safely, read from the headers alone: a
+    member too large, an image or map whose size is not the ``meta.json``'s width x height,
+    or more pixels than :data:`rigdata.io.images.MAX_PIXELS`. Empty = decode it."""
+    from rigdata.io.images import MAX_PIXELS
+
+    probs = []
+    try:
+        meta = json.loads(raw.get("meta.json", b"{}"))
+        W, H = int(meta["width"]), int(meta["height"])
+    except (ValueError, KeyError, TypeError):
+        return ["meta.json: unreadable or without width/height"]
+    if W * H > MAX_PIXELS or W <= 0 or H <= 0:
+        return [f"meta.json: {W}x{H} (W x H) is empty or over {MAX_PIXELS / 1e6:.0f} megapixels"]
+    for ext, data in raw.items():
+        if ext.startswith("__") or ext == "meta.json":
+            continue
+        if len(data) > MEMBER_LIMIT:
+            probs.append(f"{ext}: {len(data)} bytes, over the member limit")
+            continue
+        try:
+            shape = member_shape(ext, data)
+        except ValueError as e:
+            probs.append(f"{ext}: {e}")
+            continue
+        if ext.startswith(("dp_a", "dp_b")):  # the dual-pixel grid is its own
+            if len(shape) != 2 or shape[0] * shape[1] > MAX_PIXELS:
+                probs.append(f"{ext}: shape {shape} is not a single-channel image within the limit")
+        elif shape[:2] != (H, W):
+            probs.append(f"{ext}: shape {shape}, but meta.json says {W}x{H} (W x H)")
+    return probs
+
+
 def decode_sample(raw: dict) -> dict:
-    """A raw webdataset sample (``__key__`` + member bytes) -> numpy arrays (see module doc)."""
+    """A raw webdataset sample (``__key__`` + member bytes) -> numpy arrays (see module doc).
+    Every member's size is checked from its header first (:func:`sample_problems`): a crafted
+    member (a huge PNG, a shape that is not the sample's) is :class:`InputError`, never decoded."""
+    probs = sample_problems(raw)
+    if probs:
+        raise InputError(f"sample {raw.get('__key__')!r}: {probs[0]} (run `rigdata verify`)", raw.get("__url__"))
     out = {"key": raw["__key__"]}
     for ext, data in raw.items():
         if ext.startswith("__"):
@@ -136,6 +211,8 @@ def decode_sample(raw: dict) -> dict:
         name, _, kind = ext.rpartition(".")
         if kind == "png":
             img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise InputError(f"sample {raw['__key__']!r}: {ext} cannot be decoded", raw.get("__url__"))
             out[name] = np.ascontiguousarray(img[..., ::-1]) if img.ndim == 3 else img
         elif kind == "npy":
             out[name] = np.load(io.BytesIO(data), allow_pickle=False)

@@ -30,7 +30,8 @@ from rigdata.errors import InputError
 from rigdata.io.atomic import clean_leftovers, old_path, tmp_path
 from rigdata.io.files import sha256_file
 from rigdata.io.jsonio import read_json, schema_errors, write_json
-from rigdata.io.layout import RECORD, WorkLayout
+from rigdata.io.layout import RECORD, STAGES, WorkLayout
+from rigdata.io.ownership import check_removable
 
 __all__ = [
     "sha256_file",
@@ -41,6 +42,8 @@ __all__ = [
     "versions",
     "ALGORITHMS",
     "stale_reason",
+    "provenance_problems",
+    "check_provenance",
 ]
 
 log = logging.getLogger(__name__)
@@ -133,6 +136,95 @@ def cached_record(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> 
     return None
 
 
+def _records(work: Path, stages) -> dict[str, dict]:
+    out = {}
+    for st in stages:
+        p = WorkLayout(work).record(st)
+        if p.is_file():
+            try:
+                rec = read_json(p)
+            except InputError:
+                continue
+            if isinstance(rec, dict) and isinstance(rec.get("inputs"), dict):
+                out[st] = rec
+    return out
+
+
+def provenance_problems(
+    work: Path,
+    records: dict[str, dict],
+    capture_id: str | None = None,
+    inputs: dict[str, str] | None = None,
+    stage: str | None = None,
+) -> list[str]:
+    """What makes the stage records ``records`` (stage -> record) of ``work`` unfit to be used
+    together, or together with a stage about to run on ``inputs`` (key -> sha256) for
+    ``capture_id``: records of another capture; two records that name one capture file
+    (``capture/...``) with different hashes (a file edited between the stages); a record whose
+    input from an earlier stage is not that stage's recorded output (a stage redone since); an
+    earlier stage's output changed on disk. Empty: the provenance chain holds."""
+    probs: list[str] = []
+    who = f"{stage}/" if stage else "the new stage"
+    ids = {st: r["capture_id"] for st, r in records.items() if r.get("capture_id")}
+    if capture_id:
+        for st, cid in ids.items():
+            if cid != capture_id:
+                probs.append(
+                    f"{st}/ was built from capture {cid!r}, but {who} is for capture "
+                    f"{capture_id!r}: give the matching capture (--capture), or another work folder"
+                )
+    elif len(set(ids.values())) > 1:
+        probs.append(
+            "its stages were built from different captures: "
+            + ", ".join(f"{st}/ from {cid!r}" for st, cid in ids.items())
+        )
+    seen: dict[str, tuple[str, str]] = {}  # capture file -> (sha256, the stage that used it)
+    if inputs:
+        seen |= {k: (d, who) for k, d in inputs.items() if k.startswith("capture/")}
+    for st, rec in records.items():
+        for key, digest in rec["inputs"].items():
+            if key.startswith("capture/"):
+                if key in seen and seen[key][0] != digest:
+                    probs.append(
+                        f"{st}/ was made from another {key.removeprefix('capture/')} than "
+                        f"{seen[key][1]} (the file changed in between): rerun {st} and the stages "
+                        "after it (or `rigdata run`)"
+                    )
+                seen.setdefault(key, (digest, f"{st}/"))
+                continue
+            src = key.split("/", 1)[0]
+            if src in records and records[src].get("outputs", {}).get(key) != digest:
+                probs.append(
+                    f"{st}/ was made from another {key} than {src}/ holds now ({src} was redone "
+                    f"since): rerun {st} and the stages after it (or `rigdata run`)"
+                )
+    for key, digest in (inputs or {}).items():
+        src = key.split("/", 1)[0]
+        if src in records and records[src].get("outputs", {}).get(key) != digest:
+            probs.append(
+                f"{key} is not the file {src}/ wrote (changed since, sha256 differs): rerun {src}"
+            )
+    return list(dict.fromkeys(probs))
+
+
+def check_provenance(
+    work: Path, stage: str, capture_id: str | None, inputs: dict[str, str]
+) -> str | None:
+    """Raise :class:`InputError` when the stages before ``stage`` in ``work`` do not fit the
+    inputs it is about to use (:func:`provenance_problems`). Returns the capture id the
+    earlier stages name (for a stage that has none of its own)."""
+    before = STAGES[: STAGES.index(stage)] if stage in STAGES else ()
+    recs = _records(work, before)
+    probs = provenance_problems(work, recs, capture_id, inputs, stage)
+    if probs:
+        raise InputError(
+            f"{stage}: {probs[0]}" + (f" (and {len(probs) - 1} more)" if len(probs) > 1 else ""),
+            work,
+        )
+    ids = [r["capture_id"] for r in recs.values() if r.get("capture_id")]
+    return capture_id or (ids[-1] if ids else None)
+
+
 def is_stage_folder(path: Path, stage: str) -> bool:
     """True when ``path`` is a stage folder rigdata wrote (its record names the stage)."""
     try:
@@ -177,12 +269,19 @@ class StageWriter:
                 "stage.json): rigdata never replaces what it did not write; move it or give another work folder",
                 self.final,
             )
+        if self.final.exists():  # a user's file put into rigdata's stage folder is never deleted
+            check_removable(self.final, f"{self.final.name}/")
         self.work.mkdir(parents=True, exist_ok=True)
         clean_leftovers(self.final)  # what a killed earlier run of this stage left
         if self.dir.exists():
             shutil.rmtree(self.dir)
         self.dir.mkdir(parents=True)
         self._input_hashes = hash_inputs(self.inputs)  # hashed before work: what was used
+        # the earlier stages' records must fit these inputs: same capture, same capture files,
+        # their outputs unchanged (never mix captures or stale inputs)
+        self.capture_id = check_provenance(
+            self.work, self.stage, self.capture_id, self._input_hashes
+        )
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -227,6 +326,7 @@ class StageWriter:
         write_json(self.dir / RECORD, rec)
         old = old_path(self.final)
         if self.final.exists():
+            check_removable(self.final, f"{self.final.name}/")  # again: files added meanwhile
             os.replace(self.final, old)
         os.replace(self.dir, self.final)
         if old.exists():

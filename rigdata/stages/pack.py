@@ -42,13 +42,22 @@ from tqdm import tqdm
 from rigdata import __version__
 from rigdata.config import check_range
 from rigdata.errors import InputError
-from rigdata.io.atomic import claim_output_dir, clean_leftovers, replace_dir, tmp_path, write_marker
-from rigdata.io.files import sha256_file
+from rigdata.io.atomic import claim_output_dir, clean_leftovers, tmp_path, write_marker
+from rigdata.io.files import IMAGE_LIMIT, TEXT_LIMIT, read_limited, sha256_file
 from rigdata.io.images import read_exr
 from rigdata.io.jsonio import read_json, schema_errors, write_json
+from rigdata.io.layout import RECTIFIED_FILES as RECTIFIED
 from rigdata.io.layout import STAGES, ShardsLayout, WorkLayout
-from rigdata.io.shards import FEATURES, NPY_MEMBERS, PNG_MEMBERS, member_problems
-from rigdata.stages.common import ALGORITHMS, config_dict
+from rigdata.io.ownership import check_name, check_removable, replace_owned_dir
+from rigdata.io.shards import (
+    FEATURES,
+    MEMBER_LIMIT,
+    NPY_MEMBERS,
+    PNG_MEMBERS,
+    member_problems,
+    sample_problems,
+)
+from rigdata.stages.common import ALGORITHMS, config_dict, provenance_problems
 
 __all__ = [
     "PackConfig",
@@ -112,18 +121,27 @@ def _is_work(p: Path) -> bool:
 
 def find_works(paths: list[Path]) -> list[Path]:
     """Work folders among ``paths``: each path is one (has ``sfm/``), or a folder of them."""
-    out = []
+    out: list[Path] = []
+    given: dict[Path, Path] = {}  # resolved -> as given
     for p in paths:
         p = Path(p)
         if not p.is_dir():
             raise InputError("not a directory", p)
         if _is_work(p):
-            out.append(p)
+            found = [p]
         else:
-            subs = sorted(d for d in p.iterdir() if d.is_dir() and _is_work(d))
-            if not subs:
+            found = sorted(d for d in p.iterdir() if d.is_dir() and _is_work(d))
+            if not found:
                 raise InputError("neither a work folder nor a folder of work folders", p)
-            out.extend(subs)
+        for w in found:
+            r = w.resolve()
+            if r in given:  # one folder twice (or through a link): refused, never dropped quietly
+                raise InputError(
+                    f"this work folder is given twice (also as {given[r]}): give each work folder once",
+                    w,
+                )
+            given[r] = w
+            out.append(w)
     return out
 
 
@@ -158,16 +176,25 @@ def _complete(work: Path) -> str | None:
                     f"{st}/ is stale: it was made from another {key} than the one there now; rerun "
                     f"{st} and the stages after it (or `rigdata run`)"
                 )
-    maps = {
-        n: read_exr(lay.rectified(n))
-        for n in ("disp_right", "conf_right", "disp_left", "conf_left")
-    }
-    for n, a in maps.items():
-        if not np.all(np.isfinite(a)):
-            return f"{lay.rel(lay.rectified(n))} has non-finite values"
+    recs = {st: read_json(lay.record(st)) for st in STAGES if lay.record(st).is_file()}
+    probs = provenance_problems(work, recs)
+    if probs:
+        return probs[0]
+    for st, rec in recs.items():
+        cid = rec.get("capture_id")
+        if cid is not None and not isinstance(cid, str):
+            return f"{st}/stage.json: capture_id is not a string"
+    maps = {rel: read_exr(work / rel) for rel in NPY_MEMBERS.values()}
+    for rel, a in maps.items():
+        if not np.all(np.isfinite(a)):  # every float member is packed: none may be inf or NaN
+            return f"{rel} has non-finite values (inf or NaN): rerun its stage; nothing non-finite is packed"
+    maps = {n: maps[_REL_RECT[n]] for n in ("disp_right", "conf_right", "disp_left", "conf_left")}
     if not np.any(maps["conf_right"] >= 0.5):
         return "no pixel of the right view has confidence >= 0.5: the sample has no usable ground truth"
     return None
+
+
+_REL_RECT = {n: WorkLayout(Path()).rel(WorkLayout(Path()).rectified(n)) for n in RECTIFIED}
 
 
 def _npy_bytes(arr: np.ndarray) -> bytes:
@@ -192,12 +219,12 @@ def _sample(work: Path, split: str) -> tuple[str, dict[str, bytes], dict]:
     lay = WorkLayout(work)
     rec = read_json(lay.record("rectify"))
     cid = rec.get("capture_id") or work.name
-    key = sample_key(cid)
+    key = check_name(sample_key(cid), "the sample key of capture", work)
     doc = read_json(lay.rectified("doc"))
     members: dict[str, bytes] = {}
     sources = _sources(work)
     for name, rel in PNG_MEMBERS.items():
-        data = (work / rel).read_bytes()
+        data = read_limited(work / rel, IMAGE_LIMIT, "the image")
         if rel in sources and hashlib.sha256(data).hexdigest() != sources[rel]:
             raise InputError(
                 "file changed since its stage wrote it (sha256 mismatch): rerun the stage",
@@ -352,9 +379,9 @@ def run(
             raise InputError(
                 f"the shard folder would replace the work folder {w}: give another -o", out
             )
-    claim_output_dir(
-        out, "shards", "the shard folder (pack -o)"
-    )  # before any work: never replace a user's folder
+    # before any work: never replace a user's folder, nor a user's file inside rigdata's
+    claim_output_dir(out, "shards", "the shard folder (pack -o)")
+    check_removable(out, "the shard folder (pack -o)")
     ok, skipped = [], []
     for w in all_works:
         why = _complete(w)
@@ -450,7 +477,9 @@ def run(
             raise RuntimeError(f"index does not match its schema: {errs[:3]}")
         (tmp / ShardsLayout(out).pipeline.name).write_text(pipeline_toml(pipeline))
         write_json(tmp / ShardsLayout(out).index.name, index)
-        replace_dir(tmp, out)  # out was claimed above: empty, missing or rigdata's shards
+        # out was claimed above: empty, missing or rigdata's shards (checked again: files a user
+        # added while packing are not deleted either)
+        replace_owned_dir(tmp, out, "the shard folder (pack -o)")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     total = sum(s["bytes"] for s in shards)
@@ -501,11 +530,11 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
         import tomllib
 
         try:
-            doc = tomllib.loads(toml_path.read_text())
+            doc = tomllib.loads(read_limited(toml_path, TEXT_LIMIT, "pipeline.toml").decode())
             doc.pop("pipeline", None)
             if doc != index["pipeline"]:
                 problems.append(f"{toml_path}: differs from index.json's pipeline block")
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError) as e:
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError, InputError) as e:
             problems.append(f"{toml_path}: unreadable ({e})")
     in_both = sorted(set(index["split"]["train"]) & set(index["split"]["test"]))
     if in_both:
@@ -532,6 +561,9 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
                             f"{p}: member {m.name!r} is not a regular file (a link or a folder)"
                         )
                         continue
+                    if m.size > MEMBER_LIMIT:  # never read into memory
+                        problems.append(f"{p}: member {m.name!r} has {m.size} bytes, over the limit")
+                        continue
                     key, _, ext = m.name.partition(".")
                     samples.setdefault(key, {})[ext] = tar.extractfile(m).read()
         except (tarfile.TarError, OSError, EOFError) as e:
@@ -547,6 +579,10 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
                 problems.append(f"{p}: sample {key} is also in {where_key[key]}")
             where_key[key] = s["name"]
             problems += member_problems(str(p), key, list(members))
+            header_probs = sample_problems(members)  # sizes from the headers, before decoding
+            problems += [f"{p}: sample {key}: {e}" for e in header_probs]
+            if header_probs:
+                continue
             for ext, data in members.items():
                 spec = FEATURES.get(ext)
                 where = f"{p}: sample {key}: {ext}"

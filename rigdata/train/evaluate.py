@@ -18,12 +18,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from rigdata import __version__
 from rigdata.errors import InputError
+from rigdata.io.atomic import claim_output_dir
+from rigdata.io.jsonio import write_json
 from rigdata.io.layout import ShardsLayout
+from rigdata.io.ownership import check_replaceable_json, child
 from rigdata.train.data import loader
 from rigdata.train.metrics import THRESHOLDS, weighted_affine_fit, weighted_metrics
 from rigdata.train.model import Du2Net
-from rigdata.train.trainer import load_checkpoint
+from rigdata.train.trainer import check_device, load_checkpoint, model_from_checkpoint
 
 __all__ = ["run", "evaluate_model", "summary", "format_table"]
 
@@ -54,8 +58,8 @@ def evaluate_model(
     per: dict[str, list[dict]] = {"all": [], "all*": [], "occ": [], "occ*": []}
     keys: list[str] = []
     pdir = Path(prediction_dir) if prediction_dir else None
-    if pdir:
-        pdir.mkdir(parents=True, exist_ok=True)
+    if pdir:  # a new, empty or rigdata-made predictions folder; file names checked (child)
+        claim_output_dir(pdir, "predictions", "the prediction folder (--prediction-dir)")
     was_training = model.training
     model.eval()
     try:
@@ -67,6 +71,11 @@ def evaluate_model(
         ):
             o = model(b)
             pred = o["ref"][0, 0].cpu().numpy()
+            if not np.all(np.isfinite(pred)):  # never reported as a figure (MAE nan, bad-d 0 %)
+                raise InputError(
+                    f"the model predicts NaN or infinite disparities on sample {b['key'][0]}: "
+                    "no metric can be computed; the checkpoint is unusable",
+                )
             gt, c, occ = (b[k][0, 0].numpy() for k in ("disp", "conf", "occ"))
             a, bb = weighted_affine_fit(pred, gt, c)
             fit = a + bb * pred
@@ -99,14 +108,19 @@ def run(
 ) -> dict:
     from rigdata.io import shards as shards_io
 
+    check_device(device)
+    if out_json:  # before any work: never replaces the model, the shards or a user's file
+        _check_out(Path(out_json), Path(checkpoint), Path(shards))
+    if prediction_dir:
+        claim_output_dir(prediction_dir, "predictions", "the prediction folder (--prediction-dir)")
     ck = load_checkpoint(checkpoint, device)
     shards_io.check_shards(shards, split)
-    model = Du2Net(ck["variant"]).to(device)
-    model.load_state_dict(ck["model"])
+    model = model_from_checkpoint(ck, checkpoint, device)
     per, keys = evaluate_model(model, shards, split, prediction_dir, progress)
     if not keys:
         raise InputError(f"no {split} samples to evaluate", ShardsLayout(shards).index)
     res = {
+        "created_by": f"rigdata {__version__} evaluate",
         "checkpoint": str(checkpoint),
         "variant": ck["variant"],
         "step": ck["step"],
@@ -117,16 +131,37 @@ def run(
         "per_sample": {k: {p: per[p][i] for p in per} for i, k in enumerate(keys)},
     }
     if out_json:
+        _check_out(Path(out_json), Path(checkpoint), Path(shards))
         Path(out_json).parent.mkdir(parents=True, exist_ok=True)
-        Path(out_json).write_text(json.dumps(res, indent=1))
+        write_json(out_json, _no_nan(res))
     return res
+
+
+def _check_out(out: Path, checkpoint: Path, shards: Path) -> None:
+    """``--out``: a JSON report rigdata may write: not the checkpoint, nothing inside the shard
+    folder, and missing or an earlier rigdata report (:func:`check_replaceable_json`)."""
+    r = out.resolve()
+    if r == checkpoint.resolve():
+        raise InputError("--out is the checkpoint itself: give another file name", out)
+    if shards.resolve() in r.parents or r == shards.resolve():
+        raise InputError("--out is inside the shard folder: give a file outside it", out)
+    check_replaceable_json(out, "--out")
+
+
+def _no_nan(x):
+    if isinstance(x, dict):
+        return {k: _no_nan(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_no_nan(v) for v in x]
+    return None if isinstance(x, float) and not math.isfinite(x) else x
 
 
 def _save_prediction(pdir: Path, key: str, pred, gt, conf, right) -> None:
     from rigdata.io.images import write_exr, write_png
     from rigdata.viz.previews import colorize, label
 
-    write_exr(pdir / f"{key}.exr", pred.astype(np.float32))
+    # the key comes from a shard: a plain name inside pdir, never a path (child checks it)
+    write_exr(child(pdir, key, "the sample key", ".exr"), pred.astype(np.float32))
     dmax = (
         max(1.0, float(np.percentile(gt[conf > 0.5], 99)))
         if (conf > 0.5).any()
@@ -137,7 +172,7 @@ def _save_prediction(pdir: Path, key: str, pred, gt, conf, right) -> None:
         label(colorize(gt, 0, dmax, conf >= 0.5), "ground truth (conf >= 0.5)"),
         label(colorize(pred, 0, dmax), "prediction D_ref"),
     ]
-    write_png(pdir / f"{key}.png", np.concatenate(tiles, axis=1))
+    write_png(child(pdir, key, "the sample key", ".png"), np.concatenate(tiles, axis=1))
 
 
 def format_table(results: list[dict]) -> str:

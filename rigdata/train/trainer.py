@@ -27,12 +27,21 @@ import torch
 
 from rigdata.errors import InputError
 from rigdata.io import shards as shards_io
-from rigdata.io.atomic import clean_leftovers, tmp_path
+from rigdata.io.atomic import claim_output_dir, clean_leftovers, describe_os_error, tmp_path
+from rigdata.io.files import JSON_LIMIT, open_regular, read_limited
 from rigdata.train.data import stream
 from rigdata.train.losses import total_loss
 from rigdata.train.model import Du2Net, Variant
 
-__all__ = ["TrainConfig", "TrainResult", "run", "load_checkpoint", "save_checkpoint"]
+__all__ = [
+    "TrainConfig",
+    "TrainResult",
+    "run",
+    "load_checkpoint",
+    "save_checkpoint",
+    "model_from_checkpoint",
+    "check_device",
+]
 
 log = logging.getLogger(__name__)
 GRAD_CLIP_NORM = 10.0  # default max total gradient norm (see the module docstring)
@@ -85,7 +94,24 @@ def lr_at(cfg: TrainConfig, step: int) -> float:
 
 
 def save_checkpoint(path: Path, model, opt, step: int, consumed: int, cfg: TrainConfig) -> None:
+    """Write the checkpoint to a temporary beside ``path`` and rename it into place: a full disk
+    leaves the previous checkpoint whole and gives :class:`InputError`."""
     tmp = tmp_path(path)
+    try:
+        _save(tmp, model, opt, step, consumed, cfg)
+    except Exception as e:
+        tmp.unlink(missing_ok=True)
+        why = describe_os_error(e) if isinstance(e, OSError) else None
+        raise InputError(
+            "cannot write the checkpoint ("
+            + (why or f"{type(e).__name__}: {str(e)[:160]}; is the disk full?")
+            + "); the previous checkpoint is kept",
+            path,
+        ) from None
+    os.replace(tmp, path)
+
+
+def _save(tmp: Path, model, opt, step: int, consumed: int, cfg: TrainConfig) -> None:
     torch.save(
         {
             "model": model.state_dict(),
@@ -98,7 +124,6 @@ def save_checkpoint(path: Path, model, opt, step: int, consumed: int, cfg: Train
         },
         tmp,
     )
-    os.replace(tmp, path)
 
 
 def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
@@ -111,7 +136,8 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
     if not path.is_file():
         raise InputError("no checkpoint", path)
     try:
-        ck = torch.load(path, map_location=device, weights_only=True)
+        with open_regular(path) as f:  # a regular file only (no device, no FIFO)
+            ck = torch.load(f, map_location=device, weights_only=True)
     except pickle.UnpicklingError as e:
         lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
         # torch's message advises weights_only=False; rigdata never does that: keep the line naming the object
@@ -142,7 +168,35 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
             raise InputError(
                 f"not a rigdata Du2Net checkpoint: {k!r} is missing or not a {typ.__name__}", path
             )
+    known = [str(v) for v in Variant]
+    if ck["variant"] not in known:
+        raise InputError(
+            f"not a rigdata Du2Net checkpoint: variant {ck['variant']!r} is not one of {known}", path
+        )
+    for name, t in ck["model"].items():
+        if not isinstance(t, torch.Tensor):
+            raise InputError(f"not a rigdata Du2Net checkpoint: weight {name!r} is not a tensor", path)
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise InputError(
+                f"weight {name!r} holds NaN or infinite values: the model cannot give numbers; "
+                "refused (train again, or resume from an earlier checkpoint)",
+                path,
+            )
     return ck
+
+
+def model_from_checkpoint(ck: dict, path: str | Path, device: str = "cpu") -> Du2Net:
+    """The Du2Net of a checkpoint read by :func:`load_checkpoint`; a weight of another name or
+    shape than the variant has is :class:`InputError` naming the checkpoint."""
+    model = Du2Net(ck["variant"]).to(device)
+    try:
+        model.load_state_dict(ck["model"])
+    except RuntimeError as e:
+        first = next((ln.strip() for ln in str(e).splitlines()[1:] if ln.strip()), str(e))
+        raise InputError(
+            f"the weights do not fit a {ck['variant']} model ({first[:200]})", path
+        ) from None
+    return model
 
 
 def _cfg_json(cfg: TrainConfig) -> dict:
@@ -151,9 +205,23 @@ def _cfg_json(cfg: TrainConfig) -> dict:
     return d
 
 
+def check_device(name: str) -> None:
+    """``--device``: ``cpu``, ``cuda`` or ``cuda:N`` with that device present; else
+    :class:`InputError` naming the option."""
+    import re
+
+    if not re.fullmatch(r"cpu|cuda(:\d{1,2})?", str(name)):
+        raise InputError(f"--device {name}: must be cpu, cuda or cuda:N")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise InputError(f"--device {name}: no CUDA device here (torch {torch.__version__})")
+        n = int(name.partition(":")[2] or 0)
+        if n >= torch.cuda.device_count():
+            raise InputError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA devices")
+
+
 def _device(name: str) -> torch.device:
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError(f"--device {name}: no CUDA device here (torch {torch.__version__})")
+    check_device(name)
     return torch.device(name)
 
 
@@ -171,15 +239,26 @@ def run(
 
     shards, out = Path(shards), Path(out)
     index = shards_io.load_index(shards)
-    shards_io.check_shards(shards, cfg.split)  # checksums before any step
     dev = _device(cfg.device)
+    shards_io.check_shards(shards, cfg.split)  # checksums before any step
+    if not shards_io.shard_paths(shards, cfg.split):
+        raise InputError(f"no {cfg.split} shards to train on", shards_io.ShardsLayout(shards).index)
     torch.manual_seed(cfg.seed)
-    if cfg.eval_every:
-        shards_io.check_shards(
-            shards, cfg.eval_split
-        )  # and a split to evaluate on, before any step
+    if cfg.eval_every:  # and a split to evaluate on, before any step
+        shards_io.check_shards(shards, cfg.eval_split)
+        if not shards_io.shard_paths(shards, cfg.eval_split):
+            raise InputError(
+                f"--eval-every {cfg.eval_every}: the shards have no {cfg.eval_split} split to "
+                "evaluate on (pack with a test fraction, or leave --eval-every out)",
+                shards_io.ShardsLayout(shards).index,
+            )
+    # the run folder: new, empty, or one rigdata's trainer made (a user's config.json or
+    # log.jsonl is never overwritten or appended to)
+    claim_output_dir(out, "train-run", "the training run folder (--out)")
     model = Du2Net(cfg.variant).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    if resume and not (out / "checkpoint.pt").is_file():
+        raise InputError("--resume: no checkpoint here to resume from", out / "checkpoint.pt")
     step, consumed = 0, 0
     ck_path = out / "checkpoint.pt"
     clean_leftovers(ck_path)  # a checkpoint half written by a killed run
@@ -189,8 +268,12 @@ def run(
             raise InputError(
                 f"the checkpoint is a {ck['variant']} model, not {cfg.variant}", ck_path
             )
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
+        model = model_from_checkpoint(ck, ck_path, str(dev))
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        try:
+            opt.load_state_dict(ck["optimizer"])
+        except (ValueError, KeyError, RuntimeError, TypeError) as e:
+            raise InputError(f"the optimiser state does not fit the model ({e})", ck_path) from None
         step, consumed = ck["step"], ck["consumed"]
         log.info("train: resuming %s at step %d", ck_path, step)
     elif ck_path.exists():
@@ -284,9 +367,19 @@ def _plot(out: Path) -> None:
     import cv2
     import numpy as np
 
-    rows = [
-        json.loads(line) for line in (out / "log.jsonl").read_text().splitlines() if line.strip()
-    ]
+    rows = []
+    text = read_limited(out / "log.jsonl", JSON_LIMIT, "log.jsonl").decode("utf-8", "replace")
+    for n, line in enumerate(text.splitlines(), 1):
+        try:
+            r = json.loads(line) if line.strip() else None
+        except ValueError:
+            r = None
+        if isinstance(r, dict) and all(
+            isinstance(r.get(k, 0.0), int | float) for k in ("step", "total", "dc", "dp", "unref", "ref")
+        ) and "step" in r:
+            rows.append(r)
+        elif line.strip():  # a line a killed run cut short, or an edit: left out of the picture
+            log.warning("train: %s line %d is not a log record; left out of loss.png", out / "log.jsonl", n)
     if len(rows) < 2:
         return
     W, H, m = 640, 360, 40
