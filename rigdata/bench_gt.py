@@ -34,6 +34,7 @@ import numpy as np
 from rigdata.io.atomic import is_rigdata_output
 from rigdata.io.jsonio import read_json
 from rigdata.io.layout import STAGES, RunLayout, TruthLayout, WorkLayout
+from rigdata.io.ownership import check_name, remove_owned_dir
 
 __all__ = ["DEFAULT_SEEDS", "agreement", "bench_gt", "capture_metrics", "format_rows"]
 
@@ -226,6 +227,10 @@ def bench_gt(
         f"{Path(pipeline).stem if pipeline else 'defaults'}-{calibration}-{textures}"
         + ("" if distortion == "none" else f"-{distortion}")
     )
+    # the label names a folder inside out: one plain name, never a path out of it
+    check_name(label, "the bench label (--label)")
+    if time_against:
+        check_name(f"{label}-{time_against}", "the bench label (--label)")
     t0 = time.perf_counter()
     caps = [simulate_once(out / "captures", preset, s, textures, distortion) for s in seeds]
     log.info("bench gt: %d %s captures ready (%.0f s)", len(caps), preset, time.perf_counter() - t0)
@@ -271,7 +276,9 @@ def _build(
     from rigdata.io.atomic import claim_output_dir
 
     if is_rigdata_output(run_out, "run"):
-        shutil.rmtree(run_out)  # this benchmark's own earlier build: always a fresh one
+        # this benchmark's own earlier build: always a fresh one (a user's file in it stays:
+        # the removal is refused, naming it)
+        remove_owned_dir(run_out, "the benchmark's earlier build folder")
     if sfm_from is not None:
         claim_output_dir(run_out, "run", "the benchmark's build folder")
         for cap in caps:

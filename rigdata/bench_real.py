@@ -39,7 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
+from rigdata.io.atomic import MARKER
 from rigdata.io.layout import WorkLayout
+from rigdata.io.ownership import foreign_files
 
 __all__ = ["bench_real", "make_capture", "sgbm", "score"]
 
@@ -69,15 +71,17 @@ def make_capture(dest: Path, data: Path = DATA) -> tuple[Path, Path, np.ndarray]
     left, right = cv2.imread(str(files[0])), cv2.imread(str(files[1]))
     gt = cv2.imread(str(files[2]), cv2.IMREAD_UNCHANGED).astype(np.float32)
     H, W = gt.shape
-    if dest.exists():
-        try:
-            ours = json.loads((dest / "capture.json").read_text()).get("capture_id") == "real-aloe"
-        except (OSError, ValueError):
-            ours = False
-        if not ours and any(dest.iterdir()):
+    if dest.exists() or dest.is_symlink():
+        own = {"capture.json", "images/p0_tele.png", "images/p0_wide.png", MARKER}
+        foreign = (
+            [dest.name]
+            if dest.is_symlink() or not dest.is_dir()
+            else [f for f in foreign_files(dest) if f not in own]
+        )
+        if foreign:
             raise InputError(
-                "exists and is not this benchmark's capture: rigdata never replaces what it did not "
-                "write; give another --out",
+                f"exists and holds what this benchmark did not write ({', '.join(foreign[:5])}): "
+                "rigdata never replaces what it did not write; give another --out",
                 dest,
             )
         shutil.rmtree(dest)
@@ -214,6 +218,7 @@ def bench_real(
     from rigdata.io.atomic import claim_output_dir
     from rigdata.io.images import read_exr
     from rigdata.io.jsonio import read_json
+    from rigdata.io.ownership import remove_owned_dir
     from rigdata.stages import build_gt
 
     out = Path(out)
@@ -238,8 +243,8 @@ def bench_real(
     ) + tuple(overrides)
     cfgs = config.build(pipeline, ov)
     work = out / "work"
-    if work.exists():
-        shutil.rmtree(work)
+    if work.exists() or work.is_symlink():  # this benchmark's own earlier work folder only
+        remove_owned_dir(work, "the benchmark's work folder")
     t0 = time.perf_counter()
     build_gt.run(cfgs, cap, work, calibration=calib, progress=False)
     secs = time.perf_counter() - t0

@@ -467,6 +467,23 @@ def verify(obj, shards: Path) -> None:
     help="Deadline for reaching --scheduler; a peer that does not answer as Dask does fails within it.",
 )
 @click.option(
+    "--worker-timeout",
+    type=click.FloatRange(1, 3600),
+    default=60.0,
+    show_default=True,
+    metavar="SECONDS",
+    help="With --scheduler: the cluster must have a worker within this, and a cluster left "
+    "without workers this long fails the captures still pending.",
+)
+@click.option(
+    "--stall-timeout",
+    type=click.FloatRange(10, 7 * 86400),
+    default=3600.0,
+    show_default=True,
+    metavar="SECONDS",
+    help="Captures still pending when none has finished for this long are failed (a stuck cluster).",
+)
+@click.option(
     "--native-threads",
     type=click.IntRange(0),
     default=0,
@@ -483,6 +500,8 @@ def run_cmd(
     workers,
     scheduler,
     connect_timeout,
+    worker_timeout,
+    stall_timeout,
     native_threads,
     no_pack,
     overrides,
@@ -514,6 +533,8 @@ def run_cmd(
         workers=workers,
         scheduler=scheduler,
         connect_timeout=connect_timeout,
+        worker_timeout=worker_timeout,
+        stall_timeout=stall_timeout,
         overrides=tuple(overrides),
         native_threads=native_threads,
         progress=obj["progress"],

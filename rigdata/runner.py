@@ -36,6 +36,8 @@ __all__ = ["CaptureOutcome", "RunResult", "find_captures", "process_capture", "r
 
 log = logging.getLogger(__name__)
 CONNECT_TIMEOUT_S = 30.0  # default deadline for reaching an external scheduler (--connect-timeout)
+WORKER_TIMEOUT_S = 60.0  # an external cluster must have a worker within this (--worker-timeout)
+STALL_TIMEOUT_S = 3600.0  # the longest time with no capture finished (--stall-timeout)
 MAX_HANDSHAKE_BYTES = 1 << 20  # a Dask handshake frame is a few hundred bytes
 
 
@@ -124,6 +126,60 @@ def find_captures(paths: list[str | Path]) -> list[Path]:
         else:
             raise InputError("not a directory", p)
     return out
+
+
+def _wait_for_workers(client, address: str, timeout: float) -> int:
+    """The number of workers of the cluster, waiting at most ``timeout`` seconds for the first:
+    a scheduler with no workers would otherwise hold every capture forever."""
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except Exception:  # distributed raises TimeoutError (its own or asyncio's)
+        client.close()
+        raise InputError(
+            f"the Dask scheduler at {address} has no workers (waited {timeout:g} s, "
+            "--worker-timeout): start workers (dask worker ADDRESS) or run without --scheduler"
+        ) from None
+    return max(1, len(client.scheduler_info().get("workers", {})))
+
+
+def _finished(futs: dict, client, stall_timeout: float, worker_timeout: float, outcomes: list):
+    """Yield the futures of ``futs`` as they finish. When none finishes within
+    ``stall_timeout`` seconds, or the cluster has had no worker for ``worker_timeout``
+    seconds, the pending ones are cancelled and recorded as failed in ``outcomes``."""
+    from distributed import wait
+
+    pending = set(futs)
+    last = time.monotonic()
+    no_workers_since = None
+    while pending:
+        step = min(5.0, stall_timeout, worker_timeout)
+        try:
+            done, pending = wait(pending, timeout=step, return_when="FIRST_COMPLETED")
+        except TimeoutError:  # nothing finished within this step
+            done = set()
+        if done:
+            last = time.monotonic()
+            no_workers_since = None
+            yield from done
+            continue
+        now = time.monotonic()
+        try:
+            n = len(client.scheduler_info().get("workers", {}))
+        except Exception:
+            n = 0
+        no_workers_since = (no_workers_since or now) if n == 0 else None
+        why = None
+        if now - last > stall_timeout:
+            why = f"no capture finished for {stall_timeout:g} s (--stall-timeout): the cluster is stuck"
+        elif no_workers_since is not None and now - no_workers_since > worker_timeout:
+            why = f"the cluster has had no worker for {worker_timeout:g} s (--worker-timeout)"
+        if why:
+            for f in pending:
+                c, w = futs[f]
+                f.cancel()
+                outcomes.append(CaptureOutcome(c.name, str(c), str(w), "failed", why))
+                log.error("run: %s failed: %s", c.name, why)
+            return
 
 
 def probe_scheduler(address: str, timeout: float) -> None:
@@ -307,6 +363,25 @@ def _die_with_parent_plugin():
     return _DieWithParent()
 
 
+#: workers and native threads a process may ask for, per core of this machine (more only
+#: thrash: each worker holds a capture's images and sweeps in memory)
+MAX_PER_CORE = 4
+
+
+def check_parallelism(workers: int | None, native_threads: int) -> None:
+    """``--workers`` and ``--native-threads``: 1 .. :data:`MAX_PER_CORE` x the cores (0 / None =
+    automatic). Raises :class:`InputError` naming the option, before any process starts."""
+    cpu = os.cpu_count() or 1
+    for opt, v in (("--workers", workers), ("--native-threads", native_threads)):
+        if v is None or v == 0:
+            continue
+        if not 1 <= v <= MAX_PER_CORE * cpu:
+            raise InputError(
+                f"{opt} {v}: must be within 1..{MAX_PER_CORE * cpu} ({MAX_PER_CORE} per core of "
+                f"this machine's {cpu}); more processes or threads only exhaust it"
+            )
+
+
 def run(
     pipeline: str | Path | None,
     captures: list[str | Path],
@@ -318,9 +393,14 @@ def run(
     progress: bool = True,
     pack: bool = True,
     connect_timeout: float = CONNECT_TIMEOUT_S,
+    worker_timeout: float = WORKER_TIMEOUT_S,
+    stall_timeout: float = STALL_TIMEOUT_S,
 ) -> RunResult:
-    """Run every stage for ``captures`` into ``out``; see the module doc."""
-    from dask.distributed import Client, LocalCluster, as_completed
+    """Run every stage for ``captures`` into ``out``; see the module doc. On an external
+    scheduler, a cluster with no worker within ``worker_timeout`` seconds fails before any work,
+    and captures still pending when no capture has finished for ``stall_timeout`` seconds (every
+    worker gone, or stuck) are failed, so that no wait is without a deadline."""
+    from dask.distributed import Client, LocalCluster
     from distributed import KilledWorker
     from tqdm import tqdm
 
@@ -341,8 +421,9 @@ def run(
     caps = find_captures(captures)
     cfgs = config.build(pipeline, overrides)  # configuration errors before any work
     pipeline = str(Path(pipeline).resolve()) if pipeline else None
-    if not connect_timeout > 0:
-        raise InputError(f"--connect-timeout {connect_timeout}: must be positive")
+    check_parallelism(workers, native_threads)
+    if not 0 < connect_timeout <= 3600:
+        raise InputError(f"--connect-timeout {connect_timeout}: must be within 0..3600 s")
     claim_output_dir(
         out, "run", "the run folder (run -o)", own=(lay.lock.name,)
     )  # never fill or clean a folder that is not ours
@@ -368,7 +449,7 @@ def run(
         if scheduler:
             cluster = None
             client, info = connect_client(scheduler, connect_timeout)
-            n_workers = max(1, len(info.get("workers", {})))
+            n_workers = _wait_for_workers(client, scheduler, worker_timeout)
         else:
             n_workers = workers or cpu
             threads = native_threads or max(1, cpu // n_workers)
@@ -417,7 +498,7 @@ def run(
                 for c, w in jobs
             }
             bar = tqdm(total=len(futs), desc="captures", unit="capture", disable=not progress)
-            for fut in as_completed(futs):
+            for fut in _finished(futs, client, stall_timeout, worker_timeout, outcomes):
                 c, w = futs[fut]
                 try:
                     o = CaptureOutcome(**fut.result())

@@ -53,7 +53,9 @@ def open_regular(path: str | Path) -> BinaryIO:
                 if stat.S_ISSOCK(mode)
                 else "not a regular file"
             )
-            raise InputError(f"is {kind}, not a regular file: rigdata reads only regular files", path)
+            raise InputError(
+                f"is {kind}, not a regular file: rigdata reads only regular files", path
+            )
         os.set_blocking(fd, True)
         return os.fdopen(fd, "rb")
     except BaseException:

@@ -18,7 +18,16 @@ from rigdata.errors import InputError
 from rigdata.io.atomic import tmp_path
 from rigdata.io.files import IMAGE_LIMIT, open_regular, read_limited
 
-__all__ = ["read_png", "write_png", "read_exr", "write_exr", "png_size", "exr_size", "MAX_PIXELS", "check_pixels"]
+__all__ = [
+    "read_png",
+    "write_png",
+    "read_exr",
+    "write_exr",
+    "png_size",
+    "exr_size",
+    "MAX_PIXELS",
+    "check_pixels",
+]
 
 #: the most pixels an image or map rigdata decodes may have (a 64-megapixel sensor; the paper's
 #: views have 1.35): a larger one is refused from its header, before any decoding (a
@@ -115,9 +124,19 @@ _HEADER = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage
 
 
 def write_exr(path: str | Path, arr: np.ndarray, channels: tuple[str, ...] | None = None) -> None:
-    """Write float32 map (H, W) [channel 'Z'] or (H, W, C) [channels given, default X, Y, ...]."""
+    """Write float32 map (H, W) [channel 'Z'] or (H, W, C) [channels given, default X, Y, ...].
+    A map with an infinite or NaN value is refused (:class:`InputError` naming the file): every
+    rigdata map says "unknown" with a finite code (0 for depth, outside the image for a warp),
+    so a non-finite value is a computation gone wrong, never written, packed or reported."""
     path = Path(path)
     arr = np.asarray(arr, dtype=np.float32)
+    bad = int(np.count_nonzero(~np.isfinite(arr)))
+    if bad:
+        raise InputError(
+            f"refused to write a map with {bad} infinite or NaN values (of {arr.size}): the inputs "
+            "give no finite result (check the manifest's and the calibration's numbers)",
+            path,
+        )
     if arr.ndim == 2:
         chans = {(channels or ("Z",))[0]: np.ascontiguousarray(arr)}
     else:

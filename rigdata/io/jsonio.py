@@ -110,7 +110,9 @@ def read_json(path: str | Path, limit: int = JSON_LIMIT) -> Any:
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as e:
-        raise InputError(f"cannot read: not UTF-8 text ({e.reason} at byte {e.start})", path) from None
+        raise InputError(
+            f"cannot read: not UTF-8 text ({e.reason} at byte {e.start})", path
+        ) from None
     if not _depth_ok(text, MAX_DEPTH):
         raise InputError(f"JSON nested deeper than {MAX_DEPTH} levels: refused", path)
     try:

@@ -71,7 +71,9 @@ def child(root: str | Path, name: str, what: str, suffix: str = "") -> Path:
     check_name(name, what, root)
     p = root / f"{name}{suffix}"
     if p.is_symlink():
-        raise InputError(f"{what} {name!r}: {p.name} is a link; rigdata never writes through one", p)
+        raise InputError(
+            f"{what} {name!r}: {p.name} is a link; rigdata never writes through one", p
+        )
     base = root.resolve()
     if p.resolve().parent != base:
         raise InputError(f"{what} {name!r} leads outside {root}", p)
@@ -125,7 +127,7 @@ def _foreign_stage(folder: Path, stage: str) -> list[str]:
     return [f for f in _files(folder) if f not in own]
 
 
-_LOGS = {"sfm-colmap.log", "sfm-attempts.json"}
+_LOGS = {"sfm-colmap.log", "sfm-attempts.json", MARKER}
 
 
 def _foreign_work(root: Path) -> list[str]:
@@ -155,9 +157,7 @@ def _foreign_shards(root: Path) -> list[str]:
     if isinstance(idx, dict) and isinstance(idx.get("shards"), list):
         listed = {s.get("name") for s in idx["shards"] if isinstance(s, dict)}
     own = {MARKER, ShardsLayout(root).index.name, ShardsLayout(root).pipeline.name}
-    return [
-        f for f in _files(root) if f not in own and not (f in listed and _SHARD.match(f))
-    ]
+    return [f for f in _files(root) if f not in own and not (f in listed and _SHARD.match(f))]
 
 
 _RUN_FILES = {MARKER, ".lock", "run.json", "report.json", "report.html"}
@@ -211,7 +211,8 @@ def _foreign_capture(root: Path) -> list[str]:
     return [
         f
         for f in _files(root)
-        if f not in own and not (f.startswith(f"{depth_dir}/") and f.endswith(".exr") and f.count("/") == 2)
+        if f not in own
+        and not (f.startswith(f"{depth_dir}/") and f.endswith(".exr") and f.count("/") == 2)
     ]
 
 
@@ -273,7 +274,9 @@ def replace_owned_dir(tmp: Path, final: Path, what: str) -> None:
 def _is_rigdata_json(p: Path) -> bool:
     doc = _read_small_json(p)
     return isinstance(doc, dict) and (
-        str(doc.get("created_by", "")).startswith("rigdata") or "stage" in doc and "outputs" in doc
+        str(doc.get("created_by", "")).startswith("rigdata")
+        or ("stage" in doc and "outputs" in doc)  # a stage record
+        or set(doc) == {"work", "sections"}  # an audit.json of rigdata before created_by
     )
 
 

@@ -203,7 +203,9 @@ def decode_sample(raw: dict) -> dict:
     member (a huge PNG, a shape that is not the sample's) is :class:`InputError`, never decoded."""
     probs = sample_problems(raw)
     if probs:
-        raise InputError(f"sample {raw.get('__key__')!r}: {probs[0]} (run `rigdata verify`)", raw.get("__url__"))
+        raise InputError(
+            f"sample {raw.get('__key__')!r}: {probs[0]} (run `rigdata verify`)", raw.get("__url__")
+        )
     out = {"key": raw["__key__"]}
     for ext, data in raw.items():
         if ext.startswith("__"):
@@ -212,7 +214,9 @@ def decode_sample(raw: dict) -> dict:
         if kind == "png":
             img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
             if img is None:
-                raise InputError(f"sample {raw['__key__']!r}: {ext} cannot be decoded", raw.get("__url__"))
+                raise InputError(
+                    f"sample {raw['__key__']!r}: {ext} cannot be decoded", raw.get("__url__")
+                )
             out[name] = np.ascontiguousarray(img[..., ::-1]) if img.ndim == 3 else img
         elif kind == "npy":
             out[name] = np.load(io.BytesIO(data), allow_pickle=False)

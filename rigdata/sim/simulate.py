@@ -25,11 +25,12 @@ from tqdm import tqdm
 
 from rigdata.errors import InputError
 from rigdata.geometry.camera import LensCamera
-from rigdata.io.atomic import clean_leftovers, replace_dir, tmp_path
+from rigdata.io.atomic import clean_leftovers, tmp_path
 from rigdata.io.capture import MANIFEST
 from rigdata.io.images import write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import TruthLayout
+from rigdata.io.ownership import check_removable, replace_owned_dir
 from rigdata.sim.preview import capture_preview
 from rigdata.sim.render import render_pinhole, render_thin_lens
 from rigdata.sim.rig import VirtualRig, make_rig
@@ -162,6 +163,8 @@ def simulate_capture(
             "it did not write; give another OUT",
             final,
         )
+    if final.exists():  # a user's file put into the capture (a calibration, notes) is never deleted
+        check_removable(final, f"the capture {capture_id}/")
     clean_leftovers(final)
     tmp = tmp_path(final)
     if tmp.exists():
@@ -339,7 +342,7 @@ def simulate_capture(
         },
     )
     write_png(truth.preview, capture_preview(capture_id, images, dps, depths, rig.center_phone))
-    replace_dir(tmp, final)
+    replace_owned_dir(tmp, final, f"the capture {capture_id}/")
     return final
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from rigdata import __version__
 from rigdata.errors import InputError
 from rigdata.geometry.camera import (
     Camera,
@@ -28,6 +29,8 @@ from rigdata.geometry.camera import (
 from rigdata.io.capture import MANIFEST
 from rigdata.io.jsonio import read_json, write_json
 from rigdata.io.layout import STAGES, TruthLayout, WorkLayout
+from rigdata.io.ownership import check_replaceable_json
+from rigdata.stages.common import provenance_problems
 
 __all__ = ["AuditReport", "sfm_errors", "run", "format_table"]
 
@@ -40,7 +43,11 @@ class AuditReport:
     sections: dict[str, dict] = field(default_factory=dict)
 
     def to_json(self) -> dict:
-        return {"work": str(self.work), "sections": self.sections}
+        return {
+            "created_by": f"rigdata {__version__} audit",
+            "work": str(self.work),
+            "sections": self.sections,
+        }
 
 
 def _calib_views(doc: dict) -> dict[str, tuple[Camera, Pose]]:
@@ -145,6 +152,8 @@ def run(work: str | Path, truth_dir: str | Path) -> AuditReport:
     done = [s for s in STAGES if lay.record(s).is_file()]
     if not done:
         raise InputError("no finished stage to audit (no */stage.json)", work)
+    _check_same_capture(work, done, truth, tcal)
+    check_replaceable_json(lay.audit, "WORK/audit.json")  # before any work
     if "sfm" in done:
         est = read_json(lay.calibration)
         rep.sections["sfm"] = sfm_errors(est, truth, _ref_view(truth, manifest))
@@ -159,6 +168,27 @@ def run(work: str | Path, truth_dir: str | Path) -> AuditReport:
         rep.sections["rectified"] = rectified_errors(work, truth_dir)
     write_json(lay.audit, _no_nan(rep.to_json()))
     return rep
+
+
+def _check_same_capture(work: Path, done: list[str], truth: dict, tcal: Path) -> None:
+    """The truth must be the work folder's capture's, and the stages one chain
+    (:func:`~rigdata.stages.common.provenance_problems`): else no figure is printed."""
+    recs = {st: read_json(WorkLayout(work).record(st)) for st in done}
+    probs = provenance_problems(work, recs)
+    if probs:
+        raise InputError(f"cannot audit: {probs[0]}", work)
+    tid = truth.get("capture_id") if isinstance(truth, dict) else None
+    ids = {r.get("capture_id") for r in recs.values() if r.get("capture_id")}
+    if tid is None:
+        raise InputError(
+            "the truth calibration names no capture_id: cannot check it is this capture's", tcal
+        )
+    if ids and ids != {tid}:
+        raise InputError(
+            f"the truth is of capture {tid!r}, the work folder of {', '.join(sorted(map(repr, ids)))}: "
+            "give the truth/ folder of the capture this work folder was built from",
+            tcal,
+        )
 
 
 def _no_nan(x):

@@ -80,9 +80,21 @@ class ConfidenceConfig:
             "confidence",
             self,
             positive=("sigma_px",),
-            non_negative=("min_baseline_m", "min_distinctiveness", "edge_band_px"),
+            non_negative=(
+                "min_baseline_m",
+                "min_distinctiveness",
+                "edge_band_px",
+                "edge_jump_planes",
+            ),
             at_least={"min_baseline_angle_deg": 0},
-            at_most={"min_baseline_angle_deg": 90},
+            at_most={
+                "min_baseline_angle_deg": 90,
+                "sigma_px": 100,
+                "min_baseline_m": 100,
+                "min_distinctiveness": 1,
+                "edge_band_px": 64,  # a band wider than this leaves no depth at all
+                "edge_jump_planes": 1024,
+            },
         )
 
 

@@ -81,6 +81,61 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 STAGE = "mvs"
+#: the longest side of the MVS resolution, pixels (the paper's: 1008)
+MAX_SIDE = 4096
+#: the memory one MVS may take, GB (10^9 bytes); $RIGDATA_MEMORY_GB changes it
+MEMORY_BUDGET_GB = 4.0
+#: the rig's views, for checking a configuration before the capture is known
+NOMINAL_VIEWS = 10
+
+
+def memory_budget_gb() -> float:
+    import os
+
+    try:
+        return float(os.environ.get("RIGDATA_MEMORY_GB", MEMORY_BUDGET_GB))
+    except ValueError:
+        return MEMORY_BUDGET_GB
+
+
+def estimate_memory_bytes(cfg: MvsConfig, n_views: int, width: int, height: int) -> int:
+    """An upper estimate of the MVS's peak memory, bytes, for ``n_views`` views swept at
+    ``width`` x ``height`` (W x H, pixels).
+
+    Counted: every view's prepared image pyramid (grey, ZNCC sums: 24 bytes a pixel); per view
+    swept at once (``view_threads``, at most 2 on this machine's budget) the per-slice buffers
+    (warped source, costs, running best and second best, plane index, counts: 64 bytes a pixel)
+    and the bilateral grid of one slice, ``(W / s) (H / s) (256 / r)`` cells of 8 bytes with
+    ``s = sigma_spatial / grid_oversample``, ``r = sigma_range / grid_oversample`` (the dense
+    grid of the reference path; the row grid needs less); the exact filter's full-resolution
+    weights (``(6 sigma_spatial)^2`` a pixel, 4 bytes) when ``filter = exact``. The estimate is
+    refused above :func:`memory_budget_gb` before any work."""
+    px = width * height
+    threads = max(1, min(cfg.view_threads or 2, 64))
+    s = cfg.sigma_spatial / cfg.grid_oversample
+    r = cfg.sigma_range / cfg.grid_oversample
+    grid = (width / s + 3) * (height / s + 3) * (256 / r + 3) * 8
+    exact = px * (6 * cfg.sigma_spatial) ** 2 * 4 if cfg.filter == CostFilter.EXACT else 0
+    window = px * cfg.zncc_window * 4 if cfg.cost == MatchCost.ZNCC else 0
+    return int(n_views * px * 24 + threads * (px * 64 + grid + exact + window))
+
+
+def check_memory(cfg: MvsConfig, n_views: int, width: int, height: int) -> None:
+    """Refuse (:class:`InputError` naming the keys) an MVS whose :func:`estimate_memory_bytes`
+    exceeds the budget."""
+    est = estimate_memory_bytes(cfg, n_views, width, height)
+    budget = memory_budget_gb()
+    if est > budget * 1e9:
+        raise config_error(
+            "mvs",
+            "width",
+            cfg.width,
+            f"with {n_views} views at {width}x{height} (W x H), sigma_spatial {cfg.sigma_spatial:g}, "
+            f"sigma_range {cfg.sigma_range:g}, grid_oversample {cfg.grid_oversample} and filter "
+            f"{cfg.filter}, the MVS is estimated to need {est / 1e9:.1f} GB, over the budget of "
+            f"{budget:g} GB ($RIGDATA_MEMORY_GB): lower the resolution or the oversampling, or "
+            "raise the sigmas",
+        )
 
 
 class MatchCost(StrEnum):
@@ -169,8 +224,30 @@ class MvsConfig:
                 "zncc_window": 3,
                 "width": 0,
                 "height": 0,
+                # below half a pixel / half a grey level the bilateral grid has more cells than
+                # the image has pixels: no filtering is left, and its size explodes
+                "sigma_spatial": 0.5,
+                "sigma_range": 0.5,
             },
-            at_most={"width": 16384, "height": 16384, "num_planes": 4096, "best_views_fraction": 1},
+            # bounds that keep one view's sweep within the machine (see estimate_memory_bytes)
+            at_most={
+                "width": MAX_SIDE,
+                "height": MAX_SIDE,
+                "num_planes": 1024,
+                "best_views_fraction": 1,
+                "grid_oversample": 4,
+                "zncc_window": 31,
+                "sigma_spatial": 64,
+                "sigma_range": 256,
+                "max_neighbors": 64,
+                "min_views": 64,
+                "view_threads": 64,
+                "invalid_cost": 1e6,
+                "zncc_eps": 1e4,
+                "torch_memory_gb": 1024,
+                "near_m": 1e4,
+                "far_m": 1e6,
+            },
         )
         if not self.far_m > self.near_m:
             raise config_error(
@@ -196,6 +273,8 @@ class MvsConfig:
                 self.width,
                 f"and mvs.height = {self.height}: both 0 (native) or both set",
             )
+        if self.width:  # native sizes are checked when the capture is known (run)
+            check_memory(self, NOMINAL_VIEWS, self.width, self.height)
 
 
 @dataclass(frozen=True)
@@ -574,6 +653,9 @@ def run(
     if config.backend == Backend.TORCH:
         check_torch_device(config.device)
     cams = mvs_cameras(cap, calib, config)
+    if cams:  # the real views and sizes (native sizes included), before any work
+        big = max(cams.values(), key=lambda c: c.width * c.height)
+        check_memory(config, len(cams), big.width, big.height)
     with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
         for v in cap.views:
             if v.id in cap.blank:

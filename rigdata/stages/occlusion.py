@@ -41,7 +41,7 @@ class OcclusionConfig:
             self,
             positive=("delta_px",),
             non_negative=("occluder_margin_px",),
-            at_most={"occluder_margin_px": 64},
+            at_most={"occluder_margin_px": 64, "delta_px": 64},
         )
 
 

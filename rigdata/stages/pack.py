@@ -89,7 +89,7 @@ class PackConfig:
             self,
             positive=("shard_size_mb",),
             at_least={"test_fraction": 0},
-            at_most={"test_fraction": 1},
+            at_most={"test_fraction": 1, "shard_size_mb": 100_000},
         )
 
 
@@ -562,7 +562,9 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
                         )
                         continue
                     if m.size > MEMBER_LIMIT:  # never read into memory
-                        problems.append(f"{p}: member {m.name!r} has {m.size} bytes, over the limit")
+                        problems.append(
+                            f"{p}: member {m.name!r} has {m.size} bytes, over the limit"
+                        )
                         continue
                     key, _, ext = m.name.partition(".")
                     samples.setdefault(key, {})[ext] = tar.extractfile(m).read()

@@ -57,6 +57,10 @@ __all__ = ["RectifyConfig", "RectifyResult", "run", "find_capture", "MAP_CONVENT
 
 log = logging.getLogger(__name__)
 STAGE = "rectify"
+#: the longest side of a rectified pair, pixels; and its most pixels (16 MP: the stage holds
+#: about 30 float maps of the crop)
+MAX_SIDE = 4096
+MAX_PIXELS = 16_000_000
 
 MAP_CONVENTIONS = {
     "warp": "W(x, y) = (X, Y) channels: the source pixel of rectified pixel (x, y); pixel centres at "
@@ -97,7 +101,13 @@ class RectifyConfig:
             positive=("depth_edge_tol", "min_coverage"),
             non_negative=("focal_scale",),
             at_least={"width": 0, "height": 0},
-            at_most={"width": 16384, "height": 16384, "min_coverage": 1},
+            at_most={
+                "width": MAX_SIDE,
+                "height": MAX_SIDE,
+                "min_coverage": 1,
+                "focal_scale": 10,
+                "depth_edge_tol": 10,
+            },
         )
         if (self.width == 0) != (self.height == 0):
             raise config_error(
@@ -197,6 +207,16 @@ def _coverage(xy: np.ndarray, cam: PinholeCamera) -> float:
     )
 
 
+def _check_size(W: int, H: int, config: RectifyConfig, lay: WorkLayout) -> None:
+    if W * H > MAX_PIXELS or max(W, H) > MAX_SIDE or min(W, H) < 2:
+        raise InputError(
+            f"the rectified pair would be {W}x{H} (W x H) pixels, outside rigdata's limits (2 to "
+            f"{MAX_SIDE} a side, {MAX_PIXELS / 1e6:.0f} MP): change rectify.focal_scale "
+            f"({config.focal_scale:g}) or rectify.width/height",
+            lay.calibration,
+        )
+
+
 def run(
     config: RectifyConfig,
     work: str | Path,
@@ -233,11 +253,13 @@ def run(
     focal = scale * f_tele
     if config.width and config.height:
         W, H = config.width, config.height
+        _check_size(W, H, config, lay)
         pair, maps, cov, pin = _geometry(cam_l, pose_l, cam_r, pose_r, W, H, focal)
     else:  # auto: the largest centred crop of the tele's field (its aspect) inside both views
         for shrink in np.arange(1.0, 0.5, -0.02):
             W = 2 * int(round(cam_l.width * scale * shrink / 2))
             H = 2 * int(round(cam_l.height * scale * shrink / 2))
+            _check_size(W, H, config, lay)  # before any map of that size is made
             pair, maps, cov, pin = _geometry(cam_l, pose_l, cam_r, pose_r, W, H, focal)
             if min(cov.values()) >= 1.0:
                 break

@@ -43,6 +43,7 @@ from rigdata import colmap
 from rigdata.config import check_range, config_error
 from rigdata.errors import InputError, StageError
 from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.io.atomic import claim_output_dir
 from rigdata.io.calibration import (
     calibration_doc,
     check_baselines,
@@ -187,6 +188,17 @@ class SfmConfig:
                 "prior_principal_point_sigma_px",
                 "prior_distortion_sigma",
             ),
+            at_most={
+                "max_num_features": 200_000,
+                "num_threads": 256,
+                "attempts": 32,
+                "max_seconds": 86_400,
+                "max_attempt_seconds": 86_400,
+                "ba_max_iterations": 10_000,
+                "retriangulate": 20,
+                "init_num_trials": 10_000,
+                "max_image_size": 16_384,
+            },
         )
         if self.max_image_size == 0 or self.max_image_size < -1:
             raise config_error(
@@ -252,6 +264,8 @@ def run(
         log.info("sfm: %s is up to date, skipping", lay.stage(STAGE))
         return SfmResult(work, lay.calibration, lay.sfm_model, rec["stats"], reused=True)
 
+    if calibration is None:  # SfM writes its evidence to WORK/logs/: a folder rigdata claims
+        claim_output_dir(lay.logs, "logs", "WORK/logs/ (SfM's evidence of a failure)")
     with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
         if calibration is not None:
             stats = {

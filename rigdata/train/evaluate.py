@@ -10,7 +10,6 @@ are left out of the occluded columns).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from pathlib import Path

@@ -77,7 +77,16 @@ class TrainConfig:
             positive=("steps", "lr", "batch_size", "log_every", "checkpoint_every"),
             non_negative=("grad_clip_norm", "eval_every", "workers"),
             at_least={"lr_drop_at": 0},
-            at_most={"lr_drop_at": 1},
+            at_most={
+                "lr_drop_at": 1,
+                "steps": 100_000_000,
+                "lr": 1.0,
+                "batch_size": 256,
+                "workers": 64,
+                "log_every": 100_000_000,
+                "checkpoint_every": 100_000_000,
+                "eval_every": 100_000_000,
+            },
         )
 
 
@@ -171,11 +180,14 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
     known = [str(v) for v in Variant]
     if ck["variant"] not in known:
         raise InputError(
-            f"not a rigdata Du2Net checkpoint: variant {ck['variant']!r} is not one of {known}", path
+            f"not a rigdata Du2Net checkpoint: variant {ck['variant']!r} is not one of {known}",
+            path,
         )
     for name, t in ck["model"].items():
         if not isinstance(t, torch.Tensor):
-            raise InputError(f"not a rigdata Du2Net checkpoint: weight {name!r} is not a tensor", path)
+            raise InputError(
+                f"not a rigdata Du2Net checkpoint: weight {name!r} is not a tensor", path
+            )
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):
             raise InputError(
                 f"weight {name!r} holds NaN or infinite values: the model cannot give numbers; "
@@ -217,7 +229,9 @@ def check_device(name: str) -> None:
             raise InputError(f"--device {name}: no CUDA device here (torch {torch.__version__})")
         n = int(name.partition(":")[2] or 0)
         if n >= torch.cuda.device_count():
-            raise InputError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA devices")
+            raise InputError(
+                f"--device {name}: this machine has {torch.cuda.device_count()} CUDA devices"
+            )
 
 
 def _device(name: str) -> torch.device:
@@ -374,12 +388,19 @@ def _plot(out: Path) -> None:
             r = json.loads(line) if line.strip() else None
         except ValueError:
             r = None
-        if isinstance(r, dict) and all(
-            isinstance(r.get(k, 0.0), int | float) for k in ("step", "total", "dc", "dp", "unref", "ref")
-        ) and "step" in r:
+        if (
+            isinstance(r, dict)
+            and all(
+                isinstance(r.get(k, 0.0), int | float)
+                for k in ("step", "total", "dc", "dp", "unref", "ref")
+            )
+            and "step" in r
+        ):
             rows.append(r)
         elif line.strip():  # a line a killed run cut short, or an edit: left out of the picture
-            log.warning("train: %s line %d is not a log record; left out of loss.png", out / "log.jsonl", n)
+            log.warning(
+                "train: %s line %d is not a log record; left out of loss.png", out / "log.jsonl", n
+            )
     if len(rows) < 2:
         return
     W, H, m = 640, 360, 40
