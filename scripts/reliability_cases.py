@@ -85,11 +85,20 @@ def main() -> int:
         default=None,
         help="Work here and keep it (default: a temporary folder).",
     )
+    ap.add_argument(
+        "--only",
+        choices=["issue11", "issue23"],
+        default=None,
+        help="Run only one campaign's cases (default: both).",
+    )
     a = ap.parse_args()
     base = a.keep or Path(tempfile.mkdtemp(prefix="rigdata-cases-"))
     base.mkdir(parents=True, exist_ok=True)
     os.chdir(base)
     sys.path.insert(0, str(ROOT))
+    if a.only == "issue23":
+        issue23_cases(base)
+        return report(base)
     from rigdata.sim import simulate as sim
 
     cap = sim.run(base / "caps", count=1, seed=11, preset="tiny", progress=False)[0]
@@ -432,6 +441,11 @@ def main() -> int:
     else:
         ROWS.append(("read-only / full disk", "(needs root for tmpfs mounts)", "skipped", "", ""))
 
+    issue23_cases(base)
+    return report(base)
+
+
+def report(base: Path) -> int:
     print("| case | command | exit | first message line | others' files untouched |")
     print("| --- | --- | --- | --- | --- |")
     for r in ROWS:
@@ -441,6 +455,394 @@ def main() -> int:
         f"\n{len(ROWS)} cases; {len(bad)} with an internal error, a traceback or touched files (in {base})"
     )
     return 1 if bad else 0
+
+
+def issue23_cases(base: Path) -> None:
+    """The second fault campaign (issue 23): writes outside rigdata's outputs, mixed captures and
+    stale inputs, inputs and settings that exhaust the machine, internal errors. On a fresh
+    tiny capture (seed 77), the truth calibration and ``pipelines/fast.toml``."""
+    import struct
+    import zlib
+
+    from rigdata.io.files import sha256_file
+    from rigdata.io.images import read_png, write_png
+    from rigdata.io.jsonio import read_json, write_json
+    from rigdata.sim import simulate as sim
+
+    b = base / "i23"
+    b.mkdir(exist_ok=True)
+    os.chdir(b)
+    fast = str(ROOT / "pipelines/fast.toml")
+    cap = sim.run(b / "caps", count=1, seed=77, preset="tiny", progress=False)[0]
+    other = sim.run(b / "caps", count=1, seed=78, preset="tiny", progress=False)[0]
+    shutil.copy(cap / "truth/calibration.json", b / "calib.json")
+    c = short(cap, b)
+    base_args = ["--pipeline", fast]
+    assert rigdata("build-gt", c, "-o", "w", "--calibration", "calib.json", *base_args)[0] == 0
+    assert rigdata("rectify", "w", *base_args)[0] == 0
+    assert rigdata("occlusion", "w", *base_args)[0] == 0
+    assert rigdata("pack", "w", "-o", "s", "--test-fraction", "0")[0] == 0
+
+    def mark(ok: bool) -> None:
+        ROWS[-1] = ROWS[-1][:4] + ("yes" if ok else "NO",)
+
+    def png_header(w: int, h: int) -> bytes:
+        def chunk(k: bytes, d: bytes) -> bytes:
+            return struct.pack(">I", len(d)) + k + d + struct.pack(">I", zlib.crc32(k + d))
+
+        return (
+            b"\x89PNG\r\n\x1a\n"
+            + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+            + chunk(b"IEND", b"")
+        )
+
+    def reseal(src: str, dst: str, rename=None, replace=None, keys=None) -> None:
+        shutil.copytree(b / src, b / dst)
+        idx = read_json(b / dst / "index.json")
+        sh = b / dst / idx["shards"][0]["name"]
+        with tarfile.open(sh) as t:
+            members = [(m, t.extractfile(m).read()) for m in t]
+        with tarfile.open(sh, "w") as t:
+            for m, d in members:
+                if rename:
+                    m.name = rename(m.name)
+                if replace and m.name.endswith(replace[0]):
+                    d = replace[1]
+                    m.size = len(d)
+                t.addfile(m, __import__("io").BytesIO(d))
+        idx["shards"][0]["sha256"], idx["shards"][0]["bytes"] = sha256_file(sh), sh.stat().st_size
+        if keys is not None:
+            idx["shards"][0]["keys"] = keys
+        write_json(b / dst / "index.json", idx)
+
+    key = read_json(b / "s/index.json")["shards"][0]["keys"][0]
+    ck_dir = b / "ckrun"
+    assert (
+        rigdata(
+            "train-reference",
+            "s",
+            "--out",
+            "ckrun",
+            "--steps",
+            "1",
+            "--variant",
+            "dc-only",
+            "--split",
+            "train",
+        )[0]
+        == 0
+    )
+    ck = "ckrun/checkpoint.pt"
+
+    # ---- 1. writes and deletions outside rigdata's outputs
+    target = b / "outside"
+    reseal(
+        "s", "s-abs", rename=lambda n: n.replace(key, f"{target}/evil", 1), keys=[f"{target}/evil"]
+    )
+    row("shard with absolute member keys: verify", ["verify", "s-abs"])
+    row(
+        "shard with absolute member keys: evaluate --prediction-dir",
+        ["evaluate", "--checkpoint", ck, "s-abs", "--split", "train", "--prediction-dir", "pred"],
+    )
+    mark(not target.exists())
+    (b / "dataset").mkdir()
+    (b / "dataset/mine.txt").write_text("mine")
+    row(
+        "bench gt --label ../dataset",
+        ["bench", "gt", "--out", "B", "--seeds", "1", "--preset", "tiny", "--label", "../dataset"],
+    )
+    mark((b / "dataset/mine.txt").read_text() == "mine")
+    row(
+        "bench gt --label an absolute path",
+        [
+            "bench",
+            "gt",
+            "--out",
+            "B",
+            "--seeds",
+            "1",
+            "--preset",
+            "tiny",
+            "--label",
+            str(b / "dataset"),
+        ],
+    )
+    mark((b / "dataset/mine.txt").read_text() == "mine")
+    (b / "u").mkdir()
+    (b / "u/config.json").write_text("my config")
+    (b / "u/log.jsonl").write_text("my log\n")
+    before = snapshot(b / "u")
+    row(
+        "train-reference --out a folder with a user's config.json",
+        ["train-reference", "s", "--out", "u", "--steps", "1"],
+    )
+    mark(snapshot(b / "u") == before)
+    (b / "d/logs").mkdir(parents=True)
+    (b / "d/logs/sfm-colmap.log").write_text("my notes")
+    row(
+        "build-gt -o d with d/logs/sfm-colmap.log a user's file",
+        ["build-gt", c, "-o", "d", *base_args],
+    )
+    mark((b / "d/logs/sfm-colmap.log").read_text() == "my notes")
+    shutil.copytree(b / "s", b / "s-card")
+    (b / "s-card/README.md").write_text("dataset card")
+    row(
+        "pack --force with a user's README.md in the shard folder",
+        ["pack", "w", "-o", "s-card", "--force"],
+    )
+    mark((b / "s-card/README.md").read_text() == "dataset card")
+    shutil.copytree(b / "w", b / "w-note")
+    (b / "w-note/occlusion/notes.txt").write_text("mine")
+    row(
+        "occlusion --force with a user's file in WORK/occlusion/",
+        ["occlusion", "w-note", "--force", *base_args],
+    )
+    mark((b / "w-note/occlusion/notes.txt").read_text() == "mine")
+    (cap / "my-calibration.json").write_text("{}")
+    row(
+        "simulate again over a capture holding a user's file",
+        ["simulate", "caps", "-n", "1", "-s", "77", "-p", "tiny"],
+    )
+    mark((cap / "my-calibration.json").read_text() == "{}")
+    (cap / "my-calibration.json").unlink()
+    before = (b / ck).read_bytes()
+    row(
+        "evaluate --out the checkpoint",
+        ["evaluate", "--checkpoint", ck, "s", "--split", "train", "--out", ck],
+    )
+    mark((b / ck).read_bytes() == before)
+
+    # ---- 2. silently wrong results with exit 0
+    shutil.copytree(b / "w", b / "w-other")
+    row(
+        "rectify W --capture OTHER --force",
+        ["rectify", "w-other", "--capture", short(other, b), "--force", *base_args],
+    )
+    row("... then pack", ["pack", "w-other", "-o", "s-other"])
+    cap_e = b / "cap-edited"
+    shutil.copytree(cap, cap_e)
+    img = read_png(cap_e / "images/p2_wide.png")
+    img[:8, :8] = 255 - img[:8, :8]
+    write_png(cap_e / "images/p2_wide.png", img)
+    shutil.copytree(b / "w", b / "w-edit")
+    row(
+        "an image edited after the build, then rectify",
+        ["rectify", "w-edit", "--capture", "cap-edited", *base_args],
+    )
+    shutil.copytree(b / "w", b / "w1")
+    rec = read_json(b / "w1/rectify/stage.json")
+    rec["capture_id"] = "sim-tiny-s77-0001"
+    write_json(b / "w1/rectify/stage.json", rec)
+    row("pack w0 w0 w1", ["pack", "w", "w", "w1", "-o", "s-dup2"])
+    row("audit W --truth OTHER/truth", ["audit", "w", "--truth", short(other / "truth", b)])
+    cap_dp = b / "cap-dp"
+    shutil.copytree(cap, cap_dp)
+    m = read_json(cap_dp / "capture.json")
+    next(v for v in m["views"] if "dual_pixel" in v)["dual_pixel"]["to_image"]["scale"] = [
+        1e-308,
+        1e-308,
+    ]
+    write_json(cap_dp / "capture.json", m)
+    row(
+        "a dual-pixel to_image.scale of 1e-308",
+        ["build-gt", "cap-dp", "-o", "w-dp", "--calibration", "calib.json", *base_args],
+    )
+    import torch
+
+    ckd = torch.load(b / ck, weights_only=True)
+    for t in ckd["model"].values():
+        if t.is_floating_point():
+            t.fill_(float("nan"))
+    (b / "nanrun").mkdir()
+    torch.save(ckd, b / "nanrun/checkpoint.pt")
+    row(
+        "a checkpoint whose weights are all NaN: evaluate",
+        ["evaluate", "--checkpoint", "nanrun/checkpoint.pt", "s", "--split", "train"],
+    )
+    reseal("s", "s-big", replace=(".left.png", png_header(30000, 30000)))
+    row("a shard with a 30000x30000 left.png (checksum fixed): verify", ["verify", "s-big"])
+    row("... evaluate", ["evaluate", "--checkpoint", ck, "s-big", "--split", "train"])
+
+    # ---- 3. input that exhausts memory or time, or crashes
+    for side in (30000, 100000):
+        cb = b / f"cap-bomb{side}"
+        shutil.copytree(cap, cb)
+        (cb / "images/p0_wide.png").write_bytes(png_header(side, side))
+        row(
+            f"a {side}x{side} decompression-bomb PNG as a view: validate",
+            ["validate", short(cb, b)],
+        )
+    row(
+        "--calibration /dev/zero",
+        ["build-gt", c, "-o", "w-zero", "--calibration", "/dev/zero", *base_args],
+    )
+    cz = b / "cap-zero"
+    shutil.copytree(cap, cz)
+    (cz / "capture.json").unlink()
+    (cz / "capture.json").symlink_to("/dev/zero")
+    row("capture.json a link to /dev/zero", ["validate", "cap-zero"])
+    cf = b / "cap-fifo"
+    shutil.copytree(cap, cf)
+    (cf / "capture.json").unlink()
+    os.mkfifo(cf / "capture.json")
+    row("capture.json a FIFO", ["validate", "cap-fifo"], timeout=60)
+    shutil.copytree(b / "w", b / "w-zrec")
+    (b / "w-zrec/occlusion/stage.json").unlink()
+    (b / "w-zrec/occlusion/stage.json").symlink_to("/dev/zero")
+    row("a stage.json that is a link to /dev/zero: pack", ["pack", "w-zrec", "-o", "s-zrec"])
+    for sets in (
+        ["mvs.width=16384", "mvs.height=16384"],
+        ["mvs.sigma_spatial=0.0001"],
+        ["mvs.grid_oversample=100000"],
+        ["mvs.zncc_window=100001"],
+        ["mvs.sigma_range=1e-9"],
+        ["confidence.edge_band_px=1000000000"],
+        ["rectify.width=16384", "rectify.height=16384", "rectify.focal_scale=200"],
+        ["mvs.width=4000", "mvs.height=3000"],
+    ):
+        args = ["build-gt", c, "-o", "w-set", "--calibration", "calib.json", *base_args]
+        for st in sets:
+            args += ["--set", st]
+        row(" ".join(f"--set {st}" for st in sets), args)
+    c60 = b / "cap-60k"
+    shutil.copytree(cap, c60)
+    m = read_json(c60 / "capture.json")
+    m["views"] = m["views"] * 6000
+    write_json(c60 / "capture.json", m)
+    row("a manifest with 60,000 views", ["validate", "cap-60k"])
+    import asyncio
+
+    from distributed import Scheduler
+
+    box: dict = {}
+    stop = threading.Event()
+
+    def serve():
+        async def go():
+            s = await Scheduler(host="127.0.0.1", port=0, dashboard_address=None)
+            box["addr"] = s.address
+            while not stop.is_set():
+                await asyncio.sleep(0.1)
+            await s.close()
+
+        asyncio.run(go())
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    while "addr" not in box:
+        __import__("time").sleep(0.1)
+    row(
+        "run --scheduler to a Dask scheduler with no workers",
+        [
+            "run",
+            c,
+            "-o",
+            "r-noworkers",
+            *base_args,
+            "--scheduler",
+            box["addr"],
+            "--worker-timeout",
+            "10",
+        ],
+    )
+    stop.set()
+    row(
+        "run --native-threads 100000",
+        ["run", c, "-o", "r-threads", *base_args, "--native-threads", "100000"],
+    )
+    row("run --workers 1000", ["run", c, "-o", "r-workers", *base_args, "--workers", "1000"])
+
+    # ---- internal errors instead of a clear message
+    if os.geteuid() == 0 and shutil.which("mount"):
+        full = b / "full"
+        full.mkdir()
+        if (
+            subprocess.run(
+                ["mount", "-t", "tmpfs", "-o", "size=400k", "tmpfs", str(full)]
+            ).returncode
+            == 0
+        ):
+            try:
+                row("a full disk during pack", ["pack", "w", "-o", "full/s"])
+                row("a full disk during pack --force", ["pack", "w", "-o", "full/s", "--force"])
+                row(
+                    "a full disk during a checkpoint",
+                    [
+                        "train-reference",
+                        "s",
+                        "--out",
+                        "full/run",
+                        "--steps",
+                        "1",
+                        "--variant",
+                        "dc-only",
+                    ],
+                )
+            finally:
+                subprocess.run(["umount", str(full)], capture_output=True)
+    ckv = torch.load(b / ck, weights_only=True)
+    ckv["variant"] = "du2net"
+    (b / "varrun").mkdir()
+    torch.save(ckv, b / "varrun/checkpoint.pt")
+    row(
+        "a checkpoint whose variant was edited",
+        ["evaluate", "--checkpoint", "varrun/checkpoint.pt", "s", "--split", "train"],
+    )
+    cks = torch.load(b / ck, weights_only=True)
+    name = next(k for k, t in cks["model"].items() if t.ndim == 4)
+    cks["model"][name] = torch.zeros(1, 1, 1, 1)
+    (b / "shaperun").mkdir()
+    torch.save(cks, b / "shaperun/checkpoint.pt")
+    row(
+        "a checkpoint with a tensor shape edited",
+        ["evaluate", "--checkpoint", "shaperun/checkpoint.pt", "s", "--split", "train"],
+    )
+    row(
+        "evaluate --device tpu",
+        ["evaluate", "--checkpoint", ck, "s", "--split", "train", "--device", "tpu"],
+    )
+    with open(ck_dir / "log.jsonl", "a") as f:
+        f.write('{"step": 3, "total": "x"\n\x00garbage\n')
+    row(
+        "a corrupt log.jsonl on --resume",
+        [
+            "train-reference",
+            "s",
+            "--out",
+            "ckrun",
+            "--steps",
+            "2",
+            "--variant",
+            "dc-only",
+            "--split",
+            "train",
+            "--resume",
+        ],
+    )
+    (b / "Breal").mkdir()
+    (b / "Breal/.rigdata-output").write_text('{"kind": "bench-real"}')
+    (b / "elsewhere").mkdir()
+    (b / "elsewhere/precious").write_text("mine")
+    (b / "Breal/work").symlink_to(b / "elsewhere")
+    row("bench real with its work folder a symlink", ["bench", "real", "--out", "Breal"])
+    mark((b / "elsewhere/precious").read_text() == "mine")
+    row(
+        "--eval-every with no test split",
+        [
+            "train-reference",
+            "s",
+            "--out",
+            "evrun",
+            "--steps",
+            "100",
+            "--eval-every",
+            "10",
+            "--variant",
+            "dc-only",
+        ],
+    )
+    os.chdir(base)
 
 
 if __name__ == "__main__":

@@ -129,7 +129,8 @@ def write_exr(path: str | Path, arr: np.ndarray, channels: tuple[str, ...] | Non
     rigdata map says "unknown" with a finite code (0 for depth, outside the image for a warp),
     so a non-finite value is a computation gone wrong, never written, packed or reported."""
     path = Path(path)
-    arr = np.asarray(arr, dtype=np.float32)
+    with np.errstate(over="ignore"):  # a float64 beyond float32's range becomes inf: refused below
+        arr = np.asarray(arr, dtype=np.float32)
     bad = int(np.count_nonzero(~np.isfinite(arr)))
     if bad:
         raise InputError(

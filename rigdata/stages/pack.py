@@ -339,6 +339,24 @@ class _Shards:
         self._tar.write({"__key__": key, **members})
         self._keys.append(key)
 
+    def abort(self) -> None:
+        """Drop the shard being written after an error (a full disk): its file is closed
+        without the tar stream's final flush, which would fail again (and print a traceback
+        from the stream's finaliser); the temporary folder is removed by the caller."""
+        if self._tar is None:
+            return
+        stream = getattr(getattr(self._tar, "tarstream", None), "fileobj", None)
+        if stream is not None:
+            stream.closed = True  # tarfile._Stream: nothing more is written at finalisation
+        tarstream = getattr(self._tar, "tarstream", None)
+        if tarstream is not None:
+            tarstream.closed = True
+        try:
+            self._f.close()
+        except OSError:
+            pass
+        self._tar = None
+
     def close(self) -> None:
         if self._tar is None:
             return
@@ -450,11 +468,16 @@ def run(
         write_marker(tmp, "shards")
         limit = int(config.shard_size_mb * 1e6)
         writers = {s: _Shards(tmp, s, limit) for s in ("train", "test")}
-        for k in tqdm(keys, desc="pack", unit="capture", disable=not progress):
-            key, members, _ = _sample(ids[k][1], split[k])
-            writers[split[k]].write(key, members)
-        for wr in writers.values():
-            wr.close()
+        try:
+            for k in tqdm(keys, desc="pack", unit="capture", disable=not progress):
+                key, members, _ = _sample(ids[k][1], split[k])
+                writers[split[k]].write(key, members)
+            for wr in writers.values():
+                wr.close()
+        except BaseException:
+            for wr in writers.values():
+                wr.abort()
+            raise
         shards = writers["train"].done + writers["test"].done
         index = {
             "schema_version": "1.0",

@@ -13,6 +13,7 @@ from click.testing import CliRunner
 from rigdata import config
 from rigdata.cli import main
 from rigdata.errors import InputError
+from rigdata.io.files import sha256_file
 from rigdata.io.images import read_exr, read_png, write_png
 from rigdata.io.jsonio import read_json, schema_errors
 from rigdata.stages import audit, build_gt, mvs
@@ -91,6 +92,10 @@ def test_unregistered_view_is_skipped_explicitly(built, tmp_path):
     doc = read_json(work / "sfm/calibration.json")
     del doc["views"]["p4_tele"]
     (work / "sfm/calibration.json").write_text(json.dumps(doc))
+    # as if SfM had written it so (a calibration edited behind its record is refused as stale)
+    rec = read_json(work / "sfm/stage.json")
+    rec["outputs"]["sfm/calibration.json"] = sha256_file(work / "sfm/calibration.json")
+    (work / "sfm/stage.json").write_text(json.dumps(rec))
     r = mvs.run(config.build(FAST, ["mvs.num_planes=16"])["mvs"], cap, work, progress=False)
     assert "p4_tele" not in r.depth
     rec = read_json(work / "mvs/stage.json")

@@ -13,6 +13,7 @@ from click.testing import CliRunner
 from rigdata.cli import main
 from rigdata.errors import InputError, StageError
 from rigdata.geometry.camera import Pose, quat_to_rotmat
+from rigdata.io.atomic import write_marker
 from rigdata.io.images import read_png, write_png
 from rigdata.io.jsonio import read_json, schema_errors
 from rigdata.io.layout import WorkLayout
@@ -171,6 +172,7 @@ def test_sfm_success_removes_stale_failure_evidence(sfm_capture, tmp_path):
     cap, res = sfm_capture
     w = tmp_path / "w"
     (w / "logs").mkdir(parents=True)
+    write_marker(w / "logs", "logs")  # rigdata's own logs folder, as a failed SfM leaves it
     WorkLayout(w).sfm_log.write_text("old failure")
     WorkLayout(w).sfm_attempts.write_text("{}")
     shutil.copytree(res.work / "sfm", w / "sfm")
