@@ -31,6 +31,7 @@ import numpy as np
 from rigdata.errors import InputError
 from rigdata.geometry.camera import Camera, Pose, camera_from_json
 from rigdata.io.capture import Capture, View
+from rigdata.io.files import open_regular
 
 __all__ = [
     "colmap_name",
@@ -626,12 +627,28 @@ def write_model_from_calibration(
 MODEL_FILES = (("cameras.bin", "images.bin"), ("cameras.txt", "images.txt"))
 
 
+#: the largest file of a COLMAP model rigdata reads (one capture's model is a few MB)
+MODEL_FILE_LIMIT = 1 << 30
+
+
 def model_files(folder: Path) -> list[Path]:
     """The camera and image files of the COLMAP sparse model in ``folder`` (binary first);
     raises :class:`InputError` when it has neither pair."""
     for pair in MODEL_FILES:
         files = [folder / n for n in pair]
         if all(f.is_file() for f in files):
+            for f in files + [
+                folder / n for n in ("points3D.bin", "points3D.txt", "rigs.bin", "frames.bin")
+            ]:
+                if f.exists() or f.is_symlink():
+                    with open_regular(f) as fh:  # no device, no FIFO
+                        size = os.fstat(fh.fileno()).st_size
+                    if size > MODEL_FILE_LIMIT:
+                        raise InputError(
+                            f"{size / 2**20:.0f} MiB: over the limit of {MODEL_FILE_LIMIT >> 20} MiB "
+                            "for a COLMAP model file of one capture",
+                            f,
+                        )
             return files
     raise InputError(
         "not a COLMAP sparse model: it needs cameras.bin + images.bin (or cameras.txt + "

@@ -46,6 +46,10 @@ def check_device(stage: str, device: str, backend: str) -> None:
         )
 
 
+#: stage -> key -> JSON Schema bounds, as :func:`check_range` enforces them
+BOUNDS: dict[str, dict[str, dict[str, float]]] = {}
+
+
 def check_range(
     stage: str,
     cfg: Any,
@@ -56,7 +60,17 @@ def check_range(
 ) -> None:
     """Range checks of a stage config, called from its ``__post_init__`` so that no config
     object can hold nonsense: every float finite, and the named fields positive, >= 0, or
-    within bounds. Raises :class:`InputError` naming ``stage.key``."""
+    within bounds. Raises :class:`InputError` naming ``stage.key``. The bounds are also
+    recorded (:data:`BOUNDS`), so that the pipeline schema states them."""
+    b = BOUNDS.setdefault(stage, {})
+    for k in positive:
+        b.setdefault(k, {})["exclusiveMinimum"] = 0
+    for k in non_negative:
+        b.setdefault(k, {})["minimum"] = 0
+    for k, lo in (at_least or {}).items():
+        b.setdefault(k, {})["minimum"] = lo
+    for k, hi in (at_most or {}).items():
+        b.setdefault(k, {})["maximum"] = hi
     for f in dataclasses.fields(cfg):
         v = getattr(cfg, f.name)
         if isinstance(v, float) and not math.isfinite(v):
@@ -115,7 +129,8 @@ def load_pipeline(path: str | Path | None) -> dict[str, dict]:
         raise InputError(f"cannot read: {e.strerror}", path) from None
     from rigdata.io.jsonio import schema_errors
 
-    errs = schema_errors(doc, "pipeline")
+    # the bounds are checked by the configs themselves, with a message naming the key
+    errs = schema_errors(doc, "pipeline", skip=("minimum", "maximum", "exclusiveMinimum"))
     if errs:
         raise InputError(
             "not a valid pipeline (schemas/pipeline.schema.json): " + "; ".join(errs[:5]), path
@@ -244,11 +259,17 @@ def pipeline_schema() -> dict:
     stages = {}
     for name, cls in stage_configs().items():
         hints = typing.get_type_hints(cls)
+        cls()  # its __post_init__ records the bounds check_range enforces
+        bounds = BOUNDS.get(name, {})
         stages[name] = {
             "type": "object",
             "additionalProperties": False,
             "description": (cls.__doc__ or "").split("\n")[0],
-            "properties": {f.name: _json_type(hints[f.name]) for f in dataclasses.fields(cls)},
+            "properties": {
+                f.name: _json_type(hints[f.name])
+                | (bounds.get(f.name, {}) if hints[f.name] in (int, float) else {})
+                for f in dataclasses.fields(cls)
+            },
         }
     return {
         "$schema": "https://json-schema.org/draft/2020-12/schema",

@@ -519,18 +519,7 @@ def issue23_cases(base: Path) -> None:
     key = read_json(b / "s/index.json")["shards"][0]["keys"][0]
     ck_dir = b / "ckrun"
     assert (
-        rigdata(
-            "train-reference",
-            "s",
-            "--out",
-            "ckrun",
-            "--steps",
-            "1",
-            "--variant",
-            "dc-only",
-            "--split",
-            "train",
-        )[0]
+        rigdata("train-reference", "s", "--out", "ckrun", "--steps", "1", "--variant", "dc-only")[0]
         == 0
     )
     ck = "ckrun/checkpoint.pt"
@@ -815,8 +804,6 @@ def issue23_cases(base: Path) -> None:
             "2",
             "--variant",
             "dc-only",
-            "--split",
-            "train",
             "--resume",
         ],
     )

@@ -156,7 +156,8 @@ def test_a_stage_folder_rigdata_did_not_write_is_not_replaced(calibrated, tmp_pa
     w = tmp_path / "w"
     (w / "sfm").mkdir(parents=True)
     (w / "sfm/mine.txt").write_text("mine")
-    with pytest.raises(InputError, match="not written by rigdata"):
+    # refused as a work folder rigdata did not make (issue 23), before the stage folder's own check
+    with pytest.raises(InputError, match="not a rigdata work folder .it holds sfm"):
         sfm_stage.run(sfm_stage.SfmConfig(calibration_file="calibration.json"), calibrated, w)
     assert (w / "sfm/mine.txt").read_text() == "mine"
 

@@ -131,6 +131,8 @@ def claim_output_dir(path: str | Path, kind: str, what: str, own: tuple[str, ...
     refused with :class:`InputError`: rigdata never deletes what it did not write. Names in ``own``
     (e.g. a run's ``.lock``) do not make the folder non-empty."""
     path = Path(path)
+    if path.is_symlink():  # a link could lead into any folder, rigdata's or not
+        raise InputError(f"{what} is a link: give the folder itself", path)
     if path.exists() and not path.is_dir():
         raise InputError(f"{what} must be a folder; this is a file", path)
     if path.is_dir():

@@ -50,11 +50,15 @@ def load_schema(name: str) -> dict:
     return json.loads(path.read_text())
 
 
-def schema_errors(doc: Any, name: str) -> list[str]:
-    """Every schema violation of ``doc`` as ``"<json path>: <message>"``, sorted by path."""
+def schema_errors(doc: Any, name: str, skip: tuple[str, ...] = ()) -> list[str]:
+    """Every schema violation of ``doc`` as ``"<json path>: <message>"``, sorted by path;
+    violations of the keywords in ``skip`` (e.g. ``"minimum"``, checked elsewhere with a
+    better message) are left out."""
     validator = jsonschema.Draft202012Validator(load_schema(name), registry=_registry())
     errors = []
     for err in validator.iter_errors(doc):
+        if err.validator in skip:
+            continue
         where = "/".join(str(p) for p in err.absolute_path) or "(top level)"
         errors.append(f"{where}: {err.message}")
     errors += [f"{where}: non-finite number ({v})" for where, v in _non_finite(doc, "")]

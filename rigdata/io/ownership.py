@@ -29,7 +29,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from rigdata.errors import InputError
-from rigdata.io.atomic import MARKER, OLD_PREFIX, TMP_PREFIX, replace_dir
+from rigdata.io.atomic import MARKER, OLD_PREFIX, TMP_PREFIX, replace_dir, write_marker
 from rigdata.io.layout import RECORD, STAGES, ShardsLayout, TruthLayout, WorkLayout
 
 __all__ = [
@@ -37,6 +37,7 @@ __all__ = [
     "check_name",
     "child",
     "marker_kind",
+    "claim_work_dir",
     "foreign_files",
     "check_removable",
     "remove_owned_dir",
@@ -238,6 +239,36 @@ def foreign_files(root: str | Path) -> list[str]:
     if (root / "capture.json").is_file() and TruthLayout.of_capture(root).calibration.is_file():
         return _foreign_capture(root)
     return [f for f in _files(root) if f != MARKER]
+
+
+def claim_work_dir(work: str | Path) -> Path:
+    """Make sure the work folder ``work`` is rigdata's before a stage writes into it: missing or
+    empty (created, and marked as a ``work`` folder), marked so already, or a work folder of an
+    earlier rigdata (stage folders with their records and nothing foreign: marked now). Any other
+    folder (a capture, a home folder, a user's project) is refused with :class:`InputError`:
+    rigdata writes only inside folders it claimed."""
+    work = Path(work)
+    if work.is_symlink():
+        raise InputError("the work folder is a link: give the folder itself", work)
+    if work.exists() and not work.is_dir():
+        raise InputError("the work folder is a file", work)
+    if marker_kind(work) == "work":
+        return work
+    if work.is_dir() and any(not _is_ours_tmp(p.name) for p in work.iterdir()):
+        legacy = any((work / st / RECORD).is_file() for st in STAGES) or (work / "logs").is_dir()
+        foreign = _foreign_work(work) if legacy else [p.name for p in sorted(work.iterdir())]
+        if foreign:
+            shown = ", ".join(foreign[:_MAX_LISTED]) + (
+                " ..." if len(foreign) > _MAX_LISTED else ""
+            )
+            raise InputError(
+                f"is not empty and is not a rigdata work folder (it holds {shown}): rigdata writes "
+                "only into folders it made; give a new or empty folder (-o)",
+                work,
+            )
+    work.mkdir(parents=True, exist_ok=True)
+    write_marker(work, "work")
+    return work
 
 
 def check_removable(root: str | Path, what: str) -> None:

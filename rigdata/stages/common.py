@@ -31,7 +31,7 @@ from rigdata.io.atomic import clean_leftovers, old_path, tmp_path
 from rigdata.io.files import sha256_file
 from rigdata.io.jsonio import read_json, schema_errors, write_json
 from rigdata.io.layout import RECORD, STAGES, WorkLayout
-from rigdata.io.ownership import check_removable
+from rigdata.io.ownership import check_removable, claim_work_dir
 
 __all__ = [
     "sha256_file",
@@ -261,8 +261,7 @@ class StageWriter:
         self.skipped: list[dict] = []
 
     def __enter__(self) -> StageWriter:
-        if self.work.exists() and not self.work.is_dir():
-            raise InputError("the work folder is a file", self.work)
+        claim_work_dir(self.work)  # rigdata writes only into a work folder it claimed
         if self.final.exists() and not is_stage_folder(self.final, self.stage):
             raise InputError(
                 f"{self.final.name}/ exists but was not written by rigdata's {self.stage} stage (no "

@@ -54,6 +54,7 @@ from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import WorkLayout
+from rigdata.io.ownership import claim_work_dir
 from rigdata.stages.common import StageWriter, cached_record
 from rigdata.viz.sfm import sfm_preview
 
@@ -265,6 +266,7 @@ def run(
         return SfmResult(work, lay.calibration, lay.sfm_model, rec["stats"], reused=True)
 
     if calibration is None:  # SfM writes its evidence to WORK/logs/: a folder rigdata claims
+        claim_work_dir(work)
         claim_output_dir(lay.logs, "logs", "WORK/logs/ (SfM's evidence of a failure)")
     with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
         if calibration is not None:

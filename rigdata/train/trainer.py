@@ -44,6 +44,8 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+#: the largest checkpoint rigdata reads (a Du2Net with its optimiser state is tens of MB)
+CHECKPOINT_LIMIT = 2 << 30
 GRAD_CLIP_NORM = 10.0  # default max total gradient norm (see the module docstring)
 
 
@@ -145,8 +147,17 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
     if not path.is_file():
         raise InputError("no checkpoint", path)
     try:
-        with open_regular(path) as f:  # a regular file only (no device, no FIFO)
+        with open_regular(path) as f:  # a regular file only (no device, no FIFO), bounded
+            size = os.fstat(f.fileno()).st_size
+            if size > CHECKPOINT_LIMIT:
+                raise InputError(
+                    f"{size / 2**30:.1f} GiB: larger than any Du2Net checkpoint (limit "
+                    f"{CHECKPOINT_LIMIT >> 30} GiB); refused before reading",
+                    path,
+                )
             ck = torch.load(f, map_location=device, weights_only=True)
+    except InputError:
+        raise
     except pickle.UnpicklingError as e:
         lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
         # torch's message advises weights_only=False; rigdata never does that: keep the line naming the object
