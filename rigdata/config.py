@@ -10,83 +10,15 @@ stage's ``stage.json`` and compared before a result is reused.
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 import typing
 from pathlib import Path
 from typing import Any
 
+from rigdata.checks import BOUNDS, ConfigError
 from rigdata.errors import InputError
 
-__all__ = [
-    "stage_configs",
-    "load_pipeline",
-    "parse_overrides",
-    "build",
-    "pipeline_schema",
-    "check_range",
-    "check_device",
-    "config_error",
-]
-
-
-def config_error(stage: str, key: str, value: Any, why: str) -> InputError:
-    """The error for a configuration value out of range: names the key."""
-    return InputError(f"{stage}.{key} = {value!r}: {why}")
-
-
-def check_device(stage: str, device: str, backend: str) -> None:
-    """``<stage>.device``: "cpu", "cuda" or "cuda:N", and other than "cpu" only with
-    ``<stage>.backend = "torch"``. Raises :class:`InputError` naming the key."""
-    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
-        raise config_error(stage, "device", device, 'must be "cpu", "cuda" or "cuda:N"')
-    if device != "cpu" and backend != "torch":
-        raise config_error(
-            stage, "device", device, f'runs the torch backend: set {stage}.backend = "torch"'
-        )
-
-
-#: stage -> key -> JSON Schema bounds, as :func:`check_range` enforces them
-BOUNDS: dict[str, dict[str, dict[str, float]]] = {}
-
-
-def check_range(
-    stage: str,
-    cfg: Any,
-    positive: tuple[str, ...] = (),
-    non_negative: tuple[str, ...] = (),
-    at_least: dict[str, float] | None = None,
-    at_most: dict[str, float] | None = None,
-) -> None:
-    """Range checks of a stage config, called from its ``__post_init__`` so that no config
-    object can hold nonsense: every float finite, and the named fields positive, >= 0, or
-    within bounds. Raises :class:`InputError` naming ``stage.key``. The bounds are also
-    recorded (:data:`BOUNDS`), so that the pipeline schema states them."""
-    b = BOUNDS.setdefault(stage, {})
-    for k in positive:
-        b.setdefault(k, {})["exclusiveMinimum"] = 0
-    for k in non_negative:
-        b.setdefault(k, {})["minimum"] = 0
-    for k, lo in (at_least or {}).items():
-        b.setdefault(k, {})["minimum"] = lo
-    for k, hi in (at_most or {}).items():
-        b.setdefault(k, {})["maximum"] = hi
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        if isinstance(v, float) and not math.isfinite(v):
-            raise config_error(stage, f.name, v, "must be a finite number")
-    for k in positive:
-        if not getattr(cfg, k) > 0:
-            raise config_error(stage, k, getattr(cfg, k), "must be positive")
-    for k in non_negative:
-        if not getattr(cfg, k) >= 0:
-            raise config_error(stage, k, getattr(cfg, k), "must be >= 0")
-    for k, lo in (at_least or {}).items():
-        if not getattr(cfg, k) >= lo:
-            raise config_error(stage, k, getattr(cfg, k), f"must be >= {lo:g}")
-    for k, hi in (at_most or {}).items():
-        if not getattr(cfg, k) <= hi:
-            raise config_error(stage, k, getattr(cfg, k), f"must be <= {hi:g}")
+__all__ = ["stage_configs", "load_pipeline", "parse_overrides", "build", "pipeline_schema"]
 
 
 def stage_configs() -> dict[str, type]:
@@ -220,9 +152,8 @@ def build(
     for s in classes:
         try:
             out[s] = classes[s](**values[s])
-        except InputError as e:  # a range check: say which layer set the key
-            key = str(e).split(" = ", 1)[0]
-            where = origin.get(key)
+        except ConfigError as e:  # a range check: say which layer set the key
+            where = origin.get(f"{e.stage}.{e.key}")
             raise InputError(
                 f"{where}: {e}" if where else f"{e} (a combination of settings)"
             ) from None

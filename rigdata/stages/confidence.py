@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from rigdata.config import check_device, check_range, config_error
+from rigdata.checks import Backend, check_device, check_range, config_error
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
 from rigdata.geometry.consistency import (
@@ -67,11 +67,11 @@ class ConfidenceConfig:
     # (the same values to float rounding; kept to measure against, `rigdata bench gt --time`);
     # "torch": the same formulas in torch on ``device`` ("cpu", "cuda" or "cuda:N"), e.g.
     # with the MVS's torch backend on a GPU (rigdata.geometry.torch_consistency)
-    backend: str = "numba"
+    backend: Backend = Backend.NUMBA
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        if self.backend not in ("numba", "reference", "torch"):
+        if self.backend not in tuple(Backend):  # a config built in code, not through build()
             raise config_error(
                 "confidence", "backend", self.backend, 'must be "numba", "reference" or "torch"'
             )

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from rigdata.config import check_device, check_range, config_error
+from rigdata.checks import Backend, check_device, check_range, config_error
 from rigdata.errors import InputError, StageError
 from rigdata.geometry.bilateral import (
     BilateralGrid,
@@ -141,12 +141,6 @@ def check_memory(cfg: MvsConfig, n_views: int, width: int, height: int) -> None:
 class MatchCost(StrEnum):
     SAD = "sad"  # absolute difference of intensities (the paper)
     ZNCC = "zncc"  # 128 (1 - ZNCC) over a small window: gain and offset invariant
-
-
-class Backend(StrEnum):
-    NUMBA = "numba"  # the optimised CPU kernels (the default)
-    REFERENCE = "reference"  # the path before the speed work: whole-frame warps, dense grid
-    TORCH = "torch"  # rigdata.geometry.torch_sweep on mvs.device ("cpu" or "cuda")
 
 
 class CostFilter(StrEnum):

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rigdata.config import check_range
+from rigdata.checks import check_range
 from rigdata.errors import InputError
 from rigdata.geometry.occlusion import occlusion_confidence
 from rigdata.io.images import read_exr, read_png, write_exr, write_png

@@ -40,7 +40,7 @@ import numpy as np
 from tqdm import tqdm
 
 from rigdata import __version__
-from rigdata.config import check_range
+from rigdata.checks import check_range
 from rigdata.errors import InputError
 from rigdata.io.atomic import claim_output_dir, clean_leftovers, tmp_path, write_marker
 from rigdata.io.files import IMAGE_LIMIT, TEXT_LIMIT, read_limited, sha256_file

@@ -36,7 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from rigdata.config import check_range, config_error
+from rigdata.checks import check_range, config_error
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
 from rigdata.geometry.rectify import (

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from rigdata import colmap
-from rigdata.config import check_range, config_error
+from rigdata.checks import check_range, config_error
 from rigdata.errors import InputError, StageError
 from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.io.atomic import claim_output_dir

@@ -71,7 +71,7 @@ class TrainConfig:
     eval_split: str = "test"
 
     def __post_init__(self) -> None:
-        from rigdata.config import check_range
+        from rigdata.checks import check_range
 
         check_range(
             "train",
