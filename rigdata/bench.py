@@ -50,12 +50,12 @@ def bench_mvs(
     import cv2
 
     from rigdata import config
-    from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral
     from rigdata.geometry.planesweep import inverse_depth_planes, plane_homography
-    from rigdata.geometry.sad import accumulate_sad, mean_cost
     from rigdata.io.calibration import load_calibration
     from rigdata.io.capture import load_capture
     from rigdata.io.images import read_png
+    from rigdata.mvs.bilateral import BilateralGrid, exact_joint_bilateral
+    from rigdata.mvs.sad import accumulate_sad, mean_cost
     from rigdata.sim import simulate as sim
     from rigdata.stages import build_gt as bgt
     from rigdata.stages import mvs

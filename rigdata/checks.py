@@ -19,7 +19,15 @@ from typing import Any
 
 from rigdata.errors import InputError
 
-__all__ = ["ConfigError", "Backend", "BOUNDS", "config_error", "check_range", "check_device"]
+__all__ = [
+    "ConfigError",
+    "Backend",
+    "BOUNDS",
+    "config_error",
+    "check_range",
+    "check_device",
+    "check_torch_device",
+]
 
 
 class ConfigError(InputError):
@@ -96,3 +104,23 @@ def check_range(
     for k, hi in (at_most or {}).items():
         if not getattr(cfg, k) <= hi:
             raise config_error(stage, k, getattr(cfg, k), f"must be <= {hi:g}")
+
+
+def check_torch_device(device: str, key: str = "mvs.device") -> None:
+    """Refuse, before any work, a torch backend that cannot run: torch missing (the ``train``
+    extra) or a CUDA device that this machine does not have (``key``: the setting named)."""
+    try:
+        import torch
+    except ImportError:
+        raise InputError(
+            f'{key.split(".")[0]}.backend = "torch" needs torch: pip install torch==2.13.0 '
+            "(the train extra)"
+        ) from None
+    if device.startswith("cuda"):
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        want = int(device.split(":")[1]) if ":" in device else 0
+        if want >= n:
+            raise InputError(
+                f"{key} = {device!r}: this machine has {n} CUDA device(s); "
+                f'use {key} = "cpu" or the numba backend'
+            )

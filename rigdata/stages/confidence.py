@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from rigdata.checks import Backend, check_device, check_range, config_error
+from rigdata.checks import Backend, check_device, check_range, check_torch_device, config_error
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
 from rigdata.geometry.consistency import (
@@ -131,8 +131,6 @@ def run(
         log.info("confidence: %s is up to date, skipping", lay.stage(STAGE))
         return ConfidenceResult(work, {v: lay.conf(v) for v in views}, rec["stats"], True)
     if config.backend == "torch":
-        from rigdata.stages.mvs import check_torch_device
-
         check_torch_device(config.device, "confidence.device")
     calib = load_calibration(lay.calibration)
     cams = {v: PinholeCamera.from_json(d) for v, d in read_json(lay.mvs_cameras).items()}

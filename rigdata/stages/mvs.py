@@ -23,50 +23,25 @@ the MVS resolution), ``preview.png``, ``stage.json``.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
-from enum import StrEnum
 from pathlib import Path
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
-from rigdata.checks import Backend, check_device, check_range, config_error
+from rigdata.checks import Backend, check_device, check_range, check_torch_device, config_error
 from rigdata.errors import InputError, StageError
-from rigdata.geometry.bilateral import (
-    BilateralGrid,
-    RowBilateralGrid,
-    exact_joint_bilateral,
-    update_argmin,
-)
 from rigdata.geometry.camera import Camera, PinholeCamera, Pose
-from rigdata.geometry.planesweep import (
-    index_to_depth,
-    inverse_depth_planes,
-    plane_homographies,
-    source_footprint,
-)
-from rigdata.geometry.sad import (
-    accumulate_sad,
-    best_fraction_cost,
-    mean_cost,
-    store_abs_diff,
-    update_local_minima,
-)
-from rigdata.geometry.zncc import (
-    ZnccReference,
-    zncc_accumulate,
-    zncc_box_accumulate,
-    zncc_cost,
-)
 from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import read_png, write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import WorkLayout
+from rigdata.mvs.options import CostFilter, MatchCost
+from rigdata.mvs.sweep import scaled_window, sweep_view, sweep_views, sweep_work
 from rigdata.stages.common import StageWriter, cached_record
 
 __all__ = [
@@ -138,17 +113,6 @@ def check_memory(cfg: MvsConfig, n_views: int, width: int, height: int) -> None:
         )
 
 
-class MatchCost(StrEnum):
-    SAD = "sad"  # absolute difference of intensities (the paper)
-    ZNCC = "zncc"  # 128 (1 - ZNCC) over a small window: gain and offset invariant
-
-
-class CostFilter(StrEnum):
-    FAST = "fast"
-    EXACT = "exact"
-    NONE = "none"
-
-
 @dataclass(frozen=True, kw_only=True)
 class MvsConfig:
     """MVS settings (``[mvs]``). Sizes are width x height; 0 keeps the native size."""
@@ -175,7 +139,7 @@ class MvsConfig:
     # "Handling occlusions in dense multi-view stereo", CVPR 2001)
     best_views_fraction: float = 1.0
     # the per-view matching cost: "sad" (the paper) or "zncc" over a zncc_window x zncc_window
-    # window (rigdata.geometry.zncc: exposure, white balance and defocus do not count as
+    # window (rigdata.mvs.zncc: exposure, white balance and defocus do not count as
     # mismatch); zncc_eps is its variance floor (grey levels^2). rigdata's default is zncc
     cost: MatchCost = MatchCost.ZNCC
     zncc_window: int = 5
@@ -279,26 +243,6 @@ class MvsResult:
     reused: bool = False
 
 
-def check_torch_device(device: str, key: str = "mvs.device") -> None:
-    """Refuse, before any work, a torch backend that cannot run: torch missing (the ``train``
-    extra) or a CUDA device that this machine does not have (``key``: the setting named)."""
-    try:
-        import torch
-    except ImportError:
-        raise InputError(
-            f'{key.split(".")[0]}.backend = "torch" needs torch: pip install torch==2.13.0 '
-            "(the train extra)"
-        ) from None
-    if device.startswith("cuda"):
-        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        want = int(device.split(":")[1]) if ":" in device else 0
-        if want >= n:
-            raise InputError(
-                f"{key} = {device!r}: this machine has {n} CUDA device(s); "
-                f'use {key} = "cpu" or the numba backend'
-            )
-
-
 def prepare_gray(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """RGB image -> resized grayscale uint8 in 1..255 (0 is kept for 'outside'), median 128."""
     if rgb.dtype == np.uint16:
@@ -351,266 +295,6 @@ def undistort_gray(gray: np.ndarray, xy: np.ndarray | None) -> np.ndarray:
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=0,
     )
-
-
-def scaled_window(cfg: MvsConfig, upsampling: float) -> MvsConfig:
-    """``cfg`` with ``zncc_window`` in the MVS grid's pixels: the configured window is in the
-    image's own pixels, so where the MVS size upsamples the image (``upsampling`` = MVS width /
-    image width > 1) the window grows with it (the nearest odd size) and still covers the same
-    texture; downsampled or native images keep it. Measured on a ``small`` capture (448 x 336
-    images, 2.25x upsampled): the 5 px window gave coverage 0.22, the scaled 11 px one 0.40,
-    both 99 % within one plane."""
-    if cfg.cost != MatchCost.ZNCC or upsampling <= 1.0:
-        return cfg
-    w = max(cfg.zncc_window, 2 * int(round((cfg.zncc_window * upsampling - 1) / 2)) + 1)
-    return dataclasses.replace(cfg, zncc_window=w)
-
-
-def sweep_view(
-    ref: np.ndarray,
-    ref_cam: PinholeCamera,
-    ref_pose: Pose,
-    sources: list[tuple[np.ndarray, PinholeCamera, Pose]],
-    cfg: MvsConfig,
-    slice_hook=None,
-    extras: dict | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Plane sweep for one reference view.
-
-    ref (H, W) uint8 gray; sources: (gray, camera, cam_from_world) each.
-    ``slice_hook(k, filtered_slice)`` is called per plane (benchmarks, tests); the slice is
-    a buffer the sweep reuses two planes later: copy it to keep it.
-    Returns depth (H, W) float32 m (0 = seen by no other view), best filtered cost
-    (H, W) float32, fractional plane index (H, W) float32. With ``cfg.distinctiveness`` and an
-    ``extras`` dict, ``extras["distinct"]`` is the (H, W) float32 distinctiveness (0..1).
-    """
-    H, W = ref.shape
-    if cfg.backend == Backend.TORCH:
-        from rigdata.geometry.torch_sweep import sweep_view_torch
-
-        best, idx, c_prev, c_next, seen = sweep_view_torch(
-            ref, ref_cam, ref_pose, sources, cfg, extras
-        )
-        return _finish(cfg, best, idx, c_prev, c_next, seen.reshape(H, W), (H, W))
-    depths = inverse_depth_planes(cfg.num_planes, cfg.near_m, cfg.far_m)
-    guide = ref.astype(np.float32)
-    fast = cfg.backend == Backend.NUMBA
-    grid = (
-        (RowBilateralGrid if fast else BilateralGrid)(
-            guide, cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample
-        )
-        if cfg.filter == CostFilter.FAST
-        else None
-    )
-    acc = np.zeros((H, W), np.float32)
-    cnt = np.zeros((H, W), np.int32)
-    seen = np.zeros((H, W), np.bool_)
-    cost = np.empty((H, W), np.float32)
-    n = H * W
-    state = {
-        "best": np.full(n, np.inf, np.float32),
-        "idx": np.full(n, -1, np.int32),
-        "prev": np.full(n, np.inf, np.float32),
-        "next": np.full(n, np.inf, np.float32),
-    }
-    prev = np.full((H, W), np.inf, np.float32)
-    # the fast path's reused buffers: the warped box and two filtered slices (this one and
-    # the previous plane's); fresh arrays each call cost a page fault every 4 KB, and the
-    # faults of concurrent view threads serialise on the process's memory map
-    warp_buf = np.empty(H * W, np.uint8)
-    f_bufs = (np.empty((H, W), np.float32), np.empty((H, W), np.float32))
-    rel = [(img, cam, pose @ ref_pose.inverse()) for img, cam, pose in sources]
-    homs = [plane_homographies(ref_cam, cam, rp, depths, normalize=not fast) for _, cam, rp in rel]
-    zncc = cfg.cost == MatchCost.ZNCC
-    robust = cfg.best_views_fraction < 1  # per-view costs kept: aggregated per pixel
-    buf = np.empty((len(rel), H, W), np.float32) if robust else None
-    zref = ZnccReference(guide, cfg.zncc_window, cfg.zncc_eps) if zncc else None
-    if cfg.distinctiveness:
-        prev2 = np.full(n, np.inf, np.float32)
-        m1 = np.full(n, np.inf, np.float32)
-        m2 = np.full(n, np.inf, np.float32)
-    # seconds per phase, summed over the planes (the profile in mvs/stage.json's stats)
-    tm = dict.fromkeys(("warp", "cost", "aggregate", "filter", "argmin"), 0.0)
-    clock = time.perf_counter
-    # the footprint's margin: the ZNCC window, and one pixel of bilinear blending at the edge
-    margin = (cfg.zncc_window // 2 if zncc else 0) + 2
-    full = (0, 0, W, H)
-    for k in range(len(depths)):
-        for v, (img, _, _) in enumerate(rel):
-            t0 = clock()
-            Hm = homs[v][k]
-            box = full
-            if fast:
-                # only the reference pixels that see the source view at this plane are warped
-                # and costed (on average 43 % of them on a `paper` capture); the costs are the
-                # same as over the whole frame (planesweep.source_footprint)
-                box = source_footprint(Hm, (W, H), (img.shape[1], img.shape[0]), margin)
-                if box is None:
-                    if robust:
-                        buf[v].fill(np.inf)
-                    tm["warp"] += clock() - t0
-                    continue
-            x0, y0, x1, y1 = box
-            if box != full:
-                Hm = Hm @ np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
-            dst = warp_buf[: (y1 - y0) * (x1 - x0)].reshape(y1 - y0, x1 - x0) if fast else None
-            warped = cv2.warpPerspective(
-                img,
-                Hm,
-                (x1 - x0, y1 - y0),
-                dst=dst,
-                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                borderMode=cv2.BORDER_CONSTANT,
-                borderValue=0,
-            )
-            t1 = clock()
-            tm["warp"] += t1 - t0
-            sl = (slice(y0, y1), slice(x0, x1))
-            if robust and box != full:
-                buf[v].fill(np.inf)
-            if zncc and robust:
-                zncc_cost(zref, warped, buf[v][sl], box)
-            elif zncc and fast:
-                zncc_box_accumulate(zref, warped, box, acc, cnt)
-            elif zncc:  # the reference backend: whole frame
-                zncc_accumulate(zref, warped, acc, cnt)
-            elif robust:
-                store_abs_diff(ref[sl], warped, v, buf[(slice(None), *sl)])
-            else:
-                accumulate_sad(ref[sl], warped, acc[sl], cnt[sl])
-            tm["cost"] += clock() - t1
-        t0 = clock()
-        need = max(1, min(cfg.min_views, len(rel)))
-        if robust:
-            best_fraction_cost(
-                buf,
-                len(rel),
-                cfg.best_views_fraction,
-                np.float32(cfg.invalid_cost),
-                cost,
-                seen,
-                need,
-            )
-        else:
-            mean_cost(acc, cnt, np.float32(cfg.invalid_cost), cost, seen, need)
-        t1 = clock()
-        tm["aggregate"] += t1 - t0
-        if cfg.filter == CostFilter.FAST:
-            f = grid.filter(cost, out=f_bufs[k % 2] if fast else None)
-        elif cfg.filter == CostFilter.EXACT:
-            f = exact_joint_bilateral(cost, guide, cfg.sigma_spatial, cfg.sigma_range)
-        else:
-            f = cost.copy()
-        t0 = clock()
-        tm["filter"] += t0 - t1
-        if slice_hook is not None:
-            slice_hook(k, f)
-        update_argmin(f, prev, k, state)
-        if cfg.distinctiveness:
-            ff = np.ascontiguousarray(f, np.float32).ravel()
-            update_local_minima(ff, prev.ravel(), prev2, m1, m2)
-            prev2 = prev.ravel().copy()
-        prev = f
-        tm["argmin"] += clock() - t0
-    if extras is not None:
-        extras["timings"] = tm
-    depth, best, idx = _finish(
-        cfg, state["best"], state["idx"], state["prev"], state["next"], seen, (H, W)
-    )
-    if cfg.distinctiveness and extras is not None:
-        update_local_minima(
-            np.full(n, np.inf, np.float32),
-            np.ascontiguousarray(prev, np.float32).ravel(),
-            prev2,
-            m1,
-            m2,
-        )
-        with np.errstate(invalid="ignore", divide="ignore"):
-            dist = np.where(np.isfinite(m2) & (m2 > 0), 1 - m1 / np.where(m2 > 0, m2, 1), 1.0)
-        dist = np.clip(np.nan_to_num(dist, nan=0.0), 0, 1).astype(np.float32).reshape(H, W)
-        dist[~seen] = 0.0
-        extras["distinct"] = dist
-    return depth, best, idx
-
-
-def _finish(cfg: MvsConfig, best, idx, c0, c2, seen, shape) -> tuple:
-    """The sweep's outputs from its streaming argmin (flat arrays): depth (H, W) float32 m
-    (0 where no plane was seen by enough views), the best cost and the fractional plane;
-    with ``mvs.subplane``, a parabola through the best cost and its neighbours."""
-    H, W = shape
-    c1 = best
-    idx = idx.astype(np.float32)
-    if cfg.subplane:
-        ok = np.isfinite(c0) & np.isfinite(c2)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            den = c0 - 2 * c1 + c2
-            off = np.where(
-                ok & (den > 1e-6), 0.5 * (c0 - c2) / np.where(ok & (den > 1e-6), den, 1), 0.0
-            )
-        idx = idx + np.clip(off, -0.5, 0.5).astype(np.float32)
-    depth = (
-        index_to_depth(idx, cfg.near_m, cfg.far_m, cfg.num_planes).astype(np.float32).reshape(H, W)
-    )
-    depth[~seen] = 0.0
-    return depth, best.reshape(H, W), idx.reshape(H, W)
-
-
-def sweep_work(
-    ref_cam: PinholeCamera,
-    ref_pose: Pose,
-    sources: list[tuple[np.ndarray, PinholeCamera, Pose]],
-    cfg: MvsConfig,
-    every: int = 16,
-) -> float:
-    """A view's sweep work, estimated: the reference pixels warped and costed (the sources'
-    footprint boxes) summed over every ``every``-th plane. The views are swept longest first
-    (``_sweeps``): on a `paper` capture a tele's sweep took 7.3-8.7 s and a wide's 5.9-7.1 s,
-    and in view order the last tele ran alone for 8 s at the end."""
-    depths = inverse_depth_planes(cfg.num_planes, cfg.near_m, cfg.far_m)[::every]
-    W, H = ref_cam.width, ref_cam.height
-    total = 0.0
-    for img, cam, pose in sources:
-        for Hm in plane_homographies(ref_cam, cam, pose @ ref_pose.inverse(), depths, False):
-            box = source_footprint(Hm, (W, H), (img.shape[1], img.shape[0]), 0)
-            if box is not None:
-                total += (box[2] - box[0]) * (box[3] - box[1])
-    return total
-
-
-def _sweeps(views, sweep, config: MvsConfig, work: list[float] | None = None):
-    """``(view, sweep(view))`` in view order. The numba backend sweeps as many reference
-    views at once as numba has threads (the runner sets them per worker), each on one thread:
-    the kernels release the GIL, so the threads run on all cores with none of the per-kernel
-    fork/join of a parallel loop (2,304 small parallel regions a view) nor its serial parts
-    (the grid's splat, the footprints). The results are the same as one at a time. With
-    ``work`` (an estimate per view, :func:`sweep_work`) the views start longest first, so
-    that no long sweep is left to run alone at the end."""
-    import numba
-
-    n = config.view_threads or numba.get_num_threads()
-    n = min(n, numba.get_num_threads()) if config.backend == Backend.NUMBA else 1
-    if n <= 1 or len(views) < 2:
-        for v in views:
-            yield v, sweep(v)
-        return
-    from concurrent.futures import ThreadPoolExecutor
-
-    def one(v):
-        numba.set_num_threads(1)  # thread-local: this sweep's kernels run on its own thread
-        return sweep(v)
-
-    order = list(range(len(views)))
-    if work is not None:
-        order.sort(key=lambda i: -work[i])
-    cv_threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        with ThreadPoolExecutor(max_workers=min(n, len(views))) as pool:
-            futures = {i: pool.submit(one, views[i]) for i in order}
-            for i, v in enumerate(views):
-                yield v, futures[i].result()
-    finally:
-        cv2.setNumThreads(cv_threads)
 
 
 def _preview(depths: dict[str, np.ndarray], capture_id: str) -> np.ndarray:
@@ -703,7 +387,7 @@ def run(
             if config.backend == Backend.NUMBA
             else None
         )
-        for v, (depth, best, extras) in _sweeps(views, sweep, config, work_est):
+        for v, (depth, best, extras) in sweep_views(views, sweep, config, work_est):
             bar.update()
             if not np.all(
                 np.isfinite(depth)

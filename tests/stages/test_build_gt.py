@@ -16,6 +16,7 @@ from rigdata.errors import InputError
 from rigdata.io.files import sha256_file
 from rigdata.io.images import read_exr, read_png, write_png
 from rigdata.io.jsonio import read_json, schema_errors
+from rigdata.mvs.sweep import sweep_view
 from rigdata.stages import audit, build_gt, mvs
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -155,9 +156,7 @@ def test_exact_and_fast_filters_agree_on_a_small_sweep(tiny_capture):
         cfg = config.build(FAST, ["mvs.num_planes=32", "mvs.subplane=false", f"mvs.filter={f}"])[
             "mvs"
         ]
-        _, _, idx[f] = mvs.sweep_view(
-            gray["p2_wide"], cams["p2_wide"], calib["p2_wide"][1], srcs, cfg
-        )
+        _, _, idx[f] = sweep_view(gray["p2_wide"], cams["p2_wide"], calib["p2_wide"][1], srcs, cfg)
     assert np.mean(np.abs(idx["fast"] - idx["exact"]) <= 1) > 0.9
 
 

@@ -1,5 +1,5 @@
 """The plane sweep in torch (``mvs.backend = "torch"``, on ``mvs.device`` "cpu" or "cuda"):
-the same computation as :func:`rigdata.stages.mvs.sweep_view`, batched over planes.
+the same computation as :func:`rigdata.mvs.sweep.sweep_view`, batched over planes.
 
 Per chunk of planes (as many as ``mvs.torch_memory_gb`` holds, at most 64):
 
@@ -7,10 +7,10 @@ Per chunk of planes (as many as ``mvs.torch_memory_gb`` holds, at most 64):
   ``grid_sample`` (bilinear, zeros outside; a point behind the source camera is outside);
   positions are rounded to 1/32 px and samples to grey levels, as the numba path's uint8
   ``cv2.warpPerspective``; a sample of 0 counts as outside the source view;
-* the matching cost, SAD or ZNCC (:mod:`rigdata.geometry.zncc`'s formula, window sums by
+* the matching cost, SAD or ZNCC (:mod:`rigdata.mvs.zncc`'s formula, window sums by
   ``avg_pool2d`` over ``cv2.BORDER_REFLECT`` padding), is summed over the views that see the
   pixel; the plane's cost is their mean where at least ``mvs.min_views`` see it;
-* the bilateral grid (:class:`rigdata.geometry.bilateral.BilateralGrid`'s splat, binomial
+* the bilateral grid (:class:`rigdata.mvs.bilateral.BilateralGrid`'s splat, binomial
   blur and trilinear slice) filters the chunk's slices together: ``index_add_``, three 1-D
   ``conv3d`` passes and a gather;
 * a streaming argmin over the planes keeps the best cost and its two neighbours.
@@ -27,9 +27,10 @@ import time
 
 import numpy as np
 
-from rigdata.geometry.bilateral import grid_geometry
 from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.geometry.planesweep import inverse_depth_planes, plane_homographies
+from rigdata.mvs.bilateral import grid_geometry
+from rigdata.mvs.options import MatchCost
 
 __all__ = ["sweep_view_torch", "TorchGrid", "chunk_planes"]
 
@@ -62,7 +63,7 @@ def _box_mean(x, window: int):
 
 
 class TorchGrid:
-    """The bilateral grid of :class:`rigdata.geometry.bilateral.BilateralGrid` in torch, for
+    """The bilateral grid of :class:`rigdata.mvs.bilateral.BilateralGrid` in torch, for
     a batch of slices: guide (H, W) grey levels on ``device``."""
 
     def __init__(self, guide, sigma_s: float, sigma_r: float, oversample: int = 1):
@@ -122,15 +123,13 @@ def sweep_view_torch(
     cfg,
     extras: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The sweep of one reference view (arguments as :func:`rigdata.stages.mvs.sweep_view`).
+    """The sweep of one reference view (arguments as :func:`rigdata.mvs.sweep.sweep_view`).
 
     Returns the streaming argmin's state as numpy arrays, flat (H * W,): best filtered cost,
     best plane index (int32, -1 = none), the costs of the planes before and after it (inf
     where none), and ``seen`` (bool: at least ``min_views`` views saw the pixel at a plane);
     ``extras["timings"]`` gets the seconds per phase."""
     import torch
-
-    from rigdata.stages.mvs import MatchCost
 
     dev = torch.device(cfg.device)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)

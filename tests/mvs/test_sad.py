@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rigdata.geometry.sad import (
+from rigdata.mvs.sad import (
     accumulate_sad,
     best_fraction_cost,
     mean_cost,

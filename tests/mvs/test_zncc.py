@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rigdata.geometry.zncc import ZnccReference, zncc_accumulate, zncc_cost
+from rigdata.mvs.zncc import ZnccReference, zncc_accumulate, zncc_cost
 
 
 def _reference(ref: np.ndarray, warped: np.ndarray, window: int, eps: float) -> np.ndarray:
@@ -74,7 +74,7 @@ def test_even_or_tiny_windows_are_refused():
 
 @pytest.mark.parametrize("window", [3, 5, 11])
 def test_box_kernel_matches_the_whole_frame_kernel_inside_and_at_the_frame_edges(window):
-    from rigdata.geometry.zncc import zncc_box_accumulate
+    from rigdata.mvs.zncc import zncc_box_accumulate
 
     ref, warped = _pair(window, shape=(70, 90))
     r = ZnccReference(ref.astype(np.float32), window, 4.0)

@@ -92,7 +92,7 @@ def zncc_cost(
 
 def zncc_accumulate(r: ZnccReference, warped: np.ndarray, acc: np.ndarray, cnt: np.ndarray) -> None:
     """``acc += 128 (1 - ncc)``, ``cnt += 1`` where the whole window lies inside the source view:
-    :func:`zncc_cost` summed into a plane's mean (``rigdata.geometry.sad.mean_cost``) in place.
+    :func:`zncc_cost` summed into a plane's mean (``rigdata.mvs.sad.mean_cost``) in place.
     Whole frame; :func:`zncc_box_accumulate` is the same over a box."""
     _horizontal(r.ref, warped, r.window // 2, r._tmp)
     _vertical(r.mean, r.var, r._tmp, r.window // 2, np.float32(r.eps), acc, cnt, True)

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rigdata.geometry.bilateral import BilateralGrid, exact_joint_bilateral, update_argmin
+from rigdata.mvs.bilateral import BilateralGrid, exact_joint_bilateral, update_argmin
 
 
 def _guide(h=90, w=120):
@@ -80,7 +80,7 @@ def test_grid_error_bound_is_tight_enough_to_catch_wrong_sigmas():
 
 
 def test_row_grid_equals_the_dense_grid():
-    from rigdata.geometry.bilateral import RowBilateralGrid
+    from rigdata.mvs.bilateral import RowBilateralGrid
 
     rng = np.random.default_rng(4)
     g = _guide(70, 95)
@@ -101,7 +101,7 @@ def test_row_grid_equals_the_dense_grid():
     ("shape", "sigma_s", "sigma_r"), [((37, 53), 2.0, 5.0), ((64, 31), 4.5, 30.0)]
 )
 def test_row_grid_equals_the_dense_grid_at_other_sizes(shape, sigma_s, sigma_r):
-    from rigdata.geometry.bilateral import RowBilateralGrid
+    from rigdata.mvs.bilateral import RowBilateralGrid
 
     rng = np.random.default_rng(5)
     g = rng.uniform(0, 255, shape).astype(np.float32)  # every range cell in use

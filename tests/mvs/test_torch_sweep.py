@@ -9,9 +9,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from rigdata.geometry.bilateral import BilateralGrid  # noqa: E402
-from rigdata.geometry.torch_sweep import TorchGrid, chunk_planes  # noqa: E402
-from rigdata.stages import mvs  # noqa: E402
+from rigdata.checks import check_torch_device  # noqa: E402
+from rigdata.mvs import sweep as mvs_sweep  # noqa: E402
+from rigdata.mvs.bilateral import BilateralGrid  # noqa: E402
+from rigdata.mvs.torch_sweep import TorchGrid, chunk_planes  # noqa: E402
+from rigdata.stages.mvs import MvsConfig  # noqa: E402
 from tests.geometry.scenes import step_scene as _scene  # noqa: E402
 
 
@@ -28,13 +30,13 @@ def test_torch_grid_matches_the_numba_grid():
 @pytest.mark.parametrize("cost", ["zncc", "sad"])
 def test_torch_sweep_agrees_with_numba_on_cpu(cost):
     cam, views, poses = _scene()
-    cfg = mvs.MvsConfig(width=0, height=0, num_planes=48, near_m=0.5, far_m=8.0, cost=cost)
+    cfg = MvsConfig(width=0, height=0, num_planes=48, near_m=0.5, far_m=8.0, cost=cost)
     ref, truth = views[0]
     srcs = [(img, cam, pose) for (img, _), pose in zip(views[1:], poses[1:], strict=True)]
-    d_numba, c_numba, i_numba = mvs.sweep_view(ref, cam, poses[0], srcs, cfg)
+    d_numba, c_numba, i_numba = mvs_sweep.sweep_view(ref, cam, poses[0], srcs, cfg)
     tcfg = dataclasses.replace(cfg, backend="torch", torch_memory_gb=0.002)  # several chunks
     assert chunk_planes(ref.size, tcfg.torch_memory_gb) < cfg.num_planes
-    d_torch, c_torch, i_torch = mvs.sweep_view(ref, cam, poses[0], srcs, tcfg)
+    d_torch, c_torch, i_torch = mvs_sweep.sweep_view(ref, cam, poses[0], srcs, tcfg)
     assert np.array_equal(d_numba > 0, d_torch > 0)
     known = d_numba > 0
     assert np.mean(np.abs(i_numba - i_torch)[known] <= 1) > 0.99
@@ -47,12 +49,12 @@ def test_torch_backend_settings_are_checked():
     from rigdata.errors import InputError
 
     with pytest.raises(Exception, match="best_views_fraction"):
-        mvs.MvsConfig(backend="torch", best_views_fraction=0.5)
+        MvsConfig(backend="torch", best_views_fraction=0.5)
     with pytest.raises(Exception, match="mvs.backend"):
-        mvs.MvsConfig(device="cuda")
+        MvsConfig(device="cuda")
     with pytest.raises(Exception, match="device"):
-        mvs.MvsConfig(backend="torch", device="tpu")
+        MvsConfig(backend="torch", device="tpu")
     if not torch.cuda.is_available():
         with pytest.raises(InputError, match="CUDA device"):
-            mvs.check_torch_device("cuda")
-    mvs.check_torch_device("cpu")
+            check_torch_device("cuda")
+    check_torch_device("cpu")

@@ -5,12 +5,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rigdata.stages import mvs
+from rigdata.mvs import sweep as mvs_sweep
+from rigdata.stages.mvs import MvsConfig
 
 
 def test_zncc_window_grows_with_the_upsampling_to_the_mvs_size():
     from rigdata import config
-    from rigdata.stages.mvs import scaled_window
+    from rigdata.mvs.sweep import scaled_window
 
     cfg = config.build(None)["mvs"]
     assert cfg.zncc_window == 5
@@ -30,13 +31,13 @@ def test_the_numba_backend_computes_what_the_reference_path_computes(cost):
     cam, views, poses = step_scene()
     ref, truth = views[0]
     srcs = [(img, cam, pose) for (img, _), pose in zip(views[1:], poses[1:], strict=True)]
-    cfg = mvs.MvsConfig(width=0, height=0, num_planes=48, near_m=0.5, far_m=8.0, cost=cost)
+    cfg = MvsConfig(width=0, height=0, num_planes=48, near_m=0.5, far_m=8.0, cost=cost)
     hooked = {}
-    d_new, c_new, i_new = mvs.sweep_view(
+    d_new, c_new, i_new = mvs_sweep.sweep_view(
         ref, cam, poses[0], srcs, cfg, slice_hook=lambda k, f: hooked.setdefault(k, f.copy())
     )
     old = dataclasses.replace(cfg, backend="reference")
-    d_old, c_old, i_old = mvs.sweep_view(ref, cam, poses[0], srcs, old)
+    d_old, c_old, i_old = mvs_sweep.sweep_view(ref, cam, poses[0], srcs, old)
     assert np.array_equal(d_new > 0, d_old > 0) and (d_new > 0).mean() > 0.5
     known = d_new > 0
     assert np.mean(np.abs(i_new - i_old)[known] <= 1e-3) > 0.999
@@ -63,8 +64,8 @@ def test_views_are_swept_longest_first_and_yielded_in_view_order():
 
     views = [0, 1, 2, 3, 4]
     work = [1.0, 5.0, 2.0, 9.0, 3.0]
-    cfg = mvs.MvsConfig(view_threads=2)
-    out = list(mvs._sweeps(views, sweep, cfg, work))
+    cfg = MvsConfig(view_threads=2)
+    out = list(mvs_sweep.sweep_views(views, sweep, cfg, work))
     assert out == [(v, v * 10) for v in views]
     assert set(started[:2]) == {3, 1}  # the two largest estimates start first
     assert sorted(started) == views
@@ -75,9 +76,11 @@ def test_sweep_work_counts_the_footprints():
 
     cam = PinholeCamera(64, 48, 60.0, 60.0, 31.5, 23.5)
     img = np.zeros((48, 64), np.uint8)
-    cfg = mvs.MvsConfig(num_planes=32, near_m=0.5, far_m=50.0)
+    cfg = MvsConfig(num_planes=32, near_m=0.5, far_m=50.0)
     near = Pose(np.eye(3), np.array([0.05, 0.0, 0.0]))  # 5 cm to the side
     far = Pose(np.eye(3), np.array([2.0, 0.0, 0.0]))  # 2 m: near planes leave its view
-    w_near = mvs.sweep_work(cam, Pose(np.eye(3), np.zeros(3)), [(img, cam, near)], cfg, every=1)
-    w_far = mvs.sweep_work(cam, Pose(np.eye(3), np.zeros(3)), [(img, cam, far)], cfg, every=1)
+    w_near = mvs_sweep.sweep_work(
+        cam, Pose(np.eye(3), np.zeros(3)), [(img, cam, near)], cfg, every=1
+    )
+    w_far = mvs_sweep.sweep_work(cam, Pose(np.eye(3), np.zeros(3)), [(img, cam, far)], cfg, every=1)
     assert 0 < w_far < w_near <= 32 * 64 * 48
