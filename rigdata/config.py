@@ -17,29 +17,16 @@ from typing import Any
 
 from rigdata.checks import BOUNDS, ConfigError
 from rigdata.errors import InputError
+from rigdata.stages import STAGES
+from rigdata.stages.pack import PackConfig
 
 __all__ = ["stage_configs", "load_pipeline", "parse_overrides", "build", "pipeline_schema"]
 
 
 def stage_configs() -> dict[str, type]:
-    """Stage name -> config dataclass, for every stage a pipeline can configure."""
-    from rigdata.stages.sfm import SfmConfig
-
-    out: dict[str, type] = {"sfm": SfmConfig}
-    from rigdata.stages.mvs import MvsConfig
-
-    out["mvs"] = MvsConfig
-    from rigdata.stages.confidence import ConfidenceConfig
-    from rigdata.stages.occlusion import OcclusionConfig
-    from rigdata.stages.rectify import RectifyConfig
-
-    out["confidence"] = ConfidenceConfig
-    out["rectify"] = RectifyConfig
-    out["occlusion"] = OcclusionConfig
-    from rigdata.stages.pack import PackConfig
-
-    out["pack"] = PackConfig
-    return out
+    """Stage name -> config dataclass, for every stage a pipeline can configure: the registered
+    stages in pipeline order (:data:`rigdata.stages.STAGES`), then ``pack``."""
+    return {s.name: s.config for s in STAGES} | {"pack": PackConfig}
 
 
 def load_pipeline(path: str | Path | None) -> dict[str, dict]:

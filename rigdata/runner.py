@@ -293,7 +293,7 @@ def process_capture(
 
     from rigdata import config
     from rigdata.io.capture import check_capture
-    from rigdata.stages import build_gt, occlusion, rectify
+    from rigdata.stages import STAGES
 
     t0 = time.perf_counter()
     if native_threads:
@@ -311,16 +311,10 @@ def process_capture(
             )
         out.capture_id = cap.capture_id
         cfgs = config.build(pipeline, overrides)
-        b = build_gt.run(cfgs, capture_dir, work, progress=False)
-        r = rectify.run(cfgs["rectify"], work, capture_dir)
-        o = occlusion.run(cfgs["occlusion"], work)
-        out.stages = {
-            "sfm": b.sfm.reused,
-            "mvs": b.mvs.reused,
-            "confidence": b.confidence.reused,
-            "rectify": r.reused,
-            "occlusion": o.reused,
-        }
+        out.stages = {}
+        for st in STAGES:  # every stage in pipeline order, each reused when current
+            r = st.run(cfgs[st.name], work, capture=capture_dir, progress=False)
+            out.stages[st.name] = r.reused
         out.stages = {k: "reused" if v else "done" for k, v in out.stages.items()}
         out.status = "skipped" if all(v == "reused" for v in out.stages.values()) else "done"
     except RigdataError as e:
@@ -400,12 +394,7 @@ def run(
     scheduler, a cluster with no worker within ``worker_timeout`` seconds fails before any work,
     and captures still pending when no capture has finished for ``stall_timeout`` seconds (every
     worker gone, or stuck) are failed, so that no wait is without a deadline."""
-    from dask.distributed import Client, LocalCluster
-    from distributed import KilledWorker
-    from tqdm import tqdm
-
     from rigdata import config
-    from rigdata.stages import pack as pack_stage
 
     t0 = time.perf_counter()
     if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
@@ -431,51 +420,11 @@ def run(
         n = clean_tree(out)
         if n:
             log.info("run: removed %d temporaries left by an interrupted run", n)
-        seen: dict[str, Path] = {}
         outcomes: list[CaptureOutcome] = []
-        jobs = []
-        for c in caps:
-            name = c.name
-            if name in seen:
-                outcomes.append(
-                    CaptureOutcome(
-                        name, str(c), "", "failed", f"same capture folder name as {seen[name]}"
-                    )
-                )
-                continue
-            seen[name] = c
-            jobs.append((c, lay.work(name).root))
-        cpu = os.cpu_count() or 1
-        if scheduler:
-            cluster = None
-            client, info = connect_client(scheduler, connect_timeout)
-            n_workers = _wait_for_workers(client, scheduler, worker_timeout)
-        else:
-            n_workers = workers or cpu
-            threads = native_threads or max(1, cpu // n_workers)
-            env = {
-                k: str(threads)
-                for k in (
-                    "OMP_NUM_THREADS",
-                    "OPENBLAS_NUM_THREADS",
-                    "MKL_NUM_THREADS",
-                    "NUMBA_NUM_THREADS",
-                )
-            }
-            env["NUMBA_THREADING_LAYER"] = "omp"
-            cluster = LocalCluster(
-                n_workers=n_workers,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                silence_logs=logging.ERROR,
-                env=env,
-                memory_limit=0,
-            )
-            client = Client(cluster)
-            client.register_plugin(_die_with_parent_plugin())
-        # on a cluster the workers' machines are unknown: leave their thread pools alone unless asked
-        threads = native_threads if scheduler else (native_threads or max(1, cpu // n_workers))
+        jobs = _jobs(caps, lay, outcomes)
+        client, cluster, n_workers, threads = _cluster(
+            scheduler, workers, native_threads, connect_timeout, worker_timeout
+        )
         log.info(
             "run: %d captures on %d workers (%s)",
             len(jobs),
@@ -497,57 +446,128 @@ def run(
                 ): (c, w)
                 for c, w in jobs
             }
-            bar = tqdm(total=len(futs), desc="captures", unit="capture", disable=not progress)
-            for fut in _finished(futs, client, stall_timeout, worker_timeout, outcomes):
-                c, w = futs[fut]
-                try:
-                    o = CaptureOutcome(**fut.result())
-                except KilledWorker as e:
-                    o = CaptureOutcome(
-                        c.name,
-                        str(c),
-                        str(w),
-                        "failed",
-                        f"its worker died repeatedly ({e}); out of memory?",
-                    )
-                except Exception as e:
-                    o = CaptureOutcome(c.name, str(c), str(w), "failed", f"{type(e).__name__}: {e}")
-                outcomes.append(o)
-                bar.set_postfix_str(f"{o.capture_id}: {o.status}")
-                bar.update()
-                if o.status == "failed":
-                    log.error("run: %s failed: %s", o.capture_id, o.reason)
-            bar.close()
+            _collect(futs, client, stall_timeout, worker_timeout, outcomes, progress)
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
         outcomes.sort(key=lambda o: o.capture_id)
-        pk = None
-        good = [Path(o.work) for o in outcomes if o.status in ("done", "skipped")]
-        pack_error = None
-        if pack and good:
-            try:
-                pk = pack_stage.run(cfgs["pack"], good, lay.shards, progress=progress)
-            except RigdataError as e:  # the report is still written, and says so
-                pack_error = str(e)
-                log.error("run: packing failed: %s", e)
-        res = RunResult(out, outcomes, pk, time.perf_counter() - t0)
-        res.pack_error = pack_error
-        from rigdata.report import write_report
-
-        res.report = write_report(res)
-        from rigdata.io.jsonio import write_json
-
-        write_json(
-            lay.summary,
-            {
-                "counts": res.counts(),
-                "seconds": res.seconds,
-                "workers": n_workers,
-                "pack_error": pack_error,
-                "scheduler": scheduler or "embedded LocalCluster",
-                "captures": [asdict(o) for o in outcomes],
-            },
-        )
+        res = RunResult(out, outcomes, None, 0.0)
+        _pack_and_report(res, cfgs, lay, pack, progress, t0, n_workers, scheduler)
     return res
+
+
+def _jobs(caps: list[Path], lay: RunLayout, outcomes: list) -> list[tuple[Path, Path]]:
+    """``(capture, work folder)`` of each capture; a second capture folder of the same name is
+    recorded as failed in ``outcomes`` (its work folder would be the first one's)."""
+    seen: dict[str, Path] = {}
+    jobs = []
+    for c in caps:
+        name = c.name
+        if name in seen:
+            outcomes.append(
+                CaptureOutcome(
+                    name, str(c), "", "failed", f"same capture folder name as {seen[name]}"
+                )
+            )
+            continue
+        seen[name] = c
+        jobs.append((c, lay.work(name).root))
+    return jobs
+
+
+def _cluster(
+    scheduler, workers, native_threads: int, connect_timeout: float, worker_timeout: float
+):
+    """The Dask client: of the external ``scheduler`` (its workers waited for, with a deadline),
+    or of an embedded ``LocalCluster`` of ``workers`` processes with one thread each and their
+    native thread pools capped. Returns ``(client, cluster or None, workers, native threads)``."""
+    from dask.distributed import Client, LocalCluster
+
+    cpu = os.cpu_count() or 1
+    if scheduler:
+        client, info = connect_client(scheduler, connect_timeout)
+        n_workers = _wait_for_workers(client, scheduler, worker_timeout)
+        # on a cluster the workers' machines are unknown: leave their thread pools alone unless asked
+        return client, None, n_workers, native_threads
+    n_workers = workers or cpu
+    threads = native_threads or max(1, cpu // n_workers)
+    env = {
+        k: str(threads)
+        for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+    }
+    env["NUMBA_THREADING_LAYER"] = "omp"
+    cluster = LocalCluster(
+        n_workers=n_workers,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+        env=env,
+        memory_limit=0,
+    )
+    client = Client(cluster)
+    client.register_plugin(_die_with_parent_plugin())
+    return client, cluster, n_workers, threads
+
+
+def _collect(futs: dict, client, stall_timeout, worker_timeout, outcomes: list, progress: bool):
+    """Every capture's outcome into ``outcomes`` as it finishes (a worker that died repeatedly,
+    or a task that raised, is a failed capture, never the run's end)."""
+    from distributed import KilledWorker
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(futs), desc="captures", unit="capture", disable=not progress)
+    for fut in _finished(futs, client, stall_timeout, worker_timeout, outcomes):
+        c, w = futs[fut]
+        try:
+            o = CaptureOutcome(**fut.result())
+        except KilledWorker as e:
+            o = CaptureOutcome(
+                c.name,
+                str(c),
+                str(w),
+                "failed",
+                f"its worker died repeatedly ({e}); out of memory?",
+            )
+        except Exception as e:
+            o = CaptureOutcome(c.name, str(c), str(w), "failed", f"{type(e).__name__}: {e}")
+        outcomes.append(o)
+        bar.set_postfix_str(f"{o.capture_id}: {o.status}")
+        bar.update()
+        if o.status == "failed":
+            log.error("run: %s failed: %s", o.capture_id, o.reason)
+    bar.close()
+
+
+def _pack_and_report(
+    res, cfgs, lay: RunLayout, pack: bool, progress: bool, t0, n_workers, scheduler
+):
+    """The finished captures packed into ``OUT/shards/`` (a packing error is reported, not
+    raised), then ``report.html``, ``report.json`` and ``run.json``."""
+    from rigdata.io.jsonio import write_json
+    from rigdata.report import write_report
+    from rigdata.stages import pack as pack_stage
+
+    good = [Path(o.work) for o in res.outcomes if o.status in ("done", "skipped")]
+    pack_error = None
+    if pack and good:
+        try:
+            res.pack = pack_stage.run(cfgs["pack"], good, lay.shards, progress=progress)
+        except RigdataError as e:  # the report is still written, and says so
+            pack_error = str(e)
+            log.error("run: packing failed: %s", e)
+    res.seconds = time.perf_counter() - t0
+    res.pack_error = pack_error
+    res.report = write_report(res)
+    write_json(
+        lay.summary,
+        {
+            "counts": res.counts(),
+            "seconds": res.seconds,
+            "workers": n_workers,
+            "pack_error": pack_error,
+            "scheduler": scheduler or "embedded LocalCluster",
+            "captures": [asdict(o) for o in res.outcomes],
+        },
+    )

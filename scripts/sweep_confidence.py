@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from rigdata import config
-from rigdata.bench_gt import capture_metrics
+from rigdata.bench.gt import capture_metrics
 from rigdata.io.layout import TruthLayout
 from rigdata.stages import confidence, occlusion, rectify
 
@@ -49,7 +49,7 @@ def main(build: Path, pipeline: Path, settings: list[list[str]]) -> None:
                 w, tmp, ignore=shutil.ignore_patterns("confidence", "rectify", "occlusion")
             )
             confidence.run(cf["confidence"], tmp, progress=False)
-            rectify.run(cf["rectify"], tmp, caps[w.name])
+            rectify.run(cf["rectify"], tmp, capture=caps[w.name])
             occlusion.run(cf["occlusion"], tmp)
             rows.append(capture_metrics(tmp, TruthLayout.of_capture(caps[w.name]).root))
             shutil.rmtree(tmp.parent)

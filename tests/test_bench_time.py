@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rigdata.bench_gt import agreement
+from rigdata.bench.gt import agreement
 from rigdata.geometry.planesweep import index_to_depth
 from rigdata.io.images import write_exr
 from rigdata.io.jsonio import write_json
@@ -49,7 +49,7 @@ def test_agreement_counts_planes_within_one_and_the_confidence_class(tmp_path):
 
 def test_the_second_build_runs_the_named_backend_on_the_cpu_or_the_first_devices():
     from rigdata import config
-    from rigdata.bench_gt import backend_overrides
+    from rigdata.bench.gt import backend_overrides
 
     gpu = ("mvs.backend=torch", "mvs.device=cuda", "confidence.backend=torch")
     gpu += ("confidence.device=cuda",)

@@ -10,14 +10,14 @@ import shutil
 import numpy as np
 import pytest
 
-from rigdata import config
+from rigdata import audit, config
 from rigdata.errors import InputError
 from rigdata.geometry.camera import LensCamera, camera_from_json
 from rigdata.io.images import read_exr
 from rigdata.io.jsonio import read_json
 from rigdata.io.layout import TruthLayout, WorkLayout
 from rigdata.sim import simulate as sim
-from rigdata.stages import audit, build_gt, occlusion, rectify, sfm
+from rigdata.stages import build_gt, occlusion, rectify, sfm
 
 # the tiny preset at its own size, 48 planes (as the other tiny-capture tests)
 OV = ["mvs.width=0", "mvs.height=0", "mvs.num_planes=48", "rectify.width=0", "rectify.height=0"]
@@ -38,7 +38,7 @@ def pair(tmp_path_factory):
         build_gt.run(
             cfg, cap, w, calibration=TruthLayout.of_capture(cap).calibration, progress=False
         )
-        rectify.run(cfg["rectify"], w, cap)
+        rectify.run(cfg["rectify"], w, capture=cap)
         occlusion.run(cfg["occlusion"], w)
         works[d] = w
     return caps, works
@@ -136,7 +136,7 @@ def test_a_colmap_model_is_a_calibration(pair, tmp_path):
     caps, works = pair
     cap = caps["phone"]
     model = WorkLayout(works["phone"]).sfm_model  # written from the truth calibration
-    r = sfm.run(config.build(None, OV)["sfm"], cap, tmp_path / "w", calibration=model)
+    r = sfm.run(config.build(None, OV)["sfm"], tmp_path / "w", capture=cap, calibration=model)
     got = read_json(r.calibration)["views"]
     want = read_json(WorkLayout(works["phone"]).calibration)["views"]
     for v in want:
@@ -157,7 +157,7 @@ def test_a_colmap_model_is_a_calibration(pair, tmp_path):
     txt = tmp_path / "txt"
     txt.mkdir()
     rec.write_text(str(txt))
-    r2 = sfm.run(config.build(None, OV)["sfm"], cap, tmp_path / "w2", calibration=txt)
+    r2 = sfm.run(config.build(None, OV)["sfm"], tmp_path / "w2", capture=cap, calibration=txt)
     assert r2.stats["colmap_model"]["scale"] == pytest.approx(1 / 3, rel=1e-9)
     got2 = read_json(r2.calibration)["views"]
     for v in want:
@@ -173,7 +173,7 @@ def test_colmap_models_that_cannot_be_a_calibration_are_refused(pair, tmp_path):
     model = WorkLayout(works["phone"]).sfm_model
     cfg = config.build(None, OV)["sfm"]
     with pytest.raises(InputError, match="not a COLMAP sparse model"):
-        sfm.run(cfg, caps["phone"], tmp_path / "a", calibration=tmp_path)
+        sfm.run(cfg, tmp_path / "a", capture=caps["phone"], calibration=tmp_path)
     # a capture whose manifest has no rig prior: the model's scale cannot be made metric
     cap = tmp_path / "noprior" / caps["phone"].name
     shutil.copytree(caps["phone"], cap)
@@ -182,7 +182,7 @@ def test_colmap_models_that_cannot_be_a_calibration_are_refused(pair, tmp_path):
         p.pop("cam_from_rig", None)
     (cap / "capture.json").write_text(json.dumps(m))
     with pytest.raises(InputError, match="non-metric|scale is arbitrary"):
-        sfm.run(cfg, cap, tmp_path / "b", calibration=model)
+        sfm.run(cfg, tmp_path / "b", capture=cap, calibration=model)
     # a view the model lacks is named
     import pycolmap
 
@@ -193,4 +193,4 @@ def test_colmap_models_that_cannot_be_a_calibration_are_refused(pair, tmp_path):
     part.mkdir()
     rec.write(str(part))
     with pytest.raises(InputError, match="p4_tele"):
-        sfm.run(cfg, caps["phone"], tmp_path / "c", calibration=part)
+        sfm.run(cfg, tmp_path / "c", capture=caps["phone"], calibration=part)

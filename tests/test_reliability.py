@@ -61,7 +61,7 @@ def work(calibrated, tmp_path_factory) -> Path:
     w = tmp_path_factory.mktemp("work") / "w"
     cfgs = config.build(calibrated.parent / "pipe.toml")
     build_gt.run(cfgs, calibrated, w, progress=False)
-    rectify.run(cfgs["rectify"], w, calibrated)
+    rectify.run(cfgs["rectify"], w, capture=calibrated)
     occlusion.run(cfgs["occlusion"], w)
     return w
 
@@ -158,7 +158,9 @@ def test_a_stage_folder_rigdata_did_not_write_is_not_replaced(calibrated, tmp_pa
     (w / "sfm/mine.txt").write_text("mine")
     # refused as a work folder rigdata did not make (issue 23), before the stage folder's own check
     with pytest.raises(InputError, match="not a rigdata work folder .it holds sfm"):
-        sfm_stage.run(sfm_stage.SfmConfig(calibration_file="calibration.json"), calibrated, w)
+        sfm_stage.run(
+            sfm_stage.SfmConfig(calibration_file="calibration.json"), w, capture=calibrated
+        )
     assert (w / "sfm/mine.txt").read_text() == "mine"
 
 
@@ -420,13 +422,13 @@ def test_non_finite_depth_is_refused(calibrated, tmp_path, monkeypatch):
 def test_a_record_of_other_code_is_redone(calibrated, tmp_path, caplog):
     w = tmp_path / "w"
     cfg = sfm_stage.SfmConfig(calibration_file="calibration.json")
-    sfm_stage.run(cfg, calibrated, w)
-    assert sfm_stage.run(cfg, calibrated, w).reused
+    sfm_stage.run(cfg, w, capture=calibrated)
+    assert sfm_stage.run(cfg, w, capture=calibrated).reused
     rec = read_json(w / "sfm/stage.json")
     rec["algorithm"] = "0"
     write_json(w / "sfm/stage.json", rec)
     caplog.set_level("INFO")
-    again = sfm_stage.run(cfg, calibrated, w)
+    again = sfm_stage.run(cfg, w, capture=calibrated)
     assert not again.reused and "computed by other code" in caplog.text
 
 

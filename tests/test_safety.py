@@ -64,6 +64,7 @@ def shards(work, tmp_path) -> Path:  # noqa: F811
 @pytest.fixture
 def checkpoint(tmp_path) -> Path:
     from rigdata.train import trainer
+    from rigdata.train.checkpoint import save_checkpoint
     from rigdata.train.model import Du2Net
 
     torch = pytest.importorskip("torch")
@@ -71,7 +72,7 @@ def checkpoint(tmp_path) -> Path:
     opt = torch.optim.Adam(model.parameters())
     p = tmp_path / "run" / "checkpoint.pt"
     p.parent.mkdir()
-    trainer.save_checkpoint(p, model, opt, 1, 1, trainer.TrainConfig(variant="dc-only", steps=1))
+    save_checkpoint(p, model, opt, 1, 1, trainer.TrainConfig(variant="dc-only", steps=1))
     return p
 
 

@@ -8,7 +8,7 @@ Conventions (also in the README):
 * Pixel centres sit at integer coordinates: the top-left pixel's centre is
   ``(0, 0)``; the image spans ``[-0.5, W - 0.5] x [-0.5, H - 0.5]``. COLMAP
   puts the top-left corner at ``(0, 0)``; convert by ±0.5 at that boundary
-  (see :func:`principal_point_to_colmap`).
+  (see :func:`rigdata.sfm.convert.colmap_pixel`).
 * Depth is z-depth (the camera-frame z of the point), not range.
 * Lens distortion (:class:`LensCamera`) follows COLMAP's models and parameter order
   (``SIMPLE_RADIAL``: f, cx, cy, k; ``RADIAL``: f, cx, cy, k1, k2; ``OPENCV``: fx, fy, cx,
@@ -33,8 +33,6 @@ __all__ = [
     "rotmat_to_quat",
     "rotation_angle_deg",
     "look_at_rotation",
-    "principal_point_to_colmap",
-    "principal_point_from_colmap",
 ]
 
 
@@ -424,13 +422,3 @@ def camera_from_json(d: dict) -> Camera:
     if model in DISTORTION_MODELS:
         return LensCamera.from_json(d)
     return PinholeCamera.from_json(d)
-
-
-def principal_point_to_colmap(c: float) -> float:
-    """rigdata pixel-centre coordinate -> COLMAP coordinate (corner at 0)."""
-    return c + 0.5
-
-
-def principal_point_from_colmap(c: float) -> float:
-    """COLMAP coordinate (corner at 0) -> rigdata pixel-centre coordinate."""
-    return c - 0.5

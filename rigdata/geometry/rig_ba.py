@@ -191,59 +191,110 @@ def rig_bundle_adjust(
     ``refine_poses = False`` (with every ``refine_*`` False) only re-triangulates the points.
     Stops when the relative cost decrease falls below ``tol``.
     """
-    C, P, M, N = len(prob.intr), len(prob.rig_R), len(prob.points), len(prob.obs_cam)
-    cam_phone = np.asarray(prob.cam_phone)
-    free = [p for p in range(P) if p != prob.fixed_phone] if refine_poses else []
-    slot = -np.ones(P, int)
-    slot[free] = np.arange(len(free))
-    distorted = (
-        np.zeros((C, 2), bool) if prob.distorted is None else np.asarray(prob.distorted, bool)
+    lm = _LM(
+        prob,
+        focal_sigma,
+        principal_point_sigma_px,
+        refine_focal,
+        refine_principal_point,
+        refine_distortion,
+        distortion_sigma,
+        refine_poses,
+        loss_scale_px,
     )
-    if distorted.ndim == 1:  # (C,): both radial terms
-        distorted = np.repeat(distorted[:, None], 2, axis=1)
-    aspect = np.ones(C) if prob.aspect is None else np.asarray(prob.aspect, float)
-    tang = np.zeros((C, 2)) if prob.tangential is None else np.asarray(prob.tangential, float)
-    mask = np.zeros((C, 5), bool)
-    mask[:, 0] = refine_focal
-    mask[:, 1:3] = refine_principal_point
-    mask[:, 3:5] = refine_distortion & distorted
-    n_pose = 6 * len(free)
-    intr_col = -np.ones((C, 5), int)
-    intr_col[mask] = n_pose + np.arange(int(mask.sum()))
-    K = n_pose + int(mask.sum())
-
-    prior5 = _pad5(prob.prior, np.nan)
-    sig = np.stack(
-        [
-            focal_sigma * np.abs(np.nan_to_num(prior5[:, 0], nan=1.0)),
-            np.full(C, principal_point_sigma_px, float),
-            np.full(C, principal_point_sigma_px, float),
-            np.full(C, distortion_sigma, float),
-            np.full(C, distortion_sigma, float),
-        ],
-        1,
-    )
-    use_prior = mask & np.isfinite(prior5) & np.isfinite(sig) & (sig > 0)
-    prior_col = intr_col[use_prior]
-    prior_val = np.nan_to_num(prior5)[use_prior]
-    prior_sig = sig[use_prior]
-
-    # observations sorted by point, for segment sums
-    order = np.argsort(prob.obs_point, kind="stable")
-    oc, op, uv = prob.obs_cam[order], prob.obs_point[order], prob.obs_uv[order]
-    seg = np.flatnonzero(np.r_[True, op[1:] != op[:-1]])
-    if len(seg) != M or not np.array_equal(op[seg], np.arange(M)):
-        raise ValueError("every point needs at least one observation")
-    ophone = cam_phone[oc]
-    oslot = slot[ophone]
-    s0 = loss_scale_px**2
-
     rig_R, rig_t = prob.rig_R.astype(float).copy(), prob.rig_t.astype(float).copy()
     intr, X = _pad5(prob.intr, 0.0), prob.points.astype(float).copy()
-    o_aspect, o_p = aspect[oc], tang[oc]
+    cost, r, s, Y, Xc, zs, pr = lm.evaluate(rig_R, rig_t, intr, X)
+    lam, it, success, message = 1e-4, 0, False, "max iterations reached"
+    for it in range(1, max_iterations + 1):  # noqa: B007 - `it` is the count reported after the loop
+        eqs = lm.normal_equations(s, r, intr, Xc, zs, Y, rig_R, rig_t, pr)
+        (ncost, *new_state), lam = lm.damped_step(eqs, lam, cost, rig_R, rig_t, intr, X)
+        if ncost >= cost:
+            success, message = True, "converged (no further decrease)"
+            break
+        rel = (cost - ncost) / max(cost, 1e-30)
+        rig_R, rig_t, intr, X, r, s, Y, Xc, zs, pr = new_state
+        cost = ncost
+        lam = max(lam / 3, 1e-9)
+        if rel < tol:
+            success, message = True, f"converged (relative decrease {rel:.1e})"
+            break
+    res_px = np.empty(lm.N)
+    res_px[lm.order] = np.sqrt(s)
+    # the intrinsics in the shape they came in: (C, 3) without distortion columns
+    intr_out = intr[:, : np.asarray(prob.intr).shape[1]]
+    return RigBAResult(rig_R, rig_t, intr_out, X, res_px, float(cost), it, success, message)
 
-    def lens(ic, Xc, zs):
+
+class _LM:
+    """The fixed parts of one rig adjustment: the unknowns' layout (free phones' poses, the
+    refined intrinsics' columns), the priors, the observations sorted by point; and its steps:
+    the cost, the normal equations, a damped Schur-complement step."""
+
+    def __init__(
+        self,
+        prob: RigBAProblem,
+        focal_sigma,
+        principal_point_sigma_px,
+        refine_focal,
+        refine_principal_point,
+        refine_distortion,
+        distortion_sigma,
+        refine_poses,
+        loss_scale_px,
+    ):
+        self.prob = prob
+        C, P, M, N = len(prob.intr), len(prob.rig_R), len(prob.points), len(prob.obs_cam)
+        self.M, self.N = M, N
+        cam_phone = np.asarray(prob.cam_phone)
+        self.free = free = [p for p in range(P) if p != prob.fixed_phone] if refine_poses else []
+        self.slot = slot = -np.ones(P, int)
+        slot[free] = np.arange(len(free))
+        distorted = (
+            np.zeros((C, 2), bool) if prob.distorted is None else np.asarray(prob.distorted, bool)
+        )
+        if distorted.ndim == 1:  # (C,): both radial terms
+            distorted = np.repeat(distorted[:, None], 2, axis=1)
+        aspect = np.ones(C) if prob.aspect is None else np.asarray(prob.aspect, float)
+        tang = np.zeros((C, 2)) if prob.tangential is None else np.asarray(prob.tangential, float)
+        self.mask = mask = np.zeros((C, 5), bool)
+        mask[:, 0] = refine_focal
+        mask[:, 1:3] = refine_principal_point
+        mask[:, 3:5] = refine_distortion & distorted
+        self.n_pose = n_pose = 6 * len(free)
+        self.intr_col = intr_col = -np.ones((C, 5), int)
+        intr_col[mask] = n_pose + np.arange(int(mask.sum()))
+        self.K = n_pose + int(mask.sum())
+        prior5 = _pad5(prob.prior, np.nan)
+        sig = np.stack(
+            [
+                focal_sigma * np.abs(np.nan_to_num(prior5[:, 0], nan=1.0)),
+                np.full(C, principal_point_sigma_px, float),
+                np.full(C, principal_point_sigma_px, float),
+                np.full(C, distortion_sigma, float),
+                np.full(C, distortion_sigma, float),
+            ],
+            1,
+        )
+        self.use_prior = use_prior = mask & np.isfinite(prior5) & np.isfinite(sig) & (sig > 0)
+        self.prior_col = intr_col[use_prior]
+        self.prior_val = np.nan_to_num(prior5)[use_prior]
+        self.prior_sig = sig[use_prior]
+        # observations sorted by point, for segment sums
+        self.order = order = np.argsort(prob.obs_point, kind="stable")
+        self.oc, self.op, self.uv = prob.obs_cam[order], prob.obs_point[order], prob.obs_uv[order]
+        op = self.op
+        seg = np.flatnonzero(np.r_[True, op[1:] != op[:-1]])
+        if len(seg) != M or not np.array_equal(op[seg], np.arange(M)):
+            raise ValueError("every point needs at least one observation")
+        self.ophone = cam_phone[self.oc]
+        self.oslot = slot[self.ophone]
+        self.s0 = loss_scale_px**2
+        self.o_aspect, self.o_p = aspect[self.oc], tang[self.oc]
+
+    def lens(self, ic, Xc, zs):
         """Normalised xn, r2, distorted xd (N, 2) and the predicted pixels (N, 2)."""
+        o_p, o_aspect = self.o_p, self.o_aspect
         xn = Xc[:, :2] / zs[:, None]
         r2 = np.sum(xn * xn, 1)
         radial = ic[:, 3] * r2 + ic[:, 4] * r2 * r2
@@ -260,26 +311,31 @@ def rig_bundle_adjust(
         pred = np.stack([f * xd[:, 0] + ic[:, 1], o_aspect * f * xd[:, 1] + ic[:, 2]], 1)
         return xn, r2, radial, xd, pred
 
-    def evaluate(rig_R, rig_t, intr, X):
-        Y = np.einsum("nij,nj->ni", rig_R[ophone], X[op]) + rig_t[ophone]
+    def evaluate(self, rig_R, rig_t, intr, X):
+        """The cost (soft-L1 of the reprojection errors + the priors) and what the next
+        linearisation needs: residuals (N, 2), squared norms, rig- and camera-frame points."""
+        prob, ophone, oc, s0 = self.prob, self.ophone, self.oc, self.s0
+        Y = np.einsum("nij,nj->ni", rig_R[ophone], X[self.op]) + rig_t[ophone]
         Xc = np.einsum("nij,nj->ni", prob.cam_from_rig_R[oc], Y) + prob.cam_from_rig_t[oc]
         z = Xc[:, 2]
         zs = np.where(z > 1e-6, z, 1e-6)
-        r = lens(intr[oc], Xc, zs)[4] - uv
+        r = self.lens(intr[oc], Xc, zs)[4] - self.uv
         r[z <= 1e-6] = 1e3  # behind the camera: a large, bounded penalty
         s = np.sum(r * r, 1)
-        pr = (intr[use_prior] - prior_val) / prior_sig
+        pr = (intr[self.use_prior] - self.prior_val) / self.prior_sig
         cost = 0.5 * np.sum(2 * s0 * (np.sqrt(1 + s / s0) - 1)) + 0.5 * np.sum(pr * pr)
         return cost, r, s, Y, Xc, zs, pr
 
-    cost, r, s, Y, Xc, zs, pr = evaluate(rig_R, rig_t, intr, X)
-    lam, it, success, message = 1e-4, 0, False, "max iterations reached"
-    for it in range(1, max_iterations + 1):  # noqa: B007 - `it` is the count reported after the loop
-        w = 1 / np.sqrt(1 + s / s0)  # IRLS weight of soft-L1
+    def normal_equations(self, s, r, intr, Xc, zs, Y, rig_R, rig_t, pr):
+        """The IRLS-weighted normal equations at the current estimate, the priors added:
+        ``(Hcc, gc, Hpp, gp, Hcp)`` (camera block, point blocks, their coupling)."""
+        prob, oc, ophone, oslot, N = self.prob, self.oc, self.ophone, self.oslot, self.N
+        o_p, o_aspect = self.o_p, self.o_aspect
+        w = 1 / np.sqrt(1 + s / self.s0)  # IRLS weight of soft-L1
         ic = intr[oc]
         f = ic[:, 0]
         iz = 1 / zs
-        xn, r2, radial, xd, _ = lens(ic, Xc, zs)
+        xn, r2, radial, xd, _ = self.lens(ic, Xc, zs)
         x, y = xn[:, 0], xn[:, 1]
         g = ic[:, 3] + 2 * ic[:, 4] * r2  # d radial / d r2
         p1, p2 = o_p[:, 0], o_p[:, 1]
@@ -301,7 +357,7 @@ def rig_bundle_adjust(
         # the fixed phone) and its camera's intrinsic columns (5, -1 where held)
         Jv = np.zeros((N, 2, 11))
         Jcol = np.full((N, 11), -1, np.int64)
-        if n_pose:
+        if self.n_pose:
             Jv[:, :, 0:3] = AR @ (-_skew(Y - rig_t[ophone]))  # rotation: d r / d rotvec at R0 X
             Jv[:, :, 3:6] = AR
             Jcol[:, :6] = np.where(oslot[:, None] >= 0, 6 * oslot[:, None] + np.arange(6), -1)
@@ -311,12 +367,20 @@ def rig_bundle_adjust(
         Jv[:, 1, 8] = 1
         Jv[:, :, 9] = Fd[:, :, 0] * xn * r2[:, None]
         Jv[:, :, 10] = Fd[:, :, 0] * xn * (r2 * r2)[:, None]
-        Jcol[:, 6:] = intr_col[oc]
-        Hcc, gc, Hpp, gp, Hcp = _normal_equations(Jv, Jcol, JX, w, r, op, M, K)
+        Jcol[:, 6:] = self.intr_col[oc]
+        Hcc, gc, Hpp, gp, Hcp = _normal_equations(Jv, Jcol, JX, w, r, self.op, self.M, self.K)
+        if len(self.prior_col):
+            Hcc[self.prior_col, self.prior_col] += 1 / self.prior_sig**2
+            gc[self.prior_col] += pr / self.prior_sig
+        return Hcc, gc, Hpp, gp, Hcp
+
+    def damped_step(self, eqs, lam, cost, rig_R, rig_t, intr, X):
+        """A Levenberg-Marquardt step: the reduced camera system (the points eliminated by the
+        Schur complement) solved with damping ``lam``, raised until the cost decreases (or
+        past 1e8). Returns ``((cost, R, t, intr, X, r, s, Y, Xc, zs, pr), lam)``."""
+        Hcc, gc, Hpp, gp, Hcp = eqs
+        K, M = self.K, self.M
         Hcp2 = Hcp.reshape(K, 3 * M)  # (K, M, 3): the reduced system by one matrix product
-        if len(prior_col):
-            Hcc[prior_col, prior_col] += 1 / prior_sig**2
-            gc[prior_col] += pr / prior_sig
         while True:
             Hcc_d = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-12 * np.eye(K)
             Hpp_d = Hpp + lam * Hpp * np.eye(3)[None] + 1e-12 * np.eye(3)[None]
@@ -330,30 +394,16 @@ def rig_bundle_adjust(
                 dc, back = np.zeros(0), 0.0
             dp = np.einsum("mbc,mc->mb", Hpp_inv, -gp - back)
             nR, nt, ni = rig_R.copy(), rig_t.copy(), intr.copy()
-            for p in free:
-                d = dc[6 * slot[p] : 6 * slot[p] + 6]
+            for p in self.free:
+                d = dc[6 * self.slot[p] : 6 * self.slot[p] + 6]
                 nR[p] = Rotation.from_rotvec(d[:3]).as_matrix() @ rig_R[p]
                 nt[p] = rig_t[p] + d[3:]
-            ni[mask] = intr[mask] + dc[n_pose:]
+            ni[self.mask] = intr[self.mask] + dc[self.n_pose :]
             nX = X + dp
-            ncost, nr, ns, nY, nXc, nzs, npr = evaluate(nR, nt, ni, nX)
+            ncost, nr, ns, nY, nXc, nzs, npr = self.evaluate(nR, nt, ni, nX)
             if ncost < cost:
                 break
             lam *= 4
             if lam > 1e8:
                 break
-        if ncost >= cost:
-            success, message = True, "converged (no further decrease)"
-            break
-        rel = (cost - ncost) / max(cost, 1e-30)
-        rig_R, rig_t, intr, X = nR, nt, ni, nX
-        cost, r, s, Y, Xc, zs, pr = ncost, nr, ns, nY, nXc, nzs, npr
-        lam = max(lam / 3, 1e-9)
-        if rel < tol:
-            success, message = True, f"converged (relative decrease {rel:.1e})"
-            break
-    res_px = np.empty(N)
-    res_px[order] = np.sqrt(s)
-    # the intrinsics in the shape they came in: (C, 3) without distortion columns
-    intr_out = intr[:, : np.asarray(prob.intr).shape[1]]
-    return RigBAResult(rig_R, rig_t, intr_out, X, res_px, float(cost), it, success, message)
+        return (ncost, nR, nt, ni, nX, nr, ns, nY, nXc, nzs, npr), lam

@@ -21,6 +21,8 @@ from rigdata.io.images import png_size, read_png
 from rigdata.io.jsonio import read_json, schema_errors
 
 __all__ = [
+    "ValidationReport",
+    "validate",
     "DualPixel",
     "View",
     "Capture",
@@ -433,3 +435,30 @@ def capture_inputs(cap: Capture) -> dict[str, Path]:
     for v in cap.views:
         d[f"capture/{v.image.relative_to(cap.root).as_posix()}"] = v.image
     return d
+
+
+@dataclass(frozen=True)
+class ValidationReport:
+    """What ``rigdata validate`` found in a capture folder: the parsed capture (None when the
+    manifest is unusable) and every problem, errors and warnings."""
+
+    capture_dir: Path
+    capture: Capture | None
+    problems: tuple[Problem, ...]
+
+    @property
+    def errors(self) -> list[Problem]:
+        return [p for p in self.problems if p.severity == "error"]
+
+    @property
+    def ok(self) -> bool:
+        return self.capture is not None and not self.errors
+
+
+def validate(capture_dir: str | Path) -> ValidationReport:
+    """``rigdata validate``: check a capture folder against its contract (the manifest against
+    ``schemas/capture.schema.json``, cross-field consistency, every referenced file present and
+    decodable, image sizes and bit depths as the manifest says, dual-pixel pairs present).
+    Every problem is reported, not only the first; never raises on bad input."""
+    cap, problems = check_capture(capture_dir)
+    return ValidationReport(Path(capture_dir), cap, tuple(problems))

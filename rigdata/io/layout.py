@@ -16,6 +16,8 @@ from ``[rectify]``)::
 
 ``rigdata run -o OUT`` (:class:`RunLayout`): ``OUT/work/<capture>/`` (work folders),
 ``OUT/shards/``, ``OUT/report.json``, ``OUT/report.html``, ``OUT/run.json``, ``OUT/.lock``.
+``rigdata train-reference --out RUN`` (:class:`TrainLayout`): ``RUN/config.json``,
+``checkpoint.pt``, ``log.jsonl``, ``eval.jsonl``, ``loss.png``.
 
 Every stage, the audit, the report, pack and the benchmarks take their paths from
 :class:`WorkLayout`; stage records name files by :meth:`WorkLayout.rel` (``"sfm/calibration.json"``).
@@ -28,7 +30,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["WorkLayout", "TruthLayout", "RunLayout", "ShardsLayout", "STAGES", "RECTIFIED_FILES"]
+__all__ = [
+    "WorkLayout",
+    "TruthLayout",
+    "RunLayout",
+    "ShardsLayout",
+    "TrainLayout",
+    "STAGES",
+    "RECTIFIED_FILES",
+]
 
 #: the stages that write a folder of a work folder, in pipeline order
 STAGES: tuple[str, ...] = ("sfm", "mvs", "confidence", "rectify", "occlusion")
@@ -258,3 +268,38 @@ class ShardsLayout:
 
     def shard(self, name: str) -> Path:
         return self.root / name
+
+
+@dataclass(frozen=True)
+class TrainLayout:
+    """The paths of a trainer's run folder (``rigdata train-reference SHARDS --out RUN``)."""
+
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def config(self) -> Path:
+        """``RUN/config.json``: the resolved training configuration and the shards' digest."""
+        return self.root / "config.json"
+
+    @property
+    def checkpoint(self) -> Path:
+        """``RUN/checkpoint.pt``: the latest checkpoint (written atomically)."""
+        return self.root / "checkpoint.pt"
+
+    @property
+    def log(self) -> Path:
+        """``RUN/log.jsonl``: one line per logged step."""
+        return self.root / "log.jsonl"
+
+    @property
+    def eval_log(self) -> Path:
+        """``RUN/eval.jsonl``: the test split's metrics every ``eval_every`` steps."""
+        return self.root / "eval.jsonl"
+
+    @property
+    def loss_plot(self) -> Path:
+        """``RUN/loss.png``: the loss curves."""
+        return self.root / "loss.png"

@@ -216,6 +216,99 @@ def _in_view(rng, z: float, half_fov: float, frac: float = 0.8) -> np.ndarray:
     return np.array([rng.uniform(-tx, tx) * z, rng.uniform(-ty, ty) * z, z])
 
 
+def _backdrop(rng, objs: list, noise_tiles: list[int], half_fov: float) -> None:
+    """The background wall at 50-90 m, the ground plane and a mid-distance wall covering one side
+    of the view, appended to ``objs``."""
+
+    z_bg = float(rng.uniform(50.0, 90.0))
+    w = 3.0 * z_bg
+    objs.append(
+        quad(
+            [-w / 2, -w / 2, z_bg],
+            [w, 0, 0],
+            [0, w, 0],
+            texel_m=z_bg * 0.25,
+            tile=noise_tiles[0],
+            name="background",
+        )
+    )
+    y_ground = float(rng.uniform(1.2, 2.0))
+    objs.append(
+        quad(
+            [-60, y_ground, 0.3],
+            [120, 0, 0],
+            [0, 0, z_bg - 0.5],
+            texel_m=4.0,
+            tile=noise_tiles[1],
+            name="ground",
+        )
+    )
+    # a textured mid-distance wall covering one side of the view (a building, a hedge),
+    # leaving the far background visible on the other: gives SfM parallax at all ranges
+    z_mid = float(rng.uniform(4.0, 10.0))
+    side = float(rng.choice([-1.0, 1.0]))
+    x_edge = side * np.tan(half_fov) * z_mid * rng.uniform(-0.1, 0.3)
+    span = 3 * z_mid
+    x0 = x_edge if side < 0 else x_edge - span
+    x0, x1 = (x_edge - span, x_edge) if side < 0 else (x_edge, x_edge + span)
+    objs.append(
+        quad(
+            [x0, -span / 2, z_mid],
+            [x1 - x0, 0, 0],
+            [0, span / 2 + y_ground, 0],
+            texel_m=z_mid * 0.3,
+            tile=noise_tiles[2],
+            name="mid_wall",
+        )
+    )
+
+
+def _objects(
+    rng, objs: list, n_objects: int, half_fov: float, special, flat_tiles, noise_tiles
+) -> None:
+    """The scene's objects appended to ``objs``: boxes and spheres at 0.7-20 m (the first ones
+    wearing the repeated, stripe and flat textures) and thin structures at 0.6-3 m."""
+    specials = [
+        special[TextureKind.CHECKER],
+        special[TextureKind.DOTS],
+        special[TextureKind.HSTRIPES],
+        special[TextureKind.VSTRIPES],
+        flat_tiles[0],
+        flat_tiles[1],
+    ]
+    for i in range(n_objects):
+        z = float(np.exp(rng.uniform(np.log(0.7), np.log(20.0))))
+        p = _in_view(rng, z, half_fov)
+        s = z * rng.uniform(0.08, 0.3)
+        tile = specials[i] if i < len(specials) else int(rng.choice(noise_tiles))
+        if rng.uniform() < 0.65:
+            size = s * rng.uniform(0.5, 1.5, size=3)
+            objs.append(
+                box(p, size, rng.uniform(-0.7, 0.7), texel_m=s * 1.2, tile=tile, name=f"box{i}")
+            )
+        else:
+            objs.append(sphere(p, s / 2, texel_m=s * 0.8, tile=tile, name=f"sphere{i}"))
+
+    # thin structures: vertical poles / wires and slanted branches, 1.5 - 8 mm radius
+    for j in range(max(2, n_objects // 3)):
+        z = float(rng.uniform(0.6, 3.0))
+        p = _in_view(rng, z, half_fov, 0.6)
+        L = z * rng.uniform(0.4, 0.9)
+        d = np.array([rng.uniform(-0.5, 0.5), 1.0, rng.uniform(-0.3, 0.3)])
+        d /= np.linalg.norm(d)
+        r = float(rng.uniform(0.0015, 0.008))
+        objs.append(
+            cylinder(
+                p - d * L / 2,
+                p + d * L / 2,
+                r,
+                texel_m=0.02,
+                tile=int(rng.choice(noise_tiles)),
+                name=f"thin{j}",
+            )
+        )
+
+
 def random_scene(
     rng: np.random.Generator,
     tile_size: int,
@@ -260,49 +353,7 @@ def random_scene(
         atlas[noise_tiles] = photos
     flat_tiles = [i for i, k in enumerate(kinds) if k == TextureKind.FLAT]
     objs: list[SceneObject] = []
-
-    z_bg = float(rng.uniform(50.0, 90.0))
-    w = 3.0 * z_bg
-    objs.append(
-        quad(
-            [-w / 2, -w / 2, z_bg],
-            [w, 0, 0],
-            [0, w, 0],
-            texel_m=z_bg * 0.25,
-            tile=noise_tiles[0],
-            name="background",
-        )
-    )
-    y_ground = float(rng.uniform(1.2, 2.0))
-    objs.append(
-        quad(
-            [-60, y_ground, 0.3],
-            [120, 0, 0],
-            [0, 0, z_bg - 0.5],
-            texel_m=4.0,
-            tile=noise_tiles[1],
-            name="ground",
-        )
-    )
-    # a textured mid-distance wall covering one side of the view (a building, a hedge),
-    # leaving the far background visible on the other: gives SfM parallax at all ranges
-    z_mid = float(rng.uniform(4.0, 10.0))
-    side = float(rng.choice([-1.0, 1.0]))
-    x_edge = side * np.tan(half_fov) * z_mid * rng.uniform(-0.1, 0.3)
-    span = 3 * z_mid
-    x0 = x_edge if side < 0 else x_edge - span
-    x0, x1 = (x_edge - span, x_edge) if side < 0 else (x_edge, x_edge + span)
-    objs.append(
-        quad(
-            [x0, -span / 2, z_mid],
-            [x1 - x0, 0, 0],
-            [0, span / 2 + y_ground, 0],
-            texel_m=z_mid * 0.3,
-            tile=noise_tiles[2],
-            name="mid_wall",
-        )
-    )
-
+    _backdrop(rng, objs, noise_tiles, half_fov)
     # a near object (0.3 - 0.5 m) in the centre phone's view
     zn = float(rng.uniform(0.3, 0.45))
     pn = _in_view(rng, zn + 0.03, half_fov, 0.5)
@@ -317,46 +368,7 @@ def random_scene(
         )
     )
 
-    specials = [
-        special[TextureKind.CHECKER],
-        special[TextureKind.DOTS],
-        special[TextureKind.HSTRIPES],
-        special[TextureKind.VSTRIPES],
-        flat_tiles[0],
-        flat_tiles[1],
-    ]
-    for i in range(n_objects):
-        z = float(np.exp(rng.uniform(np.log(0.7), np.log(20.0))))
-        p = _in_view(rng, z, half_fov)
-        s = z * rng.uniform(0.08, 0.3)
-        tile = specials[i] if i < len(specials) else int(rng.choice(noise_tiles))
-        if rng.uniform() < 0.65:
-            size = s * rng.uniform(0.5, 1.5, size=3)
-            objs.append(
-                box(p, size, rng.uniform(-0.7, 0.7), texel_m=s * 1.2, tile=tile, name=f"box{i}")
-            )
-        else:
-            objs.append(sphere(p, s / 2, texel_m=s * 0.8, tile=tile, name=f"sphere{i}"))
-
-    # thin structures: vertical poles / wires and slanted branches, 1.5 - 8 mm radius
-    for j in range(max(2, n_objects // 3)):
-        z = float(rng.uniform(0.6, 3.0))
-        p = _in_view(rng, z, half_fov, 0.6)
-        L = z * rng.uniform(0.4, 0.9)
-        d = np.array([rng.uniform(-0.5, 0.5), 1.0, rng.uniform(-0.3, 0.3)])
-        d /= np.linalg.norm(d)
-        r = float(rng.uniform(0.0015, 0.008))
-        objs.append(
-            cylinder(
-                p - d * L / 2,
-                p + d * L / 2,
-                r,
-                texel_m=0.02,
-                tile=int(rng.choice(noise_tiles)),
-                name=f"thin{j}",
-            )
-        )
-
+    _objects(rng, objs, n_objects, half_fov, special, flat_tiles, noise_tiles)
     # noise tiles are aperiodic: only the checker / dots / stripes objects repeat on purpose
     return Scene(
         objects=objs,

@@ -209,47 +209,20 @@ def simulate_capture(
         }
         vopt: dict = {"exposure": exposure, "white_balance": [float(v) for v in wb]}
         if rc.role == "wide":
-            r = render_thin_lens(
+            lin, depth = _render_wide(
                 scene,
-                rc.cam,
-                rc.cam_from_world,
+                rc,
+                cfg,
                 aperture_m,
                 focus_m,
-                cfg.samples_per_half,
-                "y",
+                exposure,
                 rng_render,
+                rng_noise,
+                tmp,
+                view,
+                vopt,
             )
-            lin, depth = r.full, r.depth
-            dp_gain = 0.9
-            dp_a = _bin_to_dp(r.a[..., 1], cfg) * exposure * dp_gain
-            dp_b = _bin_to_dp(r.b[..., 1], cfg) * exposure * dp_gain
-            enc = [
-                np.round(np.clip(_noisy(x, cfg, rng_noise, 0.5), 0, 1) * 65535).astype(np.uint16)
-                for x in (dp_a, dp_b)
-            ]
-            write_png(tmp / f"dp/{rc.view_id}_a.png", enc[0])
-            write_png(tmp / f"dp/{rc.view_id}_b.png", enc[1])
-            dps[rc.view_id] = enc
-            view["dual_pixel"] = {
-                "a": f"dp/{rc.view_id}_a.png",
-                "b": f"dp/{rc.view_id}_b.png",
-                "split_axis": "y",
-                "width": cfg.dp_width,
-                "height": cfg.dp_height,
-                "bit_depth": 16,
-                "to_image": {
-                    "scale": [float(cfg.dp_scale)] * 2,
-                    "offset": [float(v) for v in cfg.dp_offset],
-                },
-            }
-            vopt.update(
-                focus_distance_m=focus_m,
-                aperture_diameter_m=aperture_m,
-                dp_gain=dp_gain,
-                dp_channel="green",
-                dp_split_axis="y",
-                dp_half_a="aperture half with negative camera-frame y",
-            )
+            dps[rc.view_id] = view.pop("_dp")
         else:
             lin, depth = render_pinhole(
                 scene, rc.cam, rc.cam_from_world, cfg.tele_samples, rng_render
@@ -258,39 +231,107 @@ def simulate_capture(
         write_png(tmp / view["image"], img)
         write_exr(truth.depth(rc.view_id), depth)
         images[rc.view_id], depths[rc.view_id] = img, depth
-        # prior intrinsics as a per-unit factory calibration gives them: focal length
-        # within ~0.2 %, principal point within ~0.1 % of the width
-        pin = rc.cam.pinhole
-        f_prior = pin.fx * (1 + rng_optics.normal(0, cfg.prior_focal_sigma))
-        pp_sigma = cfg.prior_pp_sigma * cfg.width
-        view["prior_intrinsics"] = {
-            "model": "PINHOLE",
-            "width": cfg.width,
-            "height": cfg.height,
-            "params": [
-                f_prior,
-                f_prior,
-                pin.cx + rng_optics.normal(0, pp_sigma),
-                pin.cy + rng_optics.normal(0, pp_sigma),
-            ],
-        }
-        if rc.cam.is_distorted:  # a factory calibration's lens: k1, k2 within ~0.005
-            p = view["prior_intrinsics"]["params"]
-            view["prior_intrinsics"] = {
-                "model": "RADIAL",
-                "width": cfg.width,
-                "height": cfg.height,
-                "params": [
-                    p[0],
-                    p[2],
-                    p[3],
-                    rc.cam.k1 + rng_distortion_prior.normal(0, 0.005),
-                    rc.cam.k2 + rng_distortion_prior.normal(0, 0.003),
-                ],
-            }
+        view["prior_intrinsics"] = _prior_intrinsics(rc, cfg, rng_optics, rng_distortion_prior)
         views_json.append(view)
         optics["views"][rc.view_id] = vopt
 
+    manifest = _manifest(capture_id, views_json, rig, seed, preset, textures, distortion)
+    write_json(tmp / MANIFEST, manifest)
+    write_json(truth.calibration, truth_calibration(rig, capture_id))
+    write_json(truth.optics, optics)
+    write_json(truth.scene, _scene_doc(scene, depths))
+    write_png(truth.preview, capture_preview(capture_id, images, dps, depths, rig.center_phone))
+    replace_owned_dir(tmp, final, f"the capture {capture_id}/")
+    return final
+
+
+def _render_wide(
+    scene, rc, cfg: SimConfig, aperture_m, focus_m, exposure, rng_render, rng_noise, tmp, view, vopt
+):
+    """A wide view through the thin lens: its linear image and depth, and its dual-pixel halves
+    (binned to the DP grid, noisy, 16 bit) written into ``tmp/dp/``; ``view`` gets its
+    ``dual_pixel`` block (and the encoded halves under ``_dp``), ``vopt`` the optics."""
+    r = render_thin_lens(
+        scene,
+        rc.cam,
+        rc.cam_from_world,
+        aperture_m,
+        focus_m,
+        cfg.samples_per_half,
+        "y",
+        rng_render,
+    )
+    dp_gain = 0.9
+    dp_a = _bin_to_dp(r.a[..., 1], cfg) * exposure * dp_gain
+    dp_b = _bin_to_dp(r.b[..., 1], cfg) * exposure * dp_gain
+    enc = [
+        np.round(np.clip(_noisy(x, cfg, rng_noise, 0.5), 0, 1) * 65535).astype(np.uint16)
+        for x in (dp_a, dp_b)
+    ]
+    write_png(tmp / f"dp/{rc.view_id}_a.png", enc[0])
+    write_png(tmp / f"dp/{rc.view_id}_b.png", enc[1])
+    view["_dp"] = enc
+    view["dual_pixel"] = {
+        "a": f"dp/{rc.view_id}_a.png",
+        "b": f"dp/{rc.view_id}_b.png",
+        "split_axis": "y",
+        "width": cfg.dp_width,
+        "height": cfg.dp_height,
+        "bit_depth": 16,
+        "to_image": {
+            "scale": [float(cfg.dp_scale)] * 2,
+            "offset": [float(v) for v in cfg.dp_offset],
+        },
+    }
+    vopt.update(
+        focus_distance_m=focus_m,
+        aperture_diameter_m=aperture_m,
+        dp_gain=dp_gain,
+        dp_channel="green",
+        dp_split_axis="y",
+        dp_half_a="aperture half with negative camera-frame y",
+    )
+    return r.full, r.depth
+
+
+def _prior_intrinsics(rc, cfg: SimConfig, rng_optics, rng_distortion_prior) -> dict:
+    """The manifest's prior intrinsics of a camera, as a per-unit factory calibration gives them:
+    focal length within ~0.2 %, principal point within ~0.1 % of the width; a distorted lens's
+    k1, k2 within ~0.005."""
+    pin = rc.cam.pinhole
+    f_prior = pin.fx * (1 + rng_optics.normal(0, cfg.prior_focal_sigma))
+    pp_sigma = cfg.prior_pp_sigma * cfg.width
+    prior = {
+        "model": "PINHOLE",
+        "width": cfg.width,
+        "height": cfg.height,
+        "params": [
+            f_prior,
+            f_prior,
+            pin.cx + rng_optics.normal(0, pp_sigma),
+            pin.cy + rng_optics.normal(0, pp_sigma),
+        ],
+    }
+    if not rc.cam.is_distorted:
+        return prior
+    p = prior["params"]
+    return {
+        "model": "RADIAL",
+        "width": cfg.width,
+        "height": cfg.height,
+        "params": [
+            p[0],
+            p[2],
+            p[3],
+            rc.cam.k1 + rng_distortion_prior.normal(0, 0.005),
+            rc.cam.k2 + rng_distortion_prior.normal(0, 0.003),
+        ],
+    }
+
+
+def _manifest(capture_id, views_json, rig, seed, preset, textures, distortion) -> dict:
+    """The capture's manifest (schema ``capture``): views, the rig's phones with their prior
+    wide<->tele ``cam_from_rig``, metadata."""
     phones = []
     for phone in sorted({c.phone for c in rig.cameras}):
         tele = rig.camera(f"{phone}_tele")
@@ -320,30 +361,26 @@ def simulate_capture(
             ),
         },
     }
-    write_json(tmp / MANIFEST, manifest)
-    write_json(truth.calibration, truth_calibration(rig, capture_id))
-    write_json(truth.optics, optics)
-    write_json(
-        truth.scene,
-        {
-            "objects": [
-                {
-                    "name": o.name,
-                    "kind": o.kind,
-                    "tile": int(o.tile),
-                    "triangles": int(len(o.triangles)),
-                }
-                for o in scene.objects
-            ],
-            "depth_range_m": [
-                float(min(d[d > 0].min() for d in depths.values())),
-                float(max(d.max() for d in depths.values())),
-            ],
-        },
-    )
-    write_png(truth.preview, capture_preview(capture_id, images, dps, depths, rig.center_phone))
-    replace_owned_dir(tmp, final, f"the capture {capture_id}/")
-    return final
+    return manifest
+
+
+def _scene_doc(scene, depths: dict) -> dict:
+    """``truth/scene.json``: the scene's objects and the depth range of every view."""
+    return {
+        "objects": [
+            {
+                "name": o.name,
+                "kind": o.kind,
+                "tile": int(o.tile),
+                "triangles": int(len(o.triangles)),
+            }
+            for o in scene.objects
+        ],
+        "depth_range_m": [
+            float(min(d[d > 0].min() for d in depths.values())),
+            float(max(d.max() for d in depths.values())),
+        ],
+    }
 
 
 def _is_simulated(path: Path, capture_id: str) -> bool:

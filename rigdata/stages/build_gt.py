@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from rigdata.stages import confidence, mvs, sfm
+from rigdata.stages import GROUND_TRUTH, STAGES, confidence, mvs, sfm
 
 __all__ = ["BuildResult", "run"]
 
@@ -35,18 +35,20 @@ def run(
     force: bool = False,
     progress: bool = True,
 ) -> BuildResult:
-    """``configs`` maps stage name to its config (see :func:`rigdata.config.build`)."""
+    """The :data:`~rigdata.stages.GROUND_TRUTH` stages of one capture, in order; ``configs``
+    maps stage name to its config (see :func:`rigdata.config.build`)."""
     t: dict[str, float] = {}
-    t0 = time.perf_counter()
-    s = sfm.run(configs["sfm"], capture_dir, work, calibration=calibration, force=force)
-    t["sfm"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    m = mvs.run(configs["mvs"], capture_dir, work, force=force, progress=progress)
-    t["mvs"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    c = confidence.run(configs["confidence"], work, force=force, progress=progress)
-    t["confidence"] = time.perf_counter() - t0
+    res = {}
+    for st in STAGES:
+        if st.name not in GROUND_TRUTH:
+            continue
+        t0 = time.perf_counter()
+        extra = {"calibration": calibration} if st.name == "sfm" else {}
+        res[st.name] = st.run(
+            configs[st.name], work, capture=capture_dir, force=force, progress=progress, **extra
+        )
+        t[st.name] = time.perf_counter() - t0
     t["total"] = sum(t.values())
-    for name, r in (("sfm", s), ("mvs", m), ("confidence", c)):
+    for name, r in res.items():
         log.info("%s: %s in %.1f s", name, "reused" if r.reused else "done", t[name])
-    return BuildResult(s, m, c, t)
+    return BuildResult(res["sfm"], res["mvs"], res["confidence"], t)

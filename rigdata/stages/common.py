@@ -6,9 +6,11 @@ into place, so a killed run never leaves a half stage that looks finished. A
 rerun reuses a stage only when its record's algorithm version, config hash and
 every input hash match (:func:`cached_record`); otherwise it is redone.
 
-:data:`ALGORITHMS` names the version of each stage's algorithm. Bump a stage's entry
-whenever a code change changes what it computes: a record of another version is stale,
-and the stage is redone (``rigdata run`` after an upgrade says so and recomputes).
+:class:`Stage` is a stage's entry in the registry (:mod:`rigdata.stages`): name, config class,
+``run`` and the version of its algorithm, which each stage module declares as ``SPEC`` next
+to its code. A record of another algorithm version is stale, and the stage is redone
+(``rigdata run`` after an upgrade says so and recomputes). :func:`reuse` is the one cache
+check of every stage; :class:`StageResult` what every ``run`` returns.
 A stage folder that exists but has no rigdata record is never replaced.
 """
 
@@ -22,6 +24,8 @@ import os
 import platform
 import shutil
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +44,9 @@ __all__ = [
     "cached_record",
     "StageWriter",
     "versions",
-    "ALGORITHMS",
+    "Stage",
+    "StageResult",
+    "reuse",
     "stale_reason",
     "provenance_problems",
     "check_provenance",
@@ -48,14 +54,40 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-# stage -> version of its algorithm; bump on any change of what the stage computes
-ALGORITHMS: dict[str, str] = {
-    "sfm": "2",  # 2: mapping without COLMAP rigs, the rig imposed in the prior adjustment
-    "mvs": "4",  # 4: costs over source footprints, int32 ZNCC, range grid (3: fused ZNCC kernel)
-    "confidence": "3",  # 3: conf_preband_<view>.exr with an edge band (2: one-partner rule)
-    "rectify": "2",  # 2: conf_preband_<side>.exr
-    "occlusion": "2",  # 2: the pre-band confidence; occlusion.occluder_margin_px
-}
+
+@dataclass(frozen=True)
+class Stage:
+    """What the registry (:mod:`rigdata.stages`) knows of a stage: its name (its folder in a work
+    folder, its pipeline table, its command), its frozen config class, its ``run`` and the
+    version of its algorithm (bump it on any change of what the stage computes: a record of
+    another version is stale, and the stage is redone). Each stage module declares its own
+    ``SPEC`` next to its code."""
+
+    name: str
+    config: type
+    run: Callable[..., StageResult]
+    algorithm: str
+
+
+@dataclass(frozen=True, kw_only=True)
+class StageResult:
+    """What every stage's ``run`` returns: the work folder, the stage's stats (as in its
+    record) and whether an earlier result was reused. Each stage adds its output paths."""
+
+    work: Path
+    stats: dict = field(default_factory=dict)
+    reused: bool = False
+
+
+def reuse(spec: Stage, work: Path, cfg: Any, inputs: dict[str, Path], force: bool) -> dict | None:
+    """The stage's record when its result can be reused (not ``force``, and the record is
+    current: :func:`stale_reason`), logging so; else None. The one cache check of every stage."""
+    if force:
+        return None
+    rec = cached_record(work, spec, cfg, inputs)
+    if rec is not None:
+        log.info("%s: %s is up to date, skipping", spec.name, WorkLayout(work).stage(spec.name))
+    return rec
 
 
 def config_dict(cfg: Any) -> dict:
@@ -95,10 +127,10 @@ def hash_inputs(inputs: dict[str, Path]) -> dict[str, str]:
     return {k: sha256_file(p) for k, p in sorted(inputs.items())}
 
 
-def stale_reason(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> str | None:
+def stale_reason(work: Path, spec: Stage, cfg: Any, inputs: dict[str, Path]) -> str | None:
     """Why the stage's record in ``work`` cannot be reused (None = it is current): missing, from
     another algorithm version, another configuration, other inputs, or changed outputs."""
-    rec_path = WorkLayout(work).record(stage)
+    rec_path = WorkLayout(work).record(spec.name)
     if not rec_path.is_file():
         return "not done yet"
     try:
@@ -107,8 +139,8 @@ def stale_reason(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> s
         return "unreadable stage record"
     if schema_errors(rec, "stage-record"):
         return "invalid stage record"
-    want = ALGORITHMS.get(stage)
-    if want is not None and rec.get("algorithm") != want:
+    want = spec.algorithm
+    if rec.get("algorithm") != want:
         return (
             f"computed by other code (algorithm version {rec.get('algorithm', 'unrecorded')}, "
             f"this rigdata has {want})"
@@ -126,13 +158,13 @@ def stale_reason(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> s
     return None
 
 
-def cached_record(work: Path, stage: str, cfg: Any, inputs: dict[str, Path]) -> dict | None:
+def cached_record(work: Path, spec: Stage, cfg: Any, inputs: dict[str, Path]) -> dict | None:
     """The stage's record if it is complete and current (see :func:`stale_reason`), else None."""
-    why = stale_reason(work, stage, cfg, inputs)
+    why = stale_reason(work, spec, cfg, inputs)
     if why is None:
-        return read_json(WorkLayout(work).record(stage))
+        return read_json(WorkLayout(work).record(spec.name))
     if why != "not done yet":
-        log.info("%s: %s, redoing", stage, why)
+        log.info("%s: %s, redoing", spec.name, why)
     return None
 
 
@@ -236,21 +268,22 @@ def is_stage_folder(path: Path, stage: str) -> bool:
 class StageWriter:
     """Temporary folder for a stage's outputs, committed atomically with its record.
 
-    ``with StageWriter(work, "sfm", cfg, inputs, capture_id) as w: ... w.commit(stats=...)``;
+    ``with StageWriter(SPEC, work, cfg, inputs, capture_id) as w: ... w.commit(stats=...)``;
     leaving the block without ``commit`` (an exception) removes the temporary folder
     and leaves any earlier, complete result of the stage untouched.
     """
 
     def __init__(
         self,
+        spec: Stage,
         work: str | Path,
-        stage: str,
         cfg: Any,
         inputs: dict[str, Path],
         capture_id: str | None = None,
     ):
         self.work = Path(work)
-        self.stage = stage
+        self.spec = spec
+        self.stage = stage = spec.name
         self.cfg = cfg
         self.inputs = dict(inputs)
         self.capture_id = capture_id
@@ -309,7 +342,7 @@ class StageWriter:
             "status": "done",
             "config": config_dict(self.cfg),
             "config_sha256": config_sha256(self.cfg),
-            "algorithm": ALGORITHMS.get(self.stage, "1"),
+            "algorithm": self.spec.algorithm,
             "inputs": self._input_hashes,
             "outputs": outputs,
             "versions": versions(),

@@ -8,7 +8,7 @@ Formula in :mod:`rigdata.geometry.consistency` (``confidence.backend = "numba"``
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,12 +26,14 @@ from rigdata.io.calibration import load_calibration
 from rigdata.io.images import read_exr, write_exr, write_png
 from rigdata.io.jsonio import read_json
 from rigdata.io.layout import WorkLayout
-from rigdata.stages.common import StageWriter, cached_record
+from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
 
 __all__ = ["ConfidenceConfig", "ConfidenceResult", "run", "view_confidence"]
 
 log = logging.getLogger(__name__)
 STAGE = "confidence"
+#: the version of this stage's algorithm: bump it on any change of what it computes
+ALGORITHM = "3"  # 3: conf_preband_<view>.exr with an edge band (2: one-partner rule)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -98,17 +100,21 @@ class ConfidenceConfig:
         )
 
 
-@dataclass(frozen=True)
-class ConfidenceResult:
-    work: Path
+@dataclass(frozen=True, kw_only=True)
+class ConfidenceResult(StageResult):
     conf: dict[str, Path]
-    stats: dict = field(default_factory=dict)
-    reused: bool = False
 
 
 def run(
-    config: ConfidenceConfig, work: str | Path, force: bool = False, progress: bool = True
+    config: ConfidenceConfig,
+    work: str | Path,
+    *,
+    capture: str | Path | None = None,
+    force: bool = False,
+    progress: bool = True,
 ) -> ConfidenceResult:
+    """Multi-view consistency confidence of every view with depth into ``WORK/confidence``
+    (from ``WORK/mvs``; ``capture`` is not read)."""
     work = Path(work)
     lay = WorkLayout(work)
     mvs_rec = lay.record("mvs")
@@ -127,76 +133,25 @@ def run(
                 missing[0],
             )
         inputs |= lay.keyed(*(lay.distinct(v) for v in views))
-    if not force and (rec := cached_record(work, STAGE, config, inputs)):
-        log.info("confidence: %s is up to date, skipping", lay.stage(STAGE))
-        return ConfidenceResult(work, {v: lay.conf(v) for v in views}, rec["stats"], True)
+    if rec := reuse(SPEC, work, config, inputs, force):
+        conf = {v: lay.conf(v) for v in views}
+        return ConfidenceResult(work=work, conf=conf, stats=rec["stats"], reused=True)
     if config.backend == "torch":
         check_torch_device(config.device, "confidence.device")
     calib = load_calibration(lay.calibration)
     cams = {v: PinholeCamera.from_json(d) for v, d in read_json(lay.mvs_cameras).items()}
     depth = {v: read_exr(lay.depth(v)) for v in views}
-    on_torch = config.backend == "torch"
-    if on_torch:
+    depth_t = None
+    if config.backend == "torch":
         import torch
-
-        from rigdata.geometry.torch_consistency import near_depth_edge_torch
 
         dev = torch.device(config.device)
         depth_t = {v: torch.as_tensor(d, device=dev) for v, d in depth.items()}
-    with StageWriter(work, STAGE, config, inputs) as w:
+    with StageWriter(SPEC, work, config, inputs) as w:
         out, per_view = {}, {}
         for v in tqdm(views, desc="confidence", unit="view", disable=not progress):
-            c0 = calib[v][1].center
-            others = [
-                o
-                for o in views
-                if o != v and np.linalg.norm(calib[o][1].center - c0) >= config.min_baseline_m
-            ]
-            baselines = [calib[o][1].center - c0 for o in others]
-            if on_torch:
-                conf, rule = _view_confidence_torch(
-                    config, v, others, baselines, depth_t, cams, calib
-                )
-            else:
-                pair = pair_consistency if config.backend == "numba" else pair_consistency_numpy
-                cs = [
-                    pair(
-                        depth[v],
-                        cams[v],
-                        calib[v][1],
-                        depth[o],
-                        cams[o],
-                        calib[o][1],
-                        config.sigma_px,
-                    )
-                    for o in others
-                ]
-                conf, rule = view_confidence(
-                    cs, baselines, config.min_baseline_angle_deg, depth[v].shape
-                )
-            if len(others) < 2:
-                log.warning(
-                    "confidence: view %s has %d partner view(s) (the rule needs 2%s): %s",
-                    v,
-                    len(others),
-                    f" at least {config.min_baseline_m} m away" if config.min_baseline_m else "",
-                    rule,
-                )
-            if config.min_distinctiveness > 0:
-                d = read_exr(lay.distinct(v))
-                conf = (conf * np.clip(d / config.min_distinctiveness, 0, 1)).astype(np.float32)
-            if config.edge_band_px > 0:
-                write_exr(w.out(lay.conf_preband(v)), conf)
-                if on_torch:
-                    edge = near_depth_edge_torch(
-                        depth_t[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes
-                    )
-                    edge = edge.cpu().numpy()
-                else:
-                    edge = near_depth_edge(
-                        depth[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes
-                    )
-                conf = conf * ~edge
+            others, conf, rule = _consistency(config, v, views, calib, cams, depth, depth_t)
+            conf = _gate(config, lay, w, v, conf, depth, depth_t, mvs_cfg)
             write_exr(w.out(lay.conf(v)), conf)
             out[v] = conf
             per_view[v] = {
@@ -212,7 +167,60 @@ def run(
                 "mean_coverage_0.5": float(np.mean([p["coverage_0.5"] for p in per_view.values()])),
             }
         )
-    return ConfidenceResult(work, {v: lay.conf(v) for v in out}, rec["stats"])
+    return ConfidenceResult(work=work, conf={v: lay.conf(v) for v in out}, stats=rec["stats"])
+
+
+def _consistency(config: ConfidenceConfig, v: str, views, calib, cams, depth, depth_t):
+    """View ``v``'s partners (the views at least ``min_baseline_m`` away), its confidence from
+    their consistencies (numba, numpy or torch: ``depth_t`` holds the depth tensors with
+    torch) and the rule used."""
+    c0 = calib[v][1].center
+    others = [
+        o
+        for o in views
+        if o != v and np.linalg.norm(calib[o][1].center - c0) >= config.min_baseline_m
+    ]
+    baselines = [calib[o][1].center - c0 for o in others]
+    if depth_t is not None:
+        conf, rule = _view_confidence_torch(config, v, others, baselines, depth_t, cams, calib)
+    else:
+        pair = pair_consistency if config.backend == "numba" else pair_consistency_numpy
+        cs = [
+            pair(depth[v], cams[v], calib[v][1], depth[o], cams[o], calib[o][1], config.sigma_px)
+            for o in others
+        ]
+        conf, rule = view_confidence(cs, baselines, config.min_baseline_angle_deg, depth[v].shape)
+    if len(others) < 2:
+        log.warning(
+            "confidence: view %s has %d partner view(s) (the rule needs 2%s): %s",
+            v,
+            len(others),
+            f" at least {config.min_baseline_m} m away" if config.min_baseline_m else "",
+            rule,
+        )
+    return others, conf, rule
+
+
+def _gate(config: ConfidenceConfig, lay, w, v: str, conf, depth, depth_t, mvs_cfg: dict):
+    """The confidence gated by the distinctiveness (``min_distinctiveness``) and cut to 0 in the
+    band around depth edges (``edge_band_px``; the confidence before the band is written as
+    ``conf_preband_<view>.exr``)."""
+    if config.min_distinctiveness > 0:
+        d = read_exr(lay.distinct(v))
+        conf = (conf * np.clip(d / config.min_distinctiveness, 0, 1)).astype(np.float32)
+    if config.edge_band_px > 0:
+        write_exr(w.out(lay.conf_preband(v)), conf)
+        if depth_t is not None:
+            from rigdata.geometry.torch_consistency import near_depth_edge_torch
+
+            edge = near_depth_edge_torch(
+                depth_t[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes
+            )
+            edge = edge.cpu().numpy()
+        else:
+            edge = near_depth_edge(depth[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes)
+        conf = conf * ~edge
+    return conf
 
 
 def near_depth_edge(
@@ -297,3 +305,6 @@ def _preview(conf: dict, depth: dict) -> np.ndarray:
     return titled(
         tile_grid(tiles, cols=5, width=320), "confidence (blue 0 .. red 1) and the confident depth"
     )
+
+
+SPEC = Stage(STAGE, ConfidenceConfig, run, ALGORITHM)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -42,7 +42,7 @@ from rigdata.io.jsonio import write_json
 from rigdata.io.layout import WorkLayout
 from rigdata.mvs.options import CostFilter, MatchCost
 from rigdata.mvs.sweep import scaled_window, sweep_view, sweep_views, sweep_work
-from rigdata.stages.common import StageWriter, cached_record
+from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
 
 __all__ = [
     "CostFilter",
@@ -56,6 +56,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 STAGE = "mvs"
+#: the version of this stage's algorithm: bump it on any change of what it computes
+ALGORITHM = "4"  # 4: costs over source footprints, int32 ZNCC, range grid (3: fused ZNCC kernel)
 #: the longest side of the MVS resolution, pixels (the paper's: 1008)
 MAX_SIDE = 4096
 #: the memory one MVS may take, GB (10^9 bytes); $RIGDATA_MEMORY_GB changes it
@@ -235,12 +237,9 @@ class MvsConfig:
             check_memory(self, NOMINAL_VIEWS, self.width, self.height)
 
 
-@dataclass(frozen=True)
-class MvsResult:
-    work: Path
+@dataclass(frozen=True, kw_only=True)
+class MvsResult(StageResult):
     depth: dict[str, Path]
-    stats: dict = field(default_factory=dict)
-    reused: bool = False
 
 
 def prepare_gray(rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -311,13 +310,16 @@ def _preview(depths: dict[str, np.ndarray], capture_id: str) -> np.ndarray:
 
 def run(
     config: MvsConfig,
-    capture_dir: str | Path,
     work: str | Path,
+    *,
+    capture: str | Path | None = None,
     force: bool = False,
     progress: bool = True,
 ) -> MvsResult:
     """Depth for every registered view into ``WORK/mvs`` (needs ``WORK/sfm``)."""
-    cap = load_capture(capture_dir)
+    if capture is None:
+        raise InputError("mvs needs the capture folder", work)
+    cap = load_capture(capture)
     work = Path(work)
     lay = WorkLayout(work)
     calib_path = lay.calibration
@@ -325,114 +327,132 @@ def run(
         raise InputError("no SfM result: run `rigdata sfm` (or build-gt) first", calib_path)
     calib = load_calibration(calib_path)
     inputs = capture_inputs(cap) | lay.keyed(calib_path)
-    if not force and (rec := cached_record(work, STAGE, config, inputs)):
-        log.info("mvs: %s is up to date, skipping", lay.stage(STAGE))
-        return MvsResult(work, {v: lay.depth(v) for v in rec["stats"]["views"]}, rec["stats"], True)
+    if rec := reuse(SPEC, work, config, inputs, force):
+        depth = {v: lay.depth(v) for v in rec["stats"]["views"]}
+        return MvsResult(work=work, depth=depth, stats=rec["stats"], reused=True)
     if config.backend == Backend.TORCH:
         check_torch_device(config.device)
     cams = mvs_cameras(cap, calib, config)
     if cams:  # the real views and sizes (native sizes included), before any work
         big = max(cams.values(), key=lambda c: c.width * c.height)
         check_memory(config, len(cams), big.width, big.height)
-    with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
-        for v in cap.views:
-            if v.id in cap.blank:
-                w.skip(v.id, "blank image (near-constant): no depth, and not used as a source view")
-            elif v.id not in calib:
-                w.skip(v.id, "not registered by SfM: no depth")
-        views = [v for v in cap.views if v.id in calib and v.id not in cap.blank]
-        if len(views) < 2:
-            raise InputError(
-                f"MVS needs at least 2 registered views, have {len(views)}", calib_path
-            )
-        t_start = time.perf_counter()
-        gray = {
-            v.id: undistort_gray(
-                prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)),
-                undistort_map(calib[v.id][0], cams[v.id]),
-            )
-            for v in views
-        }
-        out, per_view = {}, {}
-        t_prep = time.perf_counter() - t_start
-        profile = dict.fromkeys(("warp", "cost", "aggregate", "filter", "argmin"), 0.0)
-
-        def sources(v):
-            srcs = [(gray[s.id], cams[s.id], calib[s.id][1]) for s in views if s.id != v.id]
-            if config.max_neighbors:
-                c0 = calib[v.id][1].center
-                srcs.sort(key=lambda s: np.linalg.norm(s[2].center - c0))
-                srcs = srcs[: config.max_neighbors]
-            return srcs
-
-        def sweep(v):
-            srcs = sources(v)
-            extras: dict = {"started": time.perf_counter() - t_start}
-            depth, best, _ = sweep_view(
-                gray[v.id],
-                cams[v.id],
-                calib[v.id][1],
-                srcs,
-                scaled_window(config, cams[v.id].width / v.width),
-                extras=extras,
-            )
-            extras["finished"] = time.perf_counter() - t_start
-            return depth, best, extras
-
-        bar = tqdm(
-            total=len(views), desc=f"mvs {cap.capture_id}", unit="view", disable=not progress
-        )
-        work_est = (
-            [sweep_work(cams[v.id], calib[v.id][1], sources(v), config) for v in views]
-            if config.backend == Backend.NUMBA
-            else None
-        )
-        for v, (depth, best, extras) in sweep_views(views, sweep, config, work_est):
-            bar.update()
-            if not np.all(
-                np.isfinite(depth)
-            ):  # a sanity check of the result: never written, never packed
-                raise StageError(
-                    f"mvs: view {v.id}: the plane sweep gave non-finite depth "
-                    f"({int((~np.isfinite(depth)).sum())} pixels); check the [mvs] settings",
-                    calib_path,
-                )
-            for phase, sec in extras.get("timings", {}).items():
-                profile[phase] += sec
-            write_exr(w.out(lay.depth(v.id)), depth)
-            write_exr(w.out(lay.cost(v.id)), best)
-            if "distinct" in extras:
-                write_exr(w.out(lay.distinct(v.id)), extras["distinct"])
-            out[v.id] = depth
-            per_view[v.id] = {
-                # the sweep's start and end, seconds since the stage began
-                "sweep_s": [round(extras["started"], 2), round(extras["finished"], 2)],
-                "known_fraction": float((depth > 0).mean()),
-                "median_best_cost": float(np.median(best[depth > 0]))
-                if (depth > 0).any()
-                else None,
-            }
-        write_json(
-            w.out(lay.mvs_cameras),
-            {
-                # a distorted view's entry names the lens model its image was undistorted from
-                v: c.to_json()
-                | ({"undistorted_from": calib[v][0].to_json()} if calib[v][0].is_distorted else {})
-                for v, c in cams.items()
-            },
-        )
-        bar.close()
-        write_png(w.out(lay.preview(STAGE)), _preview(out, cap.capture_id))
-        stats = {
-            "views": [v.id for v in views],
-            "per_view": per_view,
-            "size": [config.width or None, config.height or None],
-            # seconds per phase of the sweep over every view and plane (warp: the homography
-            # warps; cost: SAD or ZNCC per source view; aggregate: the mean or best-fraction
-            # over the views; filter: the bilateral filter; argmin: the running minimum and
-            # the distinctiveness), and reading + undistorting the images; with views swept
-            # at once (the numba backend on several threads) the phases sum over the threads
-            "profile_s": {"read": round(t_prep, 2)} | {k: round(v, 2) for k, v in profile.items()},
-        }
+    with StageWriter(SPEC, work, config, inputs, cap.capture_id) as w:
+        views = _usable_views(cap, calib, w)
+        out, stats = _sweep_all(config, cap, views, cams, calib, w, lay, progress)
         rec = w.commit(stats)
-    return MvsResult(work, {v: lay.depth(v) for v in out}, rec["stats"])
+    return MvsResult(work=work, depth={v: lay.depth(v) for v in out}, stats=rec["stats"])
+
+
+def _usable_views(cap: Capture, calib: dict, w: StageWriter) -> list:
+    """The views swept: registered by SfM and not blank (the others are recorded as skipped)."""
+    for v in cap.views:
+        if v.id in cap.blank:
+            w.skip(v.id, "blank image (near-constant): no depth, and not used as a source view")
+        elif v.id not in calib:
+            w.skip(v.id, "not registered by SfM: no depth")
+    views = [v for v in cap.views if v.id in calib and v.id not in cap.blank]
+    if len(views) < 2:
+        raise InputError(
+            f"MVS needs at least 2 registered views, have {len(views)}",
+            WorkLayout(w.work).calibration,
+        )
+    return views
+
+
+def _sweep_all(config: MvsConfig, cap: Capture, views, cams, calib, w, lay, progress: bool):
+    """Every view's sweep (on threads, longest first), its maps written into the stage's
+    temporary folder: ``({view: depth (H, W) float32 m}, the stage's stats)``."""
+    calib_path = lay.calibration
+    t_start = time.perf_counter()
+    gray = {
+        v.id: undistort_gray(
+            prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)),
+            undistort_map(calib[v.id][0], cams[v.id]),
+        )
+        for v in views
+    }
+    out, per_view = {}, {}
+    t_prep = time.perf_counter() - t_start
+    profile = dict.fromkeys(("warp", "cost", "aggregate", "filter", "argmin"), 0.0)
+
+    def sources(v):
+        srcs = [(gray[s.id], cams[s.id], calib[s.id][1]) for s in views if s.id != v.id]
+        if config.max_neighbors:
+            c0 = calib[v.id][1].center
+            srcs.sort(key=lambda s: np.linalg.norm(s[2].center - c0))
+            srcs = srcs[: config.max_neighbors]
+        return srcs
+
+    def sweep(v):
+        srcs = sources(v)
+        extras: dict = {"started": time.perf_counter() - t_start}
+        depth, best, _ = sweep_view(
+            gray[v.id],
+            cams[v.id],
+            calib[v.id][1],
+            srcs,
+            scaled_window(config, cams[v.id].width / v.width),
+            extras=extras,
+        )
+        extras["finished"] = time.perf_counter() - t_start
+        return depth, best, extras
+
+    bar = tqdm(total=len(views), desc=f"mvs {cap.capture_id}", unit="view", disable=not progress)
+    work_est = (
+        [sweep_work(cams[v.id], calib[v.id][1], sources(v), config) for v in views]
+        if config.backend == Backend.NUMBA
+        else None
+    )
+    for v, (depth, best, extras) in sweep_views(views, sweep, config, work_est):
+        bar.update()
+        if not np.all(
+            np.isfinite(depth)
+        ):  # a sanity check of the result: never written, never packed
+            raise StageError(
+                f"mvs: view {v.id}: the plane sweep gave non-finite depth "
+                f"({int((~np.isfinite(depth)).sum())} pixels); check the [mvs] settings",
+                calib_path,
+            )
+        for phase, sec in extras.get("timings", {}).items():
+            profile[phase] += sec
+        _write_view(w, lay, v.id, depth, best, extras)
+        out[v.id] = depth
+        per_view[v.id] = {
+            # the sweep's start and end, seconds since the stage began
+            "sweep_s": [round(extras["started"], 2), round(extras["finished"], 2)],
+            "known_fraction": float((depth > 0).mean()),
+            "median_best_cost": float(np.median(best[depth > 0])) if (depth > 0).any() else None,
+        }
+    write_json(
+        w.out(lay.mvs_cameras),
+        {
+            # a distorted view's entry names the lens model its image was undistorted from
+            v: c.to_json()
+            | ({"undistorted_from": calib[v][0].to_json()} if calib[v][0].is_distorted else {})
+            for v, c in cams.items()
+        },
+    )
+    bar.close()
+    write_png(w.out(lay.preview(STAGE)), _preview(out, cap.capture_id))
+    stats = {
+        "views": [v.id for v in views],
+        "per_view": per_view,
+        "size": [config.width or None, config.height or None],
+        # seconds per phase of the sweep over every view and plane (warp: the homography
+        # warps; cost: SAD or ZNCC per source view; aggregate: the mean or best-fraction
+        # over the views; filter: the bilateral filter; argmin: the running minimum and
+        # the distinctiveness), and reading + undistorting the images; with views swept
+        # at once (the numba backend on several threads) the phases sum over the threads
+        "profile_s": {"read": round(t_prep, 2)} | {k: round(v, 2) for k, v in profile.items()},
+    }
+    return out, stats
+
+
+def _write_view(w: StageWriter, lay: WorkLayout, vid: str, depth, best, extras: dict) -> None:
+    write_exr(w.out(lay.depth(vid)), depth)
+    write_exr(w.out(lay.cost(vid)), best)
+    if "distinct" in extras:
+        write_exr(w.out(lay.distinct(vid)), extras["distinct"])
+
+
+SPEC = Stage(STAGE, MvsConfig, run, ALGORITHM)

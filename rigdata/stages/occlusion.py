@@ -8,7 +8,7 @@ The equations, restated for rigdata's positive disparities, are in
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +18,14 @@ from rigdata.errors import InputError
 from rigdata.geometry.occlusion import occlusion_confidence
 from rigdata.io.images import read_exr, read_png, write_exr, write_png
 from rigdata.io.layout import WorkLayout
-from rigdata.stages.common import StageWriter, cached_record
+from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
 
 __all__ = ["OcclusionConfig", "OcclusionResult", "run"]
 
 log = logging.getLogger(__name__)
 STAGE = "occlusion"
+#: the version of this stage's algorithm: bump it on any change of what it computes
+ALGORITHM = "2"  # 2: the pre-band confidence; occlusion.occluder_margin_px
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -45,15 +47,21 @@ class OcclusionConfig:
         )
 
 
-@dataclass(frozen=True)
-class OcclusionResult:
-    work: Path
+@dataclass(frozen=True, kw_only=True)
+class OcclusionResult(StageResult):
     occ: dict[str, Path]
-    stats: dict = field(default_factory=dict)
-    reused: bool = False
 
 
-def run(config: OcclusionConfig, work: str | Path, force: bool = False) -> OcclusionResult:
+def run(
+    config: OcclusionConfig,
+    work: str | Path,
+    *,
+    capture: str | Path | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> OcclusionResult:
+    """C_occ of both rectified views into ``WORK/occlusion`` (from ``WORK/rectify``; ``capture``
+    is not read)."""
     work = Path(work)
     lay = WorkLayout(work)
     if not lay.record("rectify").is_file():
@@ -66,11 +74,10 @@ def run(config: OcclusionConfig, work: str | Path, force: bool = False) -> Occlu
     names = ["disp_left", "disp_right", f"{cn}_left", f"{cn}_right"]
     inputs = lay.keyed(*(lay.rectified(n) for n in names))
     paths = {s: lay.occlusion(s) for s in ("left", "right")}
-    if not force and (rec := cached_record(work, STAGE, config, inputs)):
-        log.info("occlusion: %s is up to date, skipping", lay.stage(STAGE))
-        return OcclusionResult(work, paths, rec["stats"], True)
+    if rec := reuse(SPEC, work, config, inputs, force):
+        return OcclusionResult(work=work, occ=paths, stats=rec["stats"], reused=True)
     d_l, d_r, c_l, c_r = (read_exr(lay.rectified(n)) for n in names)
-    with StageWriter(work, STAGE, config, inputs) as w:
+    with StageWriter(SPEC, work, config, inputs) as w:
         occ = {
             "right": occlusion_confidence(
                 d_r, d_l, c_r, c_l, "right", config.delta_px, config.occluder_margin_px
@@ -92,7 +99,7 @@ def run(config: OcclusionConfig, work: str | Path, force: bool = False) -> Occlu
         100 * stats["occluded_fraction_right"],
         100 * stats["occluded_fraction_left"],
     )
-    return OcclusionResult(work, paths, rec["stats"])
+    return OcclusionResult(work=work, occ=paths, stats=rec["stats"])
 
 
 def _preview(occ: dict, lay: WorkLayout) -> np.ndarray:
@@ -114,3 +121,6 @@ def _preview(occ: dict, lay: WorkLayout) -> np.ndarray:
         tile_grid(tiles, cols=2, width=min(640, tiles[0].shape[1])),
         "occlusion confidence C_occ (supplement B.2)",
     )
+
+
+SPEC = Stage(STAGE, OcclusionConfig, run, ALGORITHM)

@@ -57,7 +57,8 @@ from rigdata.io.shards import (
     member_problems,
     sample_problems,
 )
-from rigdata.stages.common import ALGORITHMS, config_dict, provenance_problems
+from rigdata.stages import algorithms
+from rigdata.stages.common import config_dict, provenance_problems
 
 __all__ = [
     "PackConfig",
@@ -164,7 +165,7 @@ def _complete(work: Path) -> str | None:
             rec = read_json(p)
         except InputError as e:
             return str(e)
-        if rec.get("algorithm") != ALGORITHMS.get(st, rec.get("algorithm")):
+        if rec.get("algorithm") != algorithms().get(st, rec.get("algorithm")):
             version = rec.get("algorithm", "unrecorded")
             return f"{st}/ was computed by other code (algorithm version {version}): rerun it"
         for key, digest in rec["inputs"].items():
@@ -375,6 +376,111 @@ class _Shards:
         self._tar = None
 
 
+def _write_shards(tmp: Path, keys, ids, split, limit: int, progress: bool) -> list[dict]:
+    """Every sample into the rolling tar shards of its split in ``tmp``; their index entries.
+    On any error the shard being written is dropped (:meth:`_Shards.abort`)."""
+    writers = {s: _Shards(tmp, s, limit) for s in ("train", "test")}
+    try:
+        for k in tqdm(keys, desc="pack", unit="capture", disable=not progress):
+            key, members, _ = _sample(ids[k][1], split[k])
+            writers[split[k]].write(key, members)
+        for wr in writers.values():
+            wr.close()
+    except BaseException:
+        for wr in writers.values():
+            wr.abort()
+        raise
+    return writers["train"].done + writers["test"].done
+
+
+def _index(config, keys, ids, split, digest: str, shards, pipeline: dict, limit: int) -> dict:
+    """``index.json`` (schema ``shard-index``) of the packed shards."""
+    return {
+        "schema_version": "1.0",
+        "created_by": f"rigdata {__version__}",
+        "samples": len(keys),
+        "source_digest": digest,
+        "shards": shards,
+        "split": {
+            "method": "int(sha256(capture_id)[:8], 16) / 2^32 < test_fraction -> test",
+            "test_fraction": config.test_fraction,
+            "train": sorted(ids[k][0] for k in keys if split[k] == "train"),
+            "test": sorted(ids[k][0] for k in keys if split[k] == "test"),
+        },
+        "features": FEATURES,
+        "pipeline": pipeline,
+        "shard_size_bytes": limit,
+    }
+
+
+def _packable(all_works: list[Path], given) -> tuple[list[Path], dict, list[dict]]:
+    """The work folders that can be packed (:func:`_complete`), their samples by key
+    (``{key: (capture id, work)}``; a capture id in several work folders is packed from none of
+    them) and the skipped ones with their reasons. Nothing packable is :class:`InputError`."""
+    ok, skipped = [], []
+    for w in all_works:
+        why = _complete(w)
+        if why:
+            skipped.append({"work": str(w), "reason": why})
+            log.warning("pack: skipping %s: %s", w, why)
+        else:
+            ok.append(w)
+    if not ok:
+        why = "; ".join(f"{sk['work']}: {sk['reason']}" for sk in skipped[:3]) + (
+            " ..." if len(skipped) > 3 else ""
+        )
+        raise InputError(f"nothing to pack: no work folder can be packed ({why})", Path(given[0]))
+    by_key: dict[str, list[tuple[str, Path]]] = {}
+    for w in ok:
+        cid = read_json(WorkLayout(w).record("rectify")).get("capture_id") or w.name
+        by_key.setdefault(sample_key(cid), []).append((cid, w))
+    ids = {}
+    for k, entries in by_key.items():
+        if len(entries) == 1:
+            ids[k] = entries[0]
+            continue
+        for cid, w in entries:  # which copy is right is unknown: none is packed
+            why = (
+                f"capture id {cid!r} (sample key {k}) is in {len(entries)} work folders: "
+                + ", ".join(str(e[1]) for e in entries)
+            )
+            skipped.append({"work": str(w), "reason": why})
+            log.warning("pack: skipping %s: %s", w, why)
+    if not ids:
+        raise InputError(
+            "nothing to pack: every finished work folder shares its capture id with another",
+            Path(given[0]),
+        )
+    return ok, ids, skipped
+
+
+def _up_to_date(out: Path, digest: str, skipped: list[dict]) -> PackResult | None:
+    """The earlier pack in ``out`` when it was made from the same sources and configuration
+    (``digest``) and its shards are all there; else None."""
+    idx_path = ShardsLayout(out).index
+    if not idx_path.is_file():
+        return None
+    try:
+        old = read_json(idx_path)
+        if old.get("source_digest") == digest and all(
+            (out / s["name"]).is_file() for s in old["shards"]
+        ):
+            log.info("pack: %s is up to date (same sources and configuration), skipping", out)
+            return PackResult(
+                out,
+                idx_path,
+                [out / s["name"] for s in old["shards"]],
+                old["samples"],
+                sum(s["bytes"] for s in old["shards"]),
+                0.0,
+                True,
+                skipped,
+            )
+    except Exception:
+        pass
+    return None
+
+
 def run(
     config: PackConfig,
     works: list[str | Path],
@@ -400,61 +506,10 @@ def run(
     # before any work: never replace a user's folder, nor a user's file inside rigdata's
     claim_output_dir(out, "shards", "the shard folder (pack -o)")
     check_removable(out, "the shard folder (pack -o)")
-    ok, skipped = [], []
-    for w in all_works:
-        why = _complete(w)
-        if why:
-            skipped.append({"work": str(w), "reason": why})
-            log.warning("pack: skipping %s: %s", w, why)
-        else:
-            ok.append(w)
-    if not ok:
-        why = "; ".join(f"{sk['work']}: {sk['reason']}" for sk in skipped[:3]) + (
-            " ..." if len(skipped) > 3 else ""
-        )
-        raise InputError(f"nothing to pack: no work folder can be packed ({why})", Path(works[0]))
-    by_key: dict[str, list[tuple[str, Path]]] = {}
-    for w in ok:
-        cid = read_json(WorkLayout(w).record("rectify")).get("capture_id") or w.name
-        by_key.setdefault(sample_key(cid), []).append((cid, w))
-    ids = {}
-    for k, entries in by_key.items():
-        if len(entries) == 1:
-            ids[k] = entries[0]
-            continue
-        for cid, w in entries:  # which copy is right is unknown: none is packed
-            why = (
-                f"capture id {cid!r} (sample key {k}) is in {len(entries)} work folders: "
-                + ", ".join(str(e[1]) for e in entries)
-            )
-            skipped.append({"work": str(w), "reason": why})
-            log.warning("pack: skipping %s: %s", w, why)
-    if not ids:
-        raise InputError(
-            "nothing to pack: every finished work folder shares its capture id with another",
-            Path(works[0]),
-        )
+    ok, ids, skipped = _packable(all_works, works)
     digest = _digest(config, ok)
-    idx_path = ShardsLayout(out).index
-    if not force and idx_path.is_file():
-        try:
-            old = read_json(idx_path)
-            if old.get("source_digest") == digest and all(
-                (out / s["name"]).is_file() for s in old["shards"]
-            ):
-                log.info("pack: %s is up to date (same sources and configuration), skipping", out)
-                return PackResult(
-                    out,
-                    idx_path,
-                    [out / s["name"] for s in old["shards"]],
-                    old["samples"],
-                    sum(s["bytes"] for s in old["shards"]),
-                    0.0,
-                    True,
-                    skipped,
-                )
-        except Exception:
-            pass
+    if not force and (old := _up_to_date(out, digest, skipped)) is not None:
+        return old
     keys = sorted(ids, key=lambda k: hashlib.sha256(k.encode()).hexdigest())
     pipeline = _pipeline([ids[k][1] for k in keys]) | {
         "pack": config_dict(config)
@@ -467,34 +522,8 @@ def run(
     try:
         write_marker(tmp, "shards")
         limit = int(config.shard_size_mb * 1e6)
-        writers = {s: _Shards(tmp, s, limit) for s in ("train", "test")}
-        try:
-            for k in tqdm(keys, desc="pack", unit="capture", disable=not progress):
-                key, members, _ = _sample(ids[k][1], split[k])
-                writers[split[k]].write(key, members)
-            for wr in writers.values():
-                wr.close()
-        except BaseException:
-            for wr in writers.values():
-                wr.abort()
-            raise
-        shards = writers["train"].done + writers["test"].done
-        index = {
-            "schema_version": "1.0",
-            "created_by": f"rigdata {__version__}",
-            "samples": len(keys),
-            "source_digest": digest,
-            "shards": shards,
-            "split": {
-                "method": "int(sha256(capture_id)[:8], 16) / 2^32 < test_fraction -> test",
-                "test_fraction": config.test_fraction,
-                "train": sorted(ids[k][0] for k in keys if split[k] == "train"),
-                "test": sorted(ids[k][0] for k in keys if split[k] == "test"),
-            },
-            "features": FEATURES,
-            "pipeline": pipeline,
-            "shard_size_bytes": limit,
-        }
+        shards = _write_shards(tmp, keys, ids, split, limit, progress)
+        index = _index(config, keys, ids, split, digest, shards, pipeline, limit)
         errs = schema_errors(index, "shard-index")
         if errs:  # pragma: no cover - a bug, not bad input
             raise RuntimeError(f"index does not match its schema: {errs[:3]}")
@@ -529,7 +558,6 @@ def run(
 
 def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
     """Every problem of a shard folder: index schema, shard sha256/bytes, every sample decoded."""
-    import cv2
 
     d = Path(shards_dir)
     idx_path = ShardsLayout(d).index
@@ -575,24 +603,8 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
             problems.append(f"{p}: sha256 mismatch (the shard changed or is corrupt)")
         if not s["name"].startswith(f"{s['split']}-"):
             problems.append(f"{p}: a {s['split']} shard whose name says otherwise")
-        try:
-            samples: dict[str, dict[str, bytes]] = {}
-            with tarfile.open(p, "r") as tar:
-                for m in tar:
-                    if not m.isfile():
-                        problems.append(
-                            f"{p}: member {m.name!r} is not a regular file (a link or a folder)"
-                        )
-                        continue
-                    if m.size > MEMBER_LIMIT:  # never read into memory
-                        problems.append(
-                            f"{p}: member {m.name!r} has {m.size} bytes, over the limit"
-                        )
-                        continue
-                    key, _, ext = m.name.partition(".")
-                    samples.setdefault(key, {})[ext] = tar.extractfile(m).read()
-        except (tarfile.TarError, OSError, EOFError) as e:
-            problems.append(f"{p}: unreadable tar ({e})")
+        samples = _read_shard(p, problems)
+        if samples is None:
             continue
         if sorted(samples) != sorted(s["keys"]):
             problems.append(
@@ -603,43 +615,75 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
             if key in where_key:
                 problems.append(f"{p}: sample {key} is also in {where_key[key]}")
             where_key[key] = s["name"]
-            problems += member_problems(str(p), key, list(members))
-            header_probs = sample_problems(members)  # sizes from the headers, before decoding
-            problems += [f"{p}: sample {key}: {e}" for e in header_probs]
-            if header_probs:
-                continue
-            for ext, data in members.items():
-                spec = FEATURES.get(ext)
-                where = f"{p}: sample {key}: {ext}"
-                if spec is None:
-                    continue  # reported by member_problems
-                try:
-                    if spec["format"] == "png":
-                        arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-                        if arr is None:
-                            raise ValueError("cannot decode PNG")
-                    elif spec["format"] == "npy":
-                        arr = np.load(io.BytesIO(data), allow_pickle=False)
-                    else:
-                        meta = json.loads(data)
-                        if isinstance(meta, dict) and meta.get("split") not in (None, s["split"]):
-                            problems.append(
-                                f"{where}: says split {meta.get('split')!r}, but it is in a {s['split']} shard"
-                            )
-                        continue
-                except Exception as e:
-                    problems.append(f"{where}: {e}")
-                    continue
-                if (
-                    str(arr.dtype) != spec["dtype"]
-                    or arr.ndim != len(spec["shape"])
-                    or any(n is not None and n != a for n, a in zip(spec["shape"], arr.shape))
-                ):
-                    problems.append(
-                        f"{where}: {arr.dtype} {arr.shape}, index says {spec['dtype']} {spec['shape']}"
-                    )
-                elif spec["format"] == "npy" and not np.all(np.isfinite(arr)):
-                    problems.append(f"{where}: non-finite values")
+            problems += _sample_check(p, key, members, s["split"])
     if seen != index["samples"]:
         problems.append(f"{idx_path}: {seen} samples in the shards, index says {index['samples']}")
+    return problems
+
+
+def _read_shard(p: Path, problems: list[str]) -> dict[str, dict[str, bytes]] | None:
+    """The members of shard ``p`` by sample key (regular files within the size limit; the others
+    are reported in ``problems``), or None when the tar cannot be read."""
+    samples: dict[str, dict[str, bytes]] = {}
+    try:
+        with tarfile.open(p, "r") as tar:
+            for m in tar:
+                if not m.isfile():
+                    problems.append(
+                        f"{p}: member {m.name!r} is not a regular file (a link or a folder)"
+                    )
+                    continue
+                if m.size > MEMBER_LIMIT:  # never read into memory
+                    problems.append(f"{p}: member {m.name!r} has {m.size} bytes, over the limit")
+                    continue
+                key, _, ext = m.name.partition(".")
+                samples.setdefault(key, {})[ext] = tar.extractfile(m).read()
+    except (tarfile.TarError, OSError, EOFError) as e:
+        problems.append(f"{p}: unreadable tar ({e})")
+        return None
+    return samples
+
+
+def _sample_check(p: Path, key: str, members: dict[str, bytes], split: str) -> list[str]:
+    """Every problem of one sample: missing or unexpected members, sizes (from the headers,
+    before decoding), then each member decoded against its feature's dtype and shape."""
+    import cv2
+
+    problems = member_problems(str(p), key, list(members))
+    header_probs = sample_problems(members)
+    problems += [f"{p}: sample {key}: {e}" for e in header_probs]
+    if header_probs:
+        return problems
+    for ext, data in members.items():
+        spec = FEATURES.get(ext)
+        where = f"{p}: sample {key}: {ext}"
+        if spec is None:
+            continue  # reported by member_problems
+        try:
+            if spec["format"] == "png":
+                arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+                if arr is None:
+                    raise ValueError("cannot decode PNG")
+            elif spec["format"] == "npy":
+                arr = np.load(io.BytesIO(data), allow_pickle=False)
+            else:
+                meta = json.loads(data)
+                if isinstance(meta, dict) and meta.get("split") not in (None, split):
+                    problems.append(
+                        f"{where}: says split {meta.get('split')!r}, but it is in a {split} shard"
+                    )
+                continue
+        except Exception as e:
+            problems.append(f"{where}: {e}")
+            continue
+        if (
+            str(arr.dtype) != spec["dtype"]
+            or arr.ndim != len(spec["shape"])
+            or any(n is not None and n != a for n, a in zip(spec["shape"], arr.shape))
+        ):
+            problems.append(
+                f"{where}: {arr.dtype} {arr.shape}, index says {spec['dtype']} {spec['shape']}"
+            )
+        elif spec["format"] == "npy" and not np.all(np.isfinite(arr)):
+            problems.append(f"{where}: non-finite values")
     return problems

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import logging
 import shutil
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -51,12 +51,14 @@ from rigdata.io.capture import Capture, load_capture
 from rigdata.io.images import read_exr, read_png, write_exr, write_png
 from rigdata.io.jsonio import read_json, write_json
 from rigdata.io.layout import WorkLayout
-from rigdata.stages.common import StageWriter, cached_record
+from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
 
 __all__ = ["RectifyConfig", "RectifyResult", "run", "find_capture", "MAP_CONVENTIONS"]
 
 log = logging.getLogger(__name__)
 STAGE = "rectify"
+#: the version of this stage's algorithm: bump it on any change of what it computes
+ALGORITHM = "2"  # 2: conf_preband_<side>.exr
 #: the longest side of a rectified pair, pixels; and its most pixels (16 MP: the stage holds
 #: about 30 float maps of the crop)
 MAX_SIDE = 4096
@@ -118,12 +120,9 @@ class RectifyConfig:
             )
 
 
-@dataclass(frozen=True)
-class RectifyResult:
-    work: Path
+@dataclass(frozen=True, kw_only=True)
+class RectifyResult(StageResult):
     dir: Path
-    stats: dict = field(default_factory=dict)
-    reused: bool = False
 
 
 def find_capture(work: Path, capture: str | Path | None) -> Path:
@@ -220,14 +219,59 @@ def _check_size(W: int, H: int, config: RectifyConfig, lay: WorkLayout) -> None:
 def run(
     config: RectifyConfig,
     work: str | Path,
-    capture_dir: str | Path | None = None,
+    *,
+    capture: str | Path | None = None,
     force: bool = False,
+    progress: bool = True,
 ) -> RectifyResult:
     """Rectify the centre phone's tele/wide pair of WORK into ``WORK/rectify``."""
     work = Path(work)
     lay = WorkLayout(work)
-    cap = load_capture(find_capture(work, capture_dir))
+    cap = load_capture(find_capture(work, capture))
     tele, wide = _pair_views(cap)
+    calib = _pair_calibration(lay, tele, wide)
+    inputs = _inputs(cap, lay, tele, wide)
+    if rec := reuse(SPEC, work, config, inputs, force):
+        return RectifyResult(work=work, dir=lay.stage(STAGE), stats=rec["stats"], reused=True)
+
+    mvs_cams = {k: PinholeCamera.from_json(d) for k, d in read_json(lay.mvs_cameras).items()}
+    (cam_l, pose_l), (cam_r, pose_r) = calib[tele.id], calib[wide.id]
+    W, H, pair, maps, cov, pin = _choose_geometry(
+        config, lay, calib[tele.id], calib[wide.id], mvs_cams[tele.id]
+    )
+
+    with StageWriter(SPEC, work, config, inputs, cap.capture_id) as w:
+        out: dict[str, np.ndarray] = {}
+        for side, view, cam, pose in (
+            ("left", tele, cam_l, pose_l),
+            ("right", wide, cam_r, pose_r),
+        ):
+            _rectify_side(
+                w, lay, config, side, view, cam, pose, maps[side], pin[side], mvs_cams, pair, out
+            )
+        dp_doc = _dual_pixel(w, lay, wide, maps["right"])
+        stats = _stats(pair, out, cov, tele.id, wide.id)
+        write_json(
+            w.out(lay.rectified("doc")),
+            _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats),
+        )
+        write_png(w.out(lay.preview(STAGE)), _preview(out, cap.capture_id, pair))
+        rec = w.commit(stats)
+    log.info(
+        "rectify: %dx%d, f %.1f px, baseline %.2f mm, disparity %.1f..%.1f px",
+        W,
+        H,
+        pair.focal_px,
+        1000 * pair.baseline_m,
+        stats["disparity_px"][0],
+        stats["disparity_px"][1],
+    )
+    return RectifyResult(work=work, dir=lay.stage(STAGE), stats=rec["stats"])
+
+
+def _pair_calibration(lay: WorkLayout, tele, wide) -> dict:
+    """The calibration of the work folder, after checking that the centre pair is registered and
+    has depth and confidence (build-gt's outputs)."""
     for need in (lay.calibration, lay.mvs_cameras):
         if not need.is_file():
             raise InputError("missing: run build-gt first", need)
@@ -241,15 +285,16 @@ def run(
         for p in (lay.depth(v.id), lay.conf(v.id)):
             if not p.is_file():
                 raise InputError(f"no depth/confidence for {v.id}: run build-gt first", p)
-    inputs = _inputs(cap, lay, tele, wide)
-    if not force and (rec := cached_record(work, STAGE, config, inputs)):
-        log.info("rectify: %s is up to date, skipping", lay.stage(STAGE))
-        return RectifyResult(work, lay.stage(STAGE), rec["stats"], True)
+    return calib
 
-    mvs_cams = {k: PinholeCamera.from_json(d) for k, d in read_json(lay.mvs_cameras).items()}
-    (cam_l, pose_l), (cam_r, pose_r) = calib[tele.id], calib[wide.id]
+
+def _choose_geometry(config: RectifyConfig, lay: WorkLayout, left, right, mvs_tele):
+    """The rectified pair's size and geometry: ``rectify.width/height``, or the largest centred
+    crop of the tele's field (its aspect, at the chosen focal) inside both views. Returns
+    ``(W, H, pair, maps, coverage, pinhole maps)`` (see :func:`_geometry`)."""
+    (cam_l, pose_l), (cam_r, pose_r) = left, right
     f_tele = 0.5 * (cam_l.pinhole.fx + cam_l.pinhole.fy)
-    scale = config.focal_scale or mvs_cams[tele.id].width / cam_l.width
+    scale = config.focal_scale or mvs_tele.width / cam_l.width
     focal = scale * f_tele
     if config.width and config.height:
         W, H = config.width, config.height
@@ -271,82 +316,70 @@ def run(
                 "or focal_scale",
                 lay.calibration,
             )
+    return W, H, pair, maps, cov, pin
 
-    with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
-        out: dict[str, np.ndarray] = {}
-        for side, view, cam, pose in (
-            ("left", tele, cam_l, pose_l),
-            ("right", wide, cam_r, pose_r),
-        ):
-            xy = maps[side]
-            rgb = read_png(view.image)
-            if (rgb.shape[1], rgb.shape[0]) != (cam.width, cam.height):
-                raise InputError(
-                    f"image is {rgb.shape[1]}x{rgb.shape[0]}, calibration says {cam.width}x{cam.height}",
-                    view.image,
-                )
-            img = cv2.remap(
-                rgb,
-                xy[..., 0],
-                xy[..., 1],
-                cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_CONSTANT,
-                borderValue=0,
-            )
-            depth = read_exr(lay.depth(view.id))
-            conf = read_exr(lay.conf(view.id))
-            # depth and confidence live on the undistorted MVS camera: sample them through
-            # the pinhole map, not through W
-            xy_mvs = _to_grid(pin[side], cam, mvs_cams[view.id])
-            d_s, idx = resample_depth(depth, xy_mvs, config.depth_edge_tol)
-            disp = depth_to_rectified_disparity(d_s, pin[side], cam.pinhole, pose, pair)
-            c_s = _resample_conf(conf, idx, disp)
-            if lay.conf_preband(view.id).is_file():
-                write_exr(
-                    w.out(lay.rectified(f"conf_preband_{side}")),
-                    _resample_conf(read_exr(lay.conf_preband(view.id)), idx, disp),
-                )
-            write_png(w.out(lay.rectified(side)), img)
-            write_exr(w.out(lay.rectified(f"disp_{side}")), disp)
-            write_exr(w.out(lay.rectified(f"conf_{side}")), c_s)
-            write_exr(w.out(lay.rectified(f"warp_{side}")), xy, ("X", "Y"))
-            out[f"img_{side}"], out[f"disp_{side}"], out[f"conf_{side}"] = img, disp, c_s
-        dp_doc = None
-        if wide.dual_pixel is not None:
-            dp = wide.dual_pixel
-            xy_dp = dp.from_image(maps["right"].astype(np.float64)).astype(np.float32)
-            write_exr(w.out(lay.rectified("warp_right_dp")), xy_dp, ("X", "Y"))
-            shutil.copyfile(dp.a, w.out(lay.rectified("dp_a")))
-            shutil.copyfile(dp.b, w.out(lay.rectified("dp_b")))
-            dp_doc = {
-                "view": wide.id,
-                "a": lay.rectified("dp_a").name,
-                "b": lay.rectified("dp_b").name,
-                "width": dp.width,
-                "height": dp.height,
-                "split_axis": dp.split_axis,
-                "to_image": {"scale": list(dp.scale), "offset": list(dp.offset)},
-                "coverage": _coverage(xy_dp, PinholeCamera(dp.width, dp.height, 1, 1, 0, 0)),
-            }
-        else:
-            w.skip(wide.id, "the right (wide) view has no dual-pixel pair: no warp_right_dp.exr")
-        stats = _stats(pair, out, cov, tele.id, wide.id)
-        write_json(
-            w.out(lay.rectified("doc")),
-            _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats),
+
+def _rectify_side(
+    w, lay, config, side, view, cam, pose, xy, pin, mvs_cams, pair, out: dict
+) -> None:
+    """One side of the pair: its RGB warped by W, its depth (on the undistorted MVS camera,
+    sampled through the pinhole map) turned into disparity, its confidence; written into the
+    stage's temporary folder and kept in ``out`` for the stats and the preview."""
+    rgb = read_png(view.image)
+    if (rgb.shape[1], rgb.shape[0]) != (cam.width, cam.height):
+        raise InputError(
+            f"image is {rgb.shape[1]}x{rgb.shape[0]}, calibration says {cam.width}x{cam.height}",
+            view.image,
         )
-        write_png(w.out(lay.preview(STAGE)), _preview(out, cap.capture_id, pair))
-        rec = w.commit(stats)
-    log.info(
-        "rectify: %dx%d, f %.1f px, baseline %.2f mm, disparity %.1f..%.1f px",
-        W,
-        H,
-        pair.focal_px,
-        1000 * pair.baseline_m,
-        stats["disparity_px"][0],
-        stats["disparity_px"][1],
+    img = cv2.remap(
+        rgb,
+        xy[..., 0],
+        xy[..., 1],
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
     )
-    return RectifyResult(work, lay.stage(STAGE), rec["stats"])
+    depth = read_exr(lay.depth(view.id))
+    conf = read_exr(lay.conf(view.id))
+    # depth and confidence live on the undistorted MVS camera: sample them through
+    # the pinhole map, not through W
+    xy_mvs = _to_grid(pin, cam, mvs_cams[view.id])
+    d_s, idx = resample_depth(depth, xy_mvs, config.depth_edge_tol)
+    disp = depth_to_rectified_disparity(d_s, pin, cam.pinhole, pose, pair)
+    c_s = _resample_conf(conf, idx, disp)
+    if lay.conf_preband(view.id).is_file():
+        write_exr(
+            w.out(lay.rectified(f"conf_preband_{side}")),
+            _resample_conf(read_exr(lay.conf_preband(view.id)), idx, disp),
+        )
+    write_png(w.out(lay.rectified(side)), img)
+    write_exr(w.out(lay.rectified(f"disp_{side}")), disp)
+    write_exr(w.out(lay.rectified(f"conf_{side}")), c_s)
+    write_exr(w.out(lay.rectified(f"warp_{side}")), xy, ("X", "Y"))
+    out[f"img_{side}"], out[f"disp_{side}"], out[f"conf_{side}"] = img, disp, c_s
+
+
+def _dual_pixel(w, lay: WorkLayout, wide, xy_right) -> dict | None:
+    """The right view's dual-pixel pair, copied unwarped, and W_r in its grid
+    (``warp_right_dp.exr``); the document's ``dual_pixel`` block, or None without a pair."""
+    if wide.dual_pixel is None:
+        w.skip(wide.id, "the right (wide) view has no dual-pixel pair: no warp_right_dp.exr")
+        return None
+    dp = wide.dual_pixel
+    xy_dp = dp.from_image(xy_right.astype(np.float64)).astype(np.float32)
+    write_exr(w.out(lay.rectified("warp_right_dp")), xy_dp, ("X", "Y"))
+    shutil.copyfile(dp.a, w.out(lay.rectified("dp_a")))
+    shutil.copyfile(dp.b, w.out(lay.rectified("dp_b")))
+    return {
+        "view": wide.id,
+        "a": lay.rectified("dp_a").name,
+        "b": lay.rectified("dp_b").name,
+        "width": dp.width,
+        "height": dp.height,
+        "split_axis": dp.split_axis,
+        "to_image": {"scale": list(dp.scale), "offset": list(dp.offset)},
+        "coverage": _coverage(xy_dp, PinholeCamera(dp.width, dp.height, 1, 1, 0, 0)),
+    }
 
 
 def _resample_conf(conf: np.ndarray, idx: np.ndarray, disp: np.ndarray) -> np.ndarray:
@@ -448,3 +481,6 @@ def _preview(out: dict, capture_id: str, pair: RectifiedPair) -> np.ndarray:
         tile_grid(tiles, cols=1, width=min(1280, pair_img.shape[1])),
         f"{capture_id}: rectified, f {pair.focal_px:.0f} px, baseline {1000 * pair.baseline_m:.1f} mm",
     )
+
+
+SPEC = Stage(STAGE, RectifyConfig, run, ALGORITHM)

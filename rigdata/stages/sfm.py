@@ -1,6 +1,6 @@
 """``rigdata sfm``: metric rig poses and intrinsics with pycolmap (or a given calibration).
 
-Pipeline (pycolmap 4.x API; the COLMAP side is :mod:`rigdata.colmap`):
+Pipeline (pycolmap 4.x API; the COLMAP side is :mod:`rigdata.sfm`):
 
 1. SIFT extraction on the CPU, one camera per view, seeded with the manifest's
    prior intrinsics (``has_prior_focal_length``); exhaustive matching.
@@ -33,13 +33,12 @@ from __future__ import annotations
 import logging
 import shutil
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
 
-from rigdata import colmap
 from rigdata.checks import check_range, config_error
 from rigdata.errors import InputError, StageError
 from rigdata.geometry.camera import PinholeCamera, Pose
@@ -55,13 +54,16 @@ from rigdata.io.images import write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import WorkLayout
 from rigdata.io.ownership import claim_work_dir
-from rigdata.stages.common import StageWriter, cached_record
+from rigdata.sfm import convert, database, mapping, model, rig
+from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
 from rigdata.viz.sfm import sfm_preview
 
 __all__ = ["FinalAdjustment", "SfmConfig", "SfmResult", "run"]
 
 log = logging.getLogger(__name__)
 STAGE = "sfm"
+#: the version of this stage's algorithm: bump it on any change of what it computes
+ALGORITHM = "2"  # 2: mapping without COLMAP rigs, the rig imposed in the prior adjustment
 
 
 class FinalAdjustment(StrEnum):
@@ -210,24 +212,26 @@ class SfmConfig:
             )
 
 
-@dataclass(frozen=True)
-class SfmResult:
-    work: Path
+@dataclass(frozen=True, kw_only=True)
+class SfmResult(StageResult):
     calibration: Path
     model_dir: Path
-    stats: dict = field(default_factory=dict)
-    reused: bool = False
 
 
 def run(
     config: SfmConfig,
-    capture_dir: str | Path,
     work: str | Path,
-    calibration: str | Path | None = None,
+    *,
+    capture: str | Path | None = None,
     force: bool = False,
+    progress: bool = True,
+    calibration: str | Path | None = None,
 ) -> SfmResult:
-    """Solve (or import) the capture's calibration into ``WORK/sfm``."""
-    cap = load_capture(capture_dir)
+    """Solve (or import: ``calibration``, a calibration file or a COLMAP model folder) the
+    calibration of ``capture`` into ``WORK/sfm``."""
+    if capture is None:
+        raise InputError("sfm needs the capture folder", work)
+    cap = load_capture(capture)
     work = Path(work)
     lay = WorkLayout(work)
     inputs = capture_inputs(cap)
@@ -242,11 +246,11 @@ def run(
     colmap_stats: dict = {}
     if calibration is not None and Path(calibration).is_dir():  # a COLMAP sparse model
         calibration = Path(calibration)
-        views_c, colmap_stats = colmap.calibration_from_model(calibration, cap)
+        views_c, colmap_stats = model.calibration_from_model(calibration, cap)
         calib_views = check_calibration_views(
             views_c, cap, calibration, config.min_baseline_m
         )  # validate before any work
-        for f in colmap.model_files(calibration):
+        for f in model.model_files(calibration):
             inputs[f"calibration/{f.name}"] = f
         log.info(
             "sfm: calibration from the COLMAP model %s, scaled by %.6g to the rig prior",
@@ -261,14 +265,19 @@ def run(
             min_baseline_m=config.min_baseline_m,
         )  # validate before any work
         inputs["calibration"] = Path(calibration)
-    if not force and (rec := cached_record(work, STAGE, config, inputs)):
-        log.info("sfm: %s is up to date, skipping", lay.stage(STAGE))
-        return SfmResult(work, lay.calibration, lay.sfm_model, rec["stats"], reused=True)
+    if rec := reuse(SPEC, work, config, inputs, force):
+        return SfmResult(
+            work=work,
+            calibration=lay.calibration,
+            model_dir=lay.sfm_model,
+            stats=rec["stats"],
+            reused=True,
+        )
 
     if calibration is None:  # SfM writes its evidence to WORK/logs/: a folder rigdata claims
         claim_work_dir(work)
         claim_output_dir(lay.logs, "logs", "WORK/logs/ (SfM's evidence of a failure)")
-    with StageWriter(work, STAGE, config, inputs, cap.capture_id) as w:
+    with StageWriter(SPEC, work, config, inputs, cap.capture_id) as w:
         if calibration is not None:
             stats = {
                 "source": "given calibration" if not colmap_stats else "given COLMAP model",
@@ -279,7 +288,7 @@ def run(
                 if not colmap_stats
                 else f"prior wide<->tele cam_from_rig (x {colmap_stats['scale']:.6g})",
             } | ({"colmap_model": colmap_stats} if colmap_stats else {})
-            colmap.write_model_from_calibration(cap, calib_views, w.out(lay.sfm_model))
+            convert.write_model_from_calibration(cap, calib_views, w.out(lay.sfm_model))
             views = calib_views
             source = "user"
         else:
@@ -303,7 +312,9 @@ def run(
         _fmt(stats.get("mean_reprojection_error_px")),
         stats.get("num_tracks", "n/a"),
     )
-    return SfmResult(work, lay.calibration, lay.sfm_model, rec["stats"])
+    return SfmResult(
+        work=work, calibration=lay.calibration, model_dir=lay.sfm_model, stats=rec["stats"]
+    )
 
 
 def _fmt(x) -> str:
@@ -315,74 +326,22 @@ def _check(
 ) -> tuple[list[str], dict]:
     """Problems of a reconstruction (empty = acceptable) and its stats. With ``use_rig`` (the rig
     imposed), a view posed through its phone's wide needs only ``min_rig_view_observations``."""
-    problems = []
     by_name = {rec.image(i).name: i for i in rec.reg_image_ids()}
     reg = [names[n] for n in by_name]
     unreg = [v.id for v in cap.views if v.id not in reg]
+    problems = []
     need = cfg.min_registered or len(cap.views)
     if len(reg) < need:
         problems.append(
             f"registered {len(reg)} of {len(cap.views)} views (need {need}); not registered: {', '.join(unreg)}"
         )
-    errs = colmap.image_errors(rec)
+    errs = mapping.image_errors(rec)
     mean_err = float(rec.compute_mean_reprojection_error())
     if not np.isfinite(mean_err) or mean_err > cfg.max_mean_reproj_error:
         problems.append(f"mean reprojection error {mean_err:.2f} px > {cfg.max_mean_reproj_error}")
     for n, iid in by_name.items():
-        e, nobs = errs[iid]
-        vid = names[n]
-        v = cap.view(vid)
-        through_rig = use_rig and colmap.posed_through_rig(cap, v, reg)
-        need_obs = cfg.min_rig_view_observations if through_rig else cfg.min_image_observations
-        if nobs < need_obs:
-            problems.append(f"view {vid}: only {nobs} observations (need {need_obs})")
-        elif e > cfg.max_image_reproj_error:
-            problems.append(
-                f"view {vid}: reprojection error {e:.2f} px > {cfg.max_image_reproj_error}"
-            )
-        cam = rec.camera(rec.image(iid).camera_id)
-        pose = colmap.pose(rec.image(iid).cam_from_world())
-        if not (
-            np.all(np.isfinite(pose.R))
-            and np.all(np.isfinite(pose.t))
-            and np.all(np.isfinite(cam.params))
-        ):
-            problems.append(f"view {vid}: non-finite pose or intrinsics")
-        if v.prior is not None and np.all(np.isfinite(cam.params)):
-            est, pr = colmap.camera_from_colmap(cam).pinhole, v.prior.pinhole
-            dev = (est.fx + est.fy) / (pr.fx + pr.fy) - 1
-            if abs(dev) > cfg.max_focal_deviation:
-                problems.append(
-                    f"view {vid}: focal length {100 * dev:+.1f}% from its prior (degenerate solution)"
-                )
-            dpp = float(np.hypot(est.cx - pr.cx, est.cy - pr.cy))
-            ang = float(np.degrees(np.arctan2(dpp, 0.5 * (pr.fx + pr.fy))))
-            if (
-                cfg.max_principal_point_deviation_deg > 0
-                and ang > cfg.max_principal_point_deviation_deg
-            ):
-                problems.append(
-                    f"view {vid}: principal point moved {dpp:.1f} px ({ang:.2f} deg) from its prior "
-                    "(rotation/principal-point ambiguity: degenerate solution)"
-                )
-    centres = np.array(
-        [colmap.pose(rec.image(i).cam_from_world()).center for i in by_name.values()]
-    )
-    if len(centres) >= 2:
-        spread = float(np.max(np.linalg.norm(centres - centres.mean(0), axis=1)))
-        if not np.isfinite(spread) or spread < 1e-6:
-            problems.append("degenerate poses: all camera centres coincide")
-        elif spread > cfg.max_rig_extent_m:
-            problems.append(
-                f"degenerate poses: camera centres {spread:.1f} m apart (> {cfg.max_rig_extent_m} m)"
-            )
-        elif why := check_baselines(colmap.views_from_rec(rec, names), cfg.min_baseline_m):
-            problems.append(f"degenerate poses: {why}")
-    if rec.num_points3D():
-        ref = colmap.pose(rec.image(next(iter(by_name.values()))).cam_from_world())
-        depth = float(np.median(ref.apply(np.array([p.xyz for p in rec.points3D.values()]))[:, 2]))
-        if not np.isfinite(depth) or depth > cfg.max_median_point_depth_m:
-            problems.append(f"degenerate scale: median sparse point depth {depth:.0f} m")
+        problems += _view_problems(rec, cap, cfg, names[n], iid, errs[iid], use_rig and reg)
+    problems += _pose_problems(rec, cfg, names, list(by_name.values()))
     stats = {
         "registered_views": len(reg),
         "views": len(cap.views),
@@ -395,6 +354,110 @@ def _check(
     return problems, stats
 
 
+def _view_problems(rec, cap: Capture, cfg: SfmConfig, vid: str, iid: int, err, reg) -> list[str]:
+    """One registered view's problems: too few observations (``reg``: the registered views when
+    the rig is imposed, so that a view posed through its phone needs fewer), a reprojection
+    error too large, a non-finite pose, intrinsics that left their prior (degenerate)."""
+    e, nobs = err
+    v = cap.view(vid)
+    out = []
+    through_rig = bool(reg) and rig.posed_through_rig(cap, v, reg)
+    need_obs = cfg.min_rig_view_observations if through_rig else cfg.min_image_observations
+    if nobs < need_obs:
+        out.append(f"view {vid}: only {nobs} observations (need {need_obs})")
+    elif e > cfg.max_image_reproj_error:
+        out.append(f"view {vid}: reprojection error {e:.2f} px > {cfg.max_image_reproj_error}")
+    cam = rec.camera(rec.image(iid).camera_id)
+    pose = convert.pose(rec.image(iid).cam_from_world())
+    finite = bool(np.all(np.isfinite(cam.params)))
+    if not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t)) and finite):
+        out.append(f"view {vid}: non-finite pose or intrinsics")
+    if v.prior is not None and finite:
+        out += _prior_problems(vid, convert.camera_from_colmap(cam).pinhole, v.prior.pinhole, cfg)
+    return out
+
+
+def _prior_problems(vid: str, est, pr, cfg: SfmConfig) -> list[str]:
+    """A focal length or principal point that moved from its prior beyond the settings' bounds:
+    a degenerate solution (focal against rotation, principal point against rotation)."""
+    out = []
+    dev = (est.fx + est.fy) / (pr.fx + pr.fy) - 1
+    if abs(dev) > cfg.max_focal_deviation:
+        out.append(
+            f"view {vid}: focal length {100 * dev:+.1f}% from its prior (degenerate solution)"
+        )
+    dpp = float(np.hypot(est.cx - pr.cx, est.cy - pr.cy))
+    ang = float(np.degrees(np.arctan2(dpp, 0.5 * (pr.fx + pr.fy))))
+    if cfg.max_principal_point_deviation_deg > 0 and ang > cfg.max_principal_point_deviation_deg:
+        out.append(
+            f"view {vid}: principal point moved {dpp:.1f} px ({ang:.2f} deg) from its prior "
+            "(rotation/principal-point ambiguity: degenerate solution)"
+        )
+    return out
+
+
+def _pose_problems(rec, cfg: SfmConfig, names: dict[str, str], iids: list[int]) -> list[str]:
+    """Degenerate poses of the whole reconstruction: centres that coincide or lie absurdly far
+    apart, baselines too short, a sparse model at an absurd depth."""
+    out = []
+    centres = np.array([convert.pose(rec.image(i).cam_from_world()).center for i in iids])
+    if len(centres) >= 2:
+        spread = float(np.max(np.linalg.norm(centres - centres.mean(0), axis=1)))
+        if not np.isfinite(spread) or spread < 1e-6:
+            out.append("degenerate poses: all camera centres coincide")
+        elif spread > cfg.max_rig_extent_m:
+            out.append(
+                f"degenerate poses: camera centres {spread:.1f} m apart (> {cfg.max_rig_extent_m} m)"
+            )
+        elif why := check_baselines(convert.views_from_rec(rec, names), cfg.min_baseline_m):
+            out.append(f"degenerate poses: {why}")
+    if rec.num_points3D():
+        ref = convert.pose(rec.image(iids[0]).cam_from_world())
+        depth = float(np.median(ref.apply(np.array([p.xyz for p in rec.points3D.values()]))[:, 2]))
+        if not np.isfinite(depth) or depth > cfg.max_median_point_depth_m:
+            out.append(f"degenerate scale: median sparse point depth {depth:.0f} m")
+    return out
+
+
+@dataclass
+class _Session:
+    """What every mapping attempt of one capture shares: the database of features and matches,
+    the view names, the reference camera, the initial pairs, COLMAP's log, the scratch folder."""
+
+    cap: Capture
+    cfg: SfmConfig
+    clog: database.ColmapLog
+    tmp: Path
+    use_rig: bool
+    db_path: Path = None
+    img_dir: Path = None
+    names: dict = None
+    ref_cam: int | None = None
+    centre: object = None
+    inits: list = None
+
+    def prepare(self) -> None:
+        """Features and matches of every view (COLMAP's database) and the initial pairs."""
+        cap, cfg = self.cap, self.cfg
+        self.clog.note(
+            f"capture {cap.capture_id}: {len(cap.views)} views, rig prior "
+            f"{'used' if self.use_rig else 'not used'}"
+        )
+        self.db_path, self.img_dir, self.names = database.prepare_database(
+            cap, cfg, self.tmp, self.clog
+        )
+        self.centre = cap.phone_view(cap.center_phone, "wide")
+        self.ref_cam = (
+            database.camera_id_of(self.db_path, self.names, self.centre.id)
+            if self.centre is not None and self.centre.prior is not None
+            else None
+        )
+        pairs = database.init_pairs(self.db_path, cap, self.names)
+        # every attempt starts from a given pair of wide views of different phones, best matched
+        # first: without rigs in COLMAP its own choice can be a phone's wide and tele, 1-2 cm apart
+        self.inits = pairs[: cfg.attempts] + [None] * max(0, cfg.attempts - len(pairs))
+
+
 def _solve(
     cap: Capture, cfg: SfmConfig, model_dir: Path, work: WorkLayout
 ) -> tuple[dict[str, tuple[PinholeCamera, Pose]], dict]:
@@ -403,46 +466,18 @@ def _solve(
     and :class:`StageError` is raised."""
     t0 = time.perf_counter()
     deadline = t0 + cfg.max_seconds
-    log_path, attempts_path = work.sfm_log, work.sfm_attempts
-    attempts_path.unlink(missing_ok=True)  # rigdata's own file, from an earlier failure
-    clog = colmap.ColmapLog(log_path, verbose=True)
+    work.sfm_attempts.unlink(missing_ok=True)  # rigdata's own file, from an earlier failure
     tmp = model_dir.with_name("colmap")  # scratch, inside the stage's temporary folder
     tmp.mkdir()
-    use_rig = cfg.use_rig and colmap.has_rig_prior(cap)
+    ss = _Session(
+        cap,
+        cfg,
+        database.ColmapLog(work.sfm_log, verbose=True),
+        tmp,
+        cfg.use_rig and rig.has_rig_prior(cap),
+    )
+    ss.prepare()
     attempts: list[dict] = []
-
-    def fail(reason: str) -> StageError:
-        summary = {
-            "capture_id": cap.capture_id,
-            "reason": reason,
-            "seconds": round(time.perf_counter() - t0, 1),
-            "attempts": attempts,
-            "config": {k: str(v) for k, v in vars(cfg).items()},
-        }
-        write_json(attempts_path, summary)
-        clog.note(f"SfM failed: {reason}")
-        lines = [f"attempt {a['attempt']}: {a['result']}" for a in attempts]
-        return StageError(
-            f"SfM failed: {reason}:\n  "
-            + "\n  ".join(lines or ["no mapping attempt ran"])
-            + f"\n  (evidence: {log_path}, {attempts_path})",
-            cap.root,
-        )
-
-    clog.note(
-        f"capture {cap.capture_id}: {len(cap.views)} views, rig prior {'used' if use_rig else 'not used'}"
-    )
-    db_path, img_dir, names = colmap.prepare_database(cap, cfg, tmp, clog)
-    centre = cap.phone_view(cap.center_phone, "wide")
-    ref_cam = (
-        colmap.camera_id_of(db_path, names, centre.id)
-        if centre is not None and centre.prior is not None
-        else None
-    )
-    pairs = colmap.init_pairs(db_path, cap, names)
-    # every attempt starts from a given pair of wide views of different phones, best matched first:
-    # without rigs in COLMAP its own choice can be a phone's wide and tele, 1-2 cm apart
-    inits: list = pairs[: cfg.attempts] + [None] * max(0, cfg.attempts - len(pairs))
     best = None
     for k in range(cfg.attempts):
         left = deadline - time.perf_counter()
@@ -454,121 +489,151 @@ def _solve(
                 }
             )
             break
-        t1 = time.perf_counter()
         entry = {
             "attempt": k + 1,
             "seed": cfg.seed + k,
-            "init_pair": None if inits[k] is None else list(map(int, inits[k])),
+            "init_pair": None if ss.inits[k] is None else list(map(int, ss.inits[k])),
         }
         attempts.append(entry)
-        phase: dict[str, float] = {}
-        try:
-            rec = colmap.map_once(
-                db_path,
-                cfg,
-                cfg.seed + k,
-                inits[k],
-                ref_cam,
-                min(cfg.max_attempt_seconds, left),
-                clog,
-            )
-        except (IndexError, RuntimeError, ValueError) as e:  # pycolmap raises these on failure
-            entry |= {
-                "result": f"mapping failed ({e})",
-                "seconds": round(time.perf_counter() - t1, 1),
-            }
-            clog.note(f"attempt {k + 1}: {entry['result']}")
+        got = _attempt(ss, k, left, entry)
+        if got is None:
             continue
-        if rec is None:
-            entry |= {
-                "result": "no model (no initial pair found)",
-                "seconds": round(time.perf_counter() - t1, 1),
-            }
-            clog.note(f"attempt {k + 1}: {entry['result']}")
-            continue
-        phase["mapping_s"] = round(time.perf_counter() - t1, 2)
-        extra: dict = {}
-        try:
-            if use_rig and rec.num_reg_images() >= 2:
-                extra |= colmap.scale_to_metric(rec, cap, names)
-                if cfg.retriangulate and (
-                    added := colmap.register_through_rig(rec, cap, names, db_path)
-                ):
-                    extra["registered_through_rig"] = added
-                    clog.note(
-                        f"attempt {k + 1}: registered through the rig prior: {', '.join(added)}"
-                    )
-            if cfg.final_adjustment == FinalAdjustment.PRIORS and rec.num_reg_images() >= 2:
-                # with re-triangulation to follow, the first adjustment only needs to bring the rig close:
-                # one pass of a few iterations (the full passes run after every re-triangulation)
-                first = {"passes": 1, "max_iterations": 15} if cfg.retriangulate else {}
-                extra |= colmap.refine_with_priors(rec, cap, cfg, names, use_rig, **first)
-                phase["adjustment_s"] = round(time.perf_counter() - t1 - phase["mapping_s"], 2)
-                n0 = rec.num_points3D()
-                t2, rounds = time.perf_counter(), []
-                for _ in range(cfg.retriangulate):  # while better poses explain more of the matches
-                    before = rec.num_points3D()
-                    rec = colmap.retriangulate(rec, db_path, img_dir, tmp, cfg, clog)
-                    extra |= colmap.refine_with_priors(rec, cap, cfg, names, use_rig)
-                    rounds.append(int(rec.num_points3D()))
-                    if rec.num_points3D() < 1.05 * before:
-                        break
-                phase["retriangulation_s"] = round(time.perf_counter() - t2, 2)
-                extra |= {
-                    "tracks_before_retriangulation": int(n0),
-                    "tracks_after_each_retriangulation": rounds,
-                }
-            elif cfg.final_adjustment == FinalAdjustment.COLMAP:
-                colmap.colmap_adjust(rec, cfg, ref_cam, clog)
-                if use_rig:
-                    extra |= colmap.scale_to_metric(rec, cap, names)
-        except (ValueError, np.linalg.LinAlgError) as e:
-            entry |= {
-                "result": f"could not impose the rig ({e})",
-                "seconds": round(time.perf_counter() - t1, 1),
-            }
-            clog.note(f"attempt {k + 1}: {entry['result']}")
-            continue
-        problems, stats = _check(rec, cap, cfg, names, use_rig)
-        stats |= extra
-        phase["total_s"] = round(time.perf_counter() - t1, 2)
-        entry |= {
-            "result": "ok" if not problems else "; ".join(problems),
-            "seconds": round(time.perf_counter() - t1, 1),
-            "phases": phase,
-            "registered": stats["registered_views"],
-            "tracks": stats["num_tracks"],
-            "mean_reprojection_error_px": round(stats["mean_reprojection_error_px"], 4),
-        }
-        log.info("sfm attempt %d: %s", k + 1, entry["result"])
-        clog.note(f"attempt {k + 1}: {entry['result']}")
+        rec, problems, stats = got
         if best is None or (len(problems), stats["mean_reprojection_error_px"]) < (
             len(best[1]),
             best[2]["mean_reprojection_error_px"],
         ):
-            best = (rec, problems, stats)
+            best = got
         if not problems:
             break
     if best is None or best[1]:
-        raise fail("no mapping attempt passed the checks")
+        raise _failure(ss, work, attempts, t0, "no mapping attempt passed the checks")
     rec, _, stats = best
     stats.update(
-        metric=use_rig,
+        metric=ss.use_rig,
         scale_source="prior wide<->tele cam_from_rig (held constant in the final bundle adjustment)"
-        if use_rig
+        if ss.use_rig
         else "none: no prior cam_from_rig, scale is arbitrary",
-        reference_camera=centre.id if ref_cam is not None else None,
+        reference_camera=ss.centre.id if ss.ref_cam is not None else None,
         attempts=[f"attempt {a['attempt']}: {a['result']}" for a in attempts],
         num_attempts=len(attempts),
         seconds=round(time.perf_counter() - t0, 1),
-        timings=clog.timings | {f"attempt_{a['attempt']}": a.get("phases", {}) for a in attempts},
+        timings=ss.clog.timings
+        | {f"attempt_{a['attempt']}": a.get("phases", {}) for a in attempts},
     )
-    if not use_rig:
+    if not ss.use_rig:
         log.warning(
             "sfm: no prior cam_from_rig in the manifest (or sfm.use_rig = false): poses are NOT metric"
         )
     model_dir.mkdir()
     rec.write(str(model_dir))
     shutil.rmtree(tmp)
-    log_path.unlink(missing_ok=True)  # success: the evidence of earlier failures is stale
-    return colmap.views_from_rec(rec, names), stats
+    work.sfm_log.unlink(missing_ok=True)  # success: the evidence of earlier failures is stale
+    return convert.views_from_rec(rec, ss.names), stats
+
+
+def _failure(ss: _Session, work: WorkLayout, attempts: list[dict], t0: float, reason: str):
+    """The :class:`StageError` of a failed SfM, its evidence written to ``WORK/logs/``."""
+    summary = {
+        "capture_id": ss.cap.capture_id,
+        "reason": reason,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "attempts": attempts,
+        "config": {k: str(v) for k, v in vars(ss.cfg).items()},
+    }
+    write_json(work.sfm_attempts, summary)
+    ss.clog.note(f"SfM failed: {reason}")
+    lines = [f"attempt {a['attempt']}: {a['result']}" for a in attempts]
+    return StageError(
+        f"SfM failed: {reason}:\n  "
+        + "\n  ".join(lines or ["no mapping attempt ran"])
+        + f"\n  (evidence: {work.sfm_log}, {work.sfm_attempts})",
+        ss.cap.root,
+    )
+
+
+def _attempt(ss: _Session, k: int, left: float, entry: dict):
+    """Mapping attempt ``k`` (within ``left`` seconds), the rig imposed, checked: ``(rec,
+    problems, stats)``, or None when it gave no model; ``entry`` gets its result and timings."""
+    cfg, clog = ss.cfg, ss.clog
+    t1 = time.perf_counter()
+    phase: dict[str, float] = {}
+
+    def failed(result: str) -> None:
+        entry.update(result=result, seconds=round(time.perf_counter() - t1, 1))
+        clog.note(f"attempt {k + 1}: {entry['result']}")
+
+    try:
+        rec = mapping.map_once(
+            ss.db_path,
+            cfg,
+            cfg.seed + k,
+            ss.inits[k],
+            ss.ref_cam,
+            min(cfg.max_attempt_seconds, left),
+            clog,
+        )
+    except (IndexError, RuntimeError, ValueError) as e:  # pycolmap raises these on failure
+        return failed(f"mapping failed ({e})")
+    if rec is None:
+        return failed("no model (no initial pair found)")
+    phase["mapping_s"] = round(time.perf_counter() - t1, 2)
+    try:
+        rec, extra = _impose_rig(ss, rec, k, t1, phase)
+    except (ValueError, np.linalg.LinAlgError) as e:
+        return failed(f"could not impose the rig ({e})")
+    problems, stats = _check(rec, ss.cap, cfg, ss.names, ss.use_rig)
+    stats |= extra
+    phase["total_s"] = round(time.perf_counter() - t1, 2)
+    entry |= {
+        "result": "ok" if not problems else "; ".join(problems),
+        "seconds": round(time.perf_counter() - t1, 1),
+        "phases": phase,
+        "registered": stats["registered_views"],
+        "tracks": stats["num_tracks"],
+        "mean_reprojection_error_px": round(stats["mean_reprojection_error_px"], 4),
+    }
+    log.info("sfm attempt %d: %s", k + 1, entry["result"])
+    clog.note(f"attempt {k + 1}: {entry['result']}")
+    return rec, problems, stats
+
+
+def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
+    """The rig imposed on attempt ``k``'s rig-free model: metric scale, views registered through
+    their phone, the prior adjustment and rounds of retriangulation (or COLMAP's own
+    adjustment). Returns the model and its stats; ``phase`` gets the timings."""
+    cap, cfg, names, use_rig = ss.cap, ss.cfg, ss.names, ss.use_rig
+    extra: dict = {}
+    if use_rig and rec.num_reg_images() >= 2:
+        extra |= rig.scale_to_metric(rec, cap, names)
+        if cfg.retriangulate and (added := rig.register_through_rig(rec, cap, names, ss.db_path)):
+            extra["registered_through_rig"] = added
+            ss.clog.note(f"attempt {k + 1}: registered through the rig prior: {', '.join(added)}")
+    if cfg.final_adjustment == FinalAdjustment.PRIORS and rec.num_reg_images() >= 2:
+        # with re-triangulation to follow, the first adjustment only needs to bring the rig close:
+        # one pass of a few iterations (the full passes run after every re-triangulation)
+        first = {"passes": 1, "max_iterations": 15} if cfg.retriangulate else {}
+        extra |= rig.refine_with_priors(rec, cap, cfg, names, use_rig, **first)
+        phase["adjustment_s"] = round(time.perf_counter() - t1 - phase["mapping_s"], 2)
+        n0 = rec.num_points3D()
+        t2, rounds = time.perf_counter(), []
+        for _ in range(cfg.retriangulate):  # while better poses explain more of the matches
+            before = rec.num_points3D()
+            rec = mapping.retriangulate(rec, ss.db_path, ss.img_dir, ss.tmp, cfg, ss.clog)
+            extra |= rig.refine_with_priors(rec, cap, cfg, names, use_rig)
+            rounds.append(int(rec.num_points3D()))
+            if rec.num_points3D() < 1.05 * before:
+                break
+        phase["retriangulation_s"] = round(time.perf_counter() - t2, 2)
+        extra |= {
+            "tracks_before_retriangulation": int(n0),
+            "tracks_after_each_retriangulation": rounds,
+        }
+    elif cfg.final_adjustment == FinalAdjustment.COLMAP:
+        mapping.colmap_adjust(rec, cfg, ss.ref_cam, ss.clog)
+        if use_rig:
+            extra |= rig.scale_to_metric(rec, cap, names)
+    return rec, extra
+
+
+SPEC = Stage(STAGE, SfmConfig, run, ALGORITHM)

@@ -23,10 +23,10 @@ from rigdata.io.atomic import claim_output_dir
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import ShardsLayout
 from rigdata.io.ownership import check_replaceable_json, child
+from rigdata.train.checkpoint import check_device, load_checkpoint, model_from_checkpoint
 from rigdata.train.data import loader
 from rigdata.train.metrics import THRESHOLDS, weighted_affine_fit, weighted_metrics
 from rigdata.train.model import Du2Net
-from rigdata.train.trainer import check_device, load_checkpoint, model_from_checkpoint
 
 __all__ = ["run", "evaluate_model", "summary", "format_table"]
 

@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from rigdata import config
+from rigdata import audit, config
 from rigdata.cli import main
 from rigdata.errors import InputError
 from rigdata.io.files import sha256_file
 from rigdata.io.images import read_exr, read_png, write_png
 from rigdata.io.jsonio import read_json, schema_errors
 from rigdata.mvs.sweep import sweep_view
-from rigdata.stages import audit, build_gt, mvs
+from rigdata.stages import build_gt, mvs
 
 ROOT = Path(__file__).resolve().parents[2]
 FAST = ROOT / "pipelines" / "fast.toml"
@@ -97,7 +97,7 @@ def test_unregistered_view_is_skipped_explicitly(built, tmp_path):
     rec = read_json(work / "sfm/stage.json")
     rec["outputs"]["sfm/calibration.json"] = sha256_file(work / "sfm/calibration.json")
     (work / "sfm/stage.json").write_text(json.dumps(rec))
-    r = mvs.run(config.build(FAST, ["mvs.num_planes=16"])["mvs"], cap, work, progress=False)
+    r = mvs.run(config.build(FAST, ["mvs.num_planes=16"])["mvs"], work, capture=cap, progress=False)
     assert "p4_tele" not in r.depth
     rec = read_json(work / "mvs/stage.json")
     assert rec["skipped"] == [{"item": "p4_tele", "reason": "not registered by SfM: no depth"}]

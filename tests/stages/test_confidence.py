@@ -9,9 +9,9 @@ import shutil
 import numpy as np
 import pytest
 
-from rigdata import config
+from rigdata import audit, config
 from rigdata.io.layout import TruthLayout
-from rigdata.stages import audit, build_gt
+from rigdata.stages import build_gt
 from rigdata.stages.confidence import view_confidence
 
 

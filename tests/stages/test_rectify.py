@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from rigdata import config
+from rigdata import audit, config
 from rigdata.cli import main
 from rigdata.errors import InputError
 from rigdata.io.capture import load_capture
 from rigdata.io.images import read_exr, read_png
 from rigdata.io.jsonio import read_json, schema_errors
 from rigdata.io.layout import WorkLayout
-from rigdata.stages import audit, build_gt, occlusion, rectify
+from rigdata.stages import build_gt, occlusion, rectify
 
 ROOT = Path(__file__).resolve().parents[2]
 FAST = ROOT / "pipelines" / "fast.toml"
@@ -100,14 +100,14 @@ def test_true_disparity_gives_precise_occlusion(rectified):
 
     cap, work, _, _ = rectified
     doc = read_json(WorkLayout(work).rectified("doc"))
-    truth = audit._calib_views(read_json(cap / "truth/calibration.json"))
+    truth = audit.sfm.calibration_views(read_json(cap / "truth/calibration.json"))
     W = doc["width"]
     d, t = {}, {}
     for side, other in (("right", "left"), ("left", "right")):
         s, o = doc[side], doc[other]
         xy = read_exr(WorkLayout(work).rectified(f"warp_{side}"))
         z, _ = resample_depth(read_exr(cap / f"truth/depth/{s['view']}.exr"), xy)
-        p, vis, _ = audit._truth_correspondence(
+        p, vis, _ = audit.rectified.truth_correspondence(
             xy,
             z,
             *truth[s["view"]],
@@ -153,7 +153,7 @@ def test_missing_centre_view_is_a_clear_error(tmp_path, rectified):
     man["views"] = [v for v in man["views"] if v["id"] != "p2_tele"]
     (cap2 / "capture.json").write_text(json.dumps(man))
     with pytest.raises(InputError, match="p2"):
-        rectify.run(config.build(FAST)["rectify"], work, capture_dir=cap2)
+        rectify.run(config.build(FAST)["rectify"], work, capture=cap2)
 
 
 def test_crop_too_large_is_refused(rectified):

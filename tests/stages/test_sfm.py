@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from rigdata import audit
 from rigdata.cli import main
 from rigdata.errors import InputError, StageError
 from rigdata.geometry.camera import Pose, quat_to_rotmat
@@ -18,7 +19,7 @@ from rigdata.io.images import read_png, write_png
 from rigdata.io.jsonio import read_json, schema_errors
 from rigdata.io.layout import WorkLayout
 from rigdata.sim import simulate as sim
-from rigdata.stages import audit, sfm
+from rigdata.stages import sfm
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +27,7 @@ def sfm_capture(tmp_path_factory):
     """A `small` capture (seed 2) and its SfM work folder."""
     out = tmp_path_factory.mktemp("sfm")
     cap = sim.run(out / "caps", count=1, seed=2, preset="small", progress=False)[0]
-    res = sfm.run(sfm.SfmConfig(), cap, out / "work")
+    res = sfm.run(sfm.SfmConfig(), out / "work", capture=cap)
     return cap, res
 
 
@@ -53,7 +54,7 @@ def test_sfm_small_capture_is_accurate(sfm_capture):
 
 def test_sfm_rerun_is_skipped(sfm_capture):
     cap, res = sfm_capture
-    again = sfm.run(sfm.SfmConfig(), cap, res.work)
+    again = sfm.run(sfm.SfmConfig(), res.work, capture=cap)
     assert again.reused
 
 
@@ -89,7 +90,9 @@ def test_bad_calibration_file_is_rejected(tiny_capture, tmp_path):
     bad["views"]["p1_tele"]["cam_from_world"]["translation"][2] = float("nan")
     (tmp_path / "nan.json").write_text(json.dumps(bad))
     with pytest.raises(InputError, match="non-finite"):
-        sfm.run(sfm.SfmConfig(), tiny_capture, tmp_path / "w", calibration=tmp_path / "nan.json")
+        sfm.run(
+            sfm.SfmConfig(), tmp_path / "w", capture=tiny_capture, calibration=tmp_path / "nan.json"
+        )
     partial = copy.deepcopy(doc)
     del partial["views"]["p3_wide"]
     (tmp_path / "partial.json").write_text(json.dumps(partial))
@@ -136,7 +139,7 @@ def test_shuffled_manifest_fails_naming_views(sfm_capture, tmp_path):
     )
     (bad / "capture.json").write_text(json.dumps(m))
     with pytest.raises(StageError) as ei:
-        sfm.run(sfm.SfmConfig(attempts=2), bad, tmp_path / "w")
+        sfm.run(sfm.SfmConfig(attempts=2), tmp_path / "w", capture=bad)
     msg = str(ei.value)
     assert any(v in msg for v in ("p0_wide", "p4_tele", "p1_wide", "p3_tele", "degenerate")), msg
     assert not (tmp_path / "w/sfm").exists()
@@ -159,7 +162,7 @@ def test_sfm_gives_up_within_its_time_budget(sfm_capture, tmp_path):
     t0 = time.perf_counter()
     # a budget that the features and matching alone use up: no mapping attempt may start
     with pytest.raises(StageError, match="max_seconds"):
-        sfm.run(sfm.SfmConfig(max_seconds=1.0, attempts=8), cap, tmp_path / "w")
+        sfm.run(sfm.SfmConfig(max_seconds=1.0, attempts=8), tmp_path / "w", capture=cap)
     assert time.perf_counter() - t0 < 60
     assert "not started" in WorkLayout(
         tmp_path / "w"
@@ -176,7 +179,7 @@ def test_sfm_success_removes_stale_failure_evidence(sfm_capture, tmp_path):
     WorkLayout(w).sfm_log.write_text("old failure")
     WorkLayout(w).sfm_attempts.write_text("{}")
     shutil.copytree(res.work / "sfm", w / "sfm")
-    sfm.run(sfm.SfmConfig(), cap, w, force=True)
+    sfm.run(sfm.SfmConfig(), w, capture=cap, force=True)
     assert not WorkLayout(w).sfm_log.exists() and not WorkLayout(w).sfm_attempts.exists()
 
 
@@ -223,7 +226,7 @@ def test_audit_without_stages_fails(tmp_path, tiny_capture):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_sfm_paper_targets(tmp_path, seed):
     cap = sim.run(tmp_path / "caps", count=1, seed=seed, preset="paper", progress=False)[0]
-    res = sfm.run(sfm.SfmConfig(), cap, tmp_path / "work")
+    res = sfm.run(sfm.SfmConfig(), tmp_path / "work", capture=cap)
     s = audit.run(res.work, cap / "truth").sections["sfm"]["summary"]
     assert (
         s["max_rotation_deg"] <= 0.1 and s["max_centre_mm"] <= 2.0 and s["max_abs_focal_pct"] <= 0.5
@@ -232,32 +235,31 @@ def test_sfm_paper_targets(tmp_path, seed):
 
 def test_a_view_mapping_missed_is_registered_through_the_rig(sfm_capture, tmp_path):
     """Mapping without COLMAP rigs can miss a tele; with the rig imposed, its pose follows from its
-    wide, and re-triangulation gives it observations (rigdata.colmap.register_through_rig)."""
-    from rigdata import colmap
+    wide, and re-triangulation gives it observations (rigdata.rig.register_through_rig)."""
     from rigdata.io.capture import load_capture
+    from rigdata.sfm import convert, database, mapping, rig
 
     cap_dir, _ = sfm_capture
     cap = load_capture(cap_dir)
     cfg = sfm.SfmConfig()
-    clog = colmap.ColmapLog(tmp_path / "log.txt", verbose=False)
-    db, img, names = colmap.prepare_database(cap, cfg, tmp_path, clog)
-    rec = colmap.map_once(db, cfg, 0, colmap.init_pairs(db, cap, names)[0], None, 60, clog)
+    clog = database.ColmapLog(tmp_path / "log.txt", verbose=False)
+    db, img, names = database.prepare_database(cap, cfg, tmp_path, clog)
+    rec = mapping.map_once(db, cfg, 0, database.init_pairs(db, cap, names)[0], None, 60, clog)
     assert rec is not None and rec.num_reg_images() == 10
     iid = next(i for i in rec.reg_image_ids() if names[rec.image(i).name] == "p1_tele")
     rec.deregister_frame(rec.image(iid).frame_id)
-    colmap.scale_to_metric(rec, cap, names)
+    rig.scale_to_metric(rec, cap, names)
     assert (
-        colmap.register_through_rig(rec, cap, names, db) == ["p1_tele"]
-        and rec.num_reg_images() == 10
+        rig.register_through_rig(rec, cap, names, db) == ["p1_tele"] and rec.num_reg_images() == 10
     )
-    colmap.refine_with_priors(rec, cap, cfg, names, True, passes=1, max_iterations=15)
-    rec = colmap.retriangulate(rec, db, img, tmp_path, cfg, clog)
-    colmap.refine_with_priors(rec, cap, cfg, names, True)
-    err, nobs = colmap.image_errors(rec)[iid]
+    rig.refine_with_priors(rec, cap, cfg, names, True, passes=1, max_iterations=15)
+    rec = mapping.retriangulate(rec, db, img, tmp_path, cfg, clog)
+    rig.refine_with_priors(rec, cap, cfg, names, True)
+    err, nobs = mapping.image_errors(rec)[iid]
     assert nobs >= cfg.min_image_observations and err < 1.0, (err, nobs)
     # the tele's pose is its wide's through the prior cam_from_rig
-    views = colmap.views_from_rec(rec, names)
-    want = colmap.tele_from_wide(cap, cap.view("p1_tele")) @ views["p1_wide"][1]
+    views = convert.views_from_rec(rec, names)
+    want = rig.tele_from_wide(cap, cap.view("p1_tele")) @ views["p1_wide"][1]
     assert np.allclose(views["p1_tele"][1].R, want.R, atol=1e-9) and np.allclose(
         views["p1_tele"][1].t, want.t, atol=1e-9
     )

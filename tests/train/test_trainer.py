@@ -13,6 +13,8 @@ from click.testing import CliRunner  # noqa: E402
 from rigdata.cli import main  # noqa: E402
 from rigdata.errors import InputError  # noqa: E402
 from rigdata.train import evaluate, trainer  # noqa: E402
+from rigdata.train.checkpoint import load_checkpoint  # noqa: E402
+from rigdata.train.model import Du2Net  # noqa: E402
 
 
 def test_short_training_halves_the_loss(tiny_shards, tmp_path):
@@ -146,9 +148,9 @@ def test_gradient_clipping_limits_the_update(tiny_shards, tmp_path):
             variant="dc-only",
         )
         torch.manual_seed(0)
-        before = trainer.Du2Net("dc-only").state_dict()
+        before = Du2Net("dc-only").state_dict()
         trainer.run(cfg, tiny_shards, tmp_path / where, progress=False)
-        after = trainer.load_checkpoint(tmp_path / where / "checkpoint.pt")["model"]
+        after = load_checkpoint(tmp_path / where / "checkpoint.pt")["model"]
         return max(
             float((after[k] - before[k]).abs().max())
             for k in before

@@ -3,7 +3,7 @@
 Each capture is rendered (``rigdata simulate``, kept under ``OUT/captures/`` so that the next
 pipeline is measured on the very same captures), built with ``rigdata run`` (validate, sfm or
 the truth calibration, mvs, confidence, rectify, occlusion; no packing) and audited against
-the simulator's truth (:mod:`rigdata.stages.audit`). Per capture, then the mean:
+the simulator's truth (:mod:`rigdata.audit`). Per capture, then the mean:
 
 * all views: coverage (C >= 0.5 among the pixels with truth), the fraction of those within
   one plane of the truth, absrel;
@@ -11,7 +11,7 @@ the simulator's truth (:mod:`rigdata.stages.audit`). Per capture, then the mean:
   MAE, bad-1, bad-2 on C >= 0.5 and C-weighted, the vertical error RMS;
 * occlusion masks: precision and recall at C_occ >= 0.25 (mean of the two views);
 * sparsification of the right view: the coverage at which its most confident pixels are
-  99 %, 98 %, 95 % within 1 px (:func:`rigdata.stages.audit.sparsification`);
+  99 %, 98 %, 95 % within 1 px (:func:`rigdata.audit.sparsification`);
 * wall time per stage (from the stage records);
 * a picture per capture, ``OUT/<label>/errors/<capture>.png``: the right view's confident
   pixels, green within 2 px of the truth, red beyond.
@@ -23,18 +23,21 @@ others.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import shutil
 import time
 from pathlib import Path
 
+import click
 import numpy as np
 
 from rigdata.io.atomic import is_rigdata_output
 from rigdata.io.jsonio import read_json
 from rigdata.io.layout import STAGES, RunLayout, TruthLayout, WorkLayout
 from rigdata.io.ownership import check_name, remove_owned_dir
+from rigdata.options import pipeline_opt, preset_opt, set_opt
 
 __all__ = ["DEFAULT_SEEDS", "agreement", "bench_gt", "capture_metrics", "format_rows"]
 
@@ -89,7 +92,7 @@ def error_preview(work: Path, maps: dict) -> np.ndarray:
 def capture_metrics(work: Path, truth_dir: Path, preview: Path | None = None) -> dict:
     """The benchmark's figures of one finished work folder (see the module docstring); with
     ``preview``, the right view's error picture (:func:`error_preview`) is written there."""
-    from rigdata.stages import audit
+    from rigdata import audit
 
     rep = audit.run(work, truth_dir).sections
     if preview is not None and "rectified" in rep:
@@ -474,18 +477,8 @@ def main_options(fn):
             show_default=True,
             help="Comma-separated simulator seeds (capture 0 of each); the default ones were never tuned on.",
         ),
-        click.option(
-            "--preset",
-            default="paper",
-            show_default=True,
-            type=click.Choice(["paper", "small", "tiny"]),
-        ),
-        click.option(
-            "--pipeline",
-            type=click.Path(dir_okay=False, path_type=Path),
-            default=None,
-            help="Pipeline TOML (default: the code defaults).",
-        ),
+        preset_opt("paper"),
+        pipeline_opt,
         click.option(
             "--calibration",
             default="sfm",
@@ -514,13 +507,7 @@ def main_options(fn):
             type=click.Choice(["none", "phone"]),
             help="Lens distortion of the simulated cameras (rigdata simulate --distortion).",
         ),
-        click.option(
-            "--set",
-            "overrides",
-            multiple=True,
-            metavar="STAGE.KEY=VALUE",
-            help="Override a pipeline value.",
-        ),
+        set_opt,
         click.option(
             "--time",
             "time_against",
@@ -543,3 +530,48 @@ def main_options(fn):
     for o in reversed(opts):
         fn = o(fn)
     return fn
+
+
+@click.command("gt")
+@main_options
+def gt_cmd(
+    out,
+    seeds,
+    preset,
+    pipeline,
+    calibration,
+    workers,
+    textures,
+    distortion,
+    overrides,
+    time_against,
+    label,
+):
+    """Ground-truth quality on simulated captures: coverage, disparity errors, occlusion
+    precision/recall, sparsification, time per stage; per capture and the mean (last line JSON).
+    See rigdata/bench/gt.py for the figures' definitions."""
+    try:
+        seed_list = tuple(int(x) for x in seeds.split(",") if x.strip())
+    except ValueError:
+        raise click.BadParameter(
+            f"not a comma-separated list of integers: {seeds!r}", param_hint="--seeds"
+        ) from None
+    kinds = ("noise", "natural") if textures == "both" else (textures,)
+    results = [
+        bench_gt(
+            out,
+            seed_list,
+            preset,
+            pipeline,
+            calibration,
+            workers,
+            kind,
+            tuple(overrides),
+            label=f"{label}-{kind}" if label and len(kinds) > 1 else label,
+            echo=lambda m: click.echo(m, err=True),
+            distortion=distortion,
+            time_against=time_against,
+        )
+        for kind in kinds
+    ]
+    click.echo(json.dumps(results[0] if len(results) == 1 else {"runs": results}))

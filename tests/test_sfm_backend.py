@@ -1,4 +1,4 @@
-"""The COLMAP glue (:mod:`rigdata.colmap`) on synthetic reconstructions: milliseconds, no SIFT.
+"""The COLMAP glue (:mod:`rigdata.sfm`) on synthetic reconstructions: milliseconds, no SIFT.
 
 A reconstruction is built from a simulated capture's exact calibration: random points in
 front of the rig, observed exactly (COLMAP's convention: pixel corner at 0, so observation =
@@ -16,12 +16,12 @@ import pytest
 
 pycolmap = pytest.importorskip("pycolmap")
 
-from rigdata import colmap  # noqa: E402
 from rigdata.geometry.camera import rotation_angle_deg  # noqa: E402
 from rigdata.geometry.rig_ba import project  # noqa: E402
 from rigdata.io.calibration import load_calibration  # noqa: E402
 from rigdata.io.capture import load_capture  # noqa: E402
 from rigdata.io.layout import TruthLayout  # noqa: E402
+from rigdata.sfm import convert, database, mapping, rig  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +39,7 @@ def synthetic_rec(cap, views, n_points: int = 400, seed: int = 0, skip: str | No
     names, iids = {}, {}
     for iid, v in enumerate(cap.views, start=1):
         cam, p = views[v.id]
-        name = colmap.colmap_name(v)
+        name = convert.colmap_name(v)
         names[name] = v.id
         if v.id == skip:
             continue
@@ -49,7 +49,7 @@ def synthetic_rec(cap, views, n_points: int = 400, seed: int = 0, skip: str | No
         c.params = [cam.fx, cam.cx + 0.5, cam.cy + 0.5]
         rec.add_camera_with_trivial_rig(c)
         rec.add_image_with_trivial_frame(
-            pycolmap.Image(image_id=iid, name=name, camera_id=iid), colmap.rigid(p)
+            pycolmap.Image(image_id=iid, name=name, camera_id=iid), convert.rigid(p)
         )
         iids[v.id] = iid
     ref_cam, ref = views[cap.phone_view(cap.center_phone, "wide").id]
@@ -111,7 +111,7 @@ def _pose_err(a, b) -> tuple[float, float]:
 def test_camera_conversion_is_the_half_pixel_and_nothing_else():
     c = pycolmap.Camera.create_from_model_name(1, "SIMPLE_PINHOLE", 100.0, 64, 48)
     c.params = [100.0, 32.0, 24.0]  # COLMAP's centre of a 64x48 image
-    cam = colmap.camera_from_colmap(c)
+    cam = convert.camera_from_colmap(c)
     assert (cam.fx, cam.fy, cam.cx, cam.cy) == (
         100.0,
         100.0,
@@ -120,10 +120,10 @@ def test_camera_conversion_is_the_half_pixel_and_nothing_else():
     )  # rigdata's: pixel centres at integers
     c2 = pycolmap.Camera.create_from_model_name(2, "PINHOLE", 100.0, 64, 48)
     c2.params = [100.0, 101.0, 10.0, 20.0]
-    cam2 = colmap.camera_from_colmap(c2)
+    cam2 = convert.camera_from_colmap(c2)
     assert (cam2.fx, cam2.fy, cam2.cx, cam2.cy) == (100.0, 101.0, 9.5, 19.5)
     with pytest.raises(ValueError, match="FISHEYE"):
-        colmap.camera_from_colmap(
+        convert.camera_from_colmap(
             pycolmap.Camera.create_from_model_name(3, "SIMPLE_RADIAL_FISHEYE", 100.0, 64, 48)
         )
     # the lens models: the principal point moves by 0.5, the distortion is COLMAP's
@@ -134,9 +134,9 @@ def test_camera_conversion_is_the_half_pixel_and_nothing_else():
     ):
         c3 = pycolmap.Camera.create_from_model_name(4, model, 100.0, 64, 48)
         c3.params = params
-        lens = colmap.camera_from_colmap(c3)
+        lens = convert.camera_from_colmap(c3)
         assert lens.model == model and (lens.pinhole.cx, lens.pinhole.cy) == (31.5, 23.5)
-        assert list(colmap.camera_to_colmap(lens, 4).params) == params
+        assert list(convert.camera_to_colmap(lens, 4).params) == params
         # rigdata's lens projects as COLMAP's camera (pixel centres differ by the 0.5)
         xy = np.array([[0.31, -0.22], [-0.4, 0.35]])
         want = np.array([c3.img_from_cam(np.array([x, y, 1.0])) for x, y in xy]) - 0.5
@@ -146,9 +146,9 @@ def test_camera_conversion_is_the_half_pixel_and_nothing_else():
 
 def test_model_writer_round_trips_a_calibration(truth, tmp_path):
     cap, views = truth
-    colmap.write_model_from_calibration(cap, views, tmp_path / "model")
+    convert.write_model_from_calibration(cap, views, tmp_path / "model")
     rec = pycolmap.Reconstruction(str(tmp_path / "model"))
-    back = colmap.views_from_rec(rec, {colmap.colmap_name(v): v.id for v in cap.views})
+    back = convert.views_from_rec(rec, {convert.colmap_name(v): v.id for v in cap.views})
     assert set(back) == set(views)
     for vid, (cam, p) in views.items():
         c2, p2 = back[vid]
@@ -161,10 +161,10 @@ def test_model_writer_round_trips_a_calibration(truth, tmp_path):
 def test_exact_reconstruction_reprojects_exactly(truth):
     cap, views = truth
     rec, names = synthetic_rec(cap, views)
-    errs = colmap.image_errors(rec)
+    errs = mapping.image_errors(rec)
     assert len(errs) == 10 and all(n > 20 and e < 1e-9 for e, n in errs.values())
     # and the rig adjustment's view of it: observations in rigdata's convention (-0.5)
-    prob, vids, *_ = colmap._ba_problem(rec, cap, names, use_rig=True)
+    prob, vids, *_ = rig._ba_problem(rec, cap, names, use_rig=True)
     R = np.einsum("cij,cjk->cik", prob.cam_from_rig_R, prob.rig_R[prob.cam_phone])
     t = (
         np.einsum("cij,cj->ci", prob.cam_from_rig_R, prob.rig_t[prob.cam_phone])
@@ -183,12 +183,12 @@ def test_scale_to_metric_recovers_the_scale_from_the_rig(truth):
     rec.transform(
         pycolmap.Sim3d(0.37, pycolmap.Rotation3d(), np.zeros(3))
     )  # an arbitrary mapping scale
-    st = colmap.scale_to_metric(rec, cap, names)
+    st = rig.scale_to_metric(rec, cap, names)
     assert (
         st["initial_scale"] == pytest.approx(1 / 0.37, rel=1e-9) and st["initial_scale_phones"] == 5
     )
     assert st["initial_scale_spread"] < 1e-9
-    back = colmap.views_from_rec(rec, names)
+    back = convert.views_from_rec(rec, names)
     for vid, (_, p) in views.items():
         dr, dc = _pose_err(back[vid][1], p)
         assert dr < 1e-9 and dc < 1e-9
@@ -200,16 +200,14 @@ def test_register_through_rig_poses_a_view_from_its_wide(truth):
     tele = cap.phone_view("p1", "tele")
     iid = next(i for i in rec.reg_image_ids() if names[rec.image(i).name] == tele.id)
     rec.deregister_frame(rec.image(iid).frame_id)
-    assert colmap.posed_through_rig(
-        cap, tele, {names[rec.image(i).name] for i in rec.reg_image_ids()}
-    )
+    assert rig.posed_through_rig(cap, tele, {names[rec.image(i).name] for i in rec.reg_image_ids()})
     db_path = _database_for(cap, rec, names)
-    added = colmap.register_through_rig(rec, cap, names, db_path)
+    added = rig.register_through_rig(rec, cap, names, db_path)
     assert added == [tele.id]
-    dr, dc = _pose_err(colmap.pose(rec.image(iid).cam_from_world()), views[tele.id][1])
+    dr, dc = _pose_err(convert.pose(rec.image(iid).cam_from_world()), views[tele.id][1])
     assert dr < 1e-9 and dc < 1e-12
     # a wide is never posed through the rig: it *is* the rig frame
-    assert not colmap.posed_through_rig(cap, cap.phone_view("p1", "wide"), set(views))
+    assert not rig.posed_through_rig(cap, cap.phone_view("p1", "wide"), set(views))
 
 
 def _database_for(cap, rec, names, drop: str | None = None):
@@ -238,12 +236,12 @@ def test_a_view_the_mapper_never_saw_is_added_from_the_database(truth):
     # the same model without that image at all (as when COLMAP never touched it)
     rec, _ = synthetic_rec(cap, views, skip=tele.id)
     iid = cap.views.index(tele) + 1
-    assert not rec.exists_image(iid) and full.image(iid).name == colmap.colmap_name(tele)
-    added = colmap.register_through_rig(rec, cap, names, db_path)
+    assert not rec.exists_image(iid) and full.image(iid).name == convert.colmap_name(tele)
+    added = rig.register_through_rig(rec, cap, names, db_path)
     assert added == [tele.id] and rec.exists_image(iid)
     im = rec.image(iid)
     assert len(im.points2D) == len(full.image(iid).points2D)  # its keypoints came from the database
-    dr, dc = _pose_err(colmap.pose(im.cam_from_world()), views[tele.id][1])
+    dr, dc = _pose_err(convert.pose(im.cam_from_world()), views[tele.id][1])
     assert dr < 1e-9 and dc < 1e-12
 
 
@@ -257,14 +255,14 @@ def test_prior_adjustment_recovers_a_perturbed_rig(truth):
     for i in rec.reg_image_ids():
         v = cap.view(names[rec.image(i).name])
         if v.phone != cap.center_phone:  # the gauge: the centre phone stays
-            p = colmap.pose(rec.image(i).cam_from_world())
-            rec.frame(rec.image(i).frame_id).rig_from_world = colmap.rigid(
+            p = convert.pose(rec.image(i).cam_from_world())
+            rec.frame(rec.image(i).frame_id).rig_from_world = convert.rigid(
                 type(p)(p.R, p.t + rng.normal(0, 0.002, 3))
             )
-    before = max(e for e, _ in colmap.image_errors(rec).values())
+    before = max(e for e, _ in mapping.image_errors(rec).values())
     # loose priors: the manifest's prior intrinsics are not the truth, and tight ones would
     # (rightly) hold the solution off it by a hundredth of a pixel
-    st = colmap.refine_with_priors(
+    st = rig.refine_with_priors(
         rec,
         cap,
         _cfg(prior_focal_sigma=1.0, prior_principal_point_sigma_px=400.0),
@@ -272,9 +270,9 @@ def test_prior_adjustment_recovers_a_perturbed_rig(truth):
         use_rig=True,
         passes=2,
     )
-    after = colmap.image_errors(rec)
+    after = mapping.image_errors(rec)
     assert before > 0.3 and max(e for e, _ in after.values()) < 1e-3, (before, after)
-    back = colmap.views_from_rec(rec, names)
+    back = convert.views_from_rec(rec, names)
     for vid, (cam, p) in views.items():
         dr, dc = _pose_err(back[vid][1], p)
         assert dr < 0.01 and dc < 1e-4, (vid, dr, dc)
@@ -307,7 +305,7 @@ def test_initial_pairs_are_wide_views_of_different_phones_best_first(truth, tmp_
                         ).inlier_matches.shape[0]
                     except Exception:
                         counts[(a.id, b.id)] = 0
-    pairs = colmap.init_pairs(db_path, cap, names)
+    pairs = database.init_pairs(db_path, cap, names)
     by_id = {i: vid for vid, i in ids.items()}
     got = [(by_id[a], by_id[b]) for a, b in pairs]
     assert got, "no pair"

@@ -37,11 +37,13 @@ import shutil
 import time
 from pathlib import Path
 
+import click
 import numpy as np
 
 from rigdata.io.atomic import MARKER
 from rigdata.io.layout import WorkLayout
 from rigdata.io.ownership import foreign_files
+from rigdata.options import pipeline_opt, set_opt
 
 __all__ = ["bench_real", "make_capture", "sgbm", "score"]
 
@@ -310,3 +312,28 @@ def bench_real(
     }
     (out / "real.json").write_text(json.dumps(res, indent=1))
     return res
+
+
+@click.command("real")
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Folder for the capture, its work folder and real.json (replaced).",
+)
+@pipeline_opt
+@set_opt
+@click.option(
+    "--scale",
+    default=0.5,
+    show_default=True,
+    type=click.FloatRange(0.1, 1.0),
+    help="Evaluation size relative to the full 1282x1110 pair.",
+)
+def real_cmd(out, pipeline, overrides, scale):
+    """A real pair with real ground truth (Middlebury Aloe, opencv-doc) beside OpenCV SGBM:
+    density, bad-2, MAE at SGBM's density and at C >= 0.5 (see rigdata/bench/real.py)."""
+    from rigdata.bench.real import bench_real
+
+    res = bench_real(out, pipeline, tuple(overrides), scale, echo=lambda m: click.echo(m, err=True))
+    click.echo(json.dumps(res))

@@ -1,0 +1,155 @@
+"""The reference model: ``rigdata train-reference`` and ``rigdata evaluate``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+
+@click.command("train-reference")
+@click.argument("shards", type=click.Path(file_okay=False, path_type=Path))
+@click.option(
+    "--out",
+    "run_dir",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Run folder: config.json, checkpoint.pt, log.jsonl, loss.png.",
+)
+@click.option(
+    "--steps", type=click.IntRange(1), default=None, help="Training steps (paper: 2,000,000)."
+)
+@click.option("--device", default="cpu", show_default=True, help="cpu or cuda (cuda:N).")
+@click.option(
+    "--variant",
+    type=click.Choice(["du2net", "dc-only", "rgb-refine"]),
+    default="du2net",
+    show_default=True,
+    help="du2net; dc-only (DC volume only, StereoNet-like); rgb-refine (refinement with RGB only).",
+)
+@click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
+@click.option(
+    "--lr", type=float, default=None, help="Learning rate (paper: 3e-5, /10 at 75% of the steps)."
+)
+@click.option("--batch-size", type=click.IntRange(1), default=None, help="Batch size (paper: 1).")
+@click.option(
+    "--workers",
+    type=click.IntRange(0),
+    default=None,
+    help="DataLoader worker processes (default 1).",
+)
+@click.option(
+    "--checkpoint-every",
+    type=click.IntRange(1),
+    default=None,
+    help="Steps between checkpoints (default 500).",
+)
+@click.option(
+    "--log-every",
+    type=click.IntRange(1),
+    default=None,
+    help="Steps between log lines (default 10).",
+)
+@click.option("--seed", type=int, default=None)
+@click.option(
+    "--eval-every",
+    type=click.IntRange(0),
+    default=None,
+    metavar="N",
+    help="Evaluate on the test split every N steps (and at the end) into RUN/eval.jsonl; 0 = never (default).",
+)
+@click.option(
+    "--grad-clip",
+    type=click.FloatRange(0),
+    default=None,
+    metavar="NORM",
+    help="Clip the gradients' total L2 norm to NORM; 0 = no clipping.  [default: 10]",
+)
+@click.pass_obj
+def train_reference(
+    obj,
+    shards,
+    run_dir,
+    steps,
+    device,
+    variant,
+    resume,
+    lr,
+    batch_size,
+    workers,
+    checkpoint_every,
+    log_every,
+    seed,
+    eval_every,
+    grad_clip,
+) -> None:
+    """Train the bundled Du²Net reference model on rigdata SHARDS (the train split).
+
+    Reads the shards through index.json (checksums verified), webdataset feeding a DataLoader.
+    Adam, lr 3e-5 dropping to 3e-6 at 75% of the steps, batch 1, weighted Huber loss on the
+    four outputs (lambda_DC = 10), gradients clipped (--grad-clip). With --eval-every N the
+    test split is evaluated every N steps (RUN/eval.jsonl). Checkpoints are atomic; --resume
+    continues exactly.
+    """
+    from rigdata.train import trainer
+
+    cfg = trainer.with_overrides(
+        trainer.TrainConfig(),
+        steps=steps,
+        device=device,
+        variant=variant,
+        lr=lr,
+        batch_size=batch_size,
+        workers=workers,
+        checkpoint_every=checkpoint_every,
+        log_every=log_every,
+        seed=seed,
+        eval_every=eval_every,
+        grad_clip_norm=grad_clip,
+    )
+    if resume and steps is None:
+        from rigdata.train.trainer import load_checkpoint
+
+        ck = load_checkpoint(run_dir / "checkpoint.pt", device)
+        cfg = trainer.with_overrides(
+            cfg, **{k: ck["config"][k] for k in ("steps", "lr", "batch_size", "seed")}
+        )
+    r = trainer.run(cfg, shards, run_dir, resume=resume, progress=obj["progress"])
+    last = r.losses[-1] if r.losses else {}
+    click.echo(
+        f"train-reference: {cfg.variant} at step {r.step}/{cfg.steps}, loss {last.get('total', float('nan')):.4f} "
+        f"(ref {last.get('ref', float('nan')):.4f}), {r.seconds:.1f} s"
+    )
+    click.echo(str(run_dir / "checkpoint.pt"))
+
+
+@click.command()
+@click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("shards", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--split", default="test", show_default=True, type=click.Choice(["train", "test"]))
+@click.option("--device", default="cpu", show_default=True)
+@click.option(
+    "--prediction-dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Save each predicted disparity (EXR) and a preview (PNG) here.",
+)
+@click.option(
+    "--out",
+    "out_json",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="JSON file for the results (default: next to the checkpoint, eval-<split>.json).",
+)
+@click.pass_obj
+def evaluate(obj, checkpoint, shards, split, device, prediction_dir, out_json) -> None:
+    """MAE, RMSE, bad-1.25/2/3 of a checkpoint on a split, weighted by C_gt (all pixels) and
+    C_occ (occluded pixels), plain and affine-fitted ("*"), in the paper's table layout."""
+    from rigdata.train import evaluate as ev
+
+    out_json = out_json or checkpoint.parent / f"eval-{split}.json"
+    res = ev.run(
+        checkpoint, shards, split, device, prediction_dir, out_json, progress=obj["progress"]
+    )
+    click.echo(ev.format_table([res]))
+    click.echo(f"written: {out_json}")

@@ -1,0 +1,46 @@
+"""The command-line options that the CLI (:mod:`rigdata.cli`) and the benchmarks
+(:mod:`rigdata.bench`) share, defined once.
+
+Layer: an entry-point helper (with ``bench`` and ``runner``); imports only click.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+__all__ = ["pipeline_opt", "set_opt", "work_arg", "force_opt", "preset_opt"]
+
+pipeline_opt = click.option(
+    "--pipeline",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Pipeline TOML (e.g. pipelines/du2net.toml); defaults in code otherwise.",
+)
+
+set_opt = click.option(
+    "--set",
+    "overrides",
+    multiple=True,
+    metavar="STAGE.KEY=VALUE",
+    help="Override a pipeline value, e.g. --set sfm.attempts=2 (repeatable).",
+)
+
+work_arg = click.argument("work", type=click.Path(file_okay=False, path_type=Path))
+
+force_opt = click.option(
+    "--force", is_flag=True, help="Redo the stage even if its record matches config and inputs."
+)
+
+
+def preset_opt(default: str = "small", help: str | None = None):
+    """``--preset``: the simulator preset (paper: 1344x1008 views; small: 448x336; tiny: 160x120)."""
+    return click.option(
+        "--preset",
+        "-p",
+        default=default,
+        show_default=True,
+        type=click.Choice(["paper", "small", "tiny"]),
+        help=help or "paper: 1344x1008 views, 1250x1000 DP (W x H); small: 448x336; tiny: 160x120.",
+    )

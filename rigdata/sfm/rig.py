@@ -1,0 +1,256 @@
+"""The rig imposed on a rig-free COLMAP model: metric scale from the prior wide<->tele
+``cam_from_rig``, views registered through their phone's rig, and the prior adjustment of one
+pose per phone (:mod:`rigdata.geometry.rig_ba`)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rigdata.geometry.camera import Camera, Pose
+from rigdata.io.capture import Capture, View
+from rigdata.sfm.convert import _colmap_params, colmap_pixel, pose, rigid, views_from_rec
+
+log = logging.getLogger(__name__)
+
+
+def tele_from_wide(cap: Capture, v: View) -> Pose:
+    """The prior ``cam_from_rig`` of view ``v`` with the phone's wide as the rig frame
+    (identity for a wide view or without a prior)."""
+    roles = cap.cam_from_rig.get(v.phone, {})
+    if v.camera == "wide" or v.camera not in roles:
+        return Pose.identity()
+    return roles[v.camera] @ roles.get("wide", Pose.identity()).inverse()
+
+
+def has_rig_prior(cap: Capture) -> bool:
+    """True when at least one phone has a wide and a tele view and a prior tele ``cam_from_rig``:
+    the known metric offset then fixes the scale."""
+    return any(
+        cap.phone_view(p, "wide") is not None
+        and cap.phone_view(p, "tele") is not None
+        and "tele" in roles
+        for p, roles in cap.cam_from_rig.items()
+    )
+
+
+def posed_through_rig(cap: Capture, v: View, registered) -> bool:
+    """True when view ``v``'s pose follows from its phone's wide (registered, ids in
+    ``registered``) through a prior ``cam_from_rig``."""
+    w = cap.phone_view(v.phone, "wide")
+    return (
+        v.camera != "wide"
+        and w is not None
+        and w.id in registered
+        and v.camera in cap.cam_from_rig.get(v.phone, {})
+    )
+
+
+def rig_scale_ratios(cap: Capture, views: dict[str, tuple[Camera, Pose]]) -> list[float]:
+    """Per phone with both cameras in ``views``: the prior wide<->tele distance over the one in
+    ``views`` (the factor that makes ``views`` metric)."""
+    ratios = []
+    for v in cap.views:
+        w = cap.phone_view(v.phone, "wide")
+        if v.camera != "tele" or v.id not in views or w is None or w.id not in views:
+            continue
+        metric = float(np.linalg.norm(tele_from_wide(cap, v).center))
+        model = float(np.linalg.norm(views[v.id][1].center - views[w.id][1].center))
+        if metric > 0 and model > 0 and np.isfinite(model):
+            ratios.append(metric / model)
+    return ratios
+
+
+def scale_to_metric(rec, cap: Capture, names: dict[str, str]) -> dict:
+    """Scale a rig-free model so that each phone's wide<->tele centre distance equals the prior
+    ``cam_from_rig`` offset (median of the phones' ratios). Returns stats; raises ValueError when
+    no phone has both views registered (no scale)."""
+    import pycolmap
+
+    ratios = rig_scale_ratios(cap, views_from_rec(rec, names))
+    if not ratios:
+        raise ValueError(
+            "no phone has both its wide and tele registered: the metric scale is unknown"
+        )
+    s = float(np.median(ratios))
+    rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(), np.zeros(3)))
+    spread = float(np.max(np.abs(np.asarray(ratios) / s - 1))) if len(ratios) > 1 else 0.0
+    return {
+        "initial_scale": s,
+        "initial_scale_phones": len(ratios),
+        "initial_scale_spread": round(spread, 4),
+    }
+
+
+def register_through_rig(rec, cap: Capture, names: dict[str, str], db_path: Path) -> list[str]:
+    """Register every view that mapping left out but whose phone's wide is registered, with the
+    pose the rig prior gives it (``cam_from_rig @ wide_from_world``), as COLMAP's rig-aware
+    mapper registers whole frames. A view the mapper never touched is not in its model: it is
+    added from the database (its camera and keypoints). Re-triangulation then gives it
+    observations; the checks still require enough of them. Returns the view ids registered."""
+    import pycolmap
+
+    reg = {names[rec.image(i).name]: i for i in rec.reg_image_ids()}
+    added = []
+    with pycolmap.Database.open(db_path) as db:
+        for im in db.read_all_images():
+            v = cap.view(names[im.name])
+            if v.id in reg or not posed_through_rig(cap, v, reg):
+                continue
+            p = tele_from_wide(cap, v) @ pose(
+                rec.image(reg[cap.phone_view(v.phone, "wide").id]).cam_from_world()
+            )
+            if rec.exists_image(im.image_id):
+                rec.frame(rec.image(im.image_id).frame_id).rig_from_world = rigid(p)
+                rec.register_frame(rec.image(im.image_id).frame_id)
+            else:
+                if not rec.exists_camera(im.camera_id):
+                    rec.add_camera_with_trivial_rig(db.read_camera(im.camera_id))
+                kp = np.asarray(db.read_keypoints(im.image_id), float)[:, :2]
+                rec.add_image_with_trivial_frame(
+                    pycolmap.Image(
+                        name=im.name, keypoints=kp, camera_id=im.camera_id, image_id=im.image_id
+                    ),
+                    rigid(p),
+                )
+            added.append(v.id)
+    return added
+
+
+def _ba_problem(rec, cap: Capture, names: dict[str, str], use_rig: bool):
+    """The reconstruction as a :class:`RigBAProblem` in rigdata's pixel convention. With
+    ``use_rig`` a phone's cameras share one pose (its wide's) and the prior ``cam_from_rig``;
+    without, every view is posed on its own. Returns (problem, view ids, image ids by view,
+    point3D ids)."""
+    from rigdata.geometry.rig_ba import RigBAProblem
+
+    views = views_from_rec(rec, names)
+    iids = {names[rec.image(i).name]: i for i in rec.reg_image_ids()}
+    vids = [v.id for v in cap.views if v.id in views]
+    group = {v: (cap.view(v).phone if use_rig else v) for v in vids}
+    groups = sorted(set(group.values()))
+    cfr = [tele_from_wide(cap, cap.view(v)) if use_rig else Pose.identity() for v in vids]
+    rig: dict[str, Pose] = {}
+    for i, v in enumerate(vids):  # rig_from_world: the wide's pose, else from the tele's
+        if cap.view(v).camera == "wide" or group[v] not in rig:
+            rig[group[v]] = cfr[i].inverse() @ views[v][1]
+    pids = sorted(rec.point3D_ids())
+    pindex = {pid: j for j, pid in enumerate(pids)}
+    oc, op, ouv = [], [], []
+    for i, v in enumerate(vids):
+        for p2 in rec.image(iids[v]).points2D:
+            if p2.has_point3D():
+                oc.append(i)
+                op.append(pindex[p2.point3D_id])
+                ouv.append(colmap_pixel(np.asarray(p2.xy, float), to_colmap=False))
+
+    def intr5(c: Camera) -> list[float]:
+        p = c.pinhole
+        return [p.fx, p.cx, p.cy, float(getattr(c, "k1", 0.0)), float(getattr(c, "k2", 0.0))]
+
+    prior = np.array(
+        [
+            (intr5(v.prior) if v.prior.is_distorted else intr5(v.prior)[:3] + [np.nan] * 2)
+            if v.prior is not None
+            else [np.nan] * 5
+            for v in map(cap.view, vids)
+        ],
+        float,
+    )
+    cams = [views[v][0] for v in vids]
+    # which radial terms (k1, k2) each camera's model has
+    terms = {"SIMPLE_RADIAL": [True, False], "RADIAL": [True, True], "OPENCV": [True, True]}
+    radial = np.array([terms.get(getattr(c, "model", ""), [False, False]) for c in cams], bool)
+    centre = cap.phone_view(cap.center_phone, "wide")
+    fixed = group[centre.id] if centre is not None and centre.id in group else groups[0]
+    prob = RigBAProblem(
+        obs_cam=np.asarray(oc, int),
+        obs_point=np.asarray(op, int),
+        obs_uv=np.asarray(ouv, float).reshape(-1, 2),
+        cam_phone=np.array([groups.index(group[v]) for v in vids]),
+        cam_from_rig_R=np.array([c.R for c in cfr]),
+        cam_from_rig_t=np.array([c.t for c in cfr]),
+        rig_R=np.array([rig[g].R for g in groups]),
+        rig_t=np.array([rig[g].t for g in groups]),
+        intr=np.array([intr5(c) for c in cams], float),
+        prior=prior,
+        points=np.array([rec.point3D(pid).xyz for pid in pids], float).reshape(-1, 3),
+        fixed_phone=groups.index(fixed),
+        distorted=radial,
+        aspect=np.array([c.pinhole.fy / c.pinhole.fx for c in cams]),
+        tangential=np.array([[getattr(c, "p1", 0.0), getattr(c, "p2", 0.0)] for c in cams]),
+    )
+    return prob, vids, iids, pids, cfr
+
+
+def refine_with_priors(
+    rec,
+    cap: Capture,
+    cfg,
+    names: dict[str, str],
+    use_rig: bool,
+    passes: int = 3,
+    max_iterations: int | None = None,
+) -> dict:
+    """Final bundle adjustment with priors on the intrinsics (:mod:`rigdata.geometry.rig_ba`),
+    with ``use_rig`` one pose per phone and the prior ``cam_from_rig`` held constant; written
+    back into ``rec`` (each view's trivial frame gets ``cam_from_rig @ rig_from_world``).
+    Points that still reproject worse than ``cfg.filter_max_reproj_error_px`` (or fall behind
+    a camera) are dropped and the adjustment repeated, at most ``passes`` passes of at most
+    ``max_iterations`` (default ``cfg.ba_max_iterations``) iterations. Returns stats."""
+    from rigdata.geometry.rig_ba import rig_bundle_adjust
+
+    t0 = time.perf_counter()
+    iterations, removed, res = 0, 0, None
+    for _ in range(passes):
+        prob, vids, iids, pids, cfr = _ba_problem(rec, cap, names, use_rig)
+        res = rig_bundle_adjust(
+            prob,
+            focal_sigma=cfg.prior_focal_sigma,
+            principal_point_sigma_px=cfg.prior_principal_point_sigma_px,
+            refine_focal=cfg.refine_focal_length,
+            refine_principal_point=cfg.refine_principal_point,
+            refine_distortion=cfg.refine_distortion,
+            distortion_sigma=cfg.prior_distortion_sigma,
+            loss_scale_px=cfg.loss_scale_px,
+            max_iterations=max_iterations or cfg.ba_max_iterations,
+            tol=cfg.ba_tolerance,
+        )
+        iterations += res.iterations
+        for i, v in enumerate(vids):
+            im = rec.image(iids[v])
+            cam = rec.camera(im.camera_id)
+            cam.params = _colmap_params(cam.model_name, res.intr[i], prob, i)
+            g = int(prob.cam_phone[i])
+            # trivial rigs: the frame's pose is the camera's own
+            rec.frame(im.frame_id).rig_from_world = rigid(cfr[i] @ Pose(res.rig_R[g], res.rig_t[g]))
+        for j, pid in enumerate(pids):
+            rec.point3D(pid).xyz = res.points[j]
+        bad = np.unique(prob.obs_point[~(res.residuals_px <= cfg.filter_max_reproj_error_px)])
+        for j in bad:
+            rec.delete_point3D(pids[j])
+        removed += len(bad)
+        if len(bad) == 0 or rec.num_points3D() == 0:
+            break
+    rec.update_point_3d_errors()
+    dt = time.perf_counter() - t0
+    log.info(
+        "sfm: prior bundle adjustment: %d iterations, %.1f s, %d points dropped (> %.1f px), %s",
+        iterations,
+        dt,
+        removed,
+        cfg.filter_max_reproj_error_px,
+        res.message,
+    )
+    return {
+        "bundle_adjustment": "rig, with priors on the intrinsics"
+        if use_rig
+        else "per view, with priors on the intrinsics",
+        "ba_iterations": iterations,
+        "ba_seconds": round(dt, 2),
+        "ba_message": res.message,
+        "ba_points_dropped": int(removed),
+    }
