@@ -346,9 +346,8 @@ def _die_with_parent_plugin():
             import signal
 
             try:
-                ctypes.CDLL("libc.so.6", use_errno=True).prctl(
-                    1, signal.SIGKILL
-                )  # PR_SET_PDEATHSIG
+                # PR_SET_PDEATHSIG
+                ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)
             except OSError:
                 pass
             if os.getppid() == 1:
@@ -398,12 +397,13 @@ def run(
 
     t0 = time.perf_counter()
     if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
+        # Dask's chatter only at debug level
         for name in (
             "distributed",
             "dask",
             "tornado",
             "bokeh",
-        ):  # Dask's chatter only at debug level
+        ):
             logging.getLogger(name).setLevel(logging.ERROR)
     out = Path(out)
     lay = RunLayout(out)
@@ -413,9 +413,8 @@ def run(
     check_parallelism(workers, native_threads)
     if not 0 < connect_timeout <= 3600:
         raise InputError(f"--connect-timeout {connect_timeout}: must be within 0..3600 s")
-    claim_output_dir(
-        out, "run", "the run folder (run -o)", own=(lay.lock.name,)
-    )  # never fill or clean a folder that is not ours
+    # never fill or clean a folder that is not ours
+    claim_output_dir(out, "run", "the run folder (run -o)", own=(lay.lock.name,))
     with RunLock(out):
         n = clean_tree(out)
         if n:

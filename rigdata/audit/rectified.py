@@ -158,9 +158,6 @@ def rectified_errors(work: Path, truth_dir: Path, maps: dict | None = None) -> d
     ``maps``, when given, receives per side the (H, W) arrays ``err`` (disparity error, px),
     ``known`` (truth and an estimate), ``conf`` and ``occluded`` (true occlusion).
     """
-
-    from rigdata.io.images import read_exr, read_png
-
     lay, tl = WorkLayout(work), TruthLayout(truth_dir)
     doc = read_json(lay.rectified("doc"))
     truth = calibration_views(read_json(tl.calibration))
@@ -169,98 +166,16 @@ def rectified_errors(work: Path, truth_dir: Path, maps: dict | None = None) -> d
     sides = {"left": doc["left"], "right": doc["right"]}
     occ_true = {}
     for side, other in (("right", "left"), ("left", "right")):
-        s, o = sides[side], sides[other]
-        xy = read_exr(lay.rectified(f"warp_{side}"))
-        cam_s, pose_s = truth[s["view"]]
-        cam_o, pose_o = truth[o["view"]]
-        from rigdata.geometry.rectify import resample_depth
-
-        z_s, _ = resample_depth(read_exr(tl.depth(s["view"])), xy)
-        p_o, vis, _inside = truth_correspondence(
-            xy,
-            z_s,
-            cam_s,
-            pose_s,
-            cam_o,
-            pose_o,
-            read_exr(tl.depth(o["view"])),
-            np.asarray(o["rect_to_source_homography"]),
-            est_cam_o=camera_from_json(o["source_intrinsics"])
-            if "source_intrinsics" in o
-            else None,
+        row, occ_true[side], side_maps = _side_errors(
+            lay, tl, truth, sides[side], sides[other], side, W, H
         )
-        grid = np.stack(
-            np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), axis=-1
-        )
-        valid = z_s > 0
-        in_other = (
-            valid & (p_o[..., 0] >= 0) & (p_o[..., 0] < W) & (p_o[..., 1] >= 0) & (p_o[..., 1] < H)
-        )
-        both = vis & in_other
-        dy = p_o[..., 1] - grid[..., 1]
-        d_true = (p_o[..., 0] - grid[..., 0]) * (1 if side == "right" else -1)
-        disp = read_exr(lay.rectified(f"disp_{side}"))
-        conf = read_exr(lay.rectified(f"conf_{side}"))
-        known = valid & (disp > 0)
-        row = {
-            "vertical_rms_px": float(np.sqrt(np.mean(dy[both] ** 2)))
-            if both.any()
-            else float("nan"),
-            "vertical_max_px": float(np.max(np.abs(dy[both]))) if both.any() else float("nan"),
-            "true_disparity_px": [float(np.min(d_true[valid])), float(np.max(d_true[valid]))]
-            if valid.any()
-            else [0, 0],
-        }
-        row |= {
-            "conf_weighted": _weighted(disp - d_true, np.where(known, conf, 0)),
-            "confident": _weighted(disp - d_true, (known & (conf >= 0.5)).astype(np.float64)),
-            # coverage: of the pixels with truth, those with a disparity at C >= 0.5
-            "coverage": float((known & (conf >= 0.5)).sum() / max(1, valid.sum())),
-            "sparsification": sparsification((disp - d_true)[known], conf[known], int(valid.sum())),
-        }
         out["views"][side] = row
-        occ_true[side] = in_other & ~vis
         if maps is not None:
-            maps[side] = {
-                "err": (disp - d_true).astype(np.float32),
-                "known": known,
-                "conf": conf,
-                "occluded": occ_true[side],
-            }
-    # dual-pixel alignment
+            maps[side] = side_maps
     if doc.get("dual_pixel"):
-        a = read_png(lay.rectified("dp_a")).astype(np.float32)
-        b = read_png(lay.rectified("dp_b")).astype(np.float32)
-        xy_dp = read_exr(lay.rectified("warp_right_dp"))
-        dp_sum = _sample_bilinear(a + b, xy_dp)
-        right = read_png(lay.rectified("right")).astype(np.float32)
-        g = right[..., 1] if right.ndim == 3 else right
-        m = (dp_sum > 0) & (g > 0)
-        ncc = float(np.corrcoef(dp_sum[m], g[m])[0, 1]) if m.sum() > 100 else float("nan")
-        sx, sy = _residual_shift(np.where(m, dp_sum, 0), np.where(m, g, 0), m)
-        out["dual_pixel"] = {
-            "ncc": ncc,
-            "shift_px": [float(sx), float(sy)],
-            "shift_norm_px": float(np.hypot(sx, sy)),
-        }
+        out["dual_pixel"] = _dual_pixel_alignment(lay)
     if lay.record("occlusion").is_file():
-        occ = {}
-        for side in ("left", "right"):
-            c = read_exr(lay.occlusion(side))
-            t = occ_true[side]
-            pred = c > 0
-            occ[side] = {
-                "predicted_fraction": float(pred.mean()),
-                "true_fraction": float(t.mean()),
-                "precision": float(t[pred].mean()) if pred.any() else float("nan"),
-                "precision_c025": float(t[c >= 0.25].mean()) if (c >= 0.25).any() else float("nan"),
-                "precision_weighted": float((c * t).sum() / c.sum())
-                if c.sum() > 0
-                else float("nan"),
-                "recall": float(pred[t].mean()) if t.any() else float("nan"),
-                "recall_c025": float((c >= 0.25)[t].mean()) if t.any() else float("nan"),
-            }
-        out["occlusion"] = occ
+        out["occlusion"] = _occlusion_errors(lay, occ_true)
     out["summary"] = {
         "vertical_rms_px": float(
             np.sqrt(np.mean([r["vertical_rms_px"] ** 2 for r in out["views"].values()]))
@@ -280,6 +195,106 @@ def rectified_errors(work: Path, truth_dir: Path, maps: dict | None = None) -> d
             np.nanmean([r["recall"] for r in out["occlusion"].values()])
         )
     return out
+
+
+def _side_errors(lay, tl, truth, s: dict, o: dict, side: str, W: int, H: int):
+    """One rectified view (``s``, the other ``o``) against the truth correspondence: its row
+    of figures, its true occlusion (H, W) bool and its error maps."""
+    from rigdata.geometry.rectify import resample_depth
+    from rigdata.io.images import read_exr
+
+    xy = read_exr(lay.rectified(f"warp_{side}"))
+    cam_s, pose_s = truth[s["view"]]
+    cam_o, pose_o = truth[o["view"]]
+    z_s, _ = resample_depth(read_exr(tl.depth(s["view"])), xy)
+    p_o, vis, _inside = truth_correspondence(
+        xy,
+        z_s,
+        cam_s,
+        pose_s,
+        cam_o,
+        pose_o,
+        read_exr(tl.depth(o["view"])),
+        np.asarray(o["rect_to_source_homography"]),
+        est_cam_o=camera_from_json(o["source_intrinsics"]) if "source_intrinsics" in o else None,
+    )
+    grid = np.stack(
+        np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), axis=-1
+    )
+    valid = z_s > 0
+    in_other = (
+        valid & (p_o[..., 0] >= 0) & (p_o[..., 0] < W) & (p_o[..., 1] >= 0) & (p_o[..., 1] < H)
+    )
+    both = vis & in_other
+    dy = p_o[..., 1] - grid[..., 1]
+    d_true = (p_o[..., 0] - grid[..., 0]) * (1 if side == "right" else -1)
+    disp = read_exr(lay.rectified(f"disp_{side}"))
+    conf = read_exr(lay.rectified(f"conf_{side}"))
+    known = valid & (disp > 0)
+    row = {
+        "vertical_rms_px": float(np.sqrt(np.mean(dy[both] ** 2))) if both.any() else float("nan"),
+        "vertical_max_px": float(np.max(np.abs(dy[both]))) if both.any() else float("nan"),
+        "true_disparity_px": [float(np.min(d_true[valid])), float(np.max(d_true[valid]))]
+        if valid.any()
+        else [0, 0],
+    }
+    row |= {
+        "conf_weighted": _weighted(disp - d_true, np.where(known, conf, 0)),
+        "confident": _weighted(disp - d_true, (known & (conf >= 0.5)).astype(np.float64)),
+        # coverage: of the pixels with truth, those with a disparity at C >= 0.5
+        "coverage": float((known & (conf >= 0.5)).sum() / max(1, valid.sum())),
+        "sparsification": sparsification((disp - d_true)[known], conf[known], int(valid.sum())),
+    }
+    occluded = in_other & ~vis
+    side_maps = {
+        "err": (disp - d_true).astype(np.float32),
+        "known": known,
+        "conf": conf,
+        "occluded": occluded,
+    }
+    return row, occluded, side_maps
+
+
+def _dual_pixel_alignment(lay) -> dict:
+    """The dual-pixel sum sampled through W_r against the rectified right image: normalised
+    cross-correlation and the residual shift (px)."""
+    from rigdata.io.images import read_exr, read_png
+
+    a = read_png(lay.rectified("dp_a")).astype(np.float32)
+    b = read_png(lay.rectified("dp_b")).astype(np.float32)
+    xy_dp = read_exr(lay.rectified("warp_right_dp"))
+    dp_sum = _sample_bilinear(a + b, xy_dp)
+    right = read_png(lay.rectified("right")).astype(np.float32)
+    g = right[..., 1] if right.ndim == 3 else right
+    m = (dp_sum > 0) & (g > 0)
+    ncc = float(np.corrcoef(dp_sum[m], g[m])[0, 1]) if m.sum() > 100 else float("nan")
+    sx, sy = _residual_shift(np.where(m, dp_sum, 0), np.where(m, g, 0), m)
+    return {
+        "ncc": ncc,
+        "shift_px": [float(sx), float(sy)],
+        "shift_norm_px": float(np.hypot(sx, sy)),
+    }
+
+
+def _occlusion_errors(lay, occ_true: dict) -> dict:
+    """Each view's C_occ against true occlusion: precision and recall (C_occ > 0 and >= 0.25)."""
+    from rigdata.io.images import read_exr
+
+    occ = {}
+    for side in ("left", "right"):
+        c = read_exr(lay.occlusion(side))
+        t = occ_true[side]
+        pred = c > 0
+        occ[side] = {
+            "predicted_fraction": float(pred.mean()),
+            "true_fraction": float(t.mean()),
+            "precision": float(t[pred].mean()) if pred.any() else float("nan"),
+            "precision_c025": float(t[c >= 0.25].mean()) if (c >= 0.25).any() else float("nan"),
+            "precision_weighted": float((c * t).sum() / c.sum()) if c.sum() > 0 else float("nan"),
+            "recall": float(pred[t].mean()) if t.any() else float("nan"),
+            "recall_c025": float((c >= 0.25)[t].mean()) if t.any() else float("nan"),
+        }
+    return occ
 
 
 def format_rectified(s: dict) -> list[str]:

@@ -27,66 +27,29 @@ import numpy as np
 from rigdata.io.layout import TruthLayout
 
 log = logging.getLogger(__name__)
+#: the paper's pipeline, which the benchmark measures
+PAPER_PIPELINE = Path(__file__).resolve().parents[2] / "pipelines" / "du2net.toml"
 
 
-def bench_mvs(
-    capture: Path | None = None,
-    crop: tuple[int, int] = (320, 240),
-    exact_slices: int = 3,
-    margin: float = 0.05,
-    build_gt: bool = True,
-    planes: int = 256,
-) -> dict:
+def _sweep_both(
+    srcs, ref, rc, cfg, planes, grid_full, grid_crop, guide, crop, exact_slices, vol_exact, vol_fast
+):
+    """Every plane's SAD cost slice, filtered by the fast grid (full size, and the crop into
+    ``vol_fast``) and by the exact filter (``exact_slices`` full-size slices timed, and the crop
+    into ``vol_exact``). Returns the seconds ``(fast, exact full, exact crop, cost)`` and the
+    number of full-size exact slices."""
     import cv2
 
-    from rigdata import config
     from rigdata.geometry.planesweep import inverse_depth_planes, plane_homography
-    from rigdata.io.calibration import load_calibration
-    from rigdata.io.capture import load_capture
-    from rigdata.io.images import read_png
-    from rigdata.mvs.bilateral import BilateralGrid, exact_joint_bilateral
+    from rigdata.mvs.bilateral import exact_joint_bilateral
     from rigdata.mvs.sad import accumulate_sad, mean_cost
-    from rigdata.sim import simulate as sim
-    from rigdata.stages import build_gt as bgt
-    from rigdata.stages import mvs
 
-    tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-"))
-    if capture is None:
-        log.info("simulating a paper capture (seed 0)")
-        capture = sim.run(tmp / "caps", count=1, seed=0, preset="paper", progress=False)[0]
-    cap = load_capture(capture)
-    calib = load_calibration(TruthLayout.of_capture(capture).calibration, cap)
-    cfg = config.build(
-        Path(__file__).resolve().parents[1] / "pipelines" / "du2net.toml",
-        [f"mvs.num_planes={planes}"],
-    )["mvs"]
-    cams = mvs.mvs_cameras(cap, calib, cfg)
-    ref_id = f"{cap.center_phone}_wide"
-    gray = {  # onto the undistorted MVS cameras, as the MVS stage
-        v.id: mvs.undistort_gray(
-            mvs.prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)),
-            mvs.undistort_map(calib[v.id][0], cams[v.id]),
-        )
-        for v in cap.views
-    }
-    ref, rc, rp = gray[ref_id], cams[ref_id], calib[ref_id][1]
+    x0, y0, cw, ch = crop
     H, W = ref.shape
-    cw, ch = crop
-    y0, x0 = (H - ch) // 2, (W - cw) // 2
-    guide = ref.astype(np.float32)
-    t0 = time.perf_counter()
-    grid_full = BilateralGrid(guide, cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample)
-    t_setup = time.perf_counter() - t0
-    grid_crop = BilateralGrid(
-        guide[y0 : y0 + ch, x0 : x0 + cw], cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample
-    )
-    srcs = [(gray[s], cams[s], calib[s][1] @ rp.inverse()) for s in gray if s != ref_id]
     acc = np.zeros((H, W), np.float32)
     cnt = np.zeros((H, W), np.int32)
     seen = np.zeros((H, W), np.bool_)
     cost = np.empty((H, W), np.float32)
-    vol_exact = np.empty((planes, ch, cw), np.float32)
-    vol_fast = np.empty((planes, ch, cw), np.float32)
     t_fast = t_exact_full = t_exact_crop = t_cost = 0.0
     exact_done = 0
     for k, d in enumerate(inverse_depth_planes(planes, cfg.near_m, cfg.far_m)):
@@ -121,6 +84,101 @@ def bench_mvs(
         )
         t_exact_crop += time.perf_counter() - t0
         vol_fast[k] = grid_crop.filter(c)
+    return t_fast, t_exact_full, t_exact_crop, t_cost, exact_done
+
+
+def _time_build_gt(capture: Path, tmp: Path) -> dict:
+    """The wall time of a whole ``build-gt`` of the capture at the paper's settings (SfM, or the
+    truth calibration when SfM fails on a hard capture)."""
+    from rigdata import config
+    from rigdata.errors import RigdataError
+    from rigdata.stages import build_gt as bgt
+
+    out: dict = {}
+    cfgs = config.build(PAPER_PIPELINE)
+    t0 = time.perf_counter()
+    try:
+        r = bgt.run(cfgs, capture, tmp / "work", progress=False)
+        out["build_gt_calibration"] = "sfm"
+    # SfM can fail on a hard capture: time the rest with the truth calibration
+    except RigdataError as e:
+        out["build_gt_sfm_error"] = str(e)[:300]
+        t0 = time.perf_counter()
+        r = bgt.run(
+            cfgs,
+            capture,
+            tmp / "work2",
+            calibration=TruthLayout.of_capture(capture).calibration,
+            progress=False,
+        )
+        out["build_gt_calibration"] = "truth (SfM failed)"
+    out["build_gt_seconds"] = round(time.perf_counter() - t0, 1)
+    out["build_gt_stage_seconds"] = {k: round(v, 1) for k, v in r.seconds.items()}
+    return out
+
+
+def bench_mvs(
+    capture: Path | None = None,
+    crop: tuple[int, int] = (320, 240),
+    exact_slices: int = 3,
+    margin: float = 0.05,
+    build_gt: bool = True,
+    planes: int = 256,
+) -> dict:
+    """See the module docstring; returns the figures."""
+    from rigdata import config
+    from rigdata.io.calibration import load_calibration
+    from rigdata.io.capture import load_capture
+    from rigdata.io.images import read_png
+    from rigdata.mvs.bilateral import BilateralGrid
+    from rigdata.sim import simulate as sim
+    from rigdata.stages import mvs
+
+    tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-"))
+    if capture is None:
+        log.info("simulating a paper capture (seed 0)")
+        capture = sim.run(tmp / "caps", count=1, seed=0, preset="paper", progress=False)[0]
+    cap = load_capture(capture)
+    calib = load_calibration(TruthLayout.of_capture(capture).calibration, cap)
+    cfg = config.build(PAPER_PIPELINE, [f"mvs.num_planes={planes}"])["mvs"]
+    cams = mvs.mvs_cameras(cap, calib, cfg)
+    ref_id = f"{cap.center_phone}_wide"
+    gray = {  # onto the undistorted MVS cameras, as the MVS stage
+        v.id: mvs.undistort_gray(
+            mvs.prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)),
+            mvs.undistort_map(calib[v.id][0], cams[v.id]),
+        )
+        for v in cap.views
+    }
+    ref, rc, rp = gray[ref_id], cams[ref_id], calib[ref_id][1]
+    H, W = ref.shape
+    cw, ch = crop
+    y0, x0 = (H - ch) // 2, (W - cw) // 2
+    guide = ref.astype(np.float32)
+    t0 = time.perf_counter()
+    grid_full = BilateralGrid(guide, cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample)
+    t_setup = time.perf_counter() - t0
+    grid_crop = BilateralGrid(
+        guide[y0 : y0 + ch, x0 : x0 + cw], cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample
+    )
+    srcs = [(gray[s], cams[s], calib[s][1] @ rp.inverse()) for s in gray if s != ref_id]
+    vol_exact = np.empty((planes, ch, cw), np.float32)
+    vol_fast = np.empty((planes, ch, cw), np.float32)
+    crop_box = (x0, y0, cw, ch)
+    t_fast, t_exact_full, t_exact_crop, t_cost, exact_done = _sweep_both(
+        srcs,
+        ref,
+        rc,
+        cfg,
+        planes,
+        grid_full,
+        grid_crop,
+        guide,
+        crop_box,
+        exact_slices,
+        vol_exact,
+        vol_fast,
+    )
     best_e = vol_exact.argmin(0)
     best_f = vol_fast.argmin(0)
     c1 = np.take_along_axis(vol_exact, best_e[None], 0)[0]
@@ -155,28 +213,7 @@ def bench_mvs(
         "plane_agreement_all_pixels": round(float(agree.mean()), 4),
     }
     if build_gt:
-        cfgs = config.build(Path(__file__).resolve().parents[1] / "pipelines" / "du2net.toml")
-        from rigdata.errors import RigdataError
-
-        t0 = time.perf_counter()
-        try:
-            r = bgt.run(cfgs, capture, tmp / "work", progress=False)
-            out["build_gt_calibration"] = "sfm"
-        except (
-            RigdataError
-        ) as e:  # SfM can fail on a hard capture: time the rest with the truth calibration
-            out["build_gt_sfm_error"] = str(e)[:300]
-            t0 = time.perf_counter()
-            r = bgt.run(
-                cfgs,
-                capture,
-                tmp / "work2",
-                calibration=TruthLayout.of_capture(capture).calibration,
-                progress=False,
-            )
-            out["build_gt_calibration"] = "truth (SfM failed)"
-        out["build_gt_seconds"] = round(time.perf_counter() - t0, 1)
-        out["build_gt_stage_seconds"] = {k: round(v, 1) for k, v in r.seconds.items()}
+        out |= _time_build_gt(capture, tmp)
     return out
 
 

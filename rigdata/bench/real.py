@@ -54,42 +54,31 @@ FOCAL_PX = 3740.0  # Middlebury 2005/2006 full-size focal length
 BASELINE_M = 0.16  # and baseline
 
 
-def make_capture(dest: Path, data: Path = DATA) -> tuple[Path, Path, np.ndarray]:
-    """The Aloe pair as a two-view capture in ``dest`` and its calibration file. Returns
-    (capture, calibration.json, ground-truth disparity (H, W) float32 px, 0 = unknown)."""
-    import cv2
-
+def _clear(dest: Path) -> None:
+    """Remove this benchmark's earlier capture in ``dest``: refused when it holds anything the
+    benchmark did not write (a link, a user's file)."""
     from rigdata.errors import InputError
-    from rigdata.io.jsonio import write_json
 
-    files = [data / n for n in ("aloeL.jpg", "aloeR.jpg", "aloeGT.png")]
-    missing = [str(f) for f in files if not f.is_file()]
-    if missing:
+    if not (dest.exists() or dest.is_symlink()):
+        return
+    own = {"capture.json", "calibration.json", "images/p0_tele.png", "images/p0_wide.png", MARKER}
+    foreign = (
+        [dest.name]
+        if dest.is_symlink() or not dest.is_dir()
+        else [f for f in foreign_files(dest) if f not in own]
+    )
+    if foreign:
         raise InputError(
-            "the real pair needs opencv-doc's sample data (apt-get install opencv-doc; scripts/setup.sh "
-            f"does): missing {', '.join(missing)}",
-            data,
+            f"exists and holds what this benchmark did not write ({', '.join(foreign[:5])}): "
+            "rigdata never replaces what it did not write; give another --out",
+            dest,
         )
-    left, right = cv2.imread(str(files[0])), cv2.imread(str(files[1]))
-    gt = cv2.imread(str(files[2]), cv2.IMREAD_UNCHANGED).astype(np.float32)
-    H, W = gt.shape
-    if dest.exists() or dest.is_symlink():
-        own = {"capture.json", "images/p0_tele.png", "images/p0_wide.png", MARKER}
-        foreign = (
-            [dest.name]
-            if dest.is_symlink() or not dest.is_dir()
-            else [f for f in foreign_files(dest) if f not in own]
-        )
-        if foreign:
-            raise InputError(
-                f"exists and holds what this benchmark did not write ({', '.join(foreign[:5])}): "
-                "rigdata never replaces what it did not write; give another --out",
-                dest,
-            )
-        shutil.rmtree(dest)
-    (dest / "images").mkdir(parents=True)
-    cv2.imwrite(str(dest / "images/p0_tele.png"), left)
-    cv2.imwrite(str(dest / "images/p0_wide.png"), right)
+    shutil.rmtree(dest)
+
+
+def _documents(W: int, H: int) -> tuple[dict, dict]:
+    """The two-view capture's manifest and its calibration (a rectified pair: the left camera at
+    the origin, the right one ``BASELINE_M`` to its right, both with ``FOCAL_PX``)."""
     intr = {
         "model": "PINHOLE",
         "width": W,
@@ -122,22 +111,19 @@ def make_capture(dest: Path, data: Path = DATA) -> tuple[Path, Path, np.ndarray]
     # the tele (left camera) sits BASELINE_M to the left of the wide (right camera), the rig frame
     tele_from_rig = {"rotation": [1.0, 0.0, 0.0, 0.0], "translation": [BASELINE_M, 0.0, 0.0]}
     cid = "real-aloe"
-    write_json(
-        dest / "capture.json",
-        {
-            "schema_version": "1.0",
-            "capture_id": cid,
-            "views": views,
-            "rig": {
-                "center_phone": "p0",
-                "phones": [{"id": "p0", "cam_from_rig": {"wide": ident, "tele": tele_from_rig}}],
-            },
-            "metadata": {
-                "source": "rig",
-                "device": "Middlebury 2006 Aloe (opencv-doc sample data)",
-            },
+    manifest = {
+        "schema_version": "1.0",
+        "capture_id": cid,
+        "views": views,
+        "rig": {
+            "center_phone": "p0",
+            "phones": [{"id": "p0", "cam_from_rig": {"wide": ident, "tele": tele_from_rig}}],
         },
-    )
+        "metadata": {
+            "source": "rig",
+            "device": "Middlebury 2006 Aloe (opencv-doc sample data)",
+        },
+    }
     calib = {
         "schema_version": "1.0",
         "capture_id": cid,
@@ -162,6 +148,34 @@ def make_capture(dest: Path, data: Path = DATA) -> tuple[Path, Path, np.ndarray]
         },
         "rig": {"cam_from_rig": {"p0": {"wide": ident, "tele": tele_from_rig}}},
     }
+    return manifest, calib
+
+
+def make_capture(dest: Path, data: Path = DATA) -> tuple[Path, Path, np.ndarray]:
+    """The Aloe pair as a two-view capture in ``dest`` and its calibration file. Returns
+    (capture, calibration.json, ground-truth disparity (H, W) float32 px, 0 = unknown)."""
+    import cv2
+
+    from rigdata.errors import InputError
+    from rigdata.io.jsonio import write_json
+
+    files = [data / n for n in ("aloeL.jpg", "aloeR.jpg", "aloeGT.png")]
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        raise InputError(
+            "the real pair needs opencv-doc's sample data (apt-get install opencv-doc; scripts/setup.sh "
+            f"does): missing {', '.join(missing)}",
+            data,
+        )
+    left, right = cv2.imread(str(files[0])), cv2.imread(str(files[1]))
+    gt = cv2.imread(str(files[2]), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    H, W = gt.shape
+    _clear(dest)
+    (dest / "images").mkdir(parents=True)
+    cv2.imwrite(str(dest / "images/p0_tele.png"), left)
+    cv2.imwrite(str(dest / "images/p0_wide.png"), right)
+    manifest, calib = _documents(W, H)
+    write_json(dest / "capture.json", manifest)
     write_json(dest / "calibration.json", calib)
     return dest, dest / "calibration.json", gt
 
@@ -206,6 +220,39 @@ def score(est: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> di
     }
 
 
+def _rigdata_disparity(lay: WorkLayout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The left view's depth as disparity (px, 0 = unknown), its confidence, and the confidence
+    before the band around depth edges (zeros without a band), all (H, W) float32."""
+    from rigdata.io.images import read_exr
+    from rigdata.io.jsonio import read_json
+
+    cams = read_json(lay.mvs_cameras)
+    fx = cams["p0_tele"]["params"][0] if "params" in cams["p0_tele"] else cams["p0_tele"]["fx"]
+    z = read_exr(lay.depth("p0_tele"))
+    conf = read_exr(lay.conf("p0_tele"))
+    # the confidence before the band around depth edges (where the pipeline has one) orders
+    # the pixels that the band made unknown among themselves: they rank below every pixel
+    # with C > 0, and among themselves by the multi-view consistency they had
+    pre_path = lay.conf_preband("p0_tele")
+    pre = read_exr(pre_path) if pre_path.is_file() else np.zeros_like(conf)
+    disp = np.where(z > 0, fx * BASELINE_M / np.where(z > 0, z, 1), 0).astype(np.float32)
+    return disp, conf, pre
+
+
+def _print(echo, w, h, d_lo, d_hi, rows: dict, targets: dict, secs: float, s_secs: float) -> None:
+    """The benchmark's table, its targets and its timings."""
+    echo(
+        f"real pair: Middlebury Aloe at {w}x{h} (left view), disparities {d_lo:.1f}..{d_hi:.1f} px"
+    )
+    echo(f"{'':28s} {'density':>8s} {'bad-2':>7s} {'bad-1':>7s} {'MAE px':>7s}")
+    for k, r in rows.items():
+        echo(
+            f"{k:28s} {r['density']:>8.3f} {r['bad2']:>7.3f} {r['bad1']:>7.3f} {r['mae_px']:>7.3f}"
+        )
+    echo("targets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in targets.items()))
+    echo(f"rigdata build-gt {secs:.1f} s, SGBM {s_secs:.2f} s")
+
+
 def bench_real(
     out: Path,
     pipeline: Path | None = None,
@@ -218,8 +265,6 @@ def bench_real(
 
     from rigdata import config
     from rigdata.io.atomic import claim_output_dir
-    from rigdata.io.images import read_exr
-    from rigdata.io.jsonio import read_json
     from rigdata.io.ownership import remove_owned_dir
     from rigdata.stages import build_gt
 
@@ -250,17 +295,7 @@ def bench_real(
     t0 = time.perf_counter()
     build_gt.run(cfgs, cap, work, calibration=calib, progress=False)
     secs = time.perf_counter() - t0
-    lay = WorkLayout(work)
-    cams = read_json(lay.mvs_cameras)
-    fx = cams["p0_tele"]["params"][0] if "params" in cams["p0_tele"] else cams["p0_tele"]["fx"]
-    z = read_exr(lay.depth("p0_tele"))
-    conf = read_exr(lay.conf("p0_tele"))
-    # the confidence before the band around depth edges (where the pipeline has one) orders
-    # the pixels that the band made unknown among themselves: they rank below every pixel
-    # with C > 0, and among themselves by the multi-view consistency they had
-    pre_path = lay.conf_preband("p0_tele")
-    pre = read_exr(pre_path) if pre_path.is_file() else np.zeros_like(conf)
-    disp = np.where(z > 0, fx * BASELINE_M / np.where(z > 0, z, 1), 0).astype(np.float32)
+    disp, conf, pre = _rigdata_disparity(WorkLayout(work))
 
     small = [
         cv2.resize(cv2.imread(str(cap / f"images/{v}.png")), (w, h), interpolation=cv2.INTER_AREA)
@@ -290,16 +325,7 @@ def bench_real(
         "c05_bad2_le_half_sgbm": at_05["bad2"] <= 0.5 * s["bad2"],
         "c05_density_ge_half_sgbm": at_05["density"] >= 0.5 * s["density"],
     }
-    echo(
-        f"real pair: Middlebury Aloe at {w}x{h} (left view), disparities {d_lo:.1f}..{d_hi:.1f} px"
-    )
-    echo(f"{'':28s} {'density':>8s} {'bad-2':>7s} {'bad-1':>7s} {'MAE px':>7s}")
-    for k, r in rows.items():
-        echo(
-            f"{k:28s} {r['density']:>8.3f} {r['bad2']:>7.3f} {r['bad1']:>7.3f} {r['mae_px']:>7.3f}"
-        )
-    echo("targets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in targets.items()))
-    echo(f"rigdata build-gt {secs:.1f} s, SGBM {s_secs:.2f} s")
+    _print(echo, w, h, d_lo, d_hi, rows, targets, secs, s_secs)
     res = {
         "size": [w, h],
         "disparity_range_px": [d_lo, d_hi],

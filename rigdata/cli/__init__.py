@@ -82,9 +82,8 @@ def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     logging.basicConfig(
         level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
     )
-    logging.getLogger().setLevel(
-        level
-    )  # also when a handler was installed before (an embedding program)
+    # also when a handler was installed before (an embedding program)
+    logging.getLogger().setLevel(level)
     for noisy in ("distributed", "dask", "tornado", "bokeh"):  # Dask's chatter only with -vv
         logging.getLogger(noisy).setLevel(logging.DEBUG if verbose >= 2 else logging.ERROR)
     ctx.obj = {"debug": debug, "progress": not quiet and sys.stderr.isatty()}

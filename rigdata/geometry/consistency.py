@@ -126,9 +126,8 @@ def pair_consistency_numpy(
     vi = np.where(inside, v, 0).astype(np.int64)
     dj = np.where(inside, depth_j[vi, ui], 0.0)
     ok = inside & (dj > 0)
-    with np.errstate(
-        invalid="ignore"
-    ):  # uv_j is NaN where the point is behind view j: masked by ok
+    # uv_j is NaN where the point is behind view j: masked by ok
+    with np.errstate(invalid="ignore"):
         Xj = cam_j.unproject(uv_j, dj)
         uv_back, z_back = cam_i.project(j_from_i.inverse().apply(Xj))
         d2 = np.sum((uv_back - grid) ** 2, axis=-1)

@@ -92,9 +92,10 @@ def top2_product_torch(cs, baselines: list[np.ndarray], min_angle_deg: float):
         top = torch.topk(cs, 2, dim=0).values
         return top[0] * top[1]
     u = np.array([b / max(np.linalg.norm(b), 1e-12) for b in baselines])
+    # (n, n): j may pair with i
     allowed = torch.as_tensor(
         np.abs(u @ u.T) <= np.cos(np.radians(min_angle_deg)), device=cs.device
-    )  # (n, n): j may pair with i
+    )
     c1, i1 = cs.max(0)
     c2 = torch.zeros_like(c1)
     for j in range(n):

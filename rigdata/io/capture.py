@@ -82,9 +82,8 @@ class Capture:
     center_phone: str
     cam_from_rig: dict[str, dict[str, Pose]] = field(default_factory=dict)
     metadata: dict = field(default_factory=dict)
-    blank: tuple[
-        str, ...
-    ] = ()  # views whose image is blank (near-constant): left out of every stage
+    # views whose image is blank (near-constant): left out of every stage
+    blank: tuple[str, ...] = ()
 
     def usable(self) -> Capture:
         """The capture without its blank views (what SfM and MVS work on)."""
@@ -174,8 +173,20 @@ BLANK_STD = 1.0
 
 
 def _structure_problems(root: Path, doc: dict) -> list[Problem]:
-    """Cross-field checks the schema cannot express."""
+    """Cross-field checks the schema cannot express: ids, the files the manifest names, each
+    view against the rig, the rig itself."""
     m = str(root / MANIFEST)
+    phones = [p["id"] for p in doc["rig"]["phones"]]
+    return (
+        _id_problems(m, doc)
+        + _file_ref_problems(root, doc)
+        + _view_problems(m, doc, phones)
+        + _rig_problems(m, doc, phones)
+    )
+
+
+def _id_problems(m: str, doc: dict) -> list[Problem]:
+    """Ids that are not plain names, and duplicate views or roles."""
     out: list[Problem] = []
     # JSON Schema's "^...$" lets a trailing newline through under Python's re: check whole ids here
     if not _ID.fullmatch(doc["capture_id"]):
@@ -201,6 +212,12 @@ def _structure_problems(root: Path, doc: dict) -> list[Problem]:
                 f"phone {phone!r} has more than one {role} view (one wide and one tele per phone)",
             )
         )
+    return out
+
+
+def _file_ref_problems(root: Path, doc: dict) -> list[Problem]:
+    """Files named by the manifest that lie outside the capture, or that two entries share."""
+    out: list[Problem] = []
     files: dict[str, str] = {}
     for v in doc["views"]:
         refs = [(v["image"], f"the image of view {v['id']!r}")]
@@ -228,7 +245,13 @@ def _structure_problems(root: Path, doc: dict) -> list[Problem]:
                 out.append(Problem(str(p), f"{what} is the same file as {files[key]}"))
             else:
                 files[key] = what
-    phones = [p["id"] for p in doc["rig"]["phones"]]
+    return out
+
+
+def _view_problems(m: str, doc: dict, phones: list[str]) -> list[Problem]:
+    """Each view against the rig: its phone listed, its prior intrinsics' size and focal, its
+    dual-pixel pair."""
+    out: list[Problem] = []
     for v in doc["views"]:
         if v["phone"] not in phones:
             out.append(
@@ -249,31 +272,42 @@ def _structure_problems(root: Path, doc: dict) -> list[Problem]:
         if pr and pr["params"][0] <= 0:
             out.append(Problem(m, f"view {v['id']!r}: prior focal length must be positive"))
         if "dual_pixel" in v:
-            d = v["dual_pixel"]
-            if v["camera"] != "wide":
-                out.append(
-                    Problem(
-                        m,
-                        f"view {v['id']!r}: dual pixels are declared on a {v['camera']} camera",
-                        "warning",
-                    )
+            out += _dual_pixel_problems(m, v)
+    return out
+
+
+def _dual_pixel_problems(m: str, v: dict) -> list[Problem]:
+    """A view's dual-pixel declaration: on a wide camera, with a grid that maps inside the image."""
+    out: list[Problem] = []
+    d = v["dual_pixel"]
+    if v["camera"] != "wide":
+        out.append(
+            Problem(
+                m,
+                f"view {v['id']!r}: dual pixels are declared on a {v['camera']} camera",
+                "warning",
+            )
+        )
+    sx, sy = d["to_image"]["scale"]
+    ox, oy = d["to_image"]["offset"]
+    if sx <= 0 or sy <= 0:
+        out.append(Problem(m, f"view {v['id']!r}: dual_pixel.to_image.scale must be positive"))
+    else:
+        x1, y1 = sx * (d["width"] - 1) + ox, sy * (d["height"] - 1) + oy
+        if ox < -0.5 or oy < -0.5 or x1 > v["width"] - 0.5 or y1 > v["height"] - 0.5:
+            out.append(
+                Problem(
+                    m,
+                    f"view {v['id']!r}: the dual-pixel grid maps outside the "
+                    f"{v['width']}x{v['height']} image ({ox:.1f},{oy:.1f})..({x1:.1f},{y1:.1f})",
                 )
-            sx, sy = d["to_image"]["scale"]
-            ox, oy = d["to_image"]["offset"]
-            if sx <= 0 or sy <= 0:
-                out.append(
-                    Problem(m, f"view {v['id']!r}: dual_pixel.to_image.scale must be positive")
-                )
-            else:
-                x1, y1 = sx * (d["width"] - 1) + ox, sy * (d["height"] - 1) + oy
-                if ox < -0.5 or oy < -0.5 or x1 > v["width"] - 0.5 or y1 > v["height"] - 0.5:
-                    out.append(
-                        Problem(
-                            m,
-                            f"view {v['id']!r}: the dual-pixel grid maps outside the "
-                            f"{v['width']}x{v['height']} image ({ox:.1f},{oy:.1f})..({x1:.1f},{y1:.1f})",
-                        )
-                    )
+            )
+    return out
+
+
+def _rig_problems(m: str, doc: dict, phones: list[str]) -> list[Problem]:
+    """The rig: its centre phone listed with a wide and a tele view, unit rotation quaternions."""
+    out: list[Problem] = []
     if doc["rig"]["center_phone"] not in phones:
         out.append(
             Problem(m, f"rig.center_phone {doc['rig']['center_phone']!r} is not in rig.phones")

@@ -139,9 +139,8 @@ def validate_or_raise(doc: Any, name: str, path: str | Path) -> None:
 def write_json(path: str | Path, doc: Any) -> None:
     """Deterministic JSON (sorted keys, 2-space indent, trailing newline), written atomically."""
     path = Path(path)
-    text = (
-        json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n"
-    )  # before touching the disk
+    # before touching the disk
+    text = json.dumps(doc, indent=2, sort_keys=True, allow_nan=False) + "\n"
     tmp = tmp_path(path)
     try:
         tmp.write_text(text)

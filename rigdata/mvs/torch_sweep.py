@@ -139,14 +139,11 @@ def sweep_view_torch(
     depths = inverse_depth_planes(cfg.num_planes, cfg.near_m, cfg.far_m)
     with torch.no_grad():
         refg = torch.as_tensor(ref.astype(np.float32), device=dev)
-        zncc = cfg.cost == MatchCost.ZNCC
-        win = cfg.zncc_window
-        eps = float(cfg.zncc_eps)
-        if zncc:
-            r4 = refg[None, None]
-            mr = _box_mean(r4, win)
-            vr = torch.clamp(_box_mean(r4 * r4, win) - mr * mr, min=0)
-            rs = torch.rsqrt(vr + eps)
+        zref = (
+            _ZnccRef(refg, cfg.zncc_window, float(cfg.zncc_eps))
+            if cfg.cost == MatchCost.ZNCC
+            else None
+        )
         grid = (
             TorchGrid(refg, cfg.sigma_spatial, cfg.sigma_range, cfg.grid_oversample)
             if cfg.filter == "fast"
@@ -163,15 +160,9 @@ def sweep_view_torch(
             indexing="ij",
         )
         pix = torch.stack([xs, ys, torch.ones_like(xs)], -1).reshape(-1, 3)  # (HW, 3)
-        n = H * W
-        best = torch.full((n,), math.inf, device=dev)
-        idx = torch.full((n,), -1, device=dev, dtype=torch.int32)
-        c_prev = torch.full((n,), math.inf, device=dev)
-        c_next = torch.full((n,), math.inf, device=dev)
-        seen = torch.zeros((n,), device=dev, dtype=torch.bool)
-        last = torch.full((n,), math.inf, device=dev)  # the previous chunk's last slice
+        st = _ArgminState(H * W, dev)
         need = max(1, min(cfg.min_views, len(rel)))
-        P = chunk_planes(n, cfg.torch_memory_gb)
+        P = chunk_planes(H * W, cfg.torch_memory_gb)
         for k0 in range(0, len(depths), P):
             ds = depths[k0 : k0 + P]
             p = len(ds)
@@ -179,54 +170,19 @@ def sweep_view_torch(
             acc = torch.zeros((p, 1, H, W), device=dev)
             cnt = torch.zeros((p, 1, H, W), device=dev)
             for img, cam, src_from_ref in rel:
-                Hs, Ws = img.shape[-2:]
-                M = torch.as_tensor(
-                    plane_homographies(ref_cam, cam, src_from_ref, ds, False),
-                    device=dev,
-                    dtype=torch.float32,
-                )  # (p, 3, 3), unnormalised: the third coordinate's sign is in front/behind
-                q = torch.einsum("pij,nj->pni", M, pix)  # (p, HW, 3)
-                z = q[..., 2]
-                front = z > 1e-9
-                zs = torch.where(front, z, torch.ones_like(z))
-                # source positions to 1/32 px and the samples rounded to grey levels, as the
-                # numba path's cv2.warpPerspective to uint8
-                gx = torch.where(front, torch.round(q[..., 0] / zs * 32) / 32, -10.0)
-                gy = torch.where(front, torch.round(q[..., 1] / zs * 32) / 32, -10.0)
-                sample = torch.stack(
-                    [gx * (2.0 / max(Ws - 1, 1)) - 1, gy * (2.0 / max(Hs - 1, 1)) - 1], -1
-                ).reshape(1, p * H, W, 2)
-                del q, z, zs, gx, gy, front
-                warped = torch.nn.functional.grid_sample(
-                    img, sample, mode="bilinear", padding_mode="zeros", align_corners=True
-                ).reshape(p, 1, H, W)
-                warped = torch.round(warped)
-                del sample
+                warped = _warp_planes(img, ref_cam, cam, src_from_ref, ds, pix, (H, W))
                 sync()
                 t1 = clock()
                 tm["warp"] += t1 - t0
-                bad = (warped < 0.5).float()
-                if zncc:
-                    st = _box_mean(
-                        torch.cat([warped, warped * warped, r4 * warped, bad], 1), win
-                    )  # (p, 4, H, W)
-                    mw = st[:, 0:1]
-                    vw = torch.clamp(st[:, 1:2] - mw * mw, min=0)
-                    cov = st[:, 2:3] - mr * mw
-                    cost = 128.0 * (1.0 - cov * rs * torch.rsqrt(vw + eps))
-                    ok = st[:, 3:4] < 0.5 / (win * win)
-                    del st, mw, vw, cov
-                else:
-                    cost = torch.abs(refg - warped)
-                    ok = bad < 0.5
+                cost, ok = _plane_costs(warped, refg, zref)
                 acc += torch.where(ok, cost, torch.zeros_like(cost))
                 cnt += ok.float()
-                del warped, bad, cost, ok
+                del warped, cost, ok
                 sync()
                 t0 = clock()
                 tm["cost"] += t0 - t1
             good = cnt >= need
-            seen |= good.reshape(p, -1).any(0)
+            st.seen |= good.reshape(p, -1).any(0)
             slices = torch.where(
                 good, acc / torch.clamp(cnt, min=1), torch.full_like(acc, cfg.invalid_cost)
             ).reshape(p, H, W)
@@ -239,26 +195,111 @@ def sweep_view_torch(
             sync()
             t0 = clock()
             tm["filter"] += t0 - t1
-            # the streaming argmin (bilateral._update_argmin), a chunk at a time: the plane
-            # after the previous chunk's best is this chunk's first
-            c_next = torch.where(idx == k0 - 1, f[0], c_next)
-            m, am = f.min(0)
-            better = m < best
-            before = torch.where(am > 0, f.gather(0, (am - 1).clamp(min=0)[None])[0], last)
-            before = torch.where((am == 0) & (k0 == 0), torch.full_like(before, math.inf), before)
-            after = torch.where(
-                am < p - 1,
-                f.gather(0, (am + 1).clamp(max=p - 1)[None])[0],
-                torch.full_like(m, math.inf),
-            )
-            best = torch.where(better, m, best)
-            idx = torch.where(better, (am + k0).int(), idx)
-            c_prev = torch.where(better, before, c_prev)
-            c_next = torch.where(better, after, c_next)
-            last = f[-1].clone()
+            st.update(f, k0)
             del f
             sync()
             tm["argmin"] += clock() - t0
     if extras is not None:
         extras["timings"] = tm
-    return tuple(t.cpu().numpy() for t in (best, idx, c_prev, c_next, seen))  # type: ignore[return-value]
+    return tuple(t.cpu().numpy() for t in (st.best, st.idx, st.c_prev, st.c_next, st.seen))  # type: ignore[return-value]
+
+
+class _ZnccRef:
+    """The reference's ZNCC window statistics: the (1, 1, H, W) image, its box mean and the
+    inverse standard deviation with the variance floor ``eps``."""
+
+    def __init__(self, refg, win: int, eps: float):
+        import torch
+
+        self.win, self.eps = win, eps
+        self.r4 = refg[None, None]
+        self.mr = _box_mean(self.r4, win)
+        vr = torch.clamp(_box_mean(self.r4 * self.r4, win) - self.mr * self.mr, min=0)
+        self.rs = torch.rsqrt(vr + eps)
+
+
+def _warp_planes(img, ref_cam, cam, src_from_ref, ds, pix, shape):
+    """Source ``img`` (1, 1, Hs, Ws) warped onto the reference by each plane of ``ds``:
+    (p, 1, H, W), rounded to grey levels as the numba path's ``cv2.warpPerspective`` to uint8."""
+    import torch
+
+    H, W = shape
+    dev, p = img.device, len(ds)
+    Hs, Ws = img.shape[-2:]
+    # (p, 3, 3), unnormalised: the third coordinate's sign is in front/behind
+    M = torch.as_tensor(
+        plane_homographies(ref_cam, cam, src_from_ref, ds, False),
+        device=dev,
+        dtype=torch.float32,
+    )
+    q = torch.einsum("pij,nj->pni", M, pix)  # (p, HW, 3)
+    z = q[..., 2]
+    front = z > 1e-9
+    zs = torch.where(front, z, torch.ones_like(z))
+    # source positions to 1/32 px and the samples rounded to grey levels, as the
+    # numba path's cv2.warpPerspective to uint8
+    gx = torch.where(front, torch.round(q[..., 0] / zs * 32) / 32, -10.0)
+    gy = torch.where(front, torch.round(q[..., 1] / zs * 32) / 32, -10.0)
+    sample = torch.stack(
+        [gx * (2.0 / max(Ws - 1, 1)) - 1, gy * (2.0 / max(Hs - 1, 1)) - 1], -1
+    ).reshape(1, p * H, W, 2)
+    del q, z, zs, gx, gy, front
+    warped = torch.nn.functional.grid_sample(
+        img, sample, mode="bilinear", padding_mode="zeros", align_corners=True
+    ).reshape(p, 1, H, W)
+    return torch.round(warped)
+
+
+def _plane_costs(warped, refg, zref: _ZnccRef | None):
+    """The matching cost of the warped source at every plane (p, 1, H, W) and where it counts
+    (the source sees the pixel, and with ZNCC its whole window)."""
+    import torch
+
+    bad = (warped < 0.5).float()
+    if zref is None:
+        return torch.abs(refg - warped), bad < 0.5
+    win, eps = zref.win, zref.eps
+    # (p, 4, H, W)
+    st = _box_mean(torch.cat([warped, warped * warped, zref.r4 * warped, bad], 1), win)
+    mw = st[:, 0:1]
+    vw = torch.clamp(st[:, 1:2] - mw * mw, min=0)
+    cov = st[:, 2:3] - zref.mr * mw
+    cost = 128.0 * (1.0 - cov * zref.rs * torch.rsqrt(vw + eps))
+    return cost, st[:, 3:4] < 0.5 / (win * win)
+
+
+class _ArgminState:
+    """The streaming argmin over the planes (``bilateral._update_argmin``), a chunk of planes
+    at a time: best cost and plane, the costs of the planes before and after it, ``seen``."""
+
+    def __init__(self, n: int, dev):
+        import torch
+
+        self.best = torch.full((n,), math.inf, device=dev)
+        self.idx = torch.full((n,), -1, device=dev, dtype=torch.int32)
+        self.c_prev = torch.full((n,), math.inf, device=dev)
+        self.c_next = torch.full((n,), math.inf, device=dev)
+        self.seen = torch.zeros((n,), device=dev, dtype=torch.bool)
+        self.last = torch.full((n,), math.inf, device=dev)  # the previous chunk's last slice
+
+    def update(self, f, k0: int) -> None:
+        """Planes ``k0 .. k0 + p - 1``'s filtered slices ``f`` (p, H * W) into the state: the
+        plane after the previous chunk's best is this chunk's first."""
+        import torch
+
+        p = f.shape[0]
+        self.c_next = torch.where(self.idx == k0 - 1, f[0], self.c_next)
+        m, am = f.min(0)
+        better = m < self.best
+        before = torch.where(am > 0, f.gather(0, (am - 1).clamp(min=0)[None])[0], self.last)
+        before = torch.where((am == 0) & (k0 == 0), torch.full_like(before, math.inf), before)
+        after = torch.where(
+            am < p - 1,
+            f.gather(0, (am + 1).clamp(max=p - 1)[None])[0],
+            torch.full_like(m, math.inf),
+        )
+        self.best = torch.where(better, m, self.best)
+        self.idx = torch.where(better, (am + k0).int(), self.idx)
+        self.c_prev = torch.where(better, before, self.c_prev)
+        self.c_next = torch.where(better, after, self.c_next)
+        self.last = f[-1].clone()

@@ -158,9 +158,8 @@ class Scene:
     light_dir: np.ndarray = field(default_factory=lambda: np.array([0.3, -0.8, -0.5]))
     ambient: float = 0.45
     sky: tuple[float, float, float] = (0.55, 0.65, 0.8)
-    aperiodic_tiles: tuple[
-        int, ...
-    ] = ()  # tiles shown at a random offset per cell (see sample_atlas)
+    # tiles shown at a random offset per cell (see sample_atlas)
+    aperiodic_tiles: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         self._rc = o3d.t.geometry.RaycastingScene()

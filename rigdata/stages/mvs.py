@@ -405,9 +405,8 @@ def _sweep_all(config: MvsConfig, cap: Capture, views, cams, calib, w, lay, prog
     )
     for v, (depth, best, extras) in sweep_views(views, sweep, config, work_est):
         bar.update()
-        if not np.all(
-            np.isfinite(depth)
-        ):  # a sanity check of the result: never written, never packed
+        # a sanity check of the result: never written, never packed
+        if not np.all(np.isfinite(depth)):
             raise StageError(
                 f"mvs: view {v.id}: the plane sweep gave non-finite depth "
                 f"({int((~np.isfinite(depth)).sum())} pixels); check the [mvs] settings",

@@ -511,9 +511,8 @@ def run(
     if not force and (old := _up_to_date(out, digest, skipped)) is not None:
         return old
     keys = sorted(ids, key=lambda k: hashlib.sha256(k.encode()).hexdigest())
-    pipeline = _pipeline([ids[k][1] for k in keys]) | {
-        "pack": config_dict(config)
-    }  # refused before any writing
+    # refused before any writing
+    pipeline = _pipeline([ids[k][1] for k in keys]) | {"pack": config_dict(config)}
     split = {k: split_of(ids[k][0], config.test_fraction) for k in keys}
     out.parent.mkdir(parents=True, exist_ok=True)
     clean_leftovers(out)  # what a killed earlier pack left

@@ -247,9 +247,8 @@ def run(
     if calibration is not None and Path(calibration).is_dir():  # a COLMAP sparse model
         calibration = Path(calibration)
         views_c, colmap_stats = model.calibration_from_model(calibration, cap)
-        calib_views = check_calibration_views(
-            views_c, cap, calibration, config.min_baseline_m
-        )  # validate before any work
+        # validate before any work
+        calib_views = check_calibration_views(views_c, cap, calibration, config.min_baseline_m)
         for f in model.model_files(calibration):
             inputs[f"calibration/{f.name}"] = f
         log.info(
@@ -258,12 +257,13 @@ def run(
             colmap_stats["scale"],
         )
     elif calibration is not None:
+        # validate before any work
         calib_views = load_calibration(
             calibration,
             cap,
             check_capture_id=not config.calibration_any_capture,
             min_baseline_m=config.min_baseline_m,
-        )  # validate before any work
+        )
         inputs["calibration"] = Path(calibration)
     if rec := reuse(SPEC, work, config, inputs, force):
         return SfmResult(

@@ -353,9 +353,8 @@ class Du2Net(nn.Module):
         if self.use_dp_volume:
             conf_dp = confidence_volume(self.dp_cost(dp), self.t)  # (B, 17, h4, w4)
             d_dp = soft_argmax(conf_dp, self.dp_values)[:, None]  # DP px on the DP grid
-            xy8 = (
-                w_r[:, :: self.stride, :: self.stride] / self.dp_cost.stride
-            )  # on the DP volume's grid
+            # on the DP volume's grid
+            xy8 = w_r[:, :: self.stride, :: self.stride] / self.dp_cost.stride
             d_dp8 = sample_at(d_dp, xy8)
             alpha, beta = affine_fit(d_dp8, d_dc, self.gamma)
             vols.append(warp_dp_volume(conf_dp, xy8, self.z, alpha, beta, self.dp_values))
