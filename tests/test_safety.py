@@ -1,7 +1,7 @@
 """Regression tests for issue 23 ("nothing written outside rigdata's outputs, nothing silently
 mixed, no input that exhausts the machine"): one or more cases of every class the fault
-campaign found. Each test names its class and case; ``scripts/reliability_cases.py`` runs the
-same cases through the command line and prints the table."""
+campaign found. Each test names its class and case; ``tests/test_cases.py`` runs the case list
+(these and issue 11's) through the command line as a table."""
 
 from __future__ import annotations
 
@@ -420,7 +420,7 @@ def test_a_scheduler_with_no_workers_fails_within_the_deadline(calibrated, tmp_p
 
     def serve():
         async def main_():
-            s = await Scheduler(host="127.0.0.1", port=0, dashboard_address=None)
+            s = await Scheduler(host="127.0.0.1", port=0, dashboard=False)
             box["addr"] = s.address
             while not stop.is_set():
                 await asyncio.sleep(0.1)

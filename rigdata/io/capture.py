@@ -106,10 +106,6 @@ class Capture:
     def phone_view(self, phone: str, role: str) -> View | None:
         return next((v for v in self.views if v.phone == phone and v.camera == role), None)
 
-    @property
-    def view_ids(self) -> list[str]:
-        return [v.id for v in self.views]
-
 
 @dataclass(frozen=True)
 class Problem:
