@@ -359,7 +359,5 @@ def bench_real(
 def real_cmd(out, pipeline, overrides, scale):
     """A real pair with real ground truth (Middlebury Aloe, opencv-doc) beside OpenCV SGBM:
     density, bad-2, MAE at SGBM's density and at C >= 0.5 (see rigdata/bench/real.py)."""
-    from rigdata.bench.real import bench_real
-
     res = bench_real(out, pipeline, tuple(overrides), scale, echo=lambda m: click.echo(m, err=True))
     click.echo(json.dumps(res))
