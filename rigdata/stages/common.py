@@ -38,7 +38,6 @@ from rigdata.io.layout import RECORD, STAGES, WorkLayout
 from rigdata.io.ownership import check_removable, claim_work_dir
 
 __all__ = [
-    "sha256_file",
     "config_dict",
     "config_sha256",
     "cached_record",

@@ -45,11 +45,9 @@ from rigdata.mvs.sweep import scaled_window, sweep_view, sweep_views, sweep_work
 from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
 
 __all__ = [
-    "CostFilter",
     "MvsConfig",
     "MvsResult",
     "run",
-    "sweep_view",
     "prepare_gray",
     "mvs_cameras",
 ]

@@ -68,7 +68,6 @@ __all__ = [
     "find_works",
     "sample_key",
     "split_of",
-    "FEATURES",
     "MTIME",
 ]
 
