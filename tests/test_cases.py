@@ -1022,7 +1022,12 @@ def test_case(env: Env, case: Case, tmp_path):
         assert case.says in out, out
         assert kept != "NO", f"{case.name}: others' files were touched"
     finally:
+        import gc
         import subprocess
 
+        gc.collect()  # a writer that a failed write left open would hold the mount busy
         for m in env.__dict__.pop("_mounts", []):
-            subprocess.run(["umount", str(m)], capture_output=True)
+            if subprocess.run(["umount", str(m)], capture_output=True).returncode:
+                subprocess.run(
+                    ["umount", "-l", str(m)], capture_output=True
+                )  # detach it all the same

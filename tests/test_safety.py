@@ -224,7 +224,7 @@ def test_rectify_refuses_another_capture(calibrated, work, tmp_path):  # noqa: F
         and "sim-tiny-s99-0000" in r.output
         and "was built from capture" in r.output
     )
-    assert pack._complete(w) is None  # the old, consistent rectified pair stays
+    assert pack.unpackable_reason(w) is None  # the old, consistent rectified pair stays
 
 
 def test_an_image_edited_after_the_build_is_not_packed_with_old_depth(calibrated, work, tmp_path):  # noqa: F811
@@ -242,7 +242,7 @@ def test_an_image_edited_after_the_build_is_not_packed_with_old_depth(calibrated
     rec = read_json(w / "rectify/stage.json")
     rec["inputs"]["capture/images/p2_wide.png"] = "0" * 64
     write_json(w / "rectify/stage.json", rec)
-    assert "images/p2_wide.png" in (pack._complete(w) or "")
+    assert "images/p2_wide.png" in (pack.unpackable_reason(w) or "")
 
 
 def test_pack_refuses_one_work_folder_twice(work, tmp_path):  # noqa: F811
@@ -268,7 +268,7 @@ def test_stages_of_different_captures_are_not_packed(work, tmp_path):  # noqa: F
     rec = read_json(w / "mvs/stage.json")
     rec["capture_id"] = "someone-else"
     write_json(w / "mvs/stage.json", rec)
-    assert "different captures" in pack._complete(w)
+    assert "different captures" in pack.unpackable_reason(w)
 
 
 # ------------------------------------------------------------------ rule 3: bounded reading

@@ -220,3 +220,44 @@ def run_cmd(
     click.echo(f"report: {r.report}")
     if r.failed or r.pack_error:
         sys.exit(2)
+
+
+@click.command("export")
+@click.argument("sources", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option(
+    "--format",
+    "fmt",
+    required=True,
+    type=click.Choice(["middlebury", "eth3d", "kitti", "depth-png"]),
+    help="middlebury: im0/im1.png, disp0/disp1.pfm (unknown = inf), conf0.pfm, calib.txt; eth3d: "
+    "im0/im1.png, disp0GT.pfm, mask0nocc.png, calib.txt; kitti: image_2/, image_3/, disp_occ_0/ "
+    "(uint16 disparity x 256, 0 = unknown); depth-png: every view's depth (uint16 mm) and "
+    "confidence (uint8) with the cameras as a COLMAP text model (work folders only).",
+)
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Export folder (new, empty, or an earlier export).",
+)
+@click.option(
+    "--min-confidence",
+    default=0.5,
+    show_default=True,
+    type=click.FloatRange(0, 1),
+    help="Pixels with a lower confidence are exported as unknown.",
+)
+@click.pass_obj
+def export(obj, sources, fmt, out, min_confidence) -> None:
+    """The ground truth of SOURCES (work folders, folders of them, or one shard folder) in a
+    format other tools read, in the layout of the public dataset (see rigdata/export.py).
+
+    Only pixels with confidence >= --min-confidence count as known. What each format loses:
+    KITTI quantises disparity to 1/256 px; depth PNG to 1 mm and at most 65.535 m.
+    """
+    from rigdata import export as ex
+
+    r = ex.run(list(sources), fmt, out, min_confidence, progress=obj["progress"])
+    click.echo(f"export: {r['samples']} samples as {fmt} in {out}")

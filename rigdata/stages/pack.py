@@ -145,7 +145,7 @@ def find_works(paths: list[Path]) -> list[Path]:
     return out
 
 
-def _complete(work: Path) -> str | None:
+def unpackable_reason(work: Path) -> str | None:
     """Why ``work`` cannot be packed, or None: a stage missing, from other code, or computed from
     inputs that have changed since (e.g. ``mvs/`` rebuilt with other settings after ``rectify/``
     was made: packing it would ship the old data under the new settings)."""
@@ -413,12 +413,12 @@ def _index(config, keys, ids, split, digest: str, shards, pipeline: dict, limit:
 
 
 def _packable(all_works: list[Path], given) -> tuple[list[Path], dict, list[dict]]:
-    """The work folders that can be packed (:func:`_complete`), their samples by key
+    """The work folders that can be packed (:func:`unpackable_reason`), their samples by key
     (``{key: (capture id, work)}``; a capture id in several work folders is packed from none of
     them) and the skipped ones with their reasons. Nothing packable is :class:`InputError`."""
     ok, skipped = [], []
     for w in all_works:
-        why = _complete(w)
+        why = unpackable_reason(w)
         if why:
             skipped.append({"work": str(w), "reason": why})
             log.warning("pack: skipping %s: %s", w, why)
