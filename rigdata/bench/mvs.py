@@ -129,7 +129,7 @@ def bench_mvs(
     from rigdata import config
     from rigdata.io.calibration import load_calibration
     from rigdata.io.capture import load_capture
-    from rigdata.io.images import read_png
+    from rigdata.io.images import read_image
     from rigdata.mvs.bilateral import BilateralGrid
     from rigdata.sim import simulate as sim
     from rigdata.stages import mvs
@@ -145,7 +145,7 @@ def bench_mvs(
     ref_id = f"{cap.center_phone}_wide"
     gray = {  # onto the undistorted MVS cameras, as the MVS stage
         v.id: mvs.undistort_gray(
-            mvs.prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)),
+            mvs.prepare_gray(read_image(v.image), (cams[v.id].width, cams[v.id].height)),
             mvs.undistort_map(calib[v.id][0], cams[v.id]),
         )
         for v in cap.views

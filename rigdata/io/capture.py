@@ -17,7 +17,7 @@ import numpy as np
 
 from rigdata.errors import InputError
 from rigdata.geometry.camera import Camera, Pose, camera_from_json
-from rigdata.io.images import png_size, read_png
+from rigdata.io.images import image_size, png_size, read_image, read_png
 from rigdata.io.jsonio import read_json, schema_errors
 
 __all__ = [
@@ -349,12 +349,13 @@ def _file_problems(cap: Capture, blank: list[str]) -> list[Problem]:
     out: list[Problem] = []
 
     def check_png(path: Path, w: int, h: int, what: str, bits: int | None, gray: bool | None):
+        rgb = gray is False  # an RGB view: PNG or JPEG; dual-pixel halves: 16-bit PNG
         try:  # the size from the header first: a mis-sized or oversized image is never decoded
-            hw, hh = png_size(path)
+            hw, hh = image_size(path) if rgb else png_size(path)
             if (hw, hh) != (w, h):
                 out.append(Problem(str(path), f"{what} is {hw}x{hh}, the manifest says {w}x{h}"))
                 return None
-            img = read_png(path, expect=(w, h))
+            img = read_image(path, expect=(w, h)) if rgb else read_png(path, expect=(w, h))
         except InputError as e:
             out.append(Problem(str(path), str(e).removeprefix(f"{path}: ")))
             return None

@@ -20,6 +20,8 @@ from rigdata.io.files import IMAGE_LIMIT, open_regular, read_limited
 
 __all__ = [
     "read_png",
+    "read_image",
+    "image_size",
     "write_png",
     "read_exr",
     "write_exr",
@@ -107,6 +109,66 @@ def png_size(path: str | Path) -> tuple[int, int]:
     with open_regular(path) as f:
         head = f.read(24)
     return _png_header_size(head, path)
+
+
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_header_size(data: bytes, path) -> tuple[int, int]:
+    """(width, height) from a JPEG's start-of-frame marker, without decoding."""
+    if data[:2] != b"\xff\xd8":
+        raise InputError("not a JPEG file (bad signature)", path)
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            raise InputError("corrupt JPEG (no marker where one was expected)", path)
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        seg = int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker in _JPEG_SOF:
+            if i + 9 > len(data):
+                break
+            h = int.from_bytes(data[i + 5 : i + 7], "big")
+            w = int.from_bytes(data[i + 7 : i + 9], "big")
+            return w, h
+        if marker == 0xDA or seg < 2:
+            break
+        i += 2 + seg
+    raise InputError("corrupt JPEG (no frame header)", path)
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of a PNG or JPEG from its header, without decoding."""
+    with open_regular(path) as f:
+        head = f.read(1 << 16)
+    if head[:8] == b"\x89PNG\r\n\x1a\n":
+        return _png_header_size(head, path)
+    if head[:2] == b"\xff\xd8":
+        return _jpeg_header_size(head, path)
+    raise InputError("neither a PNG nor a JPEG file (bad signature)", path)
+
+
+def read_image(path: str | Path, expect: tuple[int, int] | None = None) -> np.ndarray:
+    """An RGB view as the capture holds it: PNG (8 or 16 bit, :func:`read_png`) or JPEG (8 bit,
+    as phones save it; decoded, never re-encoded). RGB (H, W, 3) or gray (H, W). The header's
+    size is checked before decoding, as :func:`read_png` does."""
+    path = Path(path)
+    raw = read_limited(path, IMAGE_LIMIT, "the image file")
+    if raw[:8] == b"\x89PNG\r\n\x1a\n":
+        return read_png(path, expect)
+    w, h = _jpeg_header_size(raw, path)
+    check_pixels(w, h, path)
+    if expect is not None and (w, h) != tuple(expect):
+        raise InputError(f"is {w}x{h} (W x H), expected {expect[0]}x{expect[1]}", path)
+    img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError("corrupt JPEG (cannot decode)", path)
+    return np.ascontiguousarray(img[..., ::-1])
 
 
 def exr_size(path: str | Path) -> tuple[int, int]:

@@ -37,7 +37,7 @@ from rigdata.errors import InputError, StageError
 from rigdata.geometry.camera import Camera, PinholeCamera, Pose
 from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import Capture, capture_inputs, load_capture
-from rigdata.io.images import read_png, write_exr, write_png
+from rigdata.io.images import read_image, write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import WorkLayout
 from rigdata.mvs.options import CostFilter, MatchCost
@@ -364,7 +364,7 @@ def _sweep_all(config: MvsConfig, cap: Capture, views, cams, calib, w, lay, prog
     t_start = time.perf_counter()
     gray = {
         v.id: undistort_gray(
-            prepare_gray(read_png(v.image), (cams[v.id].width, cams[v.id].height)),
+            prepare_gray(read_image(v.image), (cams[v.id].width, cams[v.id].height)),
             undistort_map(calib[v.id][0], cams[v.id]),
         )
         for v in views

@@ -48,7 +48,7 @@ from rigdata.geometry.rectify import (
 )
 from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import Capture, load_capture
-from rigdata.io.images import read_exr, read_png, write_exr, write_png
+from rigdata.io.images import read_exr, read_image, write_exr, write_png
 from rigdata.io.jsonio import read_json, write_json
 from rigdata.io.layout import WorkLayout
 from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
@@ -325,7 +325,7 @@ def _rectify_side(
     """One side of the pair: its RGB warped by W, its depth (on the undistorted MVS camera,
     sampled through the pinhole map) turned into disparity, its confidence; written into the
     stage's temporary folder and kept in ``out`` for the stats and the preview."""
-    rgb = read_png(view.image)
+    rgb = read_image(view.image)
     if (rgb.shape[1], rgb.shape[0]) != (cam.width, cam.height):
         raise InputError(
             f"image is {rgb.shape[1]}x{rgb.shape[0]}, calibration says {cam.width}x{cam.height}",
