@@ -22,7 +22,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("rigdata.viz",),
     ("rigdata.mvs", "rigdata.sfm", "rigdata.sim", "rigdata.train"),  # the algorithms
     ("rigdata.stages",),
-    ("rigdata.audit", "rigdata.report", "rigdata.export"),
+    ("rigdata.audit", "rigdata.report", "rigdata.export", "rigdata.ingest"),
     ("rigdata.config",),
     ("rigdata.options", "rigdata.runner", "rigdata.bench"),  # entry points below the CLI
     ("rigdata.cli",),

@@ -46,16 +46,73 @@ from rigdata.options import preset_opt
     "order of phone lenses, different per camera; truth/calibration.json carries it, the "
     "manifest's prior intrinsics a factory-calibration estimate of it. Same geometry and scene.",
 )
+@click.option(
+    "--layout",
+    default="capture",
+    show_default=True,
+    type=click.Choice(["capture", "phones"]),
+    help="capture: rigdata's capture folders; phones: what the phones would give "
+    "(OUT/<raw>/<phone>/<camera>/<ts>.jpg|.yuv, .json camera2 metadata, DP PGMs), for `rigdata import`, "
+    "with the truth in OUT/<raw>-truth/<capture id>/.",
+)
+@click.option(
+    "--jpeg-quality",
+    default=95,
+    show_default=True,
+    type=click.IntRange(1, 100),
+    help="With --layout phones.",
+)
+@click.option(
+    "--image-format",
+    default="jpeg",
+    show_default=True,
+    type=click.Choice(["jpeg", "nv21"]),
+    help="With --layout phones: JPEG, or NV21 buffers with their .yuv.txt.",
+)
+@click.option(
+    "--sync-jitter-ms",
+    default=0.2,
+    show_default=True,
+    type=click.FloatRange(0, 1000),
+    help="With --layout phones: each phone starts up to this long after the trigger.",
+)
 @click.pass_obj
 def simulate(
-    obj, out: Path, count: int, seed: int, preset: str, textures: str, distortion: str
+    obj,
+    out: Path,
+    count: int,
+    seed: int,
+    preset: str,
+    textures: str,
+    distortion: str,
+    layout: str,
+    jpeg_quality: int,
+    image_format: str,
+    sync_jitter_ms: float,
 ) -> None:
     """Render synthetic rig captures with exact truth into OUT/<capture_id>/.
 
     Each capture is a directory exactly as a rig writes it (capture.json, images/, dp/) plus
     truth/ (per-view z-depth EXR, calibration.json, optics.json, preview.png) that no
-    pipeline stage reads. The same seed gives byte-identical output.
+    pipeline stage reads. The same seed gives byte-identical output. With --layout phones the
+    same captures are written as the phones' raw output instead (see `rigdata import`).
     """
+    if layout == "phones":
+        from rigdata.sim import phones
+
+        raw, truth = phones.run(
+            out,
+            count,
+            seed,
+            preset,
+            textures,
+            distortion,
+            jpeg_quality,
+            image_format,
+            sync_jitter_ms,
+        )
+        click.echo(f"raw: {raw}\ntruth: {truth}")
+        return
     from rigdata.sim import simulate as sim
 
     for p in sim.run(
@@ -68,6 +125,63 @@ def simulate(
         distortion=distortion,
     ):
         click.echo(str(p))
+
+
+@click.command("import")
+@click.argument("raw", type=click.Path(file_okay=False, path_type=Path))
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Capture folder (new, empty, or an earlier import's).",
+)
+@click.option(
+    "--max-sync-ms",
+    default=1.0,
+    show_default=True,
+    type=float,
+    help="A group whose frames spread over more than this is refused (recorded in OUT/import.json).",
+)
+@click.option(
+    "--clock-offsets",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="JSON {phone: offset_ns}, subtracted from that phone's timestamps.",
+)
+@click.option(
+    "--center-phone", default=None, help="The centre phone (default: the middle phone id)."
+)
+@click.option(
+    "--prefix", default=None, help="Capture ids are PREFIX-<leader ms> (default: RAW's name)."
+)
+def import_cmd(
+    raw: Path, out: Path, max_sync_ms: float, clock_offsets, center_phone, prefix
+) -> None:
+    """Raw phone output (RAW/<phone>/<camera>/<ts>.jpg|.png|.yuv, <ts>.json camera2 metadata,
+    <ts>_left/right.pgm dual pixels) into validated captures, grouped by timestamp.
+
+    Exit 2 on bad input (nothing written) or when any group is refused for its spread (the
+    others are imported). See rigdata/ingest.py.
+    """
+    from rigdata import ingest
+
+    r = ingest.run(raw, out, max_sync_ms, clock_offsets, center_phone, prefix)
+    for c in r.captures:
+        click.echo(str(c))
+    for g in r.refused:
+        click.echo(
+            f"refused: the group of leader frame {g['leader_timestamp_ns']} spreads over "
+            f"{g['spread_ms']:.3f} ms (> {max_sync_ms} ms): phone {g['phone']} is "
+            f"{g['off_median_ms']:+.3f} ms off the median",
+            err=True,
+        )
+    click.echo(
+        f"import: {len(r.captures)} captures, {len(r.refused)} groups refused; {out / 'import.json'}"
+    )
+    if r.refused:
+        sys.exit(2)
 
 
 @click.command()
