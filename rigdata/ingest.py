@@ -122,9 +122,14 @@ def _scan(raw: Path) -> dict[tuple[str, str], list[Frame]]:
                 else:
                     fr.image = f
             for fr in frames.values():
-                if fr.image is None or fr.meta is None:
-                    what = "image" if fr.image is None else "metadata (.json)"
-                    raise InputError(f"frame {fr.ts} has no {what}", d)
+                if fr.image is None:
+                    raise InputError(f"frame {fr.ts} has no image", d)
+                if fr.meta is None and fr.dp:
+                    raise InputError(
+                        f"frame {fr.ts} has dual-pixel halves but no metadata (.json) with their "
+                        "black and white levels",
+                        d,
+                    )
             if not frames:
                 raise InputError(f"phone {ph}'s {role} camera has no frames", d)
             out[(ph, role)] = sorted(frames.values(), key=lambda f: f.ts)
@@ -205,6 +210,8 @@ def _view(cam, fr: Frame, meta: dict) -> tuple[dict, int, int]:
     else:
         w, h = image_size(fr.image)
         name = f"images/{ph}_{role}{'.jpg' if fr.image.suffix in ('.jpg', '.jpeg') else '.png'}"
+    if fr.meta is None:
+        log.warning("import: frame %s has no camera metadata", fr.image)
     st = meta_value(meta, "SENSOR_TIMESTAMP", fr.meta)
     if st is not None and int(st) != fr.ts:
         raise InputError(f"SENSOR_TIMESTAMP {st} differs from the file name's {fr.ts}", fr.meta)
@@ -286,7 +293,7 @@ def _plan(prefix: str, centre: str, lead: Frame, g: dict, times: dict, spread: i
     views, files, frames_md, poses = [], {}, {}, {}
     for cam in sorted(g):
         fr = g[cam]
-        meta = read_metadata(fr.meta)
+        meta = read_metadata(fr.meta) if fr.meta is not None else {}
         view, w, h = _view(cam, fr, meta)
         files[view["image"]] = fr.image
         dp = _dual_pixel(cam, fr, meta, w, h)

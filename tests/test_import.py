@@ -247,6 +247,17 @@ def _bad(kind: str, r: Path) -> str:
         f = m["android.lens.intrinsicCalibration"][0]
         _exif_jpeg(j, int(round(f * 10 / w * 36)))  # an EXIF focal 10x the metadata's
         return "the EXIF one"
+    if kind == "an image size that disagrees with the metadata":
+        p = first(r, "p4", "wide", ".json")
+        m = json.loads(p.read_text())
+        m["android.sensor.info.preCorrectionActiveArraySize"] = [
+            0,
+            0,
+            4000,
+            2000,
+        ]  # 2:1, the image is 4:3
+        p.write_text(json.dumps(m))
+        return "their sizes disagree"
     if kind == "a metadata timestamp that is not the file's":
         p = first(r, "p3", "wide", ".json")
         m = json.loads(p.read_text())
@@ -267,6 +278,7 @@ def _bad(kind: str, r: Path) -> str:
         "duplicate timestamps",
         "a metadata focal 10x off the EXIF one",
         "a metadata timestamp that is not the file's",
+        "an image size that disagrees with the metadata",
     ],
 )
 def test_bad_input_is_refused_before_anything_is_written(raw, tmp_path, kind):
@@ -285,3 +297,19 @@ def test_nv21_of_the_wrong_size(tmp_path):
     y.write_bytes(y.read_bytes()[:-10])
     res = cli("import", r, "-o", tmp_path / "caps")
     assert res.exit_code == 2 and "NV21 frame has" in res.output and y.name in res.output
+
+
+def test_without_metadata_the_exif_focal_is_the_prior(raw, tmp_path, caplog):
+    r = copy_raw(raw[0], tmp_path)
+    j = first(r, "p0", "tele", ".jpg")
+    f = json.loads(j.with_suffix(".json").read_text())["android.lens.intrinsicCalibration"][0]
+    w = cv2.imread(str(j)).shape[1]
+    _exif_jpeg(j, int(round(f / w * 36)))
+    j.with_suffix(".json").unlink()
+    res = cli("import", r, "-o", tmp_path / "caps")
+    assert res.exit_code == 0, res.output
+    cap = sorted(p for p in (tmp_path / "caps").iterdir() if p.is_dir())[0]
+    v = next(v for v in read_json(cap / "capture.json")["views"] if v["id"] == "p0_tele")
+    assert v["prior_intrinsics"]["params"][0] == pytest.approx(
+        f, rel=0.03
+    )  # the 35 mm focal is an integer

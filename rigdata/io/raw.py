@@ -182,7 +182,15 @@ def camera2_camera(meta: dict, width: int, height: int, path: Path) -> dict | No
         left, top, right, bottom = _numbers(
             arr, 4, "SENSOR_INFO_PRE_CORRECTION_ACTIVE_ARRAY_SIZE", path
         )
+        if right <= left or bottom <= top:
+            raise InputError("SENSOR_INFO_PRE_CORRECTION_ACTIVE_ARRAY_SIZE is empty", path)
         sx, sy = width / (right - left), height / (bottom - top)
+        if abs(sx / sy - 1) > 0.01:  # the image is not a scaled copy of the calibrated array
+            raise InputError(
+                f"the image is {width}x{height}, the calibrated array "
+                f"{right - left:g}x{bottom - top:g}: their sizes disagree (not one scale)",
+                path,
+            )
     # half-integer pixel centres (camera2) -> integer ones (rigdata), through the scaling
     fx, fy = fx * sx, fy * sy
     cx, cy = cx * sx - 0.5, cy * sy - 0.5
