@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-__all__ = ["pipeline_opt", "set_opt", "work_arg", "force_opt", "preset_opt"]
+__all__ = ["pipeline_opt", "set_opt", "work_arg", "force_opt", "preset_opt", "out_dir_opt"]
 
 pipeline_opt = click.option(
     "--pipeline",
@@ -43,4 +43,16 @@ def preset_opt(default: str = "small", help: str | None = None):
         show_default=True,
         type=click.Choice(["paper", "small", "tiny"]),
         help=help or "paper: 1344x1008 views, 1250x1000 DP (W x H); small: 448x336; tiny: 160x120.",
+    )
+
+
+def out_dir_opt(help: str):
+    """``-o/--out``: the output folder a command fills (new, empty, or one it filled before)."""
+    return click.option(
+        "-o",
+        "--out",
+        "out",
+        required=True,
+        type=click.Path(file_okay=False, path_type=Path),
+        help=help,
     )

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from rigdata.options import preset_opt
+from rigdata.options import out_dir_opt, preset_opt
 
 
 @click.command()
@@ -129,14 +129,7 @@ def simulate(
 
 @click.command("import")
 @click.argument("raw", type=click.Path(file_okay=False, path_type=Path))
-@click.option(
-    "-o",
-    "--out",
-    "out",
-    required=True,
-    type=click.Path(file_okay=False, path_type=Path),
-    help="Capture folder (new, empty, or an earlier import's).",
-)
+@out_dir_opt("Capture folder (new, empty, or an earlier import's).")
 @click.option(
     "--max-sync-ms",
     default=1.0,

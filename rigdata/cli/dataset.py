@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from rigdata.io.layout import ShardsLayout
-from rigdata.options import force_opt, pipeline_opt, set_opt
+from rigdata.options import force_opt, out_dir_opt, pipeline_opt, set_opt
 
 
 @click.command()
@@ -234,14 +234,7 @@ def run_cmd(
     "(uint16 disparity x 256, 0 = unknown); depth-png: every view's depth (uint16 mm) and "
     "confidence (uint8) with the cameras as a COLMAP text model (work folders only).",
 )
-@click.option(
-    "-o",
-    "--out",
-    "out",
-    required=True,
-    type=click.Path(file_okay=False, path_type=Path),
-    help="Export folder (new, empty, or an earlier export).",
-)
+@out_dir_opt("Export folder (new, empty, or an earlier export).")
 @click.option(
     "--min-confidence",
     default=0.5,
