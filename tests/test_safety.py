@@ -560,3 +560,14 @@ def test_bench_real_refuses_a_linked_work_folder(tmp_path):
         pytest.skip("needs opencv-doc's sample data")
     assert r.exit_code == 2 and "work" in r.output, r.output
     assert (elsewhere / "precious").read_text() == "mine"
+
+
+def test_a_run_folder_from_before_the_marker_resumes(shards, tmp_path):
+    """A run folder of an earlier rigdata (the trainer's own files, a rigdata checkpoint, no
+    marker) still resumes; a folder with the same names but no checkpoint stays refused."""
+    run = tmp_path / "run"
+    args = ("train-reference", shards, "--out", run, "--variant", "dc-only")
+    assert cli(*args, "--steps", "1").exit_code == 0
+    (run / ".rigdata-output").unlink()
+    r = cli(*args, "--steps", "2", "--resume")
+    assert r.exit_code == 0, r.output

@@ -26,7 +26,7 @@ import torch
 
 from rigdata.errors import InputError
 from rigdata.io import shards as shards_io
-from rigdata.io.atomic import claim_output_dir, clean_leftovers
+from rigdata.io.atomic import MARKER, claim_output_dir, clean_leftovers, write_marker
 from rigdata.io.files import JSON_LIMIT, read_limited
 from rigdata.io.layout import TrainLayout
 from rigdata.train.checkpoint import (
@@ -121,6 +121,7 @@ def run(
     torch.manual_seed(cfg.seed)
     # the run folder: new, empty, or one rigdata's trainer made (a user's config.json or
     # log.jsonl is never overwritten or appended to)
+    _adopt_legacy_run(out)
     claim_output_dir(out, "train-run", "the training run folder (--out)")
     lay = TrainLayout(out)
     model, opt, step, consumed = _start(cfg, lay, dev, resume)
@@ -174,6 +175,30 @@ def run(
         logf.close()
     _plot(out)
     return TrainResult(out, step, losses, time.perf_counter() - t0)
+
+
+_RUN_NAMES = ("config.json", "checkpoint.pt", "log.jsonl", "eval.jsonl", "loss.png")
+
+
+def _adopt_legacy_run(out: Path) -> None:
+    """A run folder of a rigdata from before run folders carried the marker: only the trainer's
+    own file names, and a checkpoint that loads as a rigdata checkpoint. It gets the marker, so
+    that ``--resume`` goes on; anything else is left to :func:`claim_output_dir` to refuse."""
+    lay = TrainLayout(out)
+    if (
+        not out.is_dir()
+        or out.is_symlink()
+        or (out / MARKER).exists()
+        or not lay.checkpoint.is_file()
+    ):
+        return
+    if any(p.name not in _RUN_NAMES and not p.name.startswith(".rigdata-") for p in out.iterdir()):
+        return
+    try:
+        load_checkpoint(lay.checkpoint)
+    except InputError:
+        return
+    write_marker(out, "train-run")
 
 
 def _check_splits(cfg: TrainConfig, shards: Path) -> None:
