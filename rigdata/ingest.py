@@ -34,7 +34,6 @@ Layer: with ``audit``, ``report`` and ``export`` (it uses ``io``).
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
@@ -46,9 +45,8 @@ import numpy as np
 from rigdata.errors import InputError
 from rigdata.io.atomic import claim_output_dir, clean_leftovers, tmp_path
 from rigdata.io.capture import check_capture
-from rigdata.io.files import JSON_LIMIT, read_limited
-from rigdata.io.images import image_size, write_png
-from rigdata.io.jsonio import write_json
+from rigdata.io.images import check_pixels, image_size, write_png
+from rigdata.io.jsonio import read_json, schema_errors, write_json
 from rigdata.io.ownership import check_name, child
 from rigdata.io.raw import (
     FRAME,
@@ -139,12 +137,7 @@ def _scan(raw: Path) -> dict[tuple[str, str], list[Frame]]:
 def _offsets(path: Path | None, phones: list[str]) -> dict[str, int]:
     if path is None:
         return dict.fromkeys(phones, 0)
-    try:
-        doc = json.loads(read_limited(path, JSON_LIMIT, "the clock offsets").decode())
-    except (ValueError, UnicodeDecodeError) as e:
-        raise InputError(
-            f"unparsable clock offsets ({e}): JSON {{phone: offset_ns}}", path
-        ) from None
+    doc = read_json(path)  # bounded in size and depth, regular files only
     if not isinstance(doc, dict) or not all(isinstance(v, int) for v in doc.values()):
         raise InputError("clock offsets must be a JSON object of integer nanoseconds", path)
     unknown = sorted(set(doc) - set(phones))
@@ -209,6 +202,7 @@ def _view(cam, fr: Frame, meta: dict) -> tuple[dict, int, int]:
         name = f"images/{ph}_{role}.png"
     else:
         w, h = image_size(fr.image)
+        check_pixels(w, h, fr.image)  # from the header: an oversized frame is never decoded
         name = f"images/{ph}_{role}{'.jpg' if fr.image.suffix in ('.jpg', '.jpeg') else '.png'}"
     if fr.meta is None:
         log.warning("import: frame %s has no camera metadata", fr.image)
@@ -342,6 +336,9 @@ def _plan(prefix: str, centre: str, lead: Frame, g: dict, times: dict, spread: i
             "frames": frames_md,
         },
     }
+    errs = schema_errors(manifest, "capture")
+    if errs:  # before anything is written
+        raise InputError(f"the capture of this frame would not validate: {errs[0]}", lead.image)
     return {"id": cid, "manifest": manifest, "files": files}
 
 

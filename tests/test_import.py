@@ -258,6 +258,18 @@ def _bad(kind: str, r: Path) -> str:
         ]  # 2:1, the image is 4:3
         p.write_text(json.dumps(m))
         return "their sizes disagree"
+    if kind == "a JPEG whose header says 60000x60000":
+        j = first(r, "p0", "wide", ".jpg")
+        data = bytearray(j.read_bytes())
+        i = 2
+        while data[i + 1] not in (0xC0, 0xC2):  # to the start-of-frame marker
+            i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+        data[i + 5 : i + 9] = (60000).to_bytes(2, "big") * 2
+        j.write_bytes(bytes(data))
+        return "megapixels"
+    if kind == "metadata nested 50,000 deep":
+        first(r, "p1", "tele", ".json").write_text("[" * 50000 + "]" * 50000)
+        return "nested deeper"
     if kind == "a metadata timestamp that is not the file's":
         p = first(r, "p3", "wide", ".json")
         m = json.loads(p.read_text())
@@ -279,6 +291,8 @@ def _bad(kind: str, r: Path) -> str:
         "a metadata focal 10x off the EXIF one",
         "a metadata timestamp that is not the file's",
         "an image size that disagrees with the metadata",
+        "a JPEG whose header says 60000x60000",
+        "metadata nested 50,000 deep",
     ],
 )
 def test_bad_input_is_refused_before_anything_is_written(raw, tmp_path, kind):

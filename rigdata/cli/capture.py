@@ -17,7 +17,7 @@ from rigdata.options import out_dir_opt, preset_opt
     "-n",
     default=1,
     show_default=True,
-    type=click.IntRange(1),
+    type=click.IntRange(1, 10_000),
     help="Captures to render.",
 )
 @click.option(

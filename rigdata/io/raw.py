@@ -29,7 +29,6 @@ Layer: ``io``.
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from pathlib import Path
@@ -38,7 +37,8 @@ import numpy as np
 
 from rigdata.errors import InputError
 from rigdata.geometry.camera import Pose, quat_to_rotmat, rotmat_to_quat
-from rigdata.io.files import IMAGE_LIMIT, JSON_LIMIT, read_limited
+from rigdata.io.files import IMAGE_LIMIT, read_limited
+from rigdata.io.jsonio import read_json
 
 __all__ = [
     "FRAME",
@@ -121,9 +121,11 @@ def read_nv21(path: Path) -> tuple[np.ndarray, bytes]:
 def read_metadata(path: Path) -> dict:
     """A frame's camera2 metadata JSON (an object)."""
     try:
-        doc = json.loads(read_limited(path, JSON_LIMIT, "the metadata file").decode("utf-8"))
-    except (ValueError, UnicodeDecodeError) as e:
-        raise InputError(f"unparsable camera metadata ({e})", path) from None
+        doc = read_json(path)  # bounded in size and depth, regular files only
+    except InputError as e:
+        raise InputError(
+            f"unparsable camera metadata ({str(e).removeprefix(f'{path}: ')})", path
+        ) from None
     if not isinstance(doc, dict):
         raise InputError("camera metadata must be a JSON object", path)
     return doc
