@@ -23,6 +23,7 @@ The gauge is fixed by holding one phone's pose constant.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,6 +82,14 @@ class RigBAResult:
     iterations: int
     success: bool
     message: str
+    # the solution's covariance (Gauss-Newton at the minimum, points eliminated by the Schur
+    # complement, the reprojection residuals scaled by their estimated variance sigma_px^2, the
+    # priors at their own sigmas): per phone its pose's (6, 6) (rotation vector rad, then
+    # translation m; zeros for the fixed phone, the gauge), per camera its intrinsics' (5, 5)
+    # (f, cx, cy, k1, k2; zeros where held); None when the system is singular
+    pose_cov: np.ndarray | None = None  # (P, 6, 6)
+    intr_cov: np.ndarray | None = None  # (C, 5, 5)
+    sigma_px: float | None = None  # the reprojection residuals' standard deviation, px
 
 
 def project(R: np.ndarray, t: np.ndarray, intr: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -219,11 +228,25 @@ def rig_bundle_adjust(
         if rel < tol:
             success, message = True, f"converged (relative decrease {rel:.1e})"
             break
+    pose_cov, intr_cov, sigma_px = lm.covariance(s, r, intr, Xc, zs, Y, rig_R, rig_t)
     res_px = np.empty(lm.N)
     res_px[lm.order] = np.sqrt(s)
     # the intrinsics in the shape they came in: (C, 3) without distortion columns
     intr_out = intr[:, : np.asarray(prob.intr).shape[1]]
-    return RigBAResult(rig_R, rig_t, intr_out, X, res_px, float(cost), it, success, message)
+    return RigBAResult(
+        rig_R,
+        rig_t,
+        intr_out,
+        X,
+        res_px,
+        float(cost),
+        it,
+        success,
+        message,
+        pose_cov,
+        intr_cov,
+        sigma_px,
+    )
 
 
 class _LM:
@@ -326,9 +349,9 @@ class _LM:
         cost = 0.5 * np.sum(2 * s0 * (np.sqrt(1 + s / s0) - 1)) + 0.5 * np.sum(pr * pr)
         return cost, r, s, Y, Xc, zs, pr
 
-    def normal_equations(self, s, r, intr, Xc, zs, Y, rig_R, rig_t, pr):
-        """The IRLS-weighted normal equations at the current estimate, the priors added:
-        ``(Hcc, gc, Hpp, gp, Hcp)`` (camera block, point blocks, their coupling)."""
+    def normal_equations(self, s, r, intr, Xc, zs, Y, rig_R, rig_t, pr, priors: bool = True):
+        """The IRLS-weighted normal equations at the current estimate, the priors added
+        (``priors``): ``(Hcc, gc, Hpp, gp, Hcp)`` (camera block, point blocks, their coupling)."""
         prob, oc, ophone, oslot, N = self.prob, self.oc, self.ophone, self.oslot, self.N
         o_p, o_aspect = self.o_p, self.o_aspect
         w = 1 / np.sqrt(1 + s / self.s0)  # IRLS weight of soft-L1
@@ -369,10 +392,46 @@ class _LM:
         Jv[:, :, 10] = Fd[:, :, 0] * xn * (r2 * r2)[:, None]
         Jcol[:, 6:] = self.intr_col[oc]
         Hcc, gc, Hpp, gp, Hcp = _normal_equations(Jv, Jcol, JX, w, r, self.op, self.M, self.K)
-        if len(self.prior_col):
+        if priors and len(self.prior_col):
             Hcc[self.prior_col, self.prior_col] += 1 / self.prior_sig**2
             gc[self.prior_col] += pr / self.prior_sig
         return Hcc, gc, Hpp, gp, Hcp
+
+    def covariance(self, s, r, intr, Xc, zs, Y, rig_R, rig_t):
+        """The covariance of the camera unknowns at the solution, ``(pose_cov (P, 6, 6),
+        intr_cov (C, 5, 5), sigma_px)``: ``(S / sigma^2 + P)^-1`` with ``S`` the reduced camera
+        system of the reprojection terms (IRLS-weighted, points eliminated), ``sigma^2`` their
+        weighted residual variance over the degrees of freedom, ``P`` the priors' information.
+        (Triggs et al., "Bundle adjustment: a modern synthesis", 2000, section 10.)"""
+        K, M, N = self.K, self.M, self.N
+        P, C = len(self.prob.rig_R), len(self.prob.intr)
+        pose_cov, intr_cov = np.zeros((P, 6, 6)), np.zeros((C, 5, 5))
+        w = 1 / np.sqrt(1 + s / self.s0)
+        dof = max(1, 2 * N - K - 3 * M)
+        sigma2 = max(float(np.sum(w * s) / dof), 1e-12)
+        if not K:
+            return pose_cov, intr_cov, math.sqrt(sigma2)
+        Hcc, _, Hpp, _, Hcp = self.normal_equations(
+            s, r, intr, Xc, zs, Y, rig_R, rig_t, None, priors=False
+        )
+        Hpp_inv = np.linalg.inv(Hpp + 1e-12 * np.eye(3)[None])
+        T2 = _times_point_blocks(Hcp, Hpp_inv).reshape(K, 3 * M)
+        S = (Hcc - T2 @ Hcp.reshape(K, 3 * M).T) / sigma2
+        if len(self.prior_col):
+            S[self.prior_col, self.prior_col] += 1 / self.prior_sig**2
+        try:
+            cov = np.linalg.inv(S + 1e-12 * np.eye(K))
+        except np.linalg.LinAlgError:
+            return None, None, math.sqrt(sigma2)
+        for p in self.free:
+            i = 6 * self.slot[p]
+            pose_cov[p] = cov[i : i + 6, i : i + 6]
+        for c in range(C):
+            cols = self.intr_col[c]
+            ok = cols >= 0
+            idx = np.flatnonzero(ok)
+            intr_cov[c][np.ix_(idx, idx)] = cov[np.ix_(cols[ok], cols[ok])]
+        return pose_cov, intr_cov, math.sqrt(sigma2)
 
     def damped_step(self, eqs, lam, cost, rig_R, rig_t, intr, X):
         """A Levenberg-Marquardt step: the reduced camera system (the points eliminated by the

@@ -246,6 +246,7 @@ def refine_with_priors(
         res.message,
     )
     return {
+        "uncertainty": pose_uncertainty(res, prob, vids, cfr),
         "bundle_adjustment": "rig, with priors on the intrinsics"
         if use_rig
         else "per view, with priors on the intrinsics",
@@ -254,3 +255,53 @@ def refine_with_priors(
         "ba_message": res.message,
         "ba_points_dropped": int(removed),
     }
+
+
+def pose_uncertainty(res, prob, vids: list[str], cfr: list[Pose]) -> dict:
+    """Each view's standard deviations from the adjustment's covariance
+    (:attr:`rigdata.geometry.rig_ba.RigBAResult.pose_cov`), relative to the fixed phone (the
+    gauge; the metric scale is the rig prior's): ``rotation_deg`` (the root of the rotation
+    vector's variance summed over its axes), ``centre_mm`` (likewise for the camera centre,
+    through the numerical Jacobian of the centre in the phone's pose), ``focal_pct`` (the focal
+    length's, relative). ``sigma_px`` is the reprojection residuals' standard deviation.
+
+    These are the adjustment's formal standard deviations, not yet calibrated against the truth
+    (issue 29): on a held-out ``small`` capture (seed 4403) the true centre errors were 2-4x
+    ``centre_mm``, since the rig prior is held exact and systematic errors are not in the model."""
+    from scipy.spatial.transform import Rotation
+
+    out: dict = {
+        "sigma_px": res.sigma_px,
+        "reference_phone_index": int(prob.fixed_phone),
+        "views": {},
+    }
+    if res.pose_cov is None:
+        out["note"] = "the adjustment's system is singular: no covariance"
+        return out
+    eps = 1e-6
+    for i, v in enumerate(vids):
+        g = int(prob.cam_phone[i])
+        C = res.pose_cov[g]
+        R0, t0 = res.rig_R[g], res.rig_t[g]
+
+        def centre(R, t, i=i):
+            cw = cfr[i] @ Pose(R, t)  # cam_from_world through the rig
+            return cw.center
+
+        c0 = centre(R0, t0)
+        J = np.zeros((3, 6))
+        for k in range(6):
+            d = np.zeros(6)
+            d[k] = eps
+            J[:, k] = (centre(Rotation.from_rotvec(d[:3]).as_matrix() @ R0, t0 + d[3:]) - c0) / eps
+        f = float(res.intr[i][0])
+        out["views"][v] = {
+            "rotation_deg": float(np.degrees(np.sqrt(max(np.trace(C[:3, :3]), 0.0)))),
+            "centre_mm": float(1000 * np.sqrt(max(np.trace(J @ C @ J.T), 0.0))),
+            "focal_pct": float(100 * np.sqrt(max(res.intr_cov[i][0, 0], 0.0)) / f) if f else 0.0,
+        }
+    vs = out["views"].values()
+    out["max"] = {
+        k: max((x[k] for x in vs), default=0.0) for k in ("rotation_deg", "centre_mm", "focal_pct")
+    }
+    return out

@@ -253,3 +253,35 @@ def test_normal_equations_match_the_dense_jacobian():
     np.testing.assert_allclose(
         _times_point_blocks(Hcp, Hinv), np.einsum("kmb,mbc->kmc", Hcp, Hinv), atol=1e-12
     )
+
+
+def test_the_covariance_matches_the_spread_of_the_solutions():
+    """Over independent problems (rigs, points, noise), the recovered phone centres fall inside
+    the adjustment's 95 % confidence ellipsoid about as often as they should (a chi-square test
+    with 3 degrees of freedom on the Mahalanobis distances)."""
+    from scipy.spatial.transform import Rotation
+
+    inside = []
+    for seed in range(8):
+        truth, rng = _truth_problem(seed=seed, n_points=1500)
+        res = rig_bundle_adjust(
+            _perturbed(truth, rng), focal_sigma=0.01, principal_point_sigma_px=4.0
+        )
+        assert res.pose_cov is not None and res.sigma_px == pytest.approx(
+            0.3 * np.sqrt(2) / np.sqrt(2), rel=0.2
+        )
+        for p in range(len(truth.rig_R)):
+            if p == truth.fixed_phone:
+                assert np.all(res.pose_cov[p] == 0)  # the gauge
+                continue
+            ce, ct = -res.rig_R[p].T @ res.rig_t[p], -truth.rig_R[p].T @ truth.rig_t[p]
+            J = np.zeros((3, 6))
+            for k in range(6):
+                d = np.zeros(6)
+                d[k] = 1e-6
+                R = Rotation.from_rotvec(d[:3]).as_matrix() @ res.rig_R[p]
+                J[:, k] = (-R.T @ (res.rig_t[p] + d[3:]) - ce) / 1e-6
+            cov = J @ res.pose_cov[p] @ J.T
+            err = ce - ct
+            inside.append(float(err @ np.linalg.solve(cov, err)) <= 7.81)  # chi2(3), 95 %
+    assert 0.8 <= np.mean(inside) <= 1.0, np.mean(inside)
