@@ -41,6 +41,7 @@ __all__ = [
     "warp_map",
     "resample_depth",
     "depth_to_rectified_disparity",
+    "vertical_error_sigma",
 ]
 
 
@@ -212,3 +213,74 @@ def depth_to_rectified_disparity(
             (depth_src > 0) & (z_rect > 0), pair.focal_px * pair.baseline_m / z_rect, 0.0
         )
     return disp.astype(np.float32)
+
+
+def _dy_jacobian(H: np.ndarray, K: np.ndarray, aspect: float, pts: np.ndarray) -> np.ndarray:
+    """(N, 3) derivatives of the rectified y of rectified pixels ``pts`` (N, 2) with respect to
+    the source camera's (f, cx, cy), its rectification ``H`` (rectified -> source pixel) held:
+    a scene point seen along ``K^-1 H p`` by the true camera ``K + dK`` is put at
+    ``H^-1 (K + dK) K^-1 H p`` by the estimated warp. ``f`` moves ``fx`` by 1 and ``fy`` by
+    ``aspect``. The map is projective in ``dK``: central differences are exact to O(eps^2)."""
+    rays = np.c_[pts, np.ones(len(pts))] @ (np.linalg.inv(K) @ H).T
+    Hinv = np.linalg.inv(H)
+    dKs = (
+        np.array([[1.0, 0, 0], [0, aspect, 0], [0, 0, 0]]),
+        np.array([[0, 0, 1.0], [0, 0, 0], [0, 0, 0]]),
+        np.array([[0, 0, 0], [0, 0, 1.0], [0, 0, 0]]),
+    )
+    eps = 1e-3
+    J = np.zeros((len(pts), 3))
+    for k, dK in enumerate(dKs):
+        ys = []
+        for sgn in (1, -1):
+            q = rays @ (K + sgn * eps * dK).T @ Hinv.T
+            ys.append(q[:, 1] / q[:, 2])
+        J[:, k] = (ys[0] - ys[1]) / (2 * eps)
+    return J
+
+
+def vertical_error_sigma(
+    pair: RectifiedPair,
+    K_left: np.ndarray,
+    K_right: np.ndarray,
+    cov_left: np.ndarray,
+    cov_right: np.ndarray,
+    disparity_px: float,
+    samples: int = 9,
+) -> dict:
+    """The rectified pair's expected vertical misalignment (px, one standard deviation) from
+    the covariance of the two source cameras' intrinsics (first-order propagation).
+
+    ``K_left, K_right`` (3, 3) the source pinhole matrices the warps were built from;
+    ``cov_left, cov_right`` (3, 3) the covariance of each camera's (f, cx, cy) in px^2 (the
+    two cameras taken as independent); ``disparity_px`` the disparity at which a left pixel
+    ``(x, y)`` is paired with the right pixel ``(x - d, y)``. Evaluated on a ``samples x
+    samples`` grid over the rectified image: ``sigma(p)^2 = J_l S_l J_l^T + J_r S_r J_r^T``
+    with ``J`` the derivative of the rectified y (:func:`_dy_jacobian`). Returns ``rms_px``
+    (over the grid), ``max_px`` (its worst pixel, a corner as a rule), ``centre_px``.
+
+    The relative pose of the two cameras does not enter: in rigdata's rig adjustment the
+    centre pair's wide<->tele offset is the rig prior, held exact (lens distortion's
+    covariance is left out too: the warps' distortion is only a small correction)."""
+    xs = np.linspace(0, pair.width - 1, samples)
+    ys = np.linspace(0, pair.height - 1, samples)
+    gx, gy = np.meshgrid(xs, ys)
+    centre = [(pair.width - 1) / 2, (pair.height - 1) / 2]
+    pl = np.concatenate([np.stack([gx.ravel(), gy.ravel()], axis=1), [centre]])
+    pr = pl - np.array([disparity_px, 0.0])
+    var = np.zeros(len(pl))
+    for H, K, C, pts in (
+        (pair.H_left, K_left, cov_left, pl),
+        (pair.H_right, K_right, cov_right, pr),
+    ):
+        J = _dy_jacobian(H, K, float(K[1, 1] / K[0, 0]), pts)
+        var += np.einsum("ni,ij,nj->n", J, np.asarray(C, float), J)
+    sig = np.sqrt(np.maximum(var, 0.0))
+    sig, sig_centre = sig[:-1], float(sig[-1])
+    return {
+        "rms_px": float(np.sqrt(np.mean(sig**2))),
+        "max_px": float(sig.max()),
+        "centre_px": sig_centre,
+        "disparity_px": float(disparity_px),
+        "grid": int(samples),
+    }

@@ -263,7 +263,8 @@ def pose_uncertainty(res, prob, vids: list[str], cfr: list[Pose]) -> dict:
     gauge; the metric scale is the rig prior's): ``rotation_deg`` (the root of the rotation
     vector's variance summed over its axes), ``centre_mm`` (likewise for the camera centre,
     through the numerical Jacobian of the centre in the phone's pose), ``focal_pct`` (the focal
-    length's, relative). ``sigma_px`` is the reprojection residuals' standard deviation.
+    length's, relative), ``intrinsics_cov_px2`` (the (3, 3) covariance of f, cx, cy in px^2).
+    ``sigma_px`` is the reprojection residuals' standard deviation.
 
     These are the adjustment's formal standard deviations, not yet calibrated against the truth
     (issue 29): on a held-out ``small`` capture (seed 4403) the true centre errors were 2-4x
@@ -299,6 +300,8 @@ def pose_uncertainty(res, prob, vids: list[str], cfr: list[Pose]) -> dict:
             "rotation_deg": float(np.degrees(np.sqrt(max(np.trace(C[:3, :3]), 0.0)))),
             "centre_mm": float(1000 * np.sqrt(max(np.trace(J @ C @ J.T), 0.0))),
             "focal_pct": float(100 * np.sqrt(max(res.intr_cov[i][0, 0], 0.0)) / f) if f else 0.0,
+            # (f, cx, cy) px^2, for the rectification's expected vertical error
+            "intrinsics_cov_px2": res.intr_cov[i][:3, :3].tolist(),
         }
     vs = out["views"].values()
     out["max"] = {

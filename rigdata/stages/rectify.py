@@ -44,6 +44,7 @@ from rigdata.geometry.rectify import (
     depth_to_rectified_disparity,
     rectify_pair,
     resample_depth,
+    vertical_error_sigma,
     warp_map,
 )
 from rigdata.io.calibration import load_calibration
@@ -251,6 +252,7 @@ def run(
             )
         dp_doc = _dual_pixel(w, lay, wide, maps["right"])
         stats = _stats(pair, out, cov, tele.id, wide.id)
+        stats["expected_vertical_error"] = _vertical_error(lay, pair, cam_l, cam_r, tele, wide, out)
         write_json(
             w.out(lay.rectified("doc")),
             _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats),
@@ -411,6 +413,31 @@ def _stats(pair: RectifiedPair, out: dict, cov: dict, left: str, right: str) -> 
     }
 
 
+def _vertical_error(lay: WorkLayout, pair, cam_l, cam_r, tele, wide, out: dict) -> dict:
+    """The pair's expected vertical misalignment from SfM's covariance of the two views'
+    intrinsics (``stats.uncertainty`` of calibration.json), propagated through the warps at the
+    pair's median disparity (:func:`rigdata.geometry.rectify.vertical_error_sigma`); a
+    ``note`` instead where the calibration carries none (a given calibration, or one written
+    before rigdata 0.29)."""
+    views = read_json(lay.calibration).get("stats", {}).get("uncertainty", {}).get("views", {})
+    covs = [views.get(v.id, {}).get("intrinsics_cov_px2") for v in (tele, wide)]
+    if any(c is None for c in covs):
+        return {"note": "calibration.json has no covariance of the centre pair's intrinsics"}
+    try:
+        covs = [np.asarray(c, float).reshape(3, 3) for c in covs]
+    except ValueError:
+        raise InputError(
+            "stats.uncertainty: intrinsics_cov_px2 is not a 3x3 matrix", lay.calibration
+        ) from None
+    if not all(np.isfinite(c).all() for c in covs):
+        raise InputError("stats.uncertainty: intrinsics_cov_px2 is not finite", lay.calibration)
+    d = np.concatenate(
+        [out["disp_left"][out["disp_left"] > 0], out["disp_right"][out["disp_right"] > 0]]
+    )
+    med = float(np.median(d)) if d.size else 0.0
+    return vertical_error_sigma(pair, cam_l.pinhole.K, cam_r.pinhole.K, covs[0], covs[1], med)
+
+
 def _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats) -> dict:
     def side(view, cam, pose, H, name):
         return {
@@ -445,6 +472,7 @@ def _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats
         "dual_pixel": dp_doc,
         "conventions": MAP_CONVENTIONS,
         "disparity_px": stats["disparity_px"],
+        "expected_vertical_error": stats["expected_vertical_error"],
     }
 
 

@@ -15,6 +15,7 @@ from rigdata.geometry.rectify import (
     fusiello_rotation,
     rectify_pair,
     resample_depth,
+    vertical_error_sigma,
     warp_map,
 )
 from rigdata.sim.rig import small_rotation
@@ -210,3 +211,45 @@ def test_fusiello_rejects_degenerate():
     R = look_at_rotation(np.array([1.0, 0, 0]))
     with pytest.raises(ValueError):  # baseline along the optical axes
         fusiello_rotation(Pose(R, np.zeros(3)), Pose(R, -R @ np.array([1.0, 0, 0])))
+
+
+def test_vertical_error_sigma_matches_monte_carlo():
+    """The propagated vertical misalignment equals the spread of the misalignment measured
+    when the source intrinsics are drawn from their covariance and scene points are imaged by
+    those true cameras, then rectified by the warps of the estimated ones."""
+    rng = np.random.default_rng(3)
+    (cam_l, pose_l), (cam_r, pose_r) = _pair(rng, (1, 0, 0))
+    pair = rectify_pair(cam_l, pose_l, cam_r, pose_r, 1000, 750, 1500.0)
+    cov_l = np.array([[9.0, 0.5, -0.8], [0.5, 1.0, 0.1], [-0.8, 0.1, 1.5]])
+    cov_r = np.array([[4.0, 0.0, 0.3], [0.0, 0.8, 0.0], [0.3, 0.0, 1.2]])
+    z = 1.2
+    d = pair.focal_px * pair.baseline_m / z
+    pred = vertical_error_sigma(pair, cam_l.K, cam_r.K, cov_l, cov_r, d, samples=5)
+    g = np.linspace(0, 999, 5), np.linspace(0, 749, 5)
+    gx, gy = np.meshgrid(*g)
+    pts = np.concatenate([np.stack([gx.ravel(), gy.ravel()], 1), [[499.5, 374.5]]])
+    # scene points seen at pts (left) with disparity d: back-projected by the rectified left camera
+    rays = np.c_[pts, np.ones(len(pts))] @ np.linalg.inv(pair.K).T
+    X = (pair.R.T @ (z * rays).T).T + pair.c_left
+    dys = []
+    for _ in range(3000):
+        y = []
+        for cam, pose, H, C in (
+            (cam_l, pose_l, pair.H_left, cov_l),
+            (cam_r, pose_r, pair.H_right, cov_r),
+        ):
+            df, dcx, dcy = rng.multivariate_normal(np.zeros(3), C)
+            a = cam.fy / cam.fx
+            Kt = cam.K + np.array([[df, 0, dcx], [0, a * df, dcy], [0, 0, 0]])
+            s = (Kt @ pose.apply(X).T).T
+            q = s @ np.linalg.inv(H).T
+            y.append(q[:, 1] / q[:, 2])
+        dys.append(y[0] - y[1])
+    emp = np.std(np.array(dys), axis=0)
+    assert np.sqrt(np.mean(emp[:-1] ** 2)) == pytest.approx(pred["rms_px"], rel=0.06)
+    assert emp[:-1].max() == pytest.approx(pred["max_px"], rel=0.08)
+    assert emp[-1] == pytest.approx(pred["centre_px"], rel=0.08)
+    # no covariance, no misalignment; and the corners are worse than the centre (focal error)
+    zero = vertical_error_sigma(pair, cam_l.K, cam_r.K, np.zeros((3, 3)), np.zeros((3, 3)), d)
+    assert zero["max_px"] == 0.0
+    assert pred["max_px"] > pred["centre_px"]

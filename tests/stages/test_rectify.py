@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from pathlib import Path
@@ -161,3 +162,50 @@ def test_crop_too_large_is_refused(rectified):
     cfg = config.build(FAST, ["rectify.width=2000", "rectify.height=1500"])["rectify"]
     with pytest.raises(InputError, match="inside the left view"):
         rectify.run(cfg, work)
+
+
+def _edit_calibration(lay: WorkLayout, calib: dict) -> None:
+    """Rewrite calibration.json as if sfm had written it: every record that names its old hash
+    (sfm's output, the later stages' inputs) is given the new one, so that the provenance
+    checks, which refuse an edited file, accept it."""
+    old = hashlib.sha256(lay.calibration.read_bytes()).hexdigest()
+    lay.calibration.write_text(json.dumps(calib))
+    new = hashlib.sha256(lay.calibration.read_bytes()).hexdigest()
+    for rec_path in lay.root.glob("*/stage.json"):
+        rec = json.loads(rec_path.read_text())
+        for part in ("inputs", "outputs"):
+            rec[part] = {k: new if v == old else v for k, v in rec.get(part, {}).items()}
+        rec_path.write_text(json.dumps(rec))
+
+
+def test_expected_vertical_error(tmp_path, rectified):
+    """A given calibration carries no covariance: a note. One with SfM's covariance of the
+    centre pair's intrinsics gets the propagated figures, larger for a larger covariance, in
+    rectification.json and the stage record; a malformed one is refused, naming the file."""
+    cap, work, _, _ = rectified
+    doc = read_json(WorkLayout(work).stage("rectify") / "rectification.json")
+    assert "note" in doc["expected_vertical_error"]
+    w2 = tmp_path / "work"
+    shutil.copytree(work, w2)
+    lay = WorkLayout(w2)
+    tele, wide = doc["left"]["view"], doc["right"]["view"]
+    cfg = config.build(FAST)["rectify"]
+    figures = []
+    for s in (1.0, 2.0):
+        calib = json.loads(lay.calibration.read_text())
+        cov = np.diag([4.0, 1.0, 1.0]) * s**2
+        views = {v: {"intrinsics_cov_px2": cov.tolist()} for v in (tele, wide)}
+        calib.setdefault("stats", {})["uncertainty"] = {"views": views}
+        _edit_calibration(lay, calib)
+        rectify.run(cfg, w2, force=True)
+        ve = read_json(lay.stage("rectify") / "rectification.json")["expected_vertical_error"]
+        assert (
+            ve == read_json(lay.stage("rectify") / "stage.json")["stats"]["expected_vertical_error"]
+        )
+        assert 0 < ve["centre_px"] <= ve["rms_px"] <= ve["max_px"] < 50
+        figures.append(ve["rms_px"])
+    assert figures[1] == pytest.approx(2 * figures[0], rel=1e-6)
+    calib["stats"]["uncertainty"]["views"][tele]["intrinsics_cov_px2"] = [1.0, 2.0]
+    _edit_calibration(lay, calib)
+    with pytest.raises(InputError, match="3x3"):
+        rectify.run(cfg, w2, force=True)
