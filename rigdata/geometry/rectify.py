@@ -243,38 +243,40 @@ def vertical_error_sigma(
     pair: RectifiedPair,
     K_left: np.ndarray,
     K_right: np.ndarray,
-    cov_left: np.ndarray,
-    cov_right: np.ndarray,
+    cov: np.ndarray,
     disparity_px: float,
     samples: int = 9,
 ) -> dict:
     """The rectified pair's expected vertical misalignment (px, one standard deviation) from
-    the covariance of the two source cameras' intrinsics (first-order propagation).
+    the joint covariance of the two source cameras' intrinsics (first-order propagation).
 
-    ``K_left, K_right`` (3, 3) the source pinhole matrices the warps were built from;
-    ``cov_left, cov_right`` (3, 3) the covariance of each camera's (f, cx, cy) in px^2 (the
-    two cameras taken as independent); ``disparity_px`` the disparity at which a left pixel
+    ``K_left, K_right`` (3, 3) the source pinhole matrices the warps were built from; ``cov``
+    (6, 6) the joint covariance of (f, cx, cy) of the left camera then the right one, px^2,
+    cross terms included (they matter: SfM determines the difference of the two principal
+    points much better than either); ``disparity_px`` the disparity at which a left pixel
     ``(x, y)`` is paired with the right pixel ``(x - d, y)``. Evaluated on a ``samples x
-    samples`` grid over the rectified image: ``sigma(p)^2 = J_l S_l J_l^T + J_r S_r J_r^T``
-    with ``J`` the derivative of the rectified y (:func:`_dy_jacobian`). Returns ``rms_px``
-    (over the grid), ``max_px`` (its worst pixel, a corner as a rule), ``centre_px``.
+    samples`` grid over the rectified image: ``sigma(p)^2 = J S J^T`` with ``J = [J_l, -J_r]``
+    the derivatives of the left and right rectified y (:func:`_dy_jacobian`). Returns
+    ``rms_px`` (over the grid), ``max_px`` (its worst pixel), ``centre_px``.
 
     The relative pose of the two cameras does not enter: in rigdata's rig adjustment the
-    centre pair's wide<->tele offset is the rig prior, held exact (lens distortion's
-    covariance is left out too: the warps' distortion is only a small correction)."""
+    centre pair's wide<->tele offset is the rig prior, held exact, and a common error of the
+    phone's pose moves both cameras together (lens distortion's covariance is left out: the
+    warps' distortion is a small correction)."""
     xs = np.linspace(0, pair.width - 1, samples)
     ys = np.linspace(0, pair.height - 1, samples)
     gx, gy = np.meshgrid(xs, ys)
     centre = [(pair.width - 1) / 2, (pair.height - 1) / 2]
     pl = np.concatenate([np.stack([gx.ravel(), gy.ravel()], axis=1), [centre]])
     pr = pl - np.array([disparity_px, 0.0])
-    var = np.zeros(len(pl))
-    for H, K, C, pts in (
-        (pair.H_left, K_left, cov_left, pl),
-        (pair.H_right, K_right, cov_right, pr),
-    ):
-        J = _dy_jacobian(H, K, float(K[1, 1] / K[0, 0]), pts)
-        var += np.einsum("ni,ij,nj->n", J, np.asarray(C, float), J)
+    J = np.concatenate(
+        [
+            _dy_jacobian(pair.H_left, K_left, float(K_left[1, 1] / K_left[0, 0]), pl),
+            -_dy_jacobian(pair.H_right, K_right, float(K_right[1, 1] / K_right[0, 0]), pr),
+        ],
+        axis=1,
+    )
+    var = np.einsum("ni,ij,nj->n", J, np.asarray(cov, float), J)
     sig = np.sqrt(np.maximum(var, 0.0))
     sig, sig_centre = sig[:-1], float(sig[-1])
     return {

@@ -90,6 +90,9 @@ class RigBAResult:
     pose_cov: np.ndarray | None = None  # (P, 6, 6)
     intr_cov: np.ndarray | None = None  # (C, 5, 5)
     sigma_px: float | None = None  # the reprojection residuals' standard deviation, px
+    # the intrinsics' joint covariance, cameras' cross terms included: [c, :, d, :] is the (5, 5)
+    # covariance of camera c's (f, cx, cy, k1, k2) with camera d's; intr_cov its diagonal blocks
+    intr_cov_joint: np.ndarray | None = None  # (C, 5, C, 5)
 
 
 def project(R: np.ndarray, t: np.ndarray, intr: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -228,7 +231,9 @@ def rig_bundle_adjust(
         if rel < tol:
             success, message = True, f"converged (relative decrease {rel:.1e})"
             break
-    pose_cov, intr_cov, sigma_px = lm.covariance(s, r, intr, Xc, zs, Y, rig_R, rig_t)
+    pose_cov, intr_joint, sigma_px = lm.covariance(s, r, intr, Xc, zs, Y, rig_R, rig_t)
+    C = len(intr)
+    intr_cov = None if intr_joint is None else intr_joint[np.arange(C), :, np.arange(C)]
     res_px = np.empty(lm.N)
     res_px[lm.order] = np.sqrt(s)
     # the intrinsics in the shape they came in: (C, 3) without distortion columns
@@ -246,6 +251,7 @@ def rig_bundle_adjust(
         pose_cov,
         intr_cov,
         sigma_px,
+        intr_joint,
     )
 
 
@@ -399,13 +405,13 @@ class _LM:
 
     def covariance(self, s, r, intr, Xc, zs, Y, rig_R, rig_t):
         """The covariance of the camera unknowns at the solution, ``(pose_cov (P, 6, 6),
-        intr_cov (C, 5, 5), sigma_px)``: ``(S / sigma^2 + P)^-1`` with ``S`` the reduced camera
+        intr_cov (C, 5, C, 5) joint, sigma_px)``: ``(S / sigma^2 + P)^-1`` with ``S`` the reduced camera
         system of the reprojection terms (IRLS-weighted, points eliminated), ``sigma^2`` their
         weighted residual variance over the degrees of freedom, ``P`` the priors' information.
         (Triggs et al., "Bundle adjustment: a modern synthesis", 2000, section 10.)"""
         K, M, N = self.K, self.M, self.N
         P, C = len(self.prob.rig_R), len(self.prob.intr)
-        pose_cov, intr_cov = np.zeros((P, 6, 6)), np.zeros((C, 5, 5))
+        pose_cov, intr_cov = np.zeros((P, 6, 6)), np.zeros((C, 5, C, 5))
         w = 1 / np.sqrt(1 + s / self.s0)
         dof = max(1, 2 * N - K - 3 * M)
         sigma2 = max(float(np.sum(w * s) / dof), 1e-12)
@@ -427,10 +433,10 @@ class _LM:
             i = 6 * self.slot[p]
             pose_cov[p] = cov[i : i + 6, i : i + 6]
         for c in range(C):
-            cols = self.intr_col[c]
-            ok = cols >= 0
-            idx = np.flatnonzero(ok)
-            intr_cov[c][np.ix_(idx, idx)] = cov[np.ix_(cols[ok], cols[ok])]
+            for d in range(C):
+                ci, di = self.intr_col[c], self.intr_col[d]
+                a, b = np.flatnonzero(ci >= 0), np.flatnonzero(di >= 0)
+                intr_cov[c, :, d][np.ix_(a, b)] = cov[np.ix_(ci[a], di[b])]
         return pose_cov, intr_cov, math.sqrt(sigma2)
 
     def damped_step(self, eqs, lam, cost, rig_R, rig_t, intr, X):

@@ -264,7 +264,8 @@ def pose_uncertainty(res, prob, vids: list[str], cfr: list[Pose]) -> dict:
     vector's variance summed over its axes), ``centre_mm`` (likewise for the camera centre,
     through the numerical Jacobian of the centre in the phone's pose), ``focal_pct`` (the focal
     length's, relative), ``intrinsics_cov_px2`` (the (3, 3) covariance of f, cx, cy in px^2).
-    ``sigma_px`` is the reprojection residuals' standard deviation.
+    ``sigma_px`` is the reprojection residuals' standard deviation; ``pairs`` per phone the
+    joint covariance of its two views' intrinsics (:func:`_pair_covariances`).
 
     These are the adjustment's formal standard deviations, not yet calibrated against the truth
     (issue 29): on a held-out ``small`` capture (seed 4403) the true centre errors were 2-4x
@@ -303,8 +304,26 @@ def pose_uncertainty(res, prob, vids: list[str], cfr: list[Pose]) -> dict:
             # (f, cx, cy) px^2, for the rectification's expected vertical error
             "intrinsics_cov_px2": res.intr_cov[i][:3, :3].tolist(),
         }
+    out["pairs"] = _pair_covariances(res, prob, vids)
     vs = out["views"].values()
     out["max"] = {
         k: max((x[k] for x in vs), default=0.0) for k in ("rotation_deg", "centre_mm", "focal_pct")
     }
+    return out
+
+
+def _pair_covariances(res, prob, vids: list[str]) -> list[dict]:
+    """Per phone with two views, the (6, 6) joint covariance of their (f, cx, cy) in px^2
+    (``views`` gives the order), cross terms included: a common shift of both principal
+    points is poorly determined (it trades against the phone's rotation) while their
+    difference, which is what misaligns a rectified pair, is well determined."""
+    if res.intr_cov_joint is None:
+        return []
+    out = []
+    for g in range(len(prob.rig_R)):
+        idx = [i for i in range(len(vids)) if int(prob.cam_phone[i]) == g]
+        if len(idx) != 2:
+            continue
+        J = res.intr_cov_joint[np.ix_(idx, range(3), idx, range(3))]  # (2, 3, 2, 3)
+        out.append({"views": [vids[i] for i in idx], "cov_px2": J.reshape(6, 6).tolist()})
     return out

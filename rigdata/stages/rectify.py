@@ -414,28 +414,37 @@ def _stats(pair: RectifiedPair, out: dict, cov: dict, left: str, right: str) -> 
 
 
 def _vertical_error(lay: WorkLayout, pair, cam_l, cam_r, tele, wide, out: dict) -> dict:
-    """The pair's expected vertical misalignment from SfM's covariance of the two views'
-    intrinsics (``stats.uncertainty`` of calibration.json), propagated through the warps at the
-    pair's median disparity (:func:`rigdata.geometry.rectify.vertical_error_sigma`); a
+    """The pair's expected vertical misalignment from SfM's joint covariance of the two views'
+    intrinsics (``stats.uncertainty.pairs`` of calibration.json), propagated through the warps
+    at the pair's median disparity (:func:`rigdata.geometry.rectify.vertical_error_sigma`); a
     ``note`` instead where the calibration carries none (a given calibration, or one written
-    before rigdata 0.29)."""
-    views = read_json(lay.calibration).get("stats", {}).get("uncertainty", {}).get("views", {})
-    covs = [views.get(v.id, {}).get("intrinsics_cov_px2") for v in (tele, wide)]
-    if any(c is None for c in covs):
+    before this field)."""
+    unc = read_json(lay.calibration).get("stats", {}).get("uncertainty", {})
+    entry = next(
+        (
+            p
+            for p in unc.get("pairs", [])
+            if sorted(p.get("views", [])) == sorted([tele.id, wide.id])
+        ),
+        None,
+    )
+    if entry is None:
         return {"note": "calibration.json has no covariance of the centre pair's intrinsics"}
     try:
-        covs = [np.asarray(c, float).reshape(3, 3) for c in covs]
-    except ValueError:
+        cov = np.asarray(entry["cov_px2"], float).reshape(6, 6)
+    except (KeyError, TypeError, ValueError):
         raise InputError(
-            "stats.uncertainty: intrinsics_cov_px2 is not a 3x3 matrix", lay.calibration
+            "stats.uncertainty.pairs: cov_px2 is not a 6x6 matrix", lay.calibration
         ) from None
-    if not all(np.isfinite(c).all() for c in covs):
-        raise InputError("stats.uncertainty: intrinsics_cov_px2 is not finite", lay.calibration)
+    if not np.isfinite(cov).all():
+        raise InputError("stats.uncertainty.pairs: cov_px2 is not finite", lay.calibration)
+    if entry["views"][0] != tele.id:  # the covariance's order: the left (tele) camera first
+        cov = cov[np.ix_([3, 4, 5, 0, 1, 2], [3, 4, 5, 0, 1, 2])]
     d = np.concatenate(
         [out["disp_left"][out["disp_left"] > 0], out["disp_right"][out["disp_right"] > 0]]
     )
     med = float(np.median(d)) if d.size else 0.0
-    return vertical_error_sigma(pair, cam_l.pinhole.K, cam_r.pinhole.K, covs[0], covs[1], med)
+    return vertical_error_sigma(pair, cam_l.pinhole.K, cam_r.pinhole.K, cov, med)
 
 
 def _doc(cap, pair, tele, wide, cam_l, pose_l, cam_r, pose_r, cov, dp_doc, stats) -> dict:

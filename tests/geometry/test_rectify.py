@@ -220,11 +220,18 @@ def test_vertical_error_sigma_matches_monte_carlo():
     rng = np.random.default_rng(3)
     (cam_l, pose_l), (cam_r, pose_r) = _pair(rng, (1, 0, 0))
     pair = rectify_pair(cam_l, pose_l, cam_r, pose_r, 1000, 750, 1500.0)
-    cov_l = np.array([[9.0, 0.5, -0.8], [0.5, 1.0, 0.1], [-0.8, 0.1, 1.5]])
-    cov_r = np.array([[4.0, 0.0, 0.3], [0.0, 0.8, 0.0], [0.3, 0.0, 1.2]])
+    # the principal points' common shift in angle (cy / f alike in both: what trades against
+    # the phone's rotation in SfM) large, the rest small: the cross terms matter
+    A = rng.normal(0, 1, (6, 6))
+    cov = 0.1 * A @ A.T
+    common = np.array([0, 0, cam_l.fy, 0, 0, cam_r.fy]) / 1000
+    cov += 16 * np.outer(common, common)
     z = 1.2
     d = pair.focal_px * pair.baseline_m / z
-    pred = vertical_error_sigma(pair, cam_l.K, cam_r.K, cov_l, cov_r, d, samples=5)
+    pred = vertical_error_sigma(pair, cam_l.K, cam_r.K, cov, d, samples=5)
+    blocks = [cov[:3, :3], np.zeros((3, 3)), np.zeros((3, 3)), cov[3:, 3:]]
+    indep = vertical_error_sigma(pair, cam_l.K, cam_r.K, np.block([blocks[:2], blocks[2:]]), d)
+    assert indep["rms_px"] > 5 * pred["rms_px"]
     g = np.linspace(0, 999, 5), np.linspace(0, 749, 5)
     gx, gy = np.meshgrid(*g)
     pts = np.concatenate([np.stack([gx.ravel(), gy.ravel()], 1), [[499.5, 374.5]]])
@@ -232,13 +239,11 @@ def test_vertical_error_sigma_matches_monte_carlo():
     rays = np.c_[pts, np.ones(len(pts))] @ np.linalg.inv(pair.K).T
     X = (pair.R.T @ (z * rays).T).T + pair.c_left
     dys = []
-    for _ in range(3000):
+    for delta in rng.multivariate_normal(np.zeros(6), cov, 3000):
         y = []
-        for cam, pose, H, C in (
-            (cam_l, pose_l, pair.H_left, cov_l),
-            (cam_r, pose_r, pair.H_right, cov_r),
+        for (cam, pose, H), (df, dcx, dcy) in zip(
+            ((cam_l, pose_l, pair.H_left), (cam_r, pose_r, pair.H_right)), delta.reshape(2, 3)
         ):
-            df, dcx, dcy = rng.multivariate_normal(np.zeros(3), C)
             a = cam.fy / cam.fx
             Kt = cam.K + np.array([[df, 0, dcx], [0, a * df, dcy], [0, 0, 0]])
             s = (Kt @ pose.apply(X).T).T
@@ -250,6 +255,6 @@ def test_vertical_error_sigma_matches_monte_carlo():
     assert emp[:-1].max() == pytest.approx(pred["max_px"], rel=0.08)
     assert emp[-1] == pytest.approx(pred["centre_px"], rel=0.08)
     # no covariance, no misalignment; and the corners are worse than the centre (focal error)
-    zero = vertical_error_sigma(pair, cam_l.K, cam_r.K, np.zeros((3, 3)), np.zeros((3, 3)), d)
+    zero = vertical_error_sigma(pair, cam_l.K, cam_r.K, np.zeros((6, 6)), d)
     assert zero["max_px"] == 0.0
     assert pred["max_px"] > pred["centre_px"]

@@ -193,9 +193,9 @@ def test_expected_vertical_error(tmp_path, rectified):
     figures = []
     for s in (1.0, 2.0):
         calib = json.loads(lay.calibration.read_text())
-        cov = np.diag([4.0, 1.0, 1.0]) * s**2
-        views = {v: {"intrinsics_cov_px2": cov.tolist()} for v in (tele, wide)}
-        calib.setdefault("stats", {})["uncertainty"] = {"views": views}
+        cov = np.diag([4.0, 1.0, 1.0, 2.0, 0.5, 0.5]) * s**2
+        pairs = [{"views": [wide, tele], "cov_px2": cov.tolist()}]
+        calib.setdefault("stats", {})["uncertainty"] = {"pairs": pairs}
         _edit_calibration(lay, calib)
         rectify.run(cfg, w2, force=True)
         ve = read_json(lay.stage("rectify") / "rectification.json")["expected_vertical_error"]
@@ -205,7 +205,7 @@ def test_expected_vertical_error(tmp_path, rectified):
         assert 0 < ve["centre_px"] <= ve["rms_px"] <= ve["max_px"] < 50
         figures.append(ve["rms_px"])
     assert figures[1] == pytest.approx(2 * figures[0], rel=1e-6)
-    calib["stats"]["uncertainty"]["views"][tele]["intrinsics_cov_px2"] = [1.0, 2.0]
+    calib["stats"]["uncertainty"]["pairs"][0]["cov_px2"] = [1.0, 2.0]
     _edit_calibration(lay, calib)
-    with pytest.raises(InputError, match="3x3"):
+    with pytest.raises(InputError, match="6x6"):
         rectify.run(cfg, w2, force=True)

@@ -46,6 +46,18 @@ def test_sfm_small_capture_is_accurate(sfm_capture):
     assert s["max_centre_mm"] < 15, s
     assert s["max_abs_focal_pct"] < 0.5, s
     assert (res.work / "sfm/preview.png").is_file() and (res.work / "audit.json").is_file()
+    # the covariance: every view's standard deviations; per phone its two views' joint (f, cx,
+    # cy) covariance, symmetric and positive semi-definite, its blocks the views' own
+    unc = doc["stats"]["uncertainty"]
+    assert set(unc["views"]) == {v["id"] for v in read_json(cap / "capture.json")["views"]}
+    assert len(unc["pairs"]) == 5
+    for p in unc["pairs"]:
+        C = np.array(p["cov_px2"])
+        assert C.shape == (6, 6) and np.allclose(C, C.T) and np.linalg.eigvalsh(C).min() > -1e-9
+        a, b = p["views"]
+        assert np.allclose(C[:3, :3], unc["views"][a]["intrinsics_cov_px2"])
+        assert np.allclose(C[3:, 3:], unc["views"][b]["intrinsics_cov_px2"])
+        assert 0 < C[0, 0] and abs(C[2, 5]) > 0  # the cross terms are there
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(res.model_dir))
