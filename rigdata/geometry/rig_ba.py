@@ -85,14 +85,18 @@ class RigBAResult:
     # the solution's covariance (Gauss-Newton at the minimum, points eliminated by the Schur
     # complement, the reprojection residuals scaled by their estimated variance sigma_px^2, the
     # priors at their own sigmas): per phone its pose's (6, 6) (rotation vector rad, then
-    # translation m; zeros for the fixed phone, the gauge), per camera its intrinsics' (5, 5)
-    # (f, cx, cy, k1, k2; zeros where held); None when the system is singular
+    # translation m; zeros for the fixed phone, the gauge), and the intrinsics' joint
+    # covariance, cameras' cross terms included: [c, :, d, :] is the (5, 5) covariance of camera
+    # c's (f, cx, cy, k1, k2) with camera d's (zeros where held); None when the system is singular
     pose_cov: np.ndarray | None = None  # (P, 6, 6)
-    intr_cov: np.ndarray | None = None  # (C, 5, 5)
     sigma_px: float | None = None  # the reprojection residuals' standard deviation, px
-    # the intrinsics' joint covariance, cameras' cross terms included: [c, :, d, :] is the (5, 5)
-    # covariance of camera c's (f, cx, cy, k1, k2) with camera d's; intr_cov its diagonal blocks
     intr_cov_joint: np.ndarray | None = None  # (C, 5, C, 5)
+
+    @property
+    def intr_cov(self) -> np.ndarray | None:
+        """(C, 5, 5) each camera's own intrinsics covariance (the joint one's diagonal blocks)."""
+        J = self.intr_cov_joint
+        return None if J is None else J[np.arange(len(J)), :, np.arange(len(J))]
 
 
 def project(R: np.ndarray, t: np.ndarray, intr: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -232,8 +236,6 @@ def rig_bundle_adjust(
             success, message = True, f"converged (relative decrease {rel:.1e})"
             break
     pose_cov, intr_joint, sigma_px = lm.covariance(s, r, intr, Xc, zs, Y, rig_R, rig_t)
-    C = len(intr)
-    intr_cov = None if intr_joint is None else intr_joint[np.arange(C), :, np.arange(C)]
     res_px = np.empty(lm.N)
     res_px[lm.order] = np.sqrt(s)
     # the intrinsics in the shape they came in: (C, 3) without distortion columns
@@ -249,7 +251,6 @@ def rig_bundle_adjust(
         success,
         message,
         pose_cov,
-        intr_cov,
         sigma_px,
         intr_joint,
     )

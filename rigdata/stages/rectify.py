@@ -395,10 +395,15 @@ def _resample_conf(conf: np.ndarray, idx: np.ndarray, disp: np.ndarray) -> np.nd
     return np.where(disp > 0, c, 0).astype(np.float32)
 
 
-def _stats(pair: RectifiedPair, out: dict, cov: dict, left: str, right: str) -> dict:
-    d = np.concatenate(
+def _known_disparities(out: dict) -> np.ndarray:
+    """(n,) every known (positive) disparity of both rectified views, px."""
+    return np.concatenate(
         [out["disp_left"][out["disp_left"] > 0], out["disp_right"][out["disp_right"] > 0]]
     )
+
+
+def _stats(pair: RectifiedPair, out: dict, cov: dict, left: str, right: str) -> dict:
+    d = _known_disparities(out)
     return {
         "left_view": left,
         "right_view": right,
@@ -420,11 +425,14 @@ def _vertical_error(lay: WorkLayout, pair, cam_l, cam_r, tele, wide, out: dict) 
     ``note`` instead where the calibration carries none (a given calibration, or one written
     before this field)."""
     unc = read_json(lay.calibration).get("stats", {}).get("uncertainty", {})
+    pairs = unc.get("pairs", []) if isinstance(unc, dict) else []
     entry = next(
         (
             p
-            for p in unc.get("pairs", [])
-            if sorted(p.get("views", [])) == sorted([tele.id, wide.id])
+            for p in (pairs if isinstance(pairs, list) else [])
+            if isinstance(p, dict)
+            and isinstance(p.get("views"), list)
+            and sorted(map(str, p["views"])) == sorted([tele.id, wide.id])
         ),
         None,
     )
@@ -440,9 +448,7 @@ def _vertical_error(lay: WorkLayout, pair, cam_l, cam_r, tele, wide, out: dict) 
         raise InputError("stats.uncertainty.pairs: cov_px2 is not finite", lay.calibration)
     if entry["views"][0] != tele.id:  # the covariance's order: the left (tele) camera first
         cov = cov[np.ix_([3, 4, 5, 0, 1, 2], [3, 4, 5, 0, 1, 2])]
-    d = np.concatenate(
-        [out["disp_left"][out["disp_left"] > 0], out["disp_right"][out["disp_right"] > 0]]
-    )
+    d = _known_disparities(out)
     med = float(np.median(d)) if d.size else 0.0
     return vertical_error_sigma(pair, cam_l.pinhole.K, cam_r.pinhole.K, cov, med)
 
