@@ -72,6 +72,11 @@ def capture_row(outcome: dict, index: dict | None) -> dict:
             "registered": f"{st.get('registered_views')}/{st.get('views')}",
             "reprojection_px": st.get("mean_reprojection_error_px"),
             "tracks": st.get("num_tracks"),
+            "uncertain": bool(st.get("uncertain", False)),
+            "flags": list(st.get("flags", [])),
+            "max_centre_sigma_mm": ((st.get("uncertainty") or {}).get("max") or {}).get(
+                "centre_mm"
+            ),
         }
     if r := _rec(work, "confidence"):
         row["coverage"] = r["stats"].get("mean_coverage_0.5")
@@ -102,6 +107,7 @@ def write_report(res) -> Path:
         "captures": len(rows),
         **res.counts(),
         "packed": sum(r["packed"] for r in rows),
+        "sfm_uncertain": sum(bool((r.get("sfm") or {}).get("uncertain")) for r in rows),
         "train": sum(r["split"] == "train" for r in rows),
         "test": sum(r["split"] == "test" for r in rows),
         "mean_coverage": float(np.mean(cov)) if cov else None,
@@ -128,13 +134,27 @@ def write_report(res) -> Path:
             f"<span class=st style='background:{colour[r['status']]}'>{r['status']}</span>"
             + (f"<div class=why>{html.escape(r['reason'])}</div>" if r["reason"] else "")
             + f"</td><td>{html.escape(str(sfm.get('source', '–')))}<br>{sfm.get('registered', '–')} views<br>"
-            f"{_fmt(sfm.get('reprojection_px'))} px, {sfm.get('tracks') or '–'} tracks</td>"
+            f"{_fmt(sfm.get('reprojection_px'))} px, {sfm.get('tracks') or '–'} tracks"
+            + (
+                f"<br>centre &sigma; &le; {_fmt(sfm['max_centre_sigma_mm'], '.2f')} mm"
+                if sfm.get("max_centre_sigma_mm") is not None
+                else ""
+            )
+            + (
+                "<div class=why><b>uncertain</b> (kept by sfm.accept_uncertain): "
+                + html.escape("; ".join(sfm["flags"]))
+                + "</div>"
+                if sfm.get("uncertain")
+                else ""
+            )
+            + "</td>"
             f"<td>{_fmt(r.get('coverage'), '.1%')}</td>"
             f"<td>{'–' if not dr else f'{dr[0]:.1f} – {dr[1]:.1f} px'}</td>"
             f"<td>L {_fmt(occ.get('left'), '.2%')}<br>R {_fmt(occ.get('right'), '.2%')}</td>"
             f"<td>{'yes, ' + r['split'] if r['packed'] else 'no'}</td><td>{r['seconds']:.1f} s</td></tr>"
         )
     t = totals
+    unc_colour = colour["failed"] if t["sfm_uncertain"] else "inherit"
     doc = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>rigdata report: {html.escape(str(out))}</title>
 <style>
@@ -154,6 +174,7 @@ th{{background:#fafafa}} img{{width:320px;display:block}}
 <div class=card style="color:{colour["skipped"]}"><b>{t["skipped"]}</b>already done</div>
 <div class=card style="color:{colour["failed"]}"><b>{t["failed"]}</b>failed</div>
 <div class=card><b>{t["packed"]}</b>packed ({t["train"]} train / {t["test"]} test)</div>
+<div class=card style="color:{unc_colour}"><b>{t["sfm_uncertain"]}</b>SfM uncertain, kept</div>
 <div class=card><b>{_fmt(t["mean_coverage"], ".1%")}</b>mean coverage (conf ≥ 0.5)</div>
 <div class=card><b>{t["shards"]}</b>shards, {t["shard_bytes"] / 1e6:.1f} MB</div>
 </div>

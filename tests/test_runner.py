@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -299,3 +300,45 @@ def test_pack_refuses_work_folders_built_with_different_settings(reference, tmp_
     assert str(a) in str(ei.value) and str(b) in str(ei.value)
     # refused before any shard: at most the claimed, empty output folder is there
     assert not (tmp_path / "s" / "index.json").exists() and not list((tmp_path / "s").glob("*.tar"))
+
+
+def test_an_uncertain_calibration_is_flagged_in_the_samples_and_the_report(reference, tmp_path):
+    """A capture whose SfM was kept by sfm.accept_uncertain: pack's meta.json and the report say so."""
+    import tarfile
+
+    from rigdata.report import capture_row
+    from rigdata.stages import pack as pack_stage
+
+    works = sorted(p for p in (reference.out / "work").iterdir() if p.is_dir())
+    w = tmp_path / "work" / works[0].name
+    shutil.copytree(works[0], w)
+    rec_path = w / "sfm/stage.json"
+    rec = read_json(rec_path)
+    flag = "view p4_wide centre sigma: 3.1 mm > 2.5 (sfm.max_centre_sigma_mm)"
+    rec["stats"] |= {"uncertain": True, "flags": [flag]}
+    rec_path.write_text(json.dumps(rec))
+    res = pack_stage.run(pack_stage.PackConfig(), [w], tmp_path / "shards", progress=False)
+    assert res.samples == 1
+    idx = read_json(tmp_path / "shards/index.json")
+    with tarfile.open(tmp_path / "shards" / idx["shards"][0]["name"]) as tar:
+        meta = json.loads(
+            next(
+                tar.extractfile(m) for m in tar.getmembers() if m.name.endswith("meta.json")
+            ).read()
+        )
+    assert meta["sfm"]["uncertain"] is True and meta["sfm"]["flags"] == [flag]
+    assert "expected_vertical_error" in meta
+    row = capture_row(
+        {
+            "capture_id": rec["capture_id"],
+            "status": "done",
+            "reason": None,
+            "seconds": 1.0,
+            "work": str(w),
+        },
+        idx,
+    )
+    assert row["sfm"]["uncertain"] is True and row["sfm"]["flags"] == [flag]
+    # the reference run's samples: given calibrations, never uncertain
+    rep = read_json(reference.out / "report.json")
+    assert rep["totals"]["sfm_uncertain"] == 0

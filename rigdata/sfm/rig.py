@@ -13,6 +13,7 @@ import numpy as np
 from rigdata.geometry.camera import Camera, Pose
 from rigdata.io.capture import Capture, View
 from rigdata.sfm.convert import _colmap_params, colmap_pixel, pose, rigid, views_from_rec
+from rigdata.sfm.crosscheck import residual_profile
 
 log = logging.getLogger(__name__)
 
@@ -49,10 +50,12 @@ def posed_through_rig(cap: Capture, v: View, registered) -> bool:
     )
 
 
-def rig_scale_ratios(cap: Capture, views: dict[str, tuple[Camera, Pose]]) -> list[float]:
+def rig_scale_ratios(
+    cap: Capture, views: dict[str, tuple[Camera, Pose]], by_phone: bool = False
+) -> list[float] | dict[str, float]:
     """Per phone with both cameras in ``views``: the prior wide<->tele distance over the one in
-    ``views`` (the factor that makes ``views`` metric)."""
-    ratios = []
+    ``views`` (the factor that makes ``views`` metric); with ``by_phone`` a dict by phone id."""
+    ratios = {}
     for v in cap.views:
         w = cap.phone_view(v.phone, "wide")
         if v.camera != "tele" or v.id not in views or w is None or w.id not in views:
@@ -60,8 +63,8 @@ def rig_scale_ratios(cap: Capture, views: dict[str, tuple[Camera, Pose]]) -> lis
         metric = float(np.linalg.norm(tele_from_wide(cap, v).center))
         model = float(np.linalg.norm(views[v.id][1].center - views[w.id][1].center))
         if metric > 0 and model > 0 and np.isfinite(model):
-            ratios.append(metric / model)
-    return ratios
+            ratios[v.phone] = metric / model
+    return ratios if by_phone else list(ratios.values())
 
 
 def scale_to_metric(rec, cap: Capture, names: dict[str, str]) -> dict:
@@ -70,7 +73,8 @@ def scale_to_metric(rec, cap: Capture, names: dict[str, str]) -> dict:
     no phone has both views registered (no scale)."""
     import pycolmap
 
-    ratios = rig_scale_ratios(cap, views_from_rec(rec, names))
+    by_phone = rig_scale_ratios(cap, views_from_rec(rec, names), by_phone=True)
+    ratios = list(by_phone.values())
     if not ratios:
         raise ValueError(
             "no phone has both its wide and tele registered: the metric scale is unknown"
@@ -82,6 +86,8 @@ def scale_to_metric(rec, cap: Capture, names: dict[str, str]) -> dict:
         "initial_scale": s,
         "initial_scale_phones": len(ratios),
         "initial_scale_spread": round(spread, 4),
+        # each phone's ratio over the median: a phone far from 1 is one the model bent
+        "initial_scale_ratios": {ph: round(r / s, 4) for ph, r in by_phone.items()},
     }
 
 
@@ -205,9 +211,9 @@ def refine_with_priors(
 
     t0 = time.perf_counter()
     iterations, removed, res = 0, 0, None
-    for _ in range(passes):
-        prob, vids, iids, pids, cfr = _ba_problem(rec, cap, names, use_rig)
-        res = rig_bundle_adjust(
+
+    def adjust(prob, iters=max_iterations or cfg.ba_max_iterations):
+        return rig_bundle_adjust(
             prob,
             focal_sigma=cfg.prior_focal_sigma,
             principal_point_sigma_px=cfg.prior_principal_point_sigma_px,
@@ -216,9 +222,13 @@ def refine_with_priors(
             refine_distortion=cfg.refine_distortion,
             distortion_sigma=cfg.prior_distortion_sigma,
             loss_scale_px=cfg.loss_scale_px,
-            max_iterations=max_iterations or cfg.ba_max_iterations,
+            max_iterations=iters,
             tol=cfg.ba_tolerance,
         )
+
+    for _ in range(passes):
+        prob, vids, iids, pids, cfr = _ba_problem(rec, cap, names, use_rig)
+        res = adjust(prob)
         iterations += res.iterations
         for i, v in enumerate(vids):
             im = rec.image(iids[v])
@@ -246,7 +256,12 @@ def refine_with_priors(
         res.message,
     )
     return {
-        "uncertainty": pose_uncertainty(res, prob, vids, cfr),
+        "uncertainty": pose_uncertainty(
+            res, prob, vids, cfr, cfg.uncertainty_inflation, cfg.uncertainty_scale_sigma
+        ),
+        "residuals": residual_profile(res.residuals_px, prob.obs_cam, vids),
+        # the last adjustment, for the split check (popped by the stage, never written)
+        "_adjustment": (prob, res, vids, cfr, adjust),
         "bundle_adjustment": "rig, with priors on the intrinsics"
         if use_rig
         else "per view, with priors on the intrinsics",
@@ -257,7 +272,9 @@ def refine_with_priors(
     }
 
 
-def pose_uncertainty(res, prob, vids: list[str], cfr: list[Pose]) -> dict:
+def pose_uncertainty(
+    res, prob, vids: list[str], cfr: list[Pose], inflation: float = 1.0, scale_sigma: float = 0.0
+) -> dict:
     """Each view's standard deviations from the adjustment's covariance
     (:attr:`rigdata.geometry.rig_ba.RigBAResult.pose_cov`), relative to the fixed phone (the
     gauge; the metric scale is the rig prior's): ``rotation_deg`` (the root of the rotation
@@ -267,16 +284,27 @@ def pose_uncertainty(res, prob, vids: list[str], cfr: list[Pose]) -> dict:
     ``sigma_px`` is the reprojection residuals' standard deviation; ``pairs`` per phone the
     joint covariance of its two views' intrinsics (:func:`_pair_covariances`).
 
-    These are the adjustment's formal standard deviations, not yet calibrated against the truth
-    (issue 29): on a held-out ``small`` capture (seed 4403) the true centre errors were 2-4x
-    ``centre_mm``, since the rig prior is held exact and systematic errors are not in the model."""
+    The adjustment's formal standard deviations are too small: the residuals are not independent
+    (a feature's error is shared by the views that see it, rendering and SIFT have biases) and the
+    rig prior is held exact. Every figure is therefore the formal one times ``inflation`` (the
+    covariances times its square), an empirical variance factor calibrated against the truth on
+    tuning captures (``sfm.uncertainty_inflation``; Foerstner & Wrobel, "Photogrammetric computer
+    vision", 2016, section 4.6.7: empirical against theoretical precision). The metric scale
+    rests on the phones' 1-2 cm wide<->tele offsets, and on tuning captures its error (a common
+    0.2-1.3 % of every centre's distance to the reference phone, one sign for all phones) was the
+    largest term the covariance missed: ``scale_sigma`` (relative) adds it to ``centre_mm`` in
+    quadrature (``sfm.uncertainty_scale_sigma``). ``formal_max`` keeps the formal maxima."""
     from scipy.spatial.transform import Rotation
 
     out: dict = {
         "sigma_px": res.sigma_px,
+        "inflation": inflation,
         "reference_phone_index": int(prob.fixed_phone),
         "views": {},
     }
+    gain, gain2 = inflation, inflation**2
+    ref_centre = Pose(res.rig_R[prob.fixed_phone], res.rig_t[prob.fixed_phone]).center
+    formal: dict[str, dict] = {}
     if res.pose_cov is None:
         out["note"] = "the adjustment's system is singular: no covariance"
         return out
@@ -297,22 +325,29 @@ def pose_uncertainty(res, prob, vids: list[str], cfr: list[Pose]) -> dict:
             d[k] = eps
             J[:, k] = (centre(Rotation.from_rotvec(d[:3]).as_matrix() @ R0, t0 + d[3:]) - c0) / eps
         f = float(res.intr[i][0])
-        out["views"][v] = {
+        formal[v] = {
             "rotation_deg": float(np.degrees(np.sqrt(max(np.trace(C[:3, :3]), 0.0)))),
             "centre_mm": float(1000 * np.sqrt(max(np.trace(J @ C @ J.T), 0.0))),
             "focal_pct": float(100 * np.sqrt(max(res.intr_cov[i][0, 0], 0.0)) / f) if f else 0.0,
-            # (f, cx, cy) px^2, for the rectification's expected vertical error
-            "intrinsics_cov_px2": res.intr_cov[i][:3, :3].tolist(),
         }
-    out["pairs"] = _pair_covariances(res, prob, vids)
+        scale_mm = 1000 * scale_sigma * float(np.linalg.norm(c0 - ref_centre))
+        out["views"][v] = {
+            "rotation_deg": gain * formal[v]["rotation_deg"],
+            "centre_mm": float(np.hypot(gain * formal[v]["centre_mm"], scale_mm)),
+            "focal_pct": gain * formal[v]["focal_pct"],
+            # (f, cx, cy) px^2, for the rectification's expected vertical error
+            "intrinsics_cov_px2": (gain2 * res.intr_cov[i][:3, :3]).tolist(),
+        }
+    out["pairs"] = _pair_covariances(res, prob, vids, gain2)
     vs = out["views"].values()
-    out["max"] = {
-        k: max((x[k] for x in vs), default=0.0) for k in ("rotation_deg", "centre_mm", "focal_pct")
-    }
+    keys = ("rotation_deg", "centre_mm", "focal_pct")
+    out["max"] = {key: max((x[key] for x in vs), default=0.0) for key in keys}
+    out["formal_max"] = {key: max(x[key] for x in formal.values()) for key in keys}
+    out["scale_sigma"] = scale_sigma
     return out
 
 
-def _pair_covariances(res, prob, vids: list[str]) -> list[dict]:
+def _pair_covariances(res, prob, vids: list[str], scale: float = 1.0) -> list[dict]:
     """Per phone with two views, the (6, 6) joint covariance of their (f, cx, cy) in px^2
     (``views`` gives the order), cross terms included: a common shift of both principal
     points is poorly determined (it trades against the phone's rotation) while their
@@ -325,5 +360,5 @@ def _pair_covariances(res, prob, vids: list[str]) -> list[dict]:
         if len(idx) != 2:
             continue
         J = res.intr_cov_joint[np.ix_(idx, range(3), idx, range(3))]  # (2, 3, 2, 3)
-        out.append({"views": [vids[i] for i in idx], "cov_px2": J.reshape(6, 6).tolist()})
+        out.append({"views": [vids[i] for i in idx], "cov_px2": (scale * J.reshape(6, 6)).tolist()})
     return out

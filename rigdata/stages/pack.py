@@ -15,7 +15,8 @@ splits member names at the first dot). Members (``<key>.<ext>``):
 ``warp_left.npy``   float32 (H, W, 2): W_l, (x, y) in the tele image
 ``warp_right.npy``  float32 (H, W, 2): W_r, (x, y) in the wide image
 ``warp_right_dp.npy`` float32 (H, W, 2): W_r in the dual-pixel images' grid
-``meta.json``       intrinsics, baseline, crop, split and the sources' sha256
+``meta.json``       intrinsics, baseline, crop, split, SfM's flags and the rectification's
+                    expected vertical error, the sources' sha256
 ==================  ==========================================================
 
 Written with ``webdataset.TarWriter``. Reproducible: members carry a fixed mtime and owner; samples are
@@ -215,6 +216,20 @@ def _sources(work: Path) -> dict[str, str]:
     }
 
 
+def _sfm_flags(work: Path) -> dict:
+    """SfM's verdict on the sample's calibration: ``uncertain`` (kept by ``sfm.accept_uncertain``
+    although a figure was out of bounds), the ``flags`` naming those figures, and the largest
+    standard deviations of a camera's centre (mm) and rotation (deg)."""
+    st = read_json(WorkLayout(work).record("sfm")).get("stats", {})
+    unc = (st.get("uncertainty") or {}).get("max") or {}
+    return {
+        "uncertain": bool(st.get("uncertain", False)),
+        "flags": list(st.get("flags", [])),
+        "max_centre_sigma_mm": unc.get("centre_mm"),
+        "max_rotation_sigma_deg": unc.get("rotation_deg"),
+    }
+
+
 def _sample(work: Path, split: str) -> tuple[str, dict[str, bytes], dict]:
     lay = WorkLayout(work)
     rec = read_json(lay.record("rectify"))
@@ -253,6 +268,9 @@ def _sample(work: Path, split: str) -> tuple[str, dict[str, bytes], dict]:
         "dual_pixel": doc.get("dual_pixel"),
         "conventions": doc["conventions"],
         "disparity_px": doc.get("disparity_px"),
+        # the rectification's expected vertical misalignment, from SfM's covariance
+        "expected_vertical_error": doc.get("expected_vertical_error"),
+        "sfm": _sfm_flags(work),
         "sources_sha256": sources,
     }
     members["meta.json"] = json.dumps(meta, sort_keys=True, indent=1).encode()

@@ -54,7 +54,7 @@ from rigdata.io.images import write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import WorkLayout
 from rigdata.io.ownership import claim_work_dir
-from rigdata.sfm import convert, database, mapping, model, rig
+from rigdata.sfm import convert, crosscheck, database, mapping, model, rig
 from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
 from rigdata.viz.sfm import sfm_preview
 
@@ -152,6 +152,32 @@ class SfmConfig:
     # the prior adjustment stops when an iteration lowers the cost by less than this (relative):
     # 1e-9 took 60-110 iterations a pass on paper captures for changes far below the audit's precision
     ba_tolerance: float = 1e-6
+    # --- uncertainty and the cross-checks against a wrong minimum (issue 29; README "SfM that
+    # knows when it is wrong": how each bound was calibrated on tuning captures). 0 = check off.
+    # the formal standard deviations of the adjustment times this factor are the reported ones
+    uncertainty_inflation: float = 1.0
+    # the metric scale's relative standard deviation, added to every centre's (the scale rests on
+    # the 1-2 cm wide<->tele offsets; the covariance misses most of its error)
+    uncertainty_scale_sigma: float = 0.0
+    max_centre_sigma_mm: float = 0.0  # a view's (inflated) centre standard deviation
+    max_rotation_sigma_deg: float = 0.0  # a view's (inflated) rotation standard deviation
+    # a phone's metric-scale ratio (prior wide<->tele distance / the rig-free model's) off the
+    # phones' median by more than this (relative)
+    max_scale_spread: float = 0.0
+    # a phone's recovered wide<->tele offset (rig-free model, scaled) off its prior
+    max_rig_offset_mm: float = 0.0
+    max_rig_offset_deg: float = 0.0
+    # two adjustments from halves of the tracks disagree on a view's pose by more than this
+    split_check: bool = True
+    max_split_centre_mm: float = 0.0
+    max_split_rotation_deg: float = 0.0
+    split_max_iterations: int = 15
+    # a view's median reprojection residual over the pooled median
+    max_residual_ratio: float = 0.0
+    # a solution out of these bounds after every attempt: false = SfM fails (exit 2, naming the
+    # view and the figure); true = it passes with a warning, flagged in calibration.json, the
+    # stage record, every packed sample's meta.json and the run's report
+    accept_uncertain: bool = False
 
     def __post_init__(self) -> None:
         check_range(
@@ -171,6 +197,7 @@ class SfmConfig:
                 "filter_max_reproj_error_px",
                 "num_threads",
                 "ba_tolerance",
+                "uncertainty_inflation",
             ),
             at_least={
                 "attempts": 1,
@@ -182,6 +209,7 @@ class SfmConfig:
                 "ba_max_iterations": 1,
                 "init_min_num_inliers": 1,
                 "sift_upsample_below_px": 0,
+                "split_max_iterations": 1,
             },
             non_negative=(
                 "max_principal_point_deviation_deg",
@@ -190,6 +218,15 @@ class SfmConfig:
                 "prior_focal_sigma",
                 "prior_principal_point_sigma_px",
                 "prior_distortion_sigma",
+                "max_centre_sigma_mm",
+                "max_rotation_sigma_deg",
+                "uncertainty_scale_sigma",
+                "max_scale_spread",
+                "max_rig_offset_mm",
+                "max_rig_offset_deg",
+                "max_split_centre_mm",
+                "max_split_rotation_deg",
+                "max_residual_ratio",
             ),
             at_most={
                 "max_num_features": 200_000,
@@ -201,6 +238,8 @@ class SfmConfig:
                 "retriangulate": 20,
                 "init_num_trials": 10_000,
                 "max_image_size": 16_384,
+                "split_max_iterations": 1_000,
+                "uncertainty_inflation": 1_000,
             },
         )
         if self.max_image_size == 0 or self.max_image_size < -1:
@@ -419,6 +458,84 @@ def _pose_problems(rec, cfg: SfmConfig, names: dict[str, str], iids: list[int]) 
     return out
 
 
+def uncertainty_flags(stats: dict, cfg: SfmConfig, cap: Capture) -> list[str]:
+    """The figures of a solution (``stats``: its uncertainty and cross-checks) beyond
+    ``cfg``'s bounds, each naming the view (or phone) and the figure; empty = within bounds."""
+    out = []
+
+    def over(what: str, x, bound: float, key: str, unit: str) -> None:
+        if bound > 0 and x is not None and x > bound:
+            out.append(f"{what}: {x:.3g}{unit} > {bound:g} (sfm.{key})")
+
+    unc = stats.get("uncertainty") or {}
+    if "note" in unc and (cfg.max_centre_sigma_mm or cfg.max_rotation_sigma_deg):
+        out.append(f"no covariance ({unc['note']})")
+    for v, u in unc.get("views", {}).items():
+        over(
+            f"view {v} centre sigma",
+            u["centre_mm"],
+            cfg.max_centre_sigma_mm,
+            "max_centre_sigma_mm",
+            " mm",
+        )
+        over(
+            f"view {v} rotation sigma",
+            u["rotation_deg"],
+            cfg.max_rotation_sigma_deg,
+            "max_rotation_sigma_deg",
+            " deg",
+        )
+    for ph, r in stats.get("initial_scale_ratios", {}).items():
+        over(
+            f"phone {ph} metric-scale ratio off the median",
+            abs(r - 1),
+            cfg.max_scale_spread,
+            "max_scale_spread",
+            "",
+        )
+    for ph, o in stats.get("rig_offsets", {}).items():
+        tele = cap.phone_view(ph, "tele")
+        name = f"view {tele.id if tele else ph} wide<->tele"
+        over(
+            f"{name} offset off its prior",
+            o["offset_mm"],
+            cfg.max_rig_offset_mm,
+            "max_rig_offset_mm",
+            " mm",
+        )
+        over(
+            f"{name} rotation off its prior",
+            o["rotation_deg"],
+            cfg.max_rig_offset_deg,
+            "max_rig_offset_deg",
+            " deg",
+        )
+    for v, d in stats.get("split", {}).get("views", {}).items():
+        over(
+            f"view {v} centre, two halves of the tracks",
+            d["centre_mm"],
+            cfg.max_split_centre_mm,
+            "max_split_centre_mm",
+            " mm apart",
+        )
+        over(
+            f"view {v} rotation, two halves of the tracks",
+            d["rotation_deg"],
+            cfg.max_split_rotation_deg,
+            "max_split_rotation_deg",
+            " deg apart",
+        )
+    for v, r in stats.get("residuals", {}).get("views", {}).items():
+        over(
+            f"view {v} median residual over the pooled",
+            r["ratio"],
+            cfg.max_residual_ratio,
+            "max_residual_ratio",
+            "x",
+        )
+    return out
+
+
 @dataclass
 class _Session:
     """What every mapping attempt of one capture shares: the database of features and matches,
@@ -498,18 +615,35 @@ def _solve(
         got = _attempt(ss, k, left, entry)
         if got is None:
             continue
-        rec, problems, stats = got
-        if best is None or (len(problems), stats["mean_reprojection_error_px"]) < (
-            len(best[1]),
-            best[2]["mean_reprojection_error_px"],
-        ):
+        rec, problems, stats, flags = got
+
+        def rank(g):
+            return len(g[1]), len(g[3]), g[2]["mean_reprojection_error_px"]
+
+        if best is None or rank(got) < rank(best):
             best = got
-        if not problems:
+        if not problems and not flags:
             break
     if best is None or best[1]:
         raise _failure(ss, work, attempts, t0, "no mapping attempt passed the checks")
-    rec, _, stats = best
+    rec, _, stats, flags = best
+    if flags and not cfg.accept_uncertain:
+        raise _failure(
+            ss,
+            work,
+            attempts,
+            t0,
+            "every solution is uncertain (a wrong minimum is likely); its figures out of bounds: "
+            + "; ".join(flags)
+            + " (sfm.accept_uncertain = true keeps it, flagged)",
+        )
+    if flags:
+        log.warning(
+            "sfm: the solution is uncertain, kept (sfm.accept_uncertain): %s", "; ".join(flags)
+        )
     stats.update(
+        uncertain=bool(flags),
+        flags=flags,
         metric=ss.use_rig,
         scale_source="prior wide<->tele cam_from_rig (held constant in the final bundle adjustment)"
         if ss.use_rig
@@ -584,9 +718,11 @@ def _attempt(ss: _Session, k: int, left: float, entry: dict):
         return failed(f"could not impose the rig ({e})")
     problems, stats = _check(rec, ss.cap, cfg, ss.names, ss.use_rig)
     stats |= extra
+    flags = uncertainty_flags(stats, cfg, ss.cap)
     phase["total_s"] = round(time.perf_counter() - t1, 2)
+    result = "; ".join(problems + [f"uncertain: {f}" for f in flags])
     entry |= {
-        "result": "ok" if not problems else "; ".join(problems),
+        "result": result or "ok",
         "seconds": round(time.perf_counter() - t1, 1),
         "phases": phase,
         "registered": stats["registered_views"],
@@ -595,7 +731,7 @@ def _attempt(ss: _Session, k: int, left: float, entry: dict):
     }
     log.info("sfm attempt %d: %s", k + 1, entry["result"])
     clog.note(f"attempt {k + 1}: {entry['result']}")
-    return rec, problems, stats
+    return rec, problems, stats, flags
 
 
 def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
@@ -606,6 +742,7 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
     extra: dict = {}
     if use_rig and rec.num_reg_images() >= 2:
         extra |= rig.scale_to_metric(rec, cap, names)
+        extra["rig_offsets"] = crosscheck.rig_offsets(cap, convert.views_from_rec(rec, names))
         if cfg.retriangulate and (added := rig.register_through_rig(rec, cap, names, ss.db_path)):
             extra["registered_through_rig"] = added
             ss.clog.note(f"attempt {k + 1}: registered through the rig prior: {', '.join(added)}")
@@ -629,6 +766,13 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
             "tracks_before_retriangulation": int(n0),
             "tracks_after_each_retriangulation": rounds,
         }
+        prob, res, vids, cfr, adjust = extra.pop("_adjustment")
+        if cfg.split_check:
+            t3 = time.perf_counter()
+            extra["split"] = crosscheck.split_agreement(
+                prob, res, cfr, vids, lambda p: adjust(p, cfg.split_max_iterations), cfg.seed + k
+            )
+            phase["split_s"] = round(time.perf_counter() - t3, 2)
     elif cfg.final_adjustment == FinalAdjustment.COLMAP:
         mapping.colmap_adjust(rec, cfg, ss.ref_cam, ss.clog)
         if use_rig:

@@ -275,3 +275,75 @@ def test_a_view_mapping_missed_is_registered_through_the_rig(sfm_capture, tmp_pa
     assert np.allclose(views["p1_tele"][1].R, want.R, atol=1e-9) and np.allclose(
         views["p1_tele"][1].t, want.t, atol=1e-9
     )
+
+
+def test_uncertainty_flags_name_the_view_and_the_figure(tiny_capture):
+    from rigdata.io.capture import load_capture
+
+    cap = load_capture(tiny_capture)
+    stats = {
+        "uncertainty": {"views": {"p1_wide": {"centre_mm": 3.0, "rotation_deg": 0.01}}},
+        "initial_scale_ratios": {"p0": 1.0, "p3": 1.4},
+        "rig_offsets": {"p4": {"offset_mm": 9.0, "rotation_deg": 0.01}},
+        "split": {"views": {"p0_tele": {"centre_mm": 0.5, "rotation_deg": 0.3}}},
+        "residuals": {"views": {"p2_wide": {"ratio": 1.9}}},
+    }
+    assert sfm.uncertainty_flags(stats, sfm.SfmConfig(), cap) == []  # every bound off (0)
+    cfg = sfm.SfmConfig(
+        max_centre_sigma_mm=2.0,
+        max_rotation_sigma_deg=0.05,
+        max_scale_spread=0.3,
+        max_rig_offset_mm=5.0,
+        max_split_rotation_deg=0.2,
+        max_residual_ratio=1.5,
+    )
+    flags = sfm.uncertainty_flags(stats, cfg, cap)
+    assert len(flags) == 5, flags
+    assert any("p1_wide centre sigma: 3 mm > 2 (sfm.max_centre_sigma_mm)" in f for f in flags)
+    assert any("phone p3 metric-scale ratio" in f and "0.4" in f for f in flags)
+    assert any("p4_tele wide<->tele offset" in f for f in flags)
+    assert any("p0_tele rotation, two halves" in f for f in flags)
+    assert any("p2_wide median residual" in f for f in flags)
+
+
+def test_an_uncertain_solution_fails_or_is_kept_flagged(sfm_capture, tmp_path):
+    """A bound no solution meets: SfM fails with exit 2 naming the view and the figure, or with
+    sfm.accept_uncertain passes, flagged in calibration.json and the stage record."""
+    cap, _ = sfm_capture
+    w = tmp_path / "w"
+    r = CliRunner().invoke(
+        main,
+        [
+            "sfm",
+            str(cap),
+            "-o",
+            str(w),
+            "--set",
+            "sfm.attempts=2",
+            "--set",
+            "sfm.max_centre_sigma_mm=0.001",
+        ],
+    )
+    assert r.exit_code == 2, r.output
+    assert (
+        "uncertain" in r.output
+        and "centre sigma" in r.output
+        and "sfm.max_centre_sigma_mm" in r.output
+    )
+    assert "sfm.accept_uncertain" in r.output and "Traceback" not in r.output
+    assert not (w / "sfm").exists()
+    attempts = read_json(WorkLayout(w).sfm_attempts)["attempts"]
+    assert len(attempts) == 2 and all("uncertain: view" in a["result"] for a in attempts)
+    # the second attempt starts from another initial pair
+    assert attempts[0]["init_pair"] != attempts[1]["init_pair"]
+    res = sfm.run(
+        sfm.SfmConfig(attempts=1, max_centre_sigma_mm=0.001, accept_uncertain=True), w, capture=cap
+    )
+    st = read_json(res.calibration)["stats"]
+    assert st["uncertain"] is True and st["flags"] and res.stats["flags"] == st["flags"]
+    assert read_json(WorkLayout(w).record("sfm"))["stats"]["uncertain"] is True
+    assert all("sfm.max_centre_sigma_mm" in f for f in st["flags"])
+    # the cross-check figures are in the calibration
+    assert set(st["split"]["views"]) == set(st["uncertainty"]["views"])
+    assert set(st["rig_offsets"]) == {"p0", "p1", "p2", "p3", "p4"}
+    assert st["residuals"]["worst_view"] in st["residuals"]["views"]

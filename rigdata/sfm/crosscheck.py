@@ -1,0 +1,129 @@
+"""Cross-checks that a wrong minimum of SfM fails (issue 29): figures computed from one solution
+and compared by :mod:`rigdata.stages.sfm` against the bounds of :class:`SfmConfig`.
+
+A wrong minimum of a near-parallel rig can reproject as well as the right one (0.37 px with a
+phone 45 mm off), so the reprojection error alone cannot reject it. Each check here looks at the
+solution from a side that the adjustment did not optimise:
+
+- :func:`rig_offsets`: the rig-free model (before the rig is imposed) against each phone's
+  prior wide<->tele ``cam_from_rig``: a model that bent to fit the matches recovers offsets the
+  phones do not have. With :func:`rigdata.sfm.rig.scale_to_metric`'s per-phone scale ratios.
+- :func:`residual_profile`: each view's reprojection residuals against the pooled ones: a view
+  that the solution fits worse than the others is the one whose pose it got wrong.
+- :func:`split_agreement`: two solutions, each from half of the tracks, started from the
+  solution: their disagreement is an empirical measure of how well the data determine each
+  pose (the delete-half jackknife, Efron & Tibshirani, "An introduction to the bootstrap",
+  1993, ch. 11), independent of the covariance's model of the noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from rigdata.geometry.camera import Camera, Pose, rotation_angle_deg
+from rigdata.io.capture import Capture
+
+__all__ = ["residual_profile", "rig_offsets", "split_agreement"]
+
+
+def rig_offsets(cap: Capture, views: dict[str, tuple[Camera, Pose]]) -> dict[str, dict]:
+    """Per phone with both cameras in ``views`` (a rig-free model, already scaled metric): the
+    recovered ``tele_from_wide`` against the prior's, ``rotation_deg`` (the angle between the
+    two rotations) and ``offset_mm`` (the distance between the two translations, metres x 1000).
+    """
+    from rigdata.sfm.rig import tele_from_wide
+
+    out = {}
+    for v in cap.views:
+        w = cap.phone_view(v.phone, "wide")
+        if v.camera != "tele" or w is None or v.id not in views or w.id not in views:
+            continue
+        model = views[v.id][1] @ views[w.id][1].inverse()
+        prior = tele_from_wide(cap, v)
+        out[v.phone] = {
+            "rotation_deg": float(rotation_angle_deg(model.R @ prior.R.T)),
+            "offset_mm": float(1000 * np.linalg.norm(model.t - prior.t)),
+        }
+    return out
+
+
+def residual_profile(residuals_px: np.ndarray, obs_cam: np.ndarray, vids: list[str]) -> dict:
+    """Each view's reprojection residuals (``residuals_px`` (N,) px, ``obs_cam`` (N,) the view
+    index into ``vids``): ``median_px``, ``p90_px``, ``observations`` and ``ratio`` (its median
+    over the pooled median), with the pooled ``median_px`` and the worst view's ratio."""
+    r = np.asarray(residuals_px, float)
+    oc = np.asarray(obs_cam, int)
+    ok = np.isfinite(r)
+    pooled = float(np.median(r[ok])) if ok.any() else 0.0
+    views = {}
+    for i, v in enumerate(vids):
+        ri = r[(oc == i) & ok]
+        if not len(ri):
+            continue
+        med = float(np.median(ri))
+        views[v] = {
+            "median_px": med,
+            "p90_px": float(np.percentile(ri, 90)),
+            "observations": len(ri),
+            "ratio": med / pooled if pooled > 0 else 1.0,
+        }
+    worst = max(views, key=lambda v: views[v]["ratio"], default=None)
+    return {
+        "median_px": pooled,
+        "views": views,
+        "worst_view": worst,
+        "worst_ratio": views[worst]["ratio"] if worst else 1.0,
+    }
+
+
+def _half(prob, res, keep: np.ndarray):
+    """The problem restricted to the points ``keep`` (bool (M,)), started at ``res``."""
+    idx = np.flatnonzero(keep)
+    remap = np.full(len(keep), -1)
+    remap[idx] = np.arange(len(idx))
+    o = keep[prob.obs_point]
+    return replace(
+        prob,
+        obs_cam=prob.obs_cam[o],
+        obs_point=remap[prob.obs_point[o]],
+        obs_uv=prob.obs_uv[o],
+        rig_R=res.rig_R,
+        rig_t=res.rig_t,
+        intr=res.intr,
+        points=res.points[idx],
+    )
+
+
+def split_agreement(prob, res, cfr: list[Pose], vids: list[str], adjust, seed: int = 0) -> dict:
+    """Two adjustments, each of a random half of the points (``seed``), started from the
+    solution ``res`` of ``prob``; ``adjust(problem)`` runs one (the settings of the final
+    adjustment). Per view the two halves' disagreement: ``centre_mm`` (distance between the two
+    camera centres) and ``rotation_deg``; ``max`` over the views. Returns an empty ``views`` when
+    there are too few points to halve (< 40)."""
+    M = len(prob.points)
+    if M < 40:
+        return {
+            "views": {},
+            "max": {"centre_mm": 0.0, "rotation_deg": 0.0},
+            "note": "too few points",
+        }
+    rng = np.random.default_rng(seed)
+    a = np.zeros(M, bool)
+    a[rng.permutation(M)[: M // 2]] = True
+    halves = [adjust(_half(prob, res, m)) for m in (a, ~a)]
+    views = {}
+    for i, v in enumerate(vids):
+        g = int(prob.cam_phone[i])
+        p = [cfr[i] @ Pose(h.rig_R[g], h.rig_t[g]) for h in halves]
+        views[v] = {
+            "centre_mm": float(1000 * np.linalg.norm(p[0].center - p[1].center)),
+            "rotation_deg": float(rotation_angle_deg(p[0].R @ p[1].R.T)),
+        }
+    vs = views.values()
+    return {
+        "views": views,
+        "max": {k: max((x[k] for x in vs), default=0.0) for k in ("centre_mm", "rotation_deg")},
+        "points_per_half": [int(a.sum()), int((~a).sum())],
+    }

@@ -1,0 +1,88 @@
+"""The cross-checks against a wrong SfM minimum, on synthetic rigs with exact truth."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from rigdata.audit.sfm import calibration_views
+from rigdata.geometry.camera import Pose
+from rigdata.geometry.rig_ba import rig_bundle_adjust
+from rigdata.io.capture import load_capture
+from rigdata.io.jsonio import read_json
+from rigdata.sfm.crosscheck import residual_profile, rig_offsets, split_agreement
+from tests.geometry.test_rig_ba import _truth_problem
+
+
+def _adjust(prob, iters=30):
+    return rig_bundle_adjust(
+        prob, focal_sigma=0.01, principal_point_sigma_px=4.0, max_iterations=iters
+    )
+
+
+def test_rig_offsets_measure_a_bent_tele(tiny_capture):
+    cap = load_capture(tiny_capture)
+    views = calibration_views(read_json(tiny_capture / "truth/calibration.json"))
+    exact = rig_offsets(cap, views)
+    assert set(exact) == {"p0", "p1", "p2", "p3", "p4"}
+    assert all(o["offset_mm"] < 1e-6 and o["rotation_deg"] < 1e-6 for o in exact.values())
+    # the p3 tele moved 3 mm along its own x axis and turned 0.2 deg: the check sees both
+    cam, p = views["p3_tele"]
+    c = np.cos(np.radians(0.2)), np.sin(np.radians(0.2))
+    turn = Pose(np.array([[c[0], -c[1], 0], [c[1], c[0], 0], [0, 0, 1]]), np.zeros(3))
+    views["p3_tele"] = (cam, turn @ Pose(p.R, p.t + [0.003, 0, 0]))
+    bent = rig_offsets(cap, views)
+    assert bent["p3"]["rotation_deg"] == pytest.approx(0.2, abs=1e-6)
+    assert bent["p3"]["offset_mm"] == pytest.approx(3.0, rel=0.2)
+    assert bent["p1"]["offset_mm"] < 1e-6
+
+
+def test_residual_profile_finds_the_view_that_fits_worse():
+    rng = np.random.default_rng(0)
+    obs_cam = np.repeat(np.arange(4), 500)
+    r = np.abs(rng.normal(0, 0.3, len(obs_cam)))
+    r[obs_cam == 2] *= 3
+    prof = residual_profile(r, obs_cam, ["a", "b", "c", "d"])
+    assert prof["worst_view"] == "c" and prof["worst_ratio"] > 2
+    assert all(0.7 < prof["views"][v]["ratio"] < 1.3 for v in "abd")
+    assert prof["views"]["c"]["observations"] == 500
+
+
+def test_the_halves_disagree_as_the_covariance_says():
+    """Over independent problems, the two halves' disagreement on each phone's centre matches the
+    covariance of the solution: each half has twice its variance, their difference four times."""
+    ratios = []
+    for seed in range(4):
+        truth, _ = _truth_problem(seed=seed, n_points=1200)
+        res = _adjust(truth)
+        cfr = [Pose(R, t) for R, t in zip(truth.cam_from_rig_R, truth.cam_from_rig_t, strict=True)]
+        vids = [f"c{i}" for i in range(len(cfr))]
+        sp = split_agreement(truth, res, cfr, vids, lambda p: _adjust(p, 15), seed=seed)
+        assert sp["points_per_half"] == [600, 600]
+        for i, v in enumerate(vids):
+            g = int(truth.cam_phone[i])
+            if g == truth.fixed_phone:
+                assert sp["views"][v]["centre_mm"] == pytest.approx(0.0, abs=1e-9)
+                continue
+            # the centre's covariance through the phone's pose: c = -R^T t (the wide's)
+            R, t = res.rig_R[g], res.rig_t[g]
+            J = np.hstack([-R.T @ _skew_of(t), -R.T])  # d c / d (rotation vector, t)
+            var = np.trace(J @ res.pose_cov[g] @ J.T) * 1e6
+            if truth.cam_from_rig_t[i].any():
+                continue  # the tele: the same phone pose, the wide's ratio suffices
+            ratios.append(sp["views"][v]["centre_mm"] ** 2 / (4 * var))
+    # E[ratio] = 1 (a chi-square over its dof); the median of 16 such within a factor of 3
+    assert 1 / 3 < np.median(ratios) < 3, ratios
+
+
+def _skew_of(t):
+    return np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+
+
+def test_too_few_points_are_not_halved():
+    truth, _ = _truth_problem(n_points=30)
+    sub = dataclasses.replace(truth)
+    sp = split_agreement(sub, _adjust(sub), [], [], _adjust)
+    assert sp["views"] == {} and "too few" in sp["note"]
