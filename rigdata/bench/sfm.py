@@ -18,12 +18,20 @@ log = logging.getLogger(__name__)
 
 
 def bench_sfm(
-    captures: list[Path], pipeline: Path | None = None, overrides: tuple[str, ...] = (), echo=print
+    captures: list[Path],
+    pipeline: Path | None = None,
+    overrides: tuple[str, ...] = (),
+    echo=print,
+    plot: Path | None = None,
 ) -> dict:
     """SfM success, attempts, time and accuracy on simulated ``captures`` (each with ``truth/``),
     one after another, each into a fresh work folder. Accuracy is the audit's (relative to the
-    centre wide camera, maximum over the views); targets: 0.1 deg, 2 mm, 0.5 %."""
+    centre wide camera, maximum over the views); targets: 0.1 deg, 2 mm, 0.5 %. Issue 29's
+    figures: how many solutions more than 5 mm or 0.1 deg off were flagged (kept here with
+    ``sfm.accept_uncertain``; refused by default) and how many within were; the share of the
+    passed solutions' cameras whose true error is within 2 sigma; ``plot``: that picture."""
     import shutil
+    from dataclasses import replace
 
     from rigdata import audit, config
     from rigdata.errors import RigdataError
@@ -31,7 +39,9 @@ def bench_sfm(
     from rigdata.io.layout import WorkLayout
     from rigdata.stages import sfm as sfm_stage
 
-    cfg = config.build(pipeline, overrides)["sfm"]
+    # an uncertain solution is kept (flagged) so that its true error can be measured: under the
+    # default (sfm.accept_uncertain = false) it is a refused capture
+    cfg = replace(config.build(pipeline, overrides)["sfm"], accept_uncertain=True)
     rows = []
     echo(
         f"{'capture':28s} {'ok':>3s} {'att':>3s} {'first':>5s} {'seconds':>7s} {'rot deg':>8s} {'centre mm':>9s} "
@@ -45,11 +55,12 @@ def bench_sfm(
             res = sfm_stage.run(cfg, tmp / "w", capture=cap)
             row["seconds"] = round(time.perf_counter() - t0, 1)
             st = res.stats
-            s = audit.sfm_errors(
+            errs = audit.sfm_errors(
                 read_json(res.calibration),
                 read_json(TruthLayout.of_capture(cap).calibration),
                 audit_ref(cap),
-            )["summary"]
+            )
+            s = errs["summary"]
             row |= {
                 "ok": True,
                 "attempts": st.get("num_attempts"),
@@ -65,6 +76,7 @@ def bench_sfm(
                 and s["max_centre_mm"] <= 2
                 and s["max_abs_focal_pct"] <= 0.5
             )
+            row |= _uncertainty_row(st, errs)
         except RigdataError as e:
             row["seconds"] = round(time.perf_counter() - t0, 1)
             summary = WorkLayout(tmp / "w").sfm_attempts
@@ -87,6 +99,7 @@ def bench_sfm(
         )
     ok = [r for r in rows if r["ok"]]
     secs = sorted(r["seconds"] for r in rows)
+    flagging = _flagging(ok)
     res = {
         "captures": len(rows),
         "solved": len(ok),
@@ -97,6 +110,7 @@ def bench_sfm(
         "max_rotation_deg": max((r["rotation_deg"] for r in ok), default=None),
         "max_centre_mm": max((r["centre_mm"] for r in ok), default=None),
         "max_focal_pct": max((r["focal_pct"] for r in ok), default=None),
+        **flagging,
         "pipeline": str(pipeline) if pipeline else None,
         "overrides": list(overrides),
         "rows": rows,
@@ -105,7 +119,138 @@ def bench_sfm(
         f"solved {res['solved']}/{res['captures']}, first attempt {res['first_attempt']}, within the paper targets "
         f"{res['within_targets']}, median {res['median_seconds']} s, max {res['max_seconds']} s"
     )
+    f = flagging
+    echo(
+        f"off by more than {OFF_MM:g} mm or {OFF_DEG:g} deg: {f['off_target']}, of them flagged "
+        f"{f['off_target_flagged']}; within: {f['in_target']}, of them flagged {f['in_target_flagged']}; "
+        f"cameras within 2 sigma (passed solutions): centre {_pct(f['within_2sigma_centre'])}, "
+        f"rotation {_pct(f['within_2sigma_rotation'])}, both {_pct(f['within_2sigma'])}"
+    )
+    if plot is not None:
+        sigma_plot(ok, plot)
+        echo(f"written: {plot}")
     return res
+
+
+#: issue 29's bounds of a solution "within target": every camera within 5 mm and 0.1 deg
+OFF_MM, OFF_DEG = 5.0, 0.1
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+def _uncertainty_row(st: dict, errs: dict) -> dict:
+    """A solved capture's flags and, per camera (the reference phone's left out: the gauge), the
+    true error beside the reported standard deviation."""
+    unc = (st.get("uncertainty") or {}).get("views", {})
+    ref = errs["reference"]
+    ref_phone = next((v.split("_")[0] for v in [ref]), "")
+    cams = []
+    for v, e in errs["views"].items():
+        if not e.get("registered") or v not in unc or v.split("_")[0] == ref_phone:
+            continue
+        cams.append(
+            {
+                "view": v,
+                "centre_mm": e["centre_mm"],
+                "rotation_deg": e["rotation_deg"],
+                "sigma_centre_mm": unc[v]["centre_mm"],
+                "sigma_rotation_deg": unc[v]["rotation_deg"],
+            }
+        )
+    s = errs["summary"]
+    return {
+        "uncertain": bool(st.get("uncertain")),
+        "flags": list(st.get("flags", [])),
+        "off_target": s["max_centre_mm"] > OFF_MM or s["max_rotation_deg"] > OFF_DEG,
+        "cameras": cams,
+    }
+
+
+def _flagging(ok: list[dict]) -> dict:
+    """How the flags separate the solutions off target from those within, and how often the
+    true error of a passed solution's camera is within twice its reported standard deviation."""
+    off = [r for r in ok if r["off_target"]]
+    inn = [r for r in ok if not r["off_target"]]
+    cams = [c for r in ok if not r["uncertain"] for c in r["cameras"]]
+
+    def frac(pred):
+        return sum(map(pred, cams)) / len(cams) if cams else None
+
+    return {
+        "off_target": len(off),
+        "off_target_flagged": sum(r["uncertain"] for r in off),
+        "in_target": len(inn),
+        "in_target_flagged": sum(r["uncertain"] for r in inn),
+        "passed_cameras": len(cams),
+        "within_2sigma_centre": frac(lambda c: c["centre_mm"] <= 2 * c["sigma_centre_mm"]),
+        "within_2sigma_rotation": frac(lambda c: c["rotation_deg"] <= 2 * c["sigma_rotation_deg"]),
+        "within_2sigma": frac(
+            lambda c: (
+                c["centre_mm"] <= 2 * c["sigma_centre_mm"]
+                and c["rotation_deg"] <= 2 * c["sigma_rotation_deg"]
+            )
+        ),
+    }
+
+
+def sigma_plot(rows: list[dict], path: Path) -> None:
+    """A picture of the calibration: per camera the true error (y) against the reported sigma
+    (x), log-log, centre (left, mm) and rotation (right, deg); the lines y = x and y = 2x;
+    cameras of flagged solutions in red, of passed ones in blue."""
+    import cv2
+
+    W, H, m = 900, 440, 50
+    img = np.full((H, W, 3), 255, np.uint8)
+    panels = [
+        ("centre_mm", "sigma_centre_mm", "centre [mm]"),
+        ("rotation_deg", "sigma_rotation_deg", "rotation [deg]"),
+    ]
+    pw = (W - 3 * m) // 2
+    for k, (ek, sk, label) in enumerate(panels):
+        x0 = m + k * (pw + m)
+        pts = [(c[sk], c[ek], r["uncertain"]) for r in rows for c in r["cameras"]]
+        vals = [v for p in pts for v in p[:2] if v > 0]
+        if not vals:
+            continue
+        lo, hi = np.log10(min(vals)) - 0.1, np.log10(max(vals)) + 0.1
+
+        def xy(sx, ey, x0=x0, lo=lo, hi=hi):
+            fx = (np.log10(max(sx, 10**lo)) - lo) / (hi - lo)
+            fy = (np.log10(max(ey, 10**lo)) - lo) / (hi - lo)
+            return int(x0 + fx * pw), int(H - m - fy * (H - 2 * m))
+
+        cv2.rectangle(img, (x0, m), (x0 + pw, H - m), (0, 0, 0), 1)
+        for gain, col in ((1, (160, 160, 160)), (2, (0, 0, 0))):
+            cv2.line(img, xy(10**lo, gain * 10**lo), xy(10**hi / gain, 10**hi), col, 1, cv2.LINE_AA)
+        for sx, ey, flagged in pts:
+            cv2.circle(
+                img, xy(sx, ey), 3, (40, 40, 200) if flagged else (200, 90, 30), -1, cv2.LINE_AA
+            )
+        cv2.putText(
+            img,
+            f"{label}: true error vs reported sigma (log, 10^{lo:.1f}..10^{hi:.1f})",
+            (x0, m - 12),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.42,
+            (0, 0, 0),
+            1,
+            cv2.LINE_AA,
+        )
+    cv2.putText(
+        img,
+        "black: error = 2 sigma, grey: = sigma; blue: passed, red: flagged",
+        (m, H - 15),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        0.45,
+        (0, 0, 0),
+        1,
+        cv2.LINE_AA,
+    )
+    from rigdata.io.images import write_png
+
+    write_png(path, img[..., ::-1].copy())  # drawn in OpenCV's BGR
 
 
 def audit_ref(cap: Path) -> str:
@@ -128,14 +273,24 @@ def audit_ref(cap: Path) -> str:
 @click.option(
     "--count", default=8, show_default=True, help="Without CAPTURES: how many to simulate."
 )
+@click.option(
+    "--plot",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Write a picture of the true errors against the reported sigmas (PNG).",
+)
 @pipeline_opt
 @set_opt
-def sfm_cmd(captures, preset, seed, count, pipeline, overrides):
+def sfm_cmd(captures, preset, seed, count, plot, pipeline, overrides):
     """SfM success rate, attempts, time and accuracy on simulated captures (CAPTURES: capture
     folders or folders of them, each with truth/; default: simulate --count of --preset)."""
+    from rigdata.errors import InputError
     from rigdata.runner import find_captures
     from rigdata.sim import simulate as sim
 
+    if plot is not None and (plot.exists() or plot.is_symlink()):  # never overwrite a file
+        raise InputError("exists: --plot writes a new file only; choose another name", plot)
+    if plot is not None and not plot.parent.is_dir():
+        raise InputError("no such folder for --plot", plot.parent)
     if captures:
         caps = find_captures(list(captures))
     else:
@@ -146,5 +301,7 @@ def sfm_cmd(captures, preset, seed, count, pipeline, overrides):
             preset=preset,
             progress=False,
         )
-    res = bench_sfm(caps, pipeline, tuple(overrides), echo=lambda m: click.echo(m, err=True))
+    res = bench_sfm(
+        caps, pipeline, tuple(overrides), echo=lambda m: click.echo(m, err=True), plot=plot
+    )
     click.echo(json.dumps(res))

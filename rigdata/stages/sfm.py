@@ -178,6 +178,8 @@ class SfmConfig:
     # view and the figure); true = it passes with a warning, flagged in calibration.json, the
     # stage record, every packed sample's meta.json and the run's report
     accept_uncertain: bool = False
+    # mapping attempts from other initial pairs after an uncertain solution (within `attempts`)
+    uncertain_retries: int = 1
 
     def __post_init__(self) -> None:
         check_range(
@@ -210,6 +212,7 @@ class SfmConfig:
                 "init_min_num_inliers": 1,
                 "sift_upsample_below_px": 0,
                 "split_max_iterations": 1,
+                "uncertain_retries": 0,
             },
             non_negative=(
                 "max_principal_point_deviation_deg",
@@ -239,6 +242,7 @@ class SfmConfig:
                 "init_num_trials": 10_000,
                 "max_image_size": 16_384,
                 "split_max_iterations": 1_000,
+                "uncertain_retries": 32,
                 "uncertainty_inflation": 1_000,
             },
         )
@@ -595,7 +599,7 @@ def _solve(
     )
     ss.prepare()
     attempts: list[dict] = []
-    best = None
+    best, uncertain = None, 0
     for k in range(cfg.attempts):
         left = deadline - time.perf_counter()
         if left < 5:
@@ -623,6 +627,11 @@ def _solve(
         if best is None or rank(got) < rank(best):
             best = got
         if not problems and not flags:
+            break
+        # an uncertain solution (no hard problem) is retried at most this often: the bounds
+        # flag a large share of low-resolution captures, and every retry costs a mapping
+        uncertain += not problems
+        if uncertain > cfg.uncertain_retries:
             break
     if best is None or best[1]:
         raise _failure(ss, work, attempts, t0, "no mapping attempt passed the checks")
