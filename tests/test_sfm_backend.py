@@ -100,6 +100,8 @@ def _cfg(**kw):
         ba_max_iterations=50,
         ba_tolerance=1e-10,
         filter_max_reproj_error_px=4.0,
+        uncertainty_inflation=1.0,
+        uncertainty_scale_sigma=0.0,
     )
     return types.SimpleNamespace(**(base | kw))
 

@@ -152,28 +152,35 @@ class SfmConfig:
     # the prior adjustment stops when an iteration lowers the cost by less than this (relative):
     # 1e-9 took 60-110 iterations a pass on paper captures for changes far below the audit's precision
     ba_tolerance: float = 1e-6
-    # --- uncertainty and the cross-checks against a wrong minimum (issue 29; README "SfM that
-    # knows when it is wrong": how each bound was calibrated on tuning captures). 0 = check off.
-    # the formal standard deviations of the adjustment times this factor are the reported ones
-    uncertainty_inflation: float = 1.0
+    # --- uncertainty and the cross-checks against a wrong minimum (issue 29). Every value below
+    # was calibrated on tuning captures (small seed 6100 x 24, paper seed 6200 x 12): README,
+    # "SfM that knows when it is wrong". 0 = that check off.
+    # the adjustment's formal standard deviations times this factor are the reported ones (formal:
+    # 66 % / 83 % of the cameras within 2 sigma on small / paper; x 1.5 with the scale term: 95-98 %)
+    uncertainty_inflation: float = 1.5
     # the metric scale's relative standard deviation, added to every centre's (the scale rests on
     # the 1-2 cm wide<->tele offsets; the covariance misses most of its error)
-    uncertainty_scale_sigma: float = 0.0
-    max_centre_sigma_mm: float = 0.0  # a view's (inflated) centre standard deviation
-    max_rotation_sigma_deg: float = 0.0  # a view's (inflated) rotation standard deviation
+    uncertainty_scale_sigma: float = 0.005
+    # a view's reported centre / rotation standard deviation: twice it must stay within the
+    # targets (5 mm); rotation: below the smallest sigma of a tuning solution off by > 0.1 deg
+    max_centre_sigma_mm: float = 2.5
+    max_rotation_sigma_deg: float = 0.075
     # a phone's metric-scale ratio (prior wide<->tele distance / the rig-free model's) off the
-    # phones' median by more than this (relative)
-    max_scale_spread: float = 0.0
-    # a phone's recovered wide<->tele offset (rig-free model, scaled) off its prior
+    # phones' median by more than this (relative); on tuning captures good solutions reached 1.13
+    # (and ratios near 0), so only a ratio > 2.5 is flagged
+    max_scale_spread: float = 1.5
+    # a phone's recovered wide<->tele offset (rig-free model, scaled) off its prior: off, since
+    # good solutions showed anything up to metres (the rig-free model's tele is often loose)
     max_rig_offset_mm: float = 0.0
     max_rig_offset_deg: float = 0.0
     # two adjustments from halves of the tracks disagree on a view's pose by more than this
+    # (tuning: the off-target solutions 7.3-27 mm and 0.22 deg; the good ones <= 6.9 mm, 0.18 deg)
     split_check: bool = True
-    max_split_centre_mm: float = 0.0
-    max_split_rotation_deg: float = 0.0
+    max_split_centre_mm: float = 6.0
+    max_split_rotation_deg: float = 0.2
     split_max_iterations: int = 15
-    # a view's median reprojection residual over the pooled median
-    max_residual_ratio: float = 0.0
+    # a view's median reprojection residual over the pooled median (good solutions <= 1.29)
+    max_residual_ratio: float = 1.5
     # a solution out of these bounds after every attempt: false = SfM fails (exit 2, naming the
     # view and the figure); true = it passes with a warning, flagged in calibration.json, the
     # stage record, every packed sample's meta.json and the run's report
