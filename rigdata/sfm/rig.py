@@ -13,7 +13,6 @@ import numpy as np
 from rigdata.geometry.camera import Camera, Pose
 from rigdata.io.capture import Capture, View
 from rigdata.sfm.convert import _colmap_params, colmap_pixel, pose, rigid, views_from_rec
-from rigdata.sfm.crosscheck import residual_profile
 
 log = logging.getLogger(__name__)
 
@@ -259,7 +258,6 @@ def refine_with_priors(
         "uncertainty": pose_uncertainty(
             res, prob, vids, cfr, cfg.uncertainty_inflation, cfg.uncertainty_scale_sigma
         ),
-        "residuals": residual_profile(res.residuals_px, prob.obs_cam, vids),
         # the last adjustment, for the split check (popped by the stage, never written)
         "_adjustment": (prob, res, vids, cfr, adjust),
         "bundle_adjustment": "rig, with priors on the intrinsics"

@@ -783,6 +783,7 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
             "tracks_after_each_retriangulation": rounds,
         }
         prob, res, vids, cfr, adjust = extra.pop("_adjustment")
+        extra["residuals"] = crosscheck.residual_profile(res.residuals_px, prob.obs_cam, vids)
         if cfg.split_check:
             t3 = time.perf_counter()
             extra["split"] = crosscheck.split_agreement(

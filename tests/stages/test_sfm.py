@@ -288,14 +288,26 @@ def test_uncertainty_flags_name_the_view_and_the_figure(tiny_capture):
         "split": {"views": {"p0_tele": {"centre_mm": 0.5, "rotation_deg": 0.3}}},
         "residuals": {"views": {"p2_wide": {"ratio": 1.9}}},
     }
-    assert sfm.uncertainty_flags(stats, sfm.SfmConfig(), cap) == []  # every bound off (0)
+    off = {
+        k: 0.0
+        for k in vars(sfm.SfmConfig())
+        if k.startswith("max_") and ("sigma" in k or "split" in k or "rig_offset" in k)
+    }
+    off |= {"max_scale_spread": 0.0, "max_residual_ratio": 0.0}
+    assert sfm.uncertainty_flags(stats, sfm.SfmConfig(**off), cap) == []  # every bound off (0)
+    # the defaults (calibrated on tuning captures) flag the 3 mm sigma, the 0.3 deg halves, the
+    # 1.9x residual ratio; the 1.4 scale ratio (0.4 off the median) is within their 1.5
+    assert len(sfm.uncertainty_flags(stats, sfm.SfmConfig(), cap)) == 3
     cfg = sfm.SfmConfig(
-        max_centre_sigma_mm=2.0,
-        max_rotation_sigma_deg=0.05,
-        max_scale_spread=0.3,
-        max_rig_offset_mm=5.0,
-        max_split_rotation_deg=0.2,
-        max_residual_ratio=1.5,
+        **off
+        | dict(
+            max_centre_sigma_mm=2.0,
+            max_rotation_sigma_deg=0.05,
+            max_scale_spread=0.3,
+            max_rig_offset_mm=5.0,
+            max_split_rotation_deg=0.2,
+            max_residual_ratio=1.5,
+        )
     )
     flags = sfm.uncertainty_flags(stats, cfg, cap)
     assert len(flags) == 5, flags
