@@ -204,11 +204,11 @@ def sigma_plot(rows: list[dict], path: Path) -> None:
     W, H, m = 900, 440, 50
     img = np.full((H, W, 3), 255, np.uint8)
     panels = [
-        ("centre_mm", "sigma_centre_mm", "centre [mm]"),
-        ("rotation_deg", "sigma_rotation_deg", "rotation [deg]"),
+        ("centre_mm", "sigma_centre_mm", "centre [mm]", OFF_MM),
+        ("rotation_deg", "sigma_rotation_deg", "rotation [deg]", OFF_DEG),
     ]
     pw = (W - 3 * m) // 2
-    for k, (ek, sk, label) in enumerate(panels):
+    for k, (ek, sk, label, target) in enumerate(panels):
         x0 = m + k * (pw + m)
         pts = [(c[sk], c[ek], r["uncertain"]) for r in rows for c in r["cameras"]]
         vals = [v for p in pts for v in p[:2] if v > 0]
@@ -222,6 +222,22 @@ def sigma_plot(rows: list[dict], path: Path) -> None:
             return int(x0 + fx * pw), int(H - m - fy * (H - 2 * m))
 
         cv2.rectangle(img, (x0, m), (x0 + pw, H - m), (0, 0, 0), 1)
+        font = cv2.FONT_HERSHEY_SIMPLEX
+        for e in range(int(np.floor(lo)), int(np.ceil(hi)) + 1):  # decade ticks, both axes
+            if lo <= e <= hi:
+                tx, ty = xy(10.0**e, 10.0**lo)[0], xy(10.0**lo, 10.0**e)[1]
+                cv2.line(img, (tx, H - m), (tx, H - m + 5), (0, 0, 0), 1)
+                cv2.line(img, (x0 - 5, ty), (x0, ty), (0, 0, 0), 1)
+                lab = f"{10.0**e:g}"
+                cv2.putText(img, lab, (tx - 10, H - m + 17), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+                cv2.putText(img, lab, (x0 - 40, ty + 4), font, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+        if lo < np.log10(target) < hi:  # the target: an error above it is "off"
+            ty = xy(10.0**lo, target)[1]
+            for xx in range(x0, x0 + pw, 8):
+                cv2.line(img, (xx, ty), (min(xx + 4, x0 + pw), ty), (0, 140, 0), 1)
+            cv2.putText(
+                img, f"target {target:g}", (x0 + 4, ty - 4), font, 0.35, (0, 140, 0), 1, cv2.LINE_AA
+            )
         for gain, col in ((1, (160, 160, 160)), (2, (0, 0, 0))):
             cv2.line(img, xy(10**lo, gain * 10**lo), xy(10**hi / gain, 10**hi), col, 1, cv2.LINE_AA)
         for sx, ey, flagged in pts:
@@ -230,7 +246,7 @@ def sigma_plot(rows: list[dict], path: Path) -> None:
             )
         cv2.putText(
             img,
-            f"{label}: true error vs reported sigma (log, 10^{lo:.1f}..10^{hi:.1f})",
+            f"{label}: true error (y) vs reported sigma (x), log",
             (x0, m - 12),
             cv2.FONT_HERSHEY_SIMPLEX,
             0.42,
@@ -240,7 +256,7 @@ def sigma_plot(rows: list[dict], path: Path) -> None:
         )
     cv2.putText(
         img,
-        "black: error = 2 sigma, grey: = sigma; blue: passed, red: flagged",
+        "black: error = 2 sigma, grey: = sigma, green: the target; blue: passed, red: flagged",
         (m, H - 15),
         cv2.FONT_HERSHEY_SIMPLEX,
         0.45,

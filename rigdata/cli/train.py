@@ -27,6 +27,15 @@ import click
     show_default=True,
     help="du2net; dc-only (DC volume only, StereoNet-like); rgb-refine (refinement with RGB only).",
 )
+@click.option(
+    "--labels",
+    type=click.Choice(["rigdata", "sgbm"]),
+    default=None,
+    help="Training labels: rigdata's ground truth and confidence (the default), or OpenCV SGBM "
+    "pseudo-labels on the same rectified pairs (left-right check as the confidence), as a team "
+    "without rigdata would make. Evaluation always uses the shards' ground truth. --resume keeps "
+    "the run's.",
+)
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
 @click.option(
     "--lr", type=float, default=None, help="Learning rate (paper: 3e-5, /10 at 75% of the steps)."
@@ -73,6 +82,7 @@ def train_reference(
     steps,
     device,
     variant,
+    labels,
     resume,
     lr,
     batch_size,
@@ -98,6 +108,7 @@ def train_reference(
         steps=steps,
         device=device,
         variant=variant,
+        labels=labels,
         lr=lr,
         batch_size=batch_size,
         workers=workers,
@@ -114,6 +125,11 @@ def train_reference(
         cfg = trainer.with_overrides(
             cfg, **{k: ck["config"][k] for k in ("steps", "lr", "batch_size", "seed")}
         )
+    if resume and labels is None:
+        from rigdata.train.trainer import load_checkpoint
+
+        was = load_checkpoint(run_dir / "checkpoint.pt", device)["config"].get("labels")
+        cfg = trainer.with_overrides(cfg, labels=was)
     r = trainer.run(cfg, shards, run_dir, resume=resume, progress=obj["progress"])
     last = r.losses[-1] if r.losses else {}
     click.echo(

@@ -160,6 +160,8 @@ def model_from_checkpoint(ck: dict, path: str | Path, device: str = "cpu") -> Du
 def config_json(cfg) -> dict:
     d = asdict(cfg)
     d["variant"] = str(cfg.variant)
+    if "labels" in d:
+        d["labels"] = str(cfg.labels)
     return d
 
 

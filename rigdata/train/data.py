@@ -3,7 +3,8 @@
 A sample becomes (no batch axis): ``left``, ``right`` (3, H, W) float 0..1; ``dp`` (2, h, w)
 float, the two DP halves each divided by the mean of their sum / 2 (an exposure
 normalisation); ``w_r`` (H, W, 2) W_r in DP pixel coordinates; ``disp``, ``conf``, ``occ``
-(1, H, W) the right view's disparity, C_gt and C_occ; ``key``. Rectified maps are centre
+(1, H, W) the right view's disparity, C_gt and C_occ (``disp``/``conf`` from the label source,
+:mod:`rigdata.train.labels`: rigdata's by default); ``key``. Rectified maps are centre
 cropped to multiples of 8 (the DC features' stride); the DP images are untouched.
 
 The stream is deterministic: shards in index order, samples in shard order, shuffled
@@ -21,6 +22,7 @@ import numpy as np
 import torch
 
 from rigdata.io import shards as shards_io
+from rigdata.train.labels import LabelSource, relabel
 
 __all__ = ["to_tensors", "split_size", "stream", "loader"]
 
@@ -61,7 +63,14 @@ class _Epoch(torch.utils.data.IterableDataset):
     """One epoch of a split, deterministic for a given (seed, epoch)."""
 
     def __init__(
-        self, shards_dir: Path, split: str, seed: int, epoch: int, shuffle: int, skip: int = 0
+        self,
+        shards_dir: Path,
+        split: str,
+        seed: int,
+        epoch: int,
+        shuffle: int,
+        skip: int = 0,
+        labels: str = "rigdata",
     ):
         self.shards_dir, self.split, self.seed, self.epoch, self.shuffle, self.skip = (
             Path(shards_dir),
@@ -71,6 +80,7 @@ class _Epoch(torch.utils.data.IterableDataset):
             shuffle,
             skip,
         )
+        self.labels = LabelSource(labels)
 
     def __iter__(self):
         ds = shards_io.webdataset(self.shards_dir, self.split, verify=False)
@@ -79,7 +89,7 @@ class _Epoch(torch.utils.data.IterableDataset):
             rng = random.Random(hash((self.seed, self.epoch)) & 0xFFFFFFFF)
             it = _buffer_shuffle(it, self.shuffle, rng)
         for s in itertools.islice(it, self.skip, None):
-            yield to_tensors(s)
+            yield to_tensors(relabel(s, self.labels))
 
 
 def _buffer_shuffle(it, n: int, rng: random.Random):
@@ -109,10 +119,12 @@ def loader(
     epoch: int = 0,
     shuffle: int = 0,
     skip: int = 0,
+    labels: str = "rigdata",
 ) -> torch.utils.data.DataLoader:
     """A DataLoader over one epoch. With workers, the shards are read in a worker process
-    (one, so that the order stays the index's; decoding happens there)."""
-    ds = _Epoch(Path(shards_dir), split, seed, epoch, shuffle, skip)
+    (one, so that the order stays the index's; decoding happens there). ``labels``: the label
+    source of ``disp``/``conf`` (:mod:`rigdata.train.labels`)."""
+    ds = _Epoch(Path(shards_dir), split, seed, epoch, shuffle, skip, labels)
     return torch.utils.data.DataLoader(
         ds, batch_size=batch_size, num_workers=min(workers, 1), collate_fn=_collate
     )
@@ -126,6 +138,7 @@ def stream(
     seed: int,
     shuffle: int,
     consumed: int,
+    labels: str = "rigdata",
 ):
     """Endless batches, epoch after epoch, starting after ``consumed`` samples."""
     n = split_size(shards_dir, split)
@@ -136,5 +149,7 @@ def stream(
         raise InputError(f"no {split} samples", ShardsLayout(shards_dir).index)
     epoch, skip = divmod(consumed, n)
     while True:
-        yield from loader(shards_dir, split, batch_size, workers, seed, epoch, shuffle, skip)
+        yield from loader(
+            shards_dir, split, batch_size, workers, seed, epoch, shuffle, skip, labels
+        )
         epoch, skip = epoch + 1, 0

@@ -38,6 +38,7 @@ from rigdata.train.checkpoint import (
 )
 from rigdata.train.data import stream
 from rigdata.train.evaluate import evaluate_model, summary
+from rigdata.train.labels import LabelSource
 from rigdata.train.losses import total_loss
 from rigdata.train.model import Du2Net, Variant
 
@@ -67,6 +68,10 @@ class TrainConfig:
     grad_clip_norm: float = GRAD_CLIP_NORM
     eval_every: int = 0  # steps between evaluations on eval_split; 0 = never
     eval_split: str = "test"
+    # where the training labels come from (rigdata.train.labels): "rigdata" (the shards' ground
+    # truth and C_gt) or "sgbm" (OpenCV SGBM pseudo-labels on the same rectified pairs, its
+    # left-right check as the confidence); evaluation always uses the shards' ground truth
+    labels: LabelSource = LabelSource.RIGDATA
 
     def __post_init__(self) -> None:
         from rigdata.checks import check_range
@@ -88,6 +93,12 @@ class TrainConfig:
                 "eval_every": 100_000_000,
             },
         )
+        if self.labels not in set(LabelSource):  # a StrEnum: "sgbm" == LabelSource.SGBM
+            from rigdata.checks import config_error
+
+            raise config_error(
+                "train", "labels", self.labels, f"must be one of {', '.join(LabelSource)}"
+            )
 
 
 @dataclass
@@ -139,7 +150,9 @@ def run(
     )
     ck_path = lay.checkpoint
     end = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
-    data = stream(shards, cfg.split, cfg.batch_size, cfg.workers, cfg.seed, cfg.shuffle, consumed)
+    data = stream(
+        shards, cfg.split, cfg.batch_size, cfg.workers, cfg.seed, cfg.shuffle, consumed, cfg.labels
+    )
     losses: list[dict] = []
     t0 = time.perf_counter()
     last_t, last_step = t0, step
@@ -236,6 +249,9 @@ def _start(cfg: TrainConfig, lay: TrainLayout, dev, resume: bool) -> tuple:
     ck = load_checkpoint(ck_path, str(dev))
     if ck["variant"] != str(cfg.variant):
         raise InputError(f"the checkpoint is a {ck['variant']} model, not {cfg.variant}", ck_path)
+    was = (ck.get("config") or {}).get("labels", "rigdata")
+    if was != str(cfg.labels):
+        raise InputError(f"the run was trained on {was} labels, not {cfg.labels}", ck_path)
     model = model_from_checkpoint(ck, ck_path, str(dev))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     try:

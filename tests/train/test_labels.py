@@ -1,0 +1,106 @@
+"""Label sources (issue 28): SGBM pseudo-labels with a left-right check, and training on them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from click.testing import CliRunner  # noqa: E402
+
+from rigdata.cli import main  # noqa: E402
+from rigdata.errors import InputError  # noqa: E402
+from rigdata.io import shards as shards_io  # noqa: E402
+from rigdata.train import trainer  # noqa: E402
+from rigdata.train.labels import relabel, sgbm_right  # noqa: E402
+
+DATA = Path("/usr/share/doc/opencv-doc/examples/data")
+
+
+def test_sgbm_labels_on_a_real_pair_are_mostly_right_where_confident():
+    """Middlebury Aloe (real images, real ground truth of the left view), mirrored so that its
+    left view is our right one, at half size: the confident pseudo-labels are dense and right."""
+    import cv2
+
+    if not (DATA / "aloeGT.png").is_file():
+        pytest.skip("opencv-doc's sample data is missing (scripts/setup.sh installs it)")
+    half = dict(fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    L = cv2.resize(cv2.imread(str(DATA / "aloeL.jpg"))[..., ::-1], None, **half)
+    R = cv2.resize(cv2.imread(str(DATA / "aloeR.jpg"))[..., ::-1], None, **half)
+    gt = cv2.imread(str(DATA / "aloeGT.png"), cv2.IMREAD_UNCHANGED).astype(np.float32)
+    gt = cv2.resize(gt, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_NEAREST) / 2
+    # mirrored: x_left' = x_right' + d holds with left' = flip(R), right' = flip(L)
+    d, c = sgbm_right(np.ascontiguousarray(R[:, ::-1]), np.ascontiguousarray(L[:, ::-1]), gt.max())
+    d, c = d[:, ::-1], c[:, ::-1]
+    assert set(np.unique(c)) <= {0.0, 1.0} and np.all(d[c == 0] == 0)
+    have = (gt > 0) & (c > 0)
+    err = np.abs(d - gt)[have]
+    density = have.sum() / (gt > 0).sum()
+    assert density > 0.45 and np.mean(err > 2) < 0.06 and err.mean() < 1.2, (
+        density,
+        np.mean(err > 2),
+        err.mean(),
+    )
+    # the left-right check removes wrong labels (measured: bad-2 4.4 % without it, 3.0 % with)
+    raw = sgbm_right(
+        np.ascontiguousarray(R[:, ::-1]),
+        np.ascontiguousarray(L[:, ::-1]),
+        gt.max(),
+        lr_tolerance_px=1e9,
+    )[0][:, ::-1]
+    have_raw = (gt > 0) & (raw > 0)
+    assert np.mean(np.abs(raw - gt)[have_raw] > 2) > 1.25 * np.mean(err > 2)
+
+
+def test_relabel_replaces_the_right_view_labels_only(tiny_shards):
+    s = next(iter(shards_io.webdataset(tiny_shards, "train")))
+    assert relabel(s, "rigdata") is s
+    r = relabel(s, "sgbm")
+    assert r is not s and r["disp_right"].shape == s["disp_right"].shape
+    assert not np.array_equal(r["conf_right"], s["conf_right"])
+    for k in ("left", "right", "dp_a", "occ_right", "warp_right_dp"):
+        assert r[k] is s[k]
+    # SGBM on a 150x112 pair is sparse (13-26 % kept) but, where both are confident, agrees
+    # with rigdata's labels (measured: 99.9-100 % within 2 px)
+    both = (r["conf_right"] > 0) & (s["conf_right"] >= 0.5) & (s["disp_right"] > 0)
+    assert both.sum() > 0.03 * both.size
+    assert np.mean(np.abs(r["disp_right"] - s["disp_right"])[both] <= 2) > 0.95
+
+
+def test_training_on_sgbm_labels_runs_records_and_resumes(tiny_shards, tmp_path):
+    run = tmp_path / "run"
+    r = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "train-reference",
+            str(tiny_shards),
+            "--out",
+            str(run),
+            "--steps",
+            "4",
+            "--labels",
+            "sgbm",
+            "--log-every",
+            "1",
+            "--checkpoint-every",
+            "2",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert json.loads((run / "config.json").read_text())["train"]["labels"] == "sgbm"
+    # resuming keeps the run's labels; another label source is refused
+    cfg = trainer.TrainConfig(steps=6, labels="rigdata", log_every=1)
+    with pytest.raises(InputError, match="sgbm labels"):
+        trainer.run(cfg, tiny_shards, run, resume=True, progress=False)
+    r = CliRunner().invoke(
+        main,
+        ["-q", "train-reference", str(tiny_shards), "--out", str(run), "--resume", "--steps", "6"],
+    )
+    assert r.exit_code == 0, r.output
+    with pytest.raises(Exception, match="labels"):
+        trainer.TrainConfig(labels="stereo-magic")
