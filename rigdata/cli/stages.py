@@ -54,8 +54,12 @@ def sfm(
     """Metric rig poses and intrinsics for CAPTURE with pycolmap (SIFT, exhaustive matching,
     incremental mapping with each phone as a two-sensor rig).
 
-    Writes WORK/sfm/: model/ (COLMAP), calibration.json, preview.png, stage.json. Exit 2 when SfM
-    registers too few views, falls apart or finds degenerate poses; nothing is written then.
+    Writes WORK/sfm/: model/ (COLMAP), calibration.json (with each view's standard deviations
+    and the cross-checks' figures), preview.png, stage.json. Exit 2 when SfM registers too few
+    views, falls apart, finds degenerate poses, or stays uncertain (a figure beyond the [sfm]
+    bounds, e.g. a camera centre's sigma over sfm.max_centre_sigma_mm) after a retry from
+    another initial pair; the message names the view and the figure, nothing is written then.
+    --set sfm.accept_uncertain=true keeps an uncertain solution, flagged.
     """
     from rigdata import config
     from rigdata.stages import sfm as stage
@@ -63,6 +67,10 @@ def sfm(
     cfg = config.build(pipeline, overrides)["sfm"]
     r = stage.run(cfg, work, capture=capture, calibration=calibration, force=force)
     st = r.stats
+    if st.get("uncertain"):
+        click.echo(
+            f"sfm: UNCERTAIN (kept by sfm.accept_uncertain): {'; '.join(st['flags'])}", err=True
+        )
     err = st.get("mean_reprojection_error_px")
     click.echo(
         f"sfm: {st.get('registered_views')}/{st.get('views')} views registered"
