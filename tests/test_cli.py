@@ -37,6 +37,8 @@ def test_verbosity_flags_set_the_log_level(flags, level, tiny_capture, root_leve
         ("run", "--workers"),
         ("gt", "--distortion"),
         ("gt", "--time"),
+        ("gt", "--realism"),
+        ("sfm", "--plot"),
         ("real", "--scale"),
     ],
 )

@@ -178,12 +178,20 @@ def format_rows(rows: list[dict], mean: dict) -> list[str]:
 
 
 def simulate_once(
-    root: Path, preset: str, seed: int, textures: str, distortion: str = "none"
+    root: Path,
+    preset: str,
+    seed: int,
+    textures: str,
+    distortion: str = "none",
+    realism: str = "none",
 ) -> Path:
     """Capture 0 of ``seed`` under ``root`` (rendered once; reused afterwards)."""
+    from rigdata.sim import isp
     from rigdata.sim import simulate as sim
 
     lens = "" if distortion == "none" else f"-{distortion}"
+    effects = isp.parse_realism(realism)
+    lens += "" if not effects else "-real-" + "+".join(effects)
     dest = root / f"{preset}-{textures}{lens}-s{seed}"
     found = [p for p in dest.glob("*") if (p / "capture.json").is_file()] if dest.is_dir() else []
     if found:
@@ -191,6 +199,8 @@ def simulate_once(
     kw = {} if textures == "noise" else {"textures": textures}
     if distortion != "none":
         kw["distortion"] = distortion
+    if effects:
+        kw["realism"] = ",".join(effects)
     return sim.run(dest, count=1, seed=seed, preset=preset, progress=False, **kw)[0]
 
 
@@ -207,6 +217,7 @@ def bench_gt(
     echo=print,
     distortion: str = "none",
     time_against: str | None = None,
+    realism: str = "none",
 ) -> dict:
     """Build and audit capture 0 of every seed of ``seeds`` (see the module docstring) into
     ``out/<label>/``; the captures are kept in ``out/captures/``. Returns the figures.
@@ -219,7 +230,14 @@ def bench_gt(
     if calibration not in ("sfm", "truth"):
         raise ValueError(f"calibration must be sfm or truth, not {calibration!r}")
     from rigdata.io.atomic import claim_output_dir
+    from rigdata.sim import isp
 
+    try:
+        effects = isp.parse_realism(realism)  # an unknown effect before any work
+    except ValueError as e:
+        from rigdata.errors import InputError
+
+        raise InputError(str(e)) from None
     config.build(pipeline, overrides)  # configuration errors before any work
     if time_against:  # and those of the second build (an unknown backend, say)
         config.build(pipeline, tuple(overrides) + backend_overrides(time_against))
@@ -229,13 +247,16 @@ def bench_gt(
     label = label or (
         f"{Path(pipeline).stem if pipeline else 'defaults'}-{calibration}-{textures}"
         + ("" if distortion == "none" else f"-{distortion}")
+        + ("" if not effects else "-real")
     )
     # the label names a folder inside out: one plain name, never a path out of it
     check_name(label, "the bench label (--label)")
     if time_against:
         check_name(f"{label}-{time_against}", "the bench label (--label)")
     t0 = time.perf_counter()
-    caps = [simulate_once(out / "captures", preset, s, textures, distortion) for s in seeds]
+    caps = [
+        simulate_once(out / "captures", preset, s, textures, distortion, realism) for s in seeds
+    ]
     log.info("bench gt: %d %s captures ready (%.0f s)", len(caps), preset, time.perf_counter() - t0)
     run_out = out / label
     ov = tuple(overrides) + (
@@ -255,6 +276,7 @@ def bench_gt(
         "calibration": calibration,
         "textures": textures,
         "distortion": distortion,
+        "realism": list(effects),
         "overrides": list(overrides),
         "workers": workers,
         "built": len(ok),
@@ -507,6 +529,14 @@ def main_options(fn):
             type=click.Choice(["none", "phone"]),
             help="Lens distortion of the simulated cameras (rigdata simulate --distortion).",
         ),
+        click.option(
+            "--realism",
+            default="none",
+            show_default=True,
+            metavar="EFFECTS",
+            help="What real phones do to the images (rigdata simulate --realism): the same seeds "
+            "rendered with those effects; compare with a run without, on the same --out.",
+        ),
         set_opt,
         click.option(
             "--time",
@@ -543,6 +573,7 @@ def gt_cmd(
     workers,
     textures,
     distortion,
+    realism,
     overrides,
     time_against,
     label,
@@ -571,6 +602,7 @@ def gt_cmd(
             echo=lambda m: click.echo(m, err=True),
             distortion=distortion,
             time_against=time_against,
+            realism=realism,
         )
         for kind in kinds
     ]

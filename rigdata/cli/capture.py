@@ -47,6 +47,16 @@ from rigdata.options import out_dir_opt, preset_opt
     "manifest's prior intrinsics a factory-calibration estimate of it. Same geometry and scene.",
 )
 @click.option(
+    "--realism",
+    default="none",
+    show_default=True,
+    metavar="EFFECTS",
+    help="What real phones do to the images: none; phone (every effect built so far); isp (the "
+    "per-phone image processing: white_balance, exposure, tone, sharpen, tele_soft, vignette, "
+    "jpeg); or a comma list of those effects. Seeded per phone, recorded in truth/optics.json; the "
+    "geometry, scene and truth are the clean capture's (ids ...-real-s<seed>-<i>).",
+)
+@click.option(
     "--layout",
     default="capture",
     show_default=True,
@@ -85,6 +95,7 @@ def simulate(
     preset: str,
     textures: str,
     distortion: str,
+    realism: str,
     layout: str,
     jpeg_quality: int,
     image_format: str,
@@ -110,6 +121,7 @@ def simulate(
             jpeg_quality,
             image_format,
             sync_jitter_ms,
+            realism,
         )
         click.echo(f"raw: {raw}\ntruth: {truth}")
         return
@@ -123,6 +135,7 @@ def simulate(
         progress=obj["progress"],
         textures=textures,
         distortion=distortion,
+        realism=realism,
     ):
         click.echo(str(p))
 

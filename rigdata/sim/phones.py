@@ -122,6 +122,7 @@ def run(
     jpeg_quality: int = 95,
     image_format: str = "jpeg",
     sync_jitter_ms: float = 0.2,
+    realism: str | None = None,
 ) -> tuple[Path, Path]:
     """Simulate ``count`` captures as the phones' raw output. Returns ``(RAW, TRUTH)``: the
     folder to import and the folder of each capture's truth (by the id import gives it)."""
@@ -134,7 +135,14 @@ def run(
     rng = np.random.default_rng([seed, 7])
     with tempfile.TemporaryDirectory(prefix="rigdata-sim-phones-") as tmp:
         caps = sim.run(
-            Path(tmp), count, seed, preset, progress=False, textures=textures, distortion=distortion
+            Path(tmp),
+            count,
+            seed,
+            preset,
+            progress=False,
+            textures=textures,
+            distortion=distortion,
+            realism=realism,
         )
         for i, cap in enumerate(caps):
             phones = [p["id"] for p in read_json(cap / "capture.json")["rig"]["phones"]]

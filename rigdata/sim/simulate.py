@@ -31,6 +31,7 @@ from rigdata.io.images import write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import TruthLayout
 from rigdata.io.ownership import check_removable, replace_owned_dir
+from rigdata.sim import isp
 from rigdata.sim.preview import capture_preview
 from rigdata.sim.render import render_pinhole, render_thin_lens
 from rigdata.sim.rig import VirtualRig, make_rig
@@ -154,8 +155,11 @@ def simulate_capture(
     progress: bool = True,
     textures: str = "noise",
     distortion: str = "none",
+    realism: tuple[str, ...] = (),
 ) -> Path:
-    """Render one capture into ``out/capture_id`` (written to a temp dir, then renamed)."""
+    """Render one capture into ``out/capture_id`` (written to a temp dir, then renamed).
+    ``realism``: the effects of :mod:`rigdata.sim.isp` applied to the images (none: the clean
+    images, byte for byte as before)."""
     final = out / capture_id
     if final.exists() and not _is_simulated(final, capture_id):
         raise InputError(
@@ -189,6 +193,11 @@ def simulate_capture(
     aperture_m = float(rng_optics.uniform(*cfg.aperture_mm)) / 1000
     views_json, depths, images, dps = [], {}, {}, {}
     rng_distortion_prior = np.random.default_rng(ss.spawn(1)[0])
+    phone_isp = (
+        isp.draw(np.random.default_rng(ss.spawn(1)[0]), sorted({c.phone for c in rig.cameras}))
+        if realism
+        else {}
+    )
 
     bar = tqdm(
         rig.cameras, desc=f"render {capture_id}", unit="view", disable=not progress, leave=False
@@ -227,7 +236,19 @@ def simulate_capture(
             lin, depth = render_pinhole(
                 scene, rc.cam, rc.cam_from_world, cfg.tele_samples, rng_render
             )
-        img = _encode_rgb8(lin, gain, gamma, cfg, rng_noise)
+        if realism:
+            img = isp.apply(
+                lin,
+                rc.role,
+                phone_isp[rc.phone],
+                realism,
+                gain,
+                gamma,
+                lambda x: _noisy(x, cfg, rng_noise),
+            )
+            vopt["realism"] = list(realism)
+        else:
+            img = _encode_rgb8(lin, gain, gamma, cfg, rng_noise)
         write_png(tmp / view["image"], img)
         write_exr(truth.depth(rc.view_id), depth)
         images[rc.view_id], depths[rc.view_id] = img, depth
@@ -236,6 +257,9 @@ def simulate_capture(
         optics["views"][rc.view_id] = vopt
 
     manifest = _manifest(capture_id, views_json, rig, seed, preset, textures, distortion)
+    if realism:
+        manifest["metadata"]["realism"] = list(realism)
+        optics["isp"] = {p: v.to_json() for p, v in phone_isp.items()}
     write_json(tmp / MANIFEST, manifest)
     write_json(truth.calibration, truth_calibration(rig, capture_id))
     write_json(truth.optics, optics)
@@ -437,6 +461,7 @@ def run(
     progress: bool = True,
     textures: str = "noise",
     distortion: str = "none",
+    realism: str | None = None,
 ) -> list[Path]:
     """Simulate ``count`` captures into ``out``; capture i uses seed ``(seed, i)``.
 
@@ -444,13 +469,19 @@ def run(
     their place; capture ids ``sim-<preset>-natural-s<seed>-<i>``). ``distortion``: ``none``
     or ``phone`` (every camera behind a lens with radial distortion of the order of phone
     lenses, different per camera: :func:`with_phone_lenses`; ids ``...-phone-s<seed>-<i>``;
-    the same geometry and scene as without). Returns the capture directories. Same seed ->
-    byte-identical files.
+    the same geometry and scene as without). ``realism``: ``none``, ``phone``, ``isp`` or a
+    comma list of :data:`rigdata.sim.isp.EFFECTS` (per-phone image processing; ids
+    ``...-real-s<seed>-<i>``; the same geometry, scene and truth as without). Returns the
+    capture directories. Same seed -> byte-identical files.
     """
     if textures not in ("noise", "natural"):
         raise InputError(f"textures must be noise or natural, not {textures!r}")
     if distortion not in ("none", "phone"):
         raise InputError(f"distortion must be none or phone, not {distortion!r}")
+    try:
+        effects = isp.parse_realism(realism)
+    except ValueError as e:
+        raise InputError(str(e)) from None
     preset = Preset(preset)
     cfg = PRESETS[preset]
     out = Path(out)
@@ -462,10 +493,13 @@ def run(
         cap_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
         kind = "" if textures == "noise" else f"{textures}-"
         kind += "" if distortion == "none" else f"{distortion}-"
+        kind += "real-" if effects else ""
         cid = f"sim-{preset.value}-{kind}s{seed}-{i:04d}"
         t0 = time.perf_counter()
         paths.append(
-            simulate_capture(out, cid, cfg, cap_seed, preset.value, progress, textures, distortion)
+            simulate_capture(
+                out, cid, cfg, cap_seed, preset.value, progress, textures, distortion, effects
+            )
         )
         log.info("simulated %s in %.1f s", paths[-1], time.perf_counter() - t0)
     return paths
