@@ -45,7 +45,7 @@ def bench_sfm(
     rows = []
     echo(
         f"{'capture':28s} {'ok':>3s} {'att':>3s} {'first':>5s} {'seconds':>7s} {'rot deg':>8s} {'centre mm':>9s} "
-        f"{'focal %':>7s} {'tracks':>6s}  reason"
+        f"{'focal %':>7s} {'tracks':>6s} {'flag':>4s}  reason (or the first flag)"
     )
     for cap in captures:
         tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-sfm-"))
@@ -95,7 +95,8 @@ def bench_sfm(
         echo(
             f"{row['capture']:28s} {'yes' if row['ok'] else 'NO':>3s} {row['attempts'] or 0:>3d} "
             f"{'yes' if row['first_attempt'] else 'no':>5s} {row['seconds']:>7.1f} {f('rotation_deg', '8.4f'):>8s} "
-            f"{f('centre_mm', '9.3f'):>9s} {f('focal_pct', '7.3f'):>7s} {f('tracks', '6d'):>6s}  {row['reason']}"
+            f"{f('centre_mm', '9.3f'):>9s} {f('focal_pct', '7.3f'):>7s} {f('tracks', '6d'):>6s} "
+            f"{'yes' if row.get('uncertain') else '-':>4s}  {row['reason'] or (row.get('flags') or [''])[0]}"
         )
     ok = [r for r in rows if r["ok"]]
     secs = sorted(r["seconds"] for r in rows)
