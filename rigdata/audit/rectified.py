@@ -10,12 +10,13 @@ import numpy as np
 
 from rigdata.audit.sfm import calibration_views
 from rigdata.geometry.camera import (
-    Camera,
-    Pose,
     camera_from_json,
 )
+from rigdata.geometry.truth import truth_correspondence
 from rigdata.io.jsonio import read_json
 from rigdata.io.layout import TruthLayout, WorkLayout
+
+__all__ = ["rectified_errors", "sparsification", "truth_correspondence"]
 
 
 def _sample_bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -29,50 +30,6 @@ def _sample_bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=0,
     )
-
-
-def truth_correspondence(
-    xy_src: np.ndarray,
-    z_src_truth: np.ndarray,
-    cam_s: Camera,
-    pose_s: Pose,
-    cam_o: Camera,
-    pose_o: Pose,
-    depth_o_truth: np.ndarray,
-    H_o: np.ndarray,
-    vis_tol: float = 0.01,
-    est_cam_o: Camera | None = None,
-):
-    """Follow the true 3D point seen at source pixels ``xy_src`` into the other view.
-
-    ``cam_s``, ``cam_o`` are the true cameras (lens distortion included: ``xy_src`` and the
-    other view's pixels are on the images' own, distorted grids); ``est_cam_o`` the camera the
-    rectification used for the other view (its undistortion precedes ``H_o^-1``; None = the
-    source pixels are already pinhole pixels of ``H_o``).
-    Returns the other view's rectified pixel (H, W, 2), whether the point is visible there
-    (inside, and not behind a closer surface by more than ``vis_tol`` relative depth), and
-    whether it is inside the other source image at all.
-    """
-    from rigdata.geometry.rectify import resample_depth
-
-    X = pose_s.inverse().apply(
-        cam_s.unproject(xy_src.astype(np.float64), z_src_truth.astype(np.float64))
-    )
-    uv, z = cam_o.project(pose_o.apply(X))
-    inside = (
-        (z > 0)
-        & (uv[..., 0] >= -0.5)
-        & (uv[..., 0] <= cam_o.width - 0.5)
-        & (uv[..., 1] >= -0.5)
-        & (uv[..., 1] <= cam_o.height - 0.5)
-    )
-    z_there, _ = resample_depth(depth_o_truth, uv.astype(np.float32))
-    visible = inside & (z_there > 0) & (z_there >= (1 - vis_tol) * z)
-    uv_p = est_cam_o.undistort_pixels(uv) if est_cam_o is not None else uv
-    p = np.concatenate([uv_p, np.ones(uv.shape[:-1] + (1,))], axis=-1) @ np.linalg.inv(H_o).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        p_rect = p[..., :2] / p[..., 2:3]
-    return p_rect, visible, inside
 
 
 def _residual_shift(

@@ -29,12 +29,13 @@ import click
 )
 @click.option(
     "--labels",
-    type=click.Choice(["rigdata", "sgbm"]),
+    type=click.Choice(["rigdata", "sgbm", "truth"]),
     default=None,
     help="Training labels: rigdata's ground truth and confidence (the default), or OpenCV SGBM "
     "pseudo-labels on the same rectified pairs (left-right check as the confidence), as a team "
-    "without rigdata would make. Evaluation always uses the shards' ground truth. --resume keeps "
-    "the run's.",
+    "without rigdata would make; or truth, the simulator's exact disparity (shards packed with "
+    "--set pack.truth_labels=true), the upper bound. Evaluation always uses the shards' ground "
+    "truth. --resume keeps the run's.",
 )
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
 @click.option(

@@ -30,6 +30,8 @@ __all__ = [
     "PNG_MEMBERS",
     "NPY_MEMBERS",
     "member_problems",
+    "OPTIONAL_FEATURES",
+    "index_features",
     "member_shape",
     "sample_problems",
     "MEMBER_LIMIT",
@@ -66,11 +68,37 @@ FEATURES = {
 }
 
 
-def member_problems(where: str, key: str, names: list[str]) -> list[str]:
-    """What is wrong with the member names of one sample: missing or unexpected members."""
+#: members a shard folder may add to every sample (``pack.truth_labels``): the simulator's exact
+#: disparity of the right view through the sample's rectification (0 = unknown)
+OPTIONAL_FEATURES = {
+    "truth_disp_right.npy": {"format": "npy", "dtype": "float32", "shape": [None, None]},
+}
+
+
+def index_features(index: dict, where) -> dict:
+    """The members every sample of a shard folder holds: :data:`FEATURES`, with the optional
+    ones its ``index.json`` declares. An index declaring anything else is :class:`InputError`
+    (a crafted index cannot make rigdata accept arbitrary members)."""
+    declared = index.get("features") or FEATURES
+    extra = set(declared) - set(FEATURES)
+    if extra - set(OPTIONAL_FEATURES) or any(
+        declared[k] != (FEATURES | OPTIONAL_FEATURES)[k] for k in declared
+    ):
+        raise InputError(
+            f"index.json declares features rigdata does not write: {sorted(declared)}", where
+        )
+    return FEATURES | {k: OPTIONAL_FEATURES[k] for k in sorted(extra)}
+
+
+def member_problems(
+    where: str, key: str, names: list[str], features: dict | None = None
+) -> list[str]:
+    """What is wrong with the member names of one sample: missing or unexpected members
+    (``features``: the shard folder's, :func:`index_features`; default :data:`FEATURES`)."""
+    features = FEATURES if features is None else features
     out = []
-    missing = set(FEATURES) - set(names)
-    extra = sorted(set(names) - set(FEATURES))
+    missing = set(features) - set(names)
+    extra = sorted(set(names) - set(features))
     if missing:
         out.append(f"{where}: sample {key}: missing members {sorted(missing)}")
     if extra:
@@ -102,7 +130,9 @@ def check_shards(shards_dir: str | Path, split: str | None = None) -> None:
     import tarfile
 
     d = Path(shards_dir)
-    for s in load_index(d)["shards"]:
+    index = load_index(d)
+    features = index_features(index, ShardsLayout(d).index)
+    for s in index["shards"]:
         if split is not None and s["split"] != split:
             continue
         p = d / s["name"]
@@ -131,7 +161,7 @@ def check_shards(shards_dir: str | Path, split: str | None = None) -> None:
         if sorted(samples) != sorted(s["keys"]):
             raise InputError("its samples differ from index.json's (run `rigdata verify`)", p)
         for key, names in samples.items():
-            probs = member_problems(str(p), key, names)
+            probs = member_problems(str(p), key, names, features)
             if probs:
                 raise InputError(probs[0].removeprefix(f"{p}: ") + " (run `rigdata verify`)", p)
 

@@ -54,7 +54,9 @@ from rigdata.io.shards import (
     FEATURES,
     MEMBER_LIMIT,
     NPY_MEMBERS,
+    OPTIONAL_FEATURES,
     PNG_MEMBERS,
+    index_features,
     member_problems,
     sample_problems,
 )
@@ -83,6 +85,10 @@ class PackConfig:
 
     shard_size_mb: float = 512.0
     test_fraction: float = 0.25
+    # add truth_disp_right.npy to every sample: the simulator's exact disparity of the right view
+    # through the sample's own rectification (0 = unknown), for training on or evaluating against
+    # exact truth; needs each capture's truth/ (simulated captures only)
+    truth_labels: bool = False
 
     def __post_init__(self) -> None:
         check_range(
@@ -230,7 +236,53 @@ def _sfm_flags(work: Path) -> dict:
     }
 
 
-def _sample(work: Path, split: str) -> tuple[str, dict[str, bytes], dict]:
+def _truth_right(work: Path, doc: dict, cid: str) -> tuple[np.ndarray, dict]:
+    """The exact disparity of the sample's rectified right view (:func:`rigdata.geometry.truth.
+    rectified_truth_disparity`) from its capture's ``truth/`` (found through the sfm record),
+    and the sha256 of the truth files it read. :class:`InputError` without a truth, or with
+    one of another capture."""
+    from rigdata.geometry.camera import Pose, camera_from_json
+    from rigdata.geometry.truth import rectified_truth_disparity
+    from rigdata.io.images import read_exr
+    from rigdata.io.layout import TruthLayout
+
+    lay = WorkLayout(work)
+    cap = read_json(lay.record("sfm")).get("stats", {}).get("capture_dir")
+    tl = TruthLayout.of_capture(Path(cap)) if cap else None
+    if tl is None or not tl.calibration.is_file():
+        raise InputError(
+            "pack.truth_labels needs the simulator's truth of the capture (truth/calibration.json): "
+            f"none at {tl.calibration if tl else 'the capture sfm/stage.json names'}",
+            work,
+        )
+    calib = read_json(tl.calibration)
+    if calib.get("capture_id") not in (None, cid):
+        raise InputError(
+            f"the truth is of capture {calib.get('capture_id')!r}, not {cid!r}", tl.calibration
+        )
+    views = calib["views"]
+    right, left = doc["right"], doc["left"]
+
+    def cam(v):
+        return camera_from_json(views[v]["intrinsics"]), Pose.from_json(views[v]["cam_from_world"])
+
+    files = [tl.calibration, tl.depth(right["view"]), tl.depth(left["view"])]
+    d, _, _ = rectified_truth_disparity(
+        read_exr(lay.rectified("warp_right")),
+        read_exr(files[1]),
+        *cam(right["view"]),
+        *cam(left["view"]),
+        read_exr(files[2]),
+        np.asarray(left["rect_to_source_homography"]),
+        "right",
+        est_cam_o=camera_from_json(left["source_intrinsics"])
+        if "source_intrinsics" in left
+        else None,
+    )
+    return d, {f"truth/{f.relative_to(tl.root).as_posix()}": sha256_file(f) for f in files}
+
+
+def _sample(work: Path, split: str, truth: bool = False) -> tuple[str, dict[str, bytes], dict]:
     lay = WorkLayout(work)
     rec = read_json(lay.record("rectify"))
     cid = rec.get("capture_id") or work.name
@@ -273,6 +325,10 @@ def _sample(work: Path, split: str) -> tuple[str, dict[str, bytes], dict]:
         "sfm": _sfm_flags(work),
         "sources_sha256": sources,
     }
+    if truth:
+        d, hashes = _truth_right(work, doc, cid)
+        members["truth_disp_right.npy"] = _npy_bytes(d)
+        meta["truth_sha256"] = hashes
     members["meta.json"] = json.dumps(meta, sort_keys=True, indent=1).encode()
     return key, members, meta
 
@@ -393,13 +449,15 @@ class _Shards:
         self._tar = None
 
 
-def _write_shards(tmp: Path, keys, ids, split, limit: int, progress: bool) -> list[dict]:
+def _write_shards(
+    tmp: Path, keys, ids, split, limit: int, progress: bool, truth: bool = False
+) -> list[dict]:
     """Every sample into the rolling tar shards of its split in ``tmp``; their index entries.
     On any error the shard being written is dropped (:meth:`_Shards.abort`)."""
     writers = {s: _Shards(tmp, s, limit) for s in ("train", "test")}
     try:
         for k in tqdm(keys, desc="pack", unit="capture", disable=not progress):
-            key, members, _ = _sample(ids[k][1], split[k])
+            key, members, _ = _sample(ids[k][1], split[k], truth)
             writers[split[k]].write(key, members)
         for wr in writers.values():
             wr.close()
@@ -424,7 +482,7 @@ def _index(config, keys, ids, split, digest: str, shards, pipeline: dict, limit:
             "train": sorted(ids[k][0] for k in keys if split[k] == "train"),
             "test": sorted(ids[k][0] for k in keys if split[k] == "test"),
         },
-        "features": FEATURES,
+        "features": FEATURES | (OPTIONAL_FEATURES if config.truth_labels else {}),
         "pipeline": pipeline,
         "shard_size_bytes": limit,
     }
@@ -538,7 +596,7 @@ def run(
     try:
         write_marker(tmp, "shards")
         limit = int(config.shard_size_mb * 1e6)
-        shards = _write_shards(tmp, keys, ids, split, limit, progress)
+        shards = _write_shards(tmp, keys, ids, split, limit, progress, config.truth_labels)
         index = _index(config, keys, ids, split, digest, shards, pipeline, limit)
         errs = schema_errors(index, "shard-index")
         if errs:  # pragma: no cover - a bug, not bad input
@@ -588,6 +646,10 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
         return errs
     problems = []
     seen = 0
+    try:
+        features = index_features(index, idx_path)
+    except InputError as e:
+        return problems + [str(e)]
     where_key: dict[str, str] = {}  # sample key -> the shard that holds it
     indexed = {s["name"] for s in index["shards"]}
     for stray in sorted(p.name for p in d.glob("*.tar") if p.name not in indexed):
@@ -631,7 +693,7 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
             if key in where_key:
                 problems.append(f"{p}: sample {key} is also in {where_key[key]}")
             where_key[key] = s["name"]
-            problems += _sample_check(p, key, members, s["split"])
+            problems += _sample_check(p, key, members, s["split"], features)
     if seen != index["samples"]:
         problems.append(f"{idx_path}: {seen} samples in the shards, index says {index['samples']}")
     return problems
@@ -660,18 +722,20 @@ def _read_shard(p: Path, problems: list[str]) -> dict[str, dict[str, bytes]] | N
     return samples
 
 
-def _sample_check(p: Path, key: str, members: dict[str, bytes], split: str) -> list[str]:
+def _sample_check(
+    p: Path, key: str, members: dict[str, bytes], split: str, features: dict = FEATURES
+) -> list[str]:
     """Every problem of one sample: missing or unexpected members, sizes (from the headers,
     before decoding), then each member decoded against its feature's dtype and shape."""
     import cv2
 
-    problems = member_problems(str(p), key, list(members))
+    problems = member_problems(str(p), key, list(members), features)
     header_probs = sample_problems(members)
     problems += [f"{p}: sample {key}: {e}" for e in header_probs]
     if header_probs:
         return problems
     for ext, data in members.items():
-        spec = FEATURES.get(ext)
+        spec = features.get(ext)
         where = f"{p}: sample {key}: {ext}"
         if spec is None:
             continue  # reported by member_problems

@@ -2,6 +2,8 @@
 without rigdata would make from the same rectified pairs.
 
 - ``rigdata``: the sample's ``disp_right`` and ``conf_right`` (C_gt), as packed.
+- ``truth``: the simulator's exact disparity (``truth_disp_right``, packed with
+  ``pack.truth_labels = true``), confidence 1 wherever it is known: the upper bound.
 - ``sgbm``: OpenCV's semi-global matching (Hirschmueller, "Stereo processing by semiglobal
   matching and mutual information", TPAMI 2008) on the sample's rectified ``left`` / ``right``
   images, the right view's disparity, with a left-right consistency check as its confidence
@@ -24,6 +26,7 @@ __all__ = ["LabelSource", "relabel", "sgbm_right"]
 class LabelSource(StrEnum):
     RIGDATA = "rigdata"
     SGBM = "sgbm"
+    TRUTH = "truth"
 
 
 def _sgbm(ref: np.ndarray, other: np.ndarray, num: int, block: int) -> np.ndarray:
@@ -82,6 +85,16 @@ def relabel(sample: dict, source: LabelSource | str) -> dict:
     source = LabelSource(source)
     if source == LabelSource.RIGDATA:
         return sample
+    if source == LabelSource.TRUTH:
+        if "truth_disp_right" not in sample:
+            from rigdata.errors import InputError
+
+            raise InputError(
+                f"sample {sample.get('key')!r} has no exact truth: pack the captures with "
+                "--set pack.truth_labels=true (simulated captures only)"
+            )
+        d = sample["truth_disp_right"].astype(np.float32)
+        return sample | {"disp_right": d, "conf_right": (d > 0).astype(np.float32)}
     lo_hi = (sample.get("meta") or {}).get("disparity_px") or [0.0, 0.0]
     dmax = float(lo_hi[1]) if lo_hi and lo_hi[1] else float(sample["left"].shape[1]) / 4
     d, c = sgbm_right(sample["left"], sample["right"], dmax)

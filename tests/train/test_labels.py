@@ -104,3 +104,57 @@ def test_training_on_sgbm_labels_runs_records_and_resumes(tiny_shards, tmp_path)
     assert r.exit_code == 0, r.output
     with pytest.raises(Exception, match="labels"):
         trainer.TrainConfig(labels="stereo-magic")
+
+
+@pytest.fixture(scope="module")
+def truth_shards(tiny_shards, tmp_path_factory):
+    """The tiny shards' work folders packed again with the simulator's exact disparity."""
+    from rigdata.stages import pack
+
+    out = tmp_path_factory.mktemp("truthshards") / "shards"
+    works = tiny_shards.parent / "work"
+    pack.run(pack.PackConfig(test_fraction=0.34, truth_labels=True), [works], out, progress=False)
+    return out
+
+
+def test_exact_truth_is_packed_and_verified(truth_shards, tiny_shards):
+    from rigdata.stages import pack
+
+    assert pack.verify(truth_shards, progress=False) == []
+    idx = shards_io.load_index(truth_shards)
+    assert "truth_disp_right.npy" in idx["features"]
+    assert "truth_disp_right.npy" not in shards_io.load_index(tiny_shards)["features"]
+    s = next(iter(shards_io.webdataset(truth_shards, "train")))
+    t = s["truth_disp_right"]
+    assert t.shape == s["disp_right"].shape and t.dtype == np.float32
+    assert (t > 0).mean() > 0.8 and set(s["meta"]["truth_sha256"]) >= {"truth/calibration.json"}
+    # rigdata's confident ground truth is close to exact (the audit's figures: ~0.1 px)
+    conf = (s["conf_right"] >= 0.5) & (s["disp_right"] > 0) & (t > 0)
+    assert conf.mean() > 0.2
+    assert np.mean(np.abs(s["disp_right"] - t)[conf] <= 1) > 0.95
+    # the labels for training: exact where known
+    r = relabel(s, "truth")
+    assert np.array_equal(r["disp_right"], t) and np.array_equal(r["conf_right"] > 0, t > 0)
+    with pytest.raises(InputError, match="pack.truth_labels"):
+        relabel(next(iter(shards_io.webdataset(tiny_shards, "train"))), "truth")
+
+
+def test_training_on_exact_truth_runs(truth_shards, tmp_path):
+    cfg = trainer.TrainConfig(steps=2, labels="truth", log_every=1, workers=0)
+    r = trainer.run(cfg, truth_shards, tmp_path / "run", progress=False)
+    assert r.step == 2 and all(np.isfinite(p["total"]) for p in r.losses)
+
+
+def test_an_index_declaring_unknown_members_is_refused(truth_shards, tmp_path):
+    import shutil
+
+    from rigdata.stages import pack
+
+    bad = tmp_path / "bad"
+    shutil.copytree(truth_shards, bad)
+    idx = json.loads((bad / "index.json").read_text())
+    idx["features"]["payload.npy"] = {"format": "npy", "dtype": "float32", "shape": [None]}
+    (bad / "index.json").write_text(json.dumps(idx))
+    assert any("declares features" in p for p in pack.verify(bad, progress=False))
+    with pytest.raises(InputError, match="declares features"):
+        shards_io.check_shards(bad)
