@@ -158,15 +158,32 @@ def train_reference(
     default=None,
     help="JSON file for the results (default: next to the checkpoint, eval-<split>.json).",
 )
+@click.option(
+    "--against",
+    type=click.Choice(["rigdata", "truth"]),
+    default="rigdata",
+    show_default=True,
+    help="The reference: the shards' ground truth weighted by C_gt, or the simulator's exact "
+    "disparity (shards packed with --set pack.truth_labels=true), every known pixel.",
+)
 @click.pass_obj
-def evaluate(obj, checkpoint, shards, split, device, prediction_dir, out_json) -> None:
+def evaluate(obj, checkpoint, shards, split, device, prediction_dir, out_json, against) -> None:
     """MAE, RMSE, bad-1.25/2/3 of a checkpoint on a split, weighted by C_gt (all pixels) and
     C_occ (occluded pixels), plain and affine-fitted ("*"), in the paper's table layout."""
     from rigdata.train import evaluate as ev
 
-    out_json = out_json or checkpoint.parent / f"eval-{split}.json"
+    out_json = out_json or checkpoint.parent / (
+        f"eval-{split}.json" if against == "rigdata" else f"eval-{split}-truth.json"
+    )
     res = ev.run(
-        checkpoint, shards, split, device, prediction_dir, out_json, progress=obj["progress"]
+        checkpoint,
+        shards,
+        split,
+        device,
+        prediction_dir,
+        out_json,
+        progress=obj["progress"],
+        against=against,
     )
     click.echo(ev.format_table([res]))
     click.echo(f"written: {out_json}")

@@ -49,9 +49,13 @@ def evaluate_model(
     split: str = "test",
     prediction_dir: str | Path | None = None,
     progress: bool = True,
+    against: str = "rigdata",
 ) -> tuple[dict[str, list[dict]], list[str]]:
     """Per-sample metrics of ``model`` (put in eval mode, then back in the mode it was in) on a
-    split: ``({"all": [...], "all*": [...], "occ": [...], "occ*": [...]}, keys)``."""
+    split: ``({"all": [...], "all*": [...], "occ": [...], "occ*": [...]}, keys)``. ``against``:
+    the reference, ``rigdata`` (the shards' ground truth weighted by C_gt) or ``truth`` (the
+    simulator's exact disparity, ``pack.truth_labels``, every pixel where it is known weighted
+    1; the occluded columns still weight by C_occ)."""
     from tqdm import tqdm
 
     per: dict[str, list[dict]] = {"all": [], "all*": [], "occ": [], "occ*": []}
@@ -63,7 +67,7 @@ def evaluate_model(
     model.eval()
     try:
         for b in tqdm(
-            loader(shards, split, 1, 0),
+            loader(shards, split, 1, 0, labels=against),
             desc=f"evaluate {model.variant}",
             unit="sample",
             disable=not progress,
@@ -104,8 +108,13 @@ def run(
     prediction_dir: str | Path | None = None,
     out_json: str | Path | None = None,
     progress: bool = True,
+    against: str = "rigdata",
 ) -> dict:
     from rigdata.io import shards as shards_io
+    from rigdata.train.labels import LabelSource
+
+    if against not in set(LabelSource) - {LabelSource.SGBM}:
+        raise InputError(f"--against {against}: must be rigdata or truth")
 
     check_device(device)
     if out_json:  # before any work: never replaces the model, the shards or a user's file
@@ -114,8 +123,17 @@ def run(
         claim_output_dir(prediction_dir, "predictions", "the prediction folder (--prediction-dir)")
     ck = load_checkpoint(checkpoint, device)
     shards_io.check_shards(shards, split)
+    if (
+        against == "truth"
+        and "truth_disp_right.npy" not in shards_io.load_index(shards)["features"]
+    ):
+        raise InputError(
+            "--against truth: these shards hold no exact truth (pack them with --set "
+            "pack.truth_labels=true)",
+            ShardsLayout(shards).index,
+        )
     model = model_from_checkpoint(ck, checkpoint, device)
-    per, keys = evaluate_model(model, shards, split, prediction_dir, progress)
+    per, keys = evaluate_model(model, shards, split, prediction_dir, progress, against)
     if not keys:
         raise InputError(f"no {split} samples to evaluate", ShardsLayout(shards).index)
     res = {
@@ -124,6 +142,7 @@ def run(
         "variant": ck["variant"],
         "step": ck["step"],
         "split": split,
+        "against": against,
         "samples": len(keys),
         "weighting": "per image, then the mean over images",
         "metrics": summary(per),

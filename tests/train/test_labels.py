@@ -158,3 +158,53 @@ def test_an_index_declaring_unknown_members_is_refused(truth_shards, tmp_path):
     assert any("declares features" in p for p in pack.verify(bad, progress=False))
     with pytest.raises(InputError, match="declares features"):
         shards_io.check_shards(bad)
+
+
+def test_evaluate_against_exact_truth(truth_shards, tiny_shards, tmp_path):
+    cfg = trainer.TrainConfig(steps=2, log_every=1, workers=0)
+    trainer.run(cfg, truth_shards, tmp_path / "run", progress=False)
+    ck = tmp_path / "run/checkpoint.pt"
+    runner = CliRunner()
+    r = runner.invoke(
+        main,
+        [
+            "-q",
+            "evaluate",
+            "--checkpoint",
+            str(ck),
+            str(truth_shards),
+            "--split",
+            "train",
+            "--against",
+            "truth",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "run/eval-train-truth.json").read_text())
+    assert res["against"] == "truth" and res["samples"] == 2
+    r2 = runner.invoke(
+        main, ["-q", "evaluate", "--checkpoint", str(ck), str(truth_shards), "--split", "train"]
+    )
+    assert r2.exit_code == 0, r2.output
+    plain = json.loads((tmp_path / "run/eval-train.json").read_text())
+    # the same model against two references: different numbers, both finite
+    assert res["metrics"]["all"]["mae"] != plain["metrics"]["all"]["mae"]
+    assert np.isfinite(res["metrics"]["all"]["mae"])
+    # shards without the truth: refused, naming the fix
+    r3 = runner.invoke(
+        main,
+        [
+            "-q",
+            "evaluate",
+            "--checkpoint",
+            str(ck),
+            str(tiny_shards),
+            "--split",
+            "train",
+            "--against",
+            "truth",
+            "--out",
+            str(tmp_path / "x.json"),
+        ],
+    )
+    assert r3.exit_code == 2 and "pack.truth_labels" in r3.output
