@@ -1,4 +1,4 @@
-"""Benchmarks: ``rigdata bench mvs | sfm | gt | real | run | pack | train`` (also
+"""Benchmarks: ``rigdata bench mvs | sfm | gt | real | run | pack | train | train-value`` (also
 ``python -m rigdata.bench ...``). One module per benchmark, each with its function and its
 click command; :data:`group` is the click group the CLI registers. The last line each prints is
 a JSON object with its figures.
@@ -8,7 +8,9 @@ a JSON object with its figures.
 - :mod:`~rigdata.bench.mvs`: the exact bilateral filter against the fast grid;
 - :mod:`~rigdata.bench.sfm`: SfM success, attempts, time and accuracy;
 - :mod:`~rigdata.bench.run`: the scaling of ``rigdata run``;
-- :mod:`~rigdata.bench.pack`: packing throughput; :mod:`~rigdata.bench.train`: a training step.
+- :mod:`~rigdata.bench.pack`: packing throughput; :mod:`~rigdata.bench.train`: a training step;
+- :mod:`~rigdata.bench.train_value`: models trained on rigdata's labels against SGBM
+  pseudo-labels and the exact truth (``bench train-value``).
 
 Layer: an entry point (with ``runner``); it imports everything below and :mod:`rigdata.options`,
 never :mod:`rigdata.cli`.
@@ -18,14 +20,14 @@ from __future__ import annotations
 
 import click
 
-from rigdata.bench import gt, mvs, pack, real, run, sfm, train
+from rigdata.bench import gt, mvs, pack, real, run, sfm, train, train_value
 
 __all__ = ["group"]
 
 
 @click.group("bench")
 def group() -> None:
-    """Benchmarks: mvs | sfm | gt | real | run | pack | train; `rigdata bench SUB --help` lists
+    """Benchmarks: mvs | sfm | gt | real | run | pack | train | train-value; `rigdata bench SUB --help` lists
     each one's options. The last line printed is a JSON object with the figures."""
 
 
@@ -37,5 +39,6 @@ for _cmd in (
     run.run_cmd,
     pack.pack_cmd,
     train.train_cmd,
+    train_value.train_value_cmd,
 ):
     group.add_command(_cmd)

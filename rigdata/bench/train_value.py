@@ -1,0 +1,345 @@
+"""``rigdata bench train-value``: does rigdata's ground truth train a better model? (issue 28)
+
+One command: simulate ``count`` captures, build them with ``rigdata run`` (the packed samples
+carry the simulator's exact disparity too, ``pack.truth_labels``), split by capture (the pack's
+hash split), then train the reference Du2Net on the same inputs with each label source
+(:mod:`rigdata.train.labels`: ``rigdata``, ``sgbm``, ``truth``) and each ``--variants`` model on
+rigdata's labels, over several training seeds, and evaluate every model on the test captures
+against the exact truth (B.4 metrics, all and occluded pixels, plain and affine-fitted).
+
+``OUT/`` (a folder the benchmark claims): ``captures/``, ``data/`` (the run: work folders,
+shards, report), ``runs/<source-or-variant>-s<seed>/`` (each training run: checkpoint,
+log.jsonl, loss.png, eval-test-truth.json), ``predictions/<run>/`` (per test sample the
+predicted disparity and a picture: right image, ground truth, prediction), ``train-value.json``.
+Everything already there is reused: a rerun after an interruption goes on where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import click
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+SOURCES = ("rigdata", "sgbm", "truth")
+VARIANTS = ("du2net", "dc-only", "rgb-refine")
+#: the figures of the table (all pixels and occluded pixels, plain and affine-fitted)
+COLUMNS = (("all", "mae"), ("all*", "mae"), ("all", "bad_2"), ("occ", "mae"), ("occ*", "mae"))
+
+
+def _captures(root: Path, preset: str, count: int, seed: int) -> list[Path]:
+    from rigdata.sim import simulate as sim
+
+    found = sorted(p for p in root.glob("*") if (p / "capture.json").is_file())
+    if len(found) >= count:
+        return found[:count]
+    return sim.run(root, count=count, seed=seed, preset=preset, progress=False)
+
+
+def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool) -> dict:
+    """One training run (reused when finished, resumed when cut short) and its evaluation on
+    the test split against the exact truth."""
+    from rigdata.train import evaluate as ev
+    from rigdata.train import trainer
+    from rigdata.train.checkpoint import load_checkpoint
+
+    run = out / "runs" / name
+    ck = run / "checkpoint.pt"
+    done = ck.is_file() and load_checkpoint(ck)["step"] >= cfg.steps
+    t0 = time.perf_counter()
+    if not done:
+        trainer.run(cfg, shards, run, resume=ck.is_file(), progress=progress)
+    secs = time.perf_counter() - t0
+    res = ev.run(
+        ck,
+        shards,
+        "test",
+        prediction_dir=out / "predictions" / name,
+        out_json=run / "eval-test-truth.json",
+        progress=False,
+        against="truth",
+    )
+    return {"run": name, "train_seconds": round(secs, 1), "metrics": res["metrics"]}
+
+
+def _table(rows: list[dict], group: str) -> dict:
+    """Per group (label source or variant): mean and spread (min, max, std) over the seeds."""
+    out: dict = {}
+    for g in sorted({r[group] for r in rows}, key=lambda x: [*SOURCES, *VARIANTS].index(x)):
+        sel = [r for r in rows if r[group] == g]
+        out[g] = {"seeds": [r["seed"] for r in sel]}
+        for w, m in COLUMNS:
+            v = np.array([r["metrics"][w][m] for r in sel], float)
+            v = v[np.isfinite(v)]
+            out[g][f"{w}_{m}"] = (
+                {
+                    "mean": float(v.mean()),
+                    "std": float(v.std()),
+                    "min": float(v.min()),
+                    "max": float(v.max()),
+                }
+                if len(v)
+                else None
+            )
+    return out
+
+
+def _format(table: dict, title: str) -> list[str]:
+    head = "".join(
+        f"{w + ' ' + m + (' %' if m.startswith('bad') else ' px'):>20s}" for w, m in COLUMNS
+    )
+    lines = [title, f"{'':12s}{head}"]
+    for g, row in table.items():
+        cells = ""
+        for w, m in COLUMNS:
+            c = row[f"{w}_{m}"]
+            scale = 100 if m.startswith("bad") else 1
+            txt = "-" if c is None else f"{scale * c['mean']:.3f} ± {scale * c['std']:.3f}"
+            cells += f"{txt:>20s}"
+        lines.append(f"{g:12s}{cells}")
+    return lines
+
+
+def bench_train_value(
+    out: Path,
+    preset: str = "small",
+    count: int = 12,
+    data_seed: int = 2800,
+    steps: int = 1000,
+    seeds: tuple[int, ...] = (0, 1, 2),
+    sources: tuple[str, ...] = SOURCES,
+    variants: tuple[str, ...] = (),
+    pipeline: Path | None = None,
+    calibration: str = "sfm",
+    lr: float = 3e-4,
+    workers: int = 1,
+    test_fraction: float = 0.25,
+    progress: bool = True,
+    echo=print,
+) -> dict:
+    """See the module docstring. ``calibration``: ``sfm`` (rigdata's whole pipeline) or
+    ``truth`` (each capture's truth calibration: MVS and confidence alone). Returns the figures
+    (also in ``OUT/train-value.json``)."""
+    from rigdata import runner
+    from rigdata.errors import InputError
+    from rigdata.io.atomic import claim_output_dir
+    from rigdata.io.jsonio import write_json
+    from rigdata.train import trainer
+    from rigdata.train.labels import LabelSource
+
+    for s in sources:
+        if s not in set(LabelSource):
+            raise InputError(f"--sources: unknown label source {s!r} (rigdata, sgbm, truth)")
+    for v in variants:
+        if v not in VARIANTS:
+            raise InputError(f"--variants: unknown variant {v!r} ({', '.join(VARIANTS)})")
+    if calibration not in ("sfm", "truth"):
+        raise InputError(f"--calibration must be sfm or truth, not {calibration!r}")
+    # every setting checked before any work
+    base = trainer.TrainConfig(steps=steps, lr=lr, log_every=max(1, steps // 50), workers=0)
+    out = Path(out)
+    claim_output_dir(out, "bench-train-value", "the benchmark folder (bench train-value --out)")
+    t0 = time.perf_counter()
+    caps = _captures(out / "captures", preset, count, data_seed)
+    overrides = ("pack.truth_labels=true", f"pack.test_fraction={test_fraction}") + (
+        ("sfm.calibration_file=truth/calibration.json",) if calibration == "truth" else ()
+    )
+    built = runner.run(
+        pipeline, [out / "captures"], out / "data", workers, overrides=overrides, progress=progress
+    )
+    if built.pack is None or not built.pack.samples:
+        raise InputError("no capture could be built: nothing to train on", out / "data")
+    shards = Path(built.pack.out)
+    from rigdata.io.shards import load_index
+
+    idx = load_index(shards)
+    n_train, n_test = len(idx["split"]["train"]), len(idx["split"]["test"])
+    if not n_train or not n_test:
+        raise InputError(
+            f"the split has {n_train} train and {n_test} test captures: need both "
+            "(more --count, or another --test-fraction)",
+            shards,
+        )
+    build_s = time.perf_counter() - t0
+    from dataclasses import replace
+
+    rows, vrows = [], []
+    for src in sources:
+        for seed in seeds:
+            cfg = replace(base, labels=src, seed=seed)
+            r = _train_and_evaluate(f"{src}-s{seed}", shards, out, cfg, progress)
+            rows.append(r | {"source": src, "seed": seed})
+            echo(
+                f"{r['run']}: all MAE {r['metrics']['all']['mae']:.3f} px, occluded MAE "
+                f"{r['metrics']['occ']['mae']:.3f} px ({r['train_seconds']} s)"
+            )
+    for v in variants:
+        for seed in seeds:
+            cfg = replace(base, variant=v, seed=seed)
+            r = _train_and_evaluate(f"variant-{v}-s{seed}", shards, out, cfg, progress)
+            vrows.append(r | {"variant": v, "seed": seed})
+            echo(
+                f"{r['run']}: all MAE {r['metrics']['all']['mae']:.3f} px, occluded MAE "
+                f"{r['metrics']['occ']['mae']:.3f} px ({r['train_seconds']} s)"
+            )
+    res = {
+        "preset": preset,
+        "captures": len(caps),
+        "built": built.pack.samples,
+        "train_captures": n_train,
+        "test_captures": n_test,
+        "data_seed": data_seed,
+        "calibration": calibration,
+        "pipeline": str(pipeline) if pipeline else None,
+        "steps": steps,
+        "lr": lr,
+        "seeds": list(seeds),
+        "evaluated_against": "the simulator's exact disparity of the test captures",
+        "sources": _table(rows, "source") if rows else {},
+        "variants": _table(vrows, "variant") if vrows else {},
+        "runs": rows + vrows,
+        "build_seconds": round(build_s, 1),
+        "wall_seconds": round(time.perf_counter() - t0, 1),
+    }
+    if rows:
+        for line in _format(
+            res["sources"],
+            "label source (test captures, against the exact truth; mean ± std over seeds)",
+        ):
+            echo(line)
+    if vrows:
+        for line in _format(res["variants"], "variant (rigdata's labels)"):
+            echo(line)
+    echo(
+        f"{len(caps)} captures ({n_train} train / {n_test} test), {res['wall_seconds']:.0f} s in all"
+    )
+    write_json(out / "train-value.json", res)
+    return res
+
+
+@click.command("train-value")
+@click.option(
+    "--out",
+    required=True,
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Benchmark folder (captures/, data/, runs/, predictions/, train-value.json); reused.",
+)
+@click.option(
+    "-p",
+    "--preset",
+    type=click.Choice(["paper", "small", "tiny"]),
+    default="small",
+    show_default=True,
+)
+@click.option(
+    "--count",
+    type=click.IntRange(2, 10_000),
+    default=12,
+    show_default=True,
+    help="Simulated captures.",
+)
+@click.option("--data-seed", type=int, default=2800, show_default=True, help="Simulator seed.")
+@click.option(
+    "--steps",
+    type=click.IntRange(1, 10_000_000),
+    default=1000,
+    show_default=True,
+    help="Training steps per run.",
+)
+@click.option(
+    "--seeds", default="0,1,2", show_default=True, help="Training seeds (comma-separated)."
+)
+@click.option(
+    "--sources",
+    default=",".join(SOURCES),
+    show_default=True,
+    help="Label sources to compare (comma-separated): rigdata, sgbm, truth.",
+)
+@click.option(
+    "--variants",
+    default="",
+    help="Also train these variants on rigdata's labels (comma-separated): "
+    "du2net, dc-only, rgb-refine.",
+)
+@click.option(
+    "--calibration",
+    type=click.Choice(["sfm", "truth"]),
+    default="sfm",
+    show_default=True,
+    help="sfm: rigdata's whole pipeline; truth: each capture's truth calibration.",
+)
+@click.option("--lr", type=click.FloatRange(0, 1, min_open=True), default=3e-4, show_default=True)
+@click.option(
+    "--workers",
+    type=click.IntRange(1, 64),
+    default=1,
+    show_default=True,
+    help="Captures built at once.",
+)
+@click.option(
+    "--quick",
+    is_flag=True,
+    help="A minute's check of the whole command: 3 tiny captures, truth calibration, 2 steps, one seed.",
+)
+@click.option(
+    "--pipeline",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="Pipeline TOML for the build (default pipelines/fast.toml's settings).",
+)
+@click.pass_obj
+def train_value_cmd(
+    obj,
+    out,
+    preset,
+    count,
+    data_seed,
+    steps,
+    seeds,
+    sources,
+    variants,
+    calibration,
+    lr,
+    workers,
+    quick,
+    pipeline,
+):
+    """Models trained on rigdata's labels, on SGBM pseudo-labels and on the exact truth (and
+    the variants), evaluated on held-out captures against the exact truth; the last line is a
+    JSON object with the figures. See rigdata/bench/train_value.py."""
+    try:
+        seed_list = tuple(int(x) for x in seeds.split(",") if x.strip())
+    except ValueError:
+        raise click.BadParameter(
+            f"not a comma-separated list of integers: {seeds!r}", param_hint="--seeds"
+        ) from None
+    if pipeline is None:
+        pipeline = Path(__file__).resolve().parents[2] / "pipelines" / "fast.toml"
+        pipeline = pipeline if pipeline.is_file() else None
+    kw = dict(
+        preset=preset,
+        count=count,
+        data_seed=data_seed,
+        steps=steps,
+        seeds=seed_list,
+        sources=tuple(s.strip() for s in sources.split(",") if s.strip()),
+        variants=tuple(v.strip() for v in variants.split(",") if v.strip()),
+        pipeline=pipeline,
+        calibration=calibration,
+        lr=lr,
+        workers=workers,
+    )
+    if quick:
+        kw |= dict(
+            preset="tiny", count=3, steps=2, seeds=(0,), calibration="truth", test_fraction=0.34
+        )
+        kw["data_seed"] = 32  # 2 train / 1 test at 0.34
+    res = bench_train_value(
+        out, progress=obj["progress"], echo=lambda m: click.echo(m, err=True), **kw
+    )
+    click.echo(json.dumps(res))

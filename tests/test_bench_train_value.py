@@ -1,0 +1,52 @@
+"""``rigdata bench train-value --quick``: the whole comparison, at a minute's size."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+pytest.importorskip("torch")
+
+from click.testing import CliRunner  # noqa: E402
+
+from rigdata.cli import main  # noqa: E402
+
+
+def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(tmp_path):
+    out = tmp_path / "tv"
+    r = CliRunner().invoke(
+        main, ["-q", "bench", "train-value", "--out", str(out), "--quick", "--variants", "dc-only"]
+    )
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output.strip().splitlines()[-1])
+    assert set(res["sources"]) == {"rigdata", "sgbm", "truth"} and set(res["variants"]) == {
+        "dc-only"
+    }
+    assert res["train_captures"] == 2 and res["test_captures"] == 1
+    for name in ("rigdata-s0", "sgbm-s0", "truth-s0", "variant-dc-only-s0"):
+        run = out / "runs" / name
+        ev = json.loads((run / "eval-test-truth.json").read_text())
+        assert ev["against"] == "truth" and ev["samples"] == 1
+        assert (run / "loss.png").is_file() or (run / "log.jsonl").is_file()
+        assert list((out / "predictions" / name).glob("*.png"))
+    cfgs = {
+        n: json.loads((out / "runs" / n / "config.json").read_text())["train"]
+        for n in ("sgbm-s0", "truth-s0")
+    }
+    assert cfgs["sgbm-s0"]["labels"] == "sgbm" and cfgs["truth-s0"]["labels"] == "truth"
+    assert (out / "train-value.json").is_file()
+    # a rerun reuses every finished run
+    again = CliRunner().invoke(main, ["-q", "bench", "train-value", "--out", str(out), "--quick"])
+    assert again.exit_code == 0, again.output
+    assert all(
+        r["train_seconds"] < 1 for r in json.loads(again.output.strip().splitlines()[-1])["runs"]
+    )
+
+
+def test_train_value_refuses_unknown_sources_before_any_work(tmp_path):
+    r = CliRunner().invoke(
+        main,
+        ["-q", "bench", "train-value", "--out", str(tmp_path / "tv"), "--sources", "rigdata,magic"],
+    )
+    assert r.exit_code == 2 and "magic" in r.output and not (tmp_path / "tv").exists()
