@@ -44,12 +44,23 @@ def _captures(root: Path, preset: str, count: int, seed: int) -> list[Path]:
 def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool) -> dict:
     """One training run (reused when finished, resumed when cut short) and its evaluation on
     the test split against the exact truth."""
+    from rigdata.errors import InputError
+    from rigdata.io.jsonio import read_json
+    from rigdata.io.shards import load_index
     from rigdata.train import evaluate as ev
     from rigdata.train import trainer
     from rigdata.train.checkpoint import load_checkpoint
 
     run = out / "runs" / name
     ck = run / "checkpoint.pt"
+    if (run / "config.json").is_file():  # a run of earlier shards is never mixed in
+        was = read_json(run / "config.json").get("shards_digest")
+        if was != load_index(shards)["source_digest"]:
+            raise InputError(
+                "this run was trained on other shards (the dataset changed since): give another "
+                "--out, or remove this run folder",
+                run,
+            )
     done = ck.is_file() and load_checkpoint(ck)["step"] >= cfg.steps
     t0 = time.perf_counter()
     if not done:
@@ -149,14 +160,22 @@ def bench_train_value(
     overrides = ("pack.truth_labels=true", f"pack.test_fraction={test_fraction}") + (
         ("sfm.calibration_file=truth/calibration.json",) if calibration == "truth" else ()
     )
-    built = runner.run(
-        pipeline, [out / "captures"], out / "data", workers, overrides=overrides, progress=progress
-    )
-    if built.pack is None or not built.pack.samples:
-        raise InputError("no capture could be built: nothing to train on", out / "data")
-    shards = Path(built.pack.out)
+    from rigdata.io.layout import RunLayout
     from rigdata.io.shards import load_index
 
+    shards = RunLayout(out / "data").shards
+    if not (shards / "index.json").is_file():  # built once: a rerun never changes the dataset
+        built = runner.run(
+            pipeline,
+            [out / "captures"],
+            out / "data",
+            workers,
+            overrides=overrides,
+            progress=progress,
+        )
+        if built.pack is None or not built.pack.samples:
+            raise InputError("no capture could be built: nothing to train on", out / "data")
+        shards = Path(built.pack.out)
     idx = load_index(shards)
     n_train, n_test = len(idx["split"]["train"]), len(idx["split"]["test"])
     if not n_train or not n_test:
@@ -190,7 +209,7 @@ def bench_train_value(
     res = {
         "preset": preset,
         "captures": len(caps),
-        "built": built.pack.samples,
+        "built": idx["samples"],
         "train_captures": n_train,
         "test_captures": n_test,
         "data_seed": data_seed,
