@@ -11,6 +11,7 @@ pytest.importorskip("torch")
 from click.testing import CliRunner  # noqa: E402
 
 from rigdata.cli import main  # noqa: E402
+from rigdata.io.images import read_exr, read_png  # noqa: E402
 
 
 def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(tmp_path):
@@ -29,7 +30,11 @@ def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(t
         ev = json.loads((run / "eval-test-truth.json").read_text())
         assert ev["against"] == "truth" and ev["samples"] == 1
         assert (run / "loss.png").is_file() or (run / "log.jsonl").is_file()
-        assert list((out / "predictions" / name).glob("*.png"))
+        pngs = list((out / "predictions" / name).glob("*.png"))
+        assert pngs
+        # right image, ground truth, prediction and the error map side by side
+        pic, pred = read_png(pngs[0]), read_exr(pngs[0].with_suffix(".exr"))
+        assert pic.shape[1] == 4 * pred.shape[1]
     cfgs = {
         n: json.loads((out / "runs" / n / "config.json").read_text())["train"]
         for n in ("sgbm-s0", "truth-s0")

@@ -185,10 +185,13 @@ def _save_prediction(pdir: Path, key: str, pred, gt, conf, right) -> None:
         if (conf > 0.5).any()
         else max(1.0, float(pred.max()))
     )
+    known = conf >= 0.5
     tiles = [
         label((right.transpose(1, 2, 0) * 255).astype(np.uint8), "right"),
-        label(colorize(gt, 0, dmax, conf >= 0.5), "ground truth (conf >= 0.5)"),
+        label(colorize(gt, 0, dmax, known), "ground truth (conf >= 0.5)"),
         label(colorize(pred, 0, dmax), "prediction D_ref"),
+        # the error map: |D_ref - ground truth| where the reference is known, 0 (blue) to >= 2 px (red)
+        label(colorize(np.abs(pred - gt), 0, 2.0, known), "|error|, 0..2 px"),
     ]
     write_png(child(pdir, key, "the sample key", ".png"), np.concatenate(tiles, axis=1))
 
