@@ -188,20 +188,14 @@ def bench_train_value(
     from dataclasses import replace
 
     rows, vrows = [], []
-    for src in sources:
+    jobs = [(rows, "source", src, f"{src}-s", {"labels": src}) for src in sources] + [
+        (vrows, "variant", v, f"variant-{v}-s", {"variant": v}) for v in variants
+    ]
+    for dest, group, value, prefix, kw in jobs:
         for seed in seeds:
-            cfg = replace(base, labels=src, seed=seed)
-            r = _train_and_evaluate(f"{src}-s{seed}", shards, out, cfg, progress)
-            rows.append(r | {"source": src, "seed": seed})
-            echo(
-                f"{r['run']}: all MAE {r['metrics']['all']['mae']:.3f} px, occluded MAE "
-                f"{r['metrics']['occ']['mae']:.3f} px ({r['train_seconds']} s)"
-            )
-    for v in variants:
-        for seed in seeds:
-            cfg = replace(base, variant=v, seed=seed)
-            r = _train_and_evaluate(f"variant-{v}-s{seed}", shards, out, cfg, progress)
-            vrows.append(r | {"variant": v, "seed": seed})
+            cfg = replace(base, seed=seed, **kw)
+            r = _train_and_evaluate(f"{prefix}{seed}", shards, out, cfg, progress)
+            dest.append(r | {group: value, "seed": seed})
             echo(
                 f"{r['run']}: all MAE {r['metrics']['all']['mae']:.3f} px, occluded MAE "
                 f"{r['metrics']['occ']['mae']:.3f} px ({r['train_seconds']} s)"
