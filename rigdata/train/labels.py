@@ -63,6 +63,8 @@ def sgbm_right(
     rectified uint8 RGB pair ``left`` / ``right`` (H, W, 3), disparities up to
     ``max_disparity_px``."""
     num = int(np.ceil((max(max_disparity_px, 1.0) * 1.1 + 4) / 16) * 16)
+    # SGBM needs width > numDisparities + block / 2: the search never exceeds the image
+    num = max(16, min(num, (left.shape[1] - block // 2 - 1) // 16 * 16))
     # the right view as SGBM's reference: mirrored, the right image is the "left" one
     d_r = _sgbm(right[:, ::-1], left[:, ::-1], num, block)[:, ::-1]
     d_l = _sgbm(left, right, num, block)  # x_right = x_left - d_l
@@ -95,7 +97,12 @@ def relabel(sample: dict, source: LabelSource | str) -> dict:
             )
         d = sample["truth_disp_right"].astype(np.float32)
         return sample | {"disp_right": d, "conf_right": (d > 0).astype(np.float32)}
+    W = float(sample["left"].shape[1])
     lo_hi = (sample.get("meta") or {}).get("disparity_px") or [0.0, 0.0]
-    dmax = float(lo_hi[1]) if lo_hi and lo_hi[1] else float(sample["left"].shape[1]) / 4
+    try:  # the shard's own range, bounded by the image: a crafted meta.json sizes nothing
+        dmax = float(lo_hi[1])
+    except (TypeError, ValueError, IndexError):
+        dmax = 0.0
+    dmax = min(dmax, W) if np.isfinite(dmax) and dmax > 0 else W / 4
     d, c = sgbm_right(sample["left"], sample["right"], dmax)
     return sample | {"disp_right": d, "conf_right": c}

@@ -129,6 +129,12 @@ def run(
     index = shards_io.load_index(shards)
     dev = torch_device(cfg.device)
     _check_splits(cfg, shards)  # checksums and splits before any step
+    if cfg.labels == LabelSource.TRUTH and "truth_disp_right.npy" not in index["features"]:
+        raise InputError(  # before the loader's worker would meet it in the first sample
+            "--labels truth: these shards hold no exact truth (pack them with --set "
+            "pack.truth_labels=true)",
+            shards / "index.json",
+        )
     torch.manual_seed(cfg.seed)
     # the run folder: new, empty, or one rigdata's trainer made (a user's config.json or
     # log.jsonl is never overwritten or appended to)

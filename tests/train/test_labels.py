@@ -137,6 +137,30 @@ def test_exact_truth_is_packed_and_verified(truth_shards, tiny_shards):
     assert np.array_equal(r["disp_right"], t) and np.array_equal(r["conf_right"] > 0, t > 0)
     with pytest.raises(InputError, match="pack.truth_labels"):
         relabel(next(iter(shards_io.webdataset(tiny_shards, "train"))), "truth")
+    # a crafted meta.json cannot size SGBM's search beyond the image
+    huge = s | {"meta": s["meta"] | {"disparity_px": [0, 1e12]}}
+    assert relabel(huge, "sgbm")["disp_right"].max() <= s["left"].shape[1]
+    assert (
+        relabel(s | {"meta": {"disparity_px": ["x", None]}}, "sgbm")["conf_right"].shape == t.shape
+    )
+
+
+def test_training_on_truth_without_it_is_refused_before_any_step(tiny_shards, tmp_path):
+    r = CliRunner().invoke(
+        main,
+        [
+            "-q",
+            "train-reference",
+            str(tiny_shards),
+            "--out",
+            str(tmp_path / "r"),
+            "--labels",
+            "truth",
+            "--steps",
+            "2",
+        ],
+    )
+    assert r.exit_code == 2 and "pack.truth_labels" in r.output and "Traceback" not in r.output
 
 
 def test_training_on_exact_truth_runs(truth_shards, tmp_path):
