@@ -174,7 +174,8 @@ class SfmConfig:
     max_rig_offset_mm: float = 0.0
     max_rig_offset_deg: float = 0.0
     # two adjustments from halves of the tracks disagree on a view's pose by more than this
-    # (tuning: the off-target solutions 7.3-27 mm and 0.22 deg; the good ones <= 6.9 mm, 0.18 deg)
+    # (tuning: solutions > 5 mm off 6.1-27 mm but one 3.8 mm; the good ones <= 3.8 mm but one 6.9 mm;
+    # rotation: good <= 0.18 deg)
     split_check: bool = True
     max_split_centre_mm: float = 6.0
     max_split_rotation_deg: float = 0.2
@@ -474,7 +475,8 @@ def uncertainty_flags(stats: dict, cfg: SfmConfig, cap: Capture) -> list[str]:
     ``cfg``'s bounds, each naming the view (or phone) and the figure; empty = within bounds."""
     out = []
 
-    def over(what: str, x, bound: float, key: str, unit: str) -> None:
+    def over(what: str, x, key: str, unit: str) -> None:
+        bound = getattr(cfg, key)
         if bound > 0 and x is not None and x > bound:
             out.append(f"{what}: {x:.3g}{unit} > {bound:g} (sfm.{key})")
 
@@ -482,68 +484,30 @@ def uncertainty_flags(stats: dict, cfg: SfmConfig, cap: Capture) -> list[str]:
     if "note" in unc and (cfg.max_centre_sigma_mm or cfg.max_rotation_sigma_deg):
         out.append(f"no covariance ({unc['note']})")
     for v, u in unc.get("views", {}).items():
-        over(
-            f"view {v} centre sigma",
-            u["centre_mm"],
-            cfg.max_centre_sigma_mm,
-            "max_centre_sigma_mm",
-            " mm",
-        )
-        over(
-            f"view {v} rotation sigma",
-            u["rotation_deg"],
-            cfg.max_rotation_sigma_deg,
-            "max_rotation_sigma_deg",
-            " deg",
-        )
+        over(f"view {v} centre sigma", u["centre_mm"], "max_centre_sigma_mm", " mm")
+        over(f"view {v} rotation sigma", u["rotation_deg"], "max_rotation_sigma_deg", " deg")
     for ph, r in stats.get("initial_scale_ratios", {}).items():
-        over(
-            f"phone {ph} metric-scale ratio off the median",
-            abs(r - 1),
-            cfg.max_scale_spread,
-            "max_scale_spread",
-            "",
-        )
+        over(f"phone {ph} metric-scale ratio off the median", abs(r - 1), "max_scale_spread", "")
     for ph, o in stats.get("rig_offsets", {}).items():
         tele = cap.phone_view(ph, "tele")
         name = f"view {tele.id if tele else ph} wide<->tele"
-        over(
-            f"{name} offset off its prior",
-            o["offset_mm"],
-            cfg.max_rig_offset_mm,
-            "max_rig_offset_mm",
-            " mm",
-        )
-        over(
-            f"{name} rotation off its prior",
-            o["rotation_deg"],
-            cfg.max_rig_offset_deg,
-            "max_rig_offset_deg",
-            " deg",
-        )
+        over(f"{name} offset off its prior", o["offset_mm"], "max_rig_offset_mm", " mm")
+        over(f"{name} rotation off its prior", o["rotation_deg"], "max_rig_offset_deg", " deg")
     for v, d in stats.get("split", {}).get("views", {}).items():
         over(
             f"view {v} centre, two halves of the tracks",
             d["centre_mm"],
-            cfg.max_split_centre_mm,
             "max_split_centre_mm",
             " mm apart",
         )
         over(
             f"view {v} rotation, two halves of the tracks",
             d["rotation_deg"],
-            cfg.max_split_rotation_deg,
             "max_split_rotation_deg",
             " deg apart",
         )
     for v, r in stats.get("residuals", {}).get("views", {}).items():
-        over(
-            f"view {v} median residual over the pooled",
-            r["ratio"],
-            cfg.max_residual_ratio,
-            "max_residual_ratio",
-            "x",
-        )
+        over(f"view {v} median residual over the pooled", r["ratio"], "max_residual_ratio", "x")
     return out
 
 
