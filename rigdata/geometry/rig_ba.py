@@ -450,14 +450,21 @@ class _LM:
         while True:
             Hcc_d = Hcc + lam * np.diag(np.diag(Hcc)) + 1e-12 * np.eye(K)
             Hpp_d = Hpp + lam * Hpp * np.eye(3)[None] + 1e-12 * np.eye(3)[None]
-            Hpp_inv = np.linalg.inv(Hpp_d)
-            if K:
-                T2 = _times_point_blocks(Hcp, Hpp_inv).reshape(K, 3 * M)
-                S = Hcc_d - T2 @ Hcp2.T
-                dc = np.linalg.solve(S, -gc + T2 @ gp.ravel())
-                back = (Hcp2.T @ dc).reshape(M, 3)
-            else:
-                dc, back = np.zeros(0), 0.0
+            try:
+                Hpp_inv = np.linalg.inv(Hpp_d)
+                if K:
+                    T2 = _times_point_blocks(Hcp, Hpp_inv).reshape(K, 3 * M)
+                    S = Hcc_d - T2 @ Hcp2.T
+                    dc = np.linalg.solve(S, -gc + T2 @ gp.ravel())
+                    back = (Hcp2.T @ dc).reshape(M, 3)
+                else:
+                    dc, back = np.zeros(0), 0.0
+            except np.linalg.LinAlgError:
+                # a system singular in floating point: more damping, as for a step that failed
+                lam *= 4
+                if lam > 1e8:
+                    raise
+                continue
             dp = np.einsum("mbc,mc->mb", Hpp_inv, -gp - back)
             nR, nt, ni = rig_R.copy(), rig_t.copy(), intr.copy()
             for p in self.free:

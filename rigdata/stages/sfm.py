@@ -694,7 +694,9 @@ def _attempt(ss: _Session, k: int, left: float, entry: dict):
     phase["mapping_s"] = round(time.perf_counter() - t1, 2)
     try:
         rec, extra = _impose_rig(ss, rec, k, t1, phase)
-    except (ValueError, np.linalg.LinAlgError) as e:
+    except np.linalg.LinAlgError as e:
+        return failed(f"could not impose the rig: degenerate, singular normal equations ({e})")
+    except ValueError as e:
         return failed(f"could not impose the rig ({e})")
     problems, stats = _check(rec, ss.cap, cfg, ss.names, ss.use_rig)
     stats |= extra
