@@ -85,6 +85,21 @@ def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict
             "absrel_other_half": rest,
             "informativeness_ratio": top / rest if rest else float("nan"),
         }
+        # the pixels a realism effect touched (truth/masks/<kind>_<view>.png): the same
+        # figures on those pixels alone
+        for kind, path in truth.masks(v).items():
+            from rigdata.io.images import read_png
+
+            mk = _truth_at(read_png(path) > 0, d.shape) & (t > 0)
+            mm = m & mk
+            rows[v].setdefault("masks", {})[kind] = {
+                "pixels": int(mk.sum()),
+                "coverage_of_truth": float(mm.sum() / max(1, mk.sum())),
+                "within_plane": float(np.mean(inv_err[mm] <= spacing))
+                if mm.any()
+                else float("nan"),
+                "confident": int(mm.sum()),
+            }
     keys = [
         "coverage",
         "coverage_of_truth",
@@ -94,4 +109,14 @@ def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict
         "informativeness_ratio",
     ]
     summary = {k: float(np.nanmean([r[k] for r in rows.values()])) for k in keys}
+    kinds = sorted({k for r in rows.values() for k in r.get("masks", {})})
+    for kind in kinds:  # pooled over the views: pixel-weighted
+        ms = [r["masks"][kind] for r in rows.values() if kind in r.get("masks", {})]
+        n, c = sum(x["pixels"] for x in ms), sum(x["confident"] for x in ms)
+        inp = sum(x["within_plane"] * x["confident"] for x in ms if x["confident"])
+        summary[f"mask_{kind}"] = {
+            "pixels": n,
+            "coverage_of_truth": c / n if n else float("nan"),
+            "within_plane": inp / c if c else float("nan"),
+        }
     return {"plane_spacing_inv_m": spacing, "views": rows, "summary": summary}

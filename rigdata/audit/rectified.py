@@ -202,6 +202,22 @@ def _side_errors(lay, tl, truth, s: dict, o: dict, side: str, W: int, H: int):
         "coverage": float((known & (conf >= 0.5)).sum() / max(1, valid.sum())),
         "sparsification": sparsification((disp - d_true)[known], conf[known], int(valid.sum())),
     }
+    # the pixels a realism effect touched, through the warp into the rectified view: the
+    # confident figures on those pixels alone
+    for kind, path in tl.masks(s["view"]).items():
+        from rigdata.io.images import read_png
+
+        mk = read_png(path) > 0
+        xi = np.rint(xy[..., 0]).astype(np.int64)
+        yi = np.rint(xy[..., 1]).astype(np.int64)
+        inside = (xi >= 0) & (yi >= 0) & (xi < mk.shape[1]) & (yi < mk.shape[0])
+        on = inside & mk[np.clip(yi, 0, mk.shape[0] - 1), np.clip(xi, 0, mk.shape[1] - 1)]
+        conf_on = known & (conf >= 0.5) & on
+        row.setdefault("masks", {})[kind] = {
+            "pixels": int((on & valid).sum()),
+            "coverage": float(conf_on.sum() / max(1, (on & valid).sum())),
+            "confident": _weighted(disp - d_true, conf_on.astype(np.float64)),
+        }
     occluded = in_other & ~vis
     side_maps = {
         "err": (disp - d_true).astype(np.float32),
@@ -233,8 +249,13 @@ def _dual_pixel_alignment(lay) -> dict:
     }
 
 
+#: the C_occ thresholds of the occlusion masks' precision/recall curve
+OCC_THRESHOLDS = (0.1, 0.25, 0.5, 0.75, 0.9)
+
+
 def _occlusion_errors(lay, occ_true: dict) -> dict:
-    """Each view's C_occ against true occlusion: precision and recall (C_occ > 0 and >= 0.25)."""
+    """Each view's C_occ against true occlusion: precision and recall (C_occ > 0 and >= 0.25),
+    and both at every threshold of :data:`OCC_THRESHOLDS` (``curve``)."""
     from rigdata.io.images import read_exr
 
     occ = {}
@@ -250,6 +271,15 @@ def _occlusion_errors(lay, occ_true: dict) -> dict:
             "precision_weighted": float((c * t).sum() / c.sum()) if c.sum() > 0 else float("nan"),
             "recall": float(pred[t].mean()) if t.any() else float("nan"),
             "recall_c025": float((c >= 0.25)[t].mean()) if t.any() else float("nan"),
+            # precision and recall at each threshold of OCC_THRESHOLDS: [t, P, R]
+            "curve": [
+                [
+                    th,
+                    float(t[c >= th].mean()) if (c >= th).any() else float("nan"),
+                    float((c >= th)[t].mean()) if t.any() else float("nan"),
+                ]
+                for th in OCC_THRESHOLDS
+            ],
         }
     return occ
 

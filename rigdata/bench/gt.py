@@ -9,7 +9,8 @@ the simulator's truth (:mod:`rigdata.audit`). Per capture, then the mean:
   one plane of the truth, absrel;
 * the centre pair, both rectified views: coverage (C >= 0.5 among the pixels with truth),
   MAE, bad-1, bad-2 on C >= 0.5 and C-weighted, the vertical error RMS;
-* occlusion masks: precision and recall at C_occ >= 0.25 (mean of the two views);
+* occlusion masks: precision and recall at C_occ >= 0.25 (mean of the two views), and a line
+  with both at C_occ >= 0.1, 0.25, 0.5, 0.75, 0.9 (``occlusion_precision_at_<t>``);
 * sparsification of the right view: the coverage at which its most confident pixels are
   99 %, 98 %, 95 % within 1 px (:func:`rigdata.audit.sparsification`);
 * wall time per stage (from the stage records);
@@ -109,8 +110,17 @@ def capture_metrics(work: Path, truth_dir: Path, preview: Path | None = None) ->
         "all_within_plane": mv["within_plane"],
         "all_absrel": mv["absrel"],
     }
+    for key, mk in mv.items():  # the pixels a realism effect touched (truth/masks/)
+        if key.startswith("mask_") and isinstance(mk, dict):
+            m[f"{key}_all_coverage"] = mk["coverage_of_truth"]
+            m[f"{key}_all_within_plane"] = mk["within_plane"]
+            m[f"{key}_all_pixels"] = mk["pixels"]
     rect = rep.get("rectified")
     if rect:
+        for kind, mk in rect["views"]["right"].get("masks", {}).items():
+            m[f"mask_{kind}_right_coverage"] = mk["coverage"]
+            m[f"mask_{kind}_right_bad2"] = mk["confident"]["bad2"]
+            m[f"mask_{kind}_right_pixels"] = mk["pixels"]
         for side in ("right", "left"):
             r = rect["views"][side]
             m |= {
@@ -131,6 +141,14 @@ def capture_metrics(work: Path, truth_dir: Path, preview: Path | None = None) ->
                 np.nanmean([o["precision_c025"] for o in occ.values()])
             )
             m["occlusion_recall"] = float(np.nanmean([o["recall_c025"] for o in occ.values()]))
+            curves = [o["curve"] for o in occ.values() if "curve" in o]
+            for i, row in enumerate(curves[0] if curves else []):
+                th = row[0]
+                for j, what in ((1, "precision"), (2, "recall")):
+                    vals = [c[i][j] for c in curves]
+                    m[f"occlusion_{what}_at_{th:g}"] = (
+                        float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
+                    )
     lay = WorkLayout(work)
     secs = {}
     for st in STAGES:
@@ -174,6 +192,28 @@ def format_rows(rows: list[dict], mean: dict) -> list[str]:
         else:
             lines.append(f"{r['capture']:26s} " + " ".join(cell(r, k, f) for _, k, f in COLUMNS))
     lines.append(f"{'mean':26s} " + " ".join(cell(mean, k, f) for _, k, f in COLUMNS))
+    for kind in sorted({k.split("_")[1] for k in mean if k.startswith("mask_")}):
+
+        def g(k: str, kind: str = kind) -> float:
+            return mean.get(f"mask_{kind}_{k}", float("nan"))
+
+        lines.append(
+            f"on the {kind} pixels (truth/masks), mean of the captures: all views coverage "
+            f"{g('all_coverage'):.3f}, within one plane {g('all_within_plane'):.3f} "
+            f"({g('all_pixels'):.0f} px a capture); right view coverage {g('right_coverage'):.3f}, "
+            f"bad-2 {100 * g('right_bad2'):.2f} % ({g('right_pixels'):.0f} px)"
+        )
+    curve = sorted(
+        (float(k.rsplit("_", 1)[1]), k) for k in mean if k.startswith("occlusion_precision_at_")
+    )
+    if curve:
+        lines.append(
+            "occlusion, mean of the captures, precision / recall at C_occ >= t: "
+            + ", ".join(
+                f"t {t:g}: {mean[k]:.3f} / {mean[k.replace('precision', 'recall')]:.3f}"
+                for t, k in curve
+            )
+        )
     return lines
 
 
@@ -184,6 +224,7 @@ def simulate_once(
     textures: str,
     distortion: str = "none",
     realism: str = "none",
+    trigger_ms: float = 3.0,
 ) -> Path:
     """Capture 0 of ``seed`` under ``root`` (rendered once; reused afterwards)."""
     from rigdata.sim import isp
@@ -192,6 +233,8 @@ def simulate_once(
     lens = "" if distortion == "none" else f"-{distortion}"
     effects = isp.parse_realism(realism)
     lens += "" if not effects else "-real-" + "+".join(effects)
+    if "motion" in effects and trigger_ms != 3.0:
+        lens += f"-trigger{trigger_ms:g}ms"
     dest = root / f"{preset}-{textures}{lens}-s{seed}"
     found = [p for p in dest.glob("*") if (p / "capture.json").is_file()] if dest.is_dir() else []
     if found:
@@ -201,6 +244,7 @@ def simulate_once(
         kw["distortion"] = distortion
     if effects:
         kw["realism"] = ",".join(effects)
+        kw["trigger_ms"] = trigger_ms
     return sim.run(dest, count=1, seed=seed, preset=preset, progress=False, **kw)[0]
 
 
@@ -218,6 +262,7 @@ def bench_gt(
     distortion: str = "none",
     time_against: str | None = None,
     realism: str = "none",
+    trigger_ms: float = 3.0,
 ) -> dict:
     """Build and audit capture 0 of every seed of ``seeds`` (see the module docstring) into
     ``out/<label>/``; the captures are kept in ``out/captures/``. Returns the figures.
@@ -255,7 +300,8 @@ def bench_gt(
         check_name(f"{label}-{time_against}", "the bench label (--label)")
     t0 = time.perf_counter()
     caps = [
-        simulate_once(out / "captures", preset, s, textures, distortion, realism) for s in seeds
+        simulate_once(out / "captures", preset, s, textures, distortion, realism, trigger_ms)
+        for s in seeds
     ]
     log.info("bench gt: %d %s captures ready (%.0f s)", len(caps), preset, time.perf_counter() - t0)
     run_out = out / label
@@ -277,6 +323,7 @@ def bench_gt(
         "textures": textures,
         "distortion": distortion,
         "realism": list(effects),
+        "trigger_ms": trigger_ms if "motion" in effects else None,
         "overrides": list(overrides),
         "workers": workers,
         "built": len(ok),
@@ -537,6 +584,13 @@ def main_options(fn):
             help="What real phones do to the images (rigdata simulate --realism): the same seeds "
             "rendered with those effects; compare with a run without, on the same --out.",
         ),
+        click.option(
+            "--trigger-ms",
+            default=3.0,
+            show_default=True,
+            type=click.FloatRange(0, 100),
+            help="With --realism motion: the phones' trigger offsets, uniform in +-this.",
+        ),
         set_opt,
         click.option(
             "--time",
@@ -574,6 +628,7 @@ def gt_cmd(
     textures,
     distortion,
     realism,
+    trigger_ms,
     overrides,
     time_against,
     label,
@@ -603,6 +658,7 @@ def gt_cmd(
             distortion=distortion,
             time_against=time_against,
             realism=realism,
+            trigger_ms=trigger_ms,
         )
         for kind in kinds
     ]

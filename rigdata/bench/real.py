@@ -26,7 +26,10 @@ disparities scaled), beside OpenCV's semi-global matcher on the same images:
   that band) and at its own C >= 0.5.
 
 Targets (issue 9): at SGBM's density, bad-2 no worse than SGBM's; at C >= 0.5, bad-2 at
-most half of SGBM's at a density of at least half of SGBM's.
+most half of SGBM's at a density of at least half of SGBM's. Issue 27's: at C >= 0.5 a density
+of at least 0.60 with bad-2 at most 1 %, and C calibrated: the reliability diagram
+(:func:`rigdata.audit.reliability.reliability`, 1 px, ten bins; ``OUT/reliability.png``)
+within 5 points of the diagonal.
 """
 
 from __future__ import annotations
@@ -264,9 +267,12 @@ def bench_real(
     import cv2
 
     from rigdata import config
+    from rigdata.audit.reliability import reliability
     from rigdata.io.atomic import claim_output_dir
+    from rigdata.io.images import write_png
     from rigdata.io.ownership import remove_owned_dir
     from rigdata.stages import build_gt
+    from rigdata.viz.charts import reliability_chart
 
     out = Path(out)
     # a new or empty folder, or one this benchmark made: its capture/ and work/ are rigdata's
@@ -320,18 +326,40 @@ def bench_real(
         "rigdata_c05": at_05,
         "rigdata_all": score(disp, gt),
     }
+    # does C mean what it says: of the pixels with truth in each bin of C, the share within
+    # 1 px (a pixel without an estimate has C = 0 and counts as wrong)
+    rel = reliability(conf, np.where(disp > 0, np.abs(disp - gt), np.inf), gt > 0, tol=1.0, bins=10)
     targets = {
         "at_sgbm_density_bad2_le_sgbm": at_sgbm["bad2"] <= s["bad2"],
         "c05_bad2_le_half_sgbm": at_05["bad2"] <= 0.5 * s["bad2"],
         "c05_density_ge_half_sgbm": at_05["density"] >= 0.5 * s["density"],
+        # issue 27's
+        "c05_density_ge_0.60": at_05["density"] >= 0.60,
+        "c05_bad2_le_1pct": at_05["bad2"] <= 0.01,
+        "reliability_within_5_points": rel["max_gap"] <= 0.05,
     }
     _print(echo, w, h, d_lo, d_hi, rows, targets, secs, s_secs)
+    echo(
+        "reliability (C bin: share of the pixels, mean C, share within 1 px): "
+        + ", ".join(
+            f"{b['lo']:.1f}-{b['hi']:.1f}: {b['share_of_pixels']:.3f}, {b['mean_conf']:.2f}, "
+            f"{b['within_tol']:.2f}"
+            for b in rel["bins"]
+            if b["pixels"]
+        )
+    )
+    echo(f"reliability: largest gap {100 * rel['max_gap']:.1f} points, ECE {100 * rel['ece']:.1f}")
+    write_png(
+        out / "reliability.png",
+        reliability_chart({"rigdata C": rel}, f"Aloe {w}x{h}, left view: reliability of C (1 px)"),
+    )
     res = {
         "size": [w, h],
         "disparity_range_px": [d_lo, d_hi],
         "sgbm_params": params,
         "rows": rows,
         "targets": targets,
+        "reliability": rel,
         "pipeline": str(pipeline) if pipeline else None,
         "overrides": list(overrides),
         "seconds": {"rigdata": round(secs, 1), "sgbm": round(s_secs, 2)},

@@ -53,8 +53,18 @@ from rigdata.options import out_dir_opt, preset_opt
     metavar="EFFECTS",
     help="What real phones do to the images: none; phone (every effect built so far); isp (the "
     "per-phone image processing: white_balance, exposure, tone, sharpen, tele_soft, vignette, "
-    "jpeg); or a comma list of those effects. Seeded per phone, recorded in truth/optics.json; the "
+    "jpeg); motion (a moving object, unsynchronised triggers: --trigger-ms); or a comma list "
+    "of those effects. Seeded per phone, recorded in truth/optics.json; the "
     "geometry, scene and truth are the clean capture's (ids ...-real-s<seed>-<i>).",
+)
+@click.option(
+    "--trigger-ms",
+    default=3.0,
+    show_default=True,
+    type=click.FloatRange(0, 100),
+    help="With --realism motion (or phone): each phone's exposure starts at a random offset "
+    "within +-this many milliseconds while one object moves at 0.2-2 m/s; every view's "
+    "truth is exact at its own time, truth/masks/moving_<view>.png marks what moved.",
 )
 @click.option(
     "--layout",
@@ -96,6 +106,7 @@ def simulate(
     textures: str,
     distortion: str,
     realism: str,
+    trigger_ms: float,
     layout: str,
     jpeg_quality: int,
     image_format: str,
@@ -136,6 +147,7 @@ def simulate(
         textures=textures,
         distortion=distortion,
         realism=realism,
+        trigger_ms=trigger_ms,
     ):
         click.echo(str(p))
 

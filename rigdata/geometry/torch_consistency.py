@@ -103,7 +103,9 @@ def top2_product_torch(cs, baselines: list[np.ndarray], min_angle_deg: float):
     return c1 * c2
 
 
-def near_depth_edge_torch(depth, mvs_cfg: dict, band_px: int, jump_planes: float):
+def near_depth_edge_torch(
+    depth, mvs_cfg: dict, band_px: int, jump_planes: float, far_px: int | None = None
+):
     """(H, W) bool tensor: ``rigdata.stages.confidence.near_depth_edge`` of a depth tensor."""
     import torch
     import torch.nn.functional as F
@@ -111,11 +113,22 @@ def near_depth_edge_torch(depth, mvs_cfg: dict, band_px: int, jump_planes: float
     spacing = (1 / mvs_cfg["near_m"] - 1 / mvs_cfg["far_m"]) / (mvs_cfg["num_planes"] - 1)
     known = depth > 0
     inv = torch.where(known, 1 / torch.where(known, depth, torch.ones_like(depth)), 0.0) / spacing
-    k = 2 * band_px + 1
 
-    def pool(x):
-        return F.max_pool2d(x[None, None], k, stride=1, padding=band_px)[0, 0]
+    def window_range(r: int):
+        def pool(x):
+            return F.max_pool2d(x[None, None], 2 * r + 1, stride=1, padding=r)[0, 0]
 
-    hi = pool(torch.where(known, inv, torch.full_like(inv, -1e9)))
-    lo = -pool(-torch.where(known, inv, torch.full_like(inv, 1e9)))
-    return known & ((hi - lo) > jump_planes)
+        hi = pool(torch.where(known, inv, torch.full_like(inv, -1e9)))
+        lo = -pool(-torch.where(known, inv, torch.full_like(inv, 1e9)))
+        return hi, lo
+
+    hi, lo = window_range(band_px)
+    edge = known & ((hi - lo) > jump_planes)
+    far_px = band_px if far_px is None else min(far_px, band_px)
+    if far_px >= band_px:
+        return edge
+    near = inv >= 0.5 * (hi + lo)
+    if far_px <= 0:
+        return edge & near
+    hi2, lo2 = window_range(far_px)
+    return (edge & near) | (known & ((hi2 - lo2) > jump_planes))

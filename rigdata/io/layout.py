@@ -207,6 +207,22 @@ class TruthLayout:
     def preview(self) -> Path:
         return self.root / "preview.png"
 
+    def mask(self, kind: str, view: str) -> Path:
+        """The pixels of ``view`` that a realism effect ``kind`` touched (``moving``),
+        PNG uint8 0/255 at the view's size (``simulate --realism``)."""
+        return self.root / "masks" / f"{kind}_{view}.png"
+
+    def masks(self, view: str) -> dict[str, Path]:
+        """kind -> the masks of ``view`` that exist."""
+        d = self.root / "masks"
+        if not d.is_dir():
+            return {}
+        return {
+            p.name[: -len(f"_{view}.png")]: p
+            for p in sorted(d.glob(f"*_{view}.png"))
+            if p.is_file() and not p.is_symlink()
+        }
+
     def depth(self, view: str) -> Path:
         """The exact z-depth of ``view`` at image resolution, metres."""
         return self.root / "depth" / f"{view}.exr"

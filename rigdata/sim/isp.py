@@ -32,11 +32,23 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-__all__ = ["EFFECTS", "GROUPS", "PhoneISP", "apply", "draw", "parse_realism"]
+__all__ = [
+    "ALL_EFFECTS",
+    "EFFECTS",
+    "GROUPS",
+    "SCENE_EFFECTS",
+    "PhoneISP",
+    "apply",
+    "draw",
+    "parse_realism",
+]
 
 EFFECTS = ("white_balance", "exposure", "tone", "sharpen", "tele_soft", "vignette", "jpeg")
+#: effects on the scene, not the image (rigdata.sim.motion): a moving object + trigger offsets
+SCENE_EFFECTS = ("motion",)
+ALL_EFFECTS = EFFECTS + SCENE_EFFECTS
 #: names that stand for several effects; ``phone``: every effect implemented so far
-GROUPS = {"isp": EFFECTS, "phone": EFFECTS}
+GROUPS = {"isp": EFFECTS, "phone": ALL_EFFECTS}
 
 
 def parse_realism(spec: str | None) -> tuple[str, ...]:
@@ -48,14 +60,14 @@ def parse_realism(spec: str | None) -> tuple[str, ...]:
     for name in (s.strip() for s in spec.split(",")):
         if name in GROUPS:
             out.update(GROUPS[name])
-        elif name in EFFECTS:
+        elif name in ALL_EFFECTS:
             out.add(name)
         else:
             raise ValueError(
                 f"unknown realism effect {name!r}: choose from none, {', '.join(GROUPS)}, "
-                + ", ".join(EFFECTS)
+                + ", ".join(ALL_EFFECTS)
             )
-    return tuple(e for e in EFFECTS if e in out)
+    return tuple(e for e in ALL_EFFECTS if e in out)
 
 
 @dataclass(frozen=True)

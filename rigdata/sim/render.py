@@ -168,3 +168,18 @@ def render_thin_lens(
         b[r0:r1] = 0.5 * col[:, :, samples_per_half:].mean(axis=2)
         depth[r0:r1] = _depth_rows(scene, cam, pose, r0, r1)
     return DPRender(a, b, depth)
+
+
+def object_names_at_pixels(scene: Scene, cam: Camera, pose: Pose) -> np.ndarray:
+    """(H, W) object array: the name of the scene object each pixel centre's chief ray hits
+    ("" on a miss), e.g. to mask what a moving object touched."""
+    H, W = cam.height, cam.width
+    names = np.array([o.name for o in scene.objects] + [""], dtype=object)
+    out = np.empty((H, W), dtype=object)
+    for r0, r1 in _row_chunks(H, W, 1):
+        ys, xs = np.mgrid[r0:r1, 0:W]
+        d = _chief_dirs(cam, xs.ravel().astype(np.float64), ys.ravel().astype(np.float64))
+        o, dw = _to_world(pose, np.zeros_like(d), d)
+        gid = scene.object_index(o, dw)
+        out[r0:r1] = names[np.where(gid >= 0, gid, len(names) - 1)].reshape(r1 - r0, W)
+    return out

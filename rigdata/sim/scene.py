@@ -182,6 +182,15 @@ class Scene:
         ld = np.asarray(self.light_dir, float)
         self._light = (ld / np.linalg.norm(ld)).astype(np.float32)
 
+    def object_index(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """(N,) int64: the index in ``objects`` of the object each ray hits first, -1 on a
+        miss. origins, dirs (N, 3) world, dirs unit length."""
+        rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
+        res = self._rc.cast_rays(o3c.Tensor(rays))
+        hit = np.isfinite(res["t_hit"].numpy())
+        gid = res["geometry_ids"].numpy().astype(np.int64)
+        return np.where(hit, gid, -1)
+
     def trace(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Cast rays. origins, dirs (N, 3) world, dirs unit length.
 

@@ -31,7 +31,7 @@ from rigdata.io.images import write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import TruthLayout
 from rigdata.io.ownership import check_removable, replace_owned_dir
-from rigdata.sim import isp
+from rigdata.sim import isp, motion
 from rigdata.sim.preview import capture_preview
 from rigdata.sim.render import render_pinhole, render_thin_lens
 from rigdata.sim.rig import VirtualRig, make_rig
@@ -156,10 +156,12 @@ def simulate_capture(
     textures: str = "noise",
     distortion: str = "none",
     realism: tuple[str, ...] = (),
+    trigger_ms: float = 3.0,
 ) -> Path:
     """Render one capture into ``out/capture_id`` (written to a temp dir, then renamed).
-    ``realism``: the effects of :mod:`rigdata.sim.isp` applied to the images (none: the clean
-    images, byte for byte as before)."""
+    ``realism``: the effects of :mod:`rigdata.sim.isp` applied to the images and ``motion``
+    (:mod:`rigdata.sim.motion`: a moving object, the phones' trigger offsets up to
+    ``trigger_ms``), none: the clean images, byte for byte as before."""
     final = out / capture_id
     if final.exists() and not _is_simulated(final, capture_id):
         raise InputError(
@@ -193,11 +195,20 @@ def simulate_capture(
     aperture_m = float(rng_optics.uniform(*cfg.aperture_mm)) / 1000
     views_json, depths, images, dps = [], {}, {}, {}
     rng_distortion_prior = np.random.default_rng(ss.spawn(1)[0])
-    phone_isp = (
-        isp.draw(np.random.default_rng(ss.spawn(1)[0]), sorted({c.phone for c in rig.cameras}))
-        if realism
-        else {}
+    phones = sorted({c.phone for c in rig.cameras})
+    isp_effects = tuple(e for e in realism if e in isp.EFFECTS)
+    phone_isp = isp.draw(np.random.default_rng(ss.spawn(1)[0]), phones) if isp_effects else {}
+    # drawn after every earlier stream: captures without motion render as before
+    plan = (
+        motion.draw(np.random.default_rng(ss.spawn(1)[0]), scene, phones, trigger_ms)
+        if "motion" in realism
+        else None
     )
+    phone_scene = (
+        {p: motion.scene_at(scene, plan, plan.trigger_offset_s[p]) for p in phones} if plan else {}
+    )
+    if plan:
+        truth.mask("moving", "x").parent.mkdir(parents=True)
 
     bar = tqdm(
         rig.cameras, desc=f"render {capture_id}", unit="view", disable=not progress, leave=False
@@ -217,9 +228,10 @@ def simulate_capture(
             "bit_depth": 8,
         }
         vopt: dict = {"exposure": exposure, "white_balance": [float(v) for v in wb]}
+        vscene = phone_scene.get(rc.phone, scene)  # the scene at this phone's trigger time
         if rc.role == "wide":
             lin, depth = _render_wide(
-                scene,
+                vscene,
                 rc,
                 cfg,
                 aperture_m,
@@ -234,21 +246,26 @@ def simulate_capture(
             dps[rc.view_id] = view.pop("_dp")
         else:
             lin, depth = render_pinhole(
-                scene, rc.cam, rc.cam_from_world, cfg.tele_samples, rng_render
+                vscene, rc.cam, rc.cam_from_world, cfg.tele_samples, rng_render
             )
-        if realism:
+        if plan:
+            m = motion.moving_mask(vscene, scene, plan, rc.cam, rc.cam_from_world)
+            write_png(truth.mask("moving", rc.view_id), m.astype(np.uint8) * 255)
+            vopt["trigger_offset_ms"] = 1000 * plan.trigger_offset_s[rc.phone]
+        if isp_effects:
             img = isp.apply(
                 lin,
                 rc.role,
                 phone_isp[rc.phone],
-                realism,
+                isp_effects,
                 gain,
                 gamma,
                 lambda x: _noisy(x, cfg, rng_noise),
             )
-            vopt["realism"] = list(realism)
         else:
             img = _encode_rgb8(lin, gain, gamma, cfg, rng_noise)
+        if realism:
+            vopt["realism"] = list(realism)
         write_png(tmp / view["image"], img)
         write_exr(truth.depth(rc.view_id), depth)
         images[rc.view_id], depths[rc.view_id] = img, depth
@@ -259,7 +276,10 @@ def simulate_capture(
     manifest = _manifest(capture_id, views_json, rig, seed, preset, textures, distortion)
     if realism:
         manifest["metadata"]["realism"] = list(realism)
-        optics["isp"] = {p: v.to_json() for p, v in phone_isp.items()}
+        if phone_isp:
+            optics["isp"] = {p: v.to_json() for p, v in phone_isp.items()}
+        if plan:
+            optics["motion"] = plan.to_json()
     write_json(tmp / MANIFEST, manifest)
     write_json(truth.calibration, truth_calibration(rig, capture_id))
     write_json(truth.optics, optics)
@@ -462,6 +482,7 @@ def run(
     textures: str = "noise",
     distortion: str = "none",
     realism: str | None = None,
+    trigger_ms: float = 3.0,
 ) -> list[Path]:
     """Simulate ``count`` captures into ``out``; capture i uses seed ``(seed, i)``.
 
@@ -471,9 +492,13 @@ def run(
     lenses, different per camera: :func:`with_phone_lenses`; ids ``...-phone-s<seed>-<i>``;
     the same geometry and scene as without). ``realism``: ``none``, ``phone``, ``isp`` or a
     comma list of :data:`rigdata.sim.isp.EFFECTS` (per-phone image processing; ids
-    ``...-real-s<seed>-<i>``; the same geometry, scene and truth as without). Returns the
-    capture directories. Same seed -> byte-identical files.
+    ``...-real-s<seed>-<i>``; the same geometry, scene and truth as without), or ``motion``
+    (:mod:`rigdata.sim.motion`: a moving object, the phones' trigger offsets uniform in
+    +-``trigger_ms``; every view's truth at its own time, ``truth/masks/moving_<view>.png``).
+    Returns the capture directories. Same seed -> byte-identical files.
     """
+    if not 0 <= trigger_ms <= 100:
+        raise InputError(f"trigger_ms must be within 0..100 ms, not {trigger_ms!r}")
     if textures not in ("noise", "natural"):
         raise InputError(f"textures must be noise or natural, not {textures!r}")
     if distortion not in ("none", "phone"):
@@ -498,7 +523,16 @@ def run(
         t0 = time.perf_counter()
         paths.append(
             simulate_capture(
-                out, cid, cfg, cap_seed, preset.value, progress, textures, distortion, effects
+                out,
+                cid,
+                cfg,
+                cap_seed,
+                preset.value,
+                progress,
+                textures,
+                distortion,
+                effects,
+                trigger_ms,
             )
         )
         log.info("simulated %s in %.1f s", paths[-1], time.perf_counter() - t0)

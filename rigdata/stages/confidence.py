@@ -65,6 +65,12 @@ class ConfidenceConfig:
     # 0 = off (the paper); rigdata's default 5
     edge_band_px: int = 5
     edge_jump_planes: float = 4.0
+    # the band's width on the far side of the jump (the background's pixels next to it), at
+    # most edge_band_px: fattening gives *background* pixels the *foreground's* depth, so the
+    # pixels it makes wrong are on the near side of the jump in the depth map; the far side's
+    # are mostly right (measured: 89 % of the confident far-side band pixels within one plane,
+    # README "Denser ground truth"). Equal to edge_band_px = the band on both sides (issue 9).
+    edge_band_far_px: int = 5
     # "numba": the fused consistency kernel; "reference": the numpy formulation it replaced
     # (the same values to float rounding; kept to measure against, `rigdata bench gt --time`);
     # "torch": the same formulas in torch on ``device`` ("cpu", "cuda" or "cuda:N"), e.g.
@@ -86,6 +92,7 @@ class ConfidenceConfig:
                 "min_baseline_m",
                 "min_distinctiveness",
                 "edge_band_px",
+                "edge_band_far_px",
                 "edge_jump_planes",
             ),
             at_least={"min_baseline_angle_deg": 0},
@@ -95,6 +102,7 @@ class ConfidenceConfig:
                 "min_baseline_m": 100,
                 "min_distinctiveness": 1,
                 "edge_band_px": 64,  # a band wider than this leaves no depth at all
+                "edge_band_far_px": 64,
                 "edge_jump_planes": 1024,
             },
         )
@@ -214,30 +222,62 @@ def _gate(config: ConfidenceConfig, lay, w, v: str, conf, depth, depth_t, mvs_cf
             from rigdata.geometry.torch_consistency import near_depth_edge_torch
 
             edge = near_depth_edge_torch(
-                depth_t[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes
+                depth_t[v],
+                mvs_cfg,
+                config.edge_band_px,
+                config.edge_jump_planes,
+                config.edge_band_far_px,
             )
             edge = edge.cpu().numpy()
         else:
-            edge = near_depth_edge(depth[v], mvs_cfg, config.edge_band_px, config.edge_jump_planes)
+            edge = near_depth_edge(
+                depth[v],
+                mvs_cfg,
+                config.edge_band_px,
+                config.edge_jump_planes,
+                config.edge_band_far_px,
+            )
         conf = conf * ~edge
     return conf
 
 
 def near_depth_edge(
-    depth: np.ndarray, mvs_cfg: dict, band_px: int, jump_planes: float
+    depth: np.ndarray,
+    mvs_cfg: dict,
+    band_px: int,
+    jump_planes: float,
+    far_px: int | None = None,
 ) -> np.ndarray:
-    """(H, W) bool: pixels within ``band_px`` of a place where the view's inverse depth jumps by
-    more than ``jump_planes`` plane spacings (the MVS's planes: ``mvs_cfg`` near_m, far_m,
-    num_planes), or of unknown depth next to known depth."""
+    """(H, W) bool: known pixels within ``band_px`` (square window) of a place where the view's
+    inverse depth jumps by more than ``jump_planes`` plane spacings (the MVS's planes:
+    ``mvs_cfg`` near_m, far_m, num_planes); unknown neighbours do not count.
+
+    ``far_px`` (None = ``band_px``; at most ``band_px``): the width on the far side. A pixel
+    is on the near side when its inverse depth is above the middle of the window's range
+    (it belongs to the foreground, where fattening puts wrong pixels); on the far side
+    only the pixels within ``far_px`` of the jump are in the band."""
     import cv2
 
     spacing = (1 / mvs_cfg["near_m"] - 1 / mvs_cfg["far_m"]) / (mvs_cfg["num_planes"] - 1)
     known = depth > 0
     inv = np.where(known, 1 / np.where(known, depth, 1), 0).astype(np.float32) / spacing
-    k = np.ones((2 * band_px + 1, 2 * band_px + 1), np.uint8)
-    hi = cv2.dilate(np.where(known, inv, -1e9).astype(np.float32), k)
-    lo = cv2.erode(np.where(known, inv, 1e9).astype(np.float32), k)
-    return known & ((hi - lo) > jump_planes)
+
+    def window_range(r: int):
+        k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+        hi = cv2.dilate(np.where(known, inv, -1e9).astype(np.float32), k)
+        lo = cv2.erode(np.where(known, inv, 1e9).astype(np.float32), k)
+        return hi, lo
+
+    hi, lo = window_range(band_px)
+    edge = known & ((hi - lo) > jump_planes)
+    far_px = band_px if far_px is None else min(far_px, band_px)
+    if far_px >= band_px:
+        return edge
+    near = inv >= 0.5 * (hi + lo)
+    if far_px <= 0:
+        return edge & near
+    hi2, lo2 = window_range(far_px)
+    return (edge & near) | (known & ((hi2 - lo2) > jump_planes))
 
 
 RULES = (

@@ -7,7 +7,8 @@ white balance). For each of ``num_planes`` fronto-parallel planes spaced
 uniformly in inverse depth between ``near_m`` and ``far_m``, every other view is
 warped onto the reference by the plane homography; the cost is the mean absolute
 difference over the views that see the pixel (pixels that fall outside a view do
-not count; a pixel no view sees gets ``invalid_cost``). Each cost slice is
+not count; a plane at a pixel that no view sees costs ``invalid_cost``, by default the
+largest cost, so that it never wins where another plane is seen). Each cost slice is
 filtered by a joint bilateral filter guided by the grayscale reference
 (``sigma_spatial`` px, ``sigma_range`` levels): ``filter = fast`` is the
 bilateral grid, ``exact`` is ``cv2.ximgproc.jointBilateralFilter`` (the
@@ -127,12 +128,18 @@ class MvsConfig:
     sigma_range: float = 12.5
     grid_oversample: int = 1
     subplane: bool = True  # rigdata default; the paper (du2net.toml): false, the argmin plane
-    invalid_cost: float = 64.0
+    # the cost of a plane at a pixel that no source view (or fewer than min_views) sees. The
+    # largest cost (256) = such a plane never wins where any plane is seen (rigdata's default,
+    # issue 27); 64 (du2net.toml) let a near plane, which warps every source out of frame, beat
+    # the true plane wherever its cost was above 64 (a defocused or low-contrast background
+    # in the wide views): measured, 41 % -> 77 % of a wide view's pixels within one plane
+    invalid_cost: float = 256.0
     max_neighbors: int = 0  # 0 = every other registered view
     # a plane's cost at a pixel that fewer source views see is invalid_cost (1 = the paper:
     # any view counts); near planes warp most views out of frame, and a mean over one or
-    # two views is a noisy, spuriously low cost
-    min_views: int = 1
+    # two views is a noisy, spuriously low cost. rigdata's default 2 (issue 27: with
+    # invalid_cost 256, +3 points of all-view coverage on the tuning captures)
+    min_views: int = 2
     # the fraction of the source views whose costs are averaged at a pixel, lowest first: 1 =
     # the mean over every view that sees it (the paper); 0.5 = the best half, so that views in
     # which the point is occluded do not raise the true plane's cost (Kang, Szeliski & Chai,

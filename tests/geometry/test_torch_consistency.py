@@ -58,8 +58,8 @@ def test_the_edge_band_equals_the_opencv_one():
     depth = np.repeat(np.repeat(depth[::5, ::5], 5, 0), 5, 1)  # blocks: jumps between them
     depth *= rng.uniform(0.99, 1.01, depth.shape).astype(np.float32)
     depth[rng.random(depth.shape) < 0.05] = 0  # unknown
-    for band in (1, 3, 5):
-        want = near_depth_edge(depth, mvs_cfg, band, 4.0)
-        got = near_depth_edge_torch(torch.as_tensor(depth), mvs_cfg, band, 4.0).numpy()
+    for band, far in ((1, 1), (3, 3), (5, 5), (5, 2), (3, 0)):
+        want = near_depth_edge(depth, mvs_cfg, band, 4.0, far)
+        got = near_depth_edge_torch(torch.as_tensor(depth), mvs_cfg, band, 4.0, far).numpy()
         assert 0.05 < want.mean() < 0.95
         np.testing.assert_array_equal(got, want)

@@ -126,6 +126,25 @@ def test_the_edge_band_covers_both_sides_of_a_depth_jump_and_nothing_else():
     assert not near_depth_edge(depth, mvs_cfg, 3, 4.0)[18:23, 8:13].any()
 
 
+def test_a_narrower_far_side_keeps_the_background_next_to_a_jump():
+    """edge_band_far_px: the near side (the foreground, where fattening puts wrong depth)
+    keeps the full band, the far side only its own width."""
+    from rigdata.stages.confidence import near_depth_edge
+
+    mvs_cfg = {"near_m": 0.2, "far_m": 100.0, "num_planes": 256}
+    depth = np.full((40, 60), 10.0, np.float32)
+    depth[:, 30:] = 1.0  # the foreground from x = 30
+    for far, first in ((3, 27), (1, 29), (0, 30)):
+        band = near_depth_edge(depth, mvs_cfg, 3, 4.0, far_px=far)
+        cols = np.flatnonzero(band.any(0))
+        assert cols.min() == first and cols.max() == 32, (far, cols)
+        assert band[:, first:33].all()
+    # a far side wider than the band is the band
+    np.testing.assert_array_equal(
+        near_depth_edge(depth, mvs_cfg, 3, 4.0, far_px=9), near_depth_edge(depth, mvs_cfg, 3, 4.0)
+    )
+
+
 def test_the_torch_backend_gives_the_numba_confidence(tiny_capture, tmp_path):
     """confidence.backend = "torch" (on the CPU) against the numba kernel, through the stage:
     the same maps to float rounding, the same rules; a CUDA device this machine lacks, or a
