@@ -17,7 +17,9 @@ from rigdata.sim import simulate as sim
 
 def test_parse_realism():
     assert isp.parse_realism(None) == () and isp.parse_realism("none") == ()
-    assert isp.parse_realism("phone") == isp.EFFECTS == isp.parse_realism("isp")
+    assert isp.parse_realism("isp") == isp.EFFECTS
+    assert isp.parse_realism("phone") == isp.ALL_EFFECTS == isp.EFFECTS + ("motion",)
+    assert isp.parse_realism("motion,jpeg") == ("jpeg", "motion")
     assert isp.parse_realism("jpeg, white_balance") == ("white_balance", "jpeg")
     with pytest.raises(ValueError, match="unknown realism effect 'glare'"):
         isp.parse_realism("tone,glare")
@@ -72,7 +74,7 @@ def test_each_effect_does_what_it_says():
 def pair(tmp_path_factory):
     out = tmp_path_factory.mktemp("isp")
     clean = sim.run(out / "clean", count=1, seed=4, preset="tiny", progress=False)[0]
-    real = sim.run(out / "real", count=1, seed=4, preset="tiny", progress=False, realism="phone")[0]
+    real = sim.run(out / "real", count=1, seed=4, preset="tiny", progress=False, realism="isp")[0]
     only = sim.run(out / "jpeg", count=1, seed=4, preset="tiny", progress=False, realism="jpeg")[0]
     return clean, real, only
 

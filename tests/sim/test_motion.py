@@ -1,0 +1,110 @@
+"""``simulate --realism motion``: a moving object and unsynchronised triggers. The truth stays
+exact per view, the masks mark what moved, and without motion nothing changes."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from rigdata.io.images import read_exr, read_png
+from rigdata.sim import motion
+from rigdata.sim import simulate as sim
+from rigdata.sim.scene import box
+
+
+@pytest.fixture(scope="module")
+def caps(tmp_path_factory):
+    out = tmp_path_factory.mktemp("motion")
+    kw = dict(count=1, seed=5, preset="tiny", progress=False)
+    clean = sim.run(out / "clean", **kw)[0]
+    still = sim.run(out / "still", realism="motion", trigger_ms=0, **kw)[0]
+    moving = sim.run(out / "moving", realism="motion", trigger_ms=10, **kw)[0]
+    return clean, still, moving
+
+
+def test_scene_at_moves_only_the_moving_object():
+    from rigdata.sim.scene import Scene
+
+    objs = [
+        box([0, 0, 2], [0.2, 0.2, 0.2], 0.0, 0.05, 0, "box0"),
+        box([1, 0, 4], [0.2, 0.2, 0.2], 0.0, 0.05, 0, "box1"),
+    ]
+    scene = Scene(objects=objs, atlas=np.zeros((1, 8, 8, 3), np.float32))
+    plan = motion.MotionPlan("box1", (1.0, 0.0, 0.0), {"p0": 0.01})
+    moved = motion.scene_at(scene, plan, 0.01)
+    np.testing.assert_array_equal(moved.objects[0].vertices, objs[0].vertices)
+    np.testing.assert_allclose(
+        moved.objects[1].vertices - objs[1].vertices, [[0.01, 0, 0]] * len(objs[1].vertices)
+    )
+    np.testing.assert_allclose(plan.displacement_m("p0"), [0.01, 0, 0])
+    # the draw is seeded, prefers near objects and gives every phone an offset within the bound
+    a = motion.draw(np.random.default_rng(1), scene, ["p0", "p1"], 3.0)
+    assert a == motion.draw(np.random.default_rng(1), scene, ["p0", "p1"], 3.0)
+    assert a.object_name in ("box0", "box1")
+    assert all(abs(t) <= 0.003 for t in a.trigger_offset_s.values())
+    assert 0.2 <= np.linalg.norm(a.velocity_mps) <= 2.0
+
+
+def test_without_an_offset_the_images_and_truth_are_the_clean_captures(caps):
+    clean, still, _ = caps
+    seen = 0
+    for v in json.loads((clean / "truth/calibration.json").read_text())["views"]:
+        assert np.array_equal(
+            read_png(clean / f"images/{v}.png"), read_png(still / f"images/{v}.png")
+        )
+        z = read_exr(clean / f"truth/depth/{v}.exr")
+        assert np.array_equal(z, read_exr(still / f"truth/depth/{v}.exr"))
+        # the mask is the object where it stands: pixels with truth, a part of the view
+        mask = read_png(still / f"truth/masks/moving_{v}.png") > 0
+        assert (z[mask] > 0).all() and mask.mean() < 0.9
+        seen += bool(mask.any())
+    assert seen >= 2
+
+
+def test_a_moving_object_changes_each_view_only_where_its_mask_says(caps):
+    clean, _, moving = caps
+    optics = json.loads((moving / "truth/optics.json").read_text())
+    plan = optics["motion"]
+    assert set(plan["trigger_offset_ms"]) == {"p0", "p1", "p2", "p3", "p4"}
+    assert all(abs(t) <= 10 for t in plan["trigger_offset_ms"].values())
+    assert json.loads((moving / "capture.json").read_text())["metadata"]["realism"] == ["motion"]
+    changed_views = 0
+    for v in json.loads((moving / "truth/calibration.json").read_text())["views"]:
+        mask = read_png(moving / f"truth/masks/moving_{v}.png") > 0
+        near = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        za, zb = read_exr(clean / f"truth/depth/{v}.exr"), read_exr(moving / f"truth/depth/{v}.exr")
+        ia = read_png(clean / f"images/{v}.png").astype(int)
+        ib = read_png(moving / f"images/{v}.png").astype(int)
+        dz = za != zb
+        di = np.abs(ia - ib).max(-1) > 0
+        assert not (dz & ~mask).any(), v  # the truth changed only on the mask
+        assert not (di & ~near).any(), v  # the image too (a pixel's rays may straddle its edge)
+        assert optics["views"][v]["trigger_offset_ms"] == plan["trigger_offset_ms"][v[:2]]
+        changed_views += bool(dz.any())
+    assert changed_views >= 2  # the object moved where it is seen
+
+
+def test_bench_gt_reports_the_moving_pixels(tmp_path):
+    from rigdata.bench.gt import bench_gt
+
+    res = bench_gt(
+        tmp_path / "b",
+        (5,),
+        "tiny",
+        None,
+        "truth",
+        1,
+        "noise",
+        ("mvs.num_planes=32", "mvs.width=0", "mvs.height=0", "rectify.width=0", "rectify.height=0"),
+        echo=lambda m: None,
+        realism="motion",
+        trigger_ms=10,
+    )
+    m = res["mean"]
+    assert res["trigger_ms"] == 10 and res["realism"] == ["motion"]
+    assert m["mask_moving_all_pixels"] > 0
+    assert 0 <= m["mask_moving_all_coverage"] <= 1
+    assert 0 <= m["mask_moving_right_coverage"] <= 1
