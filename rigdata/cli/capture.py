@@ -53,9 +53,10 @@ from rigdata.options import out_dir_opt, preset_opt
     metavar="EFFECTS",
     help="What real phones do to the images: none; phone (every effect built so far); isp (the "
     "per-phone image processing: white_balance, exposure, tone, sharpen, tele_soft, vignette, "
-    "jpeg); motion (a moving object, unsynchronised triggers: --trigger-ms); or a comma list "
-    "of those effects. Seeded per phone, recorded in truth/optics.json; the "
-    "geometry, scene and truth are the clean capture's (ids ...-real-s<seed>-<i>).",
+    "jpeg); motion (a moving object, unsynchronised triggers: --trigger-ms); specular (glossy "
+    "surfaces whose highlights move with the view); or a comma list of those effects. Seeded, "
+    "recorded in truth/optics.json, with truth/masks/ of the pixels each scene effect touched; "
+    "the truth stays exact (ids ...-real-s<seed>-<i>).",
 )
 @click.option(
     "--trigger-ms",

@@ -183,3 +183,18 @@ def object_names_at_pixels(scene: Scene, cam: Camera, pose: Pose) -> np.ndarray:
         gid = scene.object_index(o, dw)
         out[r0:r1] = names[np.where(gid >= 0, gid, len(names) - 1)].reshape(r1 - r0, W)
     return out
+
+
+def specular_at_pixels(scene: Scene, cam: Camera, pose: Pose) -> np.ndarray:
+    """(H, W) float32: the specular highlight (linear radiance, :meth:`Scene.trace`) that each
+    pixel centre's chief ray sees, 0 on Lambertian surfaces and misses."""
+    H, W = cam.height, cam.width
+    out = np.zeros((H, W), np.float32)
+    for r0, r1 in _row_chunks(H, W, 1):
+        ys, xs = np.mgrid[r0:r1, 0:W]
+        d = _chief_dirs(cam, xs.ravel().astype(np.float64), ys.ravel().astype(np.float64))
+        o, dw = _to_world(pose, np.zeros_like(d), d)
+        h = np.zeros(len(d), np.float32)
+        scene.trace(o, dw, specular_out=h)
+        out[r0:r1] = h.reshape(r1 - r0, W)
+    return out

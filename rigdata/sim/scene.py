@@ -40,6 +40,10 @@ class SceneObject:
     uv: np.ndarray
     tile: int
     kind: str = "surface"
+    # a Phong specular lobe (Phong 1975) on top of the diffuse shading: ``specular`` its
+    # weight (linear radiance of a white highlight), ``shininess`` its exponent; 0 = Lambertian
+    specular: float = 0.0
+    shininess: float = 0.0
 
 
 def grid_surface(
@@ -163,7 +167,7 @@ class Scene:
 
     def __post_init__(self) -> None:
         self._rc = o3d.t.geometry.RaycastingScene()
-        tri_uv, tiles, offsets = [], [], []
+        tri_uv, tiles, offsets, spec = [], [], [], []
         n = 0
         for obj in self.objects:
             mesh = o3d.t.geometry.TriangleMesh()
@@ -173,10 +177,12 @@ class Scene:
             offsets.append(n)
             tri_uv.append(obj.uv[obj.triangles].astype(np.float32))  # (F, 3, 2)
             tiles.append(np.full(len(obj.triangles), obj.tile, np.int32))
+            spec.append(np.tile([[obj.specular, obj.shininess]], (len(obj.triangles), 1)))
             n += len(obj.triangles)
         self._offsets = np.asarray(offsets, np.int64)
         self._tri_uv = np.concatenate(tri_uv)
         self._tiles = np.concatenate(tiles)
+        self._spec = np.concatenate(spec).astype(np.float32)  # (F, 2): weight, exponent
         self._aperiodic = np.zeros(len(self.atlas), bool)
         self._aperiodic[list(self.aperiodic_tiles)] = True
         ld = np.asarray(self.light_dir, float)
@@ -191,11 +197,17 @@ class Scene:
         gid = res["geometry_ids"].numpy().astype(np.int64)
         return np.where(hit, gid, -1)
 
-    def trace(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def trace(
+        self, origins: np.ndarray, dirs: np.ndarray, specular_out: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Cast rays. origins, dirs (N, 3) world, dirs unit length.
 
         Returns ``t`` (N,) hit distance in metres (inf on a miss) and ``rgb``
-        (N, 3) float32 linear radiance.
+        (N, 3) float32 linear radiance: the texture's albedo under ambient + diffuse light,
+        plus, on objects with a ``specular`` weight, a white Phong highlight
+        ``specular * max(0, r . v)^shininess`` (``r`` the light reflected about the normal
+        facing the ray, ``v`` towards the camera): it moves with the viewpoint, as on glossy
+        surfaces. ``specular_out`` (N,) float32, if given, receives that highlight.
         """
         rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
         res = self._rc.cast_rays(o3c.Tensor(rays))
@@ -203,6 +215,8 @@ class Scene:
         hit = np.isfinite(t)
         rgb = np.empty((len(t), 3), np.float32)
         rgb[~hit] = self.sky
+        if specular_out is not None:
+            specular_out[:] = 0
         if hit.any():
             gid = res["geometry_ids"].numpy()[hit].astype(np.int64)
             pid = res["primitive_ids"].numpy()[hit].astype(np.int64) + self._offsets[gid]
@@ -214,6 +228,20 @@ class Scene:
             albedo = sample_atlas(self.atlas, self._tiles[pid], uv, self._aperiodic)
             shade = self.ambient + (1 - self.ambient) * np.abs(nrm @ self._light)
             rgb[hit] = albedo * shade[:, None]
+            ks, n_exp = self._spec[pid, 0], self._spec[pid, 1]
+            glossy = ks > 0
+            if glossy.any():
+                d = dirs[hit][glossy].astype(np.float32)
+                n = nrm[glossy]
+                n = n * np.where(np.sum(n * d, 1) > 0, -1.0, 1.0)[:, None]  # facing the ray
+                ndl = n @ self._light
+                r = 2 * ndl[:, None] * n - self._light[None]
+                rv = np.clip(np.sum(r * -d, 1), 0, 1)
+                h = np.where(ndl > 0, ks[glossy] * rv ** n_exp[glossy], 0).astype(np.float32)
+                idx = np.flatnonzero(hit)[glossy]
+                rgb[idx] += h[:, None]
+                if specular_out is not None:
+                    specular_out[idx] = h
         return t, rgb
 
 

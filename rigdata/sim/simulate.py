@@ -31,9 +31,9 @@ from rigdata.io.images import write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import TruthLayout
 from rigdata.io.ownership import check_removable, replace_owned_dir
-from rigdata.sim import isp, motion
+from rigdata.sim import isp, materials, motion
 from rigdata.sim.preview import capture_preview
-from rigdata.sim.render import render_pinhole, render_thin_lens
+from rigdata.sim.render import render_pinhole, render_thin_lens, specular_at_pixels
 from rigdata.sim.rig import VirtualRig, make_rig
 from rigdata.sim.scene import random_scene
 
@@ -197,17 +197,23 @@ def simulate_capture(
     rng_distortion_prior = np.random.default_rng(ss.spawn(1)[0])
     phones = sorted({c.phone for c in rig.cameras})
     isp_effects = tuple(e for e in realism if e in isp.EFFECTS)
-    phone_isp = isp.draw(np.random.default_rng(ss.spawn(1)[0]), phones) if isp_effects else {}
-    # drawn after every earlier stream: captures without motion render as before
+    # one stream per kind of effect, spawned after every earlier stream and whichever effects
+    # are on: a clean capture renders as before, and one effect on or off never changes the
+    # others' draws
+    s_isp, s_motion, s_gloss = ss.spawn(3) if realism else (None, None, None)
+    phone_isp = isp.draw(np.random.default_rng(s_isp), phones) if isp_effects else {}
+    gloss = materials.draw(np.random.default_rng(s_gloss), scene) if "specular" in realism else {}
+    if gloss:
+        scene = materials.glossy_scene(scene, gloss)
     plan = (
-        motion.draw(np.random.default_rng(ss.spawn(1)[0]), scene, phones, trigger_ms)
+        motion.draw(np.random.default_rng(s_motion), scene, phones, trigger_ms)
         if "motion" in realism
         else None
     )
     phone_scene = (
         {p: motion.scene_at(scene, plan, plan.trigger_offset_s[p]) for p in phones} if plan else {}
     )
-    if plan:
+    if plan or gloss:
         truth.mask("moving", "x").parent.mkdir(parents=True)
 
     bar = tqdm(
@@ -252,6 +258,12 @@ def simulate_capture(
             m = motion.moving_mask(vscene, scene, plan, rc.cam, rc.cam_from_world)
             write_png(truth.mask("moving", rc.view_id), m.astype(np.uint8) * 255)
             vopt["trigger_offset_ms"] = 1000 * plan.trigger_offset_s[rc.phone]
+        if gloss:
+            h = specular_at_pixels(vscene, rc.cam, rc.cam_from_world)
+            write_png(
+                truth.mask("specular", rc.view_id),
+                (h > materials.MASK_RADIANCE).astype(np.uint8) * 255,
+            )
         if isp_effects:
             img = isp.apply(
                 lin,
@@ -280,6 +292,10 @@ def simulate_capture(
             optics["isp"] = {p: v.to_json() for p, v in phone_isp.items()}
         if plan:
             optics["motion"] = plan.to_json()
+        if gloss:
+            optics["specular"] = {
+                k: {"weight": w, "shininess": n} for k, (w, n) in sorted(gloss.items())
+            }
     write_json(tmp / MANIFEST, manifest)
     write_json(truth.calibration, truth_calibration(rig, capture_id))
     write_json(truth.optics, optics)

@@ -108,3 +108,44 @@ def test_bench_gt_reports_the_moving_pixels(tmp_path):
     assert m["mask_moving_all_pixels"] > 0
     assert 0 <= m["mask_moving_all_coverage"] <= 1
     assert 0 <= m["mask_moving_right_coverage"] <= 1
+
+
+def test_glossy_surfaces_change_colour_not_depth(tmp_path):
+    """--realism specular: the truth is the clean capture's, the images differ on the glossy
+    objects only, and the masks mark where the highlight is visible."""
+    from rigdata.sim import materials
+
+    kw = dict(count=1, seed=5, preset="tiny", progress=False)
+    clean = sim.run(tmp_path / "clean", **kw)[0]
+    gl = sim.run(tmp_path / "gloss", realism="specular", **kw)[0]
+    optics = json.loads((gl / "truth/optics.json").read_text())
+    assert optics["specular"] and all(
+        0.3 <= g["weight"] <= 1 and 5 <= g["shininess"] <= 100 for g in optics["specular"].values()
+    )
+    lit = 0
+    for v in json.loads((clean / "truth/calibration.json").read_text())["views"]:
+        assert np.array_equal(
+            read_exr(clean / f"truth/depth/{v}.exr"), read_exr(gl / f"truth/depth/{v}.exr")
+        )
+        mask = read_png(gl / f"truth/masks/specular_{v}.png") > 0
+        diff = np.abs(
+            read_png(clean / f"images/{v}.png").astype(int) - read_png(gl / f"images/{v}.png")
+        ).max(-1)
+        # a highlight only brightens: where the mask is set the image is brighter
+        assert (diff[mask] > 0).mean() > 0.9 if mask.any() else True
+        lit += int(mask.sum())
+    assert lit > 0
+    # the lobe itself: a sphere facing the light's mirror direction shows it, a matte one not
+    from rigdata.sim.scene import Scene, sphere
+
+    s = sphere([0, 0, 2], 0.3, 0.05, 0, "sphere0")
+    atlas = np.full((1, 8, 8, 3), 0.5, np.float32)
+    d = np.array([[0.0, 0.0, 1.0]])
+    for ks, want in ((0.0, 0.0), (0.8, materials.MASK_RADIANCE)):
+        sc = materials.glossy_scene(
+            Scene(objects=[s], atlas=atlas, light_dir=np.array([0, 0, -1.0])),
+            {"sphere0": (ks, 20.0)} if ks else {},
+        )
+        h = np.zeros(1, np.float32)
+        sc.trace(np.zeros((1, 3)), d, specular_out=h)
+        assert (h[0] > want) if ks else h[0] == 0

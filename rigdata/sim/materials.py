@@ -1,0 +1,67 @@
+"""Glossy surfaces for ``rigdata simulate --realism specular`` (issue 26).
+
+The clean simulator's surfaces are Lambertian: a point has the same colour from every view, as
+multi-view stereo assumes. Real scenes have glossy paint, plastic, glass and metal, whose
+highlights move with the viewpoint; the views then disagree on the colour of the same point,
+and a matcher can lock on to the highlight (it lies at another depth, a virtual image).
+
+:func:`draw` makes some of the scene's boxes and spheres, and sometimes the ground, glossy: a
+Phong lobe (Phong, "Illumination for computer generated pictures", CACM 1975; the lobe is
+evaluated in :meth:`rigdata.sim.scene.Scene.trace`) of weight 0.3-1.0 and exponent 5-100,
+from broad satin to sharp highlights: every sphere, and 40 % of the boxes and the ground.
+:func:`glossy_scene` applies it. The truth depth is the surface's: a highlight changes colour,
+not geometry. ``truth/masks/specular_<view>.png`` marks the pixels whose highlight exceeds
+:data:`MASK_RADIANCE`.
+
+Not modelled: true mirror reflections and transparency (a ray that continues); only the
+highlight's view dependence.
+
+Layer: ``sim``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from rigdata.sim.scene import Scene
+
+__all__ = ["MASK_RADIANCE", "draw", "glossy_scene"]
+
+#: a highlight above this (linear radiance, about 8 grey levels at mid grey) counts as specular
+MASK_RADIANCE = 0.03
+#: the share of the boxes (and the chance of the ground) made glossy; spheres always are
+GLOSSY_SHARE = 0.4
+
+
+def draw(rng: np.random.Generator, scene: Scene) -> dict[str, tuple[float, float]]:
+    """object name -> (specular weight, shininess) for the glossy objects of ``scene``."""
+    out: dict[str, tuple[float, float]] = {}
+    for o in scene.objects:
+        # every sphere (its curvature shows a highlight from any viewpoint) and a share of the
+        # boxes and the ground (whose flat faces show one only near the mirror direction)
+        p = 1.0 if o.name.startswith("sphere") else GLOSSY_SHARE
+        if not o.name.startswith(("box", "sphere", "near_box", "ground")):
+            p = 0.0
+        u = rng.uniform()  # one draw per object, whatever it is: the others' stay the same
+        ks, n = float(rng.uniform(0.3, 1.0)), float(np.exp(rng.uniform(np.log(5), np.log(100))))
+        if u < p:
+            out[o.name] = (ks, n)
+    return out
+
+
+def glossy_scene(scene: Scene, gloss: dict[str, tuple[float, float]]) -> Scene:
+    """``scene`` with the objects named in ``gloss`` given their specular lobe."""
+    objs = [
+        replace(o, specular=gloss[o.name][0], shininess=gloss[o.name][1]) if o.name in gloss else o
+        for o in scene.objects
+    ]
+    return Scene(
+        objects=objs,
+        atlas=scene.atlas,
+        light_dir=scene.light_dir,
+        ambient=scene.ambient,
+        sky=scene.sky,
+        aperiodic_tiles=scene.aperiodic_tiles,
+    )
