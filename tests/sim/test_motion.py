@@ -108,6 +108,9 @@ def test_bench_gt_reports_the_moving_pixels(tmp_path):
     assert m["mask_moving_all_pixels"] > 0
     assert 0 <= m["mask_moving_all_coverage"] <= 1
     assert 0 <= m["mask_moving_right_coverage"] <= 1
+    # the occlusion masks' precision/recall curve: recall falls as the threshold rises
+    r = [m[f"occlusion_recall_at_{t:g}"] for t in (0.1, 0.25, 0.5, 0.75, 0.9)]
+    assert all(a >= b for a, b in zip(r, r[1:]))
 
 
 def test_glossy_surfaces_change_colour_not_depth(tmp_path):
