@@ -22,12 +22,18 @@ from rigdata.sim import simulate as sim
 from rigdata.stages import sfm
 
 
+KEEP_FLAGGED = sfm.SfmConfig(accept_uncertain=True)
+
+
 @pytest.fixture(scope="module")
 def sfm_capture(tmp_path_factory):
-    """A `small` capture (seed 2) and its SfM work folder."""
+    """A `small` capture (seed 2) and its SfM work folder. Issue 29's bounds flag about a third
+    of good `small` solutions, and which attempt wins varies with COLMAP's threads: the tests
+    that use this capture are not about those flags, so a flagged solution is kept (and its
+    accuracy still checked by the test below)."""
     out = tmp_path_factory.mktemp("sfm")
     cap = sim.run(out / "caps", count=1, seed=2, preset="small", progress=False)[0]
-    res = sfm.run(sfm.SfmConfig(), out / "work", capture=cap)
+    res = sfm.run(KEEP_FLAGGED, out / "work", capture=cap)
     return cap, res
 
 
@@ -66,7 +72,7 @@ def test_sfm_small_capture_is_accurate(sfm_capture):
 
 def test_sfm_rerun_is_skipped(sfm_capture):
     cap, res = sfm_capture
-    again = sfm.run(sfm.SfmConfig(), res.work, capture=cap)
+    again = sfm.run(KEEP_FLAGGED, res.work, capture=cap)
     assert again.reused
 
 
@@ -191,7 +197,7 @@ def test_sfm_success_removes_stale_failure_evidence(sfm_capture, tmp_path):
     WorkLayout(w).sfm_log.write_text("old failure")
     WorkLayout(w).sfm_attempts.write_text("{}")
     shutil.copytree(res.work / "sfm", w / "sfm")
-    sfm.run(sfm.SfmConfig(), w, capture=cap, force=True)
+    sfm.run(KEEP_FLAGGED, w, capture=cap, force=True)
     assert not WorkLayout(w).sfm_log.exists() and not WorkLayout(w).sfm_attempts.exists()
 
 
