@@ -21,7 +21,6 @@ from rigdata.io.layout import WorkLayout
 from rigdata.sim import simulate as sim
 from rigdata.stages import sfm
 
-
 KEEP_FLAGGED = sfm.SfmConfig(accept_uncertain=True)
 
 
