@@ -158,7 +158,21 @@ def test_shuffled_manifest_fails_naming_views(sfm_capture, tmp_path):
     with pytest.raises(StageError) as ei:
         sfm.run(sfm.SfmConfig(attempts=2), tmp_path / "w", capture=bad)
     msg = str(ei.value)
-    assert any(v in msg for v in ("p0_wide", "p4_tele", "p1_wide", "p3_tele", "degenerate")), msg
+    # a view, or the phone of a swapped view (the scale check names phones), or the degeneracy
+    assert any(
+        v in msg
+        for v in (
+            "p0_wide",
+            "p4_tele",
+            "p1_wide",
+            "p3_tele",
+            "phone p0",
+            "phone p1",
+            "phone p3",
+            "phone p4",
+            "degenerate",
+        )
+    ), msg
     assert not (tmp_path / "w/sfm").exists()
     # the evidence stays in the work folder, outside the (never committed) stage folder
     log_text = WorkLayout(tmp_path / "w").sfm_log.read_text()
