@@ -50,7 +50,7 @@ def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict
     over confident pixels; informativeness: mean absrel of the more confident half of the
     pixels with depth against that of the less confident half (ratio < 0.5 is the target).
     """
-    from rigdata.io.images import read_exr
+    from rigdata.io.images import read_exr, read_png
 
     lay, truth = WorkLayout(work), TruthLayout(truth_dir)
     rec = read_json(lay.record("mvs"))
@@ -88,8 +88,6 @@ def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict
         # the pixels a realism effect touched (truth/masks/<kind>_<view>.png): the same
         # figures on those pixels alone
         for kind, path in truth.masks(v).items():
-            from rigdata.io.images import read_png
-
             mk = _truth_at(read_png(path) > 0, d.shape) & (t > 0)
             mm = m & mk
             rows[v].setdefault("masks", {})[kind] = {

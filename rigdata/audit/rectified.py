@@ -158,7 +158,7 @@ def _side_errors(lay, tl, truth, s: dict, o: dict, side: str, W: int, H: int):
     """One rectified view (``s``, the other ``o``) against the truth correspondence: its row
     of figures, its true occlusion (H, W) bool and its error maps."""
     from rigdata.geometry.rectify import resample_depth
-    from rigdata.io.images import read_exr
+    from rigdata.io.images import read_exr, read_png
 
     xy = read_exr(lay.rectified(f"warp_{side}"))
     cam_s, pose_s = truth[s["view"]]
@@ -205,8 +205,6 @@ def _side_errors(lay, tl, truth, s: dict, o: dict, side: str, W: int, H: int):
     # the pixels a realism effect touched, through the warp into the rectified view: the
     # confident figures on those pixels alone
     for kind, path in tl.masks(s["view"]).items():
-        from rigdata.io.images import read_png
-
         mk = read_png(path) > 0
         xi = np.rint(xy[..., 0]).astype(np.int64)
         yi = np.rint(xy[..., 1]).astype(np.int64)

@@ -57,11 +57,4 @@ def glossy_scene(scene: Scene, gloss: dict[str, tuple[float, float]]) -> Scene:
         replace(o, specular=gloss[o.name][0], shininess=gloss[o.name][1]) if o.name in gloss else o
         for o in scene.objects
     ]
-    return Scene(
-        objects=objs,
-        atlas=scene.atlas,
-        light_dir=scene.light_dir,
-        ambient=scene.ambient,
-        sky=scene.sky,
-        aperiodic_tiles=scene.aperiodic_tiles,
-    )
+    return replace(scene, objects=objs)  # a new Scene: its ray caster is built anew

@@ -33,6 +33,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from rigdata.geometry.camera import Camera, Pose
+from rigdata.sim.render import object_names_at_pixels
 from rigdata.sim.scene import Scene
 
 __all__ = ["MotionPlan", "draw", "scene_at", "moving_mask"]
@@ -91,14 +92,7 @@ def scene_at(scene: Scene, plan: MotionPlan, t: float) -> Scene:
         replace(o, vertices=o.vertices + shift) if o.name == plan.object_name else o
         for o in scene.objects
     ]
-    return Scene(
-        objects=objs,
-        atlas=scene.atlas,
-        light_dir=scene.light_dir,
-        ambient=scene.ambient,
-        sky=scene.sky,
-        aperiodic_tiles=scene.aperiodic_tiles,
-    )
+    return replace(scene, objects=objs)  # a new Scene: its ray caster is built anew
 
 
 def moving_mask(
@@ -106,8 +100,6 @@ def moving_mask(
 ) -> np.ndarray:
     """(H, W) bool: the pixels (at their centres) where the moving object is the visible
     surface at the view's own time (``scene_t``) or at the reference instant (``scene_0``)."""
-    from rigdata.sim.render import object_names_at_pixels
-
     hit_t = object_names_at_pixels(scene_t, cam, pose) == plan.object_name
     hit_0 = object_names_at_pixels(scene_0, cam, pose) == plan.object_name
     return hit_t | hit_0
