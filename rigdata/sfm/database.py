@@ -73,6 +73,7 @@ def prepare_database(
         os.symlink(v.image.resolve(), dst)
         names[colmap_name(v)] = v.id
     db_path = tmp / "database.db"
+    pycolmap.set_random_seed(int(cfg.seed))
     ext = pycolmap.FeatureExtractionOptions()
     ext.num_threads = cfg.num_threads
     ext.max_image_size = (
@@ -118,8 +119,14 @@ def prepare_database(
     t1 = time.perf_counter()
     mo = pycolmap.FeatureMatchingOptions()
     mo.num_threads = cfg.num_threads
+    # the two-view RANSAC draws from COLMAP's PRNG, seeded from the clock unless told: a fixed
+    # seed makes the matches, and so every decision downstream, the same on every run
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.ransac.random_seed = int(cfg.seed)
     with clog.capture():
-        pycolmap.match_exhaustive(db_path, matching_options=mo, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(
+            db_path, matching_options=mo, verification_options=vo, device=pycolmap.Device.cpu
+        )
     clog.timings = {
         "features_s": round(t1 - t0, 2),
         "matching_s": round(time.perf_counter() - t1, 2),

@@ -26,7 +26,7 @@ def map_once(
     import pycolmap
 
     opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = cfg.num_threads
+    opts.num_threads = cfg.mapper_threads
     opts.random_seed = seed
     opts.multiple_models = False
     opts.max_runtime_seconds = max(1, int(max_seconds))
@@ -62,7 +62,7 @@ def retriangulate(rec, db_path: Path, img_dir: Path, tmp: Path, cfg, clog: Colma
     import pycolmap
 
     opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = cfg.num_threads
+    opts.num_threads = cfg.mapper_threads
     opts.ba_refine_focal_length = False
     opts.ba_refine_principal_point = False
     opts.ba_refine_extra_params = False

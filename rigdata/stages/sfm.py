@@ -120,7 +120,14 @@ class SfmConfig:
     # took 27 of the mapper's 36 s before the relaxed thresholds accepted the same pair
     init_num_trials: int = 10
     seed: int = 0
+    # threads of feature extraction and matching
     num_threads: int = 2
+    # threads of COLMAP's mapper and its bundle adjustments. More than 1 makes the solution vary
+    # from run to run (the threads' summation order), and with it issue 29's pass/refuse
+    # decisions on borderline captures: `small` seed 2 gave split cross-check figures of
+    # 3.6, 3.06 and 3.06 mm on three runs with 2 threads, identical figures with 1, at the same
+    # SfM time (6.3-7.1 s against 6.5-7.4 s)
+    mapper_threads: int = 1
     # a calibration file inside each capture (path relative to it) of a rig calibrated
     # beforehand: used instead of solving, like --calibration; "" = solve
     calibration_file: str = ""
@@ -206,6 +213,7 @@ class SfmConfig:
                 "loss_scale_px",
                 "filter_max_reproj_error_px",
                 "num_threads",
+                "mapper_threads",
                 "ba_tolerance",
                 "uncertainty_inflation",
             ),
@@ -242,6 +250,7 @@ class SfmConfig:
             at_most={
                 "max_num_features": 200_000,
                 "num_threads": 256,
+                "mapper_threads": 256,
                 "attempts": 32,
                 "max_seconds": 86_400,
                 "max_attempt_seconds": 86_400,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 import shutil
 
 import numpy as np
@@ -373,7 +374,10 @@ def test_an_uncertain_solution_fails_or_is_kept_flagged(sfm_capture, tmp_path):
     st = read_json(res.calibration)["stats"]
     assert st["uncertain"] is True and st["flags"] and res.stats["flags"] == st["flags"]
     assert read_json(WorkLayout(w).record("sfm"))["stats"]["uncertain"] is True
-    assert all("sfm.max_centre_sigma_mm" in f for f in st["flags"])
+    # the bound that no solution meets is among the flags; other checks may flag it too (the
+    # split cross-check sits near its bound on this capture), each naming its own key
+    assert any("sfm.max_centre_sigma_mm" in f for f in st["flags"])
+    assert all(re.search(r"\(sfm\.[a-z_]+\)", f) for f in st["flags"])
     # the cross-check figures are in the calibration
     assert set(st["split"]["views"]) == set(st["uncertainty"]["views"])
     assert set(st["rig_offsets"]) == {"p0", "p1", "p2", "p3", "p4"}
