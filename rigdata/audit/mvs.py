@@ -24,7 +24,7 @@ def _truth_at(truth_depth: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return truth_depth[np.ix_(ys, xs)]
 
 
-def _truth_at_mvs(truth_depth: np.ndarray, mvs_cam: dict, shape: tuple[int, int]) -> np.ndarray:
+def truth_at_mvs(truth_depth: np.ndarray, mvs_cam: dict, shape: tuple[int, int]) -> np.ndarray:
     """Truth z-depth (on the image's own, distorted grid) at the pixels of an MVS depth map:
     where the MVS undistorted the view (``undistorted_from`` in ``mvs/cameras.json``), through
     that lens, as the MVS sampled the image; else :func:`_truth_at` (a resize). Nearest."""
@@ -61,7 +61,7 @@ def mvs_errors(work: Path, truth_dir: Path, conf_threshold: float = 0.5) -> dict
     for v in rec["stats"]["views"]:
         d = read_exr(lay.depth(v))
         conf = read_exr(lay.conf(v))
-        t = _truth_at_mvs(read_exr(truth.depth(v)), mvs_cams.get(v, {}), d.shape)
+        t = truth_at_mvs(read_exr(truth.depth(v)), mvs_cams.get(v, {}), d.shape)
         valid = (t > 0) & (d > 0)
         rel = np.where(valid, np.abs(d - t) / np.where(t > 0, t, 1), np.nan)
         inv_err = np.where(

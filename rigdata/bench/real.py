@@ -324,6 +324,9 @@ def bench_real(
         "sgbm": s,
         "rigdata_at_sgbm_density": at_sgbm,
         "rigdata_c05": at_05,
+        # with a calibrated C (the two-view model), C >= 0.5 keeps pixels half of which may be
+        # more than 1 px off; C >= 0.9 is the stricter cut a training set may take
+        "rigdata_c09": score(disp, gt, conf >= 0.9),
         "rigdata_all": score(disp, gt),
     }
     # does C mean what it says: of the pixels with truth in each bin of C, the share within

@@ -6,7 +6,7 @@ from ``[rectify]``)::
 
     WORK/sfm/          calibration.json, model/ (COLMAP), preview.png, stage.json
     WORK/mvs/          depth_<view>.exr, cost_<view>.exr, cameras.json, preview.png, stage.json
-                       (distinct_<view>.exr with mvs.distinctiveness)
+                       (distinct_<view>.exr, texture_<view>.exr with mvs.distinctiveness)
     WORK/confidence/   conf_<view>.exr, preview.png, stage.json
     WORK/rectify/      left.png right.png disp_*.exr conf_*.exr warp_*.exr warp_right_dp.exr
                        dp_a.png dp_b.png rectification.json preview.png stage.json
@@ -148,6 +148,11 @@ class WorkLayout:
         """``WORK/mvs/distinct_<view>.exr``: the cost curve's distinctiveness ``1 - m1 / m2``
         (its two smallest local minima), 0..1; written with ``mvs.distinctiveness``."""
         return self.stage("mvs") / f"distinct_{view}.exr"
+
+    def texture(self, view: str) -> Path:
+        """``WORK/mvs/texture_<view>.exr``: the reference image's grey-level standard deviation
+        over the ZNCC window (local texture, grey levels); written with ``mvs.distinctiveness``."""
+        return self.stage("mvs") / f"texture_{view}.exr"
 
     def conf(self, view: str) -> Path:
         """``WORK/confidence/conf_<view>.exr``: multi-view consistency confidence, 0..1."""

@@ -33,7 +33,7 @@ __all__ = ["ConfidenceConfig", "ConfidenceResult", "run", "view_confidence"]
 log = logging.getLogger(__name__)
 STAGE = "confidence"
 #: the version of this stage's algorithm: bump it on any change of what it computes
-ALGORITHM = "3"  # 3: conf_preband_<view>.exr with an edge band (2: one-partner rule)
+ALGORITHM = "4"  # 4: two_view_model (3: conf_preband_<view>.exr with an edge band)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -71,6 +71,14 @@ class ConfidenceConfig:
     # are mostly right (measured: 89 % of the confident far-side band pixels within one plane,
     # README "Denser ground truth"). Equal to edge_band_px = the band on both sides (issue 9).
     edge_band_far_px: int = 5
+    # a view with a single partner (a two-view capture) gets, instead of the square of its one
+    # consistency cut to 0 in the edge band, the probability that its disparity is within 1 px
+    # predicted from its left-right error, peak ratio, local texture and distance to a depth
+    # edge (rigdata.geometry.two_view_confidence; the MVS writes its inputs for a view with a
+    # single source): "builtin" = the model fitted on simulated pairs (`rigdata bench
+    # two-view`; rigdata's default, issue 27), or the path of a model JSON that command wrote;
+    # "" = off (the square rule, the du2net pipelines)
+    two_view_model: str = "builtin"
     # "numba": the fused consistency kernel; "reference": the numpy formulation it replaced
     # (the same values to float rounding; kept to measure against, `rigdata bench gt --time`);
     # "torch": the same formulas in torch on ``device`` ("cpu", "cuda" or "cuda:N"), e.g.
@@ -141,6 +149,21 @@ def run(
                 missing[0],
             )
         inputs |= lay.keyed(*(lay.distinct(v) for v in views))
+    model, maps = None, set()
+    if config.two_view_model:
+        model, model_inputs = _load_model(config.two_view_model, work)
+        # the model's inputs: the MVS writes them for a view swept against a single source
+        # (and for every view with mvs.distinctiveness); a one-partner view without them
+        # keeps the square rule, with a warning
+        maps = {
+            v
+            for v in views
+            if all(p.is_file() for p in (lay.distinct(v), lay.texture(v), lay.cost(v)))
+        }
+        inputs |= lay.keyed(
+            *(p for v in sorted(maps) for p in (lay.distinct(v), lay.texture(v), lay.cost(v)))
+        )
+        inputs |= model_inputs
     if rec := reuse(SPEC, work, config, inputs, force):
         conf = {v: lay.conf(v) for v in views}
         return ConfidenceResult(work=work, conf=conf, stats=rec["stats"], reused=True)
@@ -159,7 +182,26 @@ def run(
         out, per_view = {}, {}
         for v in tqdm(views, desc="confidence", unit="view", disable=not progress):
             others, conf, rule = _consistency(config, v, views, calib, cams, depth, depth_t)
-            conf = _gate(config, lay, w, v, conf, depth, depth_t, mvs_cfg)
+            if model is not None and len(others) == 1 and v in maps:
+                conf, rule = _two_view(config, model, lay, w, v, conf, depth[v], mvs_cfg)
+            else:
+                if model is not None and len(others) == 1:
+                    log.warning(
+                        "confidence: view %s has one partner but no distinctiveness and texture "
+                        "maps (the MVS writes them for a view with a single source view, or "
+                        'with mvs.distinctiveness; not with mvs.backend = "torch"): the square '
+                        "rule, not confidence.two_view_model",
+                        v,
+                    )
+                conf = _gate(config, lay, w, v, conf, depth, depth_t, mvs_cfg)
+            if len(others) < 2:
+                log.warning(
+                    "confidence: view %s has %d partner view(s) (the paper's rule needs 2%s): %s",
+                    v,
+                    len(others),
+                    f" at least {config.min_baseline_m} m away" if config.min_baseline_m else "",
+                    rule,
+                )
             write_exr(w.out(lay.conf(v)), conf)
             out[v] = conf
             per_view[v] = {
@@ -198,14 +240,6 @@ def _consistency(config: ConfidenceConfig, v: str, views, calib, cams, depth, de
             for o in others
         ]
         conf, rule = view_confidence(cs, baselines, config.min_baseline_angle_deg, depth[v].shape)
-    if len(others) < 2:
-        log.warning(
-            "confidence: view %s has %d partner view(s) (the rule needs 2%s): %s",
-            v,
-            len(others),
-            f" at least {config.min_baseline_m} m away" if config.min_baseline_m else "",
-            rule,
-        )
     return others, conf, rule
 
 
@@ -239,6 +273,87 @@ def _gate(config: ConfidenceConfig, lay, w, v: str, conf, depth, depth_t, mvs_cf
             )
         conf = conf * ~edge
     return conf
+
+
+def _load_model(name: str, work: Path) -> tuple[dict, dict[str, Path]]:
+    """The two-view model ``confidence.two_view_model`` names ("builtin" or a JSON path) and
+    the files to key the stage's reuse on (the JSON; none for the built-in one)."""
+    from rigdata.geometry import two_view_confidence as tvc
+
+    if name == "builtin":
+        from importlib.resources import files
+
+        return tvc.builtin_model(), {
+            "two_view_model": Path(str(files("rigdata").joinpath("data/two_view_model.json")))
+        }
+    path = Path(name)
+    doc = read_json(path, limit=1 << 20)
+    need = ("features", "coef", "bins", "tables", "bias", "tol_px")
+    bad = [k for k in need if not isinstance(doc, dict) or k not in doc]
+    if bad or tuple(doc.get("features", ())) != tvc.FEATURES:
+        raise InputError(
+            "confidence.two_view_model: not a two-view model of this rigdata "
+            f"({'missing ' + ', '.join(bad) if bad else 'other features'}); "
+            "write one with `rigdata bench two-view`",
+            path,
+        )
+    if problem := _model_problem(doc, len(tvc.FEATURES)):
+        raise InputError(f"confidence.two_view_model: {problem}", path)
+    return doc, {"two_view_model": path}
+
+
+def _model_problem(doc: dict, n: int) -> str | None:
+    """What is wrong with a two-view model's numbers (``n`` features), or None."""
+
+    def finite(xs) -> bool:
+        try:
+            a = np.asarray(xs, np.float64)
+        except (TypeError, ValueError):
+            return False
+        return a.ndim == 1 and bool(np.all(np.isfinite(a)))
+
+    if not (isinstance(doc["coef"], list) and len(doc["coef"]) == n and finite(doc["coef"])):
+        return f"coef must be {n} finite numbers"
+    if not finite([doc["bias"]]) or isinstance(doc["bias"], bool):
+        return "bias must be a finite number"
+    if not (isinstance(doc["bins"], list) and isinstance(doc["tables"], list)):
+        return "bins and tables must be lists"
+    if len(doc["bins"]) != n or len(doc["tables"]) != n:
+        return f"bins and tables must hold {n} lists each"
+    for j, (e, t) in enumerate(zip(doc["bins"], doc["tables"])):
+        if not (isinstance(e, list) and isinstance(t, list)) or len(e) > 1000:
+            return f"feature {j}: bins and tables must be lists (at most 1000 edges)"
+        if (e or t) and not (finite(e) and finite(t) and len(t) == len(e) + 1):
+            return f"feature {j}: a table needs one finite term per bin ({len(e) + 1})"
+        if e and np.any(np.diff(np.asarray(e, np.float64)) <= 0):
+            return f"feature {j}: bin edges must increase"
+    return None
+
+
+RULE_TWO_VIEW = "one partner: the calibrated two-view model (confidence.two_view_model)"
+
+
+def _two_view(config: ConfidenceConfig, model: dict, lay, w, v: str, conf, depth, mvs_cfg: dict):
+    """A one-partner view's confidence from the two-view model (``conf`` is the square of its
+    one consistency; written as ``conf_preband_<view>.exr`` with a band, as the square rule
+    would have it). Returns (confidence (H, W) float32, the rule)."""
+    from rigdata.geometry import two_view_confidence as tvc
+
+    if config.edge_band_px > 0:
+        write_exr(w.out(lay.conf_preband(v)), conf)
+    spacing = (1 / mvs_cfg["near_m"] - 1 / mvs_cfg["far_m"]) / (mvs_cfg["num_planes"] - 1)
+    feats = tvc.features(
+        np.sqrt(np.maximum(conf, 0)),
+        config.sigma_px,
+        read_exr(lay.distinct(v)),
+        read_exr(lay.texture(v)),
+        depth,
+        spacing,
+        max(1, config.edge_band_px),
+        config.edge_jump_planes,
+        read_exr(lay.cost(v)),
+    )
+    return tvc.predict(model, feats, depth > 0), RULE_TWO_VIEW
 
 
 def near_depth_edge(

@@ -24,6 +24,7 @@ the MVS resolution), ``preview.png``, ``stage.json``.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -36,6 +37,7 @@ from tqdm import tqdm
 from rigdata.checks import Backend, check_device, check_range, check_torch_device, config_error
 from rigdata.errors import InputError, StageError
 from rigdata.geometry.camera import Camera, PinholeCamera, Pose
+from rigdata.geometry.two_view_confidence import local_std
 from rigdata.io.calibration import load_calibration
 from rigdata.io.capture import Capture, capture_inputs, load_capture
 from rigdata.io.images import read_image, write_exr, write_png
@@ -56,7 +58,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 STAGE = "mvs"
 #: the version of this stage's algorithm: bump it on any change of what it computes
-ALGORITHM = "4"  # 4: costs over source footprints, int32 ZNCC, range grid (3: fused ZNCC kernel)
+ALGORITHM = (
+    "5"  # 5: distinct_ and texture_<view>.exr for single-source views (4: source footprints)
+)
 #: the longest side of the MVS resolution, pixels (the paper's: 1008)
 MAX_SIDE = 4096
 #: the memory one MVS may take, GB (10^9 bytes); $RIGDATA_MEMORY_GB changes it
@@ -153,7 +157,9 @@ class MvsConfig:
     zncc_eps: float = 4.0
     # also write distinct_<view>.exr: 1 - m1 / m2 of the two smallest local minima of each
     # pixel's filtered cost curve (the peak ratio of Hu & Mordohai, PAMI 2012): 0 = another
-    # plane fits as well (textureless, repeated), 1 = one clear minimum
+    # plane fits as well (textureless, repeated), 1 = one clear minimum; and texture_<view>.exr,
+    # the reference's grey-level std over the ZNCC window (both inputs of the two-view
+    # confidence, confidence.two_view_model; a view with a single source gets both anyway)
     distinctiveness: bool = False
     # how the sweep is computed: "numba" (the optimised CPU kernels), "reference" (the
     # unoptimised path, kept to measure against: `rigdata bench gt --time`), or "torch" on
@@ -391,14 +397,17 @@ def _sweep_all(config: MvsConfig, cap: Capture, views, cams, calib, w, lay, prog
     def sweep(v):
         srcs = sources(v)
         extras: dict = {"started": time.perf_counter() - t_start}
+        settings = scaled_window(config, cams[v.id].width / v.width)
+        # a view with a single source (a two-view capture) gets the distinctiveness and texture
+        # maps whatever mvs.distinctiveness says: the two-view confidence's inputs (issue 27)
+        maps = config.distinctiveness or (len(srcs) == 1 and config.backend != Backend.TORCH)
+        if maps and not settings.distinctiveness:
+            settings = dataclasses.replace(settings, distinctiveness=True)
         depth, best, _ = sweep_view(
-            gray[v.id],
-            cams[v.id],
-            calib[v.id][1],
-            srcs,
-            scaled_window(config, cams[v.id].width / v.width),
-            extras=extras,
+            gray[v.id], cams[v.id], calib[v.id][1], srcs, settings, extras=extras
         )
+        if maps:  # the two-view confidence's local texture
+            extras["texture"] = local_std(gray[v.id], config.zncc_window)
         extras["finished"] = time.perf_counter() - t_start
         return depth, best, extras
 
@@ -457,6 +466,8 @@ def _write_view(w: StageWriter, lay: WorkLayout, vid: str, depth, best, extras: 
     write_exr(w.out(lay.cost(vid)), best)
     if "distinct" in extras:
         write_exr(w.out(lay.distinct(vid)), extras["distinct"])
+    if "texture" in extras:
+        write_exr(w.out(lay.texture(vid)), extras["texture"])
 
 
 SPEC = Stage(STAGE, MvsConfig, run, ALGORITHM)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from rigdata import audit, config
-from rigdata.io.layout import TruthLayout
+from rigdata.io.layout import TruthLayout, WorkLayout
 from rigdata.stages import build_gt
 from rigdata.stages.confidence import view_confidence
 
@@ -187,3 +187,105 @@ def test_the_torch_backend_gives_the_numba_confidence(tiny_capture, tmp_path):
         with pytest.raises(InputError, match="confidence.device"):
             confidence.run(bad["confidence"], tmp_path / "w", force=True, progress=False)
         assert lay.record("confidence").read_bytes() == before  # nothing was touched
+
+
+@pytest.fixture(scope="module")
+def two_view_work(small_capture, tmp_path_factory):
+    """A two-view capture (p1_wide, p3_wide of the small capture) built with the defaults."""
+    tmp = tmp_path_factory.mktemp("twoview")
+    cap = tmp / small_capture.name
+    shutil.copytree(small_capture, cap)
+    m = json.loads((cap / "capture.json").read_text())
+    m["views"] = [v for v in m["views"] if v["id"] in ("p1_wide", "p3_wide")]
+    (cap / "capture.json").write_text(json.dumps(m))
+    calib = TruthLayout.of_capture(cap).calibration
+    build_gt.run(config.build(None), cap, tmp / "w", calibration=calib, progress=False)
+    return cap, tmp / "w"
+
+
+def _reliability_of(cap, work):
+    """The reliability (1 px of disparity to the partner) of both views' C over pixels with
+    truth, pooled."""
+    from rigdata.audit.mvs import truth_at_mvs
+    from rigdata.audit.reliability import reliability
+    from rigdata.io.calibration import load_calibration
+    from rigdata.io.images import read_exr
+    from rigdata.io.jsonio import read_json
+
+    lay, truth = WorkLayout(work), TruthLayout.of_capture(cap)
+    cams = read_json(lay.mvs_cameras)
+    calib = load_calibration(lay.calibration)
+    b = float(np.linalg.norm(calib["p1_wide"][1].center - calib["p3_wide"][1].center))
+    cs, es = [], []
+    for v in ("p1_wide", "p3_wide"):
+        d, c = read_exr(lay.depth(v)), read_exr(lay.conf(v))
+        t = truth_at_mvs(read_exr(truth.depth(v)), cams[v], d.shape)
+        ok = t > 0
+        inv = np.abs(1 / np.where(d > 0, d, 1) - 1 / np.where(ok, t, 1))
+        es.append(np.where(d > 0, cams[v]["params"][0] * b * inv, np.inf)[ok])
+        cs.append(c[ok])
+    c, e = np.concatenate(cs), np.concatenate(es)
+    return reliability(c, e, np.ones(c.shape, bool), tol=1.0)
+
+
+def test_a_two_view_capture_gets_the_calibrated_confidence(two_view_work):
+    """By default a one-partner view's C is the two-view model's probability of being within
+    1 px; the MVS wrote its inputs; it is better calibrated than the square rule on the same
+    depth."""
+    from rigdata.stages import confidence as conf_stage
+
+    cap, work = two_view_work
+    lay = WorkLayout(work)
+    for v in ("p1_wide", "p3_wide"):
+        assert lay.distinct(v).is_file() and lay.texture(v).is_file()
+        assert lay.conf_preband(v).is_file()
+    rec = json.loads(lay.record("confidence").read_text())
+    assert all("two-view model" in p["rule"] for p in rec["stats"]["per_view"].values())
+    model = _reliability_of(cap, work)
+    square = conf_stage.run(
+        conf_stage.ConfidenceConfig(two_view_model=""), work, force=True, progress=False
+    )
+    assert all("square" in p["rule"] for p in square.stats["per_view"].values())
+    old = _reliability_of(cap, work)
+    # measured: ECE 0.074 against 0.309, largest gap 0.13 against 0.62 (small 448x336 images
+    # upsampled to the MVS size: not what the model was fitted on)
+    assert model["ece"] < 0.5 * old["ece"] and model["max_gap"] < 0.5 * old["max_gap"], (model, old)
+
+
+def test_a_bad_two_view_model_is_refused_naming_the_file(two_view_work, tmp_path):
+    from rigdata.errors import InputError
+    from rigdata.geometry.two_view_confidence import builtin_model
+    from rigdata.stages import confidence as conf_stage
+
+    _, work = two_view_work
+    good = builtin_model()
+    cases = {
+        "other.json": good | {"features": ["lr_error"]},
+        "nan.json": good | {"coef": [float("nan")] * len(good["coef"])},
+        "table.json": good | {"tables": [[1.0]] * len(good["tables"])},
+        "list.json": [1, 2],
+    }
+    for name, doc in cases.items():
+        p = tmp_path / name
+        p.write_text(json.dumps(doc))
+        with pytest.raises(InputError, match=name):
+            conf_stage.run(
+                conf_stage.ConfidenceConfig(two_view_model=str(p)), work, force=True, progress=False
+            )
+
+
+def test_a_one_partner_view_without_the_maps_keeps_the_square_rule(two_view_work, tmp_path, caplog):
+    from rigdata.stages import confidence as conf_stage
+
+    _, work = two_view_work
+    w2 = tmp_path / "w"
+    shutil.copytree(work, w2)
+    WorkLayout(w2).texture("p1_wide").unlink()
+    with caplog.at_level(logging.WARNING, logger="rigdata.stages.confidence"):
+        r = conf_stage.run(conf_stage.ConfidenceConfig(), w2, force=True, progress=False)
+    assert "square" in r.stats["per_view"]["p1_wide"]["rule"]
+    assert "two-view model" in r.stats["per_view"]["p3_wide"]["rule"]
+    assert any(
+        "p1_wide" in m.getMessage() and "no distinctiveness" in m.getMessage()
+        for m in caplog.records
+    )
