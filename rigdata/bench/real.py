@@ -242,6 +242,32 @@ def _rigdata_disparity(lay: WorkLayout) -> tuple[np.ndarray, np.ndarray, np.ndar
     return disp, conf, pre
 
 
+def _square_rule(lay: WorkLayout) -> np.ndarray | None:
+    """The left view's C under the square rule with its edge band, where the confidence stage
+    gave it the two-view model's instead (else None): the square of its consistency (the
+    stage's ``conf_preband``) cut to 0 in the band, as ``confidence.two_view_model = ""``
+    would have it."""
+    from rigdata.io.images import read_exr
+    from rigdata.io.jsonio import read_json
+    from rigdata.stages.confidence import RULE_TWO_VIEW, near_depth_edge
+
+    rec = read_json(lay.record("confidence"))
+    if rec["stats"]["per_view"]["p0_tele"]["rule"] != RULE_TWO_VIEW:
+        return None
+    c = rec["config"]
+    pre = read_exr(lay.conf_preband("p0_tele"))
+    if c["edge_band_px"] <= 0:
+        return pre
+    edge = near_depth_edge(
+        read_exr(lay.depth("p0_tele")),
+        read_json(lay.record("mvs"))["config"],
+        c["edge_band_px"],
+        c["edge_jump_planes"],
+        c["edge_band_far_px"],
+    )
+    return pre * ~edge
+
+
 def _print(echo, w, h, d_lo, d_hi, rows: dict, targets: dict, secs: float, s_secs: float) -> None:
     """The benchmark's table, its targets and its timings."""
     echo(
@@ -331,7 +357,14 @@ def bench_real(
     }
     # does C mean what it says: of the pixels with truth in each bin of C, the share within
     # 1 px (a pixel without an estimate has C = 0 and counts as wrong)
-    rel = reliability(conf, np.where(disp > 0, np.abs(disp - gt), np.inf), gt > 0, tol=1.0, bins=10)
+    err = np.where(disp > 0, np.abs(disp - gt), np.inf)
+    rel = reliability(conf, err, gt > 0, tol=1.0, bins=10)
+    charts = {"rigdata C": rel}
+    square = _square_rule(WorkLayout(work))
+    if square is not None:  # the two-view model gave C: the square rule's beside it
+        rel_sq = reliability(square, err, gt > 0, tol=1.0, bins=10)
+        charts = {"two-view model (rigdata C)": rel, "square rule with its band (before)": rel_sq}
+        rows["square_rule_c05"] = score(disp, gt, square >= 0.5)
     targets = {
         "at_sgbm_density_bad2_le_sgbm": at_sgbm["bad2"] <= s["bad2"],
         "c05_bad2_le_half_sgbm": at_05["bad2"] <= 0.5 * s["bad2"],
@@ -352,9 +385,14 @@ def bench_real(
         )
     )
     echo(f"reliability: largest gap {100 * rel['max_gap']:.1f} points, ECE {100 * rel['ece']:.1f}")
+    if square is not None:
+        echo(
+            f"reliability of the square rule (before the two-view model): largest gap "
+            f"{100 * rel_sq['max_gap']:.1f} points, ECE {100 * rel_sq['ece']:.1f}"
+        )
     write_png(
         out / "reliability.png",
-        reliability_chart({"rigdata C": rel}, f"Aloe {w}x{h}, left view: reliability of C (1 px)"),
+        reliability_chart(charts, f"Aloe {w}x{h}, left view: reliability of C (1 px)"),
     )
     res = {
         "size": [w, h],
