@@ -196,14 +196,14 @@ def test_scale_to_metric_recovers_the_scale_from_the_rig(truth):
         assert dr < 1e-9 and dc < 1e-9
 
 
-def test_register_through_rig_poses_a_view_from_its_wide(truth):
+def test_register_through_rig_poses_a_view_from_its_wide(truth, tmp_path):
     cap, views = truth
     rec, names = synthetic_rec(cap, views)
     tele = cap.phone_view("p1", "tele")
     iid = next(i for i in rec.reg_image_ids() if names[rec.image(i).name] == tele.id)
     rec.deregister_frame(rec.image(iid).frame_id)
     assert rig.posed_through_rig(cap, tele, {names[rec.image(i).name] for i in rec.reg_image_ids()})
-    db_path = _database_for(cap, rec, names)
+    db_path = _database_for(tmp_path, rec)
     added = rig.register_through_rig(rec, cap, names, db_path)
     assert added == [tele.id]
     dr, dc = _pose_err(convert.pose(rec.image(iid).cam_from_world()), views[tele.id][1])
@@ -212,11 +212,9 @@ def test_register_through_rig_poses_a_view_from_its_wide(truth):
     assert not rig.posed_through_rig(cap, cap.phone_view("p1", "wide"), set(views))
 
 
-def _database_for(cap, rec, names, drop: str | None = None):
-    """A COLMAP database holding ``rec``'s cameras, images and keypoints (not ``drop``'s image)."""
-    import tempfile
-
-    path = tempfile.mkdtemp(prefix="rigdata-colmap-") + "/database.db"
+def _database_for(tmp_path, rec):
+    """A COLMAP database in ``tmp_path`` holding ``rec``'s cameras, images and keypoints."""
+    path = str(tmp_path / "database.db")
     with pycolmap.Database.open(path) as db:
         for iid in sorted(rec.images):
             im = rec.image(iid)
@@ -230,10 +228,10 @@ def _database_for(cap, rec, names, drop: str | None = None):
     return path
 
 
-def test_a_view_the_mapper_never_saw_is_added_from_the_database(truth):
+def test_a_view_the_mapper_never_saw_is_added_from_the_database(truth, tmp_path):
     cap, views = truth
     full, names = synthetic_rec(cap, views)
-    db_path = _database_for(cap, full, names)
+    db_path = _database_for(tmp_path, full)
     tele = cap.phone_view("p3", "tele")
     # the same model without that image at all (as when COLMAP never touched it)
     rec, _ = synthetic_rec(cap, views, skip=tele.id)

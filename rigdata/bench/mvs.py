@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -125,7 +126,16 @@ def bench_mvs(
     build_gt: bool = True,
     planes: int = 256,
 ) -> dict:
-    """See the module docstring; returns the figures."""
+    """See the module docstring; returns the figures. Works in a temporary folder of its own,
+    removed after (a simulated capture and two build-gt work folders)."""
+    tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-"))
+    try:
+        return _bench_mvs(tmp, capture, crop, exact_slices, margin, build_gt, planes)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _bench_mvs(tmp: Path, capture, crop, exact_slices, margin, build_gt, planes) -> dict:
     from rigdata import config
     from rigdata.io.calibration import load_calibration
     from rigdata.io.capture import load_capture
@@ -134,7 +144,6 @@ def bench_mvs(
     from rigdata.sim import simulate as sim
     from rigdata.stages import mvs
 
-    tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-"))
     if capture is None:
         log.info("simulating a paper capture (seed 0)")
         capture = sim.run(tmp / "caps", count=1, seed=0, preset="paper", progress=False)[0]

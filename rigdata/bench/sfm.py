@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -308,17 +309,17 @@ def sfm_cmd(captures, preset, seed, count, plot, pipeline, overrides):
         raise InputError("exists: --plot writes a new file only; choose another name", plot)
     if plot is not None and not plot.parent.is_dir():
         raise InputError("no such folder for --plot", plot.parent)
-    if captures:
-        caps = find_captures(list(captures))
-    else:
-        caps = sim.run(
-            Path(tempfile.mkdtemp(prefix="rigdata-bench-caps-")),
-            count=count,
-            seed=seed,
-            preset=preset,
-            progress=False,
+    tmp = None
+    try:
+        if captures:
+            caps = find_captures(list(captures))
+        else:  # simulated here, in a folder of this benchmark's own, removed after
+            tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-caps-"))
+            caps = sim.run(tmp, count=count, seed=seed, preset=preset, progress=False)
+        res = bench_sfm(
+            caps, pipeline, tuple(overrides), echo=lambda m: click.echo(m, err=True), plot=plot
         )
-    res = bench_sfm(
-        caps, pipeline, tuple(overrides), echo=lambda m: click.echo(m, err=True), plot=plot
-    )
+    finally:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
     click.echo(json.dumps(res))
