@@ -19,9 +19,16 @@ What this module does:
   visible at the view's own time or at the reference instant (what it covers and what it
   uncovers).
 
+- :func:`draw_exposures` and :func:`subframe_times` (``--realism blur``): each phone's
+  exposure time, uniform in :data:`EXPOSURE_MS` (2-16 ms: daylight to indoor light), and the
+  :data:`BLUR_SAMPLES` instants within it at which a blurred view is rendered; the image (and
+  its dual-pixel halves) is their mean, as a sensor integrates light over the exposure
+  (motion blur by temporal supersampling, Cook, Porter & Carpenter 1984).
+
 The truth stays exact: every view is rendered, and its truth depth ray cast, in the scene at
-its own phone's time. The rig's calibration does not change. Not modelled (yet): motion blur
-within an exposure, rolling-shutter readout, several moving objects.
+its own phone's time (with blur: the middle of its exposure; ``truth/masks/blurred_<view>.png``
+marks where the moving object is at any instant of it). The rig's calibration does not
+change. Not modelled (yet): rolling-shutter readout, handheld shake, several moving objects.
 
 Layer: ``sim``.
 """
@@ -36,10 +43,23 @@ from rigdata.geometry.camera import Camera, Pose
 from rigdata.sim.render import object_names_at_pixels
 from rigdata.sim.scene import Scene
 
-__all__ = ["MotionPlan", "draw", "scene_at", "moving_mask"]
+__all__ = [
+    "BLUR_SAMPLES",
+    "EXPOSURE_MS",
+    "MotionPlan",
+    "draw",
+    "draw_exposures",
+    "moving_mask",
+    "scene_at",
+    "subframe_times",
+]
 
 #: the moving object's speed, m/s (a walking person to a slow cyclist)
 SPEED_MPS = (0.2, 2.0)
+#: a phone's exposure time with --realism blur, ms (daylight to indoor light)
+EXPOSURE_MS = (2.0, 16.0)
+#: instants a blurred view is rendered at within its exposure (odd: the middle one is the truth's)
+BLUR_SAMPLES = 5
 
 
 @dataclass(frozen=True)
@@ -103,3 +123,15 @@ def moving_mask(
     hit_t = object_names_at_pixels(scene_t, cam, pose) == plan.object_name
     hit_0 = object_names_at_pixels(scene_0, cam, pose) == plan.object_name
     return hit_t | hit_0
+
+
+def draw_exposures(rng: np.random.Generator, phones: list[str]) -> dict[str, float]:
+    """Each phone's exposure time, seconds, uniform in :data:`EXPOSURE_MS` (both cameras of a
+    phone expose together)."""
+    return {p: float(rng.uniform(*EXPOSURE_MS)) / 1000 for p in phones}
+
+
+def subframe_times(start_s: float, exposure_s: float, n: int = BLUR_SAMPLES) -> list[float]:
+    """The ``n`` instants (s) at the centres of ``n`` equal slices of the exposure
+    ``[start_s, start_s + exposure_s]``; with ``n`` odd the middle one is its midpoint."""
+    return [start_s + exposure_s * (k + 0.5) / n for k in range(n)]

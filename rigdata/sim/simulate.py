@@ -11,6 +11,7 @@ Sizes are written ``width x height`` (pixels) everywhere in this module.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import logging
@@ -33,7 +34,13 @@ from rigdata.io.layout import TruthLayout
 from rigdata.io.ownership import check_removable, replace_owned_dir
 from rigdata.sim import isp, materials, motion
 from rigdata.sim.preview import capture_preview
-from rigdata.sim.render import render_pinhole, render_thin_lens, specular_at_pixels
+from rigdata.sim.render import (
+    DPRender,
+    object_names_at_pixels,
+    render_pinhole,
+    render_thin_lens,
+    specular_at_pixels,
+)
 from rigdata.sim.rig import VirtualRig, make_rig
 from rigdata.sim.scene import random_scene
 
@@ -200,7 +207,7 @@ def simulate_capture(
     # one stream per kind of effect, spawned after every earlier stream and whichever effects
     # are on: a clean capture renders as before, and one effect on or off never changes the
     # others' draws
-    s_isp, s_motion, s_gloss = ss.spawn(3) if realism else (None, None, None)
+    s_isp, s_motion, s_gloss, s_blur = ss.spawn(4) if realism else (None, None, None, None)
     phone_isp = isp.draw(np.random.default_rng(s_isp), phones) if isp_effects else {}
     gloss = materials.draw(np.random.default_rng(s_gloss), scene) if "specular" in realism else {}
     if gloss:
@@ -213,6 +220,18 @@ def simulate_capture(
     phone_scene = (
         {p: motion.scene_at(scene, plan, plan.trigger_offset_s[p]) for p in phones} if plan else {}
     )
+    # motion blur: each phone's exposure time and the scene at BLUR_SAMPLES instants within it
+    # (the middle one, the exposure's midpoint, is the view's truth)
+    exposures = {}
+    if plan and "blur" in realism:
+        exposures = motion.draw_exposures(np.random.default_rng(s_blur), phones)
+        phone_scene = {
+            p: [
+                motion.scene_at(scene, plan, t)
+                for t in motion.subframe_times(plan.trigger_offset_s[p], exposures[p])
+            ]
+            for p in phones
+        }
     if plan or gloss:
         truth.mask("moving", "x").parent.mkdir(parents=True)
 
@@ -235,6 +254,17 @@ def simulate_capture(
         }
         vopt: dict = {"exposure": exposure, "white_balance": [float(v) for v in wb]}
         vscene = phone_scene.get(rc.phone, scene)  # the scene at this phone's trigger time
+        others, blurred = [], None
+        if exposures:  # the instants of the exposure: the middle one is the view's own
+            subs = vscene
+            vscene = subs[len(subs) // 2]
+            hits = [
+                object_names_at_pixels(sc, rc.cam, rc.cam_from_world) == plan.object_name
+                for sc in subs
+            ]
+            blurred = np.logical_or.reduce(hits)
+            if blurred.any():  # else the object is out of view all along: one render
+                others = [sc for sc in subs if sc is not vscene]
         if rc.role == "wide":
             lin, depth = _render_wide(
                 vscene,
@@ -248,14 +278,25 @@ def simulate_capture(
                 tmp,
                 view,
                 vopt,
+                others,
             )
             dps[rc.view_id] = view.pop("_dp")
         else:
+            state = copy.deepcopy(rng_render)  # the other instants are drawn with the same rays
             lin, depth = render_pinhole(
                 vscene, rc.cam, rc.cam_from_world, cfg.tele_samples, rng_render
             )
+            if others:
+                cam, pose, n = rc.cam, rc.cam_from_world, cfg.tele_samples
+                subs = [render_pinhole(sc, cam, pose, n, copy.deepcopy(state))[0] for sc in others]
+                lin = _exposure_mean(lin, subs)
         if plan:
             m = motion.moving_mask(vscene, scene, plan, rc.cam, rc.cam_from_world)
+            if blurred is not None:
+                m |= blurred
+                write_png(truth.mask("blurred", rc.view_id), blurred.astype(np.uint8) * 255)
+                vopt["exposure_time_ms"] = 1000 * exposures[rc.phone]
+                vopt["blur_samples"] = 1 + len(others)
             write_png(truth.mask("moving", rc.view_id), m.astype(np.uint8) * 255)
             vopt["trigger_offset_ms"] = 1000 * plan.trigger_offset_s[rc.phone]
         if gloss:
@@ -292,6 +333,9 @@ def simulate_capture(
             optics["isp"] = {p: v.to_json() for p, v in phone_isp.items()}
         if plan:
             optics["motion"] = plan.to_json()
+            if exposures:
+                optics["motion"]["exposure_time_ms"] = {p: 1000 * t for p, t in exposures.items()}
+                optics["motion"]["truth_instant"] = "the middle of each phone's exposure"
         if gloss:
             optics["specular"] = {
                 k: {"weight": w, "shininess": n} for k, (w, n) in sorted(gloss.items())
@@ -305,22 +349,52 @@ def simulate_capture(
     return final
 
 
+def _exposure_mean(main: np.ndarray, others: list[np.ndarray]) -> np.ndarray:
+    """The mean of a view's renders at the instants of its exposure (motion blur): ``main``
+    (H, W, 3) at the middle one and ``others`` at the rest, each drawn with the same rays
+    (the same jitter), so that a pixel the moving object never reaches renders the same at
+    every instant; there ``main`` is kept exactly (the mean of equal floats may differ from
+    them by rounding), and a capture with blur differs from one without only where the
+    object passed."""
+    stack = np.stack([main, *others])
+    same = np.all(stack == main[None], axis=(0, -1))
+    return np.where(same[..., None], main, stack.mean(axis=0)).astype(np.float32)
+
+
 def _render_wide(
-    scene, rc, cfg: SimConfig, aperture_m, focus_m, exposure, rng_render, rng_noise, tmp, view, vopt
+    scene,
+    rc,
+    cfg: SimConfig,
+    aperture_m,
+    focus_m,
+    exposure,
+    rng_render,
+    rng_noise,
+    tmp,
+    view,
+    vopt,
+    others=(),
 ):
     """A wide view through the thin lens: its linear image and depth, and its dual-pixel halves
     (binned to the DP grid, noisy, 16 bit) written into ``tmp/dp/``; ``view`` gets its
-    ``dual_pixel`` block (and the encoded halves under ``_dp``), ``vopt`` the optics."""
-    r = render_thin_lens(
-        scene,
-        rc.cam,
-        rc.cam_from_world,
-        aperture_m,
-        focus_m,
-        cfg.samples_per_half,
-        "y",
-        rng_render,
-    )
+    ``dual_pixel`` block (and the encoded halves under ``_dp``), ``vopt`` the optics.
+    ``others``: the scene at the exposure's other instants (motion blur): the halves are the
+    mean over every instant (:func:`_exposure_mean`), the depth ``scene``'s."""
+
+    def render(sc, rng):
+        return render_thin_lens(
+            sc, rc.cam, rc.cam_from_world, aperture_m, focus_m, cfg.samples_per_half, "y", rng
+        )
+
+    state = copy.deepcopy(rng_render)  # the other instants are drawn with the same rays
+    r = render(scene, rng_render)
+    if others:
+        subs = [render(sc, copy.deepcopy(state)) for sc in others]
+        r = DPRender(
+            _exposure_mean(r.a, [x.a for x in subs]),
+            _exposure_mean(r.b, [x.b for x in subs]),
+            r.depth,
+        )
     dp_gain = 0.9
     dp_a = _bin_to_dp(r.a[..., 1], cfg) * exposure * dp_gain
     dp_b = _bin_to_dp(r.b[..., 1], cfg) * exposure * dp_gain
@@ -523,6 +597,11 @@ def run(
         effects = isp.parse_realism(realism)
     except ValueError as e:
         raise InputError(str(e)) from None
+    if "blur" in effects and "motion" not in effects:
+        raise InputError(
+            "--realism blur blurs the moving object within each exposure: it needs motion too "
+            "(--realism motion,blur, or phone)"
+        )
     preset = Preset(preset)
     cfg = PRESETS[preset]
     out = Path(out)

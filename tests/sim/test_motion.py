@@ -152,3 +152,42 @@ def test_glossy_surfaces_change_colour_not_depth(tmp_path):
         h = np.zeros(1, np.float32)
         sc.trace(np.zeros((1, 3)), d, specular_out=h)
         assert (h[0] > want) if ks else h[0] == 0
+
+
+def test_motion_blur_mixes_the_exposure_only_where_the_object_passed(caps, tmp_path):
+    """--realism motion,blur: each phone's exposure time, the blurred mask, truth at the middle
+    of the exposure; a pixel the object never reaches renders as in the clean capture."""
+    from rigdata.errors import InputError
+
+    clean, _, _ = caps
+    blur = sim.run(
+        tmp_path,
+        count=1,
+        seed=5,
+        preset="tiny",
+        progress=False,
+        realism="motion,blur",
+        trigger_ms=0,
+    )[0]
+    optics = json.loads((blur / "truth/optics.json").read_text())
+    exp = optics["motion"]["exposure_time_ms"]
+    assert set(exp) == {"p0", "p1", "p2", "p3", "p4"}
+    assert all(motion.EXPOSURE_MS[0] <= t <= motion.EXPOSURE_MS[1] for t in exp.values())
+    blurred_views = 0
+    for v in json.loads((clean / "truth/calibration.json").read_text())["views"]:
+        b = read_png(blur / f"truth/masks/blurred_{v}.png") > 0
+        m = read_png(blur / f"truth/masks/moving_{v}.png") > 0
+        assert not (b & ~m).any()  # what the exposure touched is part of what moved
+        near = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        ia = read_png(clean / f"images/{v}.png").astype(int)
+        ib = read_png(blur / f"images/{v}.png").astype(int)
+        assert not ((np.abs(ia - ib).max(-1) > 0) & ~near).any(), v
+        za, zb = read_exr(clean / f"truth/depth/{v}.exr"), read_exr(blur / f"truth/depth/{v}.exr")
+        assert not ((za != zb) & ~m).any(), v
+        samples = optics["views"][v]["blur_samples"]
+        assert samples == (motion.BLUR_SAMPLES if b.any() else 1)
+        blurred_views += samples > 1
+    assert blurred_views >= 2
+    assert motion.subframe_times(0.002, 0.01, 5)[2] == pytest.approx(0.007)  # the truth's instant
+    with pytest.raises(InputError, match="needs motion"):
+        sim.run(tmp_path / "x", count=1, seed=5, preset="tiny", progress=False, realism="blur")
