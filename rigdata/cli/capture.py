@@ -55,7 +55,9 @@ from rigdata.options import out_dir_opt, preset_opt
     "per-phone image processing: white_balance, exposure, tone, sharpen, tele_soft, vignette, "
     "jpeg); motion (a moving object, unsynchronised triggers: --trigger-ms); specular (glossy "
     "surfaces whose highlights move with the view); blur (with motion: the moving object blurred "
-    "within each phone's 2-16 ms exposure, truth at its middle); or a comma list of those "
+    "within each phone's 2-16 ms exposure, truth at its middle); mirror (one near box or "
+    "sphere mirror-like: it shows a reflection, at another depth than its surface); or a "
+    "comma list of those "
     "effects. Seeded, "
     "recorded in truth/optics.json, with truth/masks/ of the pixels each scene effect touched; "
     "the truth stays exact (ids ...-real-s<seed>-<i>).",

@@ -13,8 +13,13 @@ from broad satin to sharp highlights: every sphere, and 40 % of the boxes and th
 not geometry. ``truth/masks/specular_<view>.png`` marks the pixels whose highlight exceeds
 :data:`MASK_RADIANCE`.
 
-Not modelled: true mirror reflections and transparency (a ray that continues); only the
-highlight's view dependence.
+``--realism mirror`` (:func:`draw_mirror`, :func:`mirror_scene`) gives one box or sphere of the
+scene (the nearer ones preferred) a mirror-like finish of reflectance 0.6-0.95: it shows the
+reflected scene, a virtual image at another depth than its surface, so the views disagree on
+its depth. The truth depth is the mirror's surface; ``truth/masks/mirror_<view>.png`` marks
+the pixels where it is the visible surface.
+
+Not modelled: transparency and refraction (a ray that continues through the surface).
 
 Layer: ``sim``.
 """
@@ -27,7 +32,7 @@ import numpy as np
 
 from rigdata.sim.scene import Scene
 
-__all__ = ["MASK_RADIANCE", "draw", "glossy_scene"]
+__all__ = ["MASK_RADIANCE", "draw", "draw_mirror", "glossy_scene", "mirror_scene"]
 
 #: a highlight above this (linear radiance, about 8 grey levels at mid grey) counts as specular
 MASK_RADIANCE = 0.03
@@ -58,3 +63,25 @@ def glossy_scene(scene: Scene, gloss: dict[str, tuple[float, float]]) -> Scene:
         for o in scene.objects
     ]
     return replace(scene, objects=objs)  # a new Scene: its ray caster is built anew
+
+
+#: a mirror's reflectance (the share of the radiance reflected)
+MIRROR_REFLECTANCE = (0.6, 0.95)
+
+
+def draw_mirror(rng: np.random.Generator, scene: Scene) -> tuple[str, float]:
+    """(object name, reflectance): one box or sphere of ``scene`` made mirror-like, the ones
+    nearer than 8 m preferred (where a rig resolves depth best, and where a mirror would most
+    mislead it)."""
+    cands = [o for o in scene.objects if o.name.startswith(("box", "sphere"))]
+    if not cands:
+        raise ValueError("the scene has no box or sphere to make a mirror of")
+    near = [o for o in cands if o.vertices[:, 2].mean() < 8.0] or cands
+    obj = near[int(rng.integers(len(near)))]
+    return obj.name, float(rng.uniform(*MIRROR_REFLECTANCE))
+
+
+def mirror_scene(scene: Scene, name: str, reflectance: float) -> Scene:
+    """``scene`` with the object ``name`` given a mirror-like finish of ``reflectance``."""
+    objs = [replace(o, mirror=reflectance) if o.name == name else o for o in scene.objects]
+    return replace(scene, objects=objs)

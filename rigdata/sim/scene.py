@@ -44,6 +44,9 @@ class SceneObject:
     # weight (linear radiance of a white highlight), ``shininess`` its exponent; 0 = Lambertian
     specular: float = 0.0
     shininess: float = 0.0
+    # a mirror-like finish (polished metal, a window at night): the share of the radiance
+    # reflected about the normal, the rest the surface's own shading; 0 = none
+    mirror: float = 0.0
 
 
 def grid_surface(
@@ -177,12 +180,15 @@ class Scene:
             offsets.append(n)
             tri_uv.append(obj.uv[obj.triangles].astype(np.float32))  # (F, 3, 2)
             tiles.append(np.full(len(obj.triangles), obj.tile, np.int32))
-            spec.append(np.tile([[obj.specular, obj.shininess]], (len(obj.triangles), 1)))
+            spec.append(
+                np.tile([[obj.specular, obj.shininess, obj.mirror]], (len(obj.triangles), 1))
+            )
             n += len(obj.triangles)
         self._offsets = np.asarray(offsets, np.int64)
         self._tri_uv = np.concatenate(tri_uv)
         self._tiles = np.concatenate(tiles)
-        self._spec = np.concatenate(spec).astype(np.float32)  # (F, 2): weight, exponent
+        # (F, 3): specular weight, exponent, mirror reflectance
+        self._spec = np.concatenate(spec).astype(np.float32)
         self._aperiodic = np.zeros(len(self.atlas), bool)
         self._aperiodic[list(self.aperiodic_tiles)] = True
         ld = np.asarray(self.light_dir, float)
@@ -198,7 +204,12 @@ class Scene:
         return np.where(hit, gid, -1)
 
     def trace(
-        self, origins: np.ndarray, dirs: np.ndarray, specular_out: np.ndarray | None = None
+        self,
+        origins: np.ndarray,
+        dirs: np.ndarray,
+        specular_out: np.ndarray | None = None,
+        *,
+        bounces: int = 1,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Cast rays. origins, dirs (N, 3) world, dirs unit length.
 
@@ -207,7 +218,11 @@ class Scene:
         plus, on objects with a ``specular`` weight, a white Phong highlight
         ``specular * max(0, r . v)^shininess`` (``r`` the light reflected about the normal
         facing the ray, ``v`` towards the camera): it moves with the viewpoint, as on glossy
-        surfaces. ``specular_out`` (N,) float32, if given, receives that highlight.
+        surfaces. ``specular_out`` (N,) float32, if given, receives that highlight. On an
+        object with a ``mirror`` reflectance m the radiance is ``(1 - m)`` its own plus ``m``
+        times that of the ray reflected about the normal (Whitted, "An improved illumination
+        model for shaded display", CACM 1980), for up to ``bounces`` reflections (then the
+        surface's own).
         """
         rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
         res = self._rc.cast_rays(o3c.Tensor(rays))
@@ -242,6 +257,18 @@ class Scene:
                 rgb[idx] += h[:, None]
                 if specular_out is not None:
                     specular_out[idx] = h
+            m = self._spec[pid, 2]
+            shiny = m > 0
+            if bounces > 0 and shiny.any():
+                idx = np.flatnonzero(hit)[shiny]
+                d = dirs[idx].astype(np.float64)
+                n = nrm[shiny].astype(np.float64)
+                n = n * np.where(np.sum(n * d, 1) > 0, -1.0, 1.0)[:, None]  # facing the ray
+                r = d - 2 * np.sum(d * n, 1)[:, None] * n
+                p = origins[idx] + t[idx, None] * d + 1e-4 * n  # just off the surface
+                _, rc = self.trace(p, r, bounces=bounces - 1)
+                mm = m[shiny][:, None]
+                rgb[idx] = (1 - mm) * rgb[idx] + mm * rc
         return t, rgb
 
 

@@ -207,11 +207,18 @@ def simulate_capture(
     # one stream per kind of effect, spawned after every earlier stream and whichever effects
     # are on: a clean capture renders as before, and one effect on or off never changes the
     # others' draws
-    s_isp, s_motion, s_gloss, s_blur = ss.spawn(4) if realism else (None, None, None, None)
+    s_isp, s_motion, s_gloss, s_blur, s_mirror = ss.spawn(5) if realism else (None,) * 5
     phone_isp = isp.draw(np.random.default_rng(s_isp), phones) if isp_effects else {}
     gloss = materials.draw(np.random.default_rng(s_gloss), scene) if "specular" in realism else {}
     if gloss:
         scene = materials.glossy_scene(scene, gloss)
+    mirror = (
+        materials.draw_mirror(np.random.default_rng(s_mirror), scene)
+        if "mirror" in realism
+        else None
+    )
+    if mirror:
+        scene = materials.mirror_scene(scene, *mirror)
     plan = (
         motion.draw(np.random.default_rng(s_motion), scene, phones, trigger_ms)
         if "motion" in realism
@@ -232,7 +239,7 @@ def simulate_capture(
             ]
             for p in phones
         }
-    if plan or gloss:
+    if plan or gloss or mirror:
         truth.mask("moving", "x").parent.mkdir(parents=True)
 
     bar = tqdm(
@@ -299,6 +306,9 @@ def simulate_capture(
                 vopt["blur_samples"] = 1 + len(others)
             write_png(truth.mask("moving", rc.view_id), m.astype(np.uint8) * 255)
             vopt["trigger_offset_ms"] = 1000 * plan.trigger_offset_s[rc.phone]
+        if mirror:
+            on = object_names_at_pixels(vscene, rc.cam, rc.cam_from_world) == mirror[0]
+            write_png(truth.mask("mirror", rc.view_id), on.astype(np.uint8) * 255)
         if gloss:
             h = specular_at_pixels(vscene, rc.cam, rc.cam_from_world)
             write_png(
@@ -336,6 +346,8 @@ def simulate_capture(
             if exposures:
                 optics["motion"]["exposure_time_ms"] = {p: 1000 * t for p, t in exposures.items()}
                 optics["motion"]["truth_instant"] = "the middle of each phone's exposure"
+        if mirror:
+            optics["mirror"] = {"object": mirror[0], "reflectance": mirror[1]}
         if gloss:
             optics["specular"] = {
                 k: {"weight": w, "shininess": n} for k, (w, n) in sorted(gloss.items())

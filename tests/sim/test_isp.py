@@ -18,7 +18,11 @@ from rigdata.sim import simulate as sim
 def test_parse_realism():
     assert isp.parse_realism(None) == () and isp.parse_realism("none") == ()
     assert isp.parse_realism("isp") == isp.EFFECTS
-    assert isp.parse_realism("phone") == isp.ALL_EFFECTS == isp.EFFECTS + ("motion", "specular", "blur")
+    assert (
+        isp.parse_realism("phone")
+        == isp.ALL_EFFECTS
+        == isp.EFFECTS + ("motion", "specular", "blur", "mirror")
+    )
     assert isp.parse_realism("motion,jpeg") == ("jpeg", "motion")
     assert isp.parse_realism("jpeg, white_balance") == ("white_balance", "jpeg")
     with pytest.raises(ValueError, match="unknown realism effect 'glare'"):

@@ -191,3 +191,41 @@ def test_motion_blur_mixes_the_exposure_only_where_the_object_passed(caps, tmp_p
     assert motion.subframe_times(0.002, 0.01, 5)[2] == pytest.approx(0.007)  # the truth's instant
     with pytest.raises(InputError, match="needs motion"):
         sim.run(tmp_path / "x", count=1, seed=5, preset="tiny", progress=False, realism="blur")
+
+
+def test_a_mirror_shows_what_it_reflects_and_keeps_its_surface_depth(tmp_path):
+    """--realism mirror: one object reflects the scene; the truth is the clean capture's, the
+    images differ only on (and at the edge of) the mirror's mask."""
+    from rigdata.sim import materials
+    from rigdata.sim.scene import Scene, box, sphere
+
+    kw = dict(count=1, seed=5, preset="tiny", progress=False)
+    clean = sim.run(tmp_path / "clean", **kw)[0]
+    mi = sim.run(tmp_path / "mirror", realism="mirror", **kw)[0]
+    m = json.loads((mi / "truth/optics.json").read_text())["mirror"]
+    assert m["object"].startswith(("box", "sphere"))
+    assert materials.MIRROR_REFLECTANCE[0] <= m["reflectance"] <= materials.MIRROR_REFLECTANCE[1]
+    seen = 0
+    for v in json.loads((clean / "truth/calibration.json").read_text())["views"]:
+        za, zb = read_exr(clean / f"truth/depth/{v}.exr"), read_exr(mi / f"truth/depth/{v}.exr")
+        assert np.array_equal(za, zb)
+        mask = read_png(mi / f"truth/masks/mirror_{v}.png") > 0
+        near = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        diff = np.abs(
+            read_png(clean / f"images/{v}.png").astype(int) - read_png(mi / f"images/{v}.png")
+        ).max(-1)
+        assert not ((diff > 0) & ~near).any(), v
+        seen += int(mask.sum())
+    assert seen > 0
+    # the reflection itself: a mirror facing the camera shows the object behind the camera
+    atlas = np.stack([np.full((8, 8, 3), 0.2, np.float32), np.full((8, 8, 3), 0.9, np.float32)])
+    wall = box([0, 0, 2], [2.0, 2.0, 0.1], 0.0, 0.05, 0, "box0")  # dark, in front
+    behind = sphere([0, 0, -3], 1.0, 0.05, 1, "sphere1")  # bright, behind the camera
+    d = np.array([[0.0, 0.0, 1.0]])
+    for refl in (0.0, 0.9):
+        sc = Scene(objects=[wall, behind], atlas=atlas, light_dir=np.array([0, 0, -1.0]))
+        if refl:
+            sc = materials.mirror_scene(sc, "box0", refl)
+        t, rgb = sc.trace(np.zeros((1, 3)), d)
+        assert t[0] == pytest.approx(1.95, abs=1e-3)  # the surface's depth either way
+        assert rgb[0, 0] > 0.5 if refl else rgb[0, 0] < 0.3
