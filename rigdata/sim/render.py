@@ -95,22 +95,39 @@ def _depth_rows(scene: Scene, cam: Camera, pose: Pose, r0: int, r1: int) -> np.n
     return z.reshape(r1 - r0, cam.width).astype(np.float32)
 
 
+def _jittered_chunks(H: int, W: int, n: int, rng: np.random.Generator, rows=None):
+    """The chunks of rows a render traces, each with its rays' jitter (npx, n, 2): drawn from
+    ``rng`` for every chunk as a full render draws them, and cut to the row range ``rows``
+    (r0, r1; None = all), so that the rows traced get the rays a full render gives them.
+    Yields (r0, r1, jitter)."""
+    for r0, r1 in _row_chunks(H, W, n + 1):
+        jit = rng.uniform(-0.5, 0.5, size=((r1 - r0) * W, n, 2))
+        a, b = (r0, r1) if rows is None else (max(r0, rows[0]), min(r1, rows[1]))
+        if b > a:
+            yield a, b, jit[(a - r0) * W : (b - r0) * W]
+
+
 def render_pinhole(
-    scene: Scene, cam: Camera, pose: Pose, supersample: int, rng: np.random.Generator
+    scene: Scene,
+    cam: Camera,
+    pose: Pose,
+    supersample: int,
+    rng: np.random.Generator,
+    rows: tuple[int, int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pinhole render with ``supersample`` jittered rays a pixel.
 
     Returns linear RGB (H, W, 3) float32 and z-depth (H, W) float32 metres
-    (0 where the ray escapes) at pixel centres.
+    (0 where the ray escapes) at pixel centres. ``rows`` (r0, r1): only those rows are
+    traced, the others are NaN; ``rng`` is drawn from as for a full render, so the traced
+    rows get the rays a full render gives them.
     """
     H, W = cam.height, cam.width
-    rgb = np.empty((H, W, 3), np.float32)
-    depth = np.empty((H, W), np.float32)
+    rgb = np.full((H, W, 3), np.nan, np.float32)
+    depth = np.full((H, W), np.nan, np.float32)
     n = supersample
-    for r0, r1 in _row_chunks(H, W, n + 1):
+    for r0, r1, jit in _jittered_chunks(H, W, n, rng, rows):
         ys, xs = np.mgrid[r0:r1, 0:W]
-        npx = xs.size
-        jit = rng.uniform(-0.5, 0.5, size=(npx, n, 2))
         px = xs.ravel()[:, None] + jit[..., 0]
         py = ys.ravel()[:, None] + jit[..., 1]
         d = _chief_dirs(cam, px.ravel(), py.ravel())
@@ -143,19 +160,20 @@ def render_thin_lens(
     samples_per_half: int,
     split_axis: str,
     rng: np.random.Generator,
+    rows: tuple[int, int] | None = None,
 ) -> DPRender:
-    """Thin-lens dual-pixel render (see module doc) at the camera's pixel grid."""
+    """Thin-lens dual-pixel render (see module doc) at the camera's pixel grid; ``rows`` as
+    for :func:`render_pinhole`."""
     H, W = cam.height, cam.width
     la, lb = half_aperture_samples(samples_per_half, aperture_m / 2, split_axis)
     lens = np.concatenate([la, lb])  # (2n, 2)
     n2 = len(lens)
-    a = np.empty((H, W, 3), np.float32)
-    b = np.empty((H, W, 3), np.float32)
-    depth = np.empty((H, W), np.float32)
-    for r0, r1 in _row_chunks(H, W, n2 + 1):
+    a = np.full((H, W, 3), np.nan, np.float32)
+    b = np.full((H, W, 3), np.nan, np.float32)
+    depth = np.full((H, W), np.nan, np.float32)
+    for r0, r1, jit in _jittered_chunks(H, W, n2, rng, rows):
         ys, xs = np.mgrid[r0:r1, 0:W]
         npx = xs.size
-        jit = rng.uniform(-0.5, 0.5, size=(npx, n2, 2))
         px = (xs.ravel()[:, None] + jit[..., 0]).ravel()
         py = (ys.ravel()[:, None] + jit[..., 1]).ravel()
         pf = _chief_dirs(cam, px, py) * focus_m

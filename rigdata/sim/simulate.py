@@ -286,6 +286,7 @@ def simulate_capture(
                 view,
                 vopt,
                 others,
+                blurred,
             )
             dps[rc.view_id] = view.pop("_dp")
         else:
@@ -295,7 +296,10 @@ def simulate_capture(
             )
             if others:
                 cam, pose, n = rc.cam, rc.cam_from_world, cfg.tele_samples
-                subs = [render_pinhole(sc, cam, pose, n, copy.deepcopy(state))[0] for sc in others]
+                rows = _rows_of(blurred, 2)  # a pinhole: a ray's jitter reaches half a pixel
+                subs = [
+                    render_pinhole(sc, cam, pose, n, copy.deepcopy(state), rows)[0] for sc in others
+                ]
                 lin = _exposure_mean(lin, subs)
         if plan:
             m = motion.moving_mask(vscene, scene, plan, rc.cam, rc.cam_from_world)
@@ -361,6 +365,12 @@ def simulate_capture(
     return final
 
 
+def _rows_of(mask: np.ndarray, margin: int) -> tuple[int, int]:
+    """(r0, r1): the rows of ``mask`` (H, W) bool, widened by ``margin`` on each side."""
+    ys = np.flatnonzero(mask.any(axis=1))
+    return max(0, int(ys[0]) - margin), min(mask.shape[0], int(ys[-1]) + 1 + margin)
+
+
 def _exposure_mean(main: np.ndarray, others: list[np.ndarray]) -> np.ndarray:
     """The mean of a view's renders at the instants of its exposure (motion blur): ``main``
     (H, W, 3) at the middle one and ``others`` at the rest, each drawn with the same rays
@@ -368,7 +378,8 @@ def _exposure_mean(main: np.ndarray, others: list[np.ndarray]) -> np.ndarray:
     every instant; there ``main`` is kept exactly (the mean of equal floats may differ from
     them by rounding), and a capture with blur differs from one without only where the
     object passed."""
-    stack = np.stack([main, *others])
+    # rows a sub-frame did not trace (NaN, see render_pinhole's rows) are the main render's
+    stack = np.stack([main, *(np.where(np.isnan(o), main, o) for o in others)])
     same = np.all(stack == main[None], axis=(0, -1))
     return np.where(same[..., None], main, stack.mean(axis=0)).astype(np.float32)
 
@@ -386,22 +397,33 @@ def _render_wide(
     view,
     vopt,
     others=(),
+    blurred=None,
 ):
     """A wide view through the thin lens: its linear image and depth, and its dual-pixel halves
     (binned to the DP grid, noisy, 16 bit) written into ``tmp/dp/``; ``view`` gets its
     ``dual_pixel`` block (and the encoded halves under ``_dp``), ``vopt`` the optics.
     ``others``: the scene at the exposure's other instants (motion blur): the halves are the
-    mean over every instant (:func:`_exposure_mean`), the depth ``scene``'s."""
+    mean over every instant (:func:`_exposure_mean`), the depth ``scene``'s; ``blurred``
+    (H, W) bool where the object is at any of them (the rows the other instants render)."""
 
-    def render(sc, rng):
+    def render(sc, rng, rows=None):
         return render_thin_lens(
-            sc, rc.cam, rc.cam_from_world, aperture_m, focus_m, cfg.samples_per_half, "y", rng
+            sc, rc.cam, rc.cam_from_world, aperture_m, focus_m, cfg.samples_per_half, "y", rng, rows
         )
 
     state = copy.deepcopy(rng_render)  # the other instants are drawn with the same rays
     r = render(scene, rng_render)
     if others:
-        subs = [render(sc, copy.deepcopy(state)) for sc in others]
+        # the other instants only where the object can reach: its rows, widened by the largest
+        # circle of confusion of a surface as far as the object or farther (the object's own
+        # light and what it hides or reveals behind it spread that far when defocused; a
+        # nearer surface only hides it)
+        pin = rc.cam.pinhole
+        zo = r.depth[blurred & (r.depth > 0)]
+        z = r.depth[r.depth >= zo.min()] if zo.size else r.depth[r.depth > 0]
+        coc = pin.fx * aperture_m * np.abs(1 / z - 1 / focus_m).max() if z.size else pin.height
+        rows = _rows_of(blurred, int(np.ceil(coc)) + 2)
+        subs = [render(sc, copy.deepcopy(state), rows) for sc in others]
         r = DPRender(
             _exposure_mean(r.a, [x.a for x in subs]),
             _exposure_mean(r.b, [x.b for x in subs]),
