@@ -24,21 +24,25 @@ def bench_pack(work: Path, copies: int = 24, repeat: int = 3) -> dict:
     from rigdata.stages import pack
 
     tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-pack-"))
-    works = tmp / "works"
-    for i in range(copies):
-        dst = works / f"copy{i:03d}"
-        shutil.copytree(work, dst, ignore=shutil.ignore_patterns("sfm", "mvs", "confidence"))
-        rec = read_json(WorkLayout(dst).record("rectify"))
-        rec["capture_id"] = f"{rec.get('capture_id', 'capture')}-copy{i:03d}"
-        write_json(WorkLayout(dst).record("rectify"), rec)
-    secs, nbytes = [], 0
-    for r in range(repeat):
-        t0 = time.perf_counter()
-        res = pack.run(pack.PackConfig(), [works], tmp / f"shards{r}", force=True, progress=False)
-        secs.append(time.perf_counter() - t0)
-        nbytes = res.bytes
-        shutil.rmtree(tmp / f"shards{r}")
-    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        works = tmp / "works"
+        for i in range(copies):
+            dst = works / f"copy{i:03d}"
+            shutil.copytree(work, dst, ignore=shutil.ignore_patterns("sfm", "mvs", "confidence"))
+            rec = read_json(WorkLayout(dst).record("rectify"))
+            rec["capture_id"] = f"{rec.get('capture_id', 'capture')}-copy{i:03d}"
+            write_json(WorkLayout(dst).record("rectify"), rec)
+        secs, nbytes = [], 0
+        for r in range(repeat):
+            t0 = time.perf_counter()
+            res = pack.run(
+                pack.PackConfig(), [works], tmp / f"shards{r}", force=True, progress=False
+            )
+            secs.append(time.perf_counter() - t0)
+            nbytes = res.bytes
+            shutil.rmtree(tmp / f"shards{r}")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     med = float(np.median(secs))
     return {
         "samples": copies,

@@ -34,44 +34,48 @@ def bench_run(count: int = 4, preset: str = "small", repeat: int = 1) -> dict:
     from rigdata.sim import simulate as sim
 
     tmp = Path(tempfile.mkdtemp(prefix="rigdata-bench-run-"))
-    caps = sim.run(tmp / "caps", count=count, seed=100, preset=preset, progress=False)
-    for c in caps:
-        shutil.copy(TruthLayout.of_capture(c).calibration, c / "calibration.json")
-    # an untimed warm-up on one capture: on a checkout's first run numba compiles its kernels
-    # into its on-disk cache (20-30 s), which would otherwise be charged to the configuration
-    # that runs first (measured: 2.40x "scaling" cold against 1.57x warm)
-    shutil.copytree(caps[0], tmp / "warm" / caps[0].name)
-    warm = runner.run(SCALING_PIPELINE, [tmp / "warm"], tmp / "out-warm", workers=1, progress=False)
-    if warm.failed:
-        raise RuntimeError(
-            f"bench run: {warm.failed[0].capture_id} failed: {warm.failed[0].reason}"
+    try:
+        caps = sim.run(tmp / "caps", count=count, seed=100, preset=preset, progress=False)
+        for c in caps:
+            shutil.copy(TruthLayout.of_capture(c).calibration, c / "calibration.json")
+        # an untimed warm-up on one capture: on a checkout's first run numba compiles its kernels
+        # into its on-disk cache (20-30 s), which would otherwise be charged to the configuration
+        # that runs first (measured: 2.40x "scaling" cold against 1.57x warm)
+        shutil.copytree(caps[0], tmp / "warm" / caps[0].name)
+        warm = runner.run(
+            SCALING_PIPELINE, [tmp / "warm"], tmp / "out-warm", workers=1, progress=False
         )
-    times: dict[str, list[float]] = {}
-    for rep in range(repeat):
-        for label, workers, nt in (
-            ("w1_t1", 1, 1),
-            ("w2_t1", 2, 1),
-            ("w1_default", 1, 0),
-            ("w2_default", 2, 0),
-        ):
-            out = tmp / f"out-{label}-{rep}"
-            t0 = time.perf_counter()
-            r = runner.run(
-                SCALING_PIPELINE,
-                [tmp / "caps"],
-                out,
-                workers=workers,
-                native_threads=nt,
-                progress=False,
+        if warm.failed:
+            raise RuntimeError(
+                f"bench run: {warm.failed[0].capture_id} failed: {warm.failed[0].reason}"
             )
-            times.setdefault(label, []).append(time.perf_counter() - t0)
-            if r.failed:
-                raise RuntimeError(
-                    f"bench run: {r.failed[0].capture_id} failed: {r.failed[0].reason}"
+        times: dict[str, list[float]] = {}
+        for rep in range(repeat):
+            for label, workers, nt in (
+                ("w1_t1", 1, 1),
+                ("w2_t1", 2, 1),
+                ("w1_default", 1, 0),
+                ("w2_default", 2, 0),
+            ):
+                out = tmp / f"out-{label}-{rep}"
+                t0 = time.perf_counter()
+                r = runner.run(
+                    SCALING_PIPELINE,
+                    [tmp / "caps"],
+                    out,
+                    workers=workers,
+                    native_threads=nt,
+                    progress=False,
                 )
-            shutil.rmtree(out, ignore_errors=True)
-    med = {k: float(np.median(v)) for k, v in times.items()}
-    shutil.rmtree(tmp, ignore_errors=True)
+                times.setdefault(label, []).append(time.perf_counter() - t0)
+                if r.failed:
+                    raise RuntimeError(
+                        f"bench run: {r.failed[0].capture_id} failed: {r.failed[0].reason}"
+                    )
+                shutil.rmtree(out, ignore_errors=True)
+        med = {k: float(np.median(v)) for k, v in times.items()}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return {
         "captures": count,
         "preset": preset,
