@@ -225,6 +225,7 @@ def simulate_once(
     distortion: str = "none",
     realism: str = "none",
     trigger_ms: float = 3.0,
+    texture_masks: bool = False,
 ) -> Path:
     """Capture 0 of ``seed`` under ``root`` (rendered once; reused afterwards)."""
     from rigdata.sim import isp
@@ -235,6 +236,7 @@ def simulate_once(
     lens += "" if not effects else "-real-" + "+".join(effects)
     if "motion" in effects and trigger_ms != 3.0:
         lens += f"-trigger{trigger_ms:g}ms"
+    lens += "-texmasks" if texture_masks else ""
     dest = root / f"{preset}-{textures}{lens}-s{seed}"
     found = [p for p in dest.glob("*") if (p / "capture.json").is_file()] if dest.is_dir() else []
     if found:
@@ -245,6 +247,8 @@ def simulate_once(
     if effects:
         kw["realism"] = ",".join(effects)
         kw["trigger_ms"] = trigger_ms
+    if texture_masks:
+        kw["texture_masks"] = True
     return sim.run(dest, count=1, seed=seed, preset=preset, progress=False, **kw)[0]
 
 
@@ -263,6 +267,7 @@ def bench_gt(
     time_against: str | None = None,
     realism: str = "none",
     trigger_ms: float = 3.0,
+    texture_masks: bool = False,
 ) -> dict:
     """Build and audit capture 0 of every seed of ``seeds`` (see the module docstring) into
     ``out/<label>/``; the captures are kept in ``out/captures/``. Returns the figures.
@@ -300,7 +305,9 @@ def bench_gt(
         check_name(f"{label}-{time_against}", "the bench label (--label)")
     t0 = time.perf_counter()
     caps = [
-        simulate_once(out / "captures", preset, s, textures, distortion, realism, trigger_ms)
+        simulate_once(
+            out / "captures", preset, s, textures, distortion, realism, trigger_ms, texture_masks
+        )
         for s in seeds
     ]
     log.info("bench gt: %d %s captures ready (%.0f s)", len(caps), preset, time.perf_counter() - t0)
@@ -585,6 +592,12 @@ def main_options(fn):
             "rendered with those effects; compare with a run without, on the same --out.",
         ),
         click.option(
+            "--texture-masks",
+            is_flag=True,
+            help="Simulate with truth masks of the repeated, stripe and textureless surfaces "
+            "(rigdata simulate --texture-masks) and report every figure on them too.",
+        ),
+        click.option(
             "--trigger-ms",
             default=3.0,
             show_default=True,
@@ -629,6 +642,7 @@ def gt_cmd(
     distortion,
     realism,
     trigger_ms,
+    texture_masks,
     overrides,
     time_against,
     label,
@@ -659,6 +673,7 @@ def gt_cmd(
             time_against=time_against,
             realism=realism,
             trigger_ms=trigger_ms,
+            texture_masks=texture_masks,
         )
         for kind in kinds
     ]

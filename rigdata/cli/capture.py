@@ -101,6 +101,13 @@ from rigdata.options import out_dir_opt, preset_opt
     type=click.FloatRange(0, 1000),
     help="With --layout phones: each phone starts up to this long after the trigger.",
 )
+@click.option(
+    "--texture-masks",
+    is_flag=True,
+    help="Also write truth/masks/{repeated,stripes,textureless}_<view>.png: the pixels whose "
+    "surface wears a repeated (checker, dots), a stripe or no texture, so that the ground "
+    "truth can be measured there (`rigdata bench gt --texture-masks`). The images do not change.",
+)
 @click.pass_obj
 def simulate(
     obj,
@@ -116,6 +123,7 @@ def simulate(
     jpeg_quality: int,
     image_format: str,
     sync_jitter_ms: float,
+    texture_masks: bool,
 ) -> None:
     """Render synthetic rig captures with exact truth into OUT/<capture_id>/.
 
@@ -153,6 +161,7 @@ def simulate(
         distortion=distortion,
         realism=realism,
         trigger_ms=trigger_ms,
+        texture_masks=texture_masks,
     ):
         click.echo(str(p))
 

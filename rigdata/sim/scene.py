@@ -167,6 +167,8 @@ class Scene:
     sky: tuple[float, float, float] = (0.55, 0.65, 0.8)
     # tiles shown at a random offset per cell (see sample_atlas)
     aperiodic_tiles: tuple[int, ...] = ()
+    # each atlas tile's TextureKind value ("noise", "checker", ...; empty: not recorded)
+    tile_kinds: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         self._rc = o3d.t.geometry.RaycastingScene()
@@ -438,4 +440,5 @@ def random_scene(
         atlas=atlas,
         light_dir=np.array([rng.uniform(-0.5, 0.5), -0.8, -0.5]),
         aperiodic_tiles=tuple(noise_tiles),
+        tile_kinds=tuple(k.value for k in kinds),
     )

@@ -164,6 +164,7 @@ def simulate_capture(
     distortion: str = "none",
     realism: tuple[str, ...] = (),
     trigger_ms: float = 3.0,
+    texture_masks: bool = False,
 ) -> Path:
     """Render one capture into ``out/capture_id`` (written to a temp dir, then renamed).
     ``realism``: the effects of :mod:`rigdata.sim.isp` applied to the images and ``motion``
@@ -239,7 +240,7 @@ def simulate_capture(
             ]
             for p in phones
         }
-    if plan or gloss or mirror:
+    if plan or gloss or mirror or texture_masks:
         truth.mask("moving", "x").parent.mkdir(parents=True)
 
     bar = tqdm(
@@ -310,6 +311,8 @@ def simulate_capture(
                 vopt["blur_samples"] = 1 + len(others)
             write_png(truth.mask("moving", rc.view_id), m.astype(np.uint8) * 255)
             vopt["trigger_offset_ms"] = 1000 * plan.trigger_offset_s[rc.phone]
+        if texture_masks:
+            _write_texture_masks(truth, rc, vscene)
         if mirror:
             on = object_names_at_pixels(vscene, rc.cam, rc.cam_from_world) == mirror[0]
             write_png(truth.mask("mirror", rc.view_id), on.astype(np.uint8) * 255)
@@ -363,6 +366,25 @@ def simulate_capture(
     write_png(truth.preview, capture_preview(capture_id, images, dps, depths, rig.center_phone))
     replace_owned_dir(tmp, final, f"the capture {capture_id}/")
     return final
+
+
+#: truth/masks/<name>_<view>.png of --texture-masks: the texture kinds each marks
+TEXTURE_MASKS = {
+    "repeated": ("checker", "dots"),
+    "stripes": ("hstripes", "vstripes"),
+    "textureless": ("flat",),
+}
+
+
+def _write_texture_masks(truth: TruthLayout, rc, scene) -> None:
+    """``truth/masks/{repeated,stripes,textureless}_<view>.png``: the pixels whose visible
+    surface wears a repeated (checker, dots), a stripe or no texture (issue 27, item 6)."""
+    names = object_names_at_pixels(scene, rc.cam, rc.cam_from_world)
+    kind_of = {o.name: scene.tile_kinds[o.tile] for o in scene.objects}
+    kinds = np.vectorize(lambda n: kind_of.get(n, ""), otypes=[object])(names)
+    for mask, which in TEXTURE_MASKS.items():
+        m = np.isin(kinds, which)
+        write_png(truth.mask(mask, rc.view_id), m.astype(np.uint8) * 255)
 
 
 def _rows_of(mask: np.ndarray, margin: int) -> tuple[int, int]:
@@ -607,6 +629,7 @@ def run(
     distortion: str = "none",
     realism: str | None = None,
     trigger_ms: float = 3.0,
+    texture_masks: bool = False,
 ) -> list[Path]:
     """Simulate ``count`` captures into ``out``; capture i uses seed ``(seed, i)``.
 
@@ -619,6 +642,8 @@ def run(
     ``...-real-s<seed>-<i>``; the same geometry, scene and truth as without), or ``motion``
     (:mod:`rigdata.sim.motion`: a moving object, the phones' trigger offsets uniform in
     +-``trigger_ms``; every view's truth at its own time, ``truth/masks/moving_<view>.png``).
+    ``texture_masks``: also ``truth/masks/{repeated,stripes,textureless}_<view>.png``, the
+    pixels whose surface wears a repeated, a stripe or no texture (the images do not change).
     Returns the capture directories. Same seed -> byte-identical files.
     """
     if not 0 <= trigger_ms <= 100:
@@ -662,6 +687,7 @@ def run(
                 distortion,
                 effects,
                 trigger_ms,
+                texture_masks,
             )
         )
         log.info("simulated %s in %.1f s", paths[-1], time.perf_counter() - t0)

@@ -276,3 +276,24 @@ def test_natural_textures_render_photographs_and_keep_the_special_surfaces(tmp_p
         atlas.shape == (8, 64, 64, 3) and np.ptp(atlas[-1].reshape(-1, 3), axis=0).max() == 0
     )  # flat stays flat
     assert len({atlas[i].tobytes() for i in range(6)}) == 6  # six different photographs
+
+
+def test_texture_masks_mark_the_surfaces_of_each_texture_kind(tiny_capture, tmp_path):
+    """--texture-masks: truth masks of the repeated, stripe and textureless surfaces, disjoint,
+    each a part of the pixels with truth; nothing else of the capture changes."""
+    from rigdata.sim.simulate import TEXTURE_MASKS
+
+    cap = sim.run(tmp_path, count=1, seed=7, preset="tiny", progress=False, texture_masks=True)[0]
+    for f in tiny_capture.rglob("*"):  # the same seed as the fixture: the same bytes
+        if f.is_file():
+            assert filecmp.cmp(f, cap / f.relative_to(tiny_capture), shallow=False), f
+    seen = dict.fromkeys(TEXTURE_MASKS, 0)
+    for v in read_json(cap / "truth/calibration.json")["views"]:
+        z = read_exr(cap / f"truth/depth/{v}.exr")
+        masks = {k: read_png(cap / f"truth/masks/{k}_{v}.png") > 0 for k in TEXTURE_MASKS}
+        total = sum(m.astype(int) for m in masks.values())
+        assert total.max() <= 1  # one texture per surface
+        for k, m in masks.items():
+            assert (z[m] > 0).all()  # a surface, never the sky
+            seen[k] += int(m.sum())
+    assert all(n > 0 for n in seen.values()), seen
