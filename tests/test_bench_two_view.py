@@ -32,7 +32,7 @@ def test_bench_two_view_fits_a_model_the_stage_accepts(tiny_capture, tmp_path):
             assert 0 <= s[rule]["density_c05"] <= 1 and 0 <= s[rule]["ece"] <= 1
     # fitted on the fit pair: calibrated there to within a few points (ECE)
     assert res["splits"]["fit"]["model"]["ece"] < 0.05, res["splits"]["fit"]
-    model, keyed = _load_model(str(out / "model.json"), out)
+    model, keyed = _load_model(str(out / "model.json"))
     assert tuple(model["features"]) == tvc.FEATURES and keyed
     assert (out / "reliability.png").stat().st_size > 1000
     # a second run reuses the pairs' builds and refits to the same model

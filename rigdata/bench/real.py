@@ -48,7 +48,7 @@ from rigdata.io.layout import WorkLayout
 from rigdata.io.ownership import foreign_files
 from rigdata.options import pipeline_opt, set_opt
 
-__all__ = ["bench_real", "make_capture", "sgbm", "score"]
+__all__ = ["bench_real", "clear_pair_capture", "make_capture", "sgbm", "score"]
 
 log = logging.getLogger(__name__)
 
@@ -57,14 +57,20 @@ FOCAL_PX = 3740.0  # Middlebury 2005/2006 full-size focal length
 BASELINE_M = 0.16  # and baseline
 
 
-def _clear(dest: Path) -> None:
-    """Remove this benchmark's earlier capture in ``dest``: refused when it holds anything the
-    benchmark did not write (a link, a user's file)."""
+#: the files of a two-view capture this benchmark (and ``bench two-view``) writes
+PAIR_FILES = frozenset(
+    {"capture.json", "calibration.json", "images/p0_tele.png", "images/p0_wide.png", MARKER}
+)
+
+
+def clear_pair_capture(dest: Path) -> None:
+    """Remove a two-view capture a benchmark wrote earlier in ``dest``: refused when it holds
+    anything else (a link, a user's file)."""
     from rigdata.errors import InputError
 
     if not (dest.exists() or dest.is_symlink()):
         return
-    own = {"capture.json", "calibration.json", "images/p0_tele.png", "images/p0_wide.png", MARKER}
+    own = PAIR_FILES
     foreign = (
         [dest.name]
         if dest.is_symlink() or not dest.is_dir()
@@ -173,7 +179,7 @@ def make_capture(dest: Path, data: Path = DATA) -> tuple[Path, Path, np.ndarray]
     left, right = cv2.imread(str(files[0])), cv2.imread(str(files[1]))
     gt = cv2.imread(str(files[2]), cv2.IMREAD_UNCHANGED).astype(np.float32)
     H, W = gt.shape
-    _clear(dest)
+    clear_pair_capture(dest)
     (dest / "images").mkdir(parents=True)
     cv2.imwrite(str(dest / "images/p0_tele.png"), left)
     cv2.imwrite(str(dest / "images/p0_wide.png"), right)

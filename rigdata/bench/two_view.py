@@ -36,66 +36,37 @@ from pathlib import Path
 import click
 import numpy as np
 
-from rigdata.io.atomic import MARKER
-from rigdata.io.ownership import foreign_files
+from rigdata.bench.real import clear_pair_capture
 from rigdata.options import pipeline_opt, set_opt
 
 __all__ = ["bench_two_view", "pair_capture", "pair_samples"]
 
 log = logging.getLogger(__name__)
 
-OWN = {"capture.json", "calibration.json", "images/p0_tele.png", "images/p0_wide.png", MARKER}
-
-
-def _clear(dest: Path) -> None:
-    """Remove this benchmark's earlier pair capture in ``dest``; refused when it holds anything
-    the benchmark did not write."""
-    from rigdata.errors import InputError
-
-    if not (dest.exists() or dest.is_symlink()):
-        return
-    foreign = (
-        [dest.name]
-        if dest.is_symlink() or not dest.is_dir()
-        else [f for f in foreign_files(dest) if f not in OWN]
-    )
-    if foreign:
-        raise InputError(
-            f"exists and holds what this benchmark did not write ({', '.join(foreign[:5])}): "
-            "rigdata never replaces what it did not write; give another --out",
-            dest,
-        )
-    shutil.rmtree(dest)
-
 
 def pair_capture(src: Path, a: str, b: str, dest: Path) -> dict:
     """Views ``a`` and ``b`` of the simulated capture ``src`` as a two-view capture in
     ``dest`` (``a`` as ``p0_tele``, ``b`` as ``p0_wide``) with the simulator's exact
-    calibration (``dest/calibration.json``). Returns {"capture", "calibration", "truth":
+    calibration (``dest/calibration.json``). The capture and its truth calibration are checked
+    first (a clear error, never a traceback). Returns {"capture", "calibration", "truth":
     {new view id: truth depth path}, "baseline_m"}."""
-    from rigdata.geometry.camera import Pose
     from rigdata.io.jsonio import read_json, write_json
 
-    man = read_json(src / "capture.json")
+    cap, calib = _checked(src)
+    man = read_json(cap.manifest_path)
     truth = read_json(src / "truth" / "calibration.json")
     entries = {v["id"]: v for v in man["views"]}
-    poses = {
-        v: Pose.from_quat(
-            np.asarray(truth["views"][v]["cam_from_world"]["rotation"]),
-            np.asarray(truth["views"][v]["cam_from_world"]["translation"]),
-        )
-        for v in (a, b)
-    }
-    _clear(dest)
+    poses = {v: calib[v][1] for v in (a, b)}
+    clear_pair_capture(dest)
     (dest / "images").mkdir(parents=True)
     new = {a: ("p0_tele", "tele"), b: ("p0_wide", "wide")}
     views, cviews = [], {}
     for old, (vid, camera) in new.items():
         img = dest / "images" / f"{vid}.png"
         try:
-            os.link(src / entries[old]["image"], img)
+            os.link(cap.view(old).image, img)
         except OSError:
-            shutil.copyfile(src / entries[old]["image"], img)
+            shutil.copyfile(cap.view(old).image, img)
         e = {k: x for k, x in entries[old].items() if k != "dual_pixel"}
         views.append(e | {"id": vid, "phone": "p0", "camera": camera, "image": f"images/{vid}.png"})
         cviews[vid] = {
@@ -136,23 +107,32 @@ def pair_capture(src: Path, a: str, b: str, dest: Path) -> dict:
     }
 
 
+def _checked(src: Path):
+    """The simulated capture ``src`` and its truth calibration, both checked:
+    (Capture, {view: (camera, cam_from_world)})."""
+    from rigdata.io.calibration import load_calibration
+    from rigdata.io.capture import load_capture
+    from rigdata.io.layout import TruthLayout
+
+    cap = load_capture(src)
+    return cap, load_calibration(TruthLayout.of_capture(src).calibration, cap)
+
+
 def _pairs(src: Path, n: int) -> list[tuple[str, str]]:
     """The centre phone's wide view with the wide views of the ``n`` other phones, nearest and
     farthest first alternately (by the truth's camera centres)."""
-    from rigdata.geometry.camera import Pose
-    from rigdata.io.jsonio import read_json
+    cap, calib = _checked(src)
+    ref = f"{cap.center_phone}_wide"
+    if ref not in calib:
+        from rigdata.errors import InputError
 
-    man = read_json(src / "capture.json")
-    truth = read_json(src / "truth" / "calibration.json")["views"]
-    centre = man["rig"]["center_phone"]
-    ref = f"{centre}_wide"
+        raise InputError(f"the truth calibration has no {ref} (the centre phone's wide)", src)
 
     def c(v):
-        p = truth[v]["cam_from_world"]
-        return Pose.from_quat(np.asarray(p["rotation"]), np.asarray(p["translation"])).center
+        return calib[v][1].center
 
     others = sorted(
-        (v for v in truth if v.endswith("_wide") and v != ref),
+        (v for v in calib if v.endswith("_wide") and v != ref),
         key=lambda v: np.linalg.norm(c(v) - c(ref)),
     )
     order = []
@@ -168,15 +148,16 @@ def _depth_range(pair: dict) -> tuple[float, float]:
     real's margins (near / 1.15, far / 0.85)."""
     from rigdata.io.images import read_exr
 
-    z = np.concatenate([read_exr(p)[read_exr(p) > 0] for p in pair["truth"].values()])
+    zs = [read_exr(p) for p in pair["truth"].values()]
+    z = np.concatenate([x[x > 0] for x in zs])
     lo, hi = np.percentile(z, [0.5, 99.5])
     return float(lo / 1.15), float(hi / 0.85)
 
 
-def pair_samples(work: Path, pair: dict, tol_px: float = 1.0) -> dict:
-    """Every view of a built pair: its model features, its labels and its confidence maps.
-    Returns {view: {"feats" (N, F), "err" (N,) px (inf = no estimate), "square" (N,) the
-    square rule's C, "pre" (N,)}} over the pixels with truth."""
+def pair_samples(work: Path, pair: dict) -> dict:
+    """Every view of a built pair, over its pixels with truth: {view: {"feats" (N, F) the
+    model's inputs, "err" (N,) disparity error px (inf = no estimate), "conf" (N,) the
+    stage's C (the square rule), "known" (N,) bool an estimate}}."""
     from rigdata.audit.mvs import truth_at_mvs
     from rigdata.geometry import two_view_confidence as tvc
     from rigdata.io.images import read_exr
@@ -277,6 +258,7 @@ def bench_two_view(
     from rigdata.io.atomic import claim_output_dir
     from rigdata.io.images import write_png
     from rigdata.io.jsonio import write_json
+    from rigdata.io.ownership import check_name
     from rigdata.stages import build_gt
     from rigdata.viz.charts import reliability_chart
 
@@ -290,7 +272,8 @@ def bench_two_view(
     for split, dirs in (("fit", fit_dirs), ("test", test_dirs)):
         for cap in _captures(dirs):
             for a, b in _pairs(cap, pairs):
-                name = f"{cap.name}-{a}-{b}"
+                # a folder of this benchmark's own, named from the capture: one plain name
+                name = check_name(f"{cap.name}-{a}-{b}", "a pair's folder name")
                 pair = pair_capture(cap, a, b, out / "pairs" / name / "capture")
                 # an earlier run's work folder is reused where its stage records match (same
                 # pair, same settings): rigdata's own cache, so that a refit is quick
@@ -311,7 +294,7 @@ def bench_two_view(
                     ),
                 )
                 build_gt.run(cfgs, pair["capture"], work, pair["calibration"], progress=False)
-                for v, s in pair_samples(work, pair, tol).items():
+                for v, s in pair_samples(work, pair).items():
                     data[split].append((f"{name}/{v}", s))
                 echo(f"two-view: {split} {name}: built ({time.perf_counter() - t0:.0f} s)")
     if not data["fit"]:

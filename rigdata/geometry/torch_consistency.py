@@ -1,6 +1,6 @@
 """The multi-view consistency confidence in torch (``confidence.backend = "torch"``, on
 ``confidence.device`` "cpu" or "cuda"): the same formulas as
-:mod:`rigdata.geometry.consistency` and :func:`rigdata.stages.confidence.near_depth_edge`,
+:mod:`rigdata.geometry.consistency` and :func:`rigdata.geometry.depth_edges.near_depth_edge`,
 as whole-image tensor operations, so that the confidence of a capture whose MVS ran on a GPU
 stays there.
 
@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from rigdata.geometry.camera import PinholeCamera, Pose
+from rigdata.geometry.depth_edges import plane_spacing
 
 __all__ = ["pair_consistency_torch", "top2_product_torch", "near_depth_edge_torch"]
 
@@ -106,11 +107,11 @@ def top2_product_torch(cs, baselines: list[np.ndarray], min_angle_deg: float):
 def near_depth_edge_torch(
     depth, mvs_cfg: dict, band_px: int, jump_planes: float, far_px: int | None = None
 ):
-    """(H, W) bool tensor: ``rigdata.stages.confidence.near_depth_edge`` of a depth tensor."""
+    """(H, W) bool tensor: ``rigdata.geometry.depth_edges.near_depth_edge`` of a depth tensor."""
     import torch
     import torch.nn.functional as F
 
-    spacing = (1 / mvs_cfg["near_m"] - 1 / mvs_cfg["far_m"]) / (mvs_cfg["num_planes"] - 1)
+    spacing = plane_spacing(mvs_cfg)
     known = depth > 0
     inv = torch.where(known, 1 / torch.where(known, depth, torch.ones_like(depth)), 0.0) / spacing
 

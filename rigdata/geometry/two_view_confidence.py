@@ -34,6 +34,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from rigdata.geometry.depth_edges import depth_edge_band
+
 __all__ = [
     "builtin_model",
     "FEATURES",
@@ -89,22 +91,15 @@ def edge_distance(
     """Where the view's inverse depth jumps by more than ``jump_planes`` plane spacings
     (``spacing``, 1/m) between neighbours: for each known pixel, its distance (px, Euclidean)
     to the nearest jump, and whether it is on the near or the far side of one within
-    ``band_px``. Returns (distance (H, W) float32, near (H, W) bool, far (H, W) bool)."""
+    ``band_px`` (:func:`~rigdata.geometry.depth_edges.depth_edge_band`, the confidence
+    stage's edge band). Returns (distance (H, W) float32, near (H, W) bool, far (H, W) bool)."""
     import cv2
 
-    known = depth > 0
-    inv = np.where(known, 1 / np.where(known, depth, 1), 0).astype(np.float32) / spacing
-    r = max(1, int(band_px))
-    k1 = np.ones((3, 3), np.uint8)
-    hi1 = cv2.dilate(np.where(known, inv, -1e9).astype(np.float32), k1)
-    lo1 = cv2.erode(np.where(known, inv, 1e9).astype(np.float32), k1)
-    jump = known & ((hi1 - lo1) > jump_planes)
+    jump = depth_edge_band(depth, spacing, 1, jump_planes)
     dist = cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
-    kb = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
-    hi = cv2.dilate(np.where(known, inv, -1e9).astype(np.float32), kb)
-    lo = cv2.erode(np.where(known, inv, 1e9).astype(np.float32), kb)
-    band = known & ((hi - lo) > jump_planes)
-    near = band & (inv >= 0.5 * (hi + lo))
+    r = max(1, int(band_px))
+    band = depth_edge_band(depth, spacing, r, jump_planes)
+    near = depth_edge_band(depth, spacing, r, jump_planes, far_px=0)
     return dist, near, band & ~near
 
 

@@ -381,7 +381,8 @@ def _write_texture_masks(truth: TruthLayout, rc, scene) -> None:
     surface wears a repeated (checker, dots), a stripe or no texture (issue 27, item 6)."""
     names = object_names_at_pixels(scene, rc.cam, rc.cam_from_world)
     kind_of = {o.name: scene.tile_kinds[o.tile] for o in scene.objects}
-    kinds = np.vectorize(lambda n: kind_of.get(n, ""), otypes=[object])(names)
+    uniq, inv = np.unique(names, return_inverse=True)  # a lookup per object, not per pixel
+    kinds = np.array([kind_of.get(n, "") for n in uniq], dtype=object)[inv.reshape(names.shape)]
     for mask, which in TEXTURE_MASKS.items():
         m = np.isin(kinds, which)
         write_png(truth.mask(mask, rc.view_id), m.astype(np.uint8) * 255)

@@ -22,13 +22,20 @@ from rigdata.geometry.consistency import (
     pair_consistency_numpy,
     top2_product_diverse,
 )
+from rigdata.geometry.depth_edges import near_depth_edge, plane_spacing
 from rigdata.io.calibration import load_calibration
 from rigdata.io.images import read_exr, write_exr, write_png
 from rigdata.io.jsonio import read_json
 from rigdata.io.layout import WorkLayout
 from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
 
-__all__ = ["ConfidenceConfig", "ConfidenceResult", "run", "view_confidence"]
+__all__ = [
+    "ConfidenceConfig",
+    "ConfidenceResult",
+    "near_depth_edge",
+    "run",
+    "view_confidence",
+]
 
 log = logging.getLogger(__name__)
 STAGE = "confidence"
@@ -151,7 +158,7 @@ def run(
         inputs |= lay.keyed(*(lay.distinct(v) for v in views))
     model, maps = None, set()
     if config.two_view_model:
-        model, model_inputs = _load_model(config.two_view_model, work)
+        model, model_inputs = _load_model(config.two_view_model)
         # the model's inputs: the MVS writes them for a view swept against a single source
         # (and for every view with mvs.distinctiveness); a one-partner view without them
         # keeps the square rule, with a warning
@@ -275,7 +282,7 @@ def _gate(config: ConfidenceConfig, lay, w, v: str, conf, depth, depth_t, mvs_cf
     return conf
 
 
-def _load_model(name: str, work: Path) -> tuple[dict, dict[str, Path]]:
+def _load_model(name: str) -> tuple[dict, dict[str, Path]]:
     """The two-view model ``confidence.two_view_model`` names ("builtin" or a JSON path) and
     the files to key the stage's reuse on (the JSON; none for the built-in one)."""
     from rigdata.geometry import two_view_confidence as tvc
@@ -341,7 +348,7 @@ def _two_view(config: ConfidenceConfig, model: dict, lay, w, v: str, conf, depth
 
     if config.edge_band_px > 0:
         write_exr(w.out(lay.conf_preband(v)), conf)
-    spacing = (1 / mvs_cfg["near_m"] - 1 / mvs_cfg["far_m"]) / (mvs_cfg["num_planes"] - 1)
+    spacing = plane_spacing(mvs_cfg)
     feats = tvc.features(
         np.sqrt(np.maximum(conf, 0)),
         config.sigma_px,
@@ -354,45 +361,6 @@ def _two_view(config: ConfidenceConfig, model: dict, lay, w, v: str, conf, depth
         read_exr(lay.cost(v)),
     )
     return tvc.predict(model, feats, depth > 0), RULE_TWO_VIEW
-
-
-def near_depth_edge(
-    depth: np.ndarray,
-    mvs_cfg: dict,
-    band_px: int,
-    jump_planes: float,
-    far_px: int | None = None,
-) -> np.ndarray:
-    """(H, W) bool: known pixels within ``band_px`` (square window) of a place where the view's
-    inverse depth jumps by more than ``jump_planes`` plane spacings (the MVS's planes:
-    ``mvs_cfg`` near_m, far_m, num_planes); unknown neighbours do not count.
-
-    ``far_px`` (None = ``band_px``; at most ``band_px``): the width on the far side. A pixel
-    is on the near side when its inverse depth is above the middle of the window's range
-    (it belongs to the foreground, where fattening puts wrong pixels); on the far side
-    only the pixels within ``far_px`` of the jump are in the band."""
-    import cv2
-
-    spacing = (1 / mvs_cfg["near_m"] - 1 / mvs_cfg["far_m"]) / (mvs_cfg["num_planes"] - 1)
-    known = depth > 0
-    inv = np.where(known, 1 / np.where(known, depth, 1), 0).astype(np.float32) / spacing
-
-    def window_range(r: int):
-        k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
-        hi = cv2.dilate(np.where(known, inv, -1e9).astype(np.float32), k)
-        lo = cv2.erode(np.where(known, inv, 1e9).astype(np.float32), k)
-        return hi, lo
-
-    hi, lo = window_range(band_px)
-    edge = known & ((hi - lo) > jump_planes)
-    far_px = band_px if far_px is None else min(far_px, band_px)
-    if far_px >= band_px:
-        return edge
-    near = inv >= 0.5 * (hi + lo)
-    if far_px <= 0:
-        return edge & near
-    hi2, lo2 = window_range(far_px)
-    return (edge & near) | (known & ((hi2 - lo2) > jump_planes))
 
 
 RULES = (
