@@ -74,6 +74,7 @@ def capture_row(outcome: dict, index: dict | None) -> dict:
             "tracks": st.get("num_tracks"),
             "uncertain": bool(st.get("uncertain", False)),
             "flags": list(st.get("flags", [])),
+            "timing_flags": list(st.get("timing_flags", [])),
             "max_centre_sigma_mm": ((st.get("uncertainty") or {}).get("max") or {}).get(
                 "centre_mm"
             ),
@@ -108,6 +109,7 @@ def write_report(res) -> Path:
         **res.counts(),
         "packed": sum(r["packed"] for r in rows),
         "sfm_uncertain": sum(bool((r.get("sfm") or {}).get("uncertain")) for r in rows),
+        "sfm_timing": sum(bool((r.get("sfm") or {}).get("timing_flags")) for r in rows),
         "train": sum(r["split"] == "train" for r in rows),
         "test": sum(r["split"] == "test" for r in rows),
         "mean_coverage": float(np.mean(cov)) if cov else None,
@@ -147,6 +149,13 @@ def write_report(res) -> Path:
                 if sfm.get("uncertain")
                 else ""
             )
+            + (
+                "<div class=why><b>timing</b>: "
+                + html.escape("; ".join(sfm["timing_flags"]))
+                + "</div>"
+                if sfm.get("timing_flags")
+                else ""
+            )
             + "</td>"
             f"<td>{_fmt(r.get('coverage'), '.1%')}</td>"
             f"<td>{'–' if not dr else f'{dr[0]:.1f} – {dr[1]:.1f} px'}</td>"
@@ -155,6 +164,7 @@ def write_report(res) -> Path:
         )
     t = totals
     unc_colour = colour["failed"] if t["sfm_uncertain"] else "inherit"
+    timing_colour = colour["failed"] if t["sfm_timing"] else "inherit"
     doc = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>rigdata report: {html.escape(str(out))}</title>
 <style>
@@ -175,6 +185,7 @@ th{{background:#fafafa}} img{{width:320px;display:block}}
 <div class=card style="color:{colour["failed"]}"><b>{t["failed"]}</b>failed</div>
 <div class=card><b>{t["packed"]}</b>packed ({t["train"]} train / {t["test"]} test)</div>
 <div class=card style="color:{unc_colour}"><b>{t["sfm_uncertain"]}</b>SfM uncertain, kept</div>
+<div class=card style="color:{timing_colour}"><b>{t["sfm_timing"]}</b>timing flagged</div>
 <div class=card><b>{_fmt(t["mean_coverage"], ".1%")}</b>mean coverage (conf ≥ 0.5)</div>
 <div class=card><b>{t["shards"]}</b>shards, {t["shard_bytes"] / 1e6:.1f} MB</div>
 </div>

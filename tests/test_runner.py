@@ -315,7 +315,8 @@ def test_an_uncertain_calibration_is_flagged_in_the_samples_and_the_report(refer
     rec_path = w / "sfm/stage.json"
     rec = read_json(rec_path)
     flag = "view p4_wide centre sigma: 3.1 mm > 2.5 (sfm.max_centre_sigma_mm)"
-    rec["stats"] |= {"uncertain": True, "flags": [flag]}
+    timing = "the views' exposures start 9.5 ms apart (...) > 1 (sfm.max_sync_spread_ms): ..."
+    rec["stats"] |= {"uncertain": True, "flags": [flag], "timing_flags": [timing]}
     rec_path.write_text(json.dumps(rec))
     res = pack_stage.run(pack_stage.PackConfig(), [w], tmp_path / "shards", progress=False)
     assert res.samples == 1
@@ -327,6 +328,7 @@ def test_an_uncertain_calibration_is_flagged_in_the_samples_and_the_report(refer
             ).read()
         )
     assert meta["sfm"]["uncertain"] is True and meta["sfm"]["flags"] == [flag]
+    assert meta["sfm"]["timing_flags"] == [timing]
     assert "expected_vertical_error" in meta
     row = capture_row(
         {
@@ -339,6 +341,7 @@ def test_an_uncertain_calibration_is_flagged_in_the_samples_and_the_report(refer
         idx,
     )
     assert row["sfm"]["uncertain"] is True and row["sfm"]["flags"] == [flag]
+    assert row["sfm"]["timing_flags"] == [timing]
     # the reference run's samples: given calibrations, never uncertain
     rep = read_json(reference.out / "report.json")
-    assert rep["totals"]["sfm_uncertain"] == 0
+    assert rep["totals"]["sfm_uncertain"] == 0 and rep["totals"]["sfm_timing"] == 0

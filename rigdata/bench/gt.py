@@ -226,6 +226,7 @@ def simulate_once(
     realism: str = "none",
     trigger_ms: float = 3.0,
     texture_masks: bool = False,
+    shake_deg_s: float = 3.0,
 ) -> Path:
     """Capture 0 of ``seed`` under ``root`` (rendered once; reused afterwards)."""
     from rigdata.sim import isp
@@ -236,6 +237,8 @@ def simulate_once(
     lens += "" if not effects else "-real-" + "+".join(effects)
     if "motion" in effects and trigger_ms != 3.0:
         lens += f"-trigger{trigger_ms:g}ms"
+    if "rolling" in effects and shake_deg_s != 3.0:
+        lens += f"-shake{shake_deg_s:g}degs"
     lens += "-texmasks" if texture_masks else ""
     dest = root / f"{preset}-{textures}{lens}-s{seed}"
     found = [p for p in dest.glob("*") if (p / "capture.json").is_file()] if dest.is_dir() else []
@@ -247,6 +250,7 @@ def simulate_once(
     if effects:
         kw["realism"] = ",".join(effects)
         kw["trigger_ms"] = trigger_ms
+        kw["shake_deg_s"] = shake_deg_s
     if texture_masks:
         kw["texture_masks"] = True
     return sim.run(dest, count=1, seed=seed, preset=preset, progress=False, **kw)[0]
@@ -268,6 +272,7 @@ def bench_gt(
     realism: str = "none",
     trigger_ms: float = 3.0,
     texture_masks: bool = False,
+    shake_deg_s: float = 3.0,
 ) -> dict:
     """Build and audit capture 0 of every seed of ``seeds`` (see the module docstring) into
     ``out/<label>/``; the captures are kept in ``out/captures/``. Returns the figures.
@@ -306,7 +311,15 @@ def bench_gt(
     t0 = time.perf_counter()
     caps = [
         simulate_once(
-            out / "captures", preset, s, textures, distortion, realism, trigger_ms, texture_masks
+            out / "captures",
+            preset,
+            s,
+            textures,
+            distortion,
+            realism,
+            trigger_ms,
+            texture_masks,
+            shake_deg_s,
         )
         for s in seeds
     ]
@@ -331,6 +344,7 @@ def bench_gt(
         "distortion": distortion,
         "realism": list(effects),
         "trigger_ms": trigger_ms if "motion" in effects else None,
+        "shake_deg_s": shake_deg_s if "rolling" in effects else None,
         "overrides": list(overrides),
         "workers": workers,
         "built": len(ok),
@@ -604,6 +618,14 @@ def main_options(fn):
             type=click.FloatRange(0, 100),
             help="With --realism motion: the phones' trigger offsets, uniform in +-this.",
         ),
+        click.option(
+            "--shake-deg-s",
+            default=3.0,
+            show_default=True,
+            type=click.FloatRange(0, 90),
+            help="With --realism rolling: the rig's largest angular speed (rigdata simulate "
+            "--shake-deg-s).",
+        ),
         set_opt,
         click.option(
             "--time",
@@ -642,6 +664,7 @@ def gt_cmd(
     distortion,
     realism,
     trigger_ms,
+    shake_deg_s,
     texture_masks,
     overrides,
     time_against,
@@ -674,6 +697,7 @@ def gt_cmd(
             realism=realism,
             trigger_ms=trigger_ms,
             texture_masks=texture_masks,
+            shake_deg_s=shake_deg_s,
         )
         for kind in kinds
     ]

@@ -56,7 +56,9 @@ from rigdata.options import out_dir_opt, preset_opt
     "jpeg); motion (a moving object, unsynchronised triggers: --trigger-ms); specular (glossy "
     "surfaces whose highlights move with the view); blur (with motion: the moving object blurred "
     "within each phone's 2-16 ms exposure, truth at its middle); mirror (one near box or "
-    "sphere mirror-like: it shows a reflection, at another depth than its surface); or a "
+    "sphere mirror-like: it shows a reflection, at another depth than its surface); rolling "
+    "(rolling-shutter readout, wide 20 ms and tele 15 ms, while the rig shakes in the hands: "
+    "--shake-deg-s); or a "
     "comma list of those "
     "effects. Seeded, "
     "recorded in truth/optics.json, with truth/masks/ of the pixels each scene effect touched; "
@@ -70,6 +72,15 @@ from rigdata.options import out_dir_opt, preset_opt
     help="With --realism motion (or phone): each phone's exposure starts at a random offset "
     "within +-this many milliseconds while one object moves at 0.2-2 m/s; every view's "
     "truth is exact at its own time, truth/masks/moving_<view>.png marks what moved.",
+)
+@click.option(
+    "--shake-deg-s",
+    default=3.0,
+    show_default=True,
+    type=click.FloatRange(0, 90),
+    help="With --realism rolling (or phone): the rig turns at up to this many deg/s (from a "
+    "sixth of it; 3 = held still by hand, 15 = carried while walking) and moves at up to "
+    "1 cm/s per deg/s; truth/masks/rolling_<view>.png marks the pixels moved more than 0.5 px.",
 )
 @click.option(
     "--layout",
@@ -119,6 +130,7 @@ def simulate(
     distortion: str,
     realism: str,
     trigger_ms: float,
+    shake_deg_s: float,
     layout: str,
     jpeg_quality: int,
     image_format: str,
@@ -162,6 +174,7 @@ def simulate(
         realism=realism,
         trigger_ms=trigger_ms,
         texture_masks=texture_masks,
+        shake_deg_s=shake_deg_s,
     ):
         click.echo(str(p))
 

@@ -91,6 +91,8 @@ class RigBAResult:
     pose_cov: np.ndarray | None = None  # (P, 6, 6)
     sigma_px: float | None = None  # the reprojection residuals' standard deviation, px
     intr_cov_joint: np.ndarray | None = None  # (C, 5, C, 5)
+    # (N, 2) the reprojection residuals at the solution, predicted minus observed pixel (x, y)
+    residuals_uv: np.ndarray | None = None
 
     @property
     def intr_cov(self) -> np.ndarray | None:
@@ -238,6 +240,8 @@ def rig_bundle_adjust(
     pose_cov, intr_joint, sigma_px = lm.covariance(s, r, intr, Xc, zs, Y, rig_R, rig_t)
     res_px = np.empty(lm.N)
     res_px[lm.order] = np.sqrt(s)
+    res_uv = np.empty((lm.N, 2))
+    res_uv[lm.order] = r
     # the intrinsics in the shape they came in: (C, 3) without distortion columns
     intr_out = intr[:, : np.asarray(prob.intr).shape[1]]
     return RigBAResult(
@@ -253,6 +257,7 @@ def rig_bundle_adjust(
         pose_cov,
         sigma_px,
         intr_joint,
+        res_uv,
     )
 
 

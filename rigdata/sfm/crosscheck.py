@@ -10,6 +10,9 @@ solution from a side that the adjustment did not optimise:
   phones do not have. With :func:`rigdata.sfm.rig.scale_to_metric`'s per-phone scale ratios.
 - :func:`residual_profile`: each view's reprojection residuals against the pooled ones: a view
   that the solution fits worse than the others is the one whose pose it got wrong.
+- :func:`row_drift`: each view's residuals against the image row: a rolling shutter read out
+  while the rig moves images every row from its own pose, and what the points cannot absorb
+  of it is left as residuals that change steadily from the top row to the bottom.
 - :func:`split_agreement`: two solutions, each from half of the tracks, started from the
   solution: their disagreement is an empirical measure of how well the data determine each
   pose (the delete-half jackknife, Efron & Tibshirani, "An introduction to the bootstrap",
@@ -25,7 +28,7 @@ import numpy as np
 from rigdata.geometry.camera import Camera, Pose, rotation_angle_deg
 from rigdata.io.capture import Capture
 
-__all__ = ["residual_profile", "rig_offsets", "split_agreement"]
+__all__ = ["capture_sync", "residual_profile", "rig_offsets", "row_drift", "split_agreement"]
 
 
 def rig_offsets(cap: Capture, views: dict[str, tuple[Camera, Pose]]) -> dict[str, dict]:
@@ -75,6 +78,90 @@ def residual_profile(residuals_px: np.ndarray, obs_cam: np.ndarray, vids: list[s
         "views": views,
         "worst_view": worst,
         "worst_ratio": views[worst]["ratio"] if worst else 1.0,
+    }
+
+
+def capture_sync(metadata: dict) -> dict | None:
+    """The spread of the views' exposure starts as the capture records them
+    (``metadata.frames.<view>.offset_ms``, the layout ``rigdata import`` and ``rigdata simulate
+    --realism motion`` write, from the phones' sensor timestamps): ``spread_ms`` (latest minus
+    earliest), ``earliest`` and ``latest`` (view, offset ms); None when the capture records no
+    times (two or more finite offsets are needed)."""
+    frames = metadata.get("frames") if isinstance(metadata, dict) else None
+    if not isinstance(frames, dict):
+        return None
+    offs = {}
+    for v, f in frames.items():
+        o = f.get("offset_ms") if isinstance(f, dict) else None
+        if isinstance(o, (int, float)) and not isinstance(o, bool) and np.isfinite(o):
+            offs[str(v)] = float(o)
+    if len(offs) < 2:
+        return None
+    lo, hi = min(offs, key=offs.get), max(offs, key=offs.get)
+    return {
+        "spread_ms": offs[hi] - offs[lo],
+        "earliest": [lo, offs[lo]],
+        "latest": [hi, offs[hi]],
+        "offsets_ms": offs,
+    }
+
+
+def row_drift(
+    residuals_uv: np.ndarray,
+    obs_uv: np.ndarray,
+    obs_cam: np.ndarray,
+    vids: list[str],
+    heights: dict[str, int],
+    min_observations: int = 30,
+) -> dict:
+    """Each view's reprojection residuals (``residuals_uv`` (N, 2) predicted minus observed px,
+    ``obs_uv`` (N, 2) the observed pixels, ``obs_cam`` (N,) the view index into ``vids``,
+    ``heights`` view -> image height px) regressed on the row: the observed minus predicted
+    x and y residuals, each fitted by least squares as ``a + b (y / H - 1/2)``.
+
+    A rolling shutter read out while the rig turns at ``w`` rad/s over ``T`` s shifts a row
+    ``f w T`` px more than the row above it, in the direction of the turn (the constant-velocity
+    model of Meingast, Geyer & Sastry 2005, "Geometric models of rolling-shutter cameras"): a
+    global-shutter adjustment leaves what the points cannot absorb of it as ``b``.
+
+    Per view (with at least ``min_observations``): ``drift_px`` = |(b_x, b_y)|, the residual's
+    change from the top row to the bottom; ``se_px``, its standard error; ``t`` = drift / se;
+    and the worst view (largest drift among those with t >= 3)."""
+    r = -np.asarray(residuals_uv, float)
+    uv = np.asarray(obs_uv, float)
+    oc = np.asarray(obs_cam, int)
+    ok = np.all(np.isfinite(r), 1) & np.all(np.abs(r) < 1e3, 1)
+    views = {}
+    for i, v in enumerate(vids):
+        m = (oc == i) & ok
+        if m.sum() < min_observations or v not in heights:
+            continue
+        yn = uv[m, 1] / heights[v] - 0.5
+        A = np.stack([np.ones_like(yn), yn], 1)
+        coef, *_ = np.linalg.lstsq(A, r[m], rcond=None)  # (2, 2): [a; b] for x and y
+        dof = max(1, m.sum() - 2)
+        sig2 = np.sum((r[m] - A @ coef) ** 2, 0) / dof  # (2,) residual variance of x and y
+        var_b = sig2 / max(np.sum((yn - yn.mean()) ** 2), 1e-12)
+        b = coef[1]
+        drift = float(np.hypot(*b))
+        se = (
+            float(np.sqrt(np.sum(var_b * b**2) / drift**2))
+            if drift > 0
+            else float(np.sqrt(var_b.max()))
+        )
+        views[v] = {
+            "drift_px": drift,
+            "drift_xy_px": [float(b[0]), float(b[1])],
+            "se_px": se,
+            "t": drift / se if se > 0 else 0.0,
+            "observations": int(m.sum()),
+        }
+    sig = {v: d for v, d in views.items() if d["t"] >= 3}
+    worst = max(sig, key=lambda v: sig[v]["drift_px"], default=None)
+    return {
+        "views": views,
+        "worst_view": worst,
+        "worst_drift_px": sig[worst]["drift_px"] if worst else 0.0,
     }
 
 

@@ -8,7 +8,10 @@ exposure, ISO, rolling-shutter skew, the black and white levels), and for a wide
 ``<ts>_left.pgm`` / ``<ts>_right.pgm`` (the dual-pixel halves, 16-bit big-endian, with a black
 level). ``<ts>`` is the trigger time plus the phone's start offset, uniform in
 ``[0, sync_jitter_ms]`` (both cameras of a phone start together): a group spreads over at most
-``sync_jitter_ms``. Captures are triggered one second apart. The truth stays as it is, in
+``sync_jitter_ms``; with ``--realism motion`` each view's trigger offset in the scene
+(``metadata.frames``) is added, and its exposure time (``blur``) and readout (``rolling``:
+wide 20 ms, tele 15 ms, stated for every capture) are the ones it was rendered with. Captures
+are triggered one second apart. The truth stays as it is, in
 ``OUT/<raw>-truth/<capture id>/`` with the id ``rigdata import`` gives that group
 (``<raw>-<leader timestamp in ms>``).
 
@@ -29,12 +32,14 @@ from rigdata.geometry.camera import Pose
 from rigdata.io.images import read_png
 from rigdata.io.jsonio import read_json, write_json
 from rigdata.io.raw import camera_to_camera2, pose_to_camera2, write_pgm16
+from rigdata.sim.shutter import READOUT_MS
 
 __all__ = ["run", "rgb_to_nv21", "TRIGGER0_NS", "BLACK", "WHITE"]
 
 TRIGGER0_NS = 1_600_000_000_000_000_000  # the first trigger (2020-09-13)
 BLACK, WHITE = 4096, 65535  # the dual-pixel PGMs' black and white levels
-READOUT_NS = 20_000_000  # the rolling-shutter skew stated in the metadata (20 ms)
+#: the rolling-shutter skew stated in the metadata, per camera (rigdata.sim.shutter's readout)
+READOUT_NS = {role: int(ms * 1_000_000) for role, ms in READOUT_MS.items()}
 
 
 def rgb_to_nv21(rgb: np.ndarray) -> bytes:
@@ -66,12 +71,18 @@ def _write_view(d: Path, ts: int, img: np.ndarray, image_format: str, quality: i
         (d / f"{ts}.jpg").write_bytes(buf.tobytes())
 
 
-def _metadata(view: dict, phone: dict, ts: int, rng) -> dict:
+def _metadata(view: dict, phone: dict, ts: int, rng, frame: dict | None = None) -> dict:
+    """A view's camera2 metadata; ``frame``: the capture's record of it (``metadata.frames``,
+    with --realism motion, blur or rolling), whose exposure time and readout it then states."""
+    frame = frame or {}
+    exposure = int(rng.uniform(4e6, 16e6))  # drawn either way: the stream stays the same
     meta = {
         "android.sensor.timestamp": ts,
-        "android.sensor.exposureTime": int(rng.uniform(4e6, 16e6)),
+        "android.sensor.exposureTime": int(frame.get("exposure_time_ns") or exposure),
         "android.sensor.sensitivity": int(rng.choice([50, 100, 200, 400])),
-        "android.sensor.rollingShutterSkew": READOUT_NS,
+        "android.sensor.rollingShutterSkew": int(
+            frame.get("rolling_shutter_skew_ns") or READOUT_NS[view["camera"]]
+        ),
         **camera_to_camera2(view["prior_intrinsics"]),
     }
     pose = phone.get("cam_from_rig", {}).get(view["camera"])
@@ -94,13 +105,16 @@ def _to_phones(
     """One rendered capture written as the phones' files; returns the leader's timestamp."""
     m = read_json(cap / "capture.json")
     phones = {p["id"]: p for p in m["rig"]["phones"]}
+    frames = m["metadata"].get("frames", {})
     for v in m["views"]:
-        ts = trigger + offsets[v["phone"]]
+        # the phone's start offset; with --realism motion also its trigger offset in the scene
+        frame = frames.get(v["id"], {})
+        ts = trigger + offsets[v["phone"]] + int(round(frame.get("offset_ms", 0.0) * 1e6))
         d = raw / v["phone"] / v["camera"]
         d.mkdir(parents=True, exist_ok=True)
         _write_view(d, ts, read_png(cap / v["image"]), image_format, quality)
         (d / f"{ts}.json").write_text(
-            json.dumps(_metadata(v, phones[v["phone"]], ts, rng), indent=1)
+            json.dumps(_metadata(v, phones[v["phone"]], ts, rng, frame), indent=1)
         )
         if "dual_pixel" in v:
             for half, side in (("a", "left"), ("b", "right")):

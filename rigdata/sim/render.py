@@ -23,6 +23,7 @@ import numpy as np
 
 from rigdata.geometry.camera import Camera, Pose
 from rigdata.sim.scene import Scene
+from rigdata.sim.shutter import RowPoses
 
 __all__ = ["half_aperture_samples", "render_pinhole", "render_thin_lens", "DPRender"]
 
@@ -70,11 +71,22 @@ def _chief_dirs(cam: Camera, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
 
 
 def _to_world(
-    pose: Pose, origins_c: np.ndarray, dirs_c: np.ndarray
+    pose: Pose | RowPoses, origins_c: np.ndarray, dirs_c: np.ndarray, r0: int = 0, r1: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
-    Rt = pose.R.T
-    o = (origins_c - pose.t) @ Rt.T
-    d = dirs_c @ Rt.T
+    """Camera-frame ray origins and directions (N, 3) -> world frame (directions unit).
+    ``pose``: one ``cam_from_world``, or one per image row (:class:`~rigdata.sim.shutter.
+    RowPoses`, a rolling shutter): then the rays are those of rows ``r0..r1``, row by row,
+    the same number for every row."""
+    if isinstance(pose, RowPoses):
+        n = r1 - r0
+        R, t = pose.R[r0:r1], pose.t[r0:r1, None, :]
+        # R_y^T x for every ray x of row y, as row vectors: x^T R_y
+        o = np.matmul(origins_c.reshape(n, -1, 3) - t, R).reshape(-1, 3)
+        d = np.matmul(dirs_c.reshape(n, -1, 3), R).reshape(-1, 3)
+    else:
+        Rt = pose.R.T
+        o = (origins_c - pose.t) @ Rt.T
+        d = dirs_c @ Rt.T
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     return o, d
 
@@ -85,10 +97,10 @@ def _row_chunks(height: int, width: int, rays_per_px: int):
         yield r0, min(height, r0 + rows)
 
 
-def _depth_rows(scene: Scene, cam: Camera, pose: Pose, r0: int, r1: int) -> np.ndarray:
+def _depth_rows(scene: Scene, cam: Camera, pose: Pose | RowPoses, r0: int, r1: int) -> np.ndarray:
     ys, xs = np.mgrid[r0:r1, 0 : cam.width]
     d = _chief_dirs(cam, xs.ravel().astype(np.float64), ys.ravel().astype(np.float64))
-    o, dw = _to_world(pose, np.zeros_like(d), d)
+    o, dw = _to_world(pose, np.zeros_like(d), d, r0, r1)
     t, _ = scene.trace(o, dw)
     z = t / np.linalg.norm(d, axis=1)  # z-depth = range * cos = t / |d| for d with z = 1
     z[~np.isfinite(z)] = 0.0
@@ -110,7 +122,7 @@ def _jittered_chunks(H: int, W: int, n: int, rng: np.random.Generator, rows=None
 def render_pinhole(
     scene: Scene,
     cam: Camera,
-    pose: Pose,
+    pose: Pose | RowPoses,
     supersample: int,
     rng: np.random.Generator,
     rows: tuple[int, int] | None = None,
@@ -131,7 +143,7 @@ def render_pinhole(
         px = xs.ravel()[:, None] + jit[..., 0]
         py = ys.ravel()[:, None] + jit[..., 1]
         d = _chief_dirs(cam, px.ravel(), py.ravel())
-        o, dw = _to_world(pose, np.zeros_like(d), d)
+        o, dw = _to_world(pose, np.zeros_like(d), d, r0, r1)
         _, col = scene.trace(o, dw)
         rgb[r0:r1] = col.reshape(r1 - r0, W, n, 3).mean(axis=2)
         depth[r0:r1] = _depth_rows(scene, cam, pose, r0, r1)
@@ -154,7 +166,7 @@ class DPRender:
 def render_thin_lens(
     scene: Scene,
     cam: Camera,
-    pose: Pose,
+    pose: Pose | RowPoses,
     aperture_m: float,
     focus_m: float,
     samples_per_half: int,
@@ -179,7 +191,7 @@ def render_thin_lens(
         pf = _chief_dirs(cam, px, py) * focus_m
         L = np.zeros((npx * n2, 3))
         L[:, :2] = np.tile(lens, (npx, 1))
-        o, dw = _to_world(pose, L, pf - L)
+        o, dw = _to_world(pose, L, pf - L, r0, r1)
         _, col = scene.trace(o, dw)
         col = col.reshape(r1 - r0, W, n2, 3)
         a[r0:r1] = 0.5 * col[:, :, :samples_per_half].mean(axis=2)
@@ -188,7 +200,7 @@ def render_thin_lens(
     return DPRender(a, b, depth)
 
 
-def object_names_at_pixels(scene: Scene, cam: Camera, pose: Pose) -> np.ndarray:
+def object_names_at_pixels(scene: Scene, cam: Camera, pose: Pose | RowPoses) -> np.ndarray:
     """(H, W) object array: the name of the scene object each pixel centre's chief ray hits
     ("" on a miss), e.g. to mask what a moving object touched."""
     H, W = cam.height, cam.width
@@ -197,13 +209,13 @@ def object_names_at_pixels(scene: Scene, cam: Camera, pose: Pose) -> np.ndarray:
     for r0, r1 in _row_chunks(H, W, 1):
         ys, xs = np.mgrid[r0:r1, 0:W]
         d = _chief_dirs(cam, xs.ravel().astype(np.float64), ys.ravel().astype(np.float64))
-        o, dw = _to_world(pose, np.zeros_like(d), d)
+        o, dw = _to_world(pose, np.zeros_like(d), d, r0, r1)
         gid = scene.object_index(o, dw)
         out[r0:r1] = names[np.where(gid >= 0, gid, len(names) - 1)].reshape(r1 - r0, W)
     return out
 
 
-def specular_at_pixels(scene: Scene, cam: Camera, pose: Pose) -> np.ndarray:
+def specular_at_pixels(scene: Scene, cam: Camera, pose: Pose | RowPoses) -> np.ndarray:
     """(H, W) float32: the specular highlight (linear radiance, :meth:`Scene.trace`) that each
     pixel centre's chief ray sees, 0 on Lambertian surfaces and misses."""
     H, W = cam.height, cam.width
@@ -211,7 +223,7 @@ def specular_at_pixels(scene: Scene, cam: Camera, pose: Pose) -> np.ndarray:
     for r0, r1 in _row_chunks(H, W, 1):
         ys, xs = np.mgrid[r0:r1, 0:W]
         d = _chief_dirs(cam, xs.ravel().astype(np.float64), ys.ravel().astype(np.float64))
-        o, dw = _to_world(pose, np.zeros_like(d), d)
+        o, dw = _to_world(pose, np.zeros_like(d), d, r0, r1)
         h = np.zeros(len(d), np.float32)
         scene.trace(o, dw, specular_out=h)
         out[r0:r1] = h.reshape(r1 - r0, W)

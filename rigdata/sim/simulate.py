@@ -32,7 +32,7 @@ from rigdata.io.images import write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import TruthLayout
 from rigdata.io.ownership import check_removable, replace_owned_dir
-from rigdata.sim import isp, materials, motion
+from rigdata.sim import isp, materials, motion, shutter
 from rigdata.sim.preview import capture_preview
 from rigdata.sim.render import (
     DPRender,
@@ -165,6 +165,7 @@ def simulate_capture(
     realism: tuple[str, ...] = (),
     trigger_ms: float = 3.0,
     texture_masks: bool = False,
+    shake_deg_s: float = 3.0,
 ) -> Path:
     """Render one capture into ``out/capture_id`` (written to a temp dir, then renamed).
     ``realism``: the effects of :mod:`rigdata.sim.isp` applied to the images and ``motion``
@@ -208,7 +209,7 @@ def simulate_capture(
     # one stream per kind of effect, spawned after every earlier stream and whichever effects
     # are on: a clean capture renders as before, and one effect on or off never changes the
     # others' draws
-    s_isp, s_motion, s_gloss, s_blur, s_mirror = ss.spawn(5) if realism else (None,) * 5
+    s_isp, s_motion, s_gloss, s_blur, s_mirror, s_shake = ss.spawn(6) if realism else (None,) * 6
     phone_isp = isp.draw(np.random.default_rng(s_isp), phones) if isp_effects else {}
     gloss = materials.draw(np.random.default_rng(s_gloss), scene) if "specular" in realism else {}
     if gloss:
@@ -240,7 +241,19 @@ def simulate_capture(
             ]
             for p in phones
         }
-    if plan or gloss or mirror or texture_masks:
+    # rolling shutter: the rig's shake about the centre phone's wide camera; every view's rows
+    # each at their own instant, its truth calibration at its middle row's (rigdata.sim.shutter)
+    shake = (
+        shutter.draw(
+            np.random.default_rng(s_shake),
+            rig.camera(f"{rig.center_phone}_wide").cam_from_world.center,
+            shake_deg_s,
+        )
+        if "rolling" in realism
+        else None
+    )
+    mid_poses: dict = {}
+    if plan or gloss or mirror or texture_masks or shake:
         truth.mask("moving", "x").parent.mkdir(parents=True)
 
     bar = tqdm(
@@ -261,6 +274,13 @@ def simulate_capture(
             "bit_depth": 8,
         }
         vopt: dict = {"exposure": exposure, "white_balance": [float(v) for v in wb]}
+        rows_pose = None
+        if shake:  # every row from its own pose: rc renders through them
+            start = plan.trigger_offset_s[rc.phone] if plan else 0.0
+            times = shutter.row_times(cfg.height, rc.role, start, exposures.get(rc.phone, 0.0))
+            rows_pose = shutter.row_poses(shake, rc.cam_from_world, times)
+            mid_poses[rc.view_id] = shutter.mid_pose(shake, rc.cam_from_world, times)
+            rc = dataclasses.replace(rc, cam_from_world=rows_pose)
         vscene = phone_scene.get(rc.phone, scene)  # the scene at this phone's trigger time
         others, blurred = [], None
         if exposures:  # the instants of the exposure: the middle one is the view's own
@@ -311,6 +331,14 @@ def simulate_capture(
                 vopt["blur_samples"] = 1 + len(others)
             write_png(truth.mask("moving", rc.view_id), m.astype(np.uint8) * 255)
             vopt["trigger_offset_ms"] = 1000 * plan.trigger_offset_s[rc.phone]
+        if shake:
+            rmask, shift = shutter.rolling_mask(rc.cam, rows_pose, mid_poses[rc.view_id], depth)
+            write_png(truth.mask("rolling", rc.view_id), rmask.astype(np.uint8) * 255)
+            vopt["readout_ms"] = shutter.READOUT_MS[rc.role]
+            vopt["rolling_shift_px"] = {
+                "median": float(np.nanmedian(shift)) if np.isfinite(shift).any() else 0.0,
+                "max": float(np.nanmax(shift)) if np.isfinite(shift).any() else 0.0,
+            }
         if texture_masks:
             _write_texture_masks(truth, rc, vscene)
         if mirror:
@@ -343,7 +371,16 @@ def simulate_capture(
         views_json.append(view)
         optics["views"][rc.view_id] = vopt
 
+    if shake:  # the truth calibration: every camera where its middle row saw from
+        rig = dataclasses.replace(
+            rig,
+            cameras=tuple(
+                dataclasses.replace(c, cam_from_world=mid_poses[c.view_id]) for c in rig.cameras
+            ),
+        )
     manifest = _manifest(capture_id, views_json, rig, seed, preset, textures, distortion)
+    if plan or shake:
+        manifest["metadata"].update(_frames_metadata(rig, plan, exposures, bool(shake)))
     if realism:
         manifest["metadata"]["realism"] = list(realism)
         if phone_isp:
@@ -355,6 +392,11 @@ def simulate_capture(
                 optics["motion"]["truth_instant"] = "the middle of each phone's exposure"
         if mirror:
             optics["mirror"] = {"object": mirror[0], "reflectance": mirror[1]}
+        if shake:
+            optics["rolling_shutter"] = shake.to_json() | {
+                "truth_calibration": "each camera's pose at its middle row's instant",
+                "truth_depth": "z of the point each pixel's own row's ray hits, in that row's frame",
+            }
         if gloss:
             optics["specular"] = {
                 k: {"weight": w, "shininess": n} for k, (w, n) in sorted(gloss.items())
@@ -366,6 +408,36 @@ def simulate_capture(
     write_png(truth.preview, capture_preview(capture_id, images, dps, depths, rig.center_phone))
     replace_owned_dir(tmp, final, f"the capture {capture_id}/")
     return final
+
+
+#: the sensor timestamp of a simulated capture's centre wide view (as a phone writes it), ns
+FRAME0_NS = 1_600_000_000_000_000_000
+
+
+def _frames_metadata(rig: VirtualRig, plan, exposures: dict, rolling: bool) -> dict:
+    """``metadata.frames`` and ``metadata.sync`` as a synchronised capture app records them
+    (the layout ``rigdata import`` writes): every view's exposure start relative to the centre
+    phone's wide view (``offset_ms``, from its sensor timestamp), its exposure time with
+    ``--realism blur`` and its rolling-shutter skew with ``rolling``; ``sync.spread_ms`` the
+    latest start minus the earliest."""
+    offs = {c.phone: (plan.trigger_offset_s[c.phone] if plan else 0.0) for c in rig.cameras}
+    ref = offs[rig.center_phone]
+    frames = {}
+    for c in rig.cameras:
+        off_ms = 1000 * (offs[c.phone] - ref)
+        frames[c.view_id] = {
+            "timestamp_ns": FRAME0_NS + int(round(off_ms * 1e6)),
+            "offset_ms": off_ms,
+            "exposure_time_ns": int(round(exposures[c.phone] * 1e9)) if exposures else None,
+            "iso": None,
+            "rolling_shutter_skew_ns": int(round(shutter.READOUT_MS[c.role] * 1e6))
+            if rolling
+            else None,
+        }
+    spread = max(f["offset_ms"] for f in frames.values()) - min(
+        f["offset_ms"] for f in frames.values()
+    )
+    return {"sync": {"spread_ms": spread, "leader": f"{rig.center_phone}_wide"}, "frames": frames}
 
 
 #: truth/masks/<name>_<view>.png of --texture-masks: the texture kinds each marks
@@ -631,6 +703,7 @@ def run(
     realism: str | None = None,
     trigger_ms: float = 3.0,
     texture_masks: bool = False,
+    shake_deg_s: float = 3.0,
 ) -> list[Path]:
     """Simulate ``count`` captures into ``out``; capture i uses seed ``(seed, i)``.
 
@@ -643,12 +716,16 @@ def run(
     ``...-real-s<seed>-<i>``; the same geometry, scene and truth as without), or ``motion``
     (:mod:`rigdata.sim.motion`: a moving object, the phones' trigger offsets uniform in
     +-``trigger_ms``; every view's truth at its own time, ``truth/masks/moving_<view>.png``).
+    ``rolling`` (:mod:`rigdata.sim.shutter`): every row of a view at its own instant of the
+    readout while the rig shakes at up to ``shake_deg_s`` deg/s; ``truth/masks/rolling_<view>.png``.
     ``texture_masks``: also ``truth/masks/{repeated,stripes,textureless}_<view>.png``, the
     pixels whose surface wears a repeated, a stripe or no texture (the images do not change).
     Returns the capture directories. Same seed -> byte-identical files.
     """
     if not 0 <= trigger_ms <= 100:
         raise InputError(f"trigger_ms must be within 0..100 ms, not {trigger_ms!r}")
+    if not 0 <= shake_deg_s <= 90:
+        raise InputError(f"shake_deg_s must be within 0..90 deg/s, not {shake_deg_s!r}")
     if textures not in ("noise", "natural"):
         raise InputError(f"textures must be noise or natural, not {textures!r}")
     if distortion not in ("none", "phone"):
@@ -689,6 +766,7 @@ def run(
                 effects,
                 trigger_ms,
                 texture_masks,
+                shake_deg_s,
             )
         )
         log.info("simulated %s in %.1f s", paths[-1], time.perf_counter() - t0)

@@ -224,13 +224,15 @@ def _sources(work: Path) -> dict[str, str]:
 
 def _sfm_flags(work: Path) -> dict:
     """SfM's verdict on the sample's calibration: ``uncertain`` (kept by ``sfm.accept_uncertain``
-    although a figure was out of bounds), the ``flags`` naming those figures, and the largest
+    although a figure was out of bounds), the ``flags`` naming those figures, the
+    ``timing_flags`` (unsynchronised phones, a rig that moved during the readout), and the largest
     standard deviations of a camera's centre (mm) and rotation (deg)."""
     st = read_json(WorkLayout(work).record("sfm")).get("stats", {})
     unc = (st.get("uncertainty") or {}).get("max") or {}
     return {
         "uncertain": bool(st.get("uncertain", False)),
         "flags": list(st.get("flags", [])),
+        "timing_flags": list(st.get("timing_flags", [])),
         "max_centre_sigma_mm": unc.get("centre_mm"),
         "max_rotation_sigma_deg": unc.get("rotation_deg"),
     }

@@ -189,6 +189,16 @@ class SfmConfig:
     split_max_iterations: int = 15
     # a view's median reprojection residual over the pooled median (good solutions <= 1.29)
     max_residual_ratio: float = 1.5
+    # --- the capture's timing (issue 26). Flagged in calibration.json, the stage record, every
+    # packed sample's meta.json and the run's report, never a failure: a static scene is fine.
+    # the views' exposure starts (metadata.frames offset_ms, the phones' timestamps) spread over
+    # more than this: whatever moves is in a different place in each phone's images (the
+    # default is `rigdata import --max-sync-ms`'s)
+    max_sync_spread_ms: float = 1.0
+    # a view's residuals change from its top row to its bottom by more than this (px, with
+    # t >= 5): the rig moved during a rolling-shutter readout (README: calibrated on clean
+    # tuning captures)
+    max_row_drift_px: float = 0.3
     # a solution out of these bounds after every attempt: false = SfM fails (exit 2, naming the
     # view and the figure); true = it passes with a warning, flagged in calibration.json, the
     # stage record, every packed sample's meta.json and the run's report
@@ -246,6 +256,8 @@ class SfmConfig:
                 "max_split_centre_mm",
                 "max_split_rotation_deg",
                 "max_residual_ratio",
+                "max_sync_spread_ms",
+                "max_row_drift_px",
             ),
             at_most={
                 "max_num_features": 200_000,
@@ -520,6 +532,37 @@ def uncertainty_flags(stats: dict, cfg: SfmConfig, cap: Capture) -> list[str]:
     return out
 
 
+#: a view's row drift is flagged only when it is this many standard errors from zero
+ROW_DRIFT_MIN_T = 5.0
+
+
+def timing_flags(stats: dict, cfg: SfmConfig) -> list[str]:
+    """What the capture's timing did beyond ``cfg``'s bounds (``stats``: ``sync`` from the
+    capture's recorded times, ``rolling`` from the solution's residuals), each naming the views
+    and the figure; empty = none."""
+    out = []
+    sync = stats.get("sync")
+    if cfg.max_sync_spread_ms > 0 and sync and sync["spread_ms"] > cfg.max_sync_spread_ms:
+        (lo, t_lo), (hi, t_hi) = sync["earliest"], sync["latest"]
+        out.append(
+            f"the views' exposures start {sync['spread_ms']:.3g} ms apart ({lo} at {t_lo:+.3g} ms, "
+            f"{hi} at {t_hi:+.3g} ms) > {cfg.max_sync_spread_ms:g} (sfm.max_sync_spread_ms): "
+            "whatever moves is in a different place in each phone's images"
+        )
+    for v, d in (stats.get("rolling") or {}).get("views", {}).items():
+        if (
+            cfg.max_row_drift_px > 0
+            and d["drift_px"] > cfg.max_row_drift_px
+            and d["t"] >= ROW_DRIFT_MIN_T
+        ):
+            out.append(
+                f"view {v} residuals drift {d['drift_px']:.3g} px from its top row to its bottom "
+                f"(t = {d['t']:.1f}) > {cfg.max_row_drift_px:g} (sfm.max_row_drift_px): the rig "
+                "moved during the rolling-shutter readout"
+            )
+    return out
+
+
 @dataclass
 class _Session:
     """What every mapping attempt of one capture shares: the database of features and matches,
@@ -630,9 +673,14 @@ def _solve(
         log.warning(
             "sfm: the solution is uncertain, kept (sfm.accept_uncertain): %s", "; ".join(flags)
         )
+    stats["sync"] = crosscheck.capture_sync(ss.cap.metadata)
+    timing = timing_flags(stats, cfg)
+    for f in timing:
+        log.warning("sfm: timing: %s", f)
     stats.update(
         uncertain=bool(flags),
         flags=flags,
+        timing_flags=timing,
         metric=ss.use_rig,
         scale_source="prior wide<->tele cam_from_rig (held constant in the final bundle adjustment)"
         if ss.use_rig
@@ -759,6 +807,9 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
         }
         prob, res, vids, cfr, adjust = extra.pop("_adjustment")
         extra["residuals"] = crosscheck.residual_profile(res.residuals_px, prob.obs_cam, vids)
+        extra["rolling"] = crosscheck.row_drift(
+            res.residuals_uv, prob.obs_uv, prob.obs_cam, vids, {v.id: v.height for v in cap.views}
+        )
         if cfg.split_check:
             t3 = time.perf_counter()
             extra["split"] = crosscheck.split_agreement(

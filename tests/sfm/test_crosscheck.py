@@ -12,7 +12,13 @@ from rigdata.geometry.camera import Pose
 from rigdata.geometry.rig_ba import rig_bundle_adjust
 from rigdata.io.capture import load_capture
 from rigdata.io.jsonio import read_json
-from rigdata.sfm.crosscheck import residual_profile, rig_offsets, split_agreement
+from rigdata.sfm.crosscheck import (
+    capture_sync,
+    residual_profile,
+    rig_offsets,
+    row_drift,
+    split_agreement,
+)
 from tests.geometry.test_rig_ba import _truth_problem
 
 
@@ -48,6 +54,70 @@ def test_residual_profile_finds_the_view_that_fits_worse():
     assert prof["worst_view"] == "c" and prof["worst_ratio"] > 2
     assert all(0.7 < prof["views"][v]["ratio"] < 1.3 for v in "abd")
     assert prof["views"]["c"]["observations"] == 500
+
+
+def test_row_drift_finds_the_view_read_out_while_the_rig_turned():
+    """A view whose residuals grow steadily from its top row to its bottom (a rolling shutter
+    while the rig turned) stands out; noise alone gives a drift within a few standard errors."""
+    rng = np.random.default_rng(1)
+    n = 800
+    obs_cam = np.repeat(np.arange(3), n)
+    uv = np.stack([rng.uniform(0, 640, 3 * n), rng.uniform(0, 480, 3 * n)], 1)
+    res = rng.normal(0, 0.3, (3 * n, 2))  # predicted minus observed
+    # view b: the observed x runs 1.2 px further right at the bottom row than at the top
+    yb = uv[obs_cam == 1, 1] / 480 - 0.5
+    res[obs_cam == 1, 0] -= 1.2 * yb
+    d = row_drift(res, uv, obs_cam, ["a", "b", "c"], {"a": 480, "b": 480, "c": 480})
+    assert d["worst_view"] == "b"
+    assert d["views"]["b"]["drift_px"] == pytest.approx(1.2, abs=0.1)
+    assert d["views"]["b"]["drift_xy_px"][0] == pytest.approx(1.2, abs=0.1)
+    assert d["views"]["b"]["t"] > 20
+    assert d["views"]["a"]["t"] < 4 and d["views"]["c"]["t"] < 4
+    assert d["views"]["a"]["drift_px"] < 0.15
+    # too few observations: no figure for that view
+    few = row_drift(res[:20], uv[:20], obs_cam[:20], ["a"], {"a": 480})
+    assert few["views"] == {} and few["worst_view"] is None and few["worst_drift_px"] == 0.0
+
+
+def test_capture_sync_reads_the_recorded_exposure_starts():
+    frames = {
+        "p2_wide": {"offset_ms": 0.0},
+        "p0_wide": {"offset_ms": -4.5},
+        "p4_tele": {"offset_ms": 6.0},
+    }
+    s = capture_sync({"frames": frames})
+    assert s["spread_ms"] == pytest.approx(10.5)
+    assert s["earliest"] == ["p0_wide", -4.5] and s["latest"] == ["p4_tele", 6.0]
+    # nothing recorded, one view, or values that are not numbers: no figure
+    assert capture_sync({}) is None and capture_sync({"frames": {"a": {"offset_ms": 1.0}}}) is None
+    bad = {"frames": {"a": {"offset_ms": "soon"}, "b": {"offset_ms": float("nan")}, "c": 3}}
+    assert capture_sync(bad) is None
+
+
+def test_timing_flags_name_the_views_and_the_bound():
+    from rigdata.stages.sfm import SfmConfig, timing_flags
+
+    stats = {
+        "sync": capture_sync(
+            {"frames": {"p2_wide": {"offset_ms": 0.0}, "p3_wide": {"offset_ms": 9.0}}}
+        ),
+        "rolling": {
+            "views": {
+                "p1_tele": {"drift_px": 0.9, "t": 12.0},
+                "p0_wide": {"drift_px": 0.9, "t": 2.0},  # not significant
+                "p4_wide": {"drift_px": 0.1, "t": 30.0},  # within the bound
+            }
+        },
+    }
+    flags = timing_flags(stats, SfmConfig())
+    assert len(flags) == 2
+    assert (
+        "9 ms apart" in flags[0] and "p3_wide" in flags[0] and "sfm.max_sync_spread_ms" in flags[0]
+    )
+    assert "view p1_tele" in flags[1] and "sfm.max_row_drift_px" in flags[1]
+    off = SfmConfig(max_sync_spread_ms=0, max_row_drift_px=0)
+    assert timing_flags(stats, off) == []
+    assert timing_flags({}, SfmConfig()) == []
 
 
 def test_the_halves_disagree_as_the_covariance_says():

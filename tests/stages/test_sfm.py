@@ -70,6 +70,29 @@ def test_sfm_small_capture_is_accurate(sfm_capture):
     assert rec.num_reg_images() == 10 and rec.num_points3D() == res.stats["num_tracks"]
 
 
+def test_a_capture_whose_phones_shot_apart_is_flagged_not_failed(sfm_capture, tmp_path):
+    """The capture's recorded exposure starts (metadata.frames, as import and simulate --realism
+    motion write them) spread over 10 ms: SfM passes, with a timing flag naming the views and the
+    bound in calibration.json and the stage record; the residuals' row drift is there per view."""
+    cap, res = sfm_capture
+    st0 = read_json(res.calibration)["stats"]
+    assert set(st0["rolling"]["views"]) == set(st0["uncertainty"]["views"])
+    assert st0["sync"] is None and st0["timing_flags"] == []  # a clean capture records no times
+    shifted = tmp_path / "cap"
+    shutil.copytree(cap, shifted)
+    man = read_json(shifted / "capture.json")
+    offs = {"p0": -4.0, "p1": 1.0, "p2": 0.0, "p3": 6.0, "p4": 2.5}
+    man["metadata"]["frames"] = {v["id"]: {"offset_ms": offs[v["phone"]]} for v in man["views"]}
+    man["metadata"]["sync"] = {"spread_ms": 10.0, "leader": "p2_wide"}
+    (shifted / "capture.json").write_text(json.dumps(man))
+    r = sfm.run(KEEP_FLAGGED, tmp_path / "w", capture=shifted)
+    st = read_json(r.calibration)["stats"]
+    assert st["sync"]["spread_ms"] == pytest.approx(10.0)
+    assert any("10 ms apart" in f and "sfm.max_sync_spread_ms" in f for f in st["timing_flags"])
+    assert read_json(WorkLayout(tmp_path / "w").record("sfm"))["stats"]["timing_flags"]
+    assert not any("max_sync_spread_ms" in f for f in st["flags"])  # not an uncertain solution
+
+
 def test_sfm_rerun_is_skipped(sfm_capture):
     cap, res = sfm_capture
     again = sfm.run(KEEP_FLAGGED, res.work, capture=cap)
