@@ -120,13 +120,18 @@ def row_drift(
     x and y residuals, each fitted by least squares as ``a + b (y / H - 1/2)``.
 
     A rolling shutter read out while the rig turns at ``w`` rad/s over ``T`` s shifts a row
-    ``f w T`` px more than the row above it, in the direction of the turn (the constant-velocity
-    model of Meingast, Geyer & Sastry 2005, "Geometric models of rolling-shutter cameras"): a
-    global-shutter adjustment leaves what the points cannot absorb of it as ``b``.
+    ``f w T / H`` px more than the row above it, in the direction of the turn (the
+    constant-velocity model of Meingast, Geyer & Sastry 2005, "Geometric models of
+    rolling-shutter cameras"); a moving rig adds parallax that grows the same way. A
+    global-shutter adjustment leaves what the points and poses cannot absorb of it as ``b``.
 
     Per view (with at least ``min_observations``): ``drift_px`` = |(b_x, b_y)|, the residual's
-    change from the top row to the bottom; ``se_px``, its standard error; ``t`` = drift / se;
-    and the worst view (largest drift among those with t >= 3)."""
+    change from the top row to the bottom; ``chi2`` = (b_x / se_x)^2 + (b_y / se_y)^2 (2 degrees
+    of freedom without a drift); ``t`` = sqrt(chi2). For the capture: ``chi2`` summed over the
+    views with its ``dof`` (2 a view) and ``p`` (the chance of a chi2 this large without any
+    drift), and the worst view (largest drift)."""
+    from scipy.stats import chi2 as chi2_dist
+
     r = -np.asarray(residuals_uv, float)
     uv = np.asarray(obs_uv, float)
     oc = np.asarray(obs_cam, int)
@@ -141,27 +146,27 @@ def row_drift(
         coef, *_ = np.linalg.lstsq(A, r[m], rcond=None)  # (2, 2): [a; b] for x and y
         dof = max(1, m.sum() - 2)
         sig2 = np.sum((r[m] - A @ coef) ** 2, 0) / dof  # (2,) residual variance of x and y
-        var_b = sig2 / max(np.sum((yn - yn.mean()) ** 2), 1e-12)
+        se = np.sqrt(sig2 / max(np.sum((yn - yn.mean()) ** 2), 1e-12))  # (2,) of b_x, b_y
         b = coef[1]
-        drift = float(np.hypot(*b))
-        se = (
-            float(np.sqrt(np.sum(var_b * b**2) / drift**2))
-            if drift > 0
-            else float(np.sqrt(var_b.max()))
-        )
+        c2 = float(np.sum((b / np.maximum(se, 1e-12)) ** 2))
         views[v] = {
-            "drift_px": drift,
+            "drift_px": float(np.hypot(*b)),
             "drift_xy_px": [float(b[0]), float(b[1])],
-            "se_px": se,
-            "t": drift / se if se > 0 else 0.0,
+            "se_xy_px": [float(se[0]), float(se[1])],
+            "chi2": c2,
+            "t": float(np.sqrt(c2)),
             "observations": int(m.sum()),
         }
-    sig = {v: d for v, d in views.items() if d["t"] >= 3}
-    worst = max(sig, key=lambda v: sig[v]["drift_px"], default=None)
+    total = float(sum(d["chi2"] for d in views.values()))
+    dof = 2 * len(views)
+    worst = max(views, key=lambda v: views[v]["drift_px"], default=None)
     return {
         "views": views,
+        "chi2": total,
+        "dof": dof,
+        "p": float(chi2_dist.sf(total, dof)) if dof else 1.0,
         "worst_view": worst,
-        "worst_drift_px": sig[worst]["drift_px"] if worst else 0.0,
+        "worst_drift_px": views[worst]["drift_px"] if worst else 0.0,
     }
 
 

@@ -195,10 +195,12 @@ class SfmConfig:
     # more than this: whatever moves is in a different place in each phone's images (the
     # default is `rigdata import --max-sync-ms`'s)
     max_sync_spread_ms: float = 1.0
-    # a view's residuals change from its top row to its bottom by more than this (px, with
-    # t >= 5): the rig moved during a rolling-shutter readout (README: calibrated on clean
-    # tuning captures)
-    max_row_drift_px: float = 0.3
+    # the views' residuals drift from their top rows to their bottoms (a chi-square test over
+    # the views, crosscheck.row_drift) with a chance below row_drift_p of that without any
+    # drift, and the worst view's drift over max_row_drift_px: the rig moved during the
+    # rolling-shutter readout (README, "Rolling shutter": calibrated on tuning captures)
+    max_row_drift_px: float = 0.1
+    row_drift_p: float = 1e-4
     # a solution out of these bounds after every attempt: false = SfM fails (exit 2, naming the
     # view and the figure); true = it passes with a warning, flagged in calibration.json, the
     # stage record, every packed sample's meta.json and the run's report
@@ -258,8 +260,10 @@ class SfmConfig:
                 "max_residual_ratio",
                 "max_sync_spread_ms",
                 "max_row_drift_px",
+                "row_drift_p",
             ),
             at_most={
+                "row_drift_p": 1,
                 "max_num_features": 200_000,
                 "num_threads": 256,
                 "mapper_threads": 256,
@@ -532,10 +536,6 @@ def uncertainty_flags(stats: dict, cfg: SfmConfig, cap: Capture) -> list[str]:
     return out
 
 
-#: a view's row drift is flagged only when it is this many standard errors from zero
-ROW_DRIFT_MIN_T = 5.0
-
-
 def timing_flags(stats: dict, cfg: SfmConfig) -> list[str]:
     """What the capture's timing did beyond ``cfg``'s bounds (``stats``: ``sync`` from the
     capture's recorded times, ``rolling`` from the solution's residuals), each naming the views
@@ -549,17 +549,20 @@ def timing_flags(stats: dict, cfg: SfmConfig) -> list[str]:
             f"{hi} at {t_hi:+.3g} ms) > {cfg.max_sync_spread_ms:g} (sfm.max_sync_spread_ms): "
             "whatever moves is in a different place in each phone's images"
         )
-    for v, d in (stats.get("rolling") or {}).get("views", {}).items():
-        if (
-            cfg.max_row_drift_px > 0
-            and d["drift_px"] > cfg.max_row_drift_px
-            and d["t"] >= ROW_DRIFT_MIN_T
-        ):
-            out.append(
-                f"view {v} residuals drift {d['drift_px']:.3g} px from its top row to its bottom "
-                f"(t = {d['t']:.1f}) > {cfg.max_row_drift_px:g} (sfm.max_row_drift_px): the rig "
-                "moved during the rolling-shutter readout"
-            )
+    roll = stats.get("rolling") or {}
+    worst = roll.get("worst_view")
+    if (
+        cfg.max_row_drift_px > 0
+        and worst
+        and roll["worst_drift_px"] > cfg.max_row_drift_px
+        and roll["p"] < cfg.row_drift_p
+    ):
+        out.append(
+            f"the residuals drift from the top rows to the bottoms (chi2 {roll['chi2']:.0f} on "
+            f"{roll['dof']} dof, p {roll['p']:.1e} < {cfg.row_drift_p:g}, sfm.row_drift_p); view "
+            f"{worst} by {roll['worst_drift_px']:.3g} px > {cfg.max_row_drift_px:g} "
+            "(sfm.max_row_drift_px): the rig moved during the rolling-shutter readout"
+        )
     return out
 
 

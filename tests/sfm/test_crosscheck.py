@@ -58,25 +58,28 @@ def test_residual_profile_finds_the_view_that_fits_worse():
 
 def test_row_drift_finds_the_view_read_out_while_the_rig_turned():
     """A view whose residuals grow steadily from its top row to its bottom (a rolling shutter
-    while the rig turned) stands out; noise alone gives a drift within a few standard errors."""
+    while the rig turned) stands out; noise alone gives a chi-square near its degrees of
+    freedom."""
     rng = np.random.default_rng(1)
     n = 800
     obs_cam = np.repeat(np.arange(3), n)
     uv = np.stack([rng.uniform(0, 640, 3 * n), rng.uniform(0, 480, 3 * n)], 1)
     res = rng.normal(0, 0.3, (3 * n, 2))  # predicted minus observed
+    heights = {"a": 480, "b": 480, "c": 480}
+    still = row_drift(res, uv, obs_cam, ["a", "b", "c"], heights)
+    assert still["dof"] == 6 and still["p"] > 1e-3 and still["chi2"] < 25
+    assert all(d["drift_px"] < 0.15 for d in still["views"].values())
     # view b: the observed x runs 1.2 px further right at the bottom row than at the top
     yb = uv[obs_cam == 1, 1] / 480 - 0.5
     res[obs_cam == 1, 0] -= 1.2 * yb
-    d = row_drift(res, uv, obs_cam, ["a", "b", "c"], {"a": 480, "b": 480, "c": 480})
-    assert d["worst_view"] == "b"
-    assert d["views"]["b"]["drift_px"] == pytest.approx(1.2, abs=0.1)
+    d = row_drift(res, uv, obs_cam, ["a", "b", "c"], heights)
+    assert d["worst_view"] == "b" and d["worst_drift_px"] == pytest.approx(1.2, abs=0.1)
     assert d["views"]["b"]["drift_xy_px"][0] == pytest.approx(1.2, abs=0.1)
-    assert d["views"]["b"]["t"] > 20
-    assert d["views"]["a"]["t"] < 4 and d["views"]["c"]["t"] < 4
-    assert d["views"]["a"]["drift_px"] < 0.15
+    assert d["views"]["b"]["t"] > 20 and d["p"] < 1e-30
+    assert d["views"]["a"] == still["views"]["a"]
     # too few observations: no figure for that view
     few = row_drift(res[:20], uv[:20], obs_cam[:20], ["a"], {"a": 480})
-    assert few["views"] == {} and few["worst_view"] is None and few["worst_drift_px"] == 0.0
+    assert few["views"] == {} and few["worst_view"] is None and few["p"] == 1.0
 
 
 def test_capture_sync_reads_the_recorded_exposure_starts():
@@ -97,26 +100,22 @@ def test_capture_sync_reads_the_recorded_exposure_starts():
 def test_timing_flags_name_the_views_and_the_bound():
     from rigdata.stages.sfm import SfmConfig, timing_flags
 
-    stats = {
-        "sync": capture_sync(
-            {"frames": {"p2_wide": {"offset_ms": 0.0}, "p3_wide": {"offset_ms": 9.0}}}
-        ),
-        "rolling": {
-            "views": {
-                "p1_tele": {"drift_px": 0.9, "t": 12.0},
-                "p0_wide": {"drift_px": 0.9, "t": 2.0},  # not significant
-                "p4_wide": {"drift_px": 0.1, "t": 30.0},  # within the bound
-            }
-        },
-    }
-    flags = timing_flags(stats, SfmConfig())
+    sync = capture_sync({"frames": {"p2_wide": {"offset_ms": 0.0}, "p3_wide": {"offset_ms": 9.0}}})
+    drifting = {"worst_view": "p1_tele", "worst_drift_px": 0.4, "chi2": 90.0, "dof": 20, "p": 1e-10}
+    flags = timing_flags({"sync": sync, "rolling": drifting}, SfmConfig())
     assert len(flags) == 2
     assert (
         "9 ms apart" in flags[0] and "p3_wide" in flags[0] and "sfm.max_sync_spread_ms" in flags[0]
     )
     assert "view p1_tele" in flags[1] and "sfm.max_row_drift_px" in flags[1]
+    assert "sfm.row_drift_p" in flags[1]
+    # a significant drift too small to matter, or a large one the noise explains: no flag
+    small = drifting | {"worst_drift_px": 0.05}
+    chance = drifting | {"p": 0.2}
+    assert timing_flags({"rolling": small}, SfmConfig()) == []
+    assert timing_flags({"rolling": chance}, SfmConfig()) == []
     off = SfmConfig(max_sync_spread_ms=0, max_row_drift_px=0)
-    assert timing_flags(stats, off) == []
+    assert timing_flags({"sync": sync, "rolling": drifting}, off) == []
     assert timing_flags({}, SfmConfig()) == []
 
 

@@ -93,6 +93,30 @@ def test_a_capture_whose_phones_shot_apart_is_flagged_not_failed(sfm_capture, tm
     assert not any("max_sync_spread_ms" in f for f in st["flags"])  # not an uncertain solution
 
 
+def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
+    """simulate --realism rolling with a hard shake (the same scene as sfm_capture's): the
+    residuals drift from the top rows to the bottoms, and SfM says so; the clean twin is not
+    flagged (its chi-square is that of noise)."""
+    _, res = sfm_capture
+    clean = read_json(res.calibration)["stats"]["rolling"]
+    assert clean["p"] > 1e-3
+    cap = sim.run(
+        tmp_path / "caps",
+        count=1,
+        seed=2,
+        preset="small",
+        progress=False,
+        realism="rolling",
+        shake_deg_s=40.0,
+    )[0]
+    r = sfm.run(KEEP_FLAGGED, tmp_path / "w", capture=cap)
+    st = read_json(r.calibration)["stats"]
+    assert st["rolling"]["p"] < 1e-6 and st["rolling"]["worst_drift_px"] > 0.2
+    assert any("sfm.row_drift_p" in f for f in st["timing_flags"])
+    assert st["sync"]["spread_ms"] == 0.0  # the phones shot together: no sync flag
+    assert not any("max_sync_spread_ms" in f for f in st["timing_flags"])
+
+
 def test_sfm_rerun_is_skipped(sfm_capture):
     cap, res = sfm_capture
     again = sfm.run(KEEP_FLAGGED, res.work, capture=cap)
