@@ -113,11 +113,13 @@ def row_drift(
     vids: list[str],
     heights: dict[str, int],
     min_observations: int = 30,
+    widths: dict[str, int] | None = None,
 ) -> dict:
     """Each view's reprojection residuals (``residuals_uv`` (N, 2) predicted minus observed px,
     ``obs_uv`` (N, 2) the observed pixels, ``obs_cam`` (N,) the view index into ``vids``,
     ``heights`` view -> image height px) regressed on the row: the observed minus predicted
-    x and y residuals, each fitted by least squares as ``a + b (y / H - 1/2)``.
+    x and y residuals, each fitted by least squares as ``a + b (y / H - 1/2) + c (x / W - 1/2)``
+    (``widths`` view -> image width px; None = square images).
 
     A rolling shutter read out while the rig turns at ``w`` rad/s over ``T`` s shifts a row
     ``f w T / H`` px more than the row above it, in the direction of the turn (the
@@ -125,9 +127,13 @@ def row_drift(
     rolling-shutter cameras"); a moving rig adds parallax that grows the same way. A
     global-shutter adjustment leaves what the points and poses cannot absorb of it as ``b``.
 
-    Per view (with at least ``min_observations``): ``drift_px`` = |(b_x, b_y)|, the residual's
-    change from the top row to the bottom; ``chi2`` = (b_x / se_x)^2 + (b_y / se_y)^2 (2 degrees
-    of freedom without a drift); ``t`` = sqrt(chi2). For the capture: ``chi2`` summed over the
+    A solution whose focal length or roll is slightly off leaves residuals that grow over the
+    rows too (a scale: x with x, y with y; a roll: x with y, y with x); what either explains is
+    taken out: the drift is ``(b_x + c_y H / W, b_y - c_x H / W)``, zero for any similarity.
+
+    Per view (with at least ``min_observations``): ``drift_px`` = its norm, the residual's
+    change from the top row to the bottom; ``chi2`` = the sum of each component's square over
+    its variance (2 degrees of freedom without a drift); ``t`` = sqrt(chi2). For the capture: ``chi2`` summed over the
     views with its ``dof`` (2 a view) and ``p`` (the chance of a chi2 this large without any
     drift), and the worst view (largest drift)."""
     from scipy.stats import chi2 as chi2_dist
@@ -141,17 +147,29 @@ def row_drift(
         m = (oc == i) & ok
         if m.sum() < min_observations or v not in heights:
             continue
-        yn = uv[m, 1] / heights[v] - 0.5
-        A = np.stack([np.ones_like(yn), yn], 1)
-        coef, *_ = np.linalg.lstsq(A, r[m], rcond=None)  # (2, 2): [a; b] for x and y
-        dof = max(1, m.sum() - 2)
+        H = heights[v]
+        W = widths.get(v, H) if widths else H
+        yn, xn = uv[m, 1] / H - 0.5, uv[m, 0] / W - 0.5
+        A = np.stack([np.ones_like(yn), yn, xn], 1)
+        coef, *_ = np.linalg.lstsq(A, r[m], rcond=None)  # (3, 2): [a; b; c] for x and y
+        dof = max(1, m.sum() - 3)
         sig2 = np.sum((r[m] - A @ coef) ** 2, 0) / dof  # (2,) residual variance of x and y
-        se = np.sqrt(sig2 / max(np.sum((yn - yn.mean()) ** 2), 1e-12))  # (2,) of b_x, b_y
-        b = coef[1]
-        c2 = float(np.sum((b / np.maximum(se, 1e-12)) ** 2))
+        cov = np.linalg.pinv(A.T @ A)  # (3, 3), times sig2 of each component
+        # the drift over the rows, less what a focal or roll error of the solution explains (a
+        # scale s gives x ~ s W xn, y ~ s H yn; a roll t gives x ~ -t H yn, y ~ t W xn)
+        k = H / W
+        d = np.array([coef[1, 0] + k * coef[2, 1], coef[1, 1] - k * coef[2, 0]])
+        var = np.array(
+            [
+                sig2[0] * cov[1, 1] + k * k * sig2[1] * cov[2, 2],
+                sig2[1] * cov[1, 1] + k * k * sig2[0] * cov[2, 2],
+            ]
+        )
+        se = np.sqrt(np.maximum(var, 1e-24))
+        c2 = float(np.sum((d / se) ** 2))
         views[v] = {
-            "drift_px": float(np.hypot(*b)),
-            "drift_xy_px": [float(b[0]), float(b[1])],
+            "drift_px": float(np.hypot(*d)),
+            "drift_xy_px": [float(d[0]), float(d[1])],
             "se_xy_px": [float(se[0]), float(se[1])],
             "chi2": c2,
             "t": float(np.sqrt(c2)),

@@ -811,7 +811,12 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
         prob, res, vids, cfr, adjust = extra.pop("_adjustment")
         extra["residuals"] = crosscheck.residual_profile(res.residuals_px, prob.obs_cam, vids)
         extra["rolling"] = crosscheck.row_drift(
-            res.residuals_uv, prob.obs_uv, prob.obs_cam, vids, {v.id: v.height for v in cap.views}
+            res.residuals_uv,
+            prob.obs_uv,
+            prob.obs_cam,
+            vids,
+            {v.id: v.height for v in cap.views},
+            widths={v.id: v.width for v in cap.views},
         )
         if cfg.split_check:
             t3 = time.perf_counter()

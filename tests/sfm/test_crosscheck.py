@@ -77,6 +77,18 @@ def test_row_drift_finds_the_view_read_out_while_the_rig_turned():
     assert d["views"]["b"]["drift_xy_px"][0] == pytest.approx(1.2, abs=0.1)
     assert d["views"]["b"]["t"] > 20 and d["p"] < 1e-30
     assert d["views"]["a"] == still["views"]["a"]
+    # a focal length 0.1 % off and a roll of 0.05 deg (view c) grow over the rows too, but as a
+    # similarity: not a drift
+    s, t = 1e-3, np.radians(0.05)
+    m = obs_cam == 2
+    x, y = uv[m, 0] - 320, uv[m, 1] - 240
+    sim = res.copy()
+    sim[m] -= np.stack([s * x - t * y, s * y + t * x], 1)  # observed = predicted + that
+    ds = row_drift(
+        sim, uv, obs_cam, ["a", "b", "c"], heights, widths={"a": 640, "b": 640, "c": 640}
+    )
+    assert ds["views"]["c"]["t"] < 4 and ds["views"]["c"]["drift_px"] < 0.15
+    assert ds["worst_view"] == "b"
     # too few observations: no figure for that view
     few = row_drift(res[:20], uv[:20], obs_cam[:20], ["a"], {"a": 480})
     assert few["views"] == {} and few["worst_view"] is None and few["p"] == 1.0
