@@ -200,7 +200,7 @@ class SfmConfig:
     # drift, and the worst view's drift over max_row_drift_px: the rig moved during the
     # rolling-shutter readout (README, "Rolling shutter": calibrated on tuning captures)
     max_row_drift_px: float = 0.1
-    row_drift_p: float = 1e-4
+    row_drift_p: float = 1e-6
     # a solution out of these bounds after every attempt: false = SfM fails (exit 2, naming the
     # view and the figure); true = it passes with a warning, flagged in calibration.json, the
     # stage record, every packed sample's meta.json and the run's report
