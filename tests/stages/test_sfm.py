@@ -107,11 +107,11 @@ def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
         preset="small",
         progress=False,
         realism="rolling",
-        shake_deg_s=40.0,
+        shake_deg_s=80.0,
     )[0]
     r = sfm.run(KEEP_FLAGGED, tmp_path / "w", capture=cap)
     st = read_json(r.calibration)["stats"]
-    assert st["rolling"]["p"] < 1e-6 and st["rolling"]["worst_drift_px"] > 0.2
+    assert st["rolling"]["p"] < 1e-12 and st["rolling"]["worst_drift_px"] > 0.2
     assert any("sfm.row_drift_p" in f for f in st["timing_flags"])
     assert st["sync"]["spread_ms"] == 0.0  # the phones shot together: no sync flag
     assert not any("max_sync_spread_ms" in f for f in st["timing_flags"])
