@@ -28,7 +28,8 @@ What this module does:
 The truth stays exact: every view is rendered, and its truth depth ray cast, in the scene at
 its own phone's time (with blur: the middle of its exposure; ``truth/masks/blurred_<view>.png``
 marks where the moving object is at any instant of it). The rig's calibration does not
-change. Not modelled (yet): rolling-shutter readout, handheld shake, several moving objects.
+change. Rolling-shutter readout and handheld shake are :mod:`rigdata.sim.shutter`'s; not
+modelled: several moving objects, a moving object changing place from row to row.
 
 Layer: ``sim``.
 """
