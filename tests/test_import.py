@@ -177,6 +177,24 @@ def test_sync_spread(tmp_path, jitter, ok):
         assert not [p for p in (tmp_path / "caps").iterdir() if p.is_dir()]
 
 
+def test_the_phones_state_the_times_a_realistic_capture_was_rendered_with(tmp_path):
+    """--layout phones --realism motion,rolling: each phone's trigger offset in the scene is in
+    its timestamps, so import sees the spread; the readouts are each camera's."""
+    from rigdata.sim import shutter
+
+    r, _ = phones.run(tmp_path / "ph", 1, 8, "tiny", sync_jitter_ms=0.0, realism="motion,rolling")
+    refused = cli("import", r, "-o", tmp_path / "a", "--max-sync-ms", "1")
+    assert refused.exit_code == 2 and "spreads over" in refused.output, refused.output
+    ok = cli("import", r, "-o", tmp_path / "b", "--max-sync-ms", "20")
+    assert ok.exit_code == 0, ok.output
+    (cap,) = [p for p in (tmp_path / "b").iterdir() if (p / "capture.json").is_file()]
+    md = read_json(cap / "capture.json")["metadata"]
+    assert 1 < md["sync"]["spread_ms"] <= 6
+    for v, f in md["frames"].items():
+        role = v.split("_")[1]
+        assert f["rolling_shutter_skew_ns"] == shutter.READOUT_MS[role] * 1e6
+
+
 def test_clock_offsets_undo_a_known_skew(tmp_path):
     r, _ = phones.run(tmp_path / "ph", 1, 9, "tiny", sync_jitter_ms=0.0)
     # phone p4's clock runs 7 ms ahead: its files are named 7 ms late
