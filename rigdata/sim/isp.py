@@ -47,8 +47,9 @@ EFFECTS = ("white_balance", "exposure", "tone", "sharpen", "tele_soft", "vignett
 #: effects on the scene, not the image: a moving object + trigger offsets (rigdata.sim.motion),
 #: glossy surfaces (rigdata.sim.materials), motion blur of the moving object within each
 #: phone's exposure (rigdata.sim.motion; needs motion), a mirror-like object (rigdata.sim.materials),
-#: rolling-shutter readout under handheld shake (rigdata.sim.shutter)
-SCENE_EFFECTS = ("motion", "specular", "blur", "mirror", "rolling")
+#: rolling-shutter readout under handheld shake (rigdata.sim.shutter), a thin-glass object
+#: (rigdata.sim.materials)
+SCENE_EFFECTS = ("motion", "specular", "blur", "mirror", "rolling", "transparent")
 ALL_EFFECTS = EFFECTS + SCENE_EFFECTS
 #: names that stand for several effects; ``phone``: every effect implemented so far
 GROUPS = {"isp": EFFECTS, "phone": ALL_EFFECTS}

@@ -19,7 +19,11 @@ reflected scene, a virtual image at another depth than its surface, so the views
 its depth. The truth depth is the mirror's surface; ``truth/masks/mirror_<view>.png`` marks
 the pixels where it is the visible surface.
 
-Not modelled: transparency and refraction (a ray that continues through the surface).
+``--realism transparent`` (:func:`draw_transparent`, :func:`transparent_scene`) makes another
+of the nearer boxes or spheres thin glass of transparency 0.5-0.9: it shows what is behind it
+through a faint image of its own texture, so the views agree on the depth behind it, not on its
+surface. The truth depth is the glass surface; ``truth/masks/transparent_<view>.png`` marks the
+pixels where it is the visible surface. Not modelled: refraction.
 
 Layer: ``sim``.
 """
@@ -32,7 +36,15 @@ import numpy as np
 
 from rigdata.sim.scene import Scene
 
-__all__ = ["MASK_RADIANCE", "draw", "draw_mirror", "glossy_scene", "mirror_scene"]
+__all__ = [
+    "MASK_RADIANCE",
+    "draw",
+    "draw_mirror",
+    "draw_transparent",
+    "glossy_scene",
+    "mirror_scene",
+    "transparent_scene",
+]
 
 #: a highlight above this (linear radiance, about 8 grey levels at mid grey) counts as specular
 MASK_RADIANCE = 0.03
@@ -84,4 +96,29 @@ def draw_mirror(rng: np.random.Generator, scene: Scene) -> tuple[str, float]:
 def mirror_scene(scene: Scene, name: str, reflectance: float) -> Scene:
     """``scene`` with the object ``name`` given a mirror-like finish of ``reflectance``."""
     objs = [replace(o, mirror=reflectance) if o.name == name else o for o in scene.objects]
+    return replace(scene, objects=objs)
+
+
+#: a glass object's transparency (the share of the radiance from behind it)
+TRANSPARENCY = (0.5, 0.9)
+
+
+def draw_transparent(
+    rng: np.random.Generator, scene: Scene, exclude: tuple[str, ...] = ()
+) -> tuple[str, float]:
+    """(object name, transparency): one box or sphere of ``scene`` (not one in ``exclude``, e.g.
+    the mirror) made thin glass, the ones nearer than 8 m preferred."""
+    cands = [
+        o for o in scene.objects if o.name.startswith(("box", "sphere")) and o.name not in exclude
+    ]
+    if not cands:
+        raise ValueError("the scene has no box or sphere to make glass of")
+    near = [o for o in cands if o.vertices[:, 2].mean() < 8.0] or cands
+    obj = near[int(rng.integers(len(near)))]
+    return obj.name, float(rng.uniform(*TRANSPARENCY))
+
+
+def transparent_scene(scene: Scene, name: str, transparency: float) -> Scene:
+    """``scene`` with the object ``name`` made thin glass of ``transparency``."""
+    objs = [replace(o, transparency=transparency) if o.name == name else o for o in scene.objects]
     return replace(scene, objects=objs)

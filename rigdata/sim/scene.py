@@ -47,6 +47,9 @@ class SceneObject:
     # a mirror-like finish (polished metal, a window at night): the share of the radiance
     # reflected about the normal, the rest the surface's own shading; 0 = none
     mirror: float = 0.0
+    # thin glass (a window pane, a glass case): the share of the radiance that comes straight
+    # through the surface from behind it (no refraction), the rest the surface's own; 0 = opaque
+    transparency: float = 0.0
 
 
 def grid_surface(
@@ -183,13 +186,16 @@ class Scene:
             tri_uv.append(obj.uv[obj.triangles].astype(np.float32))  # (F, 3, 2)
             tiles.append(np.full(len(obj.triangles), obj.tile, np.int32))
             spec.append(
-                np.tile([[obj.specular, obj.shininess, obj.mirror]], (len(obj.triangles), 1))
+                np.tile(
+                    [[obj.specular, obj.shininess, obj.mirror, obj.transparency]],
+                    (len(obj.triangles), 1),
+                )
             )
             n += len(obj.triangles)
         self._offsets = np.asarray(offsets, np.int64)
         self._tri_uv = np.concatenate(tri_uv)
         self._tiles = np.concatenate(tiles)
-        # (F, 3): specular weight, exponent, mirror reflectance
+        # (F, 4): specular weight, exponent, mirror reflectance, transparency
         self._spec = np.concatenate(spec).astype(np.float32)
         self._aperiodic = np.zeros(len(self.atlas), bool)
         self._aperiodic[list(self.aperiodic_tiles)] = True
@@ -212,6 +218,7 @@ class Scene:
         specular_out: np.ndarray | None = None,
         *,
         bounces: int = 1,
+        crossings: int = 4,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Cast rays. origins, dirs (N, 3) world, dirs unit length.
 
@@ -224,7 +231,10 @@ class Scene:
         object with a ``mirror`` reflectance m the radiance is ``(1 - m)`` its own plus ``m``
         times that of the ray reflected about the normal (Whitted, "An improved illumination
         model for shaded display", CACM 1980), for up to ``bounces`` reflections (then the
-        surface's own).
+        surface's own). On an object with a ``transparency`` τ it is ``(1 - τ)`` its own plus
+        ``τ`` times that of the ray continuing straight on behind the surface (thin glass, no
+        refraction), through up to ``crossings`` such surfaces (a glass box is two); ``t``
+        stays the first surface's, the truth of what is in front.
         """
         rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
         res = self._rc.cast_rays(o3c.Tensor(rays))
@@ -271,6 +281,15 @@ class Scene:
                 _, rc = self.trace(p, r, bounces=bounces - 1)
                 mm = m[shiny][:, None]
                 rgb[idx] = (1 - mm) * rgb[idx] + mm * rc
+            tau = self._spec[pid, 3]
+            clear = tau > 0
+            if crossings > 0 and clear.any():
+                idx = np.flatnonzero(hit)[clear]
+                d = dirs[idx].astype(np.float64)
+                p = origins[idx] + (t[idx, None] + 1e-4) * d  # just behind the surface
+                _, tc = self.trace(p, d, bounces=bounces, crossings=crossings - 1)
+                tt = tau[clear][:, None]
+                rgb[idx] = (1 - tt) * rgb[idx] + tt * tc
         return t, rgb
 
 

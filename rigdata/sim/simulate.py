@@ -209,7 +209,9 @@ def simulate_capture(
     # one stream per kind of effect, spawned after every earlier stream and whichever effects
     # are on: a clean capture renders as before, and one effect on or off never changes the
     # others' draws
-    s_isp, s_motion, s_gloss, s_blur, s_mirror, s_shake = ss.spawn(6) if realism else (None,) * 6
+    s_isp, s_motion, s_gloss, s_blur, s_mirror, s_shake, s_glass = (
+        ss.spawn(7) if realism else (None,) * 7
+    )
     phone_isp = isp.draw(np.random.default_rng(s_isp), phones) if isp_effects else {}
     gloss = materials.draw(np.random.default_rng(s_gloss), scene) if "specular" in realism else {}
     if gloss:
@@ -221,6 +223,15 @@ def simulate_capture(
     )
     if mirror:
         scene = materials.mirror_scene(scene, *mirror)
+    glass = (
+        materials.draw_transparent(
+            np.random.default_rng(s_glass), scene, (mirror[0],) if mirror else ()
+        )
+        if "transparent" in realism
+        else None
+    )
+    if glass:
+        scene = materials.transparent_scene(scene, *glass)
     plan = (
         motion.draw(np.random.default_rng(s_motion), scene, phones, trigger_ms)
         if "motion" in realism
@@ -253,7 +264,7 @@ def simulate_capture(
         else None
     )
     mid_poses: dict = {}
-    if plan or gloss or mirror or texture_masks or shake:
+    if plan or gloss or mirror or glass or texture_masks or shake:
         truth.mask("moving", "x").parent.mkdir(parents=True)
 
     bar = tqdm(
@@ -344,6 +355,9 @@ def simulate_capture(
         if mirror:
             on = object_names_at_pixels(vscene, rc.cam, rc.cam_from_world) == mirror[0]
             write_png(truth.mask("mirror", rc.view_id), on.astype(np.uint8) * 255)
+        if glass:
+            on = object_names_at_pixels(vscene, rc.cam, rc.cam_from_world) == glass[0]
+            write_png(truth.mask("transparent", rc.view_id), on.astype(np.uint8) * 255)
         if gloss:
             h = specular_at_pixels(vscene, rc.cam, rc.cam_from_world)
             write_png(
@@ -392,6 +406,8 @@ def simulate_capture(
                 optics["motion"]["truth_instant"] = "the middle of each phone's exposure"
         if mirror:
             optics["mirror"] = {"object": mirror[0], "reflectance": mirror[1]}
+        if glass:
+            optics["transparent"] = {"object": glass[0], "transparency": glass[1]}
         if shake:
             optics["rolling_shutter"] = shake.to_json() | {
                 "truth_calibration": "each camera's pose at its middle row's instant",

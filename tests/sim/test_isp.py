@@ -21,7 +21,7 @@ def test_parse_realism():
     assert (
         isp.parse_realism("phone")
         == isp.ALL_EFFECTS
-        == isp.EFFECTS + ("motion", "specular", "blur", "mirror", "rolling")
+        == isp.EFFECTS + ("motion", "specular", "blur", "mirror", "rolling", "transparent")
     )
     assert isp.parse_realism("motion,jpeg") == ("jpeg", "motion")
     assert isp.parse_realism("jpeg, white_balance") == ("white_balance", "jpeg")

@@ -229,3 +229,49 @@ def test_a_mirror_shows_what_it_reflects_and_keeps_its_surface_depth(tmp_path):
         t, rgb = sc.trace(np.zeros((1, 3)), d)
         assert t[0] == pytest.approx(1.95, abs=1e-3)  # the surface's depth either way
         assert rgb[0, 0] > 0.5 if refl else rgb[0, 0] < 0.3
+
+
+def test_glass_shows_what_is_behind_it_and_keeps_its_surface_depth(tmp_path):
+    """--realism transparent: one object (not the mirror) is thin glass; the truth is the clean
+    capture's, the images differ only on (and at the edge of) the glass's mask."""
+    from rigdata.sim import materials
+    from rigdata.sim.scene import Scene, box, sphere
+
+    kw = dict(count=1, seed=5, preset="tiny", progress=False)
+    clean = sim.run(tmp_path / "clean", **kw)[0]
+    gl = sim.run(tmp_path / "glass", realism="transparent", **kw)[0]
+    g = json.loads((gl / "truth/optics.json").read_text())["transparent"]
+    assert g["object"].startswith(("box", "sphere"))
+    assert materials.TRANSPARENCY[0] <= g["transparency"] <= materials.TRANSPARENCY[1]
+    seen = 0
+    for v in json.loads((clean / "truth/calibration.json").read_text())["views"]:
+        za, zb = read_exr(clean / f"truth/depth/{v}.exr"), read_exr(gl / f"truth/depth/{v}.exr")
+        assert np.array_equal(za, zb)
+        mask = read_png(gl / f"truth/masks/transparent_{v}.png") > 0
+        near = cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        diff = np.abs(
+            read_png(clean / f"images/{v}.png").astype(int) - read_png(gl / f"images/{v}.png")
+        ).max(-1)
+        assert not ((diff > 0) & ~near).any(), v
+        seen += int(mask.sum())
+    assert seen > 0
+    # both on: the glass is never the mirror
+    both = sim.run(tmp_path / "both", realism="mirror,transparent", **kw)[0]
+    o = json.loads((both / "truth/optics.json").read_text())
+    assert o["mirror"]["object"] != o["transparent"]["object"]
+    # the glass itself: a dark glass box in front of a bright sphere lets the sphere through,
+    # through both of its faces, and keeps its own depth
+    atlas = np.stack([np.full((8, 8, 3), 0.2, np.float32), np.full((8, 8, 3), 0.9, np.float32)])
+    pane = box([0, 0, 2], [2.0, 2.0, 0.1], 0.0, 0.05, 0, "box0")
+    behind = sphere([0, 0, 5], 1.0, 0.05, 1, "sphere1")
+    d = np.array([[0.0, 0.0, 1.0]])
+    out = {}
+    for tau in (0.0, 0.8):
+        sc = Scene(objects=[pane, behind], atlas=atlas, light_dir=np.array([0, 0, -1.0]))
+        if tau:
+            sc = materials.transparent_scene(sc, "box0", tau)
+        t, rgb = sc.trace(np.zeros((1, 3)), d)
+        assert t[0] == pytest.approx(1.95, abs=1e-3)  # the glass's depth either way
+        out[tau] = rgb[0, 0]
+    # two faces of transparency 0.8: 0.64 of the sphere's radiance comes through
+    assert out[0.0] < 0.3 and out[0.8] == pytest.approx(0.2 * 0.36 + 0.9 * 0.64, abs=0.05)
