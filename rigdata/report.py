@@ -90,6 +90,14 @@ def capture_row(outcome: dict, index: dict | None) -> dict:
     return row
 
 
+def _why(label: str, note: str, flags: list[str]) -> str:
+    """A red note under a capture's SfM cell, ``label`` in bold, then ``note`` and the flags
+    (escaped); '' without flags."""
+    if not flags:
+        return ""
+    return f"<div class=why><b>{label}</b>{note}: " + html.escape("; ".join(flags)) + "</div>"
+
+
 def _fmt(x, spec=".3f", none="–"):
     return none if x is None else format(x, spec)
 
@@ -143,19 +151,11 @@ def write_report(res) -> Path:
                 else ""
             )
             + (
-                "<div class=why><b>uncertain</b> (kept by sfm.accept_uncertain): "
-                + html.escape("; ".join(sfm["flags"]))
-                + "</div>"
+                _why("uncertain", " (kept by sfm.accept_uncertain)", sfm["flags"])
                 if sfm.get("uncertain")
                 else ""
             )
-            + (
-                "<div class=why><b>timing</b>: "
-                + html.escape("; ".join(sfm["timing_flags"]))
-                + "</div>"
-                if sfm.get("timing_flags")
-                else ""
-            )
+            + _why("timing", "", sfm.get("timing_flags") or [])
             + "</td>"
             f"<td>{_fmt(r.get('coverage'), '.1%')}</td>"
             f"<td>{'–' if not dr else f'{dr[0]:.1f} – {dr[1]:.1f} px'}</td>"

@@ -34,7 +34,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from rigdata.sim.scene import Scene
+from rigdata.sim.scene import Scene, pick_near_object, with_object
 
 __all__ = [
     "MASK_RADIANCE",
@@ -85,18 +85,13 @@ def draw_mirror(rng: np.random.Generator, scene: Scene) -> tuple[str, float]:
     """(object name, reflectance): one box or sphere of ``scene`` made mirror-like, the ones
     nearer than 8 m preferred (where a rig resolves depth best, and where a mirror would most
     mislead it)."""
-    cands = [o for o in scene.objects if o.name.startswith(("box", "sphere"))]
-    if not cands:
-        raise ValueError("the scene has no box or sphere to make a mirror of")
-    near = [o for o in cands if o.vertices[:, 2].mean() < 8.0] or cands
-    obj = near[int(rng.integers(len(near)))]
+    obj = pick_near_object(rng, scene, "to make a mirror of")
     return obj.name, float(rng.uniform(*MIRROR_REFLECTANCE))
 
 
 def mirror_scene(scene: Scene, name: str, reflectance: float) -> Scene:
     """``scene`` with the object ``name`` given a mirror-like finish of ``reflectance``."""
-    objs = [replace(o, mirror=reflectance) if o.name == name else o for o in scene.objects]
-    return replace(scene, objects=objs)
+    return with_object(scene, name, mirror=reflectance)
 
 
 #: a glass object's transparency (the share of the radiance from behind it)
@@ -108,17 +103,10 @@ def draw_transparent(
 ) -> tuple[str, float]:
     """(object name, transparency): one box or sphere of ``scene`` (not one in ``exclude``, e.g.
     the mirror) made thin glass, the ones nearer than 8 m preferred."""
-    cands = [
-        o for o in scene.objects if o.name.startswith(("box", "sphere")) and o.name not in exclude
-    ]
-    if not cands:
-        raise ValueError("the scene has no box or sphere to make glass of")
-    near = [o for o in cands if o.vertices[:, 2].mean() < 8.0] or cands
-    obj = near[int(rng.integers(len(near)))]
+    obj = pick_near_object(rng, scene, "to make glass of", exclude)
     return obj.name, float(rng.uniform(*TRANSPARENCY))
 
 
 def transparent_scene(scene: Scene, name: str, transparency: float) -> Scene:
     """``scene`` with the object ``name`` made thin glass of ``transparency``."""
-    objs = [replace(o, transparency=transparency) if o.name == name else o for o in scene.objects]
-    return replace(scene, objects=objs)
+    return with_object(scene, name, transparency=transparency)

@@ -42,7 +42,7 @@ import numpy as np
 
 from rigdata.geometry.camera import Camera, Pose
 from rigdata.sim.render import object_names_at_pixels
-from rigdata.sim.scene import Scene
+from rigdata.sim.scene import Scene, pick_near_object
 
 __all__ = [
     "BLUR_SAMPLES",
@@ -92,12 +92,7 @@ def draw(
     rng: np.random.Generator, scene: Scene, phones: list[str], max_offset_ms: float = 3.0
 ) -> MotionPlan:
     """A moving object of ``scene`` and the phones' trigger offsets (module docstring)."""
-    movable = [o for o in scene.objects if o.name.startswith(("box", "sphere"))]
-    if not movable:
-        raise ValueError("the scene has no box or sphere to move")
-    depth = np.array([o.vertices[:, 2].mean() for o in movable])
-    near = [o for o, z in zip(movable, depth) if z < 8.0] or movable
-    obj = near[int(rng.integers(len(near)))]
+    obj = pick_near_object(rng, scene, "to move")
     a = rng.uniform(0, 2 * np.pi)
     d = np.array([np.cos(a), rng.uniform(-0.3, 0.3), np.sin(a) * 0.5])
     d /= np.linalg.norm(d)

@@ -10,7 +10,7 @@ metres; the world frame is the OpenCV-style frame of the rig (y down).
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import open3d as o3d
@@ -26,7 +26,9 @@ __all__ = [
     "cylinder",
     "sphere",
     "quad",
+    "pick_near_object",
     "random_scene",
+    "with_object",
 ]
 
 
@@ -291,6 +293,29 @@ class Scene:
                 tt = tau[clear][:, None]
                 rgb[idx] = (1 - tt) * rgb[idx] + tt * tc
         return t, rgb
+
+
+def pick_near_object(
+    rng: np.random.Generator, scene: Scene, purpose: str, exclude: tuple[str, ...] = ()
+) -> SceneObject:
+    """One of ``scene``'s boxes and spheres (none named in ``exclude``), drawn from ``rng``
+    (one ``integers`` draw) among those nearer than 8 m (the mean z of their vertices; among
+    all of them if none is): where a rig resolves depth best, the object a realism effect
+    changes. Raises ValueError naming ``purpose`` ("to move", ...) when there is none."""
+    cands = [
+        o for o in scene.objects if o.name.startswith(("box", "sphere")) and o.name not in exclude
+    ]
+    if not cands:
+        raise ValueError(f"the scene has no box or sphere {purpose}")
+    near = [o for o in cands if o.vertices[:, 2].mean() < 8.0] or cands
+    return near[int(rng.integers(len(near)))]
+
+
+def with_object(scene: Scene, name: str, **fields) -> Scene:
+    """``scene`` with the object ``name``'s ``fields`` replaced (a new Scene: its ray caster is
+    built anew)."""
+    objs = [replace(o, **fields) if o.name == name else o for o in scene.objects]
+    return replace(scene, objects=objs)
 
 
 def _in_view(rng, z: float, half_fov: float, frac: float = 0.8) -> np.ndarray:

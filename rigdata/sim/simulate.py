@@ -346,18 +346,20 @@ def simulate_capture(
             rmask, shift = shutter.rolling_mask(rc.cam, rows_pose, mid_poses[rc.view_id], depth)
             write_png(truth.mask("rolling", rc.view_id), rmask.astype(np.uint8) * 255)
             vopt["readout_ms"] = shutter.READOUT_MS[rc.role]
+            fin = shift[np.isfinite(shift)]
             vopt["rolling_shift_px"] = {
-                "median": float(np.nanmedian(shift)) if np.isfinite(shift).any() else 0.0,
-                "max": float(np.nanmax(shift)) if np.isfinite(shift).any() else 0.0,
+                "median": float(np.median(fin)) if fin.size else 0.0,
+                "max": float(fin.max()) if fin.size else 0.0,
             }
-        if texture_masks:
-            _write_texture_masks(truth, rc, vscene)
-        if mirror:
-            on = object_names_at_pixels(vscene, rc.cam, rc.cam_from_world) == mirror[0]
-            write_png(truth.mask("mirror", rc.view_id), on.astype(np.uint8) * 255)
-        if glass:
-            on = object_names_at_pixels(vscene, rc.cam, rc.cam_from_world) == glass[0]
-            write_png(truth.mask("transparent", rc.view_id), on.astype(np.uint8) * 255)
+        if texture_masks or mirror or glass:  # one cast for every mask of an object
+            names = object_names_at_pixels(vscene, rc.cam, rc.cam_from_world)
+            if texture_masks:
+                _write_texture_masks(truth, rc, vscene, names)
+            for kind, obj in (("mirror", mirror), ("transparent", glass)):
+                if obj:
+                    write_png(
+                        truth.mask(kind, rc.view_id), (names == obj[0]).astype(np.uint8) * 255
+                    )
         if gloss:
             h = specular_at_pixels(vscene, rc.cam, rc.cam_from_world)
             write_png(
@@ -464,10 +466,10 @@ TEXTURE_MASKS = {
 }
 
 
-def _write_texture_masks(truth: TruthLayout, rc, scene) -> None:
+def _write_texture_masks(truth: TruthLayout, rc, scene, names: np.ndarray) -> None:
     """``truth/masks/{repeated,stripes,textureless}_<view>.png``: the pixels whose visible
-    surface wears a repeated (checker, dots), a stripe or no texture (issue 27, item 6)."""
-    names = object_names_at_pixels(scene, rc.cam, rc.cam_from_world)
+    surface wears a repeated (checker, dots), a stripe or no texture (issue 27, item 6);
+    ``names`` (H, W) the object each pixel sees (:func:`object_names_at_pixels`)."""
     kind_of = {o.name: scene.tile_kinds[o.tile] for o in scene.objects}
     uniq, inv = np.unique(names, return_inverse=True)  # a lookup per object, not per pixel
     kinds = np.array([kind_of.get(n, "") for n in uniq], dtype=object)[inv.reshape(names.shape)]
