@@ -10,7 +10,7 @@ measures for stereo vision", PAMI 2012):
 
 * the **left-right check**: the reprojection error ``e`` (px) of the pixel's depth into the
   partner and back, recovered from the consistency ``c = exp(-e^2 / 2 sigma^2)``
-  (:func:`rigdata.geometry.consistency.pair_consistency`), capped at 3 sigma;
+  (:func:`rigdata.geometry.consistency.pair_consistency`), capped at 3 px;
 * the **peak ratio** of the cost curve (``1 - m1 / m2`` of its two smallest local minima:
   the MVS's distinctiveness map);
 * the **local texture**: the grey level's standard deviation over the ZNCC window;
@@ -48,7 +48,7 @@ __all__ = [
 
 #: the model's inputs, in the order of its weights (each standardised by the model's mean/std)
 FEATURES = (
-    "lr_error",  # left-right reprojection error, units of sigma, capped at 3
+    "lr_error",  # left-right reprojection error, pixels, capped at 3
     "lr_error_sq",
     "distinct",  # peak ratio 1 - m1 / m2, 0..1
     "distinct_sq",
@@ -140,7 +140,9 @@ def features(
     ``edge_jump_planes``; ``cost`` (H, W) the MVS's best filtered cost (``cost_<view>.exr``,
     0..256)."""
     c = np.clip(consistency.astype(np.float64), 1e-12, 1.0)
-    e = np.minimum(np.sqrt(np.maximum(-2.0 * np.log(c), 0.0)), 3.0)  # units of sigma
+    # the error in pixels, whatever sigma the consistency was computed with (the built-in
+    # model was fitted at confidence.sigma_px = 1, where sigma units and pixels agree)
+    e = np.minimum(float(sigma_px) * np.sqrt(np.maximum(-2.0 * np.log(c), 0.0)), 3.0)
     d = np.clip(distinct.astype(np.float64), 0, 1)
     t = np.log1p(np.maximum(texture_std.astype(np.float64), 0))
     dist, near, far = edge_distance(depth, spacing, band_px, jump_planes)

@@ -44,6 +44,7 @@ class SweepSettings(Protocol):
     cost: MatchCost
     zncc_window: int
     zncc_eps: float
+    shiftable_window: bool
     distinctiveness: bool
     backend: Backend
     device: str

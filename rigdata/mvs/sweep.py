@@ -5,7 +5,8 @@ For each of ``num_planes`` fronto-parallel planes uniform in inverse depth, ever
 is warped onto the reference by the plane's homography (only over the reference pixels that
 see it: :func:`rigdata.geometry.planesweep.source_footprint`), costed (SAD or ZNCC), the costs
 aggregated over the sources that see a pixel (the mean, or the mean of the best fraction:
-Kang, Szeliski & Chai, CVPR 2001), the slice filtered by the bilateral grid guided by the
+Kang, Szeliski & Chai, CVPR 2001; with ``mvs.shiftable_window`` the lowest over the windows
+that contain the pixel), the slice filtered by the bilateral grid guided by the
 reference, and the streaming argmin updated; no cost volume is held. The steps are the
 methods of :class:`_Sweep`, one plane at a time.
 """
@@ -40,7 +41,13 @@ from rigdata.mvs.sad import (
     store_abs_diff,
     update_local_minima,
 )
-from rigdata.mvs.zncc import ZnccReference, zncc_accumulate, zncc_box_accumulate, zncc_cost
+from rigdata.mvs.zncc import (
+    ZnccReference,
+    shiftable_min,
+    zncc_accumulate,
+    zncc_box_accumulate,
+    zncc_cost,
+)
 
 __all__ = ["sweep_view", "sweep_work", "sweep_views", "scaled_window"]
 
@@ -125,6 +132,7 @@ class _Sweep:
         self.cnt = np.zeros((H, W), np.int32)
         self.seen = np.zeros((H, W), np.bool_)
         self.cost = np.empty((H, W), np.float32)
+        self.shifted = np.empty((H, W), np.float32) if cfg.shiftable_window else None
         n = H * W
         self.state = {
             "best": np.full(n, np.inf, np.float32),
@@ -236,8 +244,11 @@ class _Sweep:
             )
         else:
             mean_cost(self.acc, self.cnt, np.float32(cfg.invalid_cost), self.cost, self.seen, need)
+        out = self.cost
+        if cfg.shiftable_window:
+            out = shiftable_min(self.cost, cfg.zncc_window, cfg.invalid_cost, self.shifted)
         self.tm["aggregate"] += time.perf_counter() - t0
-        return self.cost
+        return out
 
     def filter(self, k: int, cost: np.ndarray) -> np.ndarray:
         """The slice filtered as ``cfg.filter`` says (the grid writes into a reused buffer)."""

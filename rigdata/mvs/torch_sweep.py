@@ -186,6 +186,8 @@ def sweep_view_torch(
             slices = torch.where(
                 good, acc / torch.clamp(cnt, min=1), torch.full_like(acc, cfg.invalid_cost)
             ).reshape(p, H, W)
+            if cfg.shiftable_window:
+                slices = _shiftable_min(slices, cfg.zncc_window, cfg.invalid_cost)
             del acc, cnt, good
             sync()
             t1 = clock()
@@ -216,6 +218,17 @@ class _ZnccRef:
         self.mr = _box_mean(self.r4, win)
         vr = torch.clamp(_box_mean(self.r4 * self.r4, win) - self.mr * self.mr, min=0)
         self.rs = torch.rsqrt(vr + eps)
+
+
+def _shiftable_min(slices, window: int, invalid: float):
+    """``rigdata.mvs.zncc.shiftable_min`` of (P, H, W) cost slices: the lowest cost over each
+    pixel's ``window`` x ``window`` neighbourhood, pixels at ``invalid`` left out."""
+    import torch
+
+    bad = slices >= invalid
+    x = torch.where(bad, torch.full_like(slices, float("inf")), slices)
+    m = -torch.nn.functional.max_pool2d(-x[:, None], window, stride=1, padding=window // 2)[:, 0]
+    return torch.where(bad, slices, m)
 
 
 def _warp_planes(img, ref_cam, cam, src_from_ref, ds, pix, shape):

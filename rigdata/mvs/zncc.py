@@ -30,6 +30,7 @@ __all__ = [
     "zncc_cost",
     "zncc_accumulate",
     "zncc_box_accumulate",
+    "shiftable_min",
 ]
 
 
@@ -370,3 +371,18 @@ def _box_accumulate(ref, mr, rs, warped, x0, y0, h, eps, acc, cnt):
                     c1h[j] += wa * wa - wr * wr
                     c2h[j] += np.int32(ra_r[j]) * wa - np.int32(rr_r[j]) * wr
                     c3h[j] += np.int32(wa == 0) - np.int32(wr == 0)
+
+
+def shiftable_min(cost: np.ndarray, window: int, invalid: float, out: np.ndarray) -> np.ndarray:
+    """Shiftable windows (Bobick & Intille, IJCV 1999; Kang, Szeliski & Chai, CVPR 2001):
+    ``out`` (H, W) float32 = the lowest cost over the ``window`` x ``window`` neighbourhood of
+    each pixel, i.e. the best of the windows of that size that contain it, when ``cost`` is a
+    cost over centred windows; pixels at ``invalid`` (fewer than ``mvs.min_views`` source
+    views see them at this plane) neither take nor give a cost. cost (H, W) float32; returns
+    ``out``. A separable min (OpenCV's erosion), 0.6 ms a 1008 x 756 slice on this machine."""
+    bad = cost >= invalid
+    src = np.where(bad, np.float32(np.inf), cost)
+    k = cv2.getStructuringElement(cv2.MORPH_RECT, (window, window))
+    cv2.erode(src, k, dst=out, borderType=cv2.BORDER_REPLICATE)
+    np.copyto(out, cost, where=bad)
+    return out

@@ -40,7 +40,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 STAGE = "confidence"
 #: the version of this stage's algorithm: bump it on any change of what it computes
-ALGORITHM = "4"  # 4: two_view_model (3: conf_preband_<view>.exr with an edge band)
+# 5: the two-view model's left-right error in px (4: two_view_model; 3: conf_preband_<view>.exr
+# with an edge band)
+ALGORITHM = "5"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -61,7 +63,11 @@ class ConfidenceConfig:
     repeated surface; its cost curve is flat or has several equal minima. 0 = off (the paper).
     """
 
-    sigma_px: float = 1.0
+    # rigdata's default 1.5 (issue 27: +1.5 points of all-view coverage on the tuning and the
+    # held-out captures at the same share within one plane; C >= 0.5 from two equally
+    # consistent partners then needs each within 1.25 px, COLMAP's fusion uses 1 px and 1 %
+    # depth); the paper (du2net.toml): 1
+    sigma_px: float = 1.5
     min_baseline_m: float = 0.05  # rigdata default (the same phone's other camera); paper: 0
     min_baseline_angle_deg: float = 0.0
     min_distinctiveness: float = 0.0

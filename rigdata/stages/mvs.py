@@ -155,6 +155,13 @@ class MvsConfig:
     cost: MatchCost = MatchCost.ZNCC
     zncc_window: int = 5
     zncc_eps: float = 4.0
+    # shiftable windows (Bobick & Intille, IJCV 1999; Kang, Szeliski & Chai, CVPR 2001): a
+    # pixel's cost at a plane is the lowest over every ZNCC window that contains it (a min
+    # filter of the zncc_window's size over the plane's cost, before the bilateral filter),
+    # so that next to a depth edge the window that lies wholly on the pixel's own surface
+    # decides, not the one centred on it that straddles the edge ("foreground fattening").
+    # Needs cost = "zncc". false = the centred window (the paper's; rigdata's default)
+    shiftable_window: bool = False
     # also write distinct_<view>.exr: 1 - m1 / m2 of the two smallest local minima of each
     # pixel's filtered cost curve (the peak ratio of Hu & Mordohai, PAMI 2012): 0 = another
     # plane fits as well (textureless, repeated), 1 = one clear minimum; and texture_<view>.exr,
@@ -237,6 +244,10 @@ class MvsConfig:
                     )
         if self.zncc_window % 2 == 0:
             raise config_error("mvs", "zncc_window", self.zncc_window, "must be odd")
+        if self.shiftable_window and self.cost != MatchCost.ZNCC:
+            raise config_error(
+                "mvs", "shiftable_window", True, 'needs mvs.cost = "zncc" (a windowed cost)'
+            )
         if (self.width == 0) != (self.height == 0):
             raise config_error(
                 "mvs",

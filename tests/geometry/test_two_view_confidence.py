@@ -45,13 +45,16 @@ def test_median_deviation_flags_a_spike_not_a_plane():
     assert md[5, 5] == 0 and md[5, 6] < 1e-3
 
 
-def test_features_shape_and_the_left_right_error_in_sigmas():
+@pytest.mark.parametrize("sigma", [1.0, 2.0])
+def test_features_shape_and_the_left_right_error_in_pixels(sigma):
+    """The left-right error is in pixels whatever confidence.sigma_px made the consistency:
+    the built-in model was fitted at sigma 1 and a wider sigma must not rescale its input."""
     h, w = 40, 60
     e_px = np.linspace(0, 5, w, dtype=np.float32)[None].repeat(h, 0)
-    cons = np.exp(-(e_px**2) / 2)  # sigma 1
+    cons = np.exp(-(e_px**2) / (2 * sigma**2))
     f = tvc.features(
         cons,
-        1.0,
+        sigma,
         np.full((h, w), 0.3, np.float32),
         np.full((h, w), 10, np.float32),
         _step_depth(h, w),
@@ -62,7 +65,7 @@ def test_features_shape_and_the_left_right_error_in_sigmas():
     )
     assert f.shape == (h, w, len(tvc.FEATURES)) and f.dtype == np.float32
     i = tvc.FEATURES.index("lr_error")
-    assert np.allclose(f[0, :, i], np.minimum(e_px[0], 3), atol=1e-3)  # capped at 3 sigma
+    assert np.allclose(f[0, :, i], np.minimum(e_px[0], 3), atol=1e-3)  # capped at 3 px
     assert np.allclose(f[..., tvc.FEATURES.index("cost")], 0.5)
 
 

@@ -48,6 +48,46 @@ def test_the_numba_backend_computes_what_the_reference_path_computes(cost):
     assert np.mean(np.abs(d_new[known] - truth[known]) / truth[known] < 0.05) > 0.8
 
 
+def test_shiftable_windows_fatten_a_depth_step_less():
+    """At a textured depth step the centred ZNCC window straddles the edge and gives pixels
+    near it the other surface's depth (foreground fattening); with mvs.shiftable_window the
+    window that lies on the pixel's own side wins: fewer wrong pixels next to the step, about
+    as few elsewhere (measured: 15-17 % -> 6-7 % within 5 px of the step, seeds 0-2)."""
+    from tests.geometry.scenes import step_scene
+
+    for seed in range(3):
+        cam, views, poses = step_scene(seed, H=96, W=128)
+        ref, truth = views[0]
+        srcs = [(img, cam, pose) for (img, _), pose in zip(views[1:], poses[1:], strict=True)]
+        x0 = int(np.where((np.diff(truth, axis=1) != 0).any(0))[0][0])
+        near = np.zeros(truth.shape, bool)
+        near[:, max(0, x0 - 4) : x0 + 6] = True
+        wrong = {}
+        for shiftable in (False, True):
+            cfg = MvsConfig(
+                width=0,
+                height=0,
+                num_planes=48,
+                near_m=0.5,
+                far_m=8.0,
+                zncc_window=7,
+                shiftable_window=shiftable,
+            )
+            d, _, _ = mvs_sweep.sweep_view(ref, cam, poses[0], srcs, cfg)
+            assert (d > 0).all()
+            bad = np.abs(d - truth) / truth > 0.05
+            wrong[shiftable] = (bad[near].mean(), bad[~near].mean())
+        assert wrong[True][0] < 0.6 * wrong[False][0], wrong
+        assert wrong[True][1] < wrong[False][1] + 0.01, wrong
+
+
+def test_shiftable_windows_need_a_windowed_cost():
+    from rigdata.errors import InputError
+
+    with pytest.raises(InputError, match="shiftable_window"):
+        MvsConfig(cost="sad", shiftable_window=True)
+
+
 def test_views_are_swept_longest_first_and_yielded_in_view_order():
     import threading
 

@@ -27,10 +27,18 @@ def test_torch_grid_matches_the_numba_grid():
     np.testing.assert_allclose(got, want, atol=2e-3)
 
 
-@pytest.mark.parametrize("cost", ["zncc", "sad"])
-def test_torch_sweep_agrees_with_numba_on_cpu(cost):
+@pytest.mark.parametrize(("cost", "shiftable"), [("zncc", False), ("sad", False), ("zncc", True)])
+def test_torch_sweep_agrees_with_numba_on_cpu(cost, shiftable):
     cam, views, poses = _scene()
-    cfg = MvsConfig(width=0, height=0, num_planes=48, near_m=0.5, far_m=8.0, cost=cost)
+    cfg = MvsConfig(
+        width=0,
+        height=0,
+        num_planes=48,
+        near_m=0.5,
+        far_m=8.0,
+        cost=cost,
+        shiftable_window=shiftable,
+    )
     ref, truth = views[0]
     srcs = [(img, cam, pose) for (img, _), pose in zip(views[1:], poses[1:], strict=True)]
     d_numba, c_numba, i_numba = mvs_sweep.sweep_view(ref, cam, poses[0], srcs, cfg)

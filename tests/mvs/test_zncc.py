@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rigdata.mvs.zncc import ZnccReference, zncc_accumulate, zncc_cost
+from rigdata.mvs.zncc import ZnccReference, shiftable_min, zncc_accumulate, zncc_cost
 
 
 def _reference(ref: np.ndarray, warped: np.ndarray, window: int, eps: float) -> np.ndarray:
@@ -98,3 +98,24 @@ def test_box_kernel_matches_the_whole_frame_kernel_inside_and_at_the_frame_edges
     assert np.abs(got - want).max() < 0.05
     with pytest.raises(ValueError):
         zncc_box_accumulate(r, part[:5, :5], box, got, gcnt)
+
+
+@pytest.mark.parametrize("window", [3, 5, 7])
+def test_shiftable_min_is_the_lowest_cost_of_the_windows_that_hold_the_pixel(window):
+    """Against a brute-force min over each pixel's neighbourhood: invalid pixels (fewer
+    source views) keep their cost and never lend theirs; the frame's edges clip the window."""
+    rng = np.random.default_rng(window)
+    cost = rng.uniform(0, 200, (31, 43)).astype(np.float32)
+    cost[4:9, 10:22] = 256.0
+    cost[20, :] = 256.0
+    out = np.empty_like(cost)
+    assert shiftable_min(cost, window, 256.0, out) is out
+    h = window // 2
+    want = cost.copy()
+    for i in range(cost.shape[0]):
+        for j in range(cost.shape[1]):
+            if cost[i, j] < 256:
+                w = cost[max(0, i - h) : i + h + 1, max(0, j - h) : j + h + 1]
+                want[i, j] = w[w < 256].min()
+    np.testing.assert_array_equal(out, want)
+    assert (out <= cost).all() and (out[cost < 256] < 256).all()
