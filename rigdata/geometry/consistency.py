@@ -20,7 +20,7 @@ from numba import njit, prange
 
 from rigdata.geometry.camera import PinholeCamera, Pose
 
-__all__ = ["pair_consistency", "pair_consistency_numpy", "top2_product"]
+__all__ = ["pair_consistency", "pair_consistency_numpy", "top2_product", "kth_pair_product"]
 
 
 def pair_consistency(
@@ -173,3 +173,26 @@ def top2_product_diverse(
     for j in range(n):
         c2 = np.maximum(c2, np.where(allowed[i1, j], C[j], 0))
     return (c1 * c2).astype(np.float32)
+
+
+def kth_pair_product(consistencies: list[np.ndarray], k: int) -> np.ndarray:
+    """(H, W) float32: the product of the (k-1)-th and k-th largest values per pixel over the
+    (H, W) maps, i.e. the paper's product of the two largest held to ``k`` partners: C >= 0.5
+    needs ``k`` partners each consistent to ``0.83 sigma`` (two equally consistent), not two.
+    ``k = 2`` is :func:`top2_product`; ``k`` above the number of maps uses them all (at least 2).
+
+    A count of consistent views as COLMAP's fusion has it (``min_num_pixels``, Schönberger et
+    al., ECCV 2016). Why more than two: when the phones' exposures start milliseconds apart,
+    an object that moves is in a different place in each phone's image; two partners can still
+    agree on a wrong depth by chance, three rarely do (measured: README, "Denser ground
+    truth")."""
+    n = len(consistencies)
+    if n < 2:
+        return np.zeros_like(consistencies[0]) if consistencies else np.zeros((0, 0), np.float32)
+    k = max(2, min(int(k), n))
+    if k == 2:
+        return top2_product(consistencies)
+    # the k largest per pixel, descending, by partial sort along the view axis
+    top = -np.partition(-np.stack(consistencies), k - 1, axis=0)[:k]
+    top.sort(axis=0)  # ascending: top[0] is the k-th largest, top[1] the (k-1)-th
+    return (top[0] * top[1]).astype(np.float32)

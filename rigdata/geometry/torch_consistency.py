@@ -104,6 +104,16 @@ def top2_product_torch(cs, baselines: list[np.ndarray], min_angle_deg: float):
     return c1 * c2
 
 
+def kth_pair_product_torch(cs, k: int):
+    """:func:`~rigdata.geometry.consistency.kth_pair_product` of the consistencies ``cs``
+    (n, H, W) tensor, n >= 2: the (k-1)-th and k-th largest per pixel, multiplied."""
+    import torch
+
+    k = max(2, min(int(k), cs.shape[0]))
+    top = torch.topk(cs, k, dim=0).values
+    return top[k - 2] * top[k - 1]
+
+
 def near_depth_edge_torch(
     depth, mvs_cfg: dict, band_px: int, jump_planes: float, far_px: int | None = None
 ):

@@ -18,6 +18,7 @@ from rigdata.checks import Backend, check_device, check_range, check_torch_devic
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
 from rigdata.geometry.consistency import (
+    kth_pair_product,
     pair_consistency,
     pair_consistency_numpy,
     top2_product_diverse,
@@ -40,9 +41,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 STAGE = "confidence"
 #: the version of this stage's algorithm: bump it on any change of what it computes
-# 5: the two-view model's left-right error in px (4: two_view_model; 3: conf_preband_<view>.exr
-# with an edge band)
-ALGORITHM = "5"
+# 6: more partners where SfM flagged the timing; 5: the two-view model's left-right error in
+# px (4: two_view_model; 3: conf_preband_<view>.exr with an edge band)
+ALGORITHM = "6"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -71,6 +72,18 @@ class ConfidenceConfig:
     min_baseline_m: float = 0.05  # rigdata default (the same phone's other camera); paper: 0
     min_baseline_angle_deg: float = 0.0
     min_distinctiveness: float = 0.0
+    # how many partner views must agree: the confidence is the product of the (k-1)-th and
+    # k-th largest consistencies (rigdata.geometry.consistency.kth_pair_product; a count of
+    # consistent views as COLMAP's fusion has one). 2 = the paper's two largest.
+    # ``min_partners_timing`` is k for a capture whose timing SfM flagged (calibration.json
+    # stats.timing_flags: the exposures spread beyond sfm.max_sync_spread_ms, or the rig moved
+    # during the rolling-shutter readout): whatever moved sits in a different place in each
+    # phone's image, and two partners agree on a wrong depth there more often than three
+    # (issue 26: on tuning captures with +-10 ms trigger offsets, the confident pixels more
+    # than one plane off halved). 0 = min_partners for every capture. min_baseline_angle_deg
+    # applies to the two-partner rule only
+    min_partners: int = 2
+    min_partners_timing: int = 3
     # a band of edge_band_px pixels around each depth discontinuity of the view's own depth map
     # (inverse depth jumping by more than edge_jump_planes planes within the band) is unknown:
     # a window cost and the bilateral aggregation spread the nearer surface over the farther
@@ -116,7 +129,7 @@ class ConfidenceConfig:
                 "edge_band_far_px",
                 "edge_jump_planes",
             ),
-            at_least={"min_baseline_angle_deg": 0},
+            at_least={"min_baseline_angle_deg": 0, "min_partners": 2, "min_partners_timing": 0},
             at_most={
                 "min_baseline_angle_deg": 90,
                 "sigma_px": 100,
@@ -125,8 +138,17 @@ class ConfidenceConfig:
                 "edge_band_px": 64,  # a band wider than this leaves no depth at all
                 "edge_band_far_px": 64,
                 "edge_jump_planes": 1024,
+                "min_partners": 16,
+                "min_partners_timing": 16,
             },
         )
+        if 0 < self.min_partners_timing < 2:
+            raise config_error(
+                "confidence",
+                "min_partners_timing",
+                self.min_partners_timing,
+                "must be 0 (as min_partners) or at least 2",
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -183,6 +205,7 @@ def run(
     if config.backend == "torch":
         check_torch_device(config.device, "confidence.device")
     calib = load_calibration(lay.calibration)
+    k, timing = partners_required(config, lay.calibration)
     cams = {v: PinholeCamera.from_json(d) for v, d in read_json(lay.mvs_cameras).items()}
     depth = {v: read_exr(lay.depth(v)) for v in views}
     depth_t = None
@@ -194,7 +217,7 @@ def run(
     with StageWriter(SPEC, work, config, inputs) as w:
         out, per_view = {}, {}
         for v in tqdm(views, desc="confidence", unit="view", disable=not progress):
-            others, conf, rule = _consistency(config, v, views, calib, cams, depth, depth_t)
+            others, conf, rule = _consistency(config, v, views, calib, cams, depth, depth_t, k)
             if model is not None and len(others) == 1 and v in maps:
                 conf, rule = _two_view(config, model, lay, w, v, conf, depth[v], mvs_cfg)
             else:
@@ -228,15 +251,30 @@ def run(
             {
                 "per_view": per_view,
                 "mean_coverage_0.5": float(np.mean([p["coverage_0.5"] for p in per_view.values()])),
+                # the partners that must agree (confidence.min_partners, or min_partners_timing
+                # where SfM flagged the capture's timing) and whether it was flagged
+                "partners_required": k,
+                "timing_flagged": timing,
             }
         )
     return ConfidenceResult(work=work, conf={v: lay.conf(v) for v in out}, stats=rec["stats"])
 
 
-def _consistency(config: ConfidenceConfig, v: str, views, calib, cams, depth, depth_t):
+def partners_required(config: ConfidenceConfig, calibration: Path) -> tuple[int, bool]:
+    """How many partners must agree for this capture, and whether SfM flagged its timing
+    (``stats.timing_flags`` of ``calibration.json``, written by ``rigdata sfm``)."""
+    doc = read_json(calibration)
+    stats = doc.get("stats") if isinstance(doc, dict) else None
+    timing = bool(isinstance(stats, dict) and stats.get("timing_flags"))
+    if timing and config.min_partners_timing:
+        return max(config.min_partners, config.min_partners_timing), True
+    return config.min_partners, timing
+
+
+def _consistency(config: ConfidenceConfig, v: str, views, calib, cams, depth, depth_t, k: int):
     """View ``v``'s partners (the views at least ``min_baseline_m`` away), its confidence from
     their consistencies (numba, numpy or torch: ``depth_t`` holds the depth tensors with
-    torch) and the rule used."""
+    torch) with ``k`` partners required, and the rule used."""
     c0 = calib[v][1].center
     others = [
         o
@@ -245,14 +283,16 @@ def _consistency(config: ConfidenceConfig, v: str, views, calib, cams, depth, de
     ]
     baselines = [calib[o][1].center - c0 for o in others]
     if depth_t is not None:
-        conf, rule = _view_confidence_torch(config, v, others, baselines, depth_t, cams, calib)
+        conf, rule = _view_confidence_torch(config, v, others, baselines, depth_t, cams, calib, k)
     else:
         pair = pair_consistency if config.backend == "numba" else pair_consistency_numpy
         cs = [
             pair(depth[v], cams[v], calib[v][1], depth[o], cams[o], calib[o][1], config.sigma_px)
             for o in others
         ]
-        conf, rule = view_confidence(cs, baselines, config.min_baseline_angle_deg, depth[v].shape)
+        conf, rule = view_confidence(
+            cs, baselines, config.min_baseline_angle_deg, depth[v].shape, k
+        )
     return others, conf, rule
 
 
@@ -376,13 +416,17 @@ RULES = (
 )
 
 
-def _view_confidence_torch(config, v, others, baselines, depth_t, cams, calib):
+def _view_confidence_torch(config, v, others, baselines, depth_t, cams, calib, k: int = 2):
     """:func:`view_confidence` of view ``v`` from its partners ``others`` in torch on the
     device of ``depth_t`` (view -> (H, W) float32 depth tensor); the confidence comes back as
     a numpy array, with the rule."""
     import torch
 
-    from rigdata.geometry.torch_consistency import pair_consistency_torch, top2_product_torch
+    from rigdata.geometry.torch_consistency import (
+        kth_pair_product_torch,
+        pair_consistency_torch,
+        top2_product_torch,
+    )
 
     d = depth_t[v]
     cs = [
@@ -391,23 +435,39 @@ def _view_confidence_torch(config, v, others, baselines, depth_t, cams, calib):
         )
         for o in others
     ]
-    if len(cs) >= 2:
+    if len(cs) >= 2 and min(k, len(cs)) > 2:
+        conf = kth_pair_product_torch(torch.stack(cs), k)
+    elif len(cs) >= 2:
         conf = top2_product_torch(torch.stack(cs), baselines, config.min_baseline_angle_deg)
     elif len(cs) == 1:
         conf = cs[0] * cs[0]
     else:
         conf = torch.zeros_like(d)
-    return conf.cpu().numpy().astype(np.float32), RULES[min(len(cs), 2)]
+    return conf.cpu().numpy().astype(np.float32), _rule(len(cs), k)
+
+
+def _rule(n: int, k: int) -> str:
+    """The rule's name for a view with ``n`` partners and ``k`` required."""
+    kk = min(k, n)
+    if n >= 2 and kk > 2:
+        return f"product of the {kk - 1}th and {kk}th largest consistencies ({kk} partners agree)"
+    return RULES[min(n, 2)]
 
 
 def view_confidence(
-    cs: list[np.ndarray], baselines: list[np.ndarray], min_angle_deg: float, shape: tuple[int, int]
+    cs: list[np.ndarray],
+    baselines: list[np.ndarray],
+    min_angle_deg: float,
+    shape: tuple[int, int],
+    k: int = 2,
 ) -> tuple[np.ndarray, str]:
     """The confidence of one view from its consistencies ``cs`` with its partner views, and
     the rule used.
 
     * two partners or more: the product of the two largest consistencies (paper A.2), with
-      ``min_angle_deg`` the second from a differently directed baseline;
+      ``min_angle_deg`` the second from a differently directed baseline; with ``k`` > 2
+      partners required, the product of the (k-1)-th and k-th largest (all partners where
+      there are fewer than ``k``; :func:`~rigdata.geometry.consistency.kth_pair_product`);
     * one partner (a two-view capture): the square of its consistency. That is the
       left-right check of two-view stereo, held to the same bar as two partners that agree
       equally well: C >= 0.5 needs a reprojection within 0.83 sigma, as two partners each
@@ -415,6 +475,8 @@ def view_confidence(
       recorded per view (``stats.per_view.<view>.rule``) and a warning names the view;
     * no partner: 0 everywhere (unknown).
     """
+    if len(cs) >= 2 and min(k, len(cs)) > 2:
+        return kth_pair_product(cs, k), _rule(len(cs), k)
     if len(cs) >= 2:
         return top2_product_diverse(cs, baselines, min_angle_deg), RULES[2]
     if len(cs) == 1:

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 
 from rigdata.geometry.camera import PinholeCamera, Pose
-from rigdata.geometry.consistency import pair_consistency, top2_product
+from rigdata.geometry.consistency import kth_pair_product, pair_consistency, top2_product
 from rigdata.io.images import read_exr
 from rigdata.io.jsonio import read_json
 
@@ -41,6 +41,21 @@ def test_top2_product():
     c = np.array([[0.7, 0.2]], np.float32)
     assert np.allclose(top2_product([a, b, c]), [[0.9 * 0.7, 0.8 * 0.2]])
     assert np.allclose(top2_product([a]), 0)
+
+
+def test_kth_pair_product_holds_the_rule_to_k_partners():
+    """k partners required: the (k-1)-th and k-th largest multiplied; k = 2 is the paper's
+    product, k beyond the maps uses them all, one map gives 0."""
+    a = np.array([[0.9, 0.1, 1.0]], np.float32)
+    b = np.array([[0.5, 0.8, 1.0]], np.float32)
+    c = np.array([[0.7, 0.2, 0.0]], np.float32)
+    d = np.array([[0.6, 0.9, 1.0]], np.float32)
+    assert np.allclose(kth_pair_product([a, b, c, d], 2), top2_product([a, b, c, d]))
+    assert np.allclose(kth_pair_product([a, b, c, d], 3), [[0.7 * 0.6, 0.8 * 0.2, 1.0]])
+    assert np.allclose(kth_pair_product([a, b, c, d], 4), [[0.6 * 0.5, 0.2 * 0.1, 0.0]])
+    assert np.allclose(kth_pair_product([a, b, c], 9), kth_pair_product([a, b, c], 3))
+    assert np.allclose(kth_pair_product([a], 3), 0)
+    assert kth_pair_product([a, b, c, d], 3).dtype == np.float32
 
 
 def test_fused_kernel_equals_the_numpy_reference(tiny_capture):

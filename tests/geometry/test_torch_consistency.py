@@ -63,3 +63,14 @@ def test_the_edge_band_equals_the_opencv_one():
         got = near_depth_edge_torch(torch.as_tensor(depth), mvs_cfg, band, 4.0, far).numpy()
         assert 0.05 < want.mean() < 0.95
         np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("k", [2, 3, 5, 9])
+def test_kth_pair_product_torch_matches_numpy(k):
+    from rigdata.geometry.consistency import kth_pair_product
+    from rigdata.geometry.torch_consistency import kth_pair_product_torch
+
+    rng = np.random.default_rng(k)
+    cs = [rng.random((6, 9)).astype(np.float32) for _ in range(5)]
+    got = kth_pair_product_torch(torch.as_tensor(np.stack(cs)), k).numpy()
+    np.testing.assert_allclose(got, kth_pair_product(cs, k), atol=1e-7)

@@ -25,6 +25,64 @@ def test_view_confidence_rules():
     assert np.allclose(one, a * a) and "one partner" in rule1  # as strict as two equal partners
     none, rule0 = view_confidence([], [], 0.0, a.shape)
     assert none.shape == a.shape and not none.any() and "no partner" in rule0
+    three, rule3 = view_confidence([a, b, c], [np.array([1.0, 0, 0])] * 3, 0.0, a.shape, 3)
+    assert np.allclose(three, [[0.8 * 0.1, 0.2 * 0.5]]) and "3 partners agree" in rule3
+    # fewer partners than required: all of them must agree
+    pair, rule_p = view_confidence([a, b], [np.array([1.0, 0, 0])] * 2, 0.0, a.shape, 3)
+    assert np.allclose(pair, a * b) and "two largest" in rule_p
+
+
+def test_partners_required_reads_the_timing_flags_sfm_wrote(tmp_path):
+    from rigdata.io.jsonio import write_json
+    from rigdata.stages.confidence import ConfidenceConfig, partners_required
+
+    p = tmp_path / "calibration.json"
+    write_json(p, {"views": {}, "stats": {"timing_flags": []}})
+    assert partners_required(ConfidenceConfig(), p) == (2, False)
+    write_json(p, {"views": {}, "stats": {"timing_flags": ["spread 9 ms > 1 ms"]}})
+    assert partners_required(ConfidenceConfig(), p) == (3, True)
+    assert partners_required(ConfidenceConfig(min_partners_timing=0), p) == (2, True)
+    assert partners_required(ConfidenceConfig(min_partners=4), p) == (4, True)
+    write_json(p, {"views": {}})  # a given calibration: no timing evidence
+    assert partners_required(ConfidenceConfig(), p) == (2, False)
+
+
+def test_a_capture_with_flagged_timing_needs_three_partners(tiny_capture, tmp_path, monkeypatch):
+    """Where SfM flagged the capture's timing, the confidence needs
+    confidence.min_partners_timing partners to agree: never more confident, recorded in the
+    stage's stats and rules; min_partners_timing = 0 keeps two."""
+    from rigdata.io.images import read_exr
+    from rigdata.stages import confidence
+
+    calib = TruthLayout.of_capture(tiny_capture).calibration
+    small = ["mvs.width=160", "mvs.height=120", "mvs.num_planes=48"]
+    res = build_gt.run(
+        config.build(None, small), tiny_capture, tmp_path / "w", calibration=calib, progress=False
+    )
+    lay = WorkLayout(tmp_path / "w")
+    views = res.mvs.stats["views"]
+    assert res.confidence.stats["partners_required"] == 2
+    assert res.confidence.stats["timing_flagged"] is False
+    two = {v: read_exr(lay.conf(v)) for v in views}
+    real = confidence.partners_required
+    monkeypatch.setattr(
+        confidence,
+        "partners_required",
+        lambda cfg, path: (cfg.min_partners_timing or cfg.min_partners, True),
+    )
+    cfg = config.build(None, small)["confidence"]
+    got = confidence.run(cfg, tmp_path / "w", force=True, progress=False)
+    assert got.stats["partners_required"] == 3 and got.stats["timing_flagged"]
+    three = {v: read_exr(lay.conf(v)) for v in views}
+    assert all((three[v] <= two[v] + 1e-6).all() for v in views)
+    assert sum((three[v] >= 0.5).sum() for v in views) < sum((two[v] >= 0.5).sum() for v in views)
+    assert any("3 partners agree" in p["rule"] for p in got.stats["per_view"].values())
+    off = config.build(None, small + ["confidence.min_partners_timing=0"])["confidence"]
+    again = confidence.run(off, tmp_path / "w", progress=False)
+    assert again.stats["partners_required"] == 2 and again.stats["timing_flagged"]
+    for v in views:
+        np.testing.assert_array_equal(read_exr(lay.conf(v)), two[v])
+    assert real(cfg, lay.calibration) == (2, False)
 
 
 def test_a_two_view_capture_gets_confidence_and_a_warning(small_capture, tmp_path, caplog):
