@@ -14,6 +14,15 @@ from rigdata.io.layout import TruthLayout, WorkLayout
 from rigdata.stages import build_gt
 from rigdata.stages.confidence import view_confidence
 
+#: a small MVS grid for the tiny capture: a build in seconds
+SMALL = ["mvs.width=160", "mvs.height=120", "mvs.num_planes=48"]
+
+
+def _tiny_build(capture, work):
+    """build-gt of ``capture`` into ``work`` with :data:`SMALL` and its truth calibration."""
+    calib = TruthLayout.of_capture(capture).calibration
+    return build_gt.run(config.build(None, SMALL), capture, work, calibration=calib, progress=False)
+
 
 def test_view_confidence_rules():
     a = np.array([[0.9, 0.2]], np.float32)
@@ -54,11 +63,7 @@ def test_a_capture_with_flagged_timing_needs_three_partners(tiny_capture, tmp_pa
     from rigdata.io.images import read_exr
     from rigdata.stages import confidence
 
-    calib = TruthLayout.of_capture(tiny_capture).calibration
-    small = ["mvs.width=160", "mvs.height=120", "mvs.num_planes=48"]
-    res = build_gt.run(
-        config.build(None, small), tiny_capture, tmp_path / "w", calibration=calib, progress=False
-    )
+    res = _tiny_build(tiny_capture, tmp_path / "w")
     lay = WorkLayout(tmp_path / "w")
     views = res.mvs.stats["views"]
     assert res.confidence.stats["partners_required"] == 2
@@ -70,14 +75,14 @@ def test_a_capture_with_flagged_timing_needs_three_partners(tiny_capture, tmp_pa
         "partners_required",
         lambda cfg, path: (cfg.min_partners_timing or cfg.min_partners, True),
     )
-    cfg = config.build(None, small)["confidence"]
+    cfg = config.build(None, SMALL)["confidence"]
     got = confidence.run(cfg, tmp_path / "w", force=True, progress=False)
     assert got.stats["partners_required"] == 3 and got.stats["timing_flagged"]
     three = {v: read_exr(lay.conf(v)) for v in views}
     assert all((three[v] <= two[v] + 1e-6).all() for v in views)
     assert sum((three[v] >= 0.5).sum() for v in views) < sum((two[v] >= 0.5).sum() for v in views)
     assert any("3 partners agree" in p["rule"] for p in got.stats["per_view"].values())
-    off = config.build(None, small + ["confidence.min_partners_timing=0"])["confidence"]
+    off = config.build(None, SMALL + ["confidence.min_partners_timing=0"])["confidence"]
     again = confidence.run(off, tmp_path / "w", progress=False)
     assert again.stats["partners_required"] == 2 and again.stats["timing_flagged"]
     for v in views:
@@ -213,20 +218,16 @@ def test_the_torch_backend_gives_the_numba_confidence(tiny_capture, tmp_path):
     from rigdata.io.layout import WorkLayout
     from rigdata.stages import confidence
 
-    calib = TruthLayout.of_capture(tiny_capture).calibration
-    small = ["mvs.width=160", "mvs.height=120", "mvs.num_planes=48"]
-    res = build_gt.run(
-        config.build(None, small), tiny_capture, tmp_path / "w", calibration=calib, progress=False
-    )
+    res = _tiny_build(tiny_capture, tmp_path / "w")
     lay = WorkLayout(tmp_path / "w")
     views = res.mvs.stats["views"]
     want = {v: read_exr(lay.conf(v)) for v in views}
     for extra in ([], ["confidence.min_baseline_angle_deg=30"]):
-        cfg = config.build(None, small + extra)["confidence"]
+        cfg = config.build(None, SMALL + extra)["confidence"]
         ref = confidence.run(cfg, tmp_path / "w", force=True, progress=False)
         want = {v: read_exr(lay.conf(v)) for v in views}
         got = confidence.run(
-            config.build(None, small + extra + ["confidence.backend=torch"])["confidence"],
+            config.build(None, SMALL + extra + ["confidence.backend=torch"])["confidence"],
             tmp_path / "w",
             progress=False,
         )
