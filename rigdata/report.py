@@ -119,6 +119,7 @@ def write_report(res) -> Path:
         "sfm_uncertain": sum(bool((r.get("sfm") or {}).get("uncertain")) for r in rows),
         "sfm_timing": sum(bool((r.get("sfm") or {}).get("timing_flags")) for r in rows),
         "train": sum(r["split"] == "train" for r in rows),
+        "val": sum(r["split"] == "val" for r in rows),
         "test": sum(r["split"] == "test" for r in rows),
         "mean_coverage": float(np.mean(cov)) if cov else None,
         "shards": len(index["shards"]) if index else 0,
@@ -183,7 +184,7 @@ th{{background:#fafafa}} img{{width:320px;display:block}}
 <div class=card style="color:{colour["done"]}"><b>{t["done"]}</b>built now</div>
 <div class=card style="color:{colour["skipped"]}"><b>{t["skipped"]}</b>already done</div>
 <div class=card style="color:{colour["failed"]}"><b>{t["failed"]}</b>failed</div>
-<div class=card><b>{t["packed"]}</b>packed ({t["train"]} train / {t["test"]} test)</div>
+<div class=card><b>{t["packed"]}</b>packed ({t["train"]} train / {t.get("val", 0)} val / {t["test"]} test)</div>
 <div class=card style="color:{unc_colour}"><b>{t["sfm_uncertain"]}</b>SfM uncertain, kept</div>
 <div class=card style="color:{timing_colour}"><b>{t["sfm_timing"]}</b>timing flagged</div>
 <div class=card><b>{_fmt(t["mean_coverage"], ".1%")}</b>mean coverage (conf ≥ 0.5)</div>

@@ -17,13 +17,28 @@ from rigdata.io.images import read_exr, read_png  # noqa: E402
 def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(tmp_path):
     out = tmp_path / "tv"
     r = CliRunner().invoke(
-        main, ["-q", "bench", "train-value", "--out", str(out), "--quick", "--variants", "dc-only"]
+        main,
+        [
+            "-q",
+            "bench",
+            "train-value",
+            "--out",
+            str(out),
+            "--quick",
+            "--variants",
+            "dc-only,du2net",
+        ],
     )
     assert r.exit_code == 0, r.output
     res = json.loads(r.output.strip().splitlines()[-1])
     assert set(res["sources"]) == {"rigdata", "sgbm", "truth"} and set(res["variants"]) == {
-        "dc-only"
+        "dc-only",
+        "du2net",
     }
+    # the du2net variant on rigdata's labels is the rigdata source's run, not a second training
+    assert not (out / "runs" / "variant-du2net-s0").exists()
+    assert res["variants"]["du2net"]["all_mae"] == res["sources"]["rigdata"]["all_mae"]
+    assert res["protocol"]["crop"] == [32, 48] and res["protocol"]["lr_schedule"] == "cosine"
     assert res["train_captures"] == 2 and res["test_captures"] == 1
     for name in ("rigdata-s0", "sgbm-s0", "truth-s0", "variant-dc-only-s0"):
         run = out / "runs" / name

@@ -7,6 +7,14 @@ hash split), then train the reference Du2Net on the same inputs with each label 
 rigdata's labels, over several training seeds, and evaluate every model on the test captures
 against the exact truth (B.4 metrics, all and occluded pixels, plain and affine-fitted).
 
+The protocol is the one a team would follow with each label source alone: every run trains on
+random crops with per-view photometric jitter (:func:`rigdata.train.data.augment`), a cosine
+learning rate with warm-up, is evaluated on the validation captures *against its own labels*
+every ``eval_every`` steps, stops early when that stops improving, and its best model
+(``best.pt``) is the one scored on the test captures against the exact truth. The
+``du2net`` variant on rigdata's labels is the ``rigdata`` source's run (the same training):
+it is not trained twice.
+
 ``OUT/`` (a folder the benchmark claims): ``captures/``, ``data/`` (the run: work folders,
 shards, report), ``runs/<source-or-variant>-s<seed>/`` (each training run: checkpoint,
 log.jsonl, loss.png, eval-test-truth.json), ``predictions/<run>/`` (per test sample the
@@ -42,8 +50,9 @@ def _captures(root: Path, preset: str, count: int, seed: int) -> list[Path]:
 
 
 def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool) -> dict:
-    """One training run (reused when finished, resumed when cut short) and its evaluation on
-    the test split against the exact truth."""
+    """One training run (reused when finished, resumed when cut short) and the evaluation of
+    its best model (the last one without ``eval_every``) on the test split against the exact
+    truth."""
     from rigdata.errors import InputError
     from rigdata.io.jsonio import read_json
     from rigdata.io.shards import load_index
@@ -63,11 +72,14 @@ def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool)
             )
     done = ck.is_file() and load_checkpoint(ck)["step"] >= cfg.steps
     t0 = time.perf_counter()
-    if not done:
+    if not done:  # an early-stopped run resumes into its stop at once
         trainer.run(cfg, shards, run, resume=ck.is_file(), progress=progress)
     secs = time.perf_counter() - t0
+    best = run / "best.pt"
+    use = best if cfg.eval_every and best.is_file() else ck
+    steps_run = load_checkpoint(ck)["step"]
     res = ev.run(
-        ck,
+        use,
         shards,
         "test",
         prediction_dir=out / "predictions" / name,
@@ -75,7 +87,13 @@ def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool)
         progress=False,
         against="truth",
     )
-    return {"run": name, "train_seconds": round(secs, 1), "metrics": res["metrics"]}
+    return {
+        "run": name,
+        "train_seconds": round(secs, 1),
+        "steps_run": steps_run,
+        "best_step": load_checkpoint(use)["step"],
+        "metrics": res["metrics"],
+    }
 
 
 def _table(rows: list[dict], group: str) -> dict:
@@ -130,6 +148,11 @@ def bench_train_value(
     lr: float = 3e-4,
     workers: int = 1,
     test_fraction: float = 0.25,
+    val_fraction: float = 0.125,
+    crop: tuple[int, int] = (96, 128),
+    photometric: bool = True,
+    eval_every: int | None = None,
+    patience: int = 4,
     progress: bool = True,
     echo=print,
 ) -> dict:
@@ -152,14 +175,31 @@ def bench_train_value(
     if calibration not in ("sfm", "truth"):
         raise InputError(f"--calibration must be sfm or truth, not {calibration!r}")
     # every setting checked before any work
-    base = trainer.TrainConfig(steps=steps, lr=lr, log_every=max(1, steps // 50), workers=0)
+    every = max(1, steps // 10) if eval_every is None else eval_every
+    with_val = val_fraction > 0 and every > 0
+    base = trainer.TrainConfig(
+        steps=steps,
+        lr=lr,
+        log_every=max(1, steps // 50),
+        workers=0,
+        lr_schedule="cosine",
+        warmup_steps=min(100, steps // 20),
+        crop_height=crop[0],
+        crop_width=crop[1],
+        photometric=photometric,
+        eval_every=every if with_val else 0,
+        eval_split="val",
+        early_stop_patience=patience if with_val else 0,
+    )
     out = Path(out)
     claim_output_dir(out, "bench-train-value", "the benchmark folder (bench train-value --out)")
     t0 = time.perf_counter()
     caps = _captures(out / "captures", preset, count, data_seed)
-    overrides = ("pack.truth_labels=true", f"pack.test_fraction={test_fraction}") + (
-        ("sfm.calibration_file=truth/calibration.json",) if calibration == "truth" else ()
-    )
+    overrides = (
+        "pack.truth_labels=true",
+        f"pack.test_fraction={test_fraction}",
+        f"pack.val_fraction={val_fraction}",
+    ) + (("sfm.calibration_file=truth/calibration.json",) if calibration == "truth" else ())
     from rigdata.io.layout import RunLayout
     from rigdata.io.shards import load_index
 
@@ -178,10 +218,11 @@ def bench_train_value(
         shards = Path(built.pack.out)
     idx = load_index(shards)
     n_train, n_test = len(idx["split"]["train"]), len(idx["split"]["test"])
-    if not n_train or not n_test:
+    n_val = len(idx["split"].get("val", ()))
+    if not n_train or not n_test or (with_val and not n_val):
         raise InputError(
-            f"the split has {n_train} train and {n_test} test captures: need both "
-            "(more --count, or another --test-fraction)",
+            f"the split has {n_train} train, {n_val} val and {n_test} test captures: need "
+            "each (more --count, or other fractions)",
             shards,
         )
     build_s = time.perf_counter() - t0
@@ -194,18 +235,33 @@ def bench_train_value(
     for dest, group, value, prefix, kw in jobs:
         for seed in seeds:
             cfg = replace(base, seed=seed, **kw)
-            r = _train_and_evaluate(f"{prefix}{seed}", shards, out, cfg, progress)
+            name = f"{prefix}{seed}"
+            if group == "variant" and value == "du2net":  # the rigdata source's own training
+                name = f"rigdata-s{seed}"
+            r = _train_and_evaluate(name, shards, out, cfg, progress)
             dest.append(r | {group: value, "seed": seed})
             echo(
                 f"{r['run']}: all MAE {r['metrics']['all']['mae']:.3f} px, occluded MAE "
-                f"{r['metrics']['occ']['mae']:.3f} px ({r['train_seconds']} s)"
+                f"{r['metrics']['occ']['mae']:.3f} px (best of {r['steps_run']} steps at step "
+                f"{r['best_step']}; {r['train_seconds']} s)"
             )
     res = {
         "preset": preset,
         "captures": len(caps),
         "built": idx["samples"],
         "train_captures": n_train,
+        "val_captures": n_val,
         "test_captures": n_test,
+        "protocol": {
+            "crop": list(crop),
+            "photometric": photometric,
+            "lr_schedule": "cosine",
+            "warmup_steps": base.warmup_steps,
+            "eval_every": base.eval_every,
+            "early_stop_patience": base.early_stop_patience,
+            "validation": "the val captures against each run's own labels; the best model "
+            "is tested",
+        },
         "data_seed": data_seed,
         "calibration": calibration,
         "pipeline": str(pipeline) if pipeline else None,
@@ -229,7 +285,8 @@ def bench_train_value(
         for line in _format(res["variants"], "variant (rigdata's labels)"):
             echo(line)
     echo(
-        f"{len(caps)} captures ({n_train} train / {n_test} test), {res['wall_seconds']:.0f} s in all"
+        f"{len(caps)} captures ({n_train} train / {n_val} val / {n_test} test), "
+        f"{res['wall_seconds']:.0f} s in all"
     )
     write_json(out / "train-value.json", res)
     return res
@@ -295,6 +352,40 @@ def bench_train_value(
     help="Captures built at once.",
 )
 @click.option(
+    "--crop",
+    default="96x128",
+    show_default=True,
+    metavar="HxW",
+    help="Random training crops of the rectified maps (multiples of 8; 0x0 = whole images).",
+)
+@click.option(
+    "--augment/--no-augment",
+    default=True,
+    show_default=True,
+    help="Per-view photometric jitter during training.",
+)
+@click.option(
+    "--val-fraction",
+    type=click.FloatRange(0, 1),
+    default=0.125,
+    show_default=True,
+    help="Captures in the validation split (early stopping against each run's own labels; 0 = "
+    "none: every run trains all --steps and its last model is tested).",
+)
+@click.option(
+    "--eval-every",
+    type=click.IntRange(0),
+    default=None,
+    help="Steps between validations (default: a tenth of --steps).",
+)
+@click.option(
+    "--patience",
+    type=click.IntRange(0),
+    default=4,
+    show_default=True,
+    help="Validations without a lower MAE before a run stops (0 = never stop early).",
+)
+@click.option(
     "--quick",
     is_flag=True,
     help="A minute's check of the whole command: 3 tiny captures, truth calibration, 2 steps, one seed.",
@@ -319,6 +410,11 @@ def train_value_cmd(
     calibration,
     lr,
     workers,
+    crop,
+    augment,
+    val_fraction,
+    eval_every,
+    patience,
     quick,
     pipeline,
 ):
@@ -331,6 +427,9 @@ def train_value_cmd(
         raise click.BadParameter(
             f"not a comma-separated list of integers: {seeds!r}", param_hint="--seeds"
         ) from None
+    from rigdata.cli.train import parse_crop
+
+    crop_hw = (0, 0) if crop.strip() in ("0", "0x0") else parse_crop(crop)
     if pipeline is None:
         pipeline = Path(__file__).resolve().parents[2] / "pipelines" / "fast.toml"
         pipeline = pipeline if pipeline.is_file() else None
@@ -346,10 +445,22 @@ def train_value_cmd(
         calibration=calibration,
         lr=lr,
         workers=workers,
+        crop=crop_hw,
+        photometric=augment,
+        val_fraction=val_fraction,
+        eval_every=eval_every,
+        patience=patience,
     )
-    if quick:
+    if quick:  # no validation split: 3 captures make 2 train / 1 test
         kw |= dict(
-            preset="tiny", count=3, steps=2, seeds=(0,), calibration="truth", test_fraction=0.34
+            preset="tiny",
+            count=3,
+            steps=2,
+            seeds=(0,),
+            calibration="truth",
+            test_fraction=0.34,
+            val_fraction=0.0,
+            crop=(32, 48),
         )
         kw["data_seed"] = 32  # 2 train / 1 test at 0.34
     res = bench_train_value(

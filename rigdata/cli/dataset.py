@@ -34,19 +34,34 @@ from rigdata.options import force_opt, out_dir_opt, pipeline_opt, set_opt
     default=None,
     help="Fraction of captures in the test split (default 0.25).",
 )
+@click.option(
+    "--val-fraction",
+    type=float,
+    default=None,
+    help="Fraction of captures in a validation split, 'val' (default 0: none), for early "
+    "stopping (train-reference --eval-split val).",
+)
 @force_opt
 @pipeline_opt
 @set_opt
 @click.pass_obj
 def pack(
-    obj, works, shards: Path, shard_size_mb, test_fraction, force: bool, pipeline, overrides
+    obj,
+    works,
+    shards: Path,
+    shard_size_mb,
+    test_fraction,
+    val_fraction,
+    force: bool,
+    pipeline,
+    overrides,
 ) -> None:
     """WebDataset tar shards of finished work folders (WORKS: work folders or folders of them).
 
     One sample per capture (key = capture id): rectified left/right PNG, the dual-pixel pair
     (16-bit PNG, unwarped), disp/conf/occ left/right and W_l, W_r, W_r in dual-pixel coords
-    (.npy float32), meta.json. Reproducible bytes; deterministic train/test split by hash of
-    the capture id; SHARDS/index.json (schemas/shard-index.schema.json) written last.
+    (.npy float32), meta.json. Reproducible bytes; deterministic train/val/test split by hash
+    of the capture id; SHARDS/index.json (schemas/shard-index.schema.json) written last.
     """
     import dataclasses
 
@@ -56,10 +71,14 @@ def pack(
     cfg = config.build(pipeline, overrides)["pack"]
     repl = {
         k: v
-        for k, v in (("shard_size_mb", shard_size_mb), ("test_fraction", test_fraction))
+        for k, v in (
+            ("shard_size_mb", shard_size_mb),
+            ("test_fraction", test_fraction),
+            ("val_fraction", val_fraction),
+        )
         if v is not None
     }
-    cfg = dataclasses.replace(cfg, **repl)
+    cfg = dataclasses.replace(cfg, **repl)  # re-checks the ranges (test + val at most 1)
     r = stage.run(cfg, list(works), shards, force=force, progress=obj["progress"])
     rate = r.bytes / 1e6 / r.seconds if r.seconds else float("nan")
     click.echo(

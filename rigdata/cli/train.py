@@ -7,6 +7,19 @@ from pathlib import Path
 import click
 
 
+def parse_crop(text: str) -> tuple[int, int]:
+    """``--crop HxW`` -> (H, W), each a positive multiple of 8; else a usage error."""
+    import re
+
+    m = re.fullmatch(r"\s*(\d{1,5})\s*[xX]\s*(\d{1,5})\s*", text)
+    if not m or any(int(v) <= 0 or int(v) % 8 for v in m.groups()):
+        raise click.BadParameter(
+            f"{text!r}: give HEIGHTxWIDTH in pixels, each a positive multiple of 8 (e.g. 128x192)",
+            param_hint="--crop",
+        )
+    return int(m[1]), int(m[2])
+
+
 @click.command("train-reference")
 @click.argument("shards", type=click.Path(file_okay=False, path_type=Path))
 @click.option(
@@ -34,8 +47,9 @@ import click
     help="Training labels: rigdata's ground truth and confidence (the default), or OpenCV SGBM "
     "pseudo-labels on the same rectified pairs (left-right check as the confidence), as a team "
     "without rigdata would make; or truth, the simulator's exact disparity (shards packed with "
-    "--set pack.truth_labels=true), the upper bound. Evaluation always uses the shards' ground "
-    "truth. --resume keeps the run's.",
+    "--set pack.truth_labels=true), the upper bound. `rigdata evaluate` uses the shards' ground "
+    "truth (or --against truth); --eval-every scores against these labels unless --eval-against. "
+    "--resume keeps the run's.",
 )
 @click.option("--resume", is_flag=True, help="Continue the run in --out exactly where it stopped.")
 @click.option(
@@ -66,7 +80,54 @@ import click
     type=click.IntRange(0),
     default=None,
     metavar="N",
-    help="Evaluate on the test split every N steps (and at the end) into RUN/eval.jsonl; 0 = never (default).",
+    help="Evaluate on --eval-split every N steps (and at the end) into RUN/eval.jsonl, and keep "
+    "the best evaluation's model as RUN/best.pt; 0 = never (default).",
+)
+@click.option(
+    "--eval-split",
+    type=click.Choice(["train", "val", "test"]),
+    default=None,
+    help="The split --eval-every scores (default test; val: the pack's --val-fraction split, "
+    "for early stopping without looking at the test captures).",
+)
+@click.option(
+    "--eval-against",
+    type=click.Choice(["rigdata", "sgbm", "truth"]),
+    default=None,
+    help="The labels --eval-every scores against (default: the run's own --labels).",
+)
+@click.option(
+    "--early-stop",
+    "early_stop_patience",
+    type=click.IntRange(0),
+    default=None,
+    metavar="K",
+    help="Stop after K evaluations without a lower all-pixel MAE (needs --eval-every; 0 = never, "
+    "the default). RUN/best.pt keeps the best model.",
+)
+@click.option(
+    "--lr-schedule",
+    type=click.Choice(["step", "cosine"]),
+    default=None,
+    help="step: the paper's drop to lr/10 at 75 % of the steps (default); cosine: warm-up "
+    "(--warmup) then a cosine decay to lr/10.",
+)
+@click.option(
+    "--warmup", "warmup_steps", type=click.IntRange(0), default=None, help="Warm-up steps (cosine)."
+)
+@click.option(
+    "--crop",
+    default=None,
+    metavar="HxW",
+    help="Train on random HxW crops of the rectified maps (multiples of 8; the DP images stay "
+    "whole). Default: whole images, as the paper.",
+)
+@click.option(
+    "--augment",
+    "photometric",
+    is_flag=True,
+    default=None,
+    help="Per-view photometric jitter (gain, white balance, gamma), as two phones' ISPs differ.",
 )
 @click.option(
     "--grad-clip",
@@ -92,18 +153,28 @@ def train_reference(
     log_every,
     seed,
     eval_every,
+    eval_split,
+    eval_against,
+    early_stop_patience,
+    lr_schedule,
+    warmup_steps,
+    crop,
+    photometric,
     grad_clip,
 ) -> None:
     """Train the bundled Du²Net reference model on rigdata SHARDS (the train split).
 
     Reads the shards through index.json (checksums verified), webdataset feeding a DataLoader.
     Adam, lr 3e-5 dropping to 3e-6 at 75% of the steps, batch 1, weighted Huber loss on the
-    four outputs (lambda_DC = 10), gradients clipped (--grad-clip). With --eval-every N the
-    test split is evaluated every N steps (RUN/eval.jsonl). Checkpoints are atomic; --resume
-    continues exactly.
+    four outputs (lambda_DC = 10), gradients clipped (--grad-clip); or --lr-schedule cosine.
+    Optional augmentation: --crop HxW random crops, --augment photometric jitter. With
+    --eval-every N a split (--eval-split) is evaluated every N steps (RUN/eval.jsonl), the best
+    model kept (RUN/best.pt) and, with --early-stop K, the run stopped after K evaluations
+    without improvement. Checkpoints are atomic; --resume continues exactly.
     """
     from rigdata.train import trainer
 
+    crop_hw = parse_crop(crop) if crop else (None, None)
     cfg = trainer.with_overrides(
         trainer.TrainConfig(),
         steps=steps,
@@ -117,6 +188,14 @@ def train_reference(
         log_every=log_every,
         seed=seed,
         eval_every=eval_every,
+        eval_split=eval_split,
+        eval_against=eval_against,
+        early_stop_patience=early_stop_patience,
+        lr_schedule=lr_schedule,
+        warmup_steps=warmup_steps,
+        crop_height=crop_hw[0],
+        crop_width=crop_hw[1],
+        photometric=photometric,
         grad_clip_norm=grad_clip,
     )
     if resume and steps is None:
@@ -131,6 +210,24 @@ def train_reference(
 
         was = load_checkpoint(run_dir / "checkpoint.pt", device)["config"].get("labels")
         cfg = trainer.with_overrides(cfg, labels=was)
+    if resume:  # the schedule, augmentation and evaluation the run started with, unless given
+        from rigdata.train.trainer import load_checkpoint
+
+        was = load_checkpoint(run_dir / "checkpoint.pt", device)["config"]
+        given = {
+            "eval_every": eval_every,
+            "eval_split": eval_split,
+            "eval_against": eval_against,
+            "early_stop_patience": early_stop_patience,
+            "lr_schedule": lr_schedule,
+            "warmup_steps": warmup_steps,
+            "crop_height": crop_hw[0],
+            "crop_width": crop_hw[1],
+            "photometric": photometric,
+        }
+        cfg = trainer.with_overrides(
+            cfg, **{k: was[k] for k, v in given.items() if v is None and k in was}
+        )
     r = trainer.run(cfg, shards, run_dir, resume=resume, progress=obj["progress"])
     last = r.losses[-1] if r.losses else {}
     click.echo(
@@ -143,7 +240,9 @@ def train_reference(
 @click.command()
 @click.option("--checkpoint", required=True, type=click.Path(dir_okay=False, path_type=Path))
 @click.argument("shards", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--split", default="test", show_default=True, type=click.Choice(["train", "test"]))
+@click.option(
+    "--split", default="test", show_default=True, type=click.Choice(["train", "val", "test"])
+)
 @click.option("--device", default="cpu", show_default=True)
 @click.option(
     "--prediction-dir",

@@ -311,6 +311,11 @@ class TrainLayout:
         return self.root / "checkpoint.pt"
 
     @property
+    def best(self) -> Path:
+        """``RUN/best.pt``: the checkpoint of the best evaluation so far (``eval_every``)."""
+        return self.root / "best.pt"
+
+    @property
     def log(self) -> Path:
         """``RUN/log.jsonl``: one line per logged step."""
         return self.root / "log.jsonl"

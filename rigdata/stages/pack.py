@@ -21,7 +21,8 @@ splits member names at the first dot). Members (``<key>.<ext>``):
 
 Written with ``webdataset.TarWriter``. Reproducible: members carry a fixed mtime and owner; samples are
 ordered by the sha256 of their key; the split is by the hash of the capture id
-(``int(sha256(id)[:8], 16) / 2**32 < test_fraction`` -> test); the same inputs give
+(``u = int(sha256(id)[:8], 16) / 2**32``: ``u < test_fraction`` -> test, else
+``u < test_fraction + val_fraction`` -> val, else train); the same inputs give
 byte-identical shards. Shards are written into a temporary folder and renamed into
 place, ``index.json`` (schema ``shard-index``) last.
 """
@@ -81,10 +82,12 @@ MTIME = 1577836800  # 2020-01-01T00:00:00Z, fixed for reproducible tars
 @dataclass(frozen=True, kw_only=True)
 class PackConfig:
     """``[pack]``: ``shard_size_mb`` (MB = 10^6 bytes) caps a shard; ``test_fraction`` of the captures
-    go to the test split (paper: 1077 of 4385, about 0.25)."""
+    go to the test split (paper: 1077 of 4385, about 0.25); ``val_fraction`` to a validation
+    split (``val``, for early stopping; 0 = none, the index then has no ``val`` list)."""
 
     shard_size_mb: float = 512.0
     test_fraction: float = 0.25
+    val_fraction: float = 0.0
     # add truth_disp_right.npy to every sample: the simulator's exact disparity of the right view
     # through the sample's own rectification (0 = unknown), for training on or evaluating against
     # exact truth; needs each capture's truth/ (simulated captures only)
@@ -95,9 +98,19 @@ class PackConfig:
             "pack",
             self,
             positive=("shard_size_mb",),
-            at_least={"test_fraction": 0},
-            at_most={"test_fraction": 1, "shard_size_mb": 100_000},
+            at_least={"test_fraction": 0, "val_fraction": 0},
+            at_most={"test_fraction": 1, "val_fraction": 1, "shard_size_mb": 100_000},
         )
+        if self.test_fraction + self.val_fraction > 1:
+            from rigdata.checks import config_error
+
+            raise config_error(
+                "pack",
+                "val_fraction",
+                self.val_fraction,
+                f"test_fraction + val_fraction must be at most 1 (test_fraction is "
+                f"{self.test_fraction})",
+            )
 
 
 @dataclass(frozen=True)
@@ -116,9 +129,18 @@ def sample_key(capture_id: str) -> str:
     return capture_id.replace(".", "_")
 
 
-def split_of(capture_id: str, test_fraction: float) -> str:
+#: the splits a shard folder may hold, in the order their shards are listed
+SPLITS = ("train", "val", "test")
+
+
+def split_of(capture_id: str, test_fraction: float, val_fraction: float = 0.0) -> str:
+    """``test``, ``val`` or ``train`` by the hash of the capture id (see the module docstring):
+    a capture keeps its split whatever else is packed, and growing ``val_fraction`` never moves
+    a test capture."""
     u = int(hashlib.sha256(capture_id.encode()).hexdigest()[:8], 16) / 2**32
-    return "test" if u < test_fraction else "train"
+    if u < test_fraction:
+        return "test"
+    return "val" if u < test_fraction + val_fraction else "train"
 
 
 def _is_work(p: Path) -> bool:
@@ -456,7 +478,7 @@ def _write_shards(
 ) -> list[dict]:
     """Every sample into the rolling tar shards of its split in ``tmp``; their index entries.
     On any error the shard being written is dropped (:meth:`_Shards.abort`)."""
-    writers = {s: _Shards(tmp, s, limit) for s in ("train", "test")}
+    writers = {s: _Shards(tmp, s, limit) for s in SPLITS}
     try:
         for k in tqdm(keys, desc="pack", unit="capture", disable=not progress):
             key, members, _ = _sample(ids[k][1], split[k], truth)
@@ -467,7 +489,7 @@ def _write_shards(
         for wr in writers.values():
             wr.abort()
         raise
-    return writers["train"].done + writers["test"].done
+    return [d for s in SPLITS for d in writers[s].done]
 
 
 def _index(config, keys, ids, split, digest: str, shards, pipeline: dict, limit: int) -> dict:
@@ -479,11 +501,20 @@ def _index(config, keys, ids, split, digest: str, shards, pipeline: dict, limit:
         "source_digest": digest,
         "shards": shards,
         "split": {
-            "method": "int(sha256(capture_id)[:8], 16) / 2^32 < test_fraction -> test",
+            "method": "u = int(sha256(capture_id)[:8], 16) / 2^32; u < test_fraction -> test"
+            + (", u < test_fraction + val_fraction -> val" if config.val_fraction else ""),
             "test_fraction": config.test_fraction,
             "train": sorted(ids[k][0] for k in keys if split[k] == "train"),
             "test": sorted(ids[k][0] for k in keys if split[k] == "test"),
-        },
+        }
+        | (
+            {
+                "val_fraction": config.val_fraction,
+                "val": sorted(ids[k][0] for k in keys if split[k] == "val"),
+            }
+            if config.val_fraction
+            else {}
+        ),
         "features": FEATURES | (OPTIONAL_FEATURES if config.truth_labels else {}),
         "pipeline": pipeline,
         "shard_size_bytes": limit,
@@ -590,7 +621,7 @@ def run(
     keys = sorted(ids, key=lambda k: hashlib.sha256(k.encode()).hexdigest())
     # refused before any writing
     pipeline = _pipeline([ids[k][1] for k in keys]) | {"pack": config_dict(config)}
-    split = {k: split_of(ids[k][0], config.test_fraction) for k in keys}
+    split = {k: split_of(ids[k][0], config.test_fraction, config.val_fraction) for k in keys}
     out.parent.mkdir(parents=True, exist_ok=True)
     clean_leftovers(out)  # what a killed earlier pack left
     tmp = tmp_path(out)
@@ -667,11 +698,13 @@ def verify(shards_dir: str | Path, progress: bool = True) -> list[str]:
                 problems.append(f"{toml_path}: differs from index.json's pipeline block")
         except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError, InputError) as e:
             problems.append(f"{toml_path}: unreadable ({e})")
-    in_both = sorted(set(index["split"]["train"]) & set(index["split"]["test"]))
-    if in_both:
-        problems.append(
-            f"{idx_path}: captures in both the train and the test split: {', '.join(in_both)}"
-        )
+    for i, a in enumerate(SPLITS):
+        for b in SPLITS[i + 1 :]:
+            in_both = sorted(set(index["split"].get(a, ())) & set(index["split"].get(b, ())))
+            if in_both:
+                problems.append(
+                    f"{idx_path}: captures in both the {a} and the {b} split: {', '.join(in_both)}"
+                )
     for s in tqdm(index["shards"], desc="verify", unit="shard", disable=not progress):
         p = d / s["name"]
         if not p.is_file():

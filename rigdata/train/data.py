@@ -7,9 +7,21 @@ normalisation); ``w_r`` (H, W, 2) W_r in DP pixel coordinates; ``disp``, ``conf`
 :mod:`rigdata.train.labels`: rigdata's by default); ``key``. Rectified maps are centre
 cropped to multiples of 8 (the DC features' stride); the DP images are untouched.
 
+Training augmentation (:func:`augment`, off unless asked; the paper describes none):
+
+- a random crop of the rectified maps (the same window in ``left``, ``right``, the labels
+  and ``w_r``: a disparity stays a disparity, and W_r still points each kept right pixel at
+  its dual-pixel position; the DP images stay whole), as stereo networks are trained
+  (Mayer et al. 2016; Chang & Chen, PSMNet 2018) -- it is also what makes a CPU step cheap;
+- photometric jitter drawn for each view on its own, as two phones' image processing differ
+  (asymmetric colour augmentation, Lipson et al., RAFT-Stereo 2021): a gain (+-20 %), a
+  per-channel white balance (+-8 %) and a gamma (0.8..1.25). The DP halves are not touched:
+  their exposure normalisation removes a gain already.
+
 The stream is deterministic: shards in index order, samples in shard order, shuffled
-per epoch with a buffer seeded by (seed, epoch). A resumed run skips exactly the samples
-it had consumed, so it sees what an uninterrupted run would have.
+per epoch with a buffer seeded by (seed, epoch), and each sample's augmentation drawn from a
+generator seeded by (seed, epoch, its position in the epoch). A resumed run skips exactly the
+samples it had consumed, so it sees what an uninterrupted run would have.
 """
 
 from __future__ import annotations
@@ -24,7 +36,10 @@ import torch
 from rigdata.io import shards as shards_io
 from rigdata.train.labels import LabelSource, relabel
 
-__all__ = ["to_tensors", "split_size", "stream", "loader"]
+__all__ = ["to_tensors", "augment", "split_size", "stream", "loader"]
+
+#: the rectified maps a crop cuts (channel-first), and W_r (H, W, 2)
+_CROPPED = ("left", "right", "disp", "conf", "occ")
 
 
 def _crop8(a: np.ndarray, H: int, W: int) -> np.ndarray:
@@ -54,6 +69,32 @@ def to_tensors(s: dict) -> dict:
     return {"key": s["key"], **rgb, "dp": dp, "w_r": w_r, **maps}
 
 
+def augment(
+    t: dict, rng: np.random.Generator, crop: tuple[int, int] = (0, 0), photometric: bool = False
+) -> dict:
+    """A training sample (:func:`to_tensors`) cropped to ``crop`` = (height, width) px (each a
+    multiple of 8, 0 = the whole extent; larger than the image = the whole extent) at a random
+    window, and with ``photometric`` jitter per view (see the module docstring). Returns a
+    new dict; ``t`` is not changed."""
+    out = dict(t)
+    H, W = t["right"].shape[-2:]
+    ch = min(crop[0], H) // 8 * 8 if crop[0] else H
+    cw = min(crop[1], W) // 8 * 8 if crop[1] else W
+    if (ch, cw) != (H, W):
+        y0 = int(rng.integers(0, H - ch + 1))
+        x0 = int(rng.integers(0, W - cw + 1))
+        for k in _CROPPED:
+            out[k] = t[k][..., y0 : y0 + ch, x0 : x0 + cw]
+        out["w_r"] = t["w_r"][y0 : y0 + ch, x0 : x0 + cw]
+    if photometric:
+        for k in ("left", "right"):
+            gain = float(np.exp(rng.uniform(np.log(0.8), np.log(1.2))))
+            wb = torch.from_numpy(rng.uniform(0.92, 1.08, 3).astype(np.float32))[:, None, None]
+            gamma = float(np.exp(rng.uniform(np.log(0.8), np.log(1.25))))
+            out[k] = (out[k] * gain * wb).clamp(0, 1) ** gamma
+    return out
+
+
 def split_size(shards_dir: str | Path, split: str) -> int:
     idx = shards_io.load_index(shards_dir)
     return sum(s["samples"] for s in idx["shards"] if s["split"] == split)
@@ -71,6 +112,8 @@ class _Epoch(torch.utils.data.IterableDataset):
         shuffle: int,
         skip: int = 0,
         labels: str = "rigdata",
+        crop: tuple[int, int] = (0, 0),
+        photometric: bool = False,
     ):
         self.shards_dir, self.split, self.seed, self.epoch, self.shuffle, self.skip = (
             Path(shards_dir),
@@ -81,6 +124,7 @@ class _Epoch(torch.utils.data.IterableDataset):
             skip,
         )
         self.labels = LabelSource(labels)
+        self.crop, self.photometric = tuple(crop), photometric
 
     def __iter__(self):
         ds = shards_io.webdataset(self.shards_dir, self.split, verify=False)
@@ -88,8 +132,13 @@ class _Epoch(torch.utils.data.IterableDataset):
         if self.shuffle > 1:
             rng = random.Random(hash((self.seed, self.epoch)) & 0xFFFFFFFF)
             it = _buffer_shuffle(it, self.shuffle, rng)
-        for s in itertools.islice(it, self.skip, None):
-            yield to_tensors(relabel(s, self.labels))
+        aug = any(self.crop) or self.photometric
+        for i, s in enumerate(itertools.islice(it, self.skip, None), start=self.skip):
+            t = to_tensors(relabel(s, self.labels))
+            if aug:  # drawn from (seed, epoch, position): a resumed run draws the same
+                g = np.random.default_rng([self.seed & 0xFFFFFFFF, self.epoch, i])
+                t = augment(t, g, self.crop, self.photometric)
+            yield t
 
 
 def _buffer_shuffle(it, n: int, rng: random.Random):
@@ -120,11 +169,14 @@ def loader(
     shuffle: int = 0,
     skip: int = 0,
     labels: str = "rigdata",
+    crop: tuple[int, int] = (0, 0),
+    photometric: bool = False,
 ) -> torch.utils.data.DataLoader:
     """A DataLoader over one epoch. With workers, the shards are read in a worker process
     (one, so that the order stays the index's; decoding happens there). ``labels``: the label
-    source of ``disp``/``conf`` (:mod:`rigdata.train.labels`)."""
-    ds = _Epoch(Path(shards_dir), split, seed, epoch, shuffle, skip, labels)
+    source of ``disp``/``conf`` (:mod:`rigdata.train.labels`); ``crop``, ``photometric``: the
+    training augmentation (:func:`augment`; off by default, as for evaluation)."""
+    ds = _Epoch(Path(shards_dir), split, seed, epoch, shuffle, skip, labels, crop, photometric)
     return torch.utils.data.DataLoader(
         ds, batch_size=batch_size, num_workers=min(workers, 1), collate_fn=_collate
     )
@@ -139,8 +191,11 @@ def stream(
     shuffle: int,
     consumed: int,
     labels: str = "rigdata",
+    crop: tuple[int, int] = (0, 0),
+    photometric: bool = False,
 ):
-    """Endless batches, epoch after epoch, starting after ``consumed`` samples."""
+    """Endless batches, epoch after epoch, starting after ``consumed`` samples (augmented as
+    :func:`augment` with ``crop`` and ``photometric``)."""
     n = split_size(shards_dir, split)
     if n == 0:
         from rigdata.errors import InputError
@@ -150,6 +205,16 @@ def stream(
     epoch, skip = divmod(consumed, n)
     while True:
         yield from loader(
-            shards_dir, split, batch_size, workers, seed, epoch, shuffle, skip, labels
+            shards_dir,
+            split,
+            batch_size,
+            workers,
+            seed,
+            epoch,
+            shuffle,
+            skip,
+            labels,
+            crop,
+            photometric,
         )
         epoch, skip = epoch + 1, 0

@@ -4,14 +4,29 @@ RUN/ holds ``config.json`` (the resolved configuration and the shard index's dig
 ``checkpoint.pt`` (the latest: model, optimiser, step, samples consumed; written to a
 temporary file and renamed), ``log.jsonl`` (one line per logged step: every loss term,
 the learning rate, the gradient norm before clipping, steps/s), ``eval.jsonl`` (with
-``eval_every``: the test split's metrics, as ``rigdata evaluate`` computes them, every N steps)
-and ``loss.png`` (the curve) at the end.
+``eval_every``: the evaluation split's metrics, as ``rigdata evaluate`` computes them, every N
+steps), ``best.pt`` (with ``eval_every``: the best evaluation's model) and ``loss.png`` (the
+curve) at the end.
 
 Optimisation as the paper: Adam, lr 3e-5, dropped to 3e-6 at 75 % of the steps
-(``lr_drop_at``), batch 1. Gradients are clipped to a total L2 norm of ``grad_clip_norm``
-(0 = no clipping; the paper does not say). The learning rate is a function of the step, so a resumed
-run follows the same schedule; the data stream skips what was consumed (see
-:mod:`rigdata.train.data`), so ``--resume`` continues exactly where a run stopped.
+(``lr_drop_at``), batch 1; or (``lr_schedule = "cosine"``) a linear warm-up over
+``warmup_steps`` then a cosine decay to ``lr * lr_drop_factor`` (Loshchilov & Hutter, SGDR,
+2017), for short runs where one drop comes too late to matter.
+
+Early stopping (Prechelt 1998): with ``eval_every``, the evaluation split (``eval_split``, e.g.
+the pack's ``val`` split) is scored against ``eval_against`` -- by default the run's own label
+source, so that no model sees a label it would not have in practice -- and every evaluation
+that lowers the all-pixel MAE (by at least ``MIN_IMPROVEMENT``, 0.1 %) writes ``best.pt``;
+after ``early_stop_patience`` evaluations without a lower MAE the run stops (0 = never). A
+resumed run re-reads ``eval.jsonl`` and keeps the same best and the same count.
+
+Augmentation (off by default: the paper describes none): ``crop_height`` / ``crop_width``
+random crops and ``photometric`` per-view jitter, :func:`rigdata.train.data.augment`.
+
+Gradients are clipped to a total L2 norm of ``grad_clip_norm`` (0 = no clipping; the paper
+does not say). The learning rate is a function of the step, so a resumed run follows the same
+schedule; the data stream skips what was consumed (see :mod:`rigdata.train.data`), so
+``--resume`` continues exactly where a run stopped.
 """
 
 from __future__ import annotations
@@ -46,6 +61,13 @@ __all__ = ["TrainConfig", "TrainResult", "run", "lr_at", "with_overrides"]
 
 log = logging.getLogger(__name__)
 GRAD_CLIP_NORM = 10.0  # default max total gradient norm (see the module docstring)
+#: early stopping's min_delta: an evaluation counts as better when its all-pixel MAE is at
+#: least this fraction below the best so far (noise-level changes do not reset the count)
+MIN_IMPROVEMENT = 1e-3
+
+
+def _better(mae: float, best: dict | None) -> bool:
+    return best is None or mae < best["metrics"]["all"]["mae"] * (1 - MIN_IMPROVEMENT)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -68,6 +90,17 @@ class TrainConfig:
     grad_clip_norm: float = GRAD_CLIP_NORM
     eval_every: int = 0  # steps between evaluations on eval_split; 0 = never
     eval_split: str = "test"
+    # the reference the evaluations during training compare with: "" = the run's own label
+    # source (rigdata, sgbm or truth); or one of those
+    eval_against: str = ""
+    early_stop_patience: int = 0  # evaluations without a lower MAE before stopping; 0 = never
+    lr_schedule: str = "step"  # "step" (the paper's drop) or "cosine"
+    warmup_steps: int = 0  # linear warm-up (cosine schedule)
+    crop_height: int = (
+        0  # random training crop of the rectified maps, px (multiple of 8); 0 = whole
+    )
+    crop_width: int = 0
+    photometric: bool = False  # per-view gain / white balance / gamma jitter
     # where the training labels come from (rigdata.train.labels): "rigdata" (the shards' ground
     # truth and C_gt) or "sgbm" (OpenCV SGBM pseudo-labels on the same rectified pairs, its
     # left-right check as the confidence); evaluation always uses the shards' ground truth
@@ -80,7 +113,15 @@ class TrainConfig:
             "train",
             self,
             positive=("steps", "lr", "batch_size", "log_every", "checkpoint_every"),
-            non_negative=("grad_clip_norm", "eval_every", "workers"),
+            non_negative=(
+                "grad_clip_norm",
+                "eval_every",
+                "workers",
+                "early_stop_patience",
+                "warmup_steps",
+                "crop_height",
+                "crop_width",
+            ),
             at_least={"lr_drop_at": 0},
             at_most={
                 "lr_drop_at": 1,
@@ -91,14 +132,47 @@ class TrainConfig:
                 "log_every": 100_000_000,
                 "checkpoint_every": 100_000_000,
                 "eval_every": 100_000_000,
+                "early_stop_patience": 1_000_000,
+                "warmup_steps": 100_000_000,
+                "crop_height": 16_384,
+                "crop_width": 16_384,
             },
         )
-        if self.labels not in set(LabelSource):  # a StrEnum: "sgbm" == LabelSource.SGBM
-            from rigdata.checks import config_error
+        from rigdata.checks import config_error
 
+        if self.labels not in set(LabelSource):  # a StrEnum: "sgbm" == LabelSource.SGBM
             raise config_error(
                 "train", "labels", self.labels, f"must be one of {', '.join(LabelSource)}"
             )
+        if self.eval_against and self.eval_against not in set(LabelSource):
+            raise config_error(
+                "train",
+                "eval_against",
+                self.eval_against,
+                f"must be empty (the run's labels) or one of {', '.join(LabelSource)}",
+            )
+        if self.lr_schedule not in ("step", "cosine"):
+            raise config_error("train", "lr_schedule", self.lr_schedule, "must be step or cosine")
+        for k in ("crop_height", "crop_width"):
+            if getattr(self, k) % 8:
+                raise config_error(
+                    "train",
+                    k,
+                    getattr(self, k),
+                    "must be a multiple of 8 (the DC features' stride)",
+                )
+        if self.early_stop_patience and not self.eval_every:
+            raise config_error(
+                "train",
+                "early_stop_patience",
+                self.early_stop_patience,
+                "needs eval_every (evaluations to count)",
+            )
+
+    @property
+    def against(self) -> str:
+        """The reference of the evaluations during training."""
+        return str(self.eval_against or self.labels)
 
 
 @dataclass
@@ -107,9 +181,21 @@ class TrainResult:
     step: int
     losses: list[dict]
     seconds: float
+    stopped_early: bool = False  # early stopping ended the run before cfg.steps
+    best: dict | None = None  # the evaluation best.pt holds (eval.jsonl's row), with eval_every
 
 
 def lr_at(cfg: TrainConfig, step: int) -> float:
+    """The learning rate of step ``step`` (0-based) under ``cfg.lr_schedule``."""
+    if cfg.lr_schedule == "cosine":
+        import math
+
+        if step < cfg.warmup_steps:
+            return cfg.lr * (step + 1) / cfg.warmup_steps
+        span = max(cfg.steps - cfg.warmup_steps, 1)
+        t = min(max(step - cfg.warmup_steps, 0) / span, 1.0)
+        lo = cfg.lr * cfg.lr_drop_factor
+        return lo + (cfg.lr - lo) * 0.5 * (1 + math.cos(math.pi * t))
     return cfg.lr * (cfg.lr_drop_factor if step >= int(cfg.lr_drop_at * cfg.steps) else 1.0)
 
 
@@ -135,6 +221,16 @@ def run(
             "pack.truth_labels=true)",
             shards / "index.json",
         )
+    if (
+        cfg.eval_every
+        and cfg.against == LabelSource.TRUTH
+        and "truth_disp_right.npy" not in index["features"]
+    ):
+        raise InputError(
+            "evaluations against the exact truth: these shards hold no exact truth (pack them "
+            "with --set pack.truth_labels=true)",
+            shards / "index.json",
+        )
     torch.manual_seed(cfg.seed)
     # the run folder: new, empty, or one rigdata's trainer made (a user's config.json or
     # log.jsonl is never overwritten or appended to)
@@ -157,8 +253,19 @@ def run(
     ck_path = lay.checkpoint
     end = cfg.steps if stop_after is None else min(cfg.steps, step + stop_after)
     data = stream(
-        shards, cfg.split, cfg.batch_size, cfg.workers, cfg.seed, cfg.shuffle, consumed, cfg.labels
+        shards,
+        cfg.split,
+        cfg.batch_size,
+        cfg.workers,
+        cfg.seed,
+        cfg.shuffle,
+        consumed,
+        cfg.labels,
+        (cfg.crop_height, cfg.crop_width),
+        cfg.photometric,
     )
+    best, since = _eval_history(out, cfg) if resume else (None, 0)
+    stopped = bool(cfg.early_stop_patience) and since >= cfg.early_stop_patience
     losses: list[dict] = []
     t0 = time.perf_counter()
     last_t, last_step = t0, step
@@ -166,7 +273,7 @@ def run(
     logf = open(lay.log, "a")
     try:
         model.train()
-        while step < end:
+        while step < end and not stopped:
             batch = next(data)
             lr = lr_at(cfg, step)
             for g in opt.param_groups:
@@ -188,15 +295,53 @@ def run(
             if step % cfg.checkpoint_every == 0 or step == end:
                 save_checkpoint(ck_path, model, opt, step, consumed, cfg)
             if cfg.eval_every and (step % cfg.eval_every == 0 or step == end):
-                _evaluate(model, shards, cfg.eval_split, step, out)
+                row = _evaluate(model, shards, cfg.eval_split, step, out, cfg.against)
+                if _better(row["metrics"]["all"]["mae"], best):
+                    best, since = row, 0
+                    save_checkpoint(lay.best, model, opt, step, consumed, cfg)
+                else:
+                    since += 1
+                if cfg.early_stop_patience and since >= cfg.early_stop_patience:
+                    stopped = True
+                    log.info(
+                        "train: early stop at step %d: %d evaluations without a lower MAE "
+                        "than step %d's %.3f px",
+                        step,
+                        since,
+                        best["step"],
+                        best["metrics"]["all"]["mae"],
+                    )
     finally:
         bar.close()
         logf.close()
+    if stopped and step < cfg.steps:  # the last state, so that a resume knows where it is
+        save_checkpoint(ck_path, model, opt, step, consumed, cfg)
     _plot(out)
-    return TrainResult(out, step, losses, time.perf_counter() - t0)
+    return TrainResult(out, step, losses, time.perf_counter() - t0, stopped, best)
 
 
-_RUN_NAMES = ("config.json", "checkpoint.pt", "log.jsonl", "eval.jsonl", "loss.png")
+def _eval_history(out: Path, cfg: TrainConfig) -> tuple[dict | None, int]:
+    """From a resumed run's ``eval.jsonl``: the best evaluation (lowest all-pixel MAE) and
+    how many evaluations came after it, so that early stopping goes on as if never cut."""
+    lay = TrainLayout(out)
+    if not cfg.eval_every or not lay.eval_log.is_file():
+        return None, 0
+    best, since = None, 0
+    text = read_limited(lay.eval_log, JSON_LIMIT, "eval.jsonl").decode("utf-8", "replace")
+    for line in text.splitlines():
+        try:
+            r = json.loads(line)
+            mae = float(r["metrics"]["all"]["mae"])
+        except (ValueError, KeyError, TypeError):
+            continue  # a line a killed run cut short
+        if _better(mae, best):
+            best, since = r, 0
+        else:
+            since += 1
+    return best, since
+
+
+_RUN_NAMES = ("config.json", "checkpoint.pt", "best.pt", "log.jsonl", "eval.jsonl", "loss.png")
 
 
 def _adopt_legacy_run(out: Path) -> None:
@@ -231,7 +376,7 @@ def _check_splits(cfg: TrainConfig, shards: Path) -> None:
         if not shards_io.shard_paths(shards, cfg.eval_split):
             raise InputError(
                 f"--eval-every {cfg.eval_every}: the shards have no {cfg.eval_split} split to "
-                "evaluate on (pack with a test fraction, or leave --eval-every out)",
+                "evaluate on (pack with a test or --val-fraction, or leave --eval-every out)",
                 shards_io.ShardsLayout(shards).index,
             )
 
@@ -282,10 +427,19 @@ def _step(cfg: TrainConfig, model, opt, batch: dict, dev) -> tuple[dict, torch.T
     return parts, gnorm
 
 
-def _evaluate(model: Du2Net, shards: Path, split: str, step: int, out: Path) -> dict:
-    """Evaluate during training (``eval_every``): one line of ``eval.jsonl`` and a log line."""
-    per, keys = evaluate_model(model, shards, split, progress=False)
-    row = {"step": step, "split": split, "samples": len(keys), "metrics": summary(per)}
+def _evaluate(
+    model: Du2Net, shards: Path, split: str, step: int, out: Path, against: str = "rigdata"
+) -> dict:
+    """Evaluate during training (``eval_every``) against ``against``'s labels: one line of
+    ``eval.jsonl`` and a log line."""
+    per, keys = evaluate_model(model, shards, split, progress=False, against=against)
+    row = {
+        "step": step,
+        "split": split,
+        "against": against,
+        "samples": len(keys),
+        "metrics": summary(per),
+    }
     with open(TrainLayout(out).eval_log, "a") as f:
         f.write(json.dumps(row) + "\n")
     m = row["metrics"]["all"]

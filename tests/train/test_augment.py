@@ -1,0 +1,187 @@
+"""Training augmentation, the cosine schedule, the validation split and early stopping (issue 28)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from rigdata.errors import InputError  # noqa: E402
+from rigdata.train import trainer  # noqa: E402
+from rigdata.train.data import augment, loader  # noqa: E402
+
+
+def _sample(H=48, W=64, d=5):
+    """A sample whose left image is the right one shifted by ``d`` px (x_left = x_right + d)."""
+    g = np.random.default_rng(0)
+    wide = g.random((3, H, W + d)).astype(np.float32)
+    right = torch.from_numpy(wide[:, :, :W].copy())
+    left = torch.from_numpy(wide[:, :, d : d + W].copy())
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    w_r = torch.from_numpy(np.stack([xs / 2, ys / 2], -1))  # DP pixel of each right pixel
+    disp = torch.full((1, H, W), float(d))
+    return {
+        "key": "k",
+        "left": left,
+        "right": right,
+        "dp": torch.rand(2, H // 2, W // 2),
+        "w_r": w_r,
+        "disp": disp,
+        "conf": torch.ones(1, H, W),
+        "occ": torch.zeros(1, H, W),
+    }
+
+
+def test_a_crop_cuts_every_rectified_map_at_one_window_and_keeps_the_dp_images():
+    t = _sample()
+    a = augment(t, np.random.default_rng(3), crop=(24, 32))
+    assert a["right"].shape == (3, 24, 32) and a["disp"].shape == (1, 24, 32)
+    assert a["w_r"].shape == (24, 32, 2) and a["dp"] is t["dp"]
+    # the window: where W_r says (W_r is 1/2 of the pixel), the crop's pixels are the sample's
+    x0, y0 = int(a["w_r"][0, 0, 0] * 2), int(a["w_r"][0, 0, 1] * 2)
+    assert torch.equal(a["right"], t["right"][:, y0 : y0 + 24, x0 : x0 + 32])
+    assert torch.equal(a["left"], t["left"][:, y0 : y0 + 24, x0 : x0 + 32])
+    # a disparity stays one: the left crop at x + d is the right crop at x (inside the crop)
+    d = 5
+    assert torch.allclose(a["left"][:, :, : 32 - d], a["right"][:, :, d:])
+    # drawn from the generator: the same seed, the same window; another seed, another
+    b = augment(t, np.random.default_rng(3), crop=(24, 32))
+    assert torch.equal(a["right"], b["right"])
+    others = {
+        int(augment(t, np.random.default_rng(s), crop=(24, 32))["w_r"][0, 0, 0] * 2)
+        for s in range(8)
+    }
+    assert len(others) > 1
+    # larger than the image, or 0: the whole extent
+    assert augment(t, np.random.default_rng(0), crop=(0, 0))["right"].shape == (3, 48, 64)
+    assert augment(t, np.random.default_rng(0), crop=(96, 200))["right"].shape == (3, 48, 64)
+
+
+def test_photometric_jitter_differs_per_view_and_stays_in_range():
+    t = _sample()
+    a = augment(t, np.random.default_rng(1), photometric=True)
+    assert float(a["left"].min()) >= 0 and float(a["left"].max()) <= 1
+    assert not torch.equal(a["left"], t["left"]) and not torch.equal(a["right"], t["right"])
+    # each view its own draw: the two views' ratio to the input is not one map
+    ra = (a["right"] + 1e-3) / (t["right"] + 1e-3)
+    la = (a["left"] + 1e-3) / (t["left"] + 1e-3)
+    assert abs(float(ra.median()) - float(la.median())) > 1e-3
+    assert torch.equal(a["disp"], t["disp"]) and torch.equal(a["dp"], t["dp"])
+
+
+def test_cosine_schedule_warms_up_then_decays_to_the_floor():
+    cfg = trainer.TrainConfig(steps=100, lr=1e-3, lr_schedule="cosine", warmup_steps=10)
+    lrs = [trainer.lr_at(cfg, s) for s in range(100)]
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)
+    assert all(b <= a + 1e-15 for a, b in zip(lrs[9:], lrs[10:]))
+    assert lrs[-1] == pytest.approx(1e-4, rel=0.05)  # lr * lr_drop_factor
+    step = trainer.TrainConfig(steps=100, lr=1e-3)
+    assert trainer.lr_at(step, 74) == 1e-3 and trainer.lr_at(step, 75) == pytest.approx(1e-4)
+
+
+@pytest.mark.parametrize(
+    "kw, key",
+    [
+        ({"lr_schedule": "linear"}, "lr_schedule"),
+        ({"crop_height": 100}, "crop_height"),
+        ({"early_stop_patience": 2}, "early_stop_patience"),
+        ({"eval_against": "oracle"}, "eval_against"),
+    ],
+)
+def test_bad_settings_are_refused_by_name(kw, key):
+    with pytest.raises(InputError, match=key):
+        trainer.TrainConfig(**kw)
+
+
+def test_a_cropped_augmented_stream_is_the_same_after_a_resume(tiny_shards):
+    kw = dict(seed=4, crop=(32, 48), photometric=True)
+    full = [b["right"] for b in loader(tiny_shards, "train", 1, 0, **kw)]
+    rest = [b["right"] for b in loader(tiny_shards, "train", 1, 0, skip=1, **kw)]
+    assert full[0].shape[-2:] == (32, 48)
+    assert torch.equal(full[1], rest[0])
+
+
+def test_early_stopping_keeps_the_best_model_and_a_resume_stays_stopped(tiny_shards, tmp_path):
+    # a learning rate too small to change the figures: every evaluation ties the first
+    cfg = trainer.TrainConfig(
+        steps=10,
+        lr=1e-12,
+        log_every=1,
+        checkpoint_every=100,
+        workers=0,
+        eval_every=1,
+        early_stop_patience=2,
+        variant="dc-only",
+        crop_height=32,
+        crop_width=48,
+    )
+    r = trainer.run(cfg, tiny_shards, tmp_path / "run", progress=False)
+    assert r.stopped_early and r.step == 3 and r.best["step"] == 1
+    rows = [json.loads(x) for x in (tmp_path / "run/eval.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in rows] == [1, 2, 3] and rows[0]["against"] == "rigdata"
+    assert (tmp_path / "run/best.pt").is_file()
+    from rigdata.train.checkpoint import load_checkpoint
+
+    assert load_checkpoint(tmp_path / "run/best.pt")["step"] == 1
+    again = trainer.run(cfg, tiny_shards, tmp_path / "run", resume=True, progress=False)
+    assert again.stopped_early and again.step == 3 and not again.losses
+
+
+def test_a_validation_split_is_packed_verified_and_evaluated(tiny_shards, tmp_path):
+    from rigdata.io.jsonio import read_json, schema_errors
+    from rigdata.stages import pack
+
+    works = tiny_shards.parent / "work"
+    # test_fraction 0.34 as the fixture's pack, and the rest all to val: 0 train
+    cfg = pack.PackConfig(test_fraction=0.34, val_fraction=0.66)
+    out = tmp_path / "shards"
+    pack.run(cfg, [works], out, progress=False)
+    idx = read_json(out / "index.json")
+    base = read_json(tiny_shards / "index.json")
+    assert idx["split"]["test"] == base["split"]["test"]  # a val split moves no test capture
+    assert sorted(idx["split"]["val"]) == sorted(base["split"]["train"])
+    assert not idx["split"]["train"] and idx["split"]["val_fraction"] == 0.66
+    assert not schema_errors(idx, "shard-index") and not pack.verify(out, progress=False)
+    assert all(s["name"].startswith(s["split"] + "-") for s in idx["shards"])
+    assert {s["split"] for s in idx["shards"]} == {"val", "test"}
+    with pytest.raises(InputError, match="val_fraction"):
+        pack.PackConfig(test_fraction=0.5, val_fraction=0.6)
+    assert pack.split_of("x", 0.0, 0.0) == "train" and pack.split_of("x", 1.0, 0.0) == "test"
+    assert pack.split_of("x", 0.0, 1.0) == "val"
+
+
+@pytest.mark.parametrize("crop", ["100x128", "96", "0x64", "axb"])
+def test_train_reference_refuses_a_bad_crop_by_name(tiny_shards, tmp_path, crop):
+    from click.testing import CliRunner
+
+    from rigdata.cli import main
+
+    r = CliRunner().invoke(
+        main, ["train-reference", str(tiny_shards), "--out", str(tmp_path / "r"), "--crop", crop]
+    )
+    assert r.exit_code == 2 and "--crop" in r.output and not (tmp_path / "r").exists()
+
+
+def test_pack_refuses_test_and_val_fractions_over_one(tiny_shards, tmp_path):
+    from click.testing import CliRunner
+
+    from rigdata.cli import main
+
+    r = CliRunner().invoke(
+        main,
+        [
+            "pack",
+            str(tiny_shards.parent / "work"),
+            "-o",
+            str(tmp_path / "s"),
+            "--test-fraction",
+            "0.5",
+            "--val-fraction",
+            "0.7",
+        ],
+    )
+    assert r.exit_code != 0 and "val_fraction" in r.output and not (tmp_path / "s").exists()
+    assert "Traceback" not in r.output
