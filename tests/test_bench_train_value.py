@@ -39,6 +39,8 @@ def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(t
     assert not (out / "runs" / "variant-du2net-s0").exists()
     assert res["variants"]["du2net"]["all_mae"] == res["sources"]["rigdata"]["all_mae"]
     assert res["protocol"]["crop"] == [32, 48] and res["protocol"]["lr_schedule"] == "cosine"
+    # the floor: one constant per test image; it is a real figure, above 0
+    assert res["constant_floor"]["all_mae"] > 0
     assert res["train_captures"] == 2 and res["test_captures"] == 1
     for name in ("rigdata-s0", "sgbm-s0", "truth-s0", "variant-dc-only-s0"):
         run = out / "runs" / name

@@ -96,6 +96,30 @@ def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool)
     }
 
 
+def constant_baseline(shards: Path, split: str = "test") -> dict:
+    """The floor a trained model must beat: each test image predicted as one constant, the
+    median of its own exact disparity (an oracle that knows the scene's depth scale and
+    nothing else). Mean over images of the MAE on all pixels with truth and on the occluded
+    ones (C_occ-weighted), px."""
+    from rigdata.train.data import loader
+    from rigdata.train.metrics import weighted_metrics
+
+    alls, occs = [], []
+    for b in loader(shards, split, 1, 0, labels="truth"):
+        gt, c, occ = (b[k][0, 0].numpy() for k in ("disp", "conf", "occ"))
+        if not (c > 0).any():
+            continue
+        pred = np.full_like(gt, float(np.median(gt[c > 0])))
+        alls.append(weighted_metrics(pred, gt, c)["mae"])
+        if occ.sum() > 0:
+            occs.append(weighted_metrics(pred, gt, occ)["mae"])
+    return {
+        "all_mae": float(np.mean(alls)) if alls else None,
+        "occ_mae": float(np.mean(occs)) if occs else None,
+        "what": "each image one constant: the median of its exact disparity",
+    }
+
+
 def _table(rows: list[dict], group: str) -> dict:
     """Per group (label source or variant): mean and spread (min, max, std) over the seeds."""
     out: dict = {}
@@ -190,6 +214,9 @@ def bench_train_value(
         eval_every=every if with_val else 0,
         eval_split="val",
         early_stop_patience=patience if with_val else 0,
+        # the DC volume's range from the data: the paper's 0..128 px leaves 11 of 17
+        # hypotheses beyond any `small` pixel (see rigdata/train/model.py)
+        max_disparity_px=0,
     )
     out = Path(out)
     claim_output_dir(out, "bench-train-value", "the benchmark folder (bench train-value --out)")
@@ -228,6 +255,12 @@ def bench_train_value(
     build_s = time.perf_counter() - t0
     from dataclasses import replace
 
+    floor = constant_baseline(shards)
+    echo(
+        f"floor: one constant per test image (its truth's median): all MAE "
+        f"{floor['all_mae']:.3f} px, occluded MAE {floor['occ_mae'] or float('nan'):.3f} px"
+    )
+
     rows, vrows = [], []
     jobs = [(rows, "source", src, f"{src}-s", {"labels": src}) for src in sources] + [
         (vrows, "variant", v, f"variant-{v}-s", {"variant": v}) for v in variants
@@ -259,6 +292,7 @@ def bench_train_value(
             "warmup_steps": base.warmup_steps,
             "eval_every": base.eval_every,
             "early_stop_patience": base.early_stop_patience,
+            "max_disparity_px": "from the training split (meta.json disparity_px + 10 %)",
             "validation": "the val captures against each run's own labels; the best model "
             "is tested",
         },
@@ -269,6 +303,7 @@ def bench_train_value(
         "lr": lr,
         "seeds": list(seeds),
         "evaluated_against": "the simulator's exact disparity of the test captures",
+        "constant_floor": floor,
         "sources": _table(rows, "source") if rows else {},
         "variants": _table(vrows, "variant") if vrows else {},
         "runs": rows + vrows,

@@ -130,6 +130,21 @@ def parse_crop(text: str) -> tuple[int, int]:
     help="Per-view photometric jitter (gain, white balance, gamma), as two phones' ISPs differ.",
 )
 @click.option(
+    "--max-disparity",
+    "max_disparity_px",
+    type=click.FloatRange(0, 512),
+    default=None,
+    metavar="PX",
+    help="The DC cost volume's range in pixels (paper: 128, 16 hypotheses of 8 px); 0 = the "
+    "training split's largest meta.json disparity_px + 10 %.",
+)
+@click.option(
+    "--learn-temperature",
+    is_flag=True,
+    default=None,
+    help="Learn the softmax temperature of the DC and DP volumes (from the paper's 0.5).",
+)
+@click.option(
     "--grad-clip",
     type=click.FloatRange(0),
     default=None,
@@ -160,6 +175,8 @@ def train_reference(
     warmup_steps,
     crop,
     photometric,
+    max_disparity_px,
+    learn_temperature,
     grad_clip,
 ) -> None:
     """Train the bundled Du²Net reference model on rigdata SHARDS (the train split).
@@ -196,6 +213,8 @@ def train_reference(
         crop_height=crop_hw[0],
         crop_width=crop_hw[1],
         photometric=photometric,
+        max_disparity_px=max_disparity_px,
+        learn_temperature=learn_temperature,
         grad_clip_norm=grad_clip,
     )
     if resume and steps is None:
@@ -224,6 +243,8 @@ def train_reference(
             "crop_height": crop_hw[0],
             "crop_width": crop_hw[1],
             "photometric": photometric,
+            "max_disparity_px": max_disparity_px,
+            "learn_temperature": learn_temperature,
         }
         cfg = trainer.with_overrides(
             cfg, **{k: was[k] for k, v in given.items() if v is None and k in was}

@@ -21,6 +21,7 @@ from rigdata.io.jsonio import read_json, schema_errors
 from rigdata.io.layout import ShardsLayout, WorkLayout
 
 __all__ = [
+    "disparity_max",
     "load_index",
     "shard_paths",
     "decode_sample",
@@ -168,6 +169,32 @@ def check_shards(shards_dir: str | Path, split: str | None = None) -> None:
 
 #: the largest member a shard may hold, bytes (a 64-megapixel float32 warp is 512 MB)
 MEMBER_LIMIT = 512 << 20
+
+
+def disparity_max(shards_dir: str | Path, split: str) -> float | None:
+    """The largest ``disparity_px`` upper bound (px) that a split's samples state in their
+    ``meta.json``, read from the tar members alone (nothing decoded but those, each at most
+    64 KiB; a member that is not a number is left out); None when no sample states one."""
+    import math
+    import tarfile
+
+    hi = None
+    for p in shard_paths(shards_dir, split):
+        try:
+            with tarfile.open(p, "r") as tar:
+                for m in tar:
+                    if not (m.isfile() and m.name.endswith(".meta.json")) or m.size > 1 << 16:
+                        continue
+                    f = tar.extractfile(m)
+                    try:
+                        v = float(json.loads(f.read(1 << 16))["disparity_px"][1])
+                    except (ValueError, KeyError, TypeError, IndexError):
+                        continue
+                    if math.isfinite(v) and v > 0:
+                        hi = v if hi is None else max(hi, v)
+        except (tarfile.TarError, OSError, EOFError) as e:
+            raise InputError(f"unreadable tar ({e})", p) from None
+    return hi
 
 
 def member_shape(ext: str, data: bytes) -> tuple[int, ...]:

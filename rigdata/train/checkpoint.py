@@ -146,7 +146,18 @@ def load_checkpoint(path: str | Path, device: str = "cpu") -> dict:
 def model_from_checkpoint(ck: dict, path: str | Path, device: str = "cpu") -> Du2Net:
     """The Du2Net of a checkpoint read by :func:`load_checkpoint`; a weight of another name or
     shape than the variant has is :class:`InputError` naming the checkpoint."""
-    model = Du2Net(ck["variant"]).to(device)
+    from rigdata.train.model import hypotheses
+
+    cfg = ck.get("config") or {}
+    try:  # a checkpoint from before these options: the paper's 16 hypotheses, fixed t
+        px = float(cfg.get("max_disparity_px", 128.0))
+        model = Du2Net(
+            ck["variant"],
+            max_disp=hypotheses(px),
+            learn_temperature=bool(cfg.get("learn_temperature", False)),
+        ).to(device)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"the checkpoint's model settings are unusable ({e})", path) from None
     try:
         model.load_state_dict(ck["model"])
     except RuntimeError as e:

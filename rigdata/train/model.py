@@ -45,6 +45,18 @@ Where the paper is silent (its architecture figure is not in our copy), rigdata 
 * D_DP (DP pixels, on the DP grid) is sampled at W_r onto the 1/8 rectified grid before
   the affine fit; the fit uses every pixel of the image, unweighted, per sample.
 
+Two options, off by default (the paper's model), for data that is not the paper's
+(issue 28: on the `small` preset, disparities are 0..42 px, so 11 of the 17 DC hypotheses
+lie beyond any pixel; measured there, the DC softmax stays flat -- the largest probability a
+median 0.15 after 420 steps -- and its soft-argmax sits at 35 px where the truth is 2 px):
+
+* ``max_disp``: the DC hypotheses, d = 0..max_disp at 1/8 (:func:`hypotheses` of a range
+  in pixels; the trainer can take it from the training split's ``disparity_px``);
+* ``learn_temperature``: t of the DC and DP confidence volumes learnt (as log t, from the
+  paper's 0.5), as a learnt softmax temperature sharpens a soft-argmax (Hinton et al. 2015's
+  temperature; a learnt scale on a cost volume's logits, e.g. Kendall et al. 2017's
+  soft-argmin with a learnt cost scale).
+
 Variants (the structure of the paper's Table 1): ``du2net`` (DC+DP volume, RGB+DP
 refinement), ``dc-only`` (the DC volume alone, RGB refinement: a StereoNet-like baseline,
 no dual pixels anywhere), ``rgb-refine`` (DC+DP volume, refinement with RGB only).
@@ -284,6 +296,14 @@ class Refinement(nn.Module):
         return self.out(self.res(x))
 
 
+def hypotheses(max_disparity_px: float, stride: int = 8) -> int:
+    """The DC volume's ``max_disp`` (hypotheses 0..max_disp at 1/stride) that covers
+    ``max_disparity_px`` full-resolution pixels."""
+    import math
+
+    return max(1, min(64, math.ceil(float(max_disparity_px) / stride)))
+
+
 class Du2Net(nn.Module):
     """See the module docstring. ``forward`` returns a dict of full-resolution disparities
     (B, 1, H, W): ``dc``, ``dp_fit`` (None for dc-only), ``unref``, ``ref``; and
@@ -297,10 +317,18 @@ class Du2Net(nn.Module):
         dp_range: float = 4.0,
         t: float = 0.5,
         gamma: float = 0.1,
+        learn_temperature: bool = False,
     ):
         super().__init__()
         self.variant = Variant(variant)
-        self.max_disp, self.t, self.gamma = max_disp, t, gamma
+        if not 1 <= int(max_disp) <= 64:
+            raise ValueError(f"max_disp {max_disp}: must be 1..64 hypotheses of 8 px")
+        self.max_disp, self.t, self.gamma = int(max_disp), t, gamma
+        self.learn_temperature = bool(learn_temperature)
+        if self.learn_temperature:  # log t of the DC and DP volumes, starting at the paper's t
+            import math
+
+            self.log_t = nn.Parameter(torch.full((2,), math.log(t)))
         self.stride = 8
         self.register_buffer(
             "z", torch.arange(max_disp + 1, dtype=torch.float32) * self.stride, persistent=False
@@ -346,12 +374,13 @@ class Du2Net(nn.Module):
         if H % self.stride or W % self.stride:
             raise ValueError(f"image size {W}x{H} must be a multiple of {self.stride}")
         f_l, f_r = self.features(left), self.features(right)
-        conf_dc = confidence_volume(dc_cost(f_l, f_r, self.max_disp), self.t)  # (B, 17, h8, w8)
+        t_dc, t_dp = self.log_t.exp() if self.learn_temperature else (self.t, self.t)
+        conf_dc = confidence_volume(dc_cost(f_l, f_r, self.max_disp), t_dc)  # (B, D+1, h8, w8)
         d_dc = soft_argmax(conf_dc, self.z)[:, None]  # full-res px, on the 1/8 grid
         out = {"alpha": None, "beta": None, "dp_fit": None}
         vols = [conf_dc]
         if self.use_dp_volume:
-            conf_dp = confidence_volume(self.dp_cost(dp), self.t)  # (B, 17, h4, w4)
+            conf_dp = confidence_volume(self.dp_cost(dp), t_dp)  # (B, 17, h4, w4)
             d_dp = soft_argmax(conf_dp, self.dp_values)[:, None]  # DP px on the DP grid
             # on the DP volume's grid
             xy8 = w_r[:, :: self.stride, :: self.stride] / self.dp_cost.stride

@@ -55,7 +55,7 @@ from rigdata.train.data import stream
 from rigdata.train.evaluate import evaluate_model, summary
 from rigdata.train.labels import LabelSource
 from rigdata.train.losses import total_loss
-from rigdata.train.model import Du2Net, Variant
+from rigdata.train.model import Du2Net, Variant, hypotheses
 
 __all__ = ["TrainConfig", "TrainResult", "run", "lr_at", "with_overrides"]
 
@@ -101,6 +101,10 @@ class TrainConfig:
     )
     crop_width: int = 0
     photometric: bool = False  # per-view gain / white balance / gamma jitter
+    # the DC volume's range, px (paper: 128 = 16 hypotheses of 8 px); 0 = the training split's
+    # largest meta.json disparity_px + 10 % (resolved when the run starts, and saved so)
+    max_disparity_px: float = 128.0
+    learn_temperature: bool = False  # learn t of the DC and DP volumes (model.py)
     # where the training labels come from (rigdata.train.labels): "rigdata" (the shards' ground
     # truth and C_gt) or "sgbm" (OpenCV SGBM pseudo-labels on the same rectified pairs, its
     # left-right check as the confidence); evaluation always uses the shards' ground truth
@@ -121,6 +125,7 @@ class TrainConfig:
                 "warmup_steps",
                 "crop_height",
                 "crop_width",
+                "max_disparity_px",
             ),
             at_least={"lr_drop_at": 0},
             at_most={
@@ -136,6 +141,7 @@ class TrainConfig:
                 "warmup_steps": 100_000_000,
                 "crop_height": 16_384,
                 "crop_width": 16_384,
+                "max_disparity_px": 512,
             },
         )
         from rigdata.checks import config_error
@@ -231,6 +237,8 @@ def run(
             "with --set pack.truth_labels=true)",
             shards / "index.json",
         )
+    if not cfg.max_disparity_px:  # from the data, before anything is written
+        cfg = replace(cfg, max_disparity_px=_data_range(shards, cfg.split, resume, out))
     torch.manual_seed(cfg.seed)
     # the run folder: new, empty, or one rigdata's trainer made (a user's config.json or
     # log.jsonl is never overwritten or appended to)
@@ -320,6 +328,25 @@ def run(
     return TrainResult(out, step, losses, time.perf_counter() - t0, stopped, best)
 
 
+def _data_range(shards: Path, split: str, resume: bool, out: Path) -> float:
+    """``max_disparity_px`` = 0: a resumed run's saved value, else the largest
+    ``disparity_px`` of the split's ``meta.json`` + 10 % (at least 8 px)."""
+    if resume and TrainLayout(out).checkpoint.is_file():
+        was = (load_checkpoint(TrainLayout(out).checkpoint).get("config") or {}).get(
+            "max_disparity_px"
+        )
+        if was:
+            return float(was)
+    hi = shards_io.disparity_max(shards, split)
+    if hi is None:
+        raise InputError(
+            f"max_disparity_px = 0: no {split} sample states its disparity range (meta.json "
+            "disparity_px): give the range in pixels",
+            shards_io.ShardsLayout(shards).index,
+        )
+    return max(8.0, round(1.1 * hi, 1))
+
+
 def _eval_history(out: Path, cfg: TrainConfig) -> tuple[dict | None, int]:
     """From a resumed run's ``eval.jsonl``: the best evaluation (lowest all-pixel MAE) and
     how many evaluations came after it, so that early stopping goes on as if never cut."""
@@ -384,7 +411,11 @@ def _check_splits(cfg: TrainConfig, shards: Path) -> None:
 def _start(cfg: TrainConfig, lay: TrainLayout, dev, resume: bool) -> tuple:
     """The model and optimiser to train, fresh or (``resume``) from the run's checkpoint, and
     the step and samples consumed so far."""
-    model = Du2Net(cfg.variant).to(dev)
+    model = Du2Net(
+        cfg.variant,
+        max_disp=hypotheses(cfg.max_disparity_px),
+        learn_temperature=cfg.learn_temperature,
+    ).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ck_path = lay.checkpoint
     if resume and not ck_path.is_file():

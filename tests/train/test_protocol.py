@@ -1,4 +1,5 @@
-"""Training augmentation, the cosine schedule, the validation split and early stopping (issue 28)."""
+"""Issue 28's training protocol: augmentation, the cosine schedule, the val split, early
+stopping, the DC range and the learnt temperature."""
 
 from __future__ import annotations
 
@@ -185,3 +186,53 @@ def test_pack_refuses_test_and_val_fractions_over_one(tiny_shards, tmp_path):
     )
     assert r.exit_code != 0 and "val_fraction" in r.output and not (tmp_path / "s").exists()
     assert "Traceback" not in r.output
+
+
+def test_the_dc_range_and_a_learnt_temperature():
+    from rigdata.train.model import Du2Net, hypotheses
+
+    assert hypotheses(128) == 16 and hypotheses(59.6) == 8 and hypotheses(1) == 1
+    m = Du2Net("du2net", max_disp=6, learn_temperature=True)
+    g = torch.Generator().manual_seed(0)
+    b = {
+        "left": torch.rand(1, 3, 32, 48, generator=g),
+        "right": torch.rand(1, 3, 32, 48, generator=g),
+        "dp": torch.rand(1, 2, 16, 24, generator=g),
+        "w_r": torch.stack(
+            torch.meshgrid(torch.arange(48.0) / 2, torch.arange(32.0) / 2, indexing="xy"), -1
+        )[None],
+    }
+    o = m(b)
+    assert o["ref"].shape == (1, 1, 32, 48) and m.z.numel() == 7
+    # the DC soft-argmax stays inside the range: 0..6 hypotheses of 8 px
+    assert float(o["dc"].max()) <= 48 + 1e-4
+    o["ref"].mean().backward()
+    assert m.log_t.grad is not None and torch.isfinite(m.log_t.grad).all()
+    with pytest.raises(ValueError, match="max_disp"):
+        Du2Net("du2net", max_disp=0)
+
+
+def test_the_range_from_the_data_is_saved_and_the_checkpoint_rebuilds_the_model(
+    tiny_shards, tmp_path
+):
+    from rigdata.io.shards import disparity_max
+    from rigdata.train import evaluate
+    from rigdata.train.checkpoint import load_checkpoint, model_from_checkpoint
+    from rigdata.train.model import hypotheses
+
+    cfg = trainer.TrainConfig(
+        steps=2,
+        lr=1e-3,
+        workers=0,
+        max_disparity_px=0,
+        learn_temperature=True,
+        variant="dc-only",
+    )
+    trainer.run(cfg, tiny_shards, tmp_path / "run", progress=False)
+    ck = load_checkpoint(tmp_path / "run/checkpoint.pt")
+    hi = disparity_max(tiny_shards, "train")
+    assert hi and ck["config"]["max_disparity_px"] == pytest.approx(max(8.0, 1.1 * hi), abs=0.1)
+    m = model_from_checkpoint(ck, tmp_path / "run/checkpoint.pt")
+    assert m.max_disp == hypotheses(ck["config"]["max_disparity_px"]) and m.learn_temperature
+    ev = evaluate.run(tmp_path / "run/checkpoint.pt", tiny_shards, "test", progress=False)
+    assert ev["samples"] >= 1
