@@ -10,7 +10,15 @@ from pathlib import Path
 
 import click
 
-__all__ = ["pipeline_opt", "set_opt", "work_arg", "force_opt", "preset_opt", "out_dir_opt"]
+__all__ = [
+    "pipeline_opt",
+    "set_opt",
+    "work_arg",
+    "force_opt",
+    "preset_opt",
+    "out_dir_opt",
+    "parse_crop",
+]
 
 pipeline_opt = click.option(
     "--pipeline",
@@ -56,3 +64,16 @@ def out_dir_opt(help: str):
         type=click.Path(file_okay=False, path_type=Path),
         help=help,
     )
+
+
+def parse_crop(text: str) -> tuple[int, int]:
+    """``--crop HxW`` -> (H, W), each a positive multiple of 8; else a usage error."""
+    import re
+
+    m = re.fullmatch(r"\s*(\d{1,5})\s*[xX]\s*(\d{1,5})\s*", text)
+    if not m or any(int(v) <= 0 or int(v) % 8 for v in m.groups()):
+        raise click.BadParameter(
+            f"{text!r}: give HEIGHTxWIDTH in pixels, each a positive multiple of 8 (e.g. 128x192)",
+            param_hint="--crop",
+        )
+    return int(m[1]), int(m[2])

@@ -462,7 +462,7 @@ def train_value_cmd(
         raise click.BadParameter(
             f"not a comma-separated list of integers: {seeds!r}", param_hint="--seeds"
         ) from None
-    from rigdata.cli.train import parse_crop
+    from rigdata.options import parse_crop
 
     crop_hw = (0, 0) if crop.strip() in ("0", "0x0") else parse_crop(crop)
     if pipeline is None:

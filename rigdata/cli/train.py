@@ -7,19 +7,6 @@ from pathlib import Path
 import click
 
 
-def parse_crop(text: str) -> tuple[int, int]:
-    """``--crop HxW`` -> (H, W), each a positive multiple of 8; else a usage error."""
-    import re
-
-    m = re.fullmatch(r"\s*(\d{1,5})\s*[xX]\s*(\d{1,5})\s*", text)
-    if not m or any(int(v) <= 0 or int(v) % 8 for v in m.groups()):
-        raise click.BadParameter(
-            f"{text!r}: give HEIGHTxWIDTH in pixels, each a positive multiple of 8 (e.g. 128x192)",
-            param_hint="--crop",
-        )
-    return int(m[1]), int(m[2])
-
-
 @click.command("train-reference")
 @click.argument("shards", type=click.Path(file_okay=False, path_type=Path))
 @click.option(
@@ -189,6 +176,7 @@ def train_reference(
     model kept (RUN/best.pt) and, with --early-stop K, the run stopped after K evaluations
     without improvement. Checkpoints are atomic; --resume continues exactly.
     """
+    from rigdata.options import parse_crop
     from rigdata.train import trainer
 
     crop_hw = parse_crop(crop) if crop else (None, None)
