@@ -96,10 +96,17 @@ def test_views_are_swept_longest_first_and_yielded_in_view_order():
     if numba.get_num_threads() < 2:
         pytest.skip("needs two numba threads")
     started, lock = [], threading.Lock()
+    # the first two sweeps wait for each other: the two threads have then each taken one view
+    # from the pool's queue before any third starts (an instant sweep let a thread take the
+    # third view and record it before the other thread recorded the second: a flaky order)
+    both = threading.Barrier(2, timeout=30)
 
     def sweep(v):
         with lock:
             started.append(v)
+            first_two = len(started) <= 2
+        if first_two:
+            both.wait()
         return v * 10
 
     views = [0, 1, 2, 3, 4]
