@@ -78,6 +78,7 @@ def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool)
     best = run / "best.pt"
     use = best if cfg.eval_every and best.is_file() else ck
     steps_run = load_checkpoint(ck)["step"]
+    best_step = load_checkpoint(use)["step"] if use != ck else steps_run
     res = ev.run(
         use,
         shards,
@@ -91,7 +92,7 @@ def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool)
         "run": name,
         "train_seconds": round(secs, 1),
         "steps_run": steps_run,
-        "best_step": load_checkpoint(use)["step"],
+        "best_step": best_step,
         "metrics": res["metrics"],
     }
 

@@ -205,23 +205,16 @@ def train_reference(
         learn_temperature=learn_temperature,
         grad_clip_norm=grad_clip,
     )
-    if resume and steps is None:
-        from rigdata.train.trainer import load_checkpoint
-
-        ck = load_checkpoint(run_dir / "checkpoint.pt", device)
-        cfg = trainer.with_overrides(
-            cfg, **{k: ck["config"][k] for k in ("steps", "lr", "batch_size", "seed")}
-        )
-    if resume and labels is None:
-        from rigdata.train.trainer import load_checkpoint
-
-        was = load_checkpoint(run_dir / "checkpoint.pt", device)["config"].get("labels")
-        cfg = trainer.with_overrides(cfg, labels=was)
-    if resume:  # the schedule, augmentation and evaluation the run started with, unless given
+    if resume:  # what the run started with, unless given (the checkpoint read once)
         from rigdata.train.trainer import load_checkpoint
 
         was = load_checkpoint(run_dir / "checkpoint.pt", device)["config"]
+        if steps is None:  # the schedule's length and what it was trained with
+            cfg = trainer.with_overrides(
+                cfg, **{k: was[k] for k in ("steps", "lr", "batch_size", "seed")}
+            )
         given = {
+            "labels": labels,
             "eval_every": eval_every,
             "eval_split": eval_split,
             "eval_against": eval_against,
