@@ -209,11 +209,15 @@ def train_reference(
         from rigdata.train.trainer import load_checkpoint
 
         was = load_checkpoint(run_dir / "checkpoint.pt", device)["config"]
-        if steps is None:  # the schedule's length and what it was trained with
-            cfg = trainer.with_overrides(
-                cfg, **{k: was[k] for k in ("steps", "lr", "batch_size", "seed")}
-            )
+        # each its own: a new --steps lengthens the schedule but keeps the run's lr, batch
+        # size and seed (a run started at --lr 3e-4 and resumed with --steps went on at the
+        # default 3e-5 before)
         given = {
+            "steps": steps,
+            "lr": lr,
+            "batch_size": batch_size,
+            "seed": seed,
+            "grad_clip_norm": grad_clip,
             "labels": labels,
             "eval_every": eval_every,
             "eval_split": eval_split,

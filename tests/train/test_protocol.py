@@ -236,3 +236,26 @@ def test_the_range_from_the_data_is_saved_and_the_checkpoint_rebuilds_the_model(
     assert m.max_disp == hypotheses(ck["config"]["max_disparity_px"]) and m.learn_temperature
     ev = evaluate.run(tmp_path / "run/checkpoint.pt", tiny_shards, "test", progress=False)
     assert ev["samples"] >= 1
+
+
+def test_a_resume_with_more_steps_keeps_the_runs_lr_batch_and_seed(tiny_shards, tmp_path):
+    """``--resume --steps N`` lengthens the schedule only: the run's learning rate, batch size,
+    seed and clipping stay what it was started with, unless given again."""
+    from click.testing import CliRunner
+
+    from rigdata.cli import main
+    from rigdata.train.trainer import load_checkpoint
+
+    run = tmp_path / "run"
+    base = ["-q", "train-reference", str(tiny_shards), "--out", str(run)]
+    started = ["--steps", "2", "--lr", "1e-3", "--seed", "7", "--grad-clip", "3"]
+    r = CliRunner().invoke(main, base + started + ["--checkpoint-every", "1"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, base + ["--resume", "--steps", "3"])
+    assert r.exit_code == 0, r.output
+    was = load_checkpoint(run / "checkpoint.pt", "cpu")["config"]
+    assert (was["steps"], was["lr"], was["seed"], was["grad_clip_norm"]) == (3, 1e-3, 7, 3.0)
+    r = CliRunner().invoke(main, base + ["--resume", "--steps", "4", "--lr", "2e-4"])
+    assert r.exit_code == 0, r.output
+    was = load_checkpoint(run / "checkpoint.pt", "cpu")["config"]
+    assert (was["steps"], was["lr"], was["seed"]) == (4, 2e-4, 7)
