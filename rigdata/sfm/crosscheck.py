@@ -13,6 +13,10 @@ solution from a side that the adjustment did not optimise:
 - :func:`row_drift`: each view's residuals against the image row: a rolling shutter read out
   while the rig moves images every row from its own pose, and what the points cannot absorb
   of it is left as residuals that change steadily from the top row to the bottom.
+- :func:`attempt_agreement`: two solutions from different initial pairs (when SfM retried
+  an uncertain attempt): the tracks, their filtering and so the minimum depend on the path, and
+  on a weakly determined rig two paths can end centimetres apart at the same reprojection
+  error (tuning small 6100-0017: 109 mm).
 - :func:`split_agreement`: two solutions, each from half of the tracks, started from the
   solution: their disagreement is an empirical measure of how well the data determine each
   pose (the delete-half jackknife, Efron & Tibshirani, "An introduction to the bootstrap",
@@ -28,7 +32,14 @@ import numpy as np
 from rigdata.geometry.camera import Camera, Pose, rotation_angle_deg
 from rigdata.io.capture import Capture
 
-__all__ = ["capture_sync", "residual_profile", "rig_offsets", "row_drift", "split_agreement"]
+__all__ = [
+    "attempt_agreement",
+    "capture_sync",
+    "residual_profile",
+    "rig_offsets",
+    "row_drift",
+    "split_agreement",
+]
 
 
 def rig_offsets(cap: Capture, views: dict[str, tuple[Camera, Pose]]) -> dict[str, dict]:
@@ -236,4 +247,28 @@ def split_agreement(prob, res, cfr: list[Pose], vids: list[str], adjust, seed: i
         "views": views,
         "max": {k: max((x[k] for x in vs), default=0.0) for k in ("centre_mm", "rotation_deg")},
         "points_per_half": [int(a.sum()), int((~a).sum())],
+    }
+
+
+def attempt_agreement(
+    a: dict[str, tuple[Camera, Pose]], b: dict[str, tuple[Camera, Pose]], ref_view: str
+) -> dict:
+    """How far two solutions of one capture (``{view: (camera, cam_from_world)}``, e.g. two
+    mapping attempts from different initial pairs) are apart, per view registered in both:
+    ``centre_mm`` (distance between its centres relative to ``ref_view``, the gauge) and
+    ``rotation_deg`` (the angle between its rotations relative to it); ``max`` over the views.
+    Empty ``views`` when ``ref_view`` is not in both."""
+    views = {}
+    if ref_view in a and ref_view in b:
+        ra, rb = a[ref_view][1].inverse(), b[ref_view][1].inverse()
+        for v in sorted(set(a) & set(b) - {ref_view}):
+            pa, pb = a[v][1] @ ra, b[v][1] @ rb  # cam_from_ref
+            views[v] = {
+                "centre_mm": float(1000 * np.linalg.norm(pa.center - pb.center)),
+                "rotation_deg": float(rotation_angle_deg(pa.R @ pb.R.T)),
+            }
+    vs = views.values()
+    return {
+        "views": views,
+        "max": {k: max((x[k] for x in vs), default=0.0) for k in ("centre_mm", "rotation_deg")},
     }

@@ -151,10 +151,14 @@ class SfmConfig:
     # prior); refine_distortion = false holds all of it
     refine_distortion: bool = True
     prior_distortion_sigma: float = 0.01
-    # soft-L1 scale of the reprojection residuals (px); 1.0 left 2-3 mm centre errors on seeds 3, 4
+    # soft-L1 scale of the reprojection residuals (px); 1.0 left 2-3 mm centre errors on seeds 3, 4;
+    # 0.15 (nearer L1) lost a paper phone that started off (13200-0006: 2.4 m off; README,
+    # "A biased minimum")
     loss_scale_px: float = 0.3
-    # after the adjustment, points reprojecting worse are dropped
-    filter_max_reproj_error_px: float = 2.0
+    # after the adjustment, points reprojecting worse are dropped: 2.0 (until issue 29's fourth
+    # part) left 9 of 22 tuning small solutions (seed 6100) more than 5 mm or 0.1 deg off, 1.0
+    # 5 of 22 (README, "A biased minimum")
+    filter_max_reproj_error_px: float = 1.0
     ba_max_iterations: int = 50
     # the prior adjustment stops when an iteration lowers the cost by less than this (relative):
     # 1e-9 took 60-110 iterations a pass on paper captures for changes far below the audit's precision
@@ -187,6 +191,11 @@ class SfmConfig:
     max_split_centre_mm: float = 6.0
     max_split_rotation_deg: float = 0.2
     split_max_iterations: int = 15
+    # where an uncertain attempt was retried: the kept solution and every other attempt's
+    # (another initial pair) disagree on a view's pose by more than this (crosscheck.
+    # attempt_agreement; README, "A biased minimum"; tuning: good <= 4.2 mm, 0.04 deg)
+    max_attempt_centre_mm: float = 6.0
+    max_attempt_rotation_deg: float = 0.2
     # a view's median reprojection residual over the pooled median (good solutions <= 1.29)
     max_residual_ratio: float = 1.5
     # --- the capture's timing (issue 26). Flagged in calibration.json, the stage record, every
@@ -257,6 +266,8 @@ class SfmConfig:
                 "max_rig_offset_deg",
                 "max_split_centre_mm",
                 "max_split_rotation_deg",
+                "max_attempt_centre_mm",
+                "max_attempt_rotation_deg",
                 "max_residual_ratio",
                 "max_sync_spread_ms",
                 "max_row_drift_px",
@@ -625,7 +636,8 @@ def _solve(
     )
     ss.prepare()
     attempts: list[dict] = []
-    best, uncertain = None, 0
+    best, best_n, uncertain = None, 0, 0
+    solutions: list[tuple[int, dict]] = []  # (attempt, its views) of every attempt without problems
     for k in range(cfg.attempts):
         left = deadline - time.perf_counter()
         if left < 5:
@@ -646,12 +658,14 @@ def _solve(
         if got is None:
             continue
         rec, problems, stats, flags = got
+        if not problems:
+            solutions.append((k + 1, convert.views_from_rec(rec, ss.names)))
 
         def rank(g):
             return len(g[1]), len(g[3]), g[2]["mean_reprojection_error_px"]
 
         if best is None or rank(got) < rank(best):
-            best = got
+            best, best_n = got, k + 1
         if not problems and not flags:
             break
         # an uncertain solution (no hard problem) is retried at most this often: the bounds
@@ -662,6 +676,7 @@ def _solve(
     if best is None or best[1]:
         raise _failure(ss, work, attempts, t0, "no mapping attempt passed the checks")
     rec, _, stats, flags = best
+    flags = flags + _attempt_flags(ss, best_n, stats, solutions)
     if flags and not cfg.accept_uncertain:
         raise _failure(
             ss,
@@ -704,6 +719,37 @@ def _solve(
     shutil.rmtree(tmp)
     work.sfm_log.unlink(missing_ok=True)  # success: the evidence of earlier failures is stale
     return convert.views_from_rec(rec, ss.names), stats
+
+
+def _attempt_flags(
+    ss: _Session, kept_n: int, stats: dict, solutions: list[tuple[int, dict]]
+) -> list[str]:
+    """The kept solution (attempt ``kept_n``) against every other attempt's (``solutions``:
+    attempt number and views; more than one only where an uncertain attempt was retried): the
+    disagreement into ``stats["attempt_agreement"]`` and the views beyond the bounds as flags."""
+    cfg = ss.cfg
+    kept = dict(solutions).get(kept_n)
+    if kept is None or len(solutions) < 2 or ss.centre is None:
+        return []
+    out, rows = [], []
+    for n, views in solutions:
+        if n == kept_n:
+            continue
+        agree = crosscheck.attempt_agreement(kept, views, ss.centre.id)
+        rows.append({"attempt": n} | agree)
+        for v, d in agree["views"].items():
+            for key, unit, bound in (
+                ("centre_mm", " mm apart", "max_attempt_centre_mm"),
+                ("rotation_deg", " deg apart", "max_attempt_rotation_deg"),
+            ):
+                b = getattr(cfg, bound)
+                if b > 0 and d[key] > b:
+                    out.append(
+                        f"view {v} {key.split('_')[0]}, two mapping attempts (attempt {n}): "
+                        f"{d[key]:.3g}{unit} > {b:g} (sfm.{bound})"
+                    )
+    stats["attempt_agreement"] = rows
+    return out
 
 
 def _failure(ss: _Session, work: WorkLayout, attempts: list[dict], t0: float, reason: str):

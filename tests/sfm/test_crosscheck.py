@@ -13,6 +13,7 @@ from rigdata.geometry.rig_ba import rig_bundle_adjust
 from rigdata.io.capture import load_capture
 from rigdata.io.jsonio import read_json
 from rigdata.sfm.crosscheck import (
+    attempt_agreement,
     capture_sync,
     residual_profile,
     rig_offsets,
@@ -107,6 +108,53 @@ def test_capture_sync_reads_the_recorded_exposure_starts():
     assert capture_sync({}) is None and capture_sync({"frames": {"a": {"offset_ms": 1.0}}}) is None
     bad = {"frames": {"a": {"offset_ms": "soon"}, "b": {"offset_ms": float("nan")}, "c": 3}}
     assert capture_sync(bad) is None
+
+
+def _moved(views, vid, dz_m=0.0, turn_deg=0.0):
+    """``views`` with ``vid``'s camera moved ``dz_m`` along its own optical axis and turned."""
+    out = dict(views)
+    cam, p = views[vid]
+    c, s = np.cos(np.radians(turn_deg)), np.sin(np.radians(turn_deg))
+    turn = Pose(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), np.zeros(3))
+    out[vid] = (cam, turn @ Pose(p.R, p.t - np.array([0, 0, dz_m])))
+    return out
+
+
+def test_two_attempts_disagree_by_what_moved_and_not_by_the_gauge(tiny_capture):
+    views = calibration_views(read_json(tiny_capture / "truth/calibration.json"))
+    # the same solution in another world frame (the gauge of another mapping attempt)
+    g = Pose(np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1]], float), np.array([0.3, -0.1, 2.0]))
+    other = {v: (cam, p @ g) for v, (cam, p) in views.items()}
+    same = attempt_agreement(views, other, "p2_wide")
+    assert same["max"]["centre_mm"] < 1e-6 and same["max"]["rotation_deg"] < 1e-6
+    assert "p2_wide" not in same["views"] and len(same["views"]) == len(views) - 1
+    apart = attempt_agreement(views, _moved(other, "p3_wide", dz_m=0.008, turn_deg=0.3), "p2_wide")
+    assert apart["views"]["p3_wide"]["centre_mm"] == pytest.approx(8.0, rel=1e-6)
+    assert apart["views"]["p3_wide"]["rotation_deg"] == pytest.approx(0.3, rel=1e-6)
+    assert apart["views"]["p1_wide"]["centre_mm"] < 1e-6
+    assert attempt_agreement(views, {}, "p2_wide")["views"] == {}
+
+
+def test_a_retried_attempt_that_disagrees_is_flagged_by_view_and_bound(tiny_capture):
+    from types import SimpleNamespace
+
+    from rigdata.stages.sfm import SfmConfig, _attempt_flags
+
+    views = calibration_views(read_json(tiny_capture / "truth/calibration.json"))
+    ss = SimpleNamespace(cfg=SfmConfig(), centre=SimpleNamespace(id="p2_wide"))
+    stats: dict = {}
+    sols = [(1, _moved(views, "p3_wide", dz_m=0.011)), (2, views)]
+    flags = _attempt_flags(ss, 2, stats, sols)
+    assert len(flags) == 1  # only p3's wide moved (its tele did not)
+    assert "view p3_wide centre, two mapping attempts (attempt 1): 11 mm apart" in flags[0]
+    assert "sfm.max_attempt_centre_mm" in flags[0]
+    assert stats["attempt_agreement"][0]["attempt"] == 1
+    # within the bounds, one attempt only, or the bound off: no flag
+    near = [(1, _moved(views, "p3_wide", dz_m=0.003)), (2, views)]
+    assert _attempt_flags(ss, 2, {}, near) == []
+    assert _attempt_flags(ss, 2, {}, [(2, views)]) == []
+    off = SimpleNamespace(cfg=SfmConfig(max_attempt_centre_mm=0), centre=ss.centre)
+    assert _attempt_flags(off, 2, {}, sols) == []
 
 
 def test_timing_flags_name_the_views_and_the_bound():
