@@ -111,7 +111,10 @@ def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
     )[0]
     r = sfm.run(KEEP_FLAGGED, tmp_path / "w", capture=cap)
     st = read_json(r.calibration)["stats"]
-    assert st["rolling"]["p"] < 1e-12 and st["rolling"]["worst_drift_px"] > 0.2
+    # below the bound with a margin (the 1 px point filter drops the worst-drifting points:
+    # p ~ 1e-7 here since issue 29's fourth part, < 1e-12 with the 2 px filter)
+    assert st["rolling"]["p"] < sfm.SfmConfig().row_drift_p / 5
+    assert st["rolling"]["worst_drift_px"] > 0.2
     assert any("sfm.row_drift_p" in f for f in st["timing_flags"])
     assert st["sync"]["spread_ms"] == 0.0  # the phones shot together: no sync flag
     assert not any("max_sync_spread_ms" in f for f in st["timing_flags"])
