@@ -180,59 +180,42 @@ def train_reference(
     from rigdata.train import trainer
 
     crop_hw = parse_crop(crop) if crop else (None, None)
+    # what a resume keeps from the run unless given again (a new --steps lengthens the schedule
+    # but keeps the run's lr, batch size and seed)
+    kept = {
+        "steps": steps,
+        "lr": lr,
+        "batch_size": batch_size,
+        "seed": seed,
+        "grad_clip_norm": grad_clip,
+        "labels": labels,
+        "eval_every": eval_every,
+        "eval_split": eval_split,
+        "eval_against": eval_against,
+        "early_stop_patience": early_stop_patience,
+        "lr_schedule": lr_schedule,
+        "warmup_steps": warmup_steps,
+        "crop_height": crop_hw[0],
+        "crop_width": crop_hw[1],
+        "photometric": photometric,
+        "max_disparity_px": max_disparity_px,
+        "learn_temperature": learn_temperature,
+    }
     cfg = trainer.with_overrides(
         trainer.TrainConfig(),
-        steps=steps,
         device=device,
         variant=variant,
-        labels=labels,
-        lr=lr,
-        batch_size=batch_size,
         workers=workers,
         checkpoint_every=checkpoint_every,
         log_every=log_every,
-        seed=seed,
-        eval_every=eval_every,
-        eval_split=eval_split,
-        eval_against=eval_against,
-        early_stop_patience=early_stop_patience,
-        lr_schedule=lr_schedule,
-        warmup_steps=warmup_steps,
-        crop_height=crop_hw[0],
-        crop_width=crop_hw[1],
-        photometric=photometric,
-        max_disparity_px=max_disparity_px,
-        learn_temperature=learn_temperature,
-        grad_clip_norm=grad_clip,
+        **kept,
     )
-    if resume:  # what the run started with, unless given (the checkpoint read once)
+    if resume:  # the checkpoint read once
         from rigdata.train.trainer import load_checkpoint
 
         was = load_checkpoint(run_dir / "checkpoint.pt", device)["config"]
-        # each its own: a new --steps lengthens the schedule but keeps the run's lr, batch
-        # size and seed (a run started at --lr 3e-4 and resumed with --steps went on at the
-        # default 3e-5 before)
-        given = {
-            "steps": steps,
-            "lr": lr,
-            "batch_size": batch_size,
-            "seed": seed,
-            "grad_clip_norm": grad_clip,
-            "labels": labels,
-            "eval_every": eval_every,
-            "eval_split": eval_split,
-            "eval_against": eval_against,
-            "early_stop_patience": early_stop_patience,
-            "lr_schedule": lr_schedule,
-            "warmup_steps": warmup_steps,
-            "crop_height": crop_hw[0],
-            "crop_width": crop_hw[1],
-            "photometric": photometric,
-            "max_disparity_px": max_disparity_px,
-            "learn_temperature": learn_temperature,
-        }
         cfg = trainer.with_overrides(
-            cfg, **{k: was[k] for k, v in given.items() if v is None and k in was}
+            cfg, **{k: was[k] for k, v in kept.items() if v is None and k in was}
         )
     r = trainer.run(cfg, shards, run_dir, resume=resume, progress=obj["progress"])
     last = r.losses[-1] if r.losses else {}
