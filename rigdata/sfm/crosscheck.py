@@ -125,6 +125,7 @@ def row_drift(
     heights: dict[str, int],
     min_observations: int = 30,
     widths: dict[str, int] | None = None,
+    floor_px: float = 0.0,
 ) -> dict:
     """Each view's reprojection residuals (``residuals_uv`` (N, 2) predicted minus observed px,
     ``obs_uv`` (N, 2) the observed pixels, ``obs_cam`` (N,) the view index into ``vids``,
@@ -141,6 +142,12 @@ def row_drift(
     A solution whose focal length or roll is slightly off leaves residuals that grow over the
     rows too (a scale: x with x, y with y; a roll: x with y, y with x); what either explains is
     taken out: the drift is ``(b_x + c_y H / W, b_y - c_x H / W)``, zero for any similarity.
+
+    ``floor_px``: a floor under each drift component's standard error, added in quadrature:
+    the structure a clean capture's residuals keep that no noise model has (what the model
+    leaves unexplained: an unmodelled lens term, a feature bias). Without it the test measures
+    how precise the keypoints are, not whether the rig moved: with refined keypoints
+    (:mod:`rigdata.sfm.track_refine`) a clean `small` capture reached chi2 76 on 20 dof.
 
     Per view (with at least ``min_observations``): ``drift_px`` = its norm, the residual's
     change from the top row to the bottom; ``chi2`` = the sum of each component's square over
@@ -176,7 +183,7 @@ def row_drift(
                 sig2[1] * cov[1, 1] + k * k * sig2[0] * cov[2, 2],
             ]
         )
-        se = np.sqrt(np.maximum(var, 1e-24))
+        se = np.sqrt(np.maximum(var + floor_px**2, 1e-24))
         c2 = float(np.sum((d / se) ** 2))
         views[v] = {
             "drift_px": float(np.hypot(*d)),

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -199,17 +200,20 @@ def refine_with_priors(
     use_rig: bool,
     passes: int = 3,
     max_iterations: int | None = None,
+    refiner=None,
 ) -> dict:
     """Final bundle adjustment with priors on the intrinsics (:mod:`rigdata.geometry.rig_ba`),
     with ``use_rig`` one pose per phone and the prior ``cam_from_rig`` held constant; written
     back into ``rec`` (each view's trivial frame gets ``cam_from_rig @ rig_from_world``).
     Points that still reproject worse than ``cfg.filter_max_reproj_error_px`` (or fall behind
     a camera) are dropped and the adjustment repeated, at most ``passes`` passes of at most
-    ``max_iterations`` (default ``cfg.ba_max_iterations``) iterations. Returns stats."""
+    ``max_iterations`` (default ``cfg.ba_max_iterations``) iterations. With ``refiner`` (a
+    :class:`~rigdata.sfm.track_refine.TrackRefiner`) every pass adjusts the tracks' keypoints
+    aligned to their reference observations. Returns stats."""
     from rigdata.geometry.rig_ba import rig_bundle_adjust
 
     t0 = time.perf_counter()
-    iterations, removed, res = 0, 0, None
+    iterations, removed, res, refined = 0, 0, None, None
 
     def adjust(prob, iters=max_iterations or cfg.ba_max_iterations):
         return rig_bundle_adjust(
@@ -227,6 +231,16 @@ def refine_with_priors(
 
     for _ in range(passes):
         prob, vids, iids, pids, cfr = _ba_problem(rec, cap, names, use_rig)
+        if refiner is not None:
+            uv, refined = refiner.refine(
+                prob.obs_cam,
+                prob.obs_point,
+                prob.obs_uv,
+                vids,
+                prob.intr[:, 0],
+                np.array([cap.view(v).camera == "wide" for v in vids]),
+            )
+            prob = replace(prob, obs_uv=uv)
         res = adjust(prob)
         iterations += res.iterations
         for i, v in enumerate(vids):
@@ -267,6 +281,7 @@ def refine_with_priors(
         "ba_seconds": round(dt, 2),
         "ba_message": res.message,
         "ba_points_dropped": int(removed),
+        **({"track_refinement": refined} if refined is not None else {}),
     }
 
 

@@ -50,11 +50,11 @@ from rigdata.io.calibration import (
     load_calibration,
 )
 from rigdata.io.capture import Capture, capture_inputs, load_capture
-from rigdata.io.images import write_png
+from rigdata.io.images import read_image, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import WorkLayout
 from rigdata.io.ownership import claim_work_dir
-from rigdata.sfm import convert, crosscheck, database, mapping, model, rig
+from rigdata.sfm import convert, crosscheck, database, mapping, model, rig, track_refine
 from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
 from rigdata.viz.sfm import sfm_preview
 
@@ -159,6 +159,15 @@ class SfmConfig:
     # part) left 9 of 22 tuning small solutions (seed 6100) more than 5 mm or 0.1 deg off, 1.0
     # 5 of 22 (README, "A biased minimum")
     filter_max_reproj_error_px: float = 1.0
+    # before each pass of the final adjustment, every observation of a track aligned to the
+    # track's first wide observation (affine ECC of a (2 r + 1)-px square patch;
+    # rigdata.sfm.track_refine, after Dusmanu et al. 2020): moved only where the patches
+    # correlate >= refine_min_zncc and the shift is <= refine_max_shift_px. README, "Keypoints
+    # refined by patch alignment"
+    refine_tracks: bool = True
+    refine_patch_radius_px: int = 7
+    refine_min_zncc: float = 0.8
+    refine_max_shift_px: float = 1.5
     ba_max_iterations: int = 50
     # the prior adjustment stops when an iteration lowers the cost by less than this (relative):
     # 1e-9 took 60-110 iterations a pass on paper captures for changes far below the audit's precision
@@ -210,6 +219,10 @@ class SfmConfig:
     # rolling-shutter readout (README, "Rolling shutter": calibrated on tuning captures)
     max_row_drift_px: float = 0.1
     row_drift_p: float = 1e-6
+    # a floor under each view's drift standard error (px, in quadrature): the ~0.05 px structure
+    # a clean capture's residuals keep, visible once the keypoints are refined (README,
+    # "Keypoints refined by patch alignment")
+    row_drift_floor_px: float = 0.03
     # a solution out of these bounds after every attempt: false = SfM fails (exit 2, naming the
     # view and the figure); true = it passes with a warning, flagged in calibration.json, the
     # stage record, every packed sample's meta.json and the run's report
@@ -250,6 +263,7 @@ class SfmConfig:
                 "sift_upsample_below_px": 0,
                 "split_max_iterations": 1,
                 "uncertain_retries": 0,
+                "refine_patch_radius_px": 2,
             },
             non_negative=(
                 "max_principal_point_deviation_deg",
@@ -272,9 +286,14 @@ class SfmConfig:
                 "max_sync_spread_ms",
                 "max_row_drift_px",
                 "row_drift_p",
+                "refine_max_shift_px",
+                "row_drift_floor_px",
             ),
             at_most={
                 "row_drift_p": 1,
+                "refine_min_zncc": 1,
+                "refine_patch_radius_px": 50,
+                "refine_max_shift_px": 10,
                 "max_num_features": 200_000,
                 "num_threads": 256,
                 "mapper_threads": 256,
@@ -593,6 +612,22 @@ class _Session:
     ref_cam: int | None = None
     centre: object = None
     inits: list = None
+    refiner: object = None
+
+    def track_refiner(self):
+        """The session's :class:`TrackRefiner` (images read once, alignments cached across
+        attempts and passes), or None with ``sfm.refine_tracks`` off."""
+        if not self.cfg.refine_tracks:
+            return None
+        if self.refiner is None:
+            cap = self.cap
+            self.refiner = track_refine.TrackRefiner(
+                lambda vid: track_refine.gray_float(read_image(cap.view(vid).image)),
+                radius=self.cfg.refine_patch_radius_px,
+                min_zncc=self.cfg.refine_min_zncc,
+                max_shift_px=self.cfg.refine_max_shift_px,
+            )
+        return self.refiner
 
     def prepare(self) -> None:
         """Features and matches of every view (COLMAP's database) and the initial pairs."""
@@ -838,14 +873,18 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
         # with re-triangulation to follow, the first adjustment only needs to bring the rig close:
         # one pass of a few iterations (the full passes run after every re-triangulation)
         first = {"passes": 1, "max_iterations": 15} if cfg.retriangulate else {}
-        extra |= rig.refine_with_priors(rec, cap, cfg, names, use_rig, **first)
+        extra |= rig.refine_with_priors(
+            rec, cap, cfg, names, use_rig, refiner=ss.track_refiner(), **first
+        )
         phase["adjustment_s"] = round(time.perf_counter() - t1 - phase["mapping_s"], 2)
         n0 = rec.num_points3D()
         t2, rounds = time.perf_counter(), []
         for _ in range(cfg.retriangulate):  # while better poses explain more of the matches
             before = rec.num_points3D()
             rec = mapping.retriangulate(rec, ss.db_path, ss.img_dir, ss.tmp, cfg, ss.clog)
-            extra |= rig.refine_with_priors(rec, cap, cfg, names, use_rig)
+            extra |= rig.refine_with_priors(
+                rec, cap, cfg, names, use_rig, refiner=ss.track_refiner()
+            )
             rounds.append(int(rec.num_points3D()))
             if rec.num_points3D() < 1.05 * before:
                 break
@@ -863,6 +902,7 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
             vids,
             {v.id: v.height for v in cap.views},
             widths={v.id: v.width for v in cap.views},
+            floor_px=cfg.row_drift_floor_px,
         )
         if cfg.split_check:
             t3 = time.perf_counter()

@@ -95,6 +95,29 @@ def test_row_drift_finds_the_view_read_out_while_the_rig_turned():
     assert few["views"] == {} and few["worst_view"] is None and few["p"] == 1.0
 
 
+def test_row_drift_floor_keeps_a_small_systematic_drift_of_precise_keypoints_quiet():
+    """Precise residuals (0.05 px) make a 0.08 px drift, the structure a clean capture keeps,
+    'significant'; the floor on the standard error (in quadrature) keeps it at noise level,
+    while a drift of a rig that moved (1 px) still stands out."""
+    rng = np.random.default_rng(2)
+    n = 800
+    obs_cam = np.zeros(n, int)
+    uv = np.stack([rng.uniform(0, 640, n), rng.uniform(0, 480, n)], 1)
+    y = uv[:, 1] / 480 - 0.5
+    res = rng.normal(0, 0.05, (n, 2))
+    res[:, 0] -= 0.08 * y
+    bare = row_drift(res, uv, obs_cam, ["a"], {"a": 480})
+    floored = row_drift(res, uv, obs_cam, ["a"], {"a": 480}, floor_px=0.03)
+    assert bare["views"]["a"]["t"] > 10
+    assert floored["views"]["a"]["t"] < 3.5
+    se0, se1 = bare["views"]["a"]["se_xy_px"][0], floored["views"]["a"]["se_xy_px"][0]
+    assert se1 == pytest.approx(np.hypot(se0, 0.03))
+    assert floored["views"]["a"]["drift_px"] == bare["views"]["a"]["drift_px"]
+    res[:, 0] -= 1.0 * y
+    moved = row_drift(res, uv, obs_cam, ["a"], {"a": 480}, floor_px=0.03)
+    assert moved["views"]["a"]["t"] > 25 and moved["p"] < 1e-30
+
+
 def test_capture_sync_reads_the_recorded_exposure_starts():
     frames = {
         "p2_wide": {"offset_ms": 0.0},

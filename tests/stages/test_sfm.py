@@ -111,8 +111,8 @@ def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
     )[0]
     r = sfm.run(KEEP_FLAGGED, tmp_path / "w", capture=cap)
     st = read_json(r.calibration)["stats"]
-    # below the bound with a margin (the 1 px point filter drops the worst-drifting points:
-    # p ~ 1e-7 here since issue 29's fourth part, < 1e-12 with the 2 px filter)
+    # below the bound with a margin (p ~ 1e-16 with the refined keypoints and the 0.03 px
+    # floor; 8.5e-8 with SIFT's keypoints and the 1 px point filter, < 1e-12 with 2 px)
     assert st["rolling"]["p"] < sfm.SfmConfig().row_drift_p / 5
     assert st["rolling"]["worst_drift_px"] > 0.2
     assert any("sfm.row_drift_p" in f for f in st["timing_flags"])
