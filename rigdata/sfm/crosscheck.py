@@ -63,29 +63,46 @@ def rig_offsets(cap: Capture, views: dict[str, tuple[Camera, Pose]]) -> dict[str
     return out
 
 
-def residual_profile(residuals_px: np.ndarray, obs_cam: np.ndarray, vids: list[str]) -> dict:
+def residual_profile(
+    residuals_px: np.ndarray,
+    obs_cam: np.ndarray,
+    vids: list[str],
+    kinds: list[str] | None = None,
+) -> dict:
     """Each view's reprojection residuals (``residuals_px`` (N,) px, ``obs_cam`` (N,) the view
     index into ``vids``): ``median_px``, ``p90_px``, ``observations`` and ``ratio`` (its median
-    over the pooled median), with the pooled ``median_px`` and the worst view's ratio."""
+    over the pooled median), with the pooled ``median_px`` and the worst view's ratio.
+
+    ``kinds`` (one per view, e.g. "wide" / "tele"; None = one kind): a view's ratio is over the
+    pooled median of the views of its kind (``kind_median_px``). Refined keypoints
+    (:mod:`rigdata.sfm.track_refine`) are aligned to a wide reference, a tele's at 2-3x the
+    scale: the two kinds' residuals differ on good solutions, each kind's views do not."""
     r = np.asarray(residuals_px, float)
     oc = np.asarray(obs_cam, int)
     ok = np.isfinite(r)
     pooled = float(np.median(r[ok])) if ok.any() else 0.0
+    kinds = list(kinds) if kinds is not None else ["all"] * len(vids)
+    kind_median = {}
+    for k in sorted(set(kinds)):
+        m = ok & np.isin(oc, [i for i, kk in enumerate(kinds) if kk == k])
+        kind_median[k] = float(np.median(r[m])) if m.any() else 0.0
     views = {}
     for i, v in enumerate(vids):
         ri = r[(oc == i) & ok]
         if not len(ri):
             continue
         med = float(np.median(ri))
+        base = kind_median[kinds[i]]
         views[v] = {
             "median_px": med,
             "p90_px": float(np.percentile(ri, 90)),
             "observations": len(ri),
-            "ratio": med / pooled if pooled > 0 else 1.0,
+            "ratio": med / base if base > 0 else 1.0,
         }
     worst = max(views, key=lambda v: views[v]["ratio"], default=None)
     return {
         "median_px": pooled,
+        "kind_median_px": kind_median,
         "views": views,
         "worst_view": worst,
         "worst_ratio": views[worst]["ratio"] if worst else 1.0,

@@ -232,7 +232,7 @@ def refine_with_priors(
     for _ in range(passes):
         prob, vids, iids, pids, cfr = _ba_problem(rec, cap, names, use_rig)
         if refiner is not None:
-            uv, refined = refiner.refine(
+            uv, _, refined = refiner.refine(
                 prob.obs_cam,
                 prob.obs_point,
                 prob.obs_uv,
@@ -281,7 +281,12 @@ def refine_with_priors(
         "ba_seconds": round(dt, 2),
         "ba_message": res.message,
         "ba_points_dropped": int(removed),
-        **({"track_refinement": refined} if refined is not None else {}),
+        # the refined keypoints' median residual at the solution (SIFT's: stats.residuals)
+        **(
+            {"track_refinement": refined | {"median_residual_px": float(np.median(res.residuals_px))}}
+            if refined is not None
+            else {}
+        ),
     }
 
 

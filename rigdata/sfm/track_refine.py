@@ -121,7 +121,7 @@ class TrackRefiner:
         views: list[str],
         focal: np.ndarray,
         is_wide: np.ndarray,
-    ) -> tuple[np.ndarray, dict]:
+    ) -> tuple[np.ndarray, np.ndarray, dict]:
         """Refined positions of N observations.
 
         obs_cam (N,) camera index of each observation into ``views`` (C view ids); obs_point
@@ -129,7 +129,9 @@ class TrackRefiner:
         is_wide (C,) bool, the cameras that may hold a track's reference (its first wide
         observation; the first observation where it has none).
 
-        Returns (uv (N, 2) px, stats: observations aligned, moved, median and p90 shift px)."""
+        Returns (uv (N, 2) px; reference (N,) bool, the tracks' reference observations, whose
+        residuals the alignment made small; stats: observations aligned, moved, median and p90
+        shift px)."""
         obs_cam, obs_point = np.asarray(obs_cam, int), np.asarray(obs_point, int)
         uv = np.asarray(obs_uv, float).copy()
         n = len(uv)
@@ -138,9 +140,11 @@ class TrackRefiner:
         starts = np.flatnonzero(np.r_[True, np.diff(obs_point[order]) != 0])
         ends = np.r_[starts[1:], n]
         shifts, tried = [], 0
+        reference = np.zeros(n, bool)
         for s, e in zip(starts, ends):
             idx = order[s:e]
             ref = idx[0]
+            reference[ref] = True
             rc = obs_cam[ref]
             for j in idx[1:]:
                 c = obs_cam[j]
@@ -153,7 +157,7 @@ class TrackRefiner:
                     uv[j] = obs_uv[j] + d
                     shifts.append(float(np.hypot(*d)))
         sh = np.asarray(shifts)
-        return uv, {
+        return uv, reference, {
             "observations": int(n),
             "aligned": int(tried),
             "moved": int(len(sh)),

@@ -205,7 +205,9 @@ class SfmConfig:
     # attempt_agreement; README, "A biased minimum"; tuning: good <= 4.2 mm, 0.04 deg)
     max_attempt_centre_mm: float = 6.0
     max_attempt_rotation_deg: float = 0.2
-    # a view's median reprojection residual over the pooled median (good solutions <= 1.29)
+    # a view's median reprojection residual over the pooled median of the views of its kind
+    # (wide, tele); tuning, refined keypoints: good solutions <= 1.32, wrong ones <= 1.25 (SIFT's
+    # keypoints, all views pooled: good <= 1.29, a wrong minimum 2.0)
     max_residual_ratio: float = 1.5
     # --- the capture's timing (issue 26). Flagged in calibration.json, the stage record, every
     # packed sample's meta.json and the run's report, never a failure: a static scene is fine.
@@ -562,7 +564,10 @@ def uncertainty_flags(stats: dict, cfg: SfmConfig, cap: Capture) -> list[str]:
             " deg apart",
         )
     for v, r in stats.get("residuals", {}).get("views", {}).items():
-        over(f"view {v} median residual over the pooled", r["ratio"], "max_residual_ratio", "x")
+        over(
+            f"view {v} median residual over the pooled of its kind", r["ratio"],
+            "max_residual_ratio", "x",
+        )
     return out
 
 
@@ -894,7 +899,12 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
             "tracks_after_each_retriangulation": rounds,
         }
         prob, res, vids, cfr, adjust = extra.pop("_adjustment")
-        extra["residuals"] = crosscheck.residual_profile(res.residuals_px, prob.obs_cam, vids)
+        # each view's median residual over the pooled median of its kind (wide, tele): the
+        # refined keypoints are aligned to a wide reference, so a tele's residuals are larger
+        # than a wide's on good solutions (README, "Keypoints refined by patch alignment")
+        extra["residuals"] = crosscheck.residual_profile(
+            res.residuals_px, prob.obs_cam, vids, kinds=[cap.view(v).camera for v in vids]
+        )
         extra["rolling"] = crosscheck.row_drift(
             res.residuals_uv,
             prob.obs_uv,

@@ -57,6 +57,25 @@ def test_residual_profile_finds_the_view_that_fits_worse():
     assert prof["views"]["c"]["observations"] == 500
 
 
+def test_residual_profile_pools_each_kind_of_view_on_its_own():
+    """Teles whose residuals are all 1.8x the wides' (keypoints aligned to a wide reference) are
+    no outliers among the teles; a tele 3x its kind still is."""
+    rng = np.random.default_rng(1)
+    obs_cam = np.repeat(np.arange(6), 500)
+    kinds = ["wide", "tele"] * 3
+    r = np.abs(rng.normal(0, 0.1, len(obs_cam)))
+    r[np.isin(obs_cam, [1, 3, 5])] *= 1.8
+    vids = ["w0", "t0", "w1", "t1", "w2", "t2"]
+    pooled = residual_profile(r, obs_cam, vids)
+    assert pooled["views"]["t0"]["ratio"] > 1.3  # against every view: the teles stand out
+    by_kind = residual_profile(r, obs_cam, vids, kinds=kinds)
+    assert all(0.85 < d["ratio"] < 1.15 for d in by_kind["views"].values())
+    assert by_kind["kind_median_px"]["tele"] > 1.6 * by_kind["kind_median_px"]["wide"]
+    r[obs_cam == 3] *= 3
+    worse = residual_profile(r, obs_cam, vids, kinds=kinds)
+    assert worse["worst_view"] == "t1" and worse["worst_ratio"] > 2
+
+
 def test_row_drift_finds_the_view_read_out_while_the_rig_turned():
     """A view whose residuals grow steadily from its top row to its bottom (a rolling shutter
     while the rig turned) stands out; noise alone gives a chi-square near its degrees of

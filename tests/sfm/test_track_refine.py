@@ -48,7 +48,7 @@ def test_observations_off_by_a_fraction_of_a_pixel_come_back():
     )
     views = ["p0_wide", "p1_wide", "p1_tele"]
     ref = TrackRefiner(lambda v: images[v])
-    uv, stats = ref.refine(
+    uv, isref, stats = ref.refine(
         obs_cam, obs_point, obs_uv, views, np.array([500.0, 500.0, 1000.0]),
         np.array([True, True, False]),
     )
@@ -60,10 +60,11 @@ def test_observations_off_by_a_fraction_of_a_pixel_come_back():
         assert np.median(before[m]) > 0.3
         assert np.median(after[m]) < 0.08, (c, np.median(after[m]))
     assert np.all(after[obs_cam == 0] == 0)  # the reference stays where it was
+    assert np.array_equal(isref, obs_cam == 0)
     assert stats["aligned"] == 80 and stats["moved"] >= 76
     # the second pass over the same tracks aligns nothing again (the cache)
     n = len(ref._cache)
-    uv2, _ = ref.refine(obs_cam, obs_point, obs_uv, views, np.array([500.0, 500.0, 1000.0]),
+    uv2, _, _ = ref.refine(obs_cam, obs_point, obs_uv, views, np.array([500.0, 500.0, 1000.0]),
                         np.array([True, True, False]))
     assert len(ref._cache) == n and np.array_equal(uv, uv2)
 
@@ -76,7 +77,7 @@ def test_a_track_whose_patches_differ_keeps_its_keypoints():
     obs_cam = np.r_[np.zeros(20, int), np.ones(20, int)]
     obs_point = np.r_[np.arange(20), np.arange(20)]
     ref = TrackRefiner({"a": a, "b": b}.__getitem__, min_zncc=0.8)
-    uv, stats = ref.refine(obs_cam, obs_point, obs_uv, ["a", "b"], np.array([500.0, 500.0]),
+    uv, _, stats = ref.refine(obs_cam, obs_point, obs_uv, ["a", "b"], np.array([500.0, 500.0]),
                            np.array([True, True]))
     assert stats["moved"] <= 1
     assert np.count_nonzero(np.any(uv != obs_uv, axis=1)) == stats["moved"]
@@ -88,11 +89,11 @@ def test_the_reference_is_the_tracks_first_wide_observation():
     x = np.array([[150.0, 120.0]])
     # the tele observation comes first in the arrays but the wide is the reference
     obs_uv = np.array([2.0 * x[0] + [0.35, -0.3], x[0]])
-    uv, stats = TrackRefiner(images.__getitem__).refine(
+    uv, isref, stats = TrackRefiner(images.__getitem__).refine(
         np.array([0, 1]), np.array([0, 0]), obs_uv, ["t", "w"], np.array([1000.0, 500.0]),
         np.array([False, True]),
     )
-    assert np.array_equal(uv[1], x[0])
+    assert np.array_equal(uv[1], x[0]) and isref.tolist() == [False, True]
     assert np.linalg.norm(uv[0] - 2.0 * x[0]) < 0.1
 
 

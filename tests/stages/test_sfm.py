@@ -52,6 +52,11 @@ def test_sfm_small_capture_is_accurate(sfm_capture):
     assert s["max_centre_mm"] < 15, s
     assert s["max_abs_focal_pct"] < 0.5, s
     assert (res.work / "sfm/preview.png").is_file() and (res.work / "audit.json").is_file()
+    # the keypoints were refined (sfm.refine_tracks): most observations moved, by sub-pixels
+    tr = doc["stats"]["track_refinement"]
+    assert tr["moved"] > 0.8 * tr["aligned"] > 0 and 0.05 < tr["median_shift_px"] < 1.0
+    # the refined keypoints fit a third as far off as SIFT's (their residuals at the solution)
+    assert tr["median_residual_px"] < 0.6 * doc["stats"]["residuals"]["median_px"]
     # the covariance: every view's standard deviations; per phone its two views' joint (f, cx,
     # cy) covariance, symmetric and positive semi-definite, its blocks the views' own
     unc = doc["stats"]["uncertainty"]
