@@ -283,7 +283,10 @@ def refine_with_priors(
         "ba_points_dropped": int(removed),
         # the refined keypoints' median residual at the solution (SIFT's: stats.residuals)
         **(
-            {"track_refinement": refined | {"median_residual_px": float(np.median(res.residuals_px))}}
+            {
+                "track_refinement": refined
+                | {"median_residual_px": float(np.median(res.residuals_px))}
+            }
             if refined is not None
             else {}
         ),

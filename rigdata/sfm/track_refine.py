@@ -80,8 +80,14 @@ class TrackRefiner:
     def _align(self, ref_view, ref_uv, view, uv, scale) -> tuple[np.ndarray, float] | None:
         """Shift (2,) px that aligns ``view``'s patch at ``uv`` to the reference patch, and the
         patches' correlation; None when the alignment failed."""
-        key = (ref_view, round(float(ref_uv[0]), 3), round(float(ref_uv[1]), 3), view,
-               round(float(uv[0]), 3), round(float(uv[1]), 3))
+        key = (
+            ref_view,
+            round(float(ref_uv[0]), 3),
+            round(float(ref_uv[1]), 3),
+            view,
+            round(float(uv[0]), 3),
+            round(float(uv[1]), 3),
+        )
         if key in self._cache:
             return self._cache[key]
         r = self.radius
@@ -157,10 +163,14 @@ class TrackRefiner:
                     uv[j] = obs_uv[j] + d
                     shifts.append(float(np.hypot(*d)))
         sh = np.asarray(shifts)
-        return uv, reference, {
-            "observations": int(n),
-            "aligned": int(tried),
-            "moved": int(len(sh)),
-            "median_shift_px": round(float(np.median(sh)), 3) if len(sh) else 0.0,
-            "p90_shift_px": round(float(np.percentile(sh, 90)), 3) if len(sh) else 0.0,
-        }
+        return (
+            uv,
+            reference,
+            {
+                "observations": int(n),
+                "aligned": int(tried),
+                "moved": int(len(sh)),
+                "median_shift_px": round(float(np.median(sh)), 3) if len(sh) else 0.0,
+                "p90_shift_px": round(float(np.percentile(sh, 90)), 3) if len(sh) else 0.0,
+            },
+        )

@@ -565,8 +565,10 @@ def uncertainty_flags(stats: dict, cfg: SfmConfig, cap: Capture) -> list[str]:
         )
     for v, r in stats.get("residuals", {}).get("views", {}).items():
         over(
-            f"view {v} median residual over the pooled of its kind", r["ratio"],
-            "max_residual_ratio", "x",
+            f"view {v} median residual over the pooled of its kind",
+            r["ratio"],
+            "max_residual_ratio",
+            "x",
         )
     return out
 

@@ -43,13 +43,20 @@ def test_observations_off_by_a_fraction_of_a_pixel_come_back():
             obs_uv.append(u), obs_cam.append(c), obs_point.append(j)
     obs_uv, obs_cam, obs_point = map(np.asarray, (obs_uv, obs_cam, obs_point))
     truth = np.array(
-        [s * true[j] + np.asarray(t) for j in range(len(true))
-         for s, t in [(1.0, (0, 0)), (1.0, shift), (2.0, (1.7, 0.9))]]
+        [
+            s * true[j] + np.asarray(t)
+            for j in range(len(true))
+            for s, t in [(1.0, (0, 0)), (1.0, shift), (2.0, (1.7, 0.9))]
+        ]
     )
     views = ["p0_wide", "p1_wide", "p1_tele"]
     ref = TrackRefiner(lambda v: images[v])
     uv, isref, stats = ref.refine(
-        obs_cam, obs_point, obs_uv, views, np.array([500.0, 500.0, 1000.0]),
+        obs_cam,
+        obs_point,
+        obs_uv,
+        views,
+        np.array([500.0, 500.0, 1000.0]),
         np.array([True, True, False]),
     )
     before = np.linalg.norm(obs_uv - truth, axis=1)
@@ -64,8 +71,14 @@ def test_observations_off_by_a_fraction_of_a_pixel_come_back():
     assert stats["aligned"] == 80 and stats["moved"] >= 76
     # the second pass over the same tracks aligns nothing again (the cache)
     n = len(ref._cache)
-    uv2, _, _ = ref.refine(obs_cam, obs_point, obs_uv, views, np.array([500.0, 500.0, 1000.0]),
-                        np.array([True, True, False]))
+    uv2, _, _ = ref.refine(
+        obs_cam,
+        obs_point,
+        obs_uv,
+        views,
+        np.array([500.0, 500.0, 1000.0]),
+        np.array([True, True, False]),
+    )
     assert len(ref._cache) == n and np.array_equal(uv, uv2)
 
 
@@ -77,8 +90,9 @@ def test_a_track_whose_patches_differ_keeps_its_keypoints():
     obs_cam = np.r_[np.zeros(20, int), np.ones(20, int)]
     obs_point = np.r_[np.arange(20), np.arange(20)]
     ref = TrackRefiner({"a": a, "b": b}.__getitem__, min_zncc=0.8)
-    uv, _, stats = ref.refine(obs_cam, obs_point, obs_uv, ["a", "b"], np.array([500.0, 500.0]),
-                           np.array([True, True]))
+    uv, _, stats = ref.refine(
+        obs_cam, obs_point, obs_uv, ["a", "b"], np.array([500.0, 500.0]), np.array([True, True])
+    )
     assert stats["moved"] <= 1
     assert np.count_nonzero(np.any(uv != obs_uv, axis=1)) == stats["moved"]
 
@@ -90,7 +104,11 @@ def test_the_reference_is_the_tracks_first_wide_observation():
     # the tele observation comes first in the arrays but the wide is the reference
     obs_uv = np.array([2.0 * x[0] + [0.35, -0.3], x[0]])
     uv, isref, stats = TrackRefiner(images.__getitem__).refine(
-        np.array([0, 1]), np.array([0, 0]), obs_uv, ["t", "w"], np.array([1000.0, 500.0]),
+        np.array([0, 1]),
+        np.array([0, 0]),
+        obs_uv,
+        ["t", "w"],
+        np.array([1000.0, 500.0]),
         np.array([False, True]),
     )
     assert np.array_equal(uv[1], x[0]) and isref.tolist() == [False, True]
