@@ -281,7 +281,8 @@ def refine_with_priors(
         "ba_seconds": round(dt, 2),
         "ba_message": res.message,
         "ba_points_dropped": int(removed),
-        # the refined keypoints' median residual at the solution (SIFT's: stats.residuals)
+        # the refined keypoints' median residual at the solution (the model's points2D keep
+        # SIFT's keypoints: mean_reprojection_error_px is theirs)
         **(
             {
                 "track_refinement": refined

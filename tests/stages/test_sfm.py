@@ -55,8 +55,11 @@ def test_sfm_small_capture_is_accurate(sfm_capture):
     # the keypoints were refined (sfm.refine_tracks): most observations moved, by sub-pixels
     tr = doc["stats"]["track_refinement"]
     assert tr["moved"] > 0.8 * tr["aligned"] > 0 and 0.05 < tr["median_shift_px"] < 1.0
-    # the refined keypoints fit a third as far off as SIFT's (their residuals at the solution)
-    assert tr["median_residual_px"] < 0.6 * doc["stats"]["residuals"]["median_px"]
+    # the refined keypoints fit a third as far off as SIFT's (whose median is 0.15-0.2 px; the
+    # model's mean error, SIFT's keypoints at the solution, about 0.3 px)
+    assert tr["median_residual_px"] < 0.12
+    assert tr["median_residual_px"] < 0.5 * doc["stats"]["mean_reprojection_error_px"]
+    assert doc["stats"]["residuals"]["median_px"] == pytest.approx(tr["median_residual_px"])
     # the covariance: every view's standard deviations; per phone its two views' joint (f, cx,
     # cy) covariance, symmetric and positive semi-definite, its blocks the views' own
     unc = doc["stats"]["uncertainty"]
