@@ -51,14 +51,9 @@ def test_observations_off_by_a_fraction_of_a_pixel_come_back():
     )
     views = ["p0_wide", "p1_wide", "p1_tele"]
     ref = TrackRefiner(lambda v: images[v])
-    uv, isref, stats = ref.refine(
-        obs_cam,
-        obs_point,
-        obs_uv,
-        views,
-        np.array([500.0, 500.0, 1000.0]),
-        np.array([True, True, False]),
-    )
+    args = (obs_cam, obs_point, obs_uv, views, np.array([500.0, 500.0, 1000.0]))
+    wide = np.array([True, True, False])
+    uv, isref, stats = ref.refine(*args, wide)
     before = np.linalg.norm(obs_uv - truth, axis=1)
     after = np.linalg.norm(uv - truth, axis=1)
     for c in (1, 2):
@@ -71,14 +66,7 @@ def test_observations_off_by_a_fraction_of_a_pixel_come_back():
     assert stats["aligned"] == 80 and stats["moved"] >= 76
     # the second pass over the same tracks aligns nothing again (the cache)
     n = len(ref._cache)
-    uv2, _, _ = ref.refine(
-        obs_cam,
-        obs_point,
-        obs_uv,
-        views,
-        np.array([500.0, 500.0, 1000.0]),
-        np.array([True, True, False]),
-    )
+    uv2, _, _ = ref.refine(*args, wide)
     assert len(ref._cache) == n and np.array_equal(uv, uv2)
 
 
