@@ -20,7 +20,13 @@ from numba import njit, prange
 
 from rigdata.geometry.camera import PinholeCamera, Pose
 
-__all__ = ["pair_consistency", "pair_consistency_numpy", "top2_product", "kth_pair_product"]
+__all__ = [
+    "free_space_violation",
+    "kth_pair_product",
+    "pair_consistency",
+    "pair_consistency_numpy",
+    "top2_product",
+]
 
 
 def pair_consistency(
@@ -94,6 +100,84 @@ def _pair_kernel(di, dj, ki, kj, R, t, sigma, out):
             du = fx * xb / zb + cx - u
             dv = fy * yb / zb + cy - v
             out[v, u] = np.float32(np.exp(-(du * du + dv * dv) * inv2s2))
+
+
+def free_space_violation(
+    depth_i: np.ndarray,
+    cam_i: PinholeCamera,
+    pose_i: Pose,
+    depth_j: np.ndarray,
+    conf_j: np.ndarray,
+    cam_j: PinholeCamera,
+    pose_j: Pose,
+    margin: float = 0.0,
+    min_conf: float = 0.5,
+) -> np.ndarray:
+    """(H_i, W_i) bool: view i's 3D point (pixel x, depth D_i(x), metres; 0 = unknown) lies in
+    space that view j saw through: at each of the four pixels around its projection x_j (depth
+    z_j) view j is confident (``conf_j >= min_conf``) of a surface farther along the ray,
+    ``1 / D_j < 1 / z_j - margin`` (``margin`` in inverse depth, 1/m: e.g. a few of the MVS's
+    plane spacings, within which two depth maps disagree by quantisation alone); one of the
+    four nearer or unsure (x_j next to a depth edge of j) is no evidence.
+
+    A free-space violation (Merrell et al., "Real-time visibility-based fusion of depth maps",
+    ICCV 2007): where j's confident surface is nearer, i's point is merely occluded in j, no
+    evidence against it; where it is farther, one of the two is wrong, or something moved
+    between the two exposures (an object that j, shot at another instant, saw elsewhere)."""
+    j_from_i = pose_j @ pose_i.inverse()
+    out = np.zeros(depth_i.shape, np.bool_)
+    _free_space_kernel(
+        np.ascontiguousarray(depth_i, np.float32),
+        np.ascontiguousarray(depth_j, np.float32),
+        np.ascontiguousarray(conf_j, np.float32),
+        np.array([cam_i.fx, cam_i.fy, cam_i.cx, cam_i.cy], np.float64),
+        np.array([cam_j.fx, cam_j.fy, cam_j.cx, cam_j.cy], np.float64),
+        np.ascontiguousarray(j_from_i.R, np.float64),
+        np.ascontiguousarray(j_from_i.t, np.float64),
+        float(margin),
+        float(min_conf),
+        out,
+    )
+    return out
+
+
+@njit(parallel=True, nogil=True, cache=True)
+def _free_space_kernel(di, dj, cj, ki, kj, R, t, margin, cmin, out):
+    Hi, Wi = di.shape
+    Hj, Wj = dj.shape
+    fx, fy, cx, cy = ki[0], ki[1], ki[2], ki[3]
+    gx, gy, hx, hy = kj[0], kj[1], kj[2], kj[3]
+    for v in prange(Hi):
+        for u in range(Wi):
+            d = np.float64(di[v, u])
+            if not d > 0:
+                continue
+            X = (u - cx) / fx * d
+            Y = (v - cy) / fy * d
+            xj = R[0, 0] * X + R[0, 1] * Y + R[0, 2] * d + t[0]
+            yj = R[1, 0] * X + R[1, 1] * Y + R[1, 2] * d + t[1]
+            zj = R[2, 0] * X + R[2, 1] * Y + R[2, 2] * d + t[2]
+            if not zj > 0:
+                continue
+            uj = gx * xj / zj + hx
+            vj = gy * yj / zj + hy
+            u0 = np.floor(uj)
+            v0 = np.floor(vj)
+            if not (u0 >= 0 and v0 >= 0 and u0 + 1 <= Wj - 1 and v0 + 1 <= Hj - 1):
+                continue
+            # every one of the four pixels around x_j confident of a surface beyond: one
+            # nearer or unsure pixel among them (a depth edge) is no evidence
+            lim = 1.0 / zj - margin
+            seen_through = True
+            for dv in range(2):
+                for du in range(2):
+                    a = int(v0) + dv
+                    b = int(u0) + du
+                    dd = np.float64(dj[a, b])
+                    if not (cj[a, b] >= cmin and dd > 0 and 1.0 / dd < lim):
+                        seen_through = False
+            if seen_through:
+                out[v, u] = True
 
 
 def pair_consistency_numpy(

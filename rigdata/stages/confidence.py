@@ -18,6 +18,7 @@ from rigdata.checks import Backend, check_device, check_range, check_torch_devic
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
 from rigdata.geometry.consistency import (
+    free_space_violation,
     kth_pair_product,
     pair_consistency,
     pair_consistency_numpy,
@@ -84,6 +85,16 @@ class ConfidenceConfig:
     # applies to the two-partner rule only
     min_partners: int = 2
     min_partners_timing: int = 3
+    # a pixel whose 3D point lies in space that at least this many partners saw through, each
+    # confident (C >= free_space_min_conf) of a surface beyond it by more than
+    # free_space_margin_planes of the MVS's plane spacings (in inverse depth), is unknown: a
+    # free-space violation (Merrell et al. 2007, visibility-based fusion;
+    # rigdata.geometry.consistency.free_space_violation). Evidence the consistency cannot
+    # give: an object that moved between two phones' exposures, seen there by one and through
+    # by the other. 0 = off
+    free_space_violations: int = 0
+    free_space_margin_planes: float = 2.0
+    free_space_min_conf: float = 0.5
     # a band of edge_band_px pixels around each depth discontinuity of the view's own depth map
     # (inverse depth jumping by more than edge_jump_planes planes within the band) is unknown:
     # a window cost and the bilateral aggregation spread the nearer surface over the farther
@@ -128,6 +139,9 @@ class ConfidenceConfig:
                 "edge_band_px",
                 "edge_band_far_px",
                 "edge_jump_planes",
+                "free_space_violations",
+                "free_space_margin_planes",
+                "free_space_min_conf",
             ),
             at_least={"min_baseline_angle_deg": 0, "min_partners": 2, "min_partners_timing": 0},
             at_most={
@@ -140,6 +154,9 @@ class ConfidenceConfig:
                 "edge_jump_planes": 1024,
                 "min_partners": 16,
                 "min_partners_timing": 16,
+                "free_space_violations": 16,
+                "free_space_margin_planes": 1024,
+                "free_space_min_conf": 1,
             },
         )
         if 0 < self.min_partners_timing < 2:
@@ -215,7 +232,7 @@ def run(
         dev = torch.device(config.device)
         depth_t = {v: torch.as_tensor(d, device=dev) for v, d in depth.items()}
     with StageWriter(SPEC, work, config, inputs) as w:
-        out, per_view = {}, {}
+        out, per_view, partners = {}, {}, {}
         for v in tqdm(views, desc="confidence", unit="view", disable=not progress):
             others, conf, rule = _consistency(config, v, views, calib, cams, depth, depth_t, k)
             if model is not None and len(others) == 1 and v in maps:
@@ -238,13 +255,17 @@ def run(
                     f" at least {config.min_baseline_m} m away" if config.min_baseline_m else "",
                     rule,
                 )
-            write_exr(w.out(lay.conf(v)), conf)
             out[v] = conf
-            per_view[v] = {
-                "coverage_0.5": float((conf >= 0.5).mean()),
-                "mean": float(conf.mean()),
-                "partners": len(others),
-                "rule": rule,
+            partners[v] = others
+            per_view[v] = {"partners": len(others), "rule": rule}
+        if config.free_space_violations > 0:
+            margin = config.free_space_margin_planes * plane_spacing(mvs_cfg)
+            out = _free_space(config, views, partners, out, depth, cams, calib, per_view, margin)
+        for v in views:
+            write_exr(w.out(lay.conf(v)), out[v])
+            per_view[v] |= {
+                "coverage_0.5": float((out[v] >= 0.5).mean()),
+                "mean": float(out[v].mean()),
             }
         write_png(w.out(lay.preview(STAGE)), _preview(out, depth))
         rec = w.commit(
@@ -258,6 +279,38 @@ def run(
             }
         )
     return ConfidenceResult(work=work, conf={v: lay.conf(v) for v in out}, stats=rec["stats"])
+
+
+def _free_space(
+    config: ConfidenceConfig, views, partners, conf, depth, cams, calib, per_view, margin: float
+):
+    """Every view's confidence set to 0 where at least ``free_space_violations`` of its
+    partners saw through its point (:func:`rigdata.geometry.consistency.free_space_violation`),
+    the partners' confidence before this pass being the evidence, ``margin`` in inverse depth
+    (1/m); a one-partner view is left as it is. Records each view's ``free_space_removed``
+    (the share of its pixels at C >= 0.5 that this removed)."""
+    out = {}
+    for v in views:
+        if len(partners[v]) < 2:
+            out[v] = conf[v]
+            continue
+        count = np.zeros(depth[v].shape, np.uint8)
+        for o in partners[v]:
+            count += free_space_violation(
+                depth[v],
+                cams[v],
+                calib[v][1],
+                depth[o],
+                conf[o],
+                cams[o],
+                calib[o][1],
+                margin,
+                config.free_space_min_conf,
+            )
+        bad = count >= config.free_space_violations
+        out[v] = np.where(bad, np.float32(0), conf[v]).astype(np.float32)
+        per_view[v]["free_space_removed"] = float((bad & (conf[v] >= 0.5)).mean())
+    return out
 
 
 def partners_required(config: ConfidenceConfig, calibration: Path) -> tuple[int, bool]:

@@ -3,7 +3,12 @@ from __future__ import annotations
 import numpy as np
 
 from rigdata.geometry.camera import PinholeCamera, Pose
-from rigdata.geometry.consistency import kth_pair_product, pair_consistency, top2_product
+from rigdata.geometry.consistency import (
+    free_space_violation,
+    kth_pair_product,
+    pair_consistency,
+    top2_product,
+)
 from rigdata.io.images import read_exr
 from rigdata.io.jsonio import read_json
 
@@ -72,3 +77,26 @@ def test_fused_kernel_equals_the_numpy_reference(tiny_capture):
         got = pair_consistency(noisy, ki, pi, dj, kj, pj, sigma)
         assert got.dtype == np.float32 and 0.05 < (got > 0).mean()
         np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_free_space_violation_where_a_confident_partner_saw_through(tiny_capture):
+    V = _views(tiny_capture)
+    ki, pi, di = V["p2_wide"]
+    kj, pj, dj = V["p0_wide"]
+    sure = np.ones_like(dj)  # j confident everywhere; margins in inverse depth (1/m)
+    # the truth: each point is seen, or occluded (a nearer surface in j): no violation
+    ok = free_space_violation(di, ki, pi, dj, sure, kj, pj, 0.02, 0.5)
+    assert ok.dtype == np.bool_ and not ok.any()
+    # i's points pulled nearer, into the space j saw through: violated where j sees them
+    nearer = free_space_violation(0.7 * di, ki, pi, dj, sure, kj, pj, 0.02, 0.5)
+    seen = (pair_consistency(di, ki, pi, dj, kj, pj, 1.0) > 0.5) & (di < 10)  # 0.7x: > 0.02 /m
+    assert nearer[seen].mean() > 0.9
+    # pushed farther: behind j's surfaces mostly (occluded there, no evidence), in front of a
+    # farther background where j sees past the object that should hide it
+    farther = free_space_violation(1.4 * di, ki, pi, dj, sure, kj, pj, 0.02, 0.5)
+    assert farther.mean() < 0.25 * nearer.mean()
+    # only a confident partner is evidence; within the margin nothing is
+    unsure = free_space_violation(0.7 * di, ki, pi, dj, 0 * sure, kj, pj, 0.02, 0.5)
+    assert not unsure.any()
+    within = free_space_violation(0.99 * di, ki, pi, dj, sure, kj, pj, 0.02, 0.5)
+    assert within[di > 1].mean() < 0.005  # 1 % nearer is < 0.01 /m there (a few grazing pixels)

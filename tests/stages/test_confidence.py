@@ -348,3 +348,74 @@ def test_a_one_partner_view_without_the_maps_keeps_the_square_rule(two_view_work
         "p1_wide" in m.getMessage() and "no distinctiveness" in m.getMessage()
         for m in caplog.records
     )
+
+
+def test_free_space_violations_zero_the_points_a_confident_partner_saw_through(
+    tiny_capture, tmp_path
+):
+    """confidence.free_space_violations = 1: every view's confidence is the one without it, set
+    to 0 exactly where a partner, confident before the pass, saw through the view's point
+    (rigdata.geometry.consistency.free_space_violation); recorded per view; off by default."""
+    from rigdata.geometry.camera import PinholeCamera
+    from rigdata.geometry.consistency import free_space_violation
+    from rigdata.geometry.depth_edges import plane_spacing
+    from rigdata.io.calibration import load_calibration
+    from rigdata.io.images import read_exr
+    from rigdata.io.jsonio import read_json
+    from rigdata.stages import confidence
+
+    res = _tiny_build(tiny_capture, tmp_path / "w")
+    lay = WorkLayout(tmp_path / "w")
+    views = res.mvs.stats["views"]
+    assert "free_space_removed" not in next(iter(res.confidence.stats["per_view"].values()))
+    before = {v: read_exr(lay.conf(v)) for v in views}
+    cfg = config.build(None, SMALL + ["confidence.free_space_violations=1"])["confidence"]
+    got = confidence.run(cfg, lay.root, progress=False)
+    assert not got.reused
+    margin = 2.0 * plane_spacing(read_json(lay.record("mvs"))["config"])
+    calib = load_calibration(lay.calibration)
+    cams = {v: PinholeCamera.from_json(x) for v, x in read_json(lay.mvs_cameras).items()}
+    depth = {v: read_exr(lay.depth(v)) for v in views}
+    removed, hits = 0, {}
+    for v in views:
+        after = read_exr(lay.conf(v))
+        hit = np.zeros(after.shape, bool)
+        for o in views:
+            if o != v and np.linalg.norm(calib[o][1].center - calib[v][1].center) >= 0.05:
+                hit |= free_space_violation(
+                    depth[v],
+                    cams[v],
+                    calib[v][1],
+                    depth[o],
+                    before[o],
+                    cams[o],
+                    calib[o][1],
+                    margin,
+                    0.5,
+                )
+        np.testing.assert_array_equal(after, np.where(hit, 0, before[v]))
+        frac = got.stats["per_view"][v]["free_space_removed"]
+        assert frac == pytest.approx(float((hit & (before[v] >= 0.5)).mean()))
+        removed += (hit & (before[v] >= 0.5)).sum()
+        hits[v] = hit
+    # with the truth calibration and a good MVS next to nothing is seen through; a block of one
+    # view's depth pulled nearer lies in space its partners saw through
+    assert 0 < removed < 0.02 * sum(b.size for b in before.values())
+    v0 = views[0]
+    depth[v0] = depth[v0].copy()
+    depth[v0][40:80, 50:110] *= 0.25  # well beyond the margin (2 of the tiny grid's 48 planes)
+    per_view = {v: {} for v in views}
+    partners = {
+        v: [
+            o
+            for o in views
+            if o != v and np.linalg.norm(calib[o][1].center - calib[v][1].center) >= 0.05
+        ]
+        for v in views
+    }
+    pulled = confidence._free_space(
+        cfg, views, partners, before, depth, cams, calib, per_view, margin
+    )
+    moved = pulled[v0][40:80, 50:110] != before[v0][40:80, 50:110]
+    assert (pulled[v0][40:80, 50:110][moved] == 0).all()
+    assert moved.mean() > 0.5 * (before[v0][40:80, 50:110] > 0).mean()
