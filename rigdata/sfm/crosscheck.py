@@ -171,7 +171,8 @@ def row_drift(
     its variance (2 degrees of freedom without a drift); ``t`` = sqrt(chi2). For the capture: ``chi2`` summed over the
     views with its ``dof`` (2 a view) and ``p`` (the chance of a chi2 this large without any
     drift), and the worst view (largest drift)."""
-    from scipy.stats import chi2 as chi2_dist
+    # the chi-square survival function (scipy.stats.chi2.sf: 0.5-1 s more to import)
+    from scipy.special import chdtrc
 
     r = -np.asarray(residuals_uv, float)
     uv = np.asarray(obs_uv, float)
@@ -217,7 +218,7 @@ def row_drift(
         "views": views,
         "chi2": total,
         "dof": dof,
-        "p": float(chi2_dist.sf(total, dof)) if dof else 1.0,
+        "p": float(chdtrc(dof, total)) if dof else 1.0,
         "worst_view": worst,
         "worst_drift_px": views[worst]["drift_px"] if worst else 0.0,
     }
