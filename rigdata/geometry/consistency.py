@@ -15,12 +15,14 @@ views: a pixel must be seen consistently by at least two other views.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from numba import njit, prange
 
 from rigdata.geometry.camera import PinholeCamera, Pose
 
 __all__ = [
+    "confident_speckles",
     "free_space_violation",
     "kth_pair_product",
     "pair_consistency",
@@ -178,6 +180,38 @@ def _free_space_kernel(di, dj, cj, ki, kj, R, t, margin, cmin, out):
                         seen_through = False
             if seen_through:
                 out[v, u] = True
+
+
+def confident_speckles(
+    depth: np.ndarray,
+    confident: np.ndarray,
+    spacing: float,
+    min_area: float,
+    max_jump_planes: float = 2.0,
+) -> np.ndarray:
+    """(H, W) bool: the confident pixels (``confident`` (H, W) bool; ``depth`` (H, W) metres, 0 =
+    unknown) in segments of fewer than ``min_area`` of the view's pixels (a fraction), a segment
+    being the confident pixels 4-connected through neighbours whose inverse depths differ by at
+    most ``max_jump_planes`` plane spacings (``spacing``, 1/m).
+
+    The speckle filter of stereo post-processing (Hirschmueller, "Stereo processing by
+    semiglobal matching and mutual information", PAMI 2008, section 4: segments below a size
+    are invalidated; OpenCV's ``filterSpeckles``, which this calls on the inverse depth in
+    sixteenths of a plane): a small island of confident depth amid unknown pixels is more often
+    wrong than the surfaces around it (measured: README, "Confident speckles")."""
+    H, W = depth.shape
+    ok = confident & (depth > 0)
+    n = int(round(min_area * H * W))
+    if n < 1 or not ok.any():
+        return np.zeros((H, W), bool)
+    known = depth > 0
+    inv = np.where(known, 1.0 / np.where(known, depth, 1.0), 0.0) / spacing  # in planes
+    # int16 without overflow; from every known pixel, so that the same depth map quantises the
+    # same whichever pixels are confident (a subset's speckles are then a subset's)
+    units = min(16.0, 30000.0 / max(float(inv.max()), 1.0))
+    img = np.where(ok, np.rint(inv * units), -1).astype(np.int16)
+    cv2.filterSpeckles(img, -1, n, max(1.0, max_jump_planes * units))
+    return ok & (img == -1)
 
 
 def pair_consistency_numpy(

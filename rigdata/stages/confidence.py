@@ -18,6 +18,7 @@ from rigdata.checks import Backend, check_device, check_range, check_torch_devic
 from rigdata.errors import InputError
 from rigdata.geometry.camera import PinholeCamera
 from rigdata.geometry.consistency import (
+    confident_speckles,
     free_space_violation,
     kth_pair_product,
     pair_consistency,
@@ -42,9 +43,10 @@ __all__ = [
 log = logging.getLogger(__name__)
 STAGE = "confidence"
 #: the version of this stage's algorithm: bump it on any change of what it computes
-# 6: more partners where SfM flagged the timing; 5: the two-view model's left-right error in
-# px (4: two_view_model; 3: conf_preband_<view>.exr with an edge band)
-ALGORITHM = "6"
+# 7: confident speckles unknown (speckle_area); 6: more partners where SfM flagged the timing;
+# 5: the two-view model's left-right error in px (4: two_view_model; 3: conf_preband_<view>.exr
+# with an edge band)
+ALGORITHM = "7"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -95,6 +97,15 @@ class ConfidenceConfig:
     free_space_violations: int = 0
     free_space_margin_planes: float = 2.0
     free_space_min_conf: float = 0.5
+    # confident segments (4-connected pixels at C >= 0.5 whose neighbours' inverse depths differ
+    # by at most speckle_max_jump_planes planes) smaller than speckle_area of the view's pixels
+    # are unknown: the speckle filter of stereo post-processing (Hirschmueller 2008;
+    # rigdata.geometry.consistency.confident_speckles), for views with two partners or more.
+    # rigdata's default 1e-4 (76 px of a 1008 x 756 map; issue 26: 5-11 % fewer confident wrong
+    # pixels for 0.2-0.4 points of coverage on tuning captures, the moving pixels' wrong ones
+    # 732 -> 441 at +-10 ms); 0 = off (the paper, du2net*.toml)
+    speckle_area: float = 1e-4
+    speckle_max_jump_planes: float = 2.0
     # a band of edge_band_px pixels around each depth discontinuity of the view's own depth map
     # (inverse depth jumping by more than edge_jump_planes planes within the band) is unknown:
     # a window cost and the bilateral aggregation spread the nearer surface over the farther
@@ -142,6 +153,8 @@ class ConfidenceConfig:
                 "free_space_violations",
                 "free_space_margin_planes",
                 "free_space_min_conf",
+                "speckle_area",
+                "speckle_max_jump_planes",
             ),
             at_least={"min_baseline_angle_deg": 0, "min_partners": 2, "min_partners_timing": 0},
             at_most={
@@ -156,6 +169,8 @@ class ConfidenceConfig:
                 "min_partners_timing": 16,
                 "free_space_violations": 16,
                 "free_space_margin_planes": 1024,
+                "speckle_area": 0.5,
+                "speckle_max_jump_planes": 1024,
                 "free_space_min_conf": 1,
             },
         )
@@ -261,6 +276,18 @@ def run(
         if config.free_space_violations > 0:
             margin = config.free_space_margin_planes * plane_spacing(mvs_cfg)
             out = _free_space(config, views, partners, out, depth, cams, calib, per_view, margin)
+        if config.speckle_area > 0:
+            for v in views:
+                if len(partners[v]) >= 2:
+                    speck = confident_speckles(
+                        depth[v],
+                        out[v] >= 0.5,
+                        plane_spacing(mvs_cfg),
+                        config.speckle_area,
+                        config.speckle_max_jump_planes,
+                    )
+                    out[v] = np.where(speck, np.float32(0), out[v]).astype(np.float32)
+                    per_view[v]["speckles_removed"] = float(speck.mean())
         for v in views:
             write_exr(w.out(lay.conf(v)), out[v])
             per_view[v] |= {

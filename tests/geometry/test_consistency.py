@@ -4,6 +4,7 @@ import numpy as np
 
 from rigdata.geometry.camera import PinholeCamera, Pose
 from rigdata.geometry.consistency import (
+    confident_speckles,
     free_space_violation,
     kth_pair_product,
     pair_consistency,
@@ -100,3 +101,25 @@ def test_free_space_violation_where_a_confident_partner_saw_through(tiny_capture
     assert not unsure.any()
     within = free_space_violation(0.99 * di, ki, pi, dj, sure, kj, pj, 0.02, 0.5)
     assert within[di > 1].mean() < 0.005  # 1 % nearer is < 0.01 /m there (a few grazing pixels)
+
+
+def test_confident_speckles_are_the_small_segments_of_one_surface():
+    depth = np.full((100, 100), 2.0, np.float32)
+    sure = np.zeros((100, 100), bool)
+    sure[10:60, 10:60] = True  # a large confident surface (2500 px)
+    sure[80:84, 80:84] = True  # an island of 16 px
+    depth[30:35, 30:35] = 5.0  # 25 px of another depth inside the large one: its own segment
+    depth[50:60, 10:60] = 2.0 / (1 + 0.02 * 2.0 * np.arange(10))[:, None]  # a slant: 1 plane a row
+    spacing = 0.02  # 1/m a plane
+    none = confident_speckles(depth, sure, spacing, 1e-3)  # segments under 10 px: none
+    assert not none.any()
+    got = confident_speckles(depth, sure, spacing, 3e-3)  # under 30 px
+    assert got[80:84, 80:84].all() and got[30:35, 30:35].all()
+    assert got.sum() == 16 + 25  # the slant (steps of one plane) stays joined to the surface
+    # a jump of more than max_jump_planes cuts: the slant's rows become 50-px segments
+    cut = confident_speckles(depth, sure, spacing, 6e-3, max_jump_planes=0.5)
+    assert cut[51:60, 10:60].all() and not cut[10:30, 10:60].any()  # row 50: the surface's depth
+    assert not confident_speckles(depth, np.zeros_like(sure), spacing, 0.1).any()
+    unknown = depth.copy()
+    unknown[80:84, 80:84] = 0  # no depth: not confident, never a speckle
+    assert not confident_speckles(unknown, sure, spacing, 3e-3)[80:84, 80:84].any()

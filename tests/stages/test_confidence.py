@@ -79,7 +79,9 @@ def test_a_capture_with_flagged_timing_needs_three_partners(tiny_capture, tmp_pa
     got = confidence.run(cfg, tmp_path / "w", force=True, progress=False)
     assert got.stats["partners_required"] == 3 and got.stats["timing_flagged"]
     three = {v: read_exr(lay.conf(v)) for v in views}
-    assert all((three[v] <= two[v] + 1e-6).all() for v in views)
+    # never confident where two partners are not (the values below 0.5 may be: a speckle of
+    # the two-partner map is 0 there, confidence.speckle_area)
+    assert all(((three[v] >= 0.5) <= (two[v] >= 0.5)).all() for v in views)
     assert sum((three[v] >= 0.5).sum() for v in views) < sum((two[v] >= 0.5).sum() for v in views)
     assert any("3 partners agree" in p["rule"] for p in got.stats["per_view"].values())
     off = config.build(None, SMALL + ["confidence.min_partners_timing=0"])["confidence"]
@@ -134,7 +136,9 @@ def test_quality_candidates_run_end_to_end_and_can_be_told_apart(tiny_capture, t
     from rigdata.stages import confidence
 
     calib = TruthLayout.of_capture(tiny_capture).calibration
-    small = ["mvs.width=160", "mvs.height=120", "mvs.num_planes=48"]
+    # the speckle filter off: a speckle of the ungated map is 0, and the same pixels gated below
+    # 0.5 keep their value (confidence.speckle_area; tested on its own below)
+    small = ["mvs.width=160", "mvs.height=120", "mvs.num_planes=48", "confidence.speckle_area=0"]
     base = build_gt.run(
         config.build(None, small), tiny_capture, tmp_path / "sad", calibration=calib, progress=False
     )
@@ -364,12 +368,20 @@ def test_free_space_violations_zero_the_points_a_confident_partner_saw_through(
     from rigdata.io.jsonio import read_json
     from rigdata.stages import confidence
 
-    res = _tiny_build(tiny_capture, tmp_path / "w")
+    nospeck = ["confidence.speckle_area=0"]  # the pass alone (the speckles come after it)
+    calib0 = TruthLayout.of_capture(tiny_capture).calibration
+    res = build_gt.run(
+        config.build(None, SMALL + nospeck),
+        tiny_capture,
+        tmp_path / "w",
+        calibration=calib0,
+        progress=False,
+    )
     lay = WorkLayout(tmp_path / "w")
     views = res.mvs.stats["views"]
     assert "free_space_removed" not in next(iter(res.confidence.stats["per_view"].values()))
     before = {v: read_exr(lay.conf(v)) for v in views}
-    cfg = config.build(None, SMALL + ["confidence.free_space_violations=1"])["confidence"]
+    cfg = config.build(None, SMALL + nospeck + ["confidence.free_space_violations=1"])["confidence"]
     got = confidence.run(cfg, lay.root, progress=False)
     assert not got.reused
     margin = 2.0 * plane_spacing(read_json(lay.record("mvs"))["config"])
@@ -419,3 +431,33 @@ def test_free_space_violations_zero_the_points_a_confident_partner_saw_through(
     moved = pulled[v0][40:80, 50:110] != before[v0][40:80, 50:110]
     assert (pulled[v0][40:80, 50:110][moved] == 0).all()
     assert moved.mean() > 0.5 * (before[v0][40:80, 50:110] > 0).mean()
+
+
+def test_confident_speckles_become_unknown_by_default(tiny_capture, tmp_path):
+    """confidence.speckle_area (rigdata's default 1e-4): every multi-partner view's small
+    confident segments are 0 (rigdata.geometry.consistency.confident_speckles), the rest as
+    without it; recorded per view; 0 = off."""
+    from rigdata.io.images import read_exr
+    from rigdata.stages import confidence
+
+    big = ["confidence.speckle_area=0.002"]  # 38 px of the tiny grid (1e-4 would be 2)
+    res = build_gt.run(
+        config.build(None, SMALL + big),
+        tiny_capture,
+        tmp_path / "w",
+        calibration=TruthLayout.of_capture(tiny_capture).calibration,
+        progress=False,
+    )
+    lay = WorkLayout(tmp_path / "w")
+    views = res.mvs.stats["views"]
+    on = {v: read_exr(lay.conf(v)) for v in views}
+    removed = [res.confidence.stats["per_view"][v]["speckles_removed"] for v in views]
+    off_cfg = config.build(None, SMALL + ["confidence.speckle_area=0"])["confidence"]
+    off = confidence.run(off_cfg, lay.root, progress=False)
+    assert not off.reused and "speckles_removed" not in off.stats["per_view"][views[0]]
+    for v, r in zip(views, removed, strict=True):
+        plain = read_exr(lay.conf(v))
+        gone = (plain >= 0.5) & (on[v] == 0)
+        assert r == pytest.approx(float(gone.mean()))
+        np.testing.assert_array_equal(on[v], np.where(gone, 0, plain))
+    assert sum(removed) > 0
