@@ -198,7 +198,7 @@ def confident_speckles(
     semiglobal matching and mutual information", PAMI 2008, section 4: segments below a size
     are invalidated; OpenCV's ``filterSpeckles``, which this calls on the inverse depth in
     sixteenths of a plane): a small island of confident depth amid unknown pixels is more often
-    wrong than the surfaces around it (measured: README, "Confident speckles")."""
+    wrong than the surfaces around it (measured: docs/measurements.md, "Confident speckles")."""
     H, W = depth.shape
     ok = confident & (depth > 0)
     n = int(round(min_area * H * W))

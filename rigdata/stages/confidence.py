@@ -101,9 +101,9 @@ class ConfidenceConfig:
     # by at most speckle_max_jump_planes planes) smaller than speckle_area of the view's pixels
     # are unknown: the speckle filter of stereo post-processing (Hirschmueller 2008;
     # rigdata.geometry.consistency.confident_speckles), for views with two partners or more.
-    # rigdata's default 1e-4 (76 px of a 1008 x 756 map; issue 26: 5-11 % fewer confident wrong
-    # pixels for 0.2-0.4 points of coverage on tuning captures, the moving pixels' wrong ones
-    # 732 -> 441 at +-10 ms); 0 = off (the paper, du2net*.toml)
+    # rigdata's default 1e-4 (76 px of a 1008 x 756 map; tuning captures: 3-7 % fewer confident
+    # wrong pixels for 0.1-0.35 points of coverage, the centre right view's MAE -3 ... -11 %;
+    # docs/measurements.md, "Confident speckles"); 0 = off (the paper, du2net*.toml)
     speckle_area: float = 1e-4
     speckle_max_jump_planes: float = 2.0
     # a band of edge_band_px pixels around each depth discontinuity of the view's own depth map
