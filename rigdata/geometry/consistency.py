@@ -60,6 +60,20 @@ def pair_consistency(
     return out
 
 
+@njit(inline="always", cache=True)
+def _to_view_j(u, v, d, fx, fy, cx, cy, gx, gy, hx, hy, R, t):
+    """Pixel (u, v) of view i at depth d, in view j: its pixel (uj, vj) and depth zj (zj <= 0:
+    behind view j, uj and vj then meaningless)."""
+    X = (u - cx) / fx * d
+    Y = (v - cy) / fy * d
+    xj = R[0, 0] * X + R[0, 1] * Y + R[0, 2] * d + t[0]
+    yj = R[1, 0] * X + R[1, 1] * Y + R[1, 2] * d + t[1]
+    zj = R[2, 0] * X + R[2, 1] * Y + R[2, 2] * d + t[2]
+    if not zj > 0:
+        return 0.0, 0.0, zj
+    return gx * xj / zj + hx, gy * yj / zj + hy, zj
+
+
 @njit(parallel=True, nogil=True, cache=True)
 def _pair_kernel(di, dj, ki, kj, R, t, sigma, out):
     Hi, Wi = di.shape
@@ -73,16 +87,9 @@ def _pair_kernel(di, dj, ki, kj, R, t, sigma, out):
             d = np.float64(di[v, u])
             if not d > 0:
                 continue
-            X = (u - cx) / fx * d
-            Y = (v - cy) / fy * d
-            Z = d
-            xj = R[0, 0] * X + R[0, 1] * Y + R[0, 2] * Z + t[0]
-            yj = R[1, 0] * X + R[1, 1] * Y + R[1, 2] * Z + t[1]
-            zj = R[2, 0] * X + R[2, 1] * Y + R[2, 2] * Z + t[2]
+            uj, vj, zj = _to_view_j(u, v, d, fx, fy, cx, cy, gx, gy, hx, hy, R, t)
             if not zj > 0:
                 continue
-            uj = gx * xj / zj + hx
-            vj = gy * yj / zj + hy
             ur = np.rint(uj)
             vr = np.rint(vj)
             if not (ur >= 0 and vr >= 0 and ur <= Wj - 1 and vr <= Hj - 1):
@@ -154,15 +161,9 @@ def _free_space_kernel(di, dj, cj, ki, kj, R, t, margin, cmin, out):
             d = np.float64(di[v, u])
             if not d > 0:
                 continue
-            X = (u - cx) / fx * d
-            Y = (v - cy) / fy * d
-            xj = R[0, 0] * X + R[0, 1] * Y + R[0, 2] * d + t[0]
-            yj = R[1, 0] * X + R[1, 1] * Y + R[1, 2] * d + t[1]
-            zj = R[2, 0] * X + R[2, 1] * Y + R[2, 2] * d + t[2]
+            uj, vj, zj = _to_view_j(u, v, d, fx, fy, cx, cy, gx, gy, hx, hy, R, t)
             if not zj > 0:
                 continue
-            uj = gx * xj / zj + hx
-            vj = gy * yj / zj + hy
             u0 = np.floor(uj)
             v0 = np.floor(vj)
             if not (u0 >= 0 and v0 >= 0 and u0 + 1 <= Wj - 1 and v0 + 1 <= Hj - 1):

@@ -273,21 +273,12 @@ def run(
             out[v] = conf
             partners[v] = others
             per_view[v] = {"partners": len(others), "rule": rule}
+        spacing = plane_spacing(mvs_cfg)
         if config.free_space_violations > 0:
-            margin = config.free_space_margin_planes * plane_spacing(mvs_cfg)
+            margin = config.free_space_margin_planes * spacing
             out = _free_space(config, views, partners, out, depth, cams, calib, per_view, margin)
         if config.speckle_area > 0:
-            for v in views:
-                if len(partners[v]) >= 2:
-                    speck = confident_speckles(
-                        depth[v],
-                        out[v] >= 0.5,
-                        plane_spacing(mvs_cfg),
-                        config.speckle_area,
-                        config.speckle_max_jump_planes,
-                    )
-                    out[v] = np.where(speck, np.float32(0), out[v]).astype(np.float32)
-                    per_view[v]["speckles_removed"] = float(speck.mean())
+            out = _speckles(config, views, partners, out, depth, spacing, per_view)
         for v in views:
             write_exr(w.out(lay.conf(v)), out[v])
             per_view[v] |= {
@@ -337,6 +328,23 @@ def _free_space(
         bad = count >= config.free_space_violations
         out[v] = np.where(bad, np.float32(0), conf[v]).astype(np.float32)
         per_view[v]["free_space_removed"] = float((bad & (conf[v] >= 0.5)).mean())
+    return out
+
+
+def _speckles(config: ConfidenceConfig, views, partners, conf, depth, spacing: float, per_view):
+    """Every multi-partner view's confident speckles
+    (:func:`rigdata.geometry.consistency.confident_speckles`, ``spacing`` the MVS's plane
+    spacing, 1/m) set to 0; a one-partner view keeps the two-view model's calibrated C.
+    Records each view's ``speckles_removed`` (the share of its pixels)."""
+    out = dict(conf)
+    for v in views:
+        if len(partners[v]) < 2:
+            continue
+        speck = confident_speckles(
+            depth[v], conf[v] >= 0.5, spacing, config.speckle_area, config.speckle_max_jump_planes
+        )
+        out[v] = np.where(speck, np.float32(0), conf[v]).astype(np.float32)
+        per_view[v]["speckles_removed"] = float(speck.mean())
     return out
 
 
