@@ -90,6 +90,7 @@ def prepare_database(
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_PINHOLE"
     t0 = time.perf_counter()
+    _register_images(db_path, cap, sorted(names))
     with clog.capture():
         pycolmap.extract_features(
             db_path,
@@ -99,6 +100,7 @@ def prepare_database(
             extraction_options=ext,
             device=pycolmap.Device.cpu,
         )
+    _add_frames(db_path)
     with pycolmap.Database.open(db_path) as db:
         for im in db.read_all_images():
             v = cap.view(names[im.name])
@@ -132,6 +134,49 @@ def prepare_database(
         "matching_s": round(time.perf_counter() - t1, 2),
     }
     return db_path, img_dir, names
+
+
+def _register_images(db_path: Path, cap: Capture, names: list[str]) -> None:
+    """Every view's camera and image written before the extraction, in the order of
+    ``names``, so that image and camera ids do not depend on which of COLMAP's extraction
+    threads finishes first (they did: the ids, and with them the mapper's choices, changed
+    from run to run). The camera is the one COLMAP would create (SIMPLE_PINHOLE, focal 1.2 x
+    the longer side); the priors replace it after the extraction."""
+    import pycolmap
+
+    by_name = {colmap_name(v): v for v in cap.views}
+    with pycolmap.Database.open(db_path) as db:
+        for n in names:
+            v = by_name[n]
+            cam = pycolmap.Camera.create(
+                0,
+                pycolmap.CameraModelId.SIMPLE_PINHOLE,
+                1.2 * max(v.width, v.height),
+                v.width,
+                v.height,
+            )
+            db.write_image(pycolmap.Image(name=n, camera_id=db.write_camera(cam)))
+
+
+def _add_frames(db_path: Path) -> None:
+    """One frame per image in the trivial rig of its camera, as COLMAP's extractor writes for
+    the images it creates itself (it leaves images that were already there without one)."""
+    import pycolmap
+
+    with pycolmap.Database.open(db_path) as db:
+        rig_of = {r.ref_sensor_id.id: r.rig_id for r in db.read_all_rigs()}
+        for im in sorted(db.read_all_images(), key=lambda im: im.image_id):
+            if im.has_frame_id():
+                continue
+            if im.camera_id not in rig_of:
+                rig = pycolmap.Rig()
+                rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, im.camera_id))
+                rig_of[im.camera_id] = db.write_rig(rig)
+            frame = pycolmap.Frame()
+            frame.rig_id = rig_of[im.camera_id]
+            frame.add_data_id(im.data_id)
+            im.frame_id = db.write_frame(frame)
+            db.update_image(im)
 
 
 def camera_id_of(db_path: Path, names: dict[str, str], view_id: str) -> int | None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import re
 import shutil
@@ -27,10 +28,9 @@ KEEP_FLAGGED = sfm.SfmConfig(accept_uncertain=True)
 
 @pytest.fixture(scope="module")
 def sfm_capture(tmp_path_factory):
-    """A `small` capture (seed 2) and its SfM work folder. Issue 29's bounds flag about a third
-    of good `small` solutions, and which attempt wins varies with COLMAP's threads: the tests
-    that use this capture are not about those flags, so a flagged solution is kept (and its
-    accuracy still checked by the test below)."""
+    """A `small` capture (seed 2) and its SfM work folder. Issue 29's bounds flag some good
+    `small` solutions: the tests that use this capture are not about those flags, so a flagged
+    solution is kept (and its accuracy still checked by the test below)."""
     out = tmp_path_factory.mktemp("sfm")
     cap = sim.run(out / "caps", count=1, seed=2, preset="small", progress=False)[0]
     res = sfm.run(KEEP_FLAGGED, out / "work", capture=cap)
@@ -353,6 +353,39 @@ def test_a_view_mapping_missed_is_registered_through_the_rig(sfm_capture, tmp_pa
     assert np.allclose(views["p1_tele"][1].R, want.R, atol=1e-9) and np.allclose(
         views["p1_tele"][1].t, want.t, atol=1e-9
     )
+
+
+def test_the_database_is_the_same_on_every_build(sfm_capture, tmp_path):
+    """Image ids follow the sorted view names whatever thread extracts first, every image has
+    its frame, and two builds on two threads give the same matches and two-view inliers (they
+    did not: the ids followed the threads' timing, and the solution with them)."""
+    import pycolmap
+
+    from rigdata.io.capture import load_capture
+    from rigdata.sfm import database
+
+    cap = load_capture(sfm_capture[0])
+    cfg = dataclasses.replace(sfm.SfmConfig(), num_threads=2)
+    builds = []
+    for k in range(2):
+        d = tmp_path / str(k)
+        clog = database.ColmapLog(d / "log.txt", verbose=False)
+        db_path, _, names = database.prepare_database(cap, cfg, d, clog)
+        with pycolmap.Database.open(db_path) as db:
+            ims = sorted(db.read_all_images(), key=lambda im: im.image_id)
+            assert [im.name for im in ims] == sorted(names)
+            assert db.num_frames() == len(ims) and all(im.has_frame_id() for im in ims)
+            frames = {f.frame_id: f for f in db.read_all_frames()}
+            assert all(im.image_id in [d.id for d in frames[im.frame_id].image_ids] for im in ims)
+            pairs = [(a.image_id, b.image_id) for a in ims for b in ims if a.image_id < b.image_id]
+            builds.append(
+                (
+                    [db.read_keypoints(im.image_id)[:, :2].tobytes() for im in ims],
+                    [db.read_matches(i, j).tobytes() for i, j in pairs],
+                    [db.read_two_view_geometry(i, j).inlier_matches.tobytes() for i, j in pairs],
+                )
+            )
+    assert builds[0] == builds[1]
 
 
 def test_uncertainty_flags_name_the_view_and_the_figure(tiny_capture):
