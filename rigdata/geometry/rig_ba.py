@@ -19,6 +19,20 @@ at their initial values, and a camera without distortion keeps ``k1 = k2 = 0``.
 Residuals: reprojection errors in pixels (soft-L1 robust loss, scale ``loss_scale_px``)
 and the priors ``(f - f0) / (sigma_f f0)``, ``(c - c0) / sigma_c``, ``(k - k0) / sigma_k``.
 The gauge is fixed by holding one phone's pose constant.
+
+Rolling shutter (``obs_time`` given, ``refine_motion``): a phone's sensor reads its rows out one
+after the other, so each observation was taken at its own instant ``tau`` (s, relative to its
+view's middle row), while the rig, held in the hands, moves. The rig's motion during the
+readouts is modelled as one constant angular velocity ``omega`` (rad/s) and translational
+velocity ``u`` (m/s), both in world coordinates, shared by every phone (the phones are one rigid
+rig): a world point ``X`` is seen by the view's pose at its middle row as if it were at
+``X - tau (omega x X + u)`` (first order in ``omega tau``, below 3e-3 rad at 15 deg/s over
+10 ms). The poses are then the views' poses at their middle rows. This is the constant-velocity
+rolling-shutter camera of Meingast, Geyer & Sastry (2005) in the bundle adjustment of Hedborg,
+Forssen, Felsberg & Ringaby ("Rolling shutter bundle adjustment", CVPR 2012), with one velocity
+for the rig instead of one per view (Hedborg's views are frames of one video; ours are ten
+cameras of one rigid rig read out at the same time). Weak zero-mean priors
+(``motion_sigma``) keep the six unknowns bounded where the rows do not determine them.
 """
 
 from __future__ import annotations
@@ -44,7 +58,10 @@ class RigBAProblem:
     (f, cx, cy[, k1, k2]) px (k unitless); prior the same shape, NaN = no prior on that value;
     points (M, 3) initial, metres; fixed_phone: the phone whose pose is held constant (gauge);
     distorted (C,) or (C, 2) bool: the cameras (or their k1, k2 each) that may move (None = none);
-    aspect (C,) fy / fx and tangential (C, 2) p1, p2, held (None = 1 and 0).
+    aspect (C,) fy / fx and tangential (C, 2) p1, p2, held (None = 1 and 0);
+    obs_time (N,) s: each observation's instant relative to its view's middle row (rolling
+    shutter; None = global shutter) and motion (6,) the initial (omega rad/s, u m/s), world
+    coordinates (None = zero): see the module docstring.
     """
 
     obs_cam: np.ndarray
@@ -62,6 +79,8 @@ class RigBAProblem:
     distorted: np.ndarray | None = None
     aspect: np.ndarray | None = None
     tangential: np.ndarray | None = None
+    obs_time: np.ndarray | None = None
+    motion: np.ndarray | None = None
 
 
 def _pad5(a: np.ndarray, fill: float) -> np.ndarray:
@@ -93,6 +112,10 @@ class RigBAResult:
     intr_cov_joint: np.ndarray | None = None  # (C, 5, C, 5)
     # (N, 2) the reprojection residuals at the solution, predicted minus observed pixel (x, y)
     residuals_uv: np.ndarray | None = None
+    # the rig's motion during the readouts (refine_motion): (omega rad/s, u m/s) in world
+    # coordinates and its (6, 6) covariance (formal, as pose_cov); None when not adjusted
+    motion: np.ndarray | None = None
+    motion_cov: np.ndarray | None = None
 
     @property
     def intr_cov(self) -> np.ndarray | None:
@@ -198,6 +221,8 @@ def rig_bundle_adjust(
     loss_scale_px: float = 1.0,
     max_iterations: int = 50,
     tol: float = 1e-9,
+    refine_motion: bool = False,
+    motion_sigma: tuple[float, float] = (math.radians(30.0), 0.3),
 ) -> RigBAResult:
     """Minimise reprojection error + intrinsic priors over phone poses, intrinsics and points.
 
@@ -207,7 +232,9 @@ def rig_bundle_adjust(
     (0.01 = 1 %), ``principal_point_sigma_px`` in pixels, ``distortion_sigma`` absolute (on k1
     and k2 of the ``distorted`` cameras); ``inf`` (or ``<= 0``) switches that prior off.
     ``refine_poses = False`` (with every ``refine_*`` False) only re-triangulates the points.
-    Stops when the relative cost decrease falls below ``tol``.
+    Stops when the relative cost decrease falls below ``tol``. ``refine_motion`` (with the
+    problem's ``obs_time``): also the rig's motion during the rolling-shutter readouts, with
+    zero-mean priors of ``motion_sigma`` = (angular rad/s, translational m/s) on each axis.
     """
     lm = _LM(
         prob,
@@ -219,25 +246,30 @@ def rig_bundle_adjust(
         distortion_sigma,
         refine_poses,
         loss_scale_px,
+        refine_motion,
+        motion_sigma,
     )
     rig_R, rig_t = prob.rig_R.astype(float).copy(), prob.rig_t.astype(float).copy()
     intr, X = _pad5(prob.intr, 0.0), prob.points.astype(float).copy()
-    cost, r, s, Y, Xc, zs, pr = lm.evaluate(rig_R, rig_t, intr, X)
+    mo = np.zeros(6) if prob.motion is None or not lm.n_motion else np.asarray(prob.motion, float)
+    cost, r, s, Y, Xc, zs, pr = lm.evaluate(rig_R, rig_t, intr, X, mo)
     lam, it, success, message = 1e-4, 0, False, "max iterations reached"
     for it in range(1, max_iterations + 1):  # noqa: B007 - `it` is the count reported after the loop
-        eqs = lm.normal_equations(s, r, intr, Xc, zs, Y, rig_R, rig_t, pr)
-        (ncost, *new_state), lam = lm.damped_step(eqs, lam, cost, rig_R, rig_t, intr, X)
+        eqs = lm.normal_equations(s, r, intr, Xc, zs, Y, rig_R, rig_t, pr, X=X, motion=mo)
+        (ncost, *new_state), lam = lm.damped_step(eqs, lam, cost, rig_R, rig_t, intr, X, mo)
         if ncost >= cost:
             success, message = True, "converged (no further decrease)"
             break
         rel = (cost - ncost) / max(cost, 1e-30)
-        rig_R, rig_t, intr, X, r, s, Y, Xc, zs, pr = new_state
+        rig_R, rig_t, intr, X, mo, r, s, Y, Xc, zs, pr = new_state
         cost = ncost
         lam = max(lam / 3, 1e-9)
         if rel < tol:
             success, message = True, f"converged (relative decrease {rel:.1e})"
             break
-    pose_cov, intr_joint, sigma_px = lm.covariance(s, r, intr, Xc, zs, Y, rig_R, rig_t)
+    pose_cov, intr_joint, sigma_px, motion_cov = lm.covariance(
+        s, r, intr, Xc, zs, Y, rig_R, rig_t, X, mo
+    )
     res_px = np.empty(lm.N)
     res_px[lm.order] = np.sqrt(s)
     res_uv = np.empty((lm.N, 2))
@@ -258,6 +290,8 @@ def rig_bundle_adjust(
         sigma_px,
         intr_joint,
         res_uv,
+        mo.copy() if lm.n_motion else None,
+        motion_cov,
     )
 
 
@@ -277,6 +311,8 @@ class _LM:
         distortion_sigma,
         refine_poses,
         loss_scale_px,
+        refine_motion=False,
+        motion_sigma=(math.radians(30.0), 0.3),
     ):
         self.prob = prob
         C, P, M, N = len(prob.intr), len(prob.rig_R), len(prob.points), len(prob.obs_cam)
@@ -299,7 +335,12 @@ class _LM:
         self.n_pose = n_pose = 6 * len(free)
         self.intr_col = intr_col = -np.ones((C, 5), int)
         intr_col[mask] = n_pose + np.arange(int(mask.sum()))
-        self.K = n_pose + int(mask.sum())
+        # the rig's motion during the readouts: six columns after the intrinsics
+        tau = None if prob.obs_time is None else np.asarray(prob.obs_time, float)
+        self.n_motion = 6 if (refine_motion and tau is not None and np.any(tau != 0)) else 0
+        self.motion_col = n_pose + int(mask.sum())
+        self.K = self.motion_col + self.n_motion
+        self.motion_sig = np.repeat(np.asarray(motion_sigma, float), 3)
         prior5 = _pad5(prob.prior, np.nan)
         sig = np.stack(
             [
@@ -326,6 +367,15 @@ class _LM:
         self.oslot = slot[self.ophone]
         self.s0 = loss_scale_px**2
         self.o_aspect, self.o_p = aspect[self.oc], tang[self.oc]
+        self.otau = np.zeros(N) if tau is None or not self.n_motion else tau[order]
+
+    def moved(self, X, motion):
+        """The observations' points as their views' middle-row poses see them (N, 3):
+        ``X - tau (omega x X + u)``; ``X[op]`` itself without the motion unknowns."""
+        Xo = X[self.op]
+        if not self.n_motion:
+            return Xo
+        return Xo - self.otau[:, None] * (np.cross(motion[:3], Xo) + motion[3:])
 
     def lens(self, ic, Xc, zs):
         """Normalised xn, r2, distorted xd (N, 2) and the predicted pixels (N, 2)."""
@@ -346,11 +396,11 @@ class _LM:
         pred = np.stack([f * xd[:, 0] + ic[:, 1], o_aspect * f * xd[:, 1] + ic[:, 2]], 1)
         return xn, r2, radial, xd, pred
 
-    def evaluate(self, rig_R, rig_t, intr, X):
+    def evaluate(self, rig_R, rig_t, intr, X, motion=None):
         """The cost (soft-L1 of the reprojection errors + the priors) and what the next
         linearisation needs: residuals (N, 2), squared norms, rig- and camera-frame points."""
         prob, ophone, oc, s0 = self.prob, self.ophone, self.oc, self.s0
-        Y = np.einsum("nij,nj->ni", rig_R[ophone], X[self.op]) + rig_t[ophone]
+        Y = np.einsum("nij,nj->ni", rig_R[ophone], self.moved(X, motion)) + rig_t[ophone]
         Xc = np.einsum("nij,nj->ni", prob.cam_from_rig_R[oc], Y) + prob.cam_from_rig_t[oc]
         z = Xc[:, 2]
         zs = np.where(z > 1e-6, z, 1e-6)
@@ -358,12 +408,17 @@ class _LM:
         r[z <= 1e-6] = 1e3  # behind the camera: a large, bounded penalty
         s = np.sum(r * r, 1)
         pr = (intr[self.use_prior] - self.prior_val) / self.prior_sig
+        if self.n_motion:  # the motion's priors after the intrinsics'
+            pr = np.concatenate([pr, motion / self.motion_sig])
         cost = 0.5 * np.sum(2 * s0 * (np.sqrt(1 + s / s0) - 1)) + 0.5 * np.sum(pr * pr)
         return cost, r, s, Y, Xc, zs, pr
 
-    def normal_equations(self, s, r, intr, Xc, zs, Y, rig_R, rig_t, pr, priors: bool = True):
+    def normal_equations(
+        self, s, r, intr, Xc, zs, Y, rig_R, rig_t, pr, priors: bool = True, X=None, motion=None
+    ):
         """The IRLS-weighted normal equations at the current estimate, the priors added
-        (``priors``): ``(Hcc, gc, Hpp, gp, Hcp)`` (camera block, point blocks, their coupling)."""
+        (``priors``): ``(Hcc, gc, Hpp, gp, Hcp)`` (camera block, point blocks, their coupling).
+        ``X`` (M, 3) and ``motion`` (6,) are needed with the motion unknowns."""
         prob, oc, ophone, oslot, N = self.prob, self.oc, self.ophone, self.oslot, self.N
         o_p, o_aspect = self.o_p, self.o_aspect
         w = 1 / np.sqrt(1 + s / self.s0)  # IRLS weight of soft-L1
@@ -387,11 +442,20 @@ class _LM:
         Fd = np.stack([f, o_aspect * f], 1)[:, :, None]  # diag(f, a f)
         A = Fd * (Dd @ Dn)  # (N, 2, 3) d r / d Xc
         AR = A @ prob.cam_from_rig_R[oc]  # (N, 2, 3) d r / d Y
-        JX = AR @ rig_R[ophone]  # d r / d X
+        JX = AR @ rig_R[ophone]  # d r / d X (d r / d X_moved with the motion unknowns)
         # the camera-side Jacobian, compact: per observation its pose columns (6, none for
-        # the fixed phone) and its camera's intrinsic columns (5, -1 where held)
-        Jv = np.zeros((N, 2, 11))
-        Jcol = np.full((N, 11), -1, np.int64)
+        # the fixed phone), its camera's intrinsic columns (5, -1 where held) and the motion's (6)
+        L = 11 + self.n_motion
+        Jv = np.zeros((N, 2, L))
+        Jcol = np.full((N, L), -1, np.int64)
+        if self.n_motion:
+            tau = self.otau[:, None, None]
+            # X_moved = X + tau [X]x omega - tau u: d / d omega = tau [X]x, d / d u = -tau I
+            Jv[:, :, 11:14] = JX @ (tau * _skew(X[self.op]))
+            Jv[:, :, 14:17] = -tau * JX
+            Jcol[:, 11:] = self.motion_col + np.arange(6)
+            # d X_moved / d X = I - tau [omega]x
+            JX = JX - tau * (JX @ _skew(np.broadcast_to(motion[:3], (N, 3))))
         if self.n_pose:
             Jv[:, :, 0:3] = AR @ (-_skew(Y - rig_t[ophone]))  # rotation: d r / d rotvec at R0 X
             Jv[:, :, 3:6] = AR
@@ -402,18 +466,29 @@ class _LM:
         Jv[:, 1, 8] = 1
         Jv[:, :, 9] = Fd[:, :, 0] * xn * r2[:, None]
         Jv[:, :, 10] = Fd[:, :, 0] * xn * (r2 * r2)[:, None]
-        Jcol[:, 6:] = self.intr_col[oc]
+        Jcol[:, 6:11] = self.intr_col[oc]
         Hcc, gc, Hpp, gp, Hcp = _normal_equations(Jv, Jcol, JX, w, r, self.op, self.M, self.K)
-        if priors and len(self.prior_col):
-            Hcc[self.prior_col, self.prior_col] += 1 / self.prior_sig**2
-            gc[self.prior_col] += pr / self.prior_sig
+        if priors:
+            cols, sig = self.prior_columns()
+            Hcc[cols, cols] += 1 / sig**2
+            gc[cols] += pr / sig
         return Hcc, gc, Hpp, gp, Hcp
 
-    def covariance(self, s, r, intr, Xc, zs, Y, rig_R, rig_t):
+    def prior_columns(self) -> tuple[np.ndarray, np.ndarray]:
+        """The columns with a prior and their sigmas, in the order of ``pr``."""
+        if not self.n_motion:
+            return self.prior_col, self.prior_sig
+        return (
+            np.concatenate([self.prior_col, self.motion_col + np.arange(6)]),
+            np.concatenate([self.prior_sig, self.motion_sig]),
+        )
+
+    def covariance(self, s, r, intr, Xc, zs, Y, rig_R, rig_t, X=None, motion=None):
         """The covariance of the camera unknowns at the solution, ``(pose_cov (P, 6, 6),
-        intr_cov (C, 5, C, 5) joint, sigma_px)``: ``(S / sigma^2 + P)^-1`` with ``S`` the reduced camera
-        system of the reprojection terms (IRLS-weighted, points eliminated), ``sigma^2`` their
-        weighted residual variance over the degrees of freedom, ``P`` the priors' information.
+        intr_cov (C, 5, C, 5) joint, sigma_px, motion_cov (6, 6) or None)``:
+        ``(S / sigma^2 + P)^-1`` with ``S`` the reduced camera system of the reprojection
+        terms (IRLS-weighted, points eliminated), ``sigma^2`` their weighted residual
+        variance over the degrees of freedom, ``P`` the priors' information.
         (Triggs et al., "Bundle adjustment: a modern synthesis", 2000, section 10.)"""
         K, M, N = self.K, self.M, self.N
         P, C = len(self.prob.rig_R), len(self.prob.intr)
@@ -422,19 +497,19 @@ class _LM:
         dof = max(1, 2 * N - K - 3 * M)
         sigma2 = max(float(np.sum(w * s) / dof), 1e-12)
         if not K:
-            return pose_cov, intr_cov, math.sqrt(sigma2)
+            return pose_cov, intr_cov, math.sqrt(sigma2), None
         Hcc, _, Hpp, _, Hcp = self.normal_equations(
-            s, r, intr, Xc, zs, Y, rig_R, rig_t, None, priors=False
+            s, r, intr, Xc, zs, Y, rig_R, rig_t, None, priors=False, X=X, motion=motion
         )
         Hpp_inv = np.linalg.inv(Hpp + 1e-12 * np.eye(3)[None])
         T2 = _times_point_blocks(Hcp, Hpp_inv).reshape(K, 3 * M)
         S = (Hcc - T2 @ Hcp.reshape(K, 3 * M).T) / sigma2
-        if len(self.prior_col):
-            S[self.prior_col, self.prior_col] += 1 / self.prior_sig**2
+        cols, sig = self.prior_columns()
+        S[cols, cols] += 1 / sig**2
         try:
             cov = np.linalg.inv(S + 1e-12 * np.eye(K))
         except np.linalg.LinAlgError:
-            return None, None, math.sqrt(sigma2)
+            return None, None, math.sqrt(sigma2), None
         for p in self.free:
             i = 6 * self.slot[p]
             pose_cov[p] = cov[i : i + 6, i : i + 6]
@@ -443,12 +518,14 @@ class _LM:
                 ci, di = self.intr_col[c], self.intr_col[d]
                 a, b = np.flatnonzero(ci >= 0), np.flatnonzero(di >= 0)
                 intr_cov[c, :, d][np.ix_(a, b)] = cov[np.ix_(ci[a], di[b])]
-        return pose_cov, intr_cov, math.sqrt(sigma2)
+        m = self.motion_col
+        motion_cov = cov[m : m + 6, m : m + 6].copy() if self.n_motion else None
+        return pose_cov, intr_cov, math.sqrt(sigma2), motion_cov
 
-    def damped_step(self, eqs, lam, cost, rig_R, rig_t, intr, X):
+    def damped_step(self, eqs, lam, cost, rig_R, rig_t, intr, X, motion):
         """A Levenberg-Marquardt step: the reduced camera system (the points eliminated by the
         Schur complement) solved with damping ``lam``, raised until the cost decreases (or
-        past 1e8). Returns ``((cost, R, t, intr, X, r, s, Y, Xc, zs, pr), lam)``."""
+        past 1e8). Returns ``((cost, R, t, intr, X, motion, r, s, Y, Xc, zs, pr), lam)``."""
         Hcc, gc, Hpp, gp, Hcp = eqs
         K, M = self.K, self.M
         Hcp2 = Hcp.reshape(K, 3 * M)  # (K, M, 3): the reduced system by one matrix product
@@ -476,12 +553,13 @@ class _LM:
                 d = dc[6 * self.slot[p] : 6 * self.slot[p] + 6]
                 nR[p] = Rotation.from_rotvec(d[:3]).as_matrix() @ rig_R[p]
                 nt[p] = rig_t[p] + d[3:]
-            ni[self.mask] = intr[self.mask] + dc[self.n_pose :]
+            ni[self.mask] = intr[self.mask] + dc[self.n_pose : self.motion_col]
+            nm = motion + dc[self.motion_col : self.motion_col + 6] if self.n_motion else motion
             nX = X + dp
-            ncost, nr, ns, nY, nXc, nzs, npr = self.evaluate(nR, nt, ni, nX)
+            ncost, nr, ns, nY, nXc, nzs, npr = self.evaluate(nR, nt, ni, nX, nm)
             if ncost < cost:
                 break
             lam *= 4
             if lam > 1e8:
                 break
-        return (ncost, nR, nt, ni, nX, nr, ns, nY, nXc, nzs, npr), lam
+        return (ncost, nR, nt, ni, nX, nm, nr, ns, nY, nXc, nzs, npr), lam

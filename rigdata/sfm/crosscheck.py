@@ -239,6 +239,8 @@ def _half(prob, res, keep: np.ndarray):
         rig_t=res.rig_t,
         intr=res.intr,
         points=res.points[idx],
+        obs_time=None if prob.obs_time is None else prob.obs_time[o],
+        motion=res.motion,
     )
 
 

@@ -94,16 +94,28 @@ def colmap_adjust(rec, cfg, ref_cam: int | None, clog: ColmapLog) -> None:
         pycolmap.create_default_bundle_adjuster(ba, conf, rec).solve()
 
 
-def image_errors(rec) -> dict[int, tuple[float, int]]:
-    """Per registered image: (mean reprojection error px, number of observations)."""
+def image_errors(rec, motion=None, readouts: dict[int, float] | None = None):
+    """Per registered image: (mean reprojection error px, number of observations).
+
+    With ``motion`` (omega rad/s, u m/s, world) and ``readouts`` (image id -> readout s) the
+    views are rolling-shutter cameras posed at their middle rows (the rig adjustment's model,
+    :mod:`rigdata.geometry.rig_ba`): the keypoint in row ``y`` sees ``X - tau (omega x X + u)``,
+    ``tau = T (y / H - 1/2)`` (COLMAP's pixel centres at half integers)."""
     out = {}
+    rolling = motion is not None and readouts is not None
+    if rolling:
+        w, u = np.asarray(motion[:3], float), np.asarray(motion[3:], float)
     for iid in rec.reg_image_ids():
         im = rec.image(iid)
         cam = rec.camera(im.camera_id)
         errs = []
+        T = readouts.get(iid) if rolling else None
         for p2 in im.points2D:
             if p2.has_point3D():
                 X = rec.point3D(p2.point3D_id).xyz
+                if T:
+                    tau = T * (float(p2.xy[1]) / cam.height - 0.5)
+                    X = X - tau * (np.cross(w, X) + u)
                 uv = cam.img_from_cam(im.cam_from_world() * X)
                 if uv is None:  # pycolmap 4 returns None for a point behind the camera
                     errs.append(float("inf"))

@@ -5,6 +5,7 @@ pose per phone (:mod:`rigdata.geometry.rig_ba`)."""
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -126,11 +127,67 @@ def register_through_rig(rec, cap: Capture, names: dict[str, str], db_path: Path
     return added
 
 
-def _ba_problem(rec, cap: Capture, names: dict[str, str], use_rig: bool):
+def row_timing(cap: Capture) -> dict[str, tuple[float, float]] | None:
+    """Each view's rolling-shutter readout time ``T`` (s) as the capture records it
+    (``metadata.frames.<view>.rolling_shutter_skew_ns``, Android's
+    ``SENSOR_ROLLING_SHUTTER_SKEW``, as ``rigdata import`` and ``rigdata simulate --realism
+    rolling`` write it) and the instant of its middle row relative to its phone's wide view's
+    (s): ``start + T / 2`` minus the wide's, the starts from ``offset_ms`` (0 where not
+    recorded). A phone's tele reads out faster than its wide (15 against 20 ms on the
+    simulator's phones), so its middle row is taken 2.5 ms earlier, and a rig turning at 15
+    deg/s has turned 0.04 deg in between: more than a pixel of a paper-size tele. Returns
+    {view: (T, middle-row offset)}, or None unless every view has a positive, finite T."""
+    frames = cap.metadata.get("frames") if isinstance(cap.metadata, dict) else None
+    if not isinstance(frames, dict):
+        return None
+
+    def number(x) -> float | None:
+        ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+        return float(x) if ok else None
+
+    T, start = {}, {}
+    for v in cap.views:
+        f = frames.get(v.id)
+        ns = number(f.get("rolling_shutter_skew_ns")) if isinstance(f, dict) else None
+        if ns is None or not 0 < ns < 1e9:
+            return None
+        T[v.id] = ns * 1e-9
+        off = number(f.get("offset_ms"))
+        start[v.id] = 0.0 if off is None else off * 1e-3
+    out = {}
+    for v in cap.views:
+        w = cap.phone_view(v.phone, "wide")
+        ref = w.id if w is not None else v.id
+        out[v.id] = (T[v.id], (start[v.id] + T[v.id] / 2) - (start[ref] + T[ref] / 2))
+    return out
+
+
+def motion_offset(motion: np.ndarray, dt: float) -> Pose:
+    """The pose that takes a world point to where the rig's middle-row pose of a view whose
+    middle row is ``dt`` s later sees it: ``X -> exp(-dt [omega]x) X - dt u``
+    (``motion`` = (omega rad/s, u m/s), world coordinates; identity for dt = 0)."""
+    from scipy.spatial.transform import Rotation
+
+    w, u = np.asarray(motion[:3], float), np.asarray(motion[3:], float)
+    return Pose(Rotation.from_rotvec(-dt * w).as_matrix(), -dt * u)
+
+
+def _ba_problem(
+    rec,
+    cap: Capture,
+    names: dict[str, str],
+    use_rig: bool,
+    timing: dict[str, tuple[float, float]] | None = None,
+    motion: np.ndarray | None = None,
+):
     """The reconstruction as a :class:`RigBAProblem` in rigdata's pixel convention. With
     ``use_rig`` a phone's cameras share one pose (its wide's) and the prior ``cam_from_rig``;
-    without, every view is posed on its own. Returns (problem, view ids, image ids by view,
-    point3D ids)."""
+    without, every view is posed on its own. With ``timing`` (:func:`row_timing`) every
+    observation gets its instant relative to its phone's wide middle row: its view's middle-row
+    offset plus ``T ((y + 0.5) / H - 1/2)`` for row ``y`` (row ``y`` is read ``T (y + 0.5) / H``
+    after the exposure starts); ``motion`` starts the rig's velocity, and the views' poses in
+    ``rec`` (each at its own middle row) are taken back to the wide's instant. Returns
+    (problem, view ids, image ids by view, point3D ids)."""
     from rigdata.geometry.rig_ba import RigBAProblem
 
     views = views_from_rec(rec, names)
@@ -142,7 +199,10 @@ def _ba_problem(rec, cap: Capture, names: dict[str, str], use_rig: bool):
     rig: dict[str, Pose] = {}
     for i, v in enumerate(vids):  # rig_from_world: the wide's pose, else from the tele's
         if cap.view(v).camera == "wide" or group[v] not in rig:
-            rig[group[v]] = cfr[i].inverse() @ views[v][1]
+            at = views[v][1]
+            if timing is not None and motion is not None and use_rig:
+                at = at @ motion_offset(motion, timing[v][1]).inverse()
+            rig[group[v]] = cfr[i].inverse() @ at
     pids = sorted(rec.point3D_ids())
     pindex = {pid: j for j, pid in enumerate(pids)}
     oc, op, ouv = [], [], []
@@ -189,6 +249,12 @@ def _ba_problem(rec, cap: Capture, names: dict[str, str], use_rig: bool):
         aspect=np.array([c.pinhole.fy / c.pinhole.fx for c in cams]),
         tangential=np.array([[getattr(c, "p1", 0.0), getattr(c, "p2", 0.0)] for c in cams]),
     )
+    if timing is not None and len(prob.obs_cam):
+        T = np.array([timing[v][0] for v in vids])[prob.obs_cam]
+        mid = np.array([timing[v][1] if use_rig else 0.0 for v in vids])[prob.obs_cam]
+        H = np.array([cap.view(v).height for v in vids], float)[prob.obs_cam]
+        tau = mid + T * ((prob.obs_uv[:, 1] + 0.5) / H - 0.5)
+        prob = replace(prob, obs_time=tau, motion=motion)
     return prob, vids, iids, pids, cfr
 
 
@@ -214,6 +280,9 @@ def refine_with_priors(
 
     t0 = time.perf_counter()
     iterations, removed, res, refined = 0, 0, None, None
+    # the rolling-shutter readouts, modelled where the capture records them (README,
+    # "Rolling-shutter adjustment")
+    timing = row_timing(cap) if cfg.rolling_shutter else None
 
     def adjust(prob, iters=max_iterations or cfg.ba_max_iterations):
         return rig_bundle_adjust(
@@ -227,10 +296,13 @@ def refine_with_priors(
             loss_scale_px=cfg.loss_scale_px,
             max_iterations=iters,
             tol=cfg.ba_tolerance,
+            refine_motion=prob.obs_time is not None,
         )
 
     for _ in range(passes):
-        prob, vids, iids, pids, cfr = _ba_problem(rec, cap, names, use_rig)
+        prob, vids, iids, pids, cfr = _ba_problem(
+            rec, cap, names, use_rig, timing, None if res is None else res.motion
+        )
         if refiner is not None:
             uv, _, refined = refiner.refine(
                 prob.obs_cam,
@@ -248,8 +320,11 @@ def refine_with_priors(
             cam = rec.camera(im.camera_id)
             cam.params = _colmap_params(cam.model_name, res.intr[i], prob, i)
             g = int(prob.cam_phone[i])
-            # trivial rigs: the frame's pose is the camera's own
-            rec.frame(im.frame_id).rig_from_world = rigid(cfr[i] @ Pose(res.rig_R[g], res.rig_t[g]))
+            # trivial rigs: the frame's pose is the camera's own, at its own middle row
+            at = cfr[i] @ Pose(res.rig_R[g], res.rig_t[g])
+            if res.motion is not None and use_rig:
+                at = at @ motion_offset(res.motion, timing[v][1])
+            rec.frame(im.frame_id).rig_from_world = rigid(at)
         for j, pid in enumerate(pids):
             rec.point3D(pid).xyz = res.points[j]
         bad = np.unique(prob.obs_point[~(res.residuals_px <= cfg.filter_max_reproj_error_px)])
@@ -272,8 +347,15 @@ def refine_with_priors(
         "uncertainty": pose_uncertainty(
             res, prob, vids, cfr, cfg.uncertainty_inflation, cfg.uncertainty_scale_sigma
         ),
-        # the last adjustment, for the split check (popped by the stage, never written)
+        **(
+            {"rig_motion": rig_motion(res, prob, vids, timing, cfg.uncertainty_inflation)}
+            if res.motion is not None
+            else {}
+        ),
+        # the last adjustment, for the split check, and the rig's motion during the readouts
+        # (popped by the stage, never written)
         "_adjustment": (prob, res, vids, cfr, adjust),
+        "_motion": res.motion,
         "bundle_adjustment": "rig, with priors on the intrinsics"
         if use_rig
         else "per view, with priors on the intrinsics",
@@ -292,6 +374,57 @@ def refine_with_priors(
             else {}
         ),
     }
+
+
+def rig_motion(
+    res, prob, vids: list[str], timing: dict[str, tuple[float, float]], inflation: float
+) -> dict:
+    """The rig's motion during the readouts as the adjustment found it (``res.motion``,
+    world coordinates, metric): ``angular_deg_s`` and ``linear_mm_s`` (the speeds; the linear
+    one of the reference phone's wide camera, about which the simulator turns the rig),
+    their standard deviations (the covariance times ``inflation`` squared, as the poses'),
+    ``chi2`` / ``p`` of the angular velocity against none (3 degrees of freedom), and
+    ``max_shift_px``: the largest shift between a view's top and bottom rows the motion gives
+    (the readout time ``T`` times the median image speed of the view's points under the
+    motion, ``f |d_xy - x_n d_z| / z`` with ``d = R (omega x X + u)``), and its view."""
+    from scipy.special import chdtrc
+
+    w, u = res.motion[:3], res.motion[3:]
+    cov = None if res.motion_cov is None else res.motion_cov * inflation**2
+    f = int(prob.fixed_phone)
+    centre = -res.rig_R[f].T @ res.rig_t[f]  # the reference phone's wide camera, world
+    v = np.cross(w, centre) + u  # its velocity (u alone depends on where the world origin is)
+    out = {
+        "angular_deg_s": float(np.degrees(np.linalg.norm(w))),
+        "linear_mm_s": float(1000 * np.linalg.norm(v)),
+        "angular_velocity_deg_s": np.degrees(w).tolist(),
+        "linear_velocity_mm_s": (1000 * v).tolist(),
+    }
+    if cov is not None:
+        out["angular_sigma_deg_s"] = float(np.degrees(np.sqrt(np.trace(cov[:3, :3]))))
+        out["linear_sigma_mm_s"] = float(1000 * np.sqrt(np.trace(cov[3:, 3:])))
+        try:
+            chi2 = float(w @ np.linalg.solve(cov[:3, :3], w))
+        except np.linalg.LinAlgError:
+            chi2 = float("nan")
+        out |= {"chi2": chi2, "dof": 3, "p": float(chdtrc(3, chi2)) if np.isfinite(chi2) else 1.0}
+    shifts = {}
+    for i, v in enumerate(vids):
+        sel = prob.obs_cam == i
+        if not sel.any():
+            continue
+        g = int(prob.cam_phone[i])
+        X = res.points[prob.obs_point[sel]]
+        R = prob.cam_from_rig_R[i] @ res.rig_R[g]
+        Xc = X @ R.T + prob.cam_from_rig_R[i] @ res.rig_t[g] + prob.cam_from_rig_t[i]
+        z = np.maximum(Xc[:, 2], 1e-3)
+        d = (np.cross(w, X) + u) @ R.T  # the points' apparent velocity, camera frame, m/s
+        # the image velocity (px/s) of each point: f (d_xy - x_n d_z) / z
+        vel = res.intr[i, 0] * (d[:, :2] - Xc[:, :2] / z[:, None] * d[:, 2:]) / z[:, None]
+        shifts[v] = float(timing[v][0] * np.median(np.linalg.norm(vel, axis=1)))
+    worst = max(shifts, key=shifts.get, default=None)
+    out |= {"max_shift_px": float(shifts[worst]) if worst else 0.0, "worst_view": worst}
+    return out
 
 
 def pose_uncertainty(

@@ -63,7 +63,10 @@ __all__ = ["FinalAdjustment", "SfmConfig", "SfmResult", "run"]
 log = logging.getLogger(__name__)
 STAGE = "sfm"
 #: the version of this stage's algorithm: bump it on any change of what it computes
-ALGORITHM = "2"  # 2: mapping without COLMAP rigs, the rig imposed in the prior adjustment
+# 2: mapping without COLMAP rigs, the rig imposed in the prior adjustment; 3: image ids fixed
+# by name before the extraction (the same solution on every run), rolling-shutter readouts in
+# the adjustment
+ALGORITHM = "3"
 
 
 class FinalAdjustment(StrEnum):
@@ -221,6 +224,14 @@ class SfmConfig:
     # rolling-shutter readout (README, "Rolling shutter": calibrated on tuning captures)
     max_row_drift_px: float = 0.1
     row_drift_p: float = 1e-6
+    # the rolling-shutter readouts modelled in the final adjustment, where the capture records
+    # every view's (metadata.frames rolling_shutter_skew_ns): one constant angular and
+    # translational velocity of the rig during the readouts (rigdata.geometry.rig_ba; Hedborg
+    # et al. 2012); the poses are then the views' middle-row poses. The motion found is in the
+    # record (stats.rig_motion) and flags the capture by the same bounds as the residuals'
+    # drift: its shift over a view's rows beyond max_row_drift_px at a chance below row_drift_p
+    # (README, "Rolling-shutter adjustment"). false = global shutter, as before
+    rolling_shutter: bool = True
     # a floor under each view's drift standard error (px, in quadrature): the ~0.05 px structure
     # a clean capture's residuals keep, visible once the keypoints are refined (README,
     # "Keypoints refined by patch alignment")
@@ -430,10 +441,17 @@ def _fmt(x) -> str:
 
 
 def _check(
-    rec, cap: Capture, cfg: SfmConfig, names: dict[str, str], use_rig: bool = False
+    rec,
+    cap: Capture,
+    cfg: SfmConfig,
+    names: dict[str, str],
+    use_rig: bool = False,
+    motion: np.ndarray | None = None,
 ) -> tuple[list[str], dict]:
     """Problems of a reconstruction (empty = acceptable) and its stats. With ``use_rig`` (the rig
-    imposed), a view posed through its phone's wide needs only ``min_rig_view_observations``."""
+    imposed), a view posed through its phone's wide needs only ``min_rig_view_observations``.
+    With ``motion`` (the rig's motion during the rolling-shutter readouts, as the adjustment
+    found it) the reprojection errors are those of the rolling-shutter cameras."""
     by_name = {rec.image(i).name: i for i in rec.reg_image_ids()}
     reg = [names[n] for n in by_name]
     unreg = [v.id for v in cap.views if v.id not in reg]
@@ -443,8 +461,15 @@ def _check(
         problems.append(
             f"registered {len(reg)} of {len(cap.views)} views (need {need}); not registered: {', '.join(unreg)}"
         )
-    errs = mapping.image_errors(rec)
-    mean_err = float(rec.compute_mean_reprojection_error())
+    timing = rig.row_timing(cap) if motion is not None else None
+    if timing is not None:
+        readouts = {i: timing[names[n]][0] for n, i in by_name.items()}
+        errs = mapping.image_errors(rec, motion, readouts)
+        n_all = sum(n for _, n in errs.values())
+        mean_err = sum(e * n for e, n in errs.values() if n) / n_all if n_all else float("nan")
+    else:
+        errs = mapping.image_errors(rec)
+        mean_err = float(rec.compute_mean_reprojection_error())
     if not np.isfinite(mean_err) or mean_err > cfg.max_mean_reproj_error:
         problems.append(f"mean reprojection error {mean_err:.2f} px > {cfg.max_mean_reproj_error}")
     for n, iid in by_name.items():
@@ -585,6 +610,23 @@ def timing_flags(stats: dict, cfg: SfmConfig) -> list[str]:
             f"the views' exposures start {sync['spread_ms']:.3g} ms apart ({lo} at {t_lo:+.3g} ms, "
             f"{hi} at {t_hi:+.3g} ms) > {cfg.max_sync_spread_ms:g} (sfm.max_sync_spread_ms): "
             "whatever moves is in a different place in each phone's images"
+        )
+    motion = stats.get("rig_motion") or {}
+    if (
+        cfg.max_row_drift_px > 0
+        and motion.get("worst_view")
+        and motion["max_shift_px"] > cfg.max_row_drift_px
+        and motion.get("p", 1.0) < cfg.row_drift_p
+    ):
+        out.append(
+            f"the rig turned at {motion['angular_deg_s']:.3g} deg/s "
+            f"(+-{motion.get('angular_sigma_deg_s', float('nan')):.2g}, chi2 {motion['chi2']:.0f} "
+            f"on 3 dof, p {motion['p']:.1e} < {cfg.row_drift_p:g}, sfm.row_drift_p) and moved at "
+            f"{motion['linear_mm_s']:.3g} mm/s during the rolling-shutter readouts: view "
+            f"{motion['worst_view']} by {motion['max_shift_px']:.3g} px from its top row to its "
+            f"bottom > {cfg.max_row_drift_px:g} (sfm.max_row_drift_px); modelled in the "
+            "adjustment (sfm.rolling_shutter), but whatever moved is in a different place in "
+            "each view"
         )
     roll = stats.get("rolling") or {}
     worst = roll.get("worst_view")
@@ -846,7 +888,8 @@ def _attempt(ss: _Session, k: int, left: float, entry: dict):
         return failed(f"could not impose the rig: degenerate, singular normal equations ({e})")
     except ValueError as e:
         return failed(f"could not impose the rig ({e})")
-    problems, stats = _check(rec, ss.cap, cfg, ss.names, ss.use_rig)
+    motion = extra.pop("_motion", None)
+    problems, stats = _check(rec, ss.cap, cfg, ss.names, ss.use_rig, motion)
     stats |= extra
     flags = uncertainty_flags(stats, cfg, ss.cap)
     phase["total_s"] = round(time.perf_counter() - t1, 2)

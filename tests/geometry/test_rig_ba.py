@@ -285,3 +285,58 @@ def test_the_covariance_matches_the_spread_of_the_solutions():
             err = ce - ct
             inside.append(float(err @ np.linalg.solve(cov, err)) <= 7.81)  # chi2(3), 95 %
     assert 0.8 <= np.mean(inside) <= 1.0, np.mean(inside)
+
+
+def _rolling(truth: RigBAProblem, omega: np.ndarray, u: np.ndarray, noise_px: float, rng):
+    """The truth problem's observations as rolling-shutter views see them: row y of a view is
+    read ``readout ((y + 0.5) / H - 1/2)`` after its middle row (wide 20 ms, tele 15 ms, H 336)
+    while the rig turns at ``omega`` (rad/s, world) and moves at ``u`` (m/s): the point is seen
+    where the middle-row pose sees ``exp(-tau [omega]x) X - tau u`` (the exact rotation)."""
+    from scipy.spatial.transform import Rotation
+
+    readout = np.where(truth.intr[:, 0] > 500, 0.015, 0.020)[truth.obs_cam]  # tele: longer f
+    oc, X = truth.obs_cam, truth.points[truth.obs_point]
+    R = np.einsum("nij,njk->nik", truth.cam_from_rig_R[oc], truth.rig_R[truth.cam_phone[oc]])
+    t = (
+        np.einsum("nij,nj->ni", truth.cam_from_rig_R[oc], truth.rig_t[truth.cam_phone[oc]])
+        + truth.cam_from_rig_t[oc]
+    )
+    uv = truth.obs_uv.copy()
+    for _ in range(3):  # the row decides the instant, the instant the row
+        tau = readout * ((uv[:, 1] + 0.5) / 336 - 0.5)
+        Xm = Rotation.from_rotvec(-tau[:, None] * omega).apply(X) - tau[:, None] * u
+        uv = project(R, t, truth.intr[oc], Xm)
+    tau = readout * ((uv[:, 1] + 0.5) / 336 - 0.5)
+    return dataclasses.replace(truth, obs_uv=uv + rng.normal(0, noise_px, uv.shape), obs_time=tau)
+
+
+def test_rolling_shutter_motion_is_recovered():
+    """A rig turning at 15 deg/s during the readouts: the rolling-shutter adjustment (one
+    velocity for the rig) finds the velocity and poses nearer the truth than a global-shutter
+    one, and with no motion it finds (almost) none."""
+    truth, rng = _truth_problem(seed=4, n_points=2500, noise_px=0.0)
+    axis = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
+    omega, u = np.radians(15.0) * axis, np.array([0.02, -0.01, 0.01])
+    shaken = _rolling(truth, omega, u, 0.05, rng)
+    start = _perturbed(shaken, rng)
+    glob = rig_bundle_adjust(start, max_iterations=100)
+    roll = rig_bundle_adjust(start, max_iterations=100, refine_motion=True)
+    assert glob.motion is None and roll.motion is not None and roll.motion_cov is not None
+    rot_g, centre_g, *_ = _errors(glob, truth)
+    rot_r, centre_r, *_ = _errors(roll, truth)
+    # (measured: the global-shutter adjustment 1.11 mm off, the rolling-shutter one 0.33 mm;
+    # rotations 0.019 and 0.017 deg, the noise's 0.027 deg without any motion)
+    assert rot_r < 0.03 and centre_r < 0.5 * centre_g, (rot_g, centre_g, rot_r, centre_r)
+    err = np.degrees(np.linalg.norm(roll.motion[:3] - omega))
+    assert err < 1.5, (np.degrees(roll.motion[:3]), np.degrees(omega))
+    assert np.sqrt(np.trace(roll.motion_cov[:3, :3])) < np.radians(3.0)
+    assert np.median(roll.residuals_px) < np.median(glob.residuals_px)
+    # the same views read out while the rig stands still: no motion found
+    still = _rolling(truth, np.zeros(3), np.zeros(3), 0.05, rng)
+    calm = rig_bundle_adjust(_perturbed(still, rng), max_iterations=100, refine_motion=True)
+    assert np.degrees(np.linalg.norm(calm.motion[:3])) < 2.0
+    # without observation times the option changes nothing
+    plain = dataclasses.replace(start, obs_time=None)
+    a = rig_bundle_adjust(plain, max_iterations=20)
+    b = rig_bundle_adjust(plain, max_iterations=20, refine_motion=True)
+    assert b.motion is None and np.array_equal(a.rig_R, b.rig_R) and a.cost == b.cost

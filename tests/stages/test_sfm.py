@@ -103,11 +103,13 @@ def test_a_capture_whose_phones_shot_apart_is_flagged_not_failed(sfm_capture, tm
 
 def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
     """simulate --realism rolling with a hard shake (the same scene as sfm_capture's): the
-    residuals drift from the top rows to the bottoms, and SfM says so; the clean twin is not
-    flagged (its chi-square is that of noise)."""
+    rolling-shutter adjustment finds the rig's turn (near the simulator's) and SfM flags it; with
+    the readouts not modelled (sfm.rolling_shutter = false) the residuals drift from the top
+    rows to the bottoms instead, and that is flagged. The clean twin records no readouts and is
+    not flagged (its chi-square is that of noise)."""
     _, res = sfm_capture
-    clean = read_json(res.calibration)["stats"]["rolling"]
-    assert clean["p"] > 1e-3
+    clean = read_json(res.calibration)["stats"]
+    assert clean["rolling"]["p"] > 1e-3 and "rig_motion" not in clean
     cap = sim.run(
         tmp_path / "caps",
         count=1,
@@ -117,15 +119,26 @@ def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
         realism="rolling",
         shake_deg_s=80.0,
     )[0]
+    truth = read_json(cap / "truth/optics.json")["rolling_shutter"]["angular_speed_deg_s"]
     r = sfm.run(KEEP_FLAGGED, tmp_path / "w", capture=cap)
     st = read_json(r.calibration)["stats"]
-    # below the bound with a margin (p ~ 1e-16 with the refined keypoints and the 0.03 px
-    # floor; 8.5e-8 with SIFT's keypoints and the 1 px point filter, < 1e-12 with 2 px)
-    assert st["rolling"]["p"] < sfm.SfmConfig().row_drift_p / 5
-    assert st["rolling"]["worst_drift_px"] > 0.2
-    assert any("sfm.row_drift_p" in f for f in st["timing_flags"])
+    m = st["rig_motion"]
+    assert m["p"] < sfm.SfmConfig().row_drift_p / 5 and m["max_shift_px"] > 0.2, m
+    assert abs(m["angular_deg_s"] - truth) < max(3 * m["angular_sigma_deg_s"], 0.3 * truth), (
+        m,
+        truth,
+    )
+    assert any("rolling-shutter readouts" in f for f in st["timing_flags"])
     assert st["sync"]["spread_ms"] == 0.0  # the phones shot together: no sync flag
     assert not any("max_sync_spread_ms" in f for f in st["timing_flags"])
+    # the readouts not modelled: the global-shutter solution's residuals drift
+    gs = dataclasses.replace(KEEP_FLAGGED, rolling_shutter=False)
+    st = read_json(sfm.run(gs, tmp_path / "g", capture=cap).calibration)["stats"]
+    # below the bound with a margin (p ~ 1e-16 with the refined keypoints and the 0.03 px
+    # floor; 8.5e-8 with SIFT's keypoints and the 1 px point filter, < 1e-12 with 2 px)
+    assert "rig_motion" not in st and st["rolling"]["worst_drift_px"] > 0.2
+    assert st["rolling"]["p"] < sfm.SfmConfig().row_drift_p / 5
+    assert any("sfm.row_drift_p" in f for f in st["timing_flags"])
 
 
 def test_sfm_rerun_is_skipped(sfm_capture):
