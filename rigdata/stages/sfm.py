@@ -228,10 +228,14 @@ class SfmConfig:
     # every view's (metadata.frames rolling_shutter_skew_ns): one constant angular and
     # translational velocity of the rig during the readouts (rigdata.geometry.rig_ba; Hedborg
     # et al. 2012); the poses are then the views' middle-row poses. The motion found is in the
-    # record (stats.rig_motion) and flags the capture by the same bounds as the residuals'
-    # drift: its shift over a view's rows beyond max_row_drift_px at a chance below row_drift_p
-    # (README, "Rolling-shutter adjustment"). false = global shutter, as before
+    # record (stats.rig_motion); false = global shutter, as before (README, "Rolling-shutter
+    # adjustment")
     rolling_shutter: bool = True
+    # the motion found shifts a view's bottom row against its top by more than this (px), at a
+    # chance below row_drift_p without any motion: flagged. The MVS warps a view with its
+    # middle row's pose, so its top and bottom rows are up to half this off: 1 px, within the
+    # consistency's sigma (1.5 px). Chosen from that, not tuned
+    max_readout_shift_px: float = 2.0
     # a floor under each view's drift standard error (px, in quadrature): the ~0.05 px structure
     # a clean capture's residuals keep, visible once the keypoints are refined (README,
     # "Keypoints refined by patch alignment")
@@ -298,6 +302,7 @@ class SfmConfig:
                 "max_residual_ratio",
                 "max_sync_spread_ms",
                 "max_row_drift_px",
+                "max_readout_shift_px",
                 "row_drift_p",
                 "refine_max_shift_px",
                 "row_drift_floor_px",
@@ -613,9 +618,9 @@ def timing_flags(stats: dict, cfg: SfmConfig) -> list[str]:
         )
     motion = stats.get("rig_motion") or {}
     if (
-        cfg.max_row_drift_px > 0
+        cfg.max_readout_shift_px > 0
         and motion.get("worst_view")
-        and motion["max_shift_px"] > cfg.max_row_drift_px
+        and motion["max_shift_px"] > cfg.max_readout_shift_px
         and motion.get("p", 1.0) < cfg.row_drift_p
     ):
         out.append(
@@ -624,9 +629,8 @@ def timing_flags(stats: dict, cfg: SfmConfig) -> list[str]:
             f"on 3 dof, p {motion['p']:.1e} < {cfg.row_drift_p:g}, sfm.row_drift_p) and moved at "
             f"{motion['linear_mm_s']:.3g} mm/s during the rolling-shutter readouts: view "
             f"{motion['worst_view']} by {motion['max_shift_px']:.3g} px from its top row to its "
-            f"bottom > {cfg.max_row_drift_px:g} (sfm.max_row_drift_px); modelled in the "
-            "adjustment (sfm.rolling_shutter), but whatever moved is in a different place in "
-            "each view"
+            f"bottom > {cfg.max_readout_shift_px:g} (sfm.max_readout_shift_px); the poses model "
+            "it (sfm.rolling_shutter), the depth maps do not"
         )
     roll = stats.get("rolling") or {}
     worst = roll.get("worst_view")

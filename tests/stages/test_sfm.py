@@ -123,7 +123,8 @@ def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
     r = sfm.run(KEEP_FLAGGED, tmp_path / "w", capture=cap)
     st = read_json(r.calibration)["stats"]
     m = st["rig_motion"]
-    assert m["p"] < sfm.SfmConfig().row_drift_p / 5 and m["max_shift_px"] > 0.2, m
+    cfg = sfm.SfmConfig()
+    assert m["p"] < cfg.row_drift_p / 5 and m["max_shift_px"] > 2 * cfg.max_readout_shift_px, m
     assert abs(m["angular_deg_s"] - truth) < max(3 * m["angular_sigma_deg_s"], 0.3 * truth), (
         m,
         truth,
