@@ -102,6 +102,7 @@ def _cfg(**kw):
         filter_max_reproj_error_px=4.0,
         uncertainty_inflation=1.0,
         uncertainty_scale_sigma=0.0,
+        rolling_shutter=True,  # no effect: the capture records no readout times
     )
     return types.SimpleNamespace(**(base | kw))
 
