@@ -195,6 +195,26 @@ def test_the_phones_state_the_times_a_realistic_capture_was_rendered_with(tmp_pa
         assert f["rolling_shutter_skew_ns"] == shutter.READOUT_MS[role] * 1e6
 
 
+def test_the_phones_layout_takes_the_shake_and_the_trigger_offsets(tmp_path):
+    """simulate --layout phones passes --shake-deg-s and --trigger-ms on (they were dropped: the
+    raw output always had the default shake)."""
+    speeds, spreads = [], []
+    for k, (shake, trig) in enumerate([(3.0, 3.0), (15.0, 30.0)]):
+        out = tmp_path / str(k)
+        r = cli(
+            *("simulate", "-n", "1", "-s", "8", "-p", "tiny", "--layout", "phones"),
+            *("--realism", "motion,rolling", "--shake-deg-s", str(shake)),
+            *("--trigger-ms", str(trig), str(out)),
+        )
+        assert r.exit_code == 0, r.output
+        (optics,) = (out / "sim-tiny-s8-truth").glob("*/optics.json")
+        doc = read_json(optics)
+        speeds.append(doc["rolling_shutter"]["angular_speed_deg_s"])
+        spreads.append([abs(v["trigger_offset_ms"]) for v in doc["views"].values()])
+    assert speeds[1] == pytest.approx(5 * speeds[0], rel=1e-6)
+    assert max(spreads[1]) > 3.0 >= max(spreads[0])
+
+
 def test_clock_offsets_undo_a_known_skew(tmp_path):
     r, _ = phones.run(tmp_path / "ph", 1, 9, "tiny", sync_jitter_ms=0.0)
     # phone p4's clock runs 7 ms ahead: its files are named 7 ms late

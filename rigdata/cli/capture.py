@@ -159,6 +159,9 @@ def simulate(
             image_format,
             sync_jitter_ms,
             realism,
+            trigger_ms=trigger_ms,
+            texture_masks=texture_masks,
+            shake_deg_s=shake_deg_s,
         )
         click.echo(f"raw: {raw}\ntruth: {truth}")
         return

@@ -137,9 +137,14 @@ def run(
     image_format: str = "jpeg",
     sync_jitter_ms: float = 0.2,
     realism: str | None = None,
+    trigger_ms: float = 3.0,
+    texture_masks: bool = False,
+    shake_deg_s: float = 3.0,
 ) -> tuple[Path, Path]:
     """Simulate ``count`` captures as the phones' raw output. Returns ``(RAW, TRUTH)``: the
-    folder to import and the folder of each capture's truth (by the id import gives it)."""
+    folder to import and the folder of each capture's truth (by the id import gives it).
+    ``realism``, ``trigger_ms``, ``texture_masks`` and ``shake_deg_s`` are
+    :func:`rigdata.sim.simulate.run`'s."""
     from rigdata.sim import simulate as sim
 
     if image_format not in ("jpeg", "nv21"):
@@ -157,6 +162,9 @@ def run(
             textures=textures,
             distortion=distortion,
             realism=realism,
+            trigger_ms=trigger_ms,
+            texture_masks=texture_masks,
+            shake_deg_s=shake_deg_s,
         )
         for i, cap in enumerate(caps):
             phones = [p["id"] for p in read_json(cap / "capture.json")["rig"]["phones"]]
