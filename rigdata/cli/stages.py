@@ -59,7 +59,10 @@ def sfm(
     views, falls apart, finds degenerate poses, or stays uncertain (a figure beyond the [sfm]
     bounds, e.g. a camera centre's sigma over sfm.max_centre_sigma_mm) after a retry from
     another initial pair; the message names the view and the figure, nothing is written then.
-    --set sfm.accept_uncertain=true keeps an uncertain solution, flagged.
+    --set sfm.accept_uncertain=true keeps an uncertain solution, flagged. Where the capture
+    records the views' rolling-shutter readouts (metadata.frames), the final adjustment models
+    the rig's motion during them and writes each view's pose at its middle row
+    (sfm.rolling_shutter; the motion found is in calibration.json, stats.rig_motion).
     """
     from rigdata import config
     from rigdata.stages import sfm as stage
