@@ -67,6 +67,7 @@ def bench_sfm(
                 "attempts": st.get("num_attempts"),
                 "first_attempt": st.get("num_attempts") == 1,
                 "tracks": st.get("num_tracks"),
+                "time_limited_attempts": st.get("time_limited_attempts", []),
                 "rotation_deg": s["max_rotation_deg"],
                 "centre_mm": s["max_centre_mm"],
                 "focal_pct": s["max_abs_focal_pct"],
@@ -165,8 +166,46 @@ def _uncertainty_row(st: dict, errs: dict) -> dict:
     return {
         "uncertain": bool(st.get("uncertain")),
         "flags": list(st.get("flags", [])),
+        "figures": check_figures(st),
         "off_target": s["max_centre_mm"] > OFF_MM or s["max_rotation_deg"] > OFF_DEG,
         "cameras": cams,
+    }
+
+
+def check_figures(st: dict) -> dict:
+    """The largest figure of each of a solution's cross-checks (``st``: the SfM stage's stats),
+    whether or not it is beyond its bound, so that the bounds can be calibrated on a bench run
+    without solving again: keys name the ``sfm.max_*`` bound each is compared with."""
+
+    def top(d: dict, key: str):
+        vals = [float(x[key]) for x in d.values() if x.get(key) is not None]
+        return round(max(vals), 4) if vals else None
+
+    unc = (st.get("uncertainty") or {}).get("views", {})
+    split = (st.get("split") or {}).get("views", {})
+    att = [v for a in st.get("attempt_agreement", []) for v in a.get("views", {}).values()]
+    ratios = [abs(float(r) - 1) for r in st.get("initial_scale_ratios", {}).values()]
+    return {
+        "max_centre_sigma_mm": top(unc, "centre_mm"),
+        "max_rotation_sigma_deg": top(unc, "rotation_deg"),
+        "max_scale_spread": round(max(ratios), 4) if ratios else None,
+        "max_split_centre_mm": top(split, "centre_mm"),
+        # the halves' disagreement in units of the view's reported centre sigma
+        "split_centre_sigmas": round(
+            max(
+                (
+                    d["centre_mm"] / unc[v]["centre_mm"]
+                    for v, d in split.items()
+                    if unc.get(v, {}).get("centre_mm")
+                ),
+                default=0.0,
+            ),
+            3,
+        ),
+        "max_split_rotation_deg": top(split, "rotation_deg"),
+        "max_residual_ratio": top((st.get("residuals") or {}).get("views", {}), "ratio"),
+        "max_attempt_centre_mm": top(dict(enumerate(att)), "centre_mm"),
+        "max_attempt_rotation_deg": top(dict(enumerate(att)), "rotation_deg"),
     }
 
 

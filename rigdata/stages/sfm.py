@@ -794,6 +794,13 @@ def _solve(
         reference_camera=ss.centre.id if ss.ref_cam is not None else None,
         attempts=[f"attempt {a['attempt']}: {a['result']}" for a in attempts],
         num_attempts=len(attempts),
+        # attempts whose outcome the time limits decided (mapping stopped at its limit, or not
+        # started as sfm.max_seconds was reached): on another machine or load it may differ
+        time_limited_attempts=[
+            a["attempt"]
+            for a in attempts
+            if a.get("time_limited") or a.get("result", "").startswith("not started")
+        ],
         seconds=round(time.perf_counter() - t0, 1),
         timings=ss.clog.timings
         | {f"attempt_{a['attempt']}": a.get("phases", {}) for a in attempts},
@@ -871,21 +878,27 @@ def _attempt(ss: _Session, k: int, left: float, entry: dict):
         entry.update(result=result, seconds=round(time.perf_counter() - t1, 1))
         clog.note(f"attempt {k + 1}: {entry['result']}")
 
+    limit = min(cfg.max_attempt_seconds, left)
     try:
-        rec = mapping.map_once(
-            ss.db_path,
-            cfg,
-            cfg.seed + k,
-            ss.inits[k],
-            ss.ref_cam,
-            min(cfg.max_attempt_seconds, left),
-            clog,
-        )
+        rec = mapping.map_once(ss.db_path, cfg, cfg.seed + k, ss.inits[k], ss.ref_cam, limit, clog)
     except (IndexError, RuntimeError, ValueError) as e:  # pycolmap raises these on failure
         return failed(f"mapping failed ({e})")
+    finally:
+        phase["mapping_s"] = round(time.perf_counter() - t1, 2)
+        # COLMAP's mapper stops adding views at its runtime limit: the attempt's outcome then
+        # depends on the machine's speed and load, not only on the capture (a busy machine can
+        # solve a capture differently from an idle one). Said in the attempt and the log
+        if phase["mapping_s"] >= max(1, int(limit)) - 0.5:
+            entry["time_limited"] = True
+            log.warning(
+                "sfm attempt %d: mapping stopped at its time limit (%.0f s; sfm.max_attempt_seconds, "
+                "sfm.max_seconds): on a less busy machine it may solve differently",
+                k + 1,
+                limit,
+            )
+            clog.note(f"attempt {k + 1}: mapping stopped at its time limit ({limit:.0f} s)")
     if rec is None:
         return failed("no model (no initial pair found)")
-    phase["mapping_s"] = round(time.perf_counter() - t1, 2)
     try:
         rec, extra = _impose_rig(ss, rec, k, t1, phase)
     except np.linalg.LinAlgError as e:

@@ -275,6 +275,25 @@ def test_sfm_gives_up_within_its_time_budget(sfm_capture, tmp_path):
     )
 
 
+def test_an_attempt_stopped_by_its_time_limit_says_so(sfm_capture, tmp_path, monkeypatch):
+    """A mapping attempt that ran into its time limit is marked: its outcome depends on the
+    machine's load, not only on the capture."""
+    import time
+
+    cap, _ = sfm_capture
+
+    def slow_mapping(*args, **kwargs):  # what COLMAP's mapper does at max_runtime_seconds
+        time.sleep(1.2)
+        return None
+
+    monkeypatch.setattr(sfm.mapping, "map_once", slow_mapping)
+    with pytest.raises(StageError, match="no mapping attempt passed"):
+        sfm.run(sfm.SfmConfig(max_attempt_seconds=1.0, attempts=2), tmp_path / "w", capture=cap)
+    att = read_json(WorkLayout(tmp_path / "w").sfm_attempts)["attempts"]
+    assert [a.get("time_limited") for a in att] == [True, True]
+    assert "stopped at its time limit" in WorkLayout(tmp_path / "w").sfm_log.read_text()
+
+
 def test_sfm_success_removes_stale_failure_evidence(sfm_capture, tmp_path):
     cap, res = sfm_capture
     w = tmp_path / "w"
