@@ -176,11 +176,12 @@ class SfmConfig:
     # 1e-9 took 60-110 iterations a pass on paper captures for changes far below the audit's precision
     ba_tolerance: float = 1e-6
     # --- uncertainty and the cross-checks against a wrong minimum (issue 29). Every value below
-    # was calibrated on tuning captures (small seed 6100 x 24, paper seed 6200 x 12): README,
-    # "SfM that knows when it is wrong". 0 = that check off.
+    # was calibrated on tuning captures (small seed 6100 x 24, paper seed 6200 x 12; stop 41: small
+    # 19100 x 48 added): README, "SfM that knows when it is wrong". 0 = that check off.
     # the adjustment's formal standard deviations times this factor are the reported ones (formal:
-    # 66 % / 83 % of the cameras within 2 sigma on small / paper; x 1.5 with the scale term: 95-98 %)
-    uncertainty_inflation: float = 1.5
+    # 66 % / 83 % of the cameras within 2 sigma on small / paper; x 1.5 with the scale term: 95-98 %
+    # before the refined keypoints, 90.0 % on small 6100 + 19100 since; x 1.65: 92.2 %)
+    uncertainty_inflation: float = 1.65
     # the metric scale's relative standard deviation, added to every centre's (the scale rests on
     # the 1-2 cm wide<->tele offsets; the covariance misses most of its error)
     uncertainty_scale_sigma: float = 0.005
@@ -198,9 +199,11 @@ class SfmConfig:
     max_rig_offset_deg: float = 0.0
     # two adjustments from halves of the tracks disagree on a view's pose by more than this
     # (tuning: solutions > 5 mm off 6.1-27 mm but one 3.8 mm; the good ones <= 3.8 mm but one 6.9 mm;
-    # rotation: good <= 0.18 deg)
+    # rotation: good <= 0.18 deg. Stop 41, refined keypoints, small 6100 + 19100: the 60 good
+    # solutions' largest split 3.30 mm but one 3.98 mm (flagged by its residuals), an unflagged
+    # wrong one 3.72 mm; so 3.5)
     split_check: bool = True
-    max_split_centre_mm: float = 6.0
+    max_split_centre_mm: float = 3.5
     max_split_rotation_deg: float = 0.2
     split_max_iterations: int = 15
     # where an uncertain attempt was retried: the kept solution and every other attempt's
