@@ -6,7 +6,7 @@ import json
 
 from click.testing import CliRunner
 
-from rigdata.bench.sfm import _flagging
+from rigdata.bench.sfm import _flagging, check_figures
 from rigdata.cli import main
 from rigdata.io.images import read_png
 
@@ -40,6 +40,35 @@ def test_flagging_counts_and_the_two_sigma_share():
     assert abs(f["within_2sigma_centre"] - 1 / 3) < 1e-9
     assert abs(f["within_2sigma_rotation"] - 2 / 3) < 1e-9
     assert abs(f["within_2sigma"] - 1 / 3) < 1e-9
+
+
+def test_check_figures_are_each_checks_largest():
+    st = {
+        "uncertainty": {
+            "views": {
+                "p0_wide": {"centre_mm": 1.0, "rotation_deg": 0.02},
+                "p1_tele": {"centre_mm": 2.0, "rotation_deg": 0.05},
+            }
+        },
+        "split": {"views": {"p0_wide": {"centre_mm": 3.0, "rotation_deg": 0.1}}},
+        "initial_scale_ratios": {"p0": 1.2, "p1": 0.1},
+        "residuals": {
+            "views": {
+                "p0_wide": {"ratio": 1.0, "median_px": 0.1, "observations": 500},
+                "p1_tele": {"ratio": 2.0, "median_px": 0.3, "observations": 80},
+            }
+        },
+        "attempt_agreement": [{"views": {"p1_tele": {"centre_mm": 4.0, "rotation_deg": 0.01}}}],
+    }
+    f = check_figures(st)
+    assert f["max_centre_sigma_mm"] == 2.0 and f["max_rotation_sigma_deg"] == 0.05
+    assert f["max_scale_spread"] == 0.9  # |0.1 - 1|
+    assert f["max_split_centre_mm"] == 3.0 and f["split_centre_sigmas"] == 3.0
+    assert f["max_residual_ratio"] == 2.0 and f["max_attempt_centre_mm"] == 4.0
+    # only the view 1.2x or more above its kind, with its excess over the kind's median
+    assert f["residual_views"] == {"p1_tele": [2.0, 0.15, 80]}
+    # a solution without a check says None, not 0
+    assert check_figures({})["max_split_centre_mm"] is None
 
 
 def test_bench_sfm_reports_flags_and_draws_the_calibration(small_capture, tmp_path):

@@ -204,6 +204,17 @@ def check_figures(st: dict) -> dict:
         ),
         "max_split_rotation_deg": top(split, "rotation_deg"),
         "max_residual_ratio": top((st.get("residuals") or {}).get("views", {}), "ratio"),
+        # the views whose median residual is above their kind's by 1.2x or more: [ratio, the
+        # excess in px (median - the kind's median), observations]
+        "residual_views": {
+            v: [
+                round(r["ratio"], 3),
+                round(r["median_px"] * (1 - 1 / r["ratio"]), 4),
+                r["observations"],
+            ]
+            for v, r in (st.get("residuals") or {}).get("views", {}).items()
+            if r.get("ratio", 0) >= 1.2 and r.get("median_px") is not None
+        },
         "max_attempt_centre_mm": top(dict(enumerate(att)), "centre_mm"),
         "max_attempt_rotation_deg": top(dict(enumerate(att)), "rotation_deg"),
     }
