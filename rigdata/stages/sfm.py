@@ -215,6 +215,12 @@ class SfmConfig:
     # (wide, tele); tuning, refined keypoints: good solutions <= 1.32, wrong ones <= 1.25 (SIFT's
     # keypoints, all views pooled: good <= 1.29, a wrong minimum 2.0)
     max_residual_ratio: float = 1.5
+    # the same for a tele view (0 = max_residual_ratio). A tele's keypoints are aligned to a wide
+    # reference at 2-3x its scale and it holds few tracks (33-270 on small): stop 41, small 6100 +
+    # 19100, good solutions' teles reached 1.31-1.80 (2 of 60 flagged by a tele alone), their
+    # wide views < 1.3, the one wrong minimum above 1.3 at 1.89 on its wide (its tele 1.46). So
+    # above the good teles' largest, as max_scale_spread is
+    max_residual_ratio_tele: float = 2.0
     # --- the capture's timing (issue 26). Flagged in calibration.json, the stage record, every
     # packed sample's meta.json and the run's report, never a failure: a static scene is fine.
     # the views' exposure starts (metadata.frames offset_ms, the phones' timestamps) spread over
@@ -303,6 +309,7 @@ class SfmConfig:
                 "max_attempt_centre_mm",
                 "max_attempt_rotation_deg",
                 "max_residual_ratio",
+                "max_residual_ratio_tele",
                 "max_sync_spread_ms",
                 "max_row_drift_px",
                 "max_readout_shift_px",
@@ -597,10 +604,13 @@ def uncertainty_flags(stats: dict, cfg: SfmConfig, cap: Capture) -> list[str]:
             " deg apart",
         )
     for v, r in stats.get("residuals", {}).get("views", {}).items():
+        # max_residual_ratio = 0 turns the whole check off
+        tele = cap.view(v).camera == "tele" and cfg.max_residual_ratio_tele > 0
+        tele = tele and cfg.max_residual_ratio > 0
         over(
             f"view {v} median residual over the pooled of its kind",
             r["ratio"],
-            "max_residual_ratio",
+            "max_residual_ratio_tele" if tele else "max_residual_ratio",
             "x",
         )
     return out

@@ -460,6 +460,14 @@ def test_uncertainty_flags_name_the_view_and_the_figure(tiny_capture):
     assert any("p4_tele wide<->tele offset" in f for f in flags)
     assert any("p0_tele rotation, two halves" in f for f in flags)
     assert any("p2_wide median residual" in f for f in flags)
+    # a tele's residuals have their own bound (sfm.max_residual_ratio_tele, default 2.0)
+    tele = {"residuals": {"views": {"p2_tele": {"ratio": 1.9}, "p3_tele": {"ratio": 2.1}}}}
+    flags = sfm.uncertainty_flags(tele, sfm.SfmConfig(), cap)
+    assert len(flags) == 1 and "p3_tele" in flags[0] and "sfm.max_residual_ratio_tele" in flags[0]
+    # 0: the teles take the wide views' bound; max_residual_ratio = 0 turns both off
+    flags = sfm.uncertainty_flags(tele, sfm.SfmConfig(max_residual_ratio_tele=0.0), cap)
+    assert len(flags) == 2 and all("(sfm.max_residual_ratio)" in f for f in flags)
+    assert sfm.uncertainty_flags(tele, sfm.SfmConfig(max_residual_ratio=0.0), cap) == []
 
 
 def test_an_uncertain_solution_fails_or_is_kept_flagged(sfm_capture, tmp_path):
