@@ -177,19 +177,20 @@ def check_figures(st: dict) -> dict:
     whether or not it is beyond its bound, so that the bounds can be calibrated on a bench run
     without solving again: keys name the ``sfm.max_*`` bound each is compared with."""
 
-    def top(d: dict, key: str):
-        vals = [float(x[key]) for x in d.values() if x.get(key) is not None]
+    def top(figs, key: str):  # figs: the per-view figure dicts
+        vals = [float(x[key]) for x in figs if x.get(key) is not None]
         return round(max(vals), 4) if vals else None
 
     unc = (st.get("uncertainty") or {}).get("views", {})
     split = (st.get("split") or {}).get("views", {})
+    res = (st.get("residuals") or {}).get("views", {})
     att = [v for a in st.get("attempt_agreement", []) for v in a.get("views", {}).values()]
     ratios = [abs(float(r) - 1) for r in st.get("initial_scale_ratios", {}).values()]
     return {
-        "max_centre_sigma_mm": top(unc, "centre_mm"),
-        "max_rotation_sigma_deg": top(unc, "rotation_deg"),
+        "max_centre_sigma_mm": top(unc.values(), "centre_mm"),
+        "max_rotation_sigma_deg": top(unc.values(), "rotation_deg"),
         "max_scale_spread": round(max(ratios), 4) if ratios else None,
-        "max_split_centre_mm": top(split, "centre_mm"),
+        "max_split_centre_mm": top(split.values(), "centre_mm"),
         # the halves' disagreement in units of the view's reported centre sigma
         "split_centre_sigmas": round(
             max(
@@ -202,8 +203,8 @@ def check_figures(st: dict) -> dict:
             ),
             3,
         ),
-        "max_split_rotation_deg": top(split, "rotation_deg"),
-        "max_residual_ratio": top((st.get("residuals") or {}).get("views", {}), "ratio"),
+        "max_split_rotation_deg": top(split.values(), "rotation_deg"),
+        "max_residual_ratio": top(res.values(), "ratio"),
         # the views whose median residual is above their kind's by 1.2x or more: [ratio, the
         # excess in px (median - the kind's median), observations]
         "residual_views": {
@@ -212,11 +213,11 @@ def check_figures(st: dict) -> dict:
                 round(r["median_px"] * (1 - 1 / r["ratio"]), 4),
                 r["observations"],
             ]
-            for v, r in (st.get("residuals") or {}).get("views", {}).items()
+            for v, r in res.items()
             if r.get("ratio", 0) >= 1.2 and r.get("median_px") is not None
         },
-        "max_attempt_centre_mm": top(dict(enumerate(att)), "centre_mm"),
-        "max_attempt_rotation_deg": top(dict(enumerate(att)), "rotation_deg"),
+        "max_attempt_centre_mm": top(att, "centre_mm"),
+        "max_attempt_rotation_deg": top(att, "rotation_deg"),
     }
 
 

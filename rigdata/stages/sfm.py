@@ -604,9 +604,12 @@ def uncertainty_flags(stats: dict, cfg: SfmConfig, cap: Capture) -> list[str]:
             " deg apart",
         )
     for v, r in stats.get("residuals", {}).get("views", {}).items():
-        # max_residual_ratio = 0 turns the whole check off
-        tele = cap.view(v).camera == "tele" and cfg.max_residual_ratio_tele > 0
-        tele = tele and cfg.max_residual_ratio > 0
+        # a tele has its own bound where both are set (max_residual_ratio = 0: the check off)
+        tele = (
+            cap.view(v).camera == "tele"
+            and cfg.max_residual_ratio_tele > 0
+            and cfg.max_residual_ratio > 0
+        )
         over(
             f"view {v} median residual over the pooled of its kind",
             r["ratio"],
@@ -746,6 +749,7 @@ def _solve(
                 {
                     "attempt": k + 1,
                     "result": f"not started: sfm.max_seconds = {cfg.max_seconds:g} s reached",
+                    "time_limited": True,
                 }
             )
             break
@@ -809,11 +813,7 @@ def _solve(
         num_attempts=len(attempts),
         # attempts whose outcome the time limits decided (mapping stopped at its limit, or not
         # started as sfm.max_seconds was reached): on another machine or load it may differ
-        time_limited_attempts=[
-            a["attempt"]
-            for a in attempts
-            if a.get("time_limited") or a.get("result", "").startswith("not started")
-        ],
+        time_limited_attempts=[a["attempt"] for a in attempts if a.get("time_limited")],
         seconds=round(time.perf_counter() - t0, 1),
         timings=ss.clog.timings
         | {f"attempt_{a['attempt']}": a.get("phases", {}) for a in attempts},
