@@ -119,12 +119,13 @@ def rectified_errors(work: Path, truth_dir: Path, maps: dict | None = None) -> d
     doc = read_json(lay.rectified("doc"))
     truth = calibration_views(read_json(tl.calibration))
     W, H = doc["width"], doc["height"]
+    fb_px_m = float(doc.get("focal_px", 0.0)) * float(doc.get("baseline_m", 0.0))
     out: dict = {"views": {}}
     sides = {"left": doc["left"], "right": doc["right"]}
     occ_true = {}
     for side, other in (("right", "left"), ("left", "right")):
         row, occ_true[side], side_maps = _side_errors(
-            lay, tl, truth, sides[side], sides[other], side, W, H
+            lay, tl, truth, sides[side], sides[other], side, W, H, fb_px_m
         )
         out["views"][side] = row
         if maps is not None:
@@ -154,9 +155,18 @@ def rectified_errors(work: Path, truth_dir: Path, maps: dict | None = None) -> d
     return out
 
 
-def _side_errors(lay, tl, truth, s: dict, o: dict, side: str, W: int, H: int):
+#: a pixel is truly occluded in the other view where a surface at least this much disparity
+#: (px) nearer hides it there; nearer by less is its own surface, resampled at a grazing angle
+#: or at the junction of two surfaces (half of supplement B.2's Delta of 1 px; before issue 27's
+#: stop 42 any surface 1 % nearer in depth counted, which on far floors is 0.02 px)
+OCCLUDER_MIN_PX = 0.5
+
+
+def _side_errors(lay, tl, truth, s: dict, o: dict, side: str, W: int, H: int, fb_px_m: float = 0.0):
     """One rectified view (``s``, the other ``o``) against the truth correspondence: its row
-    of figures, its true occlusion (H, W) bool and its error maps."""
+    of figures, its true occlusion (H, W) bool and its error maps. ``fb_px_m``: the pair's
+    focal length (px) x baseline (m), for :data:`OCCLUDER_MIN_PX` (0: any surface 1 % nearer
+    in depth hides)."""
     from rigdata.geometry.rectify import resample_depth
     from rigdata.io.images import read_exr, read_png
 
@@ -164,17 +174,20 @@ def _side_errors(lay, tl, truth, s: dict, o: dict, side: str, W: int, H: int):
     cam_s, pose_s = truth[s["view"]]
     cam_o, pose_o = truth[o["view"]]
     z_s, _ = resample_depth(read_exr(tl.depth(s["view"])), xy)
-    p_o, vis, _inside = truth_correspondence(
-        xy,
-        z_s,
-        cam_s,
-        pose_s,
-        cam_o,
-        pose_o,
-        read_exr(tl.depth(o["view"])),
-        np.asarray(o["rect_to_source_homography"]),
+    follow = dict(
+        xy_src=xy,
+        z_src_truth=z_s,
+        cam_s=cam_s,
+        pose_s=pose_s,
+        cam_o=cam_o,
+        pose_o=pose_o,
+        depth_o_truth=read_exr(tl.depth(o["view"])),
+        H_o=np.asarray(o["rect_to_source_homography"]),
         est_cam_o=camera_from_json(o["source_intrinsics"]) if "source_intrinsics" in o else None,
     )
+    p_o, vis, _inside = truth_correspondence(**follow)
+    # true occlusion: hidden behind a surface at least OCCLUDER_MIN_PX of disparity nearer
+    _, vis_occ, _ = truth_correspondence(**follow, occluder_min_px=OCCLUDER_MIN_PX, fb_px_m=fb_px_m)
     grid = np.stack(
         np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64)), axis=-1
     )
@@ -216,7 +229,7 @@ def _side_errors(lay, tl, truth, s: dict, o: dict, side: str, W: int, H: int):
             "coverage": float(conf_on.sum() / max(1, (on & valid).sum())),
             "confident": _weighted(disp - d_true, conf_on.astype(np.float64)),
         }
-    occluded = in_other & ~vis
+    occluded = in_other & ~vis_occ
     side_maps = {
         "err": (disp - d_true).astype(np.float32),
         "known": known,

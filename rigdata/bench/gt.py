@@ -9,8 +9,10 @@ the simulator's truth (:mod:`rigdata.audit`). Per capture, then the mean:
   one plane of the truth, absrel;
 * the centre pair, both rectified views: coverage (C >= 0.5 among the pixels with truth),
   MAE, bad-1, bad-2 on C >= 0.5 and C-weighted, the vertical error RMS;
-* occlusion masks: precision and recall at C_occ >= 0.25 (mean of the two views), and a line
-  with both at C_occ >= 0.1, 0.25, 0.5, 0.75, 0.9 (``occlusion_precision_at_<t>``);
+* occlusion masks: precision and recall at C_occ >= 0.25 (mean of the two views, and of each
+  view alone: ``occlusion_precision_right`` ..., the right view's C^occ_r being the mask the
+  paper evaluates on and rigdata's trainer reads), and a line with both at C_occ >= 0.1, 0.25,
+  0.5, 0.75, 0.9 (``occlusion_precision_at_<t>``, mean of the views; ``..._right_at_<t>``);
 * sparsification of the right view: the coverage at which its most confident pixels are
   99 %, 98 %, 95 % within 1 px (:func:`rigdata.audit.sparsification`);
 * wall time per stage (from the stage records);
@@ -62,6 +64,8 @@ COLUMNS = [
     ("vert", "vertical_rms_px", ".3f"),
     ("occ P", "occlusion_precision", ".3f"),
     ("occ R", "occlusion_recall", ".3f"),
+    ("occr P", "occlusion_precision_right", ".3f"),
+    ("occr R", "occlusion_recall_right", ".3f"),
     ("sp99", "right_coverage_at_99", ".3f"),
     ("sp98", "right_coverage_at_98", ".3f"),
     ("sp95", "right_coverage_at_95", ".3f"),
@@ -141,6 +145,12 @@ def capture_metrics(work: Path, truth_dir: Path, preview: Path | None = None) ->
                 np.nanmean([o["precision_c025"] for o in occ.values()])
             )
             m["occlusion_recall"] = float(np.nanmean([o["recall_c025"] for o in occ.values()]))
+            for side, o in occ.items():
+                m[f"occlusion_precision_{side}"] = o["precision_c025"]
+                m[f"occlusion_recall_{side}"] = o["recall_c025"]
+                for th, prec, rec in o.get("curve", []):
+                    m[f"occlusion_precision_{side}_at_{th:g}"] = prec
+                    m[f"occlusion_recall_{side}_at_{th:g}"] = rec
             curves = [o["curve"] for o in occ.values() if "curve" in o]
             for i, row in enumerate(curves[0] if curves else []):
                 th = row[0]
@@ -203,17 +213,20 @@ def format_rows(rows: list[dict], mean: dict) -> list[str]:
             f"({g('all_pixels'):.0f} px a capture); right view coverage {g('right_coverage'):.3f}, "
             f"bad-2 {100 * g('right_bad2'):.2f} % ({g('right_pixels'):.0f} px)"
         )
-    curve = sorted(
-        (float(k.rsplit("_", 1)[1]), k) for k in mean if k.startswith("occlusion_precision_at_")
-    )
-    if curve:
-        lines.append(
-            "occlusion, mean of the captures, precision / recall at C_occ >= t: "
-            + ", ".join(
-                f"t {t:g}: {mean[k]:.3f} / {mean[k.replace('precision', 'recall')]:.3f}"
-                for t, k in curve
+    for which, prefix in (
+        ("mean of the views", "occlusion_precision_at_"),
+        ("right view", "occlusion_precision_right_at_"),
+        ("left view", "occlusion_precision_left_at_"),
+    ):
+        curve = sorted((float(k.rsplit("_", 1)[1]), k) for k in mean if k.startswith(prefix))
+        if curve:
+            lines.append(
+                f"occlusion ({which}), mean of the captures, precision / recall at C_occ >= t: "
+                + ", ".join(
+                    f"t {t:g}: {mean[k]:.3f} / {mean[k.replace('precision', 'recall')]:.3f}"
+                    for t, k in curve
+                )
             )
-        )
     return lines
 
 

@@ -22,6 +22,8 @@ def truth_correspondence(
     H_o: np.ndarray,
     vis_tol: float = 0.01,
     est_cam_o: Camera | None = None,
+    occluder_min_px: float = 0.0,
+    fb_px_m: float = 0.0,
 ):
     """Follow the true 3D point seen at source pixels ``xy_src`` into the other view.
 
@@ -32,6 +34,13 @@ def truth_correspondence(
     Returns the other view's rectified pixel (H, W, 2), whether the point is visible there
     (inside, and not behind a closer surface by more than ``vis_tol`` relative depth), and
     whether it is inside the other source image at all.
+
+    With ``occluder_min_px`` > 0 and the rectified pair's ``fb_px_m`` (focal px x baseline m,
+    so that disparity = fb / z), a point also counts as visible where the closer surface is
+    less than ``occluder_min_px`` of disparity nearer (``fb (1/z_there - 1/z)``): a grazing
+    floor or the junction of two surfaces, resampled, is "behind" its own neighbour by a
+    fraction of a pixel, which no stereo test (nor supplement B.2, with its 1 px Delta)
+    calls an occlusion.
     """
     from rigdata.geometry.rectify import resample_depth
 
@@ -47,7 +56,12 @@ def truth_correspondence(
         & (uv[..., 1] <= cam_o.height - 0.5)
     )
     z_there, _ = resample_depth(depth_o_truth, uv.astype(np.float32))
-    visible = inside & (z_there > 0) & (z_there >= (1 - vis_tol) * z)
+    behind = z_there < (1 - vis_tol) * z
+    if occluder_min_px > 0 and fb_px_m > 0:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            nearer_px = fb_px_m * (1 / np.where(z_there > 0, z_there, np.inf) - 1 / z)
+        behind &= nearer_px >= occluder_min_px
+    visible = inside & (z_there > 0) & ~behind
     uv_p = est_cam_o.undistort_pixels(uv) if est_cam_o is not None else uv
     p = np.concatenate([uv_p, np.ones(uv.shape[:-1] + (1,))], axis=-1) @ np.linalg.inv(H_o).T
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -25,25 +25,38 @@ __all__ = ["OcclusionConfig", "OcclusionResult", "run"]
 log = logging.getLogger(__name__)
 STAGE = "occlusion"
 #: the version of this stage's algorithm: bump it on any change of what it computes
-ALGORITHM = "2"  # 2: the pre-band confidence; occlusion.occluder_margin_px
+ALGORITHM = (
+    "3"  # 2: the pre-band confidence; occluder_margin_px. 3: occluder_rows_px, near_margin_px
+)
 
 
 @dataclass(frozen=True, kw_only=True)
 class OcclusionConfig:
     """``[occlusion]``: ``delta_px`` is the paper's Delta, the left/right consistency tolerance (px);
     ``occluder_margin_px`` how many pixels beyond ``x'`` the occluder must also be consistent
-    and in front (:mod:`rigdata.geometry.occlusion`; 0 = the paper's test)."""
+    and in front, ``occluder_rows_px`` how many rows above and below it must be too, and
+    ``near_margin_px`` how many pixels inside its strip (away from the occluding edge) a pixel
+    must lie (:mod:`rigdata.geometry.occlusion`; all 0 = the paper's test)."""
 
     delta_px: float = 1.0
-    occluder_margin_px: int = 2  # rigdata default; the paper (du2net.toml): 0
+    # rigdata's defaults (issue 27's tuning captures, docs/measurements.md); the paper's test
+    # (du2net.toml) has all three at 0
+    occluder_margin_px: int = 3
+    occluder_rows_px: int = 1
+    near_margin_px: int = 2
 
     def __post_init__(self) -> None:
         check_range(
             "occlusion",
             self,
             positive=("delta_px",),
-            non_negative=("occluder_margin_px",),
-            at_most={"occluder_margin_px": 64, "delta_px": 64},
+            non_negative=("occluder_margin_px", "occluder_rows_px", "near_margin_px"),
+            at_most={
+                "occluder_margin_px": 64,
+                "occluder_rows_px": 64,
+                "near_margin_px": 64,
+                "delta_px": 64,
+            },
         )
 
 
@@ -77,14 +90,11 @@ def run(
     if rec := reuse(SPEC, work, config, inputs, force):
         return OcclusionResult(work=work, occ=paths, stats=rec["stats"], reused=True)
     d_l, d_r, c_l, c_r = (read_exr(lay.rectified(n)) for n in names)
+    margins = (config.occluder_margin_px, config.occluder_rows_px, config.near_margin_px)
     with StageWriter(SPEC, work, config, inputs) as w:
         occ = {
-            "right": occlusion_confidence(
-                d_r, d_l, c_r, c_l, "right", config.delta_px, config.occluder_margin_px
-            ),
-            "left": occlusion_confidence(
-                d_l, d_r, c_l, c_r, "left", config.delta_px, config.occluder_margin_px
-            ),
+            "right": occlusion_confidence(d_r, d_l, c_r, c_l, "right", config.delta_px, *margins),
+            "left": occlusion_confidence(d_l, d_r, c_l, c_r, "left", config.delta_px, *margins),
         }
         for s, m in occ.items():
             write_exr(w.out(paths[s]), m)

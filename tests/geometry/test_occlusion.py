@@ -97,3 +97,51 @@ def test_occluder_margin_removes_the_false_occlusions_of_a_fattened_foreground()
     np.testing.assert_array_equal(np.flatnonzero(m), np.arange(25, 29))
     ml = occlusion_set(d_l, d_r, "left", margin=2)[0][0]
     np.testing.assert_array_equal(np.flatnonzero(ml), np.arange(21, 25))
+
+
+def _tall_scene(rows_fg: tuple[int, int], h: int = 7):
+    """Like :func:`_scene` but ``h`` rows high, the foreground on rows ``rows_fg`` only."""
+    d_r = np.full((h, W), BG)
+    d_l = np.full((h, W), BG)
+    r0, r1 = rows_fg
+    d_r[r0:r1, FG_RIGHT[0] : FG_RIGHT[1]] = FG
+    d_l[r0:r1, FG_RIGHT[0] + int(FG) : FG_RIGHT[1] + int(FG)] = FG
+    return d_r, d_l
+
+
+def test_occluder_rows_remove_the_false_occlusions_of_a_foreground_fattened_upwards():
+    """The foreground truly on rows 2..5, estimated one row too high (row 1) in both views: the
+    paper's test then marks a strip on row 1, where nothing is occluded; ``rows = 1`` asks the
+    occluder to be in front on the rows above and below too, and marks only true occlusions."""
+    true = occlusion_set(*_tall_scene((2, 6)), "right")[0]
+    d_r, d_l = _tall_scene((1, 6))
+    paper = occlusion_set(d_r, d_l, "right")[0]
+    assert paper[1, 25:31].all() and not true[1].any()  # a visible strip marked occluded
+    m = occlusion_set(d_r, d_l, "right", rows=1)[0]
+    assert not (m & ~true).any()
+    np.testing.assert_array_equal(np.flatnonzero(m.any(axis=1)), [2, 3, 4])  # rows 1 and 5 lost
+    np.testing.assert_array_equal(np.flatnonzero(m[3]), np.arange(25, 31))
+
+
+def test_near_margin_removes_a_foreground_edge_placed_too_far_in():
+    """The right view's foreground edge one pixel too far in (column 24, truly foreground, took
+    the background's disparity): the paper's test marks that visible pixel occluded (its left
+    position lands on the foreground); ``near = 1`` asks the pixel to lie a pixel inside its strip."""
+    d_r, d_l = _scene()
+    true = occlusion_set(d_r, d_l, "right")[0][0]  # [25, 31)
+    d_r[:, FG_RIGHT[1] - 1] = BG
+    paper = occlusion_set(d_r, d_l, "right")[0][0]
+    assert paper[24] and not true[24]  # [24, 30): 30's occluder no longer maps back consistently
+    m = occlusion_set(d_r, d_l, "right", near=1)[0][0]
+    assert not (m & ~true).any()
+    np.testing.assert_array_equal(np.flatnonzero(m), np.arange(25, 30))
+    # on the clean scene it costs `near` pixels at the strip's occluding end, in both views
+    d_r, d_l = _scene()
+    np.testing.assert_array_equal(
+        np.flatnonzero(occlusion_set(d_r, d_l, "right", near=2)[0][0]), np.arange(27, 31)
+    )
+    np.testing.assert_array_equal(
+        np.flatnonzero(occlusion_set(d_l, d_r, "left", near=2)[0][0]), np.arange(19, 23)
+    )
+    with pytest.raises(ValueError):
+        occlusion_set(d_r, d_l, "right", near=-1)

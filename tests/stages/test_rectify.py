@@ -103,7 +103,7 @@ def test_true_disparity_gives_precise_occlusion(rectified):
     doc = read_json(WorkLayout(work).rectified("doc"))
     truth = audit.sfm.calibration_views(read_json(cap / "truth/calibration.json"))
     W = doc["width"]
-    d, t = {}, {}
+    d, t, t_half = {}, {}, {}
     for side, other in (("right", "left"), ("left", "right")):
         s, o = doc[side], doc[other]
         xy = read_exr(WorkLayout(work).rectified(f"warp_{side}"))
@@ -116,13 +116,30 @@ def test_true_disparity_gives_precise_occlusion(rectified):
             read_exr(cap / f"truth/depth/{o['view']}.exr"),
             np.asarray(o["rect_to_source_homography"]),
         )
+        _, vis_half_px, _ = audit.rectified.truth_correspondence(
+            xy,
+            z,
+            *truth[s["view"]],
+            *truth[o["view"]],
+            read_exr(cap / f"truth/depth/{o['view']}.exr"),
+            np.asarray(o["rect_to_source_homography"]),
+            occluder_min_px=audit.rectified.OCCLUDER_MIN_PX,
+            fb_px_m=doc["focal_px"] * doc["baseline_m"],
+        )
         x = np.arange(W)[None, :]
         d[side] = np.where(z > 0, (p[..., 0] - x) * (1 if side == "right" else -1), 0)
-        t[side] = (p[..., 0] >= 0) & (p[..., 0] < W) & ~vis & (z > 0)
+        inside = (p[..., 0] >= 0) & (p[..., 0] < W) & (z > 0)
+        t[side] = inside & ~vis
+        t_half[side] = inside & ~vis_half_px
     for side, other in (("right", "left"), ("left", "right")):
         m, _ = occlusion_set(d[side], d[other], side)
         assert m.sum() > 100
         assert t[side][m].mean() > 0.9
+        # the audit's true occlusion (hidden by a surface >= 0.5 px of disparity nearer) only
+        # drops pixels, those hidden by a hair (resampled grazing surfaces); B.2 finds more of it
+        assert not (t_half[side] & ~t[side]).any()
+        assert t_half[side][m].mean() > 0.9
+        assert m[t_half[side]].mean() > m[t[side]].mean()
 
 
 def test_rerun_is_skipped(rectified):
