@@ -25,9 +25,8 @@ __all__ = ["OcclusionConfig", "OcclusionResult", "run"]
 log = logging.getLogger(__name__)
 STAGE = "occlusion"
 #: the version of this stage's algorithm: bump it on any change of what it computes
-ALGORITHM = (
-    "3"  # 2: the pre-band confidence; occluder_margin_px. 3: occluder_rows_px, near_margin_px
-)
+#: (2: the pre-band confidence, occluder_margin_px; 3: occluder_rows_px, near_margin_px)
+ALGORITHM = "3"
 
 
 @dataclass(frozen=True, kw_only=True)
