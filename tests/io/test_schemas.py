@@ -81,3 +81,29 @@ def test_code_defaults_are_rigdata_toml_and_du2net_toml_is_the_paper():
     assert paper["confidence"].min_baseline_m == 0 and paper["confidence"].edge_band_px == 0
     assert paper["confidence"].min_distinctiveness == 0
     assert paper["occlusion"].occluder_margin_px == 0 and paper["occlusion"].delta_px == 1
+
+
+def test_dense_pipeline_is_rigdata_toml_with_the_wider_filter_and_the_gate_only():
+    """`pipelines/rigdata-dense.toml` (issue 27) departs from `rigdata.toml` in exactly the cost
+    filter's two sigmas, the distinctiveness maps and their gate."""
+    import dataclasses
+
+    from rigdata.config import build
+
+    root = EXAMPLES.parents[1] / "pipelines"
+    quality, dense = build(root / "rigdata.toml"), build(root / "rigdata-dense.toml")
+    diff = {
+        (stage, f.name)
+        for stage in quality
+        if dataclasses.is_dataclass(quality[stage])
+        for f in dataclasses.fields(quality[stage])
+        if getattr(quality[stage], f.name) != getattr(dense[stage], f.name)
+    }
+    assert diff == {
+        ("mvs", "sigma_spatial"),
+        ("mvs", "sigma_range"),
+        ("mvs", "distinctiveness"),
+        ("confidence", "min_distinctiveness"),
+    }
+    assert dense["mvs"].sigma_spatial == 8 and dense["mvs"].sigma_range == 4
+    assert dense["confidence"].min_distinctiveness == 0.15
