@@ -39,6 +39,7 @@ def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(t
     assert not (out / "runs" / "variant-du2net-s0").exists()
     assert res["variants"]["du2net"]["all_mae"] == res["sources"]["rigdata"]["all_mae"]
     assert res["protocol"]["crop"] == [32, 48] and res["protocol"]["lr_schedule"] == "cosine"
+    assert res["protocol"]["dc_cost"] == "cosine"  # the cost that learns at this size
     # the floor: one constant per test image; it is a real figure, above 0
     assert res["constant_floor"]["all_mae"] > 0
     assert res["train_captures"] == 2 and res["test_captures"] == 1
@@ -64,6 +65,12 @@ def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(t
     assert all(
         r["train_seconds"] < 1 for r in json.loads(again.output.strip().splitlines()[-1])["runs"]
     )
+    # a run of another DC cost is never reused as this one
+    other = CliRunner().invoke(
+        main, ["-q", "bench", "train-value", "--out", str(out), "--quick", "--dc-cost", "l1"]
+    )
+    assert other.exit_code != 0 and "DC cost is cosine" in other.output
+    assert "Traceback" not in other.output
 
 
 def test_train_value_refuses_unknown_sources_before_any_work(tmp_path):

@@ -63,10 +63,18 @@ def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool)
     run = out / "runs" / name
     ck = run / "checkpoint.pt"
     if (run / "config.json").is_file():  # a run of earlier shards is never mixed in
-        was = read_json(run / "config.json").get("shards_digest")
-        if was != load_index(shards)["source_digest"]:
+        saved = read_json(run / "config.json")
+        if saved.get("shards_digest") != load_index(shards)["source_digest"]:
             raise InputError(
                 "this run was trained on other shards (the dataset changed since): give another "
+                "--out, or remove this run folder",
+                run,
+            )
+        # nor a run of another model (before --dc-cost, every run used the paper's l1)
+        was_cost = (saved.get("train") or {}).get("dc_cost", "l1")
+        if was_cost != cfg.dc_cost:
+            raise InputError(
+                f"this run's DC cost is {was_cost}, not --dc-cost {cfg.dc_cost}: give another "
                 "--out, or remove this run folder",
                 run,
             )
@@ -178,6 +186,7 @@ def bench_train_value(
     photometric: bool = True,
     eval_every: int | None = None,
     patience: int = 4,
+    dc_cost: str = "cosine",
     progress: bool = True,
     echo=print,
 ) -> dict:
@@ -218,6 +227,8 @@ def bench_train_value(
         # the DC volume's range from the data: the paper's 0..128 px leaves 11 of 17
         # hypotheses beyond any `small` pixel (see rigdata/train/model.py)
         max_disparity_px=0,
+        # the paper's l1 cost learns no stereo at this size (rigdata/train/model.py): cosine
+        dc_cost=dc_cost,
     )
     out = Path(out)
     claim_output_dir(out, "bench-train-value", "the benchmark folder (bench train-value --out)")
@@ -294,6 +305,7 @@ def bench_train_value(
             "eval_every": base.eval_every,
             "early_stop_patience": base.early_stop_patience,
             "max_disparity_px": "from the training split (meta.json disparity_px + 10 %)",
+            "dc_cost": dc_cost,
             "validation": "the val captures against each run's own labels; the best model "
             "is tested",
         },
@@ -422,6 +434,14 @@ def bench_train_value(
     help="Validations without a lower MAE before a run stops (0 = never stop early).",
 )
 @click.option(
+    "--dc-cost",
+    type=click.Choice(["cosine", "l1"]),
+    default="cosine",
+    show_default=True,
+    help="The DC cost volume's matching cost: cosine (unit-length features) or the paper's l1, "
+    'which learns no stereo at this size (README, "Training that learns stereo on a CPU").',
+)
+@click.option(
     "--quick",
     is_flag=True,
     help="A minute's check of the whole command: 3 tiny captures, truth calibration, 2 steps, one seed.",
@@ -451,6 +471,7 @@ def train_value_cmd(
     val_fraction,
     eval_every,
     patience,
+    dc_cost,
     quick,
     pipeline,
 ):
@@ -486,6 +507,7 @@ def train_value_cmd(
         val_fraction=val_fraction,
         eval_every=eval_every,
         patience=patience,
+        dc_cost=dc_cost,
     )
     if quick:  # no validation split: 3 captures make 2 train / 1 test
         kw |= dict(

@@ -132,6 +132,14 @@ import click
     help="Learn the softmax temperature of the DC and DP volumes (from the paper's 0.5).",
 )
 @click.option(
+    "--dc-cost",
+    type=click.Choice(["l1", "cosine"]),
+    default=None,
+    help="The DC cost volume's matching cost: l1 (the paper's, the default) or cosine (the "
+    "features scaled to unit length first; learns stereo at sizes a CPU trains, README "
+    '"Training that learns stereo on a CPU").',
+)
+@click.option(
     "--grad-clip",
     type=click.FloatRange(0),
     default=None,
@@ -164,6 +172,7 @@ def train_reference(
     photometric,
     max_disparity_px,
     learn_temperature,
+    dc_cost,
     grad_clip,
 ) -> None:
     """Train the bundled Du²Net reference model on rigdata SHARDS (the train split).
@@ -200,6 +209,7 @@ def train_reference(
         "photometric": photometric,
         "max_disparity_px": max_disparity_px,
         "learn_temperature": learn_temperature,
+        "dc_cost": dc_cost,
     }
     cfg = trainer.with_overrides(
         trainer.TrainConfig(),

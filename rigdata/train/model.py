@@ -56,6 +56,15 @@ median 0.15 after 420 steps -- and its soft-argmax sits at 35 px where the truth
   paper's 0.5), as a learnt softmax temperature sharpens a soft-argmax (Hinton et al. 2015's
   temperature; a learnt scale on a cost volume's logits, e.g. Kendall et al. 2017's
   soft-argmin with a learnt cost scale).
+* ``dc_cost``: ``"l1"`` (the paper's) or ``"cosine"``: ``COSINE_SCALE * (1 - cos)`` of the
+  two feature vectors, each scaled to unit length first (the cosine similarity of MC-CNN-fast,
+  Zbontar & LeCun 2016; DispNetC's correlation layer, Mayer et al. 2016, on normalised
+  features). Its logits stay in a fixed range (0..2 COSINE_SCALE / t) whatever the features'
+  magnitude, so the softmax can neither start flat nor saturate. Measured on `small`
+  captures (issue 28; README, "Training that learns stereo on a CPU"): with ``l1`` the DC
+  branch learns nothing in 1500 steps (its validation MAE 11-12 px against the one-constant
+  floor's 4.7) and the whole model stays at the floor; with ``cosine`` the DC estimate is at
+  3.6 px and the model at 2.8 px after 1250 steps.
 
 Variants (the structure of the paper's Table 1): ``du2net`` (DC+DP volume, RGB+DP
 refinement), ``dc-only`` (the DC volume alone, RGB refinement: a StereoNet-like baseline,
@@ -78,6 +87,7 @@ __all__ = [
     "soft_argmax",
     "confidence_volume",
     "sample_at",
+    "DC_COSTS",
 ]
 
 SLOPE = 0.2
@@ -227,6 +237,30 @@ def dc_cost(f_l: torch.Tensor, f_r: torch.Tensor, max_disp: int = 16) -> torch.T
     )
 
 
+#: the cosine cost's range: 0 (the same direction) .. 2 * COSINE_SCALE (opposite); with the
+#: paper's t = 0.5 the logits span 0..20, a softmax that can be sharp but is never one-hot at
+#: initialisation
+COSINE_SCALE = 5.0
+
+
+def dc_cost_cosine(f_l: torch.Tensor, f_r: torch.Tensor, max_disp: int = 16) -> torch.Tensor:
+    """``COSINE_SCALE * (1 - cos)`` cost (B, max_disp + 1, h, w) of right pixel x against left
+    pixel x + d, the features (B, C, h, w) scaled to unit length over C first (a zero vector
+    stays zero: cost COSINE_SCALE)."""
+    w = f_r.shape[-1]
+    fl = F.normalize(f_l, dim=1)
+    fr = F.normalize(f_r, dim=1)
+    padded = F.pad(fl, (0, max_disp, 0, 0), mode="replicate")
+    return torch.stack(
+        [COSINE_SCALE * (1 - (fr * padded[..., d : d + w]).sum(1)) for d in range(max_disp + 1)],
+        1,
+    )
+
+
+#: the DC cost volume's matching cost: the paper's l1, or the cosine of normalised features
+DC_COSTS = {"l1": dc_cost, "cosine": dc_cost_cosine}
+
+
 class DPCost(nn.Module):
     """The implicit DP cost volume: (B, 2, h, w) -> (B, N_d, ceil(h/4), ceil(w/4))."""
 
@@ -318,9 +352,13 @@ class Du2Net(nn.Module):
         t: float = 0.5,
         gamma: float = 0.1,
         learn_temperature: bool = False,
+        dc_cost: str = "l1",
     ):
         super().__init__()
         self.variant = Variant(variant)
+        if dc_cost not in DC_COSTS:
+            raise ValueError(f"dc_cost {dc_cost!r}: must be one of {', '.join(DC_COSTS)}")
+        self.dc_cost = str(dc_cost)
         if not 1 <= int(max_disp) <= 64:
             raise ValueError(f"max_disp {max_disp}: must be 1..64 hypotheses of 8 px")
         self.max_disp, self.t, self.gamma = int(max_disp), t, gamma
@@ -375,7 +413,8 @@ class Du2Net(nn.Module):
             raise ValueError(f"image size {W}x{H} must be a multiple of {self.stride}")
         f_l, f_r = self.features(left), self.features(right)
         t_dc, t_dp = self.log_t.exp() if self.learn_temperature else (self.t, self.t)
-        conf_dc = confidence_volume(dc_cost(f_l, f_r, self.max_disp), t_dc)  # (B, D+1, h8, w8)
+        cost = DC_COSTS[self.dc_cost](f_l, f_r, self.max_disp)
+        conf_dc = confidence_volume(cost, t_dc)  # (B, D+1, h8, w8)
         d_dc = soft_argmax(conf_dc, self.z)[:, None]  # full-res px, on the 1/8 grid
         out = {"alpha": None, "beta": None, "dp_fit": None}
         vols = [conf_dc]

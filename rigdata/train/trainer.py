@@ -105,6 +105,9 @@ class TrainConfig:
     # largest meta.json disparity_px + 10 % (resolved when the run starts, and saved so)
     max_disparity_px: float = 128.0
     learn_temperature: bool = False  # learn t of the DC and DP volumes (model.py)
+    # the DC volume's matching cost: "l1" (the paper's) or "cosine" (unit-length features;
+    # rigdata.train.model, issue 28: the one of the two that learns stereo at `small` size)
+    dc_cost: str = "l1"
     # where the training labels come from (rigdata.train.labels): "rigdata" (the shards' ground
     # truth and C_gt) or "sgbm" (OpenCV SGBM pseudo-labels on the same rectified pairs, its
     # left-right check as the confidence); evaluation always uses the shards' ground truth
@@ -156,6 +159,12 @@ class TrainConfig:
                 "eval_against",
                 self.eval_against,
                 f"must be empty (the run's labels) or one of {', '.join(LabelSource)}",
+            )
+        from rigdata.train.model import DC_COSTS
+
+        if self.dc_cost not in DC_COSTS:
+            raise config_error(
+                "train", "dc_cost", self.dc_cost, f"must be one of {', '.join(DC_COSTS)}"
             )
         if self.lr_schedule not in ("step", "cosine"):
             raise config_error("train", "lr_schedule", self.lr_schedule, "must be step or cosine")
@@ -415,6 +424,7 @@ def _start(cfg: TrainConfig, lay: TrainLayout, dev, resume: bool) -> tuple:
         cfg.variant,
         max_disp=hypotheses(cfg.max_disparity_px),
         learn_temperature=cfg.learn_temperature,
+        dc_cost=cfg.dc_cost,
     ).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ck_path = lay.checkpoint

@@ -90,6 +90,7 @@ def test_cosine_schedule_warms_up_then_decays_to_the_floor():
         ({"crop_height": 100}, "crop_height"),
         ({"early_stop_patience": 2}, "early_stop_patience"),
         ({"eval_against": "oracle"}, "eval_against"),
+        ({"dc_cost": "l2"}, "dc_cost"),
     ],
 )
 def test_bad_settings_are_refused_by_name(kw, key):
@@ -259,3 +260,38 @@ def test_a_resume_with_more_steps_keeps_the_runs_lr_batch_and_seed(tiny_shards, 
     assert r.exit_code == 0, r.output
     was = load_checkpoint(run / "checkpoint.pt", "cpu")["config"]
     assert (was["steps"], was["lr"], was["seed"]) == (4, 2e-4, 7)
+
+
+def test_the_cosine_dc_cost_finds_the_shift_whatever_the_features_scale():
+    from rigdata.train.model import COSINE_SCALE, Du2Net, dc_cost, dc_cost_cosine
+
+    g = torch.Generator().manual_seed(3)
+    f_l = torch.randn(1, 8, 6, 20, generator=g)
+    d_true = 3
+    f_r = torch.zeros_like(f_l)
+    f_r[..., : 20 - d_true] = f_l[..., d_true:]  # right x sees left x + d
+    f_r[..., 20 - d_true :] = torch.randn(1, 8, 6, d_true, generator=g)
+    c = dc_cost_cosine(f_l, f_r, max_disp=5)
+    assert c.shape == (1, 6, 6, 20)
+    inner = c[..., : 20 - 5]
+    assert (inner.argmin(1) == d_true).all()
+    assert torch.allclose(inner[:, d_true], torch.zeros_like(inner[:, d_true]), atol=1e-5)
+    assert float(c.min()) >= -1e-5 and float(c.max()) <= 2 * COSINE_SCALE + 1e-5
+    # scale-free: features 100x larger give the same cost; the l1 cost grows 100x
+    assert torch.allclose(dc_cost_cosine(100 * f_l, 100 * f_r, 5), c, atol=1e-4)
+    assert torch.allclose(dc_cost(100 * f_l, 100 * f_r, 5), 100 * dc_cost(f_l, f_r, 5), rtol=1e-4)
+    with pytest.raises(ValueError, match="dc_cost"):
+        Du2Net("dc-only", dc_cost="l2")
+
+
+def test_a_cosine_run_saves_its_cost_and_its_checkpoint_rebuilds_it(tiny_shards, tmp_path):
+    from rigdata.train.checkpoint import load_checkpoint, model_from_checkpoint
+
+    cfg = trainer.TrainConfig(steps=2, lr=1e-3, workers=0, variant="dc-only", dc_cost="cosine")
+    trainer.run(cfg, tiny_shards, tmp_path / "run", progress=False)
+    ck = load_checkpoint(tmp_path / "run/checkpoint.pt")
+    assert ck["config"]["dc_cost"] == "cosine"
+    assert model_from_checkpoint(ck, tmp_path / "run/checkpoint.pt").dc_cost == "cosine"
+    # a checkpoint from before the option: the paper's l1
+    del ck["config"]["dc_cost"]
+    assert model_from_checkpoint(ck, tmp_path / "run/checkpoint.pt").dc_cost == "l1"
