@@ -40,6 +40,7 @@ def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(t
     assert res["variants"]["du2net"]["all_mae"] == res["sources"]["rigdata"]["all_mae"]
     assert res["protocol"]["crop"] == [32, 48] and res["protocol"]["lr_schedule"] == "cosine"
     assert res["protocol"]["dc_cost"] == "cosine"  # the cost that learns at this size
+    assert res["protocol"]["detach_fit"] is True
     # the floor: one constant per test image; it is a real figure, above 0
     assert res["constant_floor"]["all_mae"] > 0
     assert res["train_captures"] == 2 and res["test_captures"] == 1
@@ -69,7 +70,7 @@ def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(t
     other = CliRunner().invoke(
         main, ["-q", "bench", "train-value", "--out", str(out), "--quick", "--dc-cost", "l1"]
     )
-    assert other.exit_code != 0 and "DC cost is cosine" in other.output
+    assert other.exit_code != 0 and "dc_cost is cosine" in other.output
     assert "Traceback" not in other.output
 
 

@@ -70,14 +70,16 @@ def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool)
                 "--out, or remove this run folder",
                 run,
             )
-        # nor a run of another model (before --dc-cost, every run used the paper's l1)
-        was_cost = (saved.get("train") or {}).get("dc_cost", "l1")
-        if was_cost != cfg.dc_cost:
-            raise InputError(
-                f"this run's DC cost is {was_cost}, not --dc-cost {cfg.dc_cost}: give another "
-                "--out, or remove this run folder",
-                run,
-            )
+        # nor a run of another model (before these options every run had the paper's l1
+        # cost and an undetached fit)
+        was = saved.get("train") or {}
+        for key, default in (("dc_cost", "l1"), ("detach_fit", False)):
+            if was.get(key, default) != getattr(cfg, key):
+                raise InputError(
+                    f"this run's {key} is {was.get(key, default)}, not {getattr(cfg, key)} "
+                    "(another model): give another --out, or remove this run folder",
+                    run,
+                )
     done = ck.is_file() and load_checkpoint(ck)["step"] >= cfg.steps
     t0 = time.perf_counter()
     if not done:  # an early-stopped run resumes into its stop at once
@@ -229,6 +231,8 @@ def bench_train_value(
         max_disparity_px=0,
         # the paper's l1 cost learns no stereo at this size (rigdata/train/model.py): cosine
         dc_cost=dc_cost,
+        # and the DP fit does not steer the DC branch (rigdata/train/model.py)
+        detach_fit=True,
     )
     out = Path(out)
     claim_output_dir(out, "bench-train-value", "the benchmark folder (bench train-value --out)")
@@ -304,8 +308,9 @@ def bench_train_value(
             "warmup_steps": base.warmup_steps,
             "eval_every": base.eval_every,
             "early_stop_patience": base.early_stop_patience,
-            "max_disparity_px": "from the training split (meta.json disparity_px + 10 %)",
+            "max_disparity_px": "from the training split (its largest confident label + 10 %)",
             "dc_cost": dc_cost,
+            "detach_fit": True,
             "validation": "the val captures against each run's own labels; the best model "
             "is tested",
         },

@@ -140,6 +140,13 @@ import click
     '"Training that learns stereo on a CPU").',
 )
 @click.option(
+    "--detach-fit",
+    is_flag=True,
+    default=None,
+    help="The affine fit of D_DP to D_DC takes D_DC as a constant (no gradient into the DC "
+    "branch through the fit; off: the paper).",
+)
+@click.option(
     "--grad-clip",
     type=click.FloatRange(0),
     default=None,
@@ -173,6 +180,7 @@ def train_reference(
     max_disparity_px,
     learn_temperature,
     dc_cost,
+    detach_fit,
     grad_clip,
 ) -> None:
     """Train the bundled Du²Net reference model on rigdata SHARDS (the train split).
@@ -210,6 +218,7 @@ def train_reference(
         "max_disparity_px": max_disparity_px,
         "learn_temperature": learn_temperature,
         "dc_cost": dc_cost,
+        "detach_fit": detach_fit,
     }
     cfg = trainer.with_overrides(
         trainer.TrainConfig(),

@@ -197,6 +197,28 @@ def disparity_max(shards_dir: str | Path, split: str) -> float | None:
     return hi
 
 
+def confident_disparity_max(
+    shards_dir: str | Path, split: str, max_samples: int = 256, min_conf: float = 0.5
+) -> float | None:
+    """The largest right-view label ``disp_right`` (px) where ``conf_right`` >= ``min_conf``
+    over the split's first ``max_samples`` samples (read through :func:`webdataset`, each
+    member within its size limit); None when no sample has a confident label."""
+    import itertools
+
+    import numpy as np
+
+    hi = None
+    for s in itertools.islice(webdataset(shards_dir, split, verify=False), max_samples):
+        d, c = s.get("disp_right"), s.get("conf_right")
+        if d is None or c is None or np.shape(d) != np.shape(c):
+            continue
+        m = (np.asarray(c) >= min_conf) & np.isfinite(d)
+        if m.any():
+            v = float(np.asarray(d)[m].max())
+            hi = v if hi is None else max(hi, v)
+    return hi
+
+
 def member_shape(ext: str, data: bytes) -> tuple[int, ...]:
     """The array shape a member's header states, read without decoding it: (H, W) or (H, W, C)
     for a PNG (from IHDR), the ``.npy`` header's shape. Raises ValueError on a bad header."""

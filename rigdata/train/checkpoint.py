@@ -156,6 +156,7 @@ def model_from_checkpoint(ck: dict, path: str | Path, device: str = "cpu") -> Du
             max_disp=hypotheses(px),
             learn_temperature=bool(cfg.get("learn_temperature", False)),
             dc_cost=str(cfg.get("dc_cost", "l1")),  # older checkpoints: the paper's l1
+            detach_fit=bool(cfg.get("detach_fit", False)),
         ).to(device)
     except (TypeError, ValueError) as e:
         raise InputError(f"the checkpoint's model settings are unusable ({e})", path) from None

@@ -65,6 +65,12 @@ median 0.15 after 420 steps -- and its soft-argmax sits at 35 px where the truth
   branch learns nothing in 1500 steps (its validation MAE 11-12 px against the one-constant
   floor's 4.7) and the whole model stays at the floor; with ``cosine`` the DC estimate is at
   3.6 px and the model at 2.8 px after 1250 steps.
+* ``detach_fit``: the affine fit of D_DP to D_DC takes D_DC as a constant (no gradient flows
+  from the fit, the DP term and the warped DP volume into the DC branch). The fit is a
+  least-squares alignment of two estimates; its gradient reaches every DC pixel through the
+  same two numbers alpha, beta, a coherent push of the whole DC map that, measured (issue 28,
+  truth labels, cosine cost, 1000 steps), kept the DC estimate at 10.8 px validation MAE where
+  the dc-only model's reached 3.6; detached, 5.0 px.
 
 Variants (the structure of the paper's Table 1): ``du2net`` (DC+DP volume, RGB+DP
 refinement), ``dc-only`` (the DC volume alone, RGB refinement: a StereoNet-like baseline,
@@ -353,12 +359,14 @@ class Du2Net(nn.Module):
         gamma: float = 0.1,
         learn_temperature: bool = False,
         dc_cost: str = "l1",
+        detach_fit: bool = False,
     ):
         super().__init__()
         self.variant = Variant(variant)
         if dc_cost not in DC_COSTS:
             raise ValueError(f"dc_cost {dc_cost!r}: must be one of {', '.join(DC_COSTS)}")
         self.dc_cost = str(dc_cost)
+        self.detach_fit = bool(detach_fit)
         if not 1 <= int(max_disp) <= 64:
             raise ValueError(f"max_disp {max_disp}: must be 1..64 hypotheses of 8 px")
         self.max_disp, self.t, self.gamma = int(max_disp), t, gamma
@@ -424,7 +432,7 @@ class Du2Net(nn.Module):
             # on the DP volume's grid
             xy8 = w_r[:, :: self.stride, :: self.stride] / self.dp_cost.stride
             d_dp8 = sample_at(d_dp, xy8)
-            alpha, beta = affine_fit(d_dp8, d_dc, self.gamma)
+            alpha, beta = affine_fit(d_dp8, d_dc.detach() if self.detach_fit else d_dc, self.gamma)
             vols.append(warp_dp_volume(conf_dp, xy8, self.z, alpha, beta, self.dp_values))
             out["alpha"], out["beta"] = alpha, beta
             out["dp_fit"] = upsample(

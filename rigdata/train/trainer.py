@@ -108,6 +108,8 @@ class TrainConfig:
     # the DC volume's matching cost: "l1" (the paper's) or "cosine" (unit-length features;
     # rigdata.train.model, issue 28: the one of the two that learns stereo at `small` size)
     dc_cost: str = "l1"
+    # the affine fit of D_DP takes D_DC as a constant (rigdata.train.model; off: the paper)
+    detach_fit: bool = False
     # where the training labels come from (rigdata.train.labels): "rigdata" (the shards' ground
     # truth and C_gt) or "sgbm" (OpenCV SGBM pseudo-labels on the same rectified pairs, its
     # left-right check as the confidence); evaluation always uses the shards' ground truth
@@ -338,15 +340,23 @@ def run(
 
 
 def _data_range(shards: Path, split: str, resume: bool, out: Path) -> float:
-    """``max_disparity_px`` = 0: a resumed run's saved value, else the largest
-    ``disparity_px`` of the split's ``meta.json`` + 10 % (at least 8 px)."""
+    """``max_disparity_px`` = 0: a resumed run's saved value, else the largest confident
+    label (``disp_right`` at ``conf_right`` >= 0.5, the shards' own ground truth, whatever the
+    run's label source, so every source gets the same range) over the split's first samples
+    (:func:`rigdata.io.shards.confident_disparity_max`) + 10 %, at least 8 px; without a
+    confident label, the largest ``disparity_px`` of the split's ``meta.json``. The meta range
+    spans every known disparity, the unconfident ones too (measured on `small`: 35-54 px where
+    the confident labels and the truth end at 19-30 px), and a range twice the data's left the
+    DC branch learning nothing (issue 28)."""
     if resume and TrainLayout(out).checkpoint.is_file():
         was = (load_checkpoint(TrainLayout(out).checkpoint).get("config") or {}).get(
             "max_disparity_px"
         )
         if was:
             return float(was)
-    hi = shards_io.disparity_max(shards, split)
+    hi = shards_io.confident_disparity_max(shards, split)
+    if hi is None:
+        hi = shards_io.disparity_max(shards, split)
     if hi is None:
         raise InputError(
             f"max_disparity_px = 0: no {split} sample states its disparity range (meta.json "
@@ -425,6 +435,7 @@ def _start(cfg: TrainConfig, lay: TrainLayout, dev, resume: bool) -> tuple:
         max_disp=hypotheses(cfg.max_disparity_px),
         learn_temperature=cfg.learn_temperature,
         dc_cost=cfg.dc_cost,
+        detach_fit=cfg.detach_fit,
     ).to(dev)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     ck_path = lay.checkpoint

@@ -216,7 +216,7 @@ def test_the_dc_range_and_a_learnt_temperature():
 def test_the_range_from_the_data_is_saved_and_the_checkpoint_rebuilds_the_model(
     tiny_shards, tmp_path
 ):
-    from rigdata.io.shards import disparity_max
+    from rigdata.io.shards import confident_disparity_max
     from rigdata.train import evaluate
     from rigdata.train.checkpoint import load_checkpoint, model_from_checkpoint
     from rigdata.train.model import hypotheses
@@ -231,7 +231,7 @@ def test_the_range_from_the_data_is_saved_and_the_checkpoint_rebuilds_the_model(
     )
     trainer.run(cfg, tiny_shards, tmp_path / "run", progress=False)
     ck = load_checkpoint(tmp_path / "run/checkpoint.pt")
-    hi = disparity_max(tiny_shards, "train")
+    hi = confident_disparity_max(tiny_shards, "train")
     assert hi and ck["config"]["max_disparity_px"] == pytest.approx(max(8.0, 1.1 * hi), abs=0.1)
     m = model_from_checkpoint(ck, tmp_path / "run/checkpoint.pt")
     assert m.max_disp == hypotheses(ck["config"]["max_disparity_px"]) and m.learn_temperature
@@ -287,11 +287,38 @@ def test_the_cosine_dc_cost_finds_the_shift_whatever_the_features_scale():
 def test_a_cosine_run_saves_its_cost_and_its_checkpoint_rebuilds_it(tiny_shards, tmp_path):
     from rigdata.train.checkpoint import load_checkpoint, model_from_checkpoint
 
-    cfg = trainer.TrainConfig(steps=2, lr=1e-3, workers=0, variant="dc-only", dc_cost="cosine")
+    cfg = trainer.TrainConfig(
+        steps=2, lr=1e-3, workers=0, variant="du2net", dc_cost="cosine", detach_fit=True
+    )
     trainer.run(cfg, tiny_shards, tmp_path / "run", progress=False)
     ck = load_checkpoint(tmp_path / "run/checkpoint.pt")
-    assert ck["config"]["dc_cost"] == "cosine"
-    assert model_from_checkpoint(ck, tmp_path / "run/checkpoint.pt").dc_cost == "cosine"
-    # a checkpoint from before the option: the paper's l1
-    del ck["config"]["dc_cost"]
-    assert model_from_checkpoint(ck, tmp_path / "run/checkpoint.pt").dc_cost == "l1"
+    assert ck["config"]["dc_cost"] == "cosine" and ck["config"]["detach_fit"] is True
+    m = model_from_checkpoint(ck, tmp_path / "run/checkpoint.pt")
+    assert m.dc_cost == "cosine" and m.detach_fit
+    # a checkpoint from before the options: the paper's l1 and fit
+    del ck["config"]["dc_cost"], ck["config"]["detach_fit"]
+    m = model_from_checkpoint(ck, tmp_path / "run/checkpoint.pt")
+    assert m.dc_cost == "l1" and not m.detach_fit
+
+
+def test_a_detached_fit_sends_no_gradient_from_the_dp_term_into_the_dc_branch():
+    from rigdata.train.model import Du2Net
+
+    g = torch.Generator().manual_seed(1)
+    b = {
+        "left": torch.rand(1, 3, 32, 48, generator=g),
+        "right": torch.rand(1, 3, 32, 48, generator=g),
+        "dp": torch.rand(1, 2, 16, 24, generator=g),
+        "w_r": torch.stack(
+            torch.meshgrid(torch.arange(48.0) / 2, torch.arange(32.0) / 2, indexing="xy"), -1
+        )[None],
+    }
+    grads = {}
+    for detach in (False, True):
+        torch.manual_seed(0)
+        m = Du2Net("du2net", max_disp=4, dc_cost="cosine", detach_fit=detach)
+        m(b)["dp_fit"].mean().backward()
+        grads[detach] = sum(
+            float(p.grad.abs().sum()) for p in m.features.parameters() if p.grad is not None
+        )
+    assert grads[False] > 0 and grads[True] == 0
