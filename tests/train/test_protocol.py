@@ -189,13 +189,10 @@ def test_pack_refuses_test_and_val_fractions_over_one(tiny_shards, tmp_path):
     assert "Traceback" not in r.output
 
 
-def test_the_dc_range_and_a_learnt_temperature():
-    from rigdata.train.model import Du2Net, hypotheses
-
-    assert hypotheses(128) == 16 and hypotheses(59.6) == 8 and hypotheses(1) == 1
-    m = Du2Net("du2net", max_disp=6, learn_temperature=True)
-    g = torch.Generator().manual_seed(0)
-    b = {
+def _random_batch(seed: int) -> dict:
+    """A random 48x32 batch of one sample, DP images at half size, W_r the half-size grid."""
+    g = torch.Generator().manual_seed(seed)
+    return {
         "left": torch.rand(1, 3, 32, 48, generator=g),
         "right": torch.rand(1, 3, 32, 48, generator=g),
         "dp": torch.rand(1, 2, 16, 24, generator=g),
@@ -203,6 +200,14 @@ def test_the_dc_range_and_a_learnt_temperature():
             torch.meshgrid(torch.arange(48.0) / 2, torch.arange(32.0) / 2, indexing="xy"), -1
         )[None],
     }
+
+
+def test_the_dc_range_and_a_learnt_temperature():
+    from rigdata.train.model import Du2Net, hypotheses
+
+    assert hypotheses(128) == 16 and hypotheses(59.6) == 8 and hypotheses(1) == 1
+    m = Du2Net("du2net", max_disp=6, learn_temperature=True)
+    b = _random_batch(0)
     o = m(b)
     assert o["ref"].shape == (1, 1, 32, 48) and m.z.numel() == 7
     # the DC soft-argmax stays inside the range: 0..6 hypotheses of 8 px
@@ -304,15 +309,7 @@ def test_a_cosine_run_saves_its_cost_and_its_checkpoint_rebuilds_it(tiny_shards,
 def test_a_detached_fit_sends_no_gradient_from_the_dp_term_into_the_dc_branch():
     from rigdata.train.model import Du2Net
 
-    g = torch.Generator().manual_seed(1)
-    b = {
-        "left": torch.rand(1, 3, 32, 48, generator=g),
-        "right": torch.rand(1, 3, 32, 48, generator=g),
-        "dp": torch.rand(1, 2, 16, 24, generator=g),
-        "w_r": torch.stack(
-            torch.meshgrid(torch.arange(48.0) / 2, torch.arange(32.0) / 2, indexing="xy"), -1
-        )[None],
-    }
+    b = _random_batch(1)
     grads = {}
     for detach in (False, True):
         torch.manual_seed(0)
