@@ -172,7 +172,7 @@ def _format(table: dict, title: str) -> list[str]:
 def bench_train_value(
     out: Path,
     preset: str = "small",
-    count: int = 12,
+    count: int = 24,
     data_seed: int = 2800,
     steps: int = 1000,
     seeds: tuple[int, ...] = (0, 1, 2),
@@ -362,7 +362,7 @@ def bench_train_value(
 @click.option(
     "--count",
     type=click.IntRange(2, 10_000),
-    default=12,
+    default=24,
     show_default=True,
     help="Simulated captures.",
 )
@@ -385,9 +385,10 @@ def bench_train_value(
 )
 @click.option(
     "--variants",
-    default="",
+    default="dc-only,rgb-refine",
+    show_default=True,
     help="Also train these variants on rigdata's labels (comma-separated): "
-    "du2net, dc-only, rgb-refine.",
+    "du2net, dc-only, rgb-refine; '' = none.",
 )
 @click.option(
     "--calibration",
@@ -400,7 +401,7 @@ def bench_train_value(
 @click.option(
     "--workers",
     type=click.IntRange(1, 64),
-    default=1,
+    default=2,
     show_default=True,
     help="Captures built at once.",
 )

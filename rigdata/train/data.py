@@ -22,6 +22,13 @@ The stream is deterministic: shards in index order, samples in shard order, shuf
 per epoch with a buffer seeded by (seed, epoch), and each sample's augmentation drawn from a
 generator seeded by (seed, epoch, its position in the epoch). A resumed run skips exactly the
 samples it had consumed, so it sees what an uninterrupted run would have.
+
+A small split is decoded once (:class:`SplitCache`): :func:`stream` without workers keeps each
+sample's tensors (after its label source: an SGBM label is computed once, not every epoch)
+while the split fits in ``CACHE_BYTES``, and from the second epoch on takes them, in the
+order the shards gave, from memory; the shuffle and the augmentation are applied to them as
+to decoded ones, so the stream is the same sample for sample. A split larger than the bound
+is read from the shards every epoch, as before.
 """
 
 from __future__ import annotations
@@ -36,10 +43,41 @@ import torch
 from rigdata.io import shards as shards_io
 from rigdata.train.labels import LabelSource, relabel
 
-__all__ = ["to_tensors", "augment", "split_size", "stream", "loader"]
+__all__ = ["to_tensors", "augment", "split_size", "stream", "loader", "SplitCache"]
 
 #: the rectified maps a crop cuts (channel-first), and W_r (H, W, 2)
 _CROPPED = ("left", "right", "disp", "conf", "occ")
+#: the most memory a :class:`SplitCache` holds, bytes (a `small` sample is about 6 MB)
+CACHE_BYTES = 2 << 30
+
+
+class SplitCache:
+    """One split's samples as tensors (:func:`to_tensors` after :func:`relabel`), in the
+    shards' order, kept while they fit in ``limit`` bytes. ``complete`` once a whole epoch
+    has been added within the bound; from then on :meth:`samples` replays them."""
+
+    def __init__(self, limit: int = CACHE_BYTES):
+        self.limit, self.bytes = limit, 0
+        self.order: list[dict] = []
+        self.complete = False
+        self.full = False  # over the bound: caching given up
+
+    def add(self, t: dict) -> None:
+        if self.full or self.complete:
+            return
+        n = sum(v.numel() * v.element_size() for v in t.values() if torch.is_tensor(v))
+        if self.bytes + n > self.limit:
+            self.full, self.order, self.bytes = True, [], 0
+            return
+        self.order.append(t)
+        self.bytes += n
+
+    def finish(self) -> None:
+        """The epoch that filled the cache ended: every sample of the split is in it."""
+        self.complete = not self.full and bool(self.order)
+
+    def samples(self):
+        return iter(self.order)
 
 
 def _crop8(a: np.ndarray, H: int, W: int) -> np.ndarray:
@@ -114,7 +152,9 @@ class _Epoch(torch.utils.data.IterableDataset):
         labels: str = "rigdata",
         crop: tuple[int, int] = (0, 0),
         photometric: bool = False,
+        cache: SplitCache | None = None,
     ):
+        self.cache = cache
         self.shards_dir, self.split, self.seed, self.epoch, self.shuffle, self.skip = (
             Path(shards_dir),
             split,
@@ -126,15 +166,28 @@ class _Epoch(torch.utils.data.IterableDataset):
         self.labels = LabelSource(labels)
         self.crop, self.photometric = tuple(crop), photometric
 
+    def _decoded(self):
+        """The split's samples in the shards' order, as tensors: from the cache once it holds
+        them all, else decoded (and added to a cache still filling)."""
+        c = self.cache
+        if c is not None and c.complete:
+            yield from c.samples()
+            return
+        for s in shards_io.webdataset(self.shards_dir, self.split, verify=False):
+            t = to_tensors(relabel(s, self.labels))
+            if c is not None:
+                c.add(t)
+            yield t
+        if c is not None:
+            c.finish()
+
     def __iter__(self):
-        ds = shards_io.webdataset(self.shards_dir, self.split, verify=False)
-        it = iter(ds)
+        it = self._decoded()
         if self.shuffle > 1:
             rng = random.Random(hash((self.seed, self.epoch)) & 0xFFFFFFFF)
             it = _buffer_shuffle(it, self.shuffle, rng)
         aug = any(self.crop) or self.photometric
-        for i, s in enumerate(itertools.islice(it, self.skip, None), start=self.skip):
-            t = to_tensors(relabel(s, self.labels))
+        for i, t in enumerate(itertools.islice(it, self.skip, None), start=self.skip):
             if aug:  # drawn from (seed, epoch, position): a resumed run draws the same
                 g = np.random.default_rng([self.seed & 0xFFFFFFFF, self.epoch, i])
                 t = augment(t, g, self.crop, self.photometric)
@@ -171,12 +224,19 @@ def loader(
     labels: str = "rigdata",
     crop: tuple[int, int] = (0, 0),
     photometric: bool = False,
+    cache: SplitCache | None = None,
 ) -> torch.utils.data.DataLoader:
     """A DataLoader over one epoch. With workers, the shards are read in a worker process
     (one, so that the order stays the index's; decoding happens there). ``labels``: the label
     source of ``disp``/``conf`` (:mod:`rigdata.train.labels`); ``crop``, ``photometric``: the
-    training augmentation (:func:`augment`; off by default, as for evaluation)."""
-    ds = _Epoch(Path(shards_dir), split, seed, epoch, shuffle, skip, labels, crop, photometric)
+    training augmentation (:func:`augment`; off by default, as for evaluation); ``cache``: a
+    :class:`SplitCache` of this split and label source (only without workers: a worker's
+    memory ends with its epoch)."""
+    if workers:
+        cache = None
+    ds = _Epoch(
+        Path(shards_dir), split, seed, epoch, shuffle, skip, labels, crop, photometric, cache
+    )
     return torch.utils.data.DataLoader(
         ds, batch_size=batch_size, num_workers=min(workers, 1), collate_fn=_collate
     )
@@ -195,7 +255,8 @@ def stream(
     photometric: bool = False,
 ):
     """Endless batches, epoch after epoch, starting after ``consumed`` samples (augmented as
-    :func:`augment` with ``crop`` and ``photometric``)."""
+    :func:`augment` with ``crop`` and ``photometric``); without workers the split is decoded
+    once (:class:`SplitCache`) while it fits."""
     n = split_size(shards_dir, split)
     if n == 0:
         from rigdata.errors import InputError
@@ -203,6 +264,7 @@ def stream(
 
         raise InputError(f"no {split} samples", ShardsLayout(shards_dir).index)
     epoch, skip = divmod(consumed, n)
+    cache = None if workers else SplitCache()
     while True:
         yield from loader(
             shards_dir,
@@ -216,5 +278,6 @@ def stream(
             labels,
             crop,
             photometric,
+            cache,
         )
         epoch, skip = epoch + 1, 0

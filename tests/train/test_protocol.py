@@ -12,7 +12,7 @@ torch = pytest.importorskip("torch")
 
 from rigdata.errors import InputError  # noqa: E402
 from rigdata.train import trainer  # noqa: E402
-from rigdata.train.data import augment, loader  # noqa: E402
+from rigdata.train.data import SplitCache, augment, loader, stream  # noqa: E402
 
 
 def _sample(H=48, W=64, d=5):
@@ -104,6 +104,35 @@ def test_a_cropped_augmented_stream_is_the_same_after_a_resume(tiny_shards):
     rest = [b["right"] for b in loader(tiny_shards, "train", 1, 0, skip=1, **kw)]
     assert full[0].shape[-2:] == (32, 48)
     assert torch.equal(full[1], rest[0])
+
+
+@pytest.mark.parametrize("labels", ["rigdata", "sgbm"])
+def test_the_cached_stream_is_the_decoded_one_sample_for_sample(tiny_shards, labels):
+    # three epochs of the stream (the split decoded once, then replayed from memory, shuffled
+    # and augmented) against each epoch decoded from the shards afresh
+    kw = dict(seed=3, shuffle=2, labels=labels, crop=(32, 48), photometric=True)
+    n = 2  # the tiny split's train samples
+    got = stream(tiny_shards, "train", 1, 0, consumed=1, **kw)
+    got = [next(got) for _ in range(3 * n - 1)]
+    want = [b for e in range(3) for b in loader(tiny_shards, "train", 1, 0, epoch=e, **kw)][1:]
+    assert [b["key"] for b in got] == [b["key"] for b in want]
+    for g, w in zip(got, want):
+        for k in ("left", "right", "dp", "w_r", "disp", "conf", "occ"):
+            assert torch.equal(g[k], w[k]), k
+
+
+def test_a_split_over_the_cache_bound_is_read_every_epoch():
+    t = {"key": "a", "x": torch.zeros(1000)}  # 4000 bytes
+    c = SplitCache(limit=6000)
+    c.add(t)
+    c.add(t)  # over the bound: caching given up
+    c.finish()
+    assert not c.complete and not c.order
+    c = SplitCache(limit=10_000)
+    c.add(t)
+    c.add(t)
+    c.finish()
+    assert c.complete and len(list(c.samples())) == 2
 
 
 def test_early_stopping_keeps_the_best_model_and_a_resume_stays_stopped(tiny_shards, tmp_path):
