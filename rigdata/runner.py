@@ -32,7 +32,15 @@ from rigdata.io.atomic import claim_output_dir, clean_tree, describe_os_error
 from rigdata.io.capture import MANIFEST
 from rigdata.io.layout import RunLayout
 
-__all__ = ["CaptureOutcome", "RunResult", "find_captures", "process_capture", "run", "RunLock"]
+__all__ = [
+    "CaptureOutcome",
+    "RunResult",
+    "find_captures",
+    "process_capture",
+    "run",
+    "RunLock",
+    "local_cluster",
+]
 
 log = logging.getLogger(__name__)
 CONNECT_TIMEOUT_S = 30.0  # default deadline for reaching an external scheduler (--connect-timeout)
@@ -481,15 +489,23 @@ def _cluster(
     """The Dask client: of the external ``scheduler`` (its workers waited for, with a deadline),
     or of an embedded ``LocalCluster`` of ``workers`` processes with one thread each and their
     native thread pools capped. Returns ``(client, cluster or None, workers, native threads)``."""
-    from dask.distributed import Client, LocalCluster
-
     cpu = os.cpu_count() or 1
     if scheduler:
         client, info = connect_client(scheduler, connect_timeout)
         n_workers = _wait_for_workers(client, scheduler, worker_timeout)
         # on a cluster the workers' machines are unknown: leave their thread pools alone unless asked
         return client, None, n_workers, native_threads
-    n_workers = workers or cpu
+    return local_cluster(workers or cpu, native_threads)
+
+
+def local_cluster(n_workers: int, native_threads: int = 0):
+    """An embedded Dask ``LocalCluster`` of ``n_workers`` processes with one task thread each,
+    their native thread pools (OpenMP, BLAS, numba; torch reads ``OMP_NUM_THREADS``) capped at
+    ``native_threads`` (0 = the machine's cores over the workers), each worker ending with
+    this process. Returns ``(client, cluster, n_workers, native threads)``."""
+    from dask.distributed import Client, LocalCluster
+
+    cpu = os.cpu_count() or 1
     threads = native_threads or max(1, cpu // n_workers)
     env = {
         k: str(threads)

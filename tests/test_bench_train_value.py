@@ -38,6 +38,7 @@ def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(t
     # the du2net variant on rigdata's labels is the rigdata source's run, not a second training
     assert not (out / "runs" / "variant-du2net-s0").exists()
     assert res["variants"]["du2net"]["all_mae"] == res["sources"]["rigdata"]["all_mae"]
+    assert res["protocol"]["jobs"] == 2  # the default: two runs at once, in worker processes
     assert res["protocol"]["crop"] == [32, 48] and res["protocol"]["lr_schedule"] == "cosine"
     assert res["protocol"]["dc_cost"] == "cosine"  # the cost that learns at this size
     assert res["protocol"]["detach_fit"] is True
@@ -60,8 +61,12 @@ def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(t
     }
     assert cfgs["sgbm-s0"]["labels"] == "sgbm" and cfgs["truth-s0"]["labels"] == "truth"
     assert (out / "train-value.json").is_file()
-    # a rerun reuses every finished run
-    again = CliRunner().invoke(main, ["-q", "bench", "train-value", "--out", str(out), "--quick"])
+    # a rerun reuses every finished run (the first ran two at a time, this one in-process)
+    again = CliRunner().invoke(
+        main,
+        ["-q", "bench", "train-value", "--out", str(out), "--quick"]
+        + ["--variants", "dc-only,du2net", "--jobs", "1"],
+    )
     assert again.exit_code == 0, again.output
     assert all(
         r["train_seconds"] < 1 for r in json.loads(again.output.strip().splitlines()[-1])["runs"]

@@ -107,6 +107,84 @@ def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool)
     }
 
 
+#: a training run's deadline with ``jobs`` > 1: this many seconds a step, plus
+#: ``RUN_DEADLINE_BASE_S`` for its evaluations (a `small` CPU step takes 0.2-0.35 s)
+RUN_DEADLINE_PER_STEP_S = 5.0
+RUN_DEADLINE_BASE_S = 1800.0
+
+
+def _echo_run(echo, r: dict) -> None:
+    echo(
+        f"{r['run']}: all MAE {r['metrics']['all']['mae']:.3f} px, occluded MAE "
+        f"{r['metrics']['occ']['mae']:.3f} px (best of {r['steps_run']} steps at step "
+        f"{r['best_step']}; {r['train_seconds']} s)"
+    )
+
+
+def _train_job(name: str, shards: Path, out: Path, cfg, threads: int) -> dict:
+    """One run in a worker process of :func:`_run_all`, on ``threads`` native threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+    return _train_and_evaluate(name, shards, out, cfg, progress=False) | {"threads": threads}
+
+
+def _run_all(plan: list, shards: Path, out: Path, jobs: int, progress: bool, echo) -> dict:
+    """Every ``(name, config)`` of ``plan`` trained and tested (:func:`_train_and_evaluate`):
+    one after the other in this process with ``jobs`` = 1; else ``jobs`` at once, each in a
+    worker process of an embedded Dask cluster with the cores shared among them (two runs on
+    one core each do 1.3-1.5x the steps a second of one run on two: a `small` model's
+    convolutions do not keep two threads busy). Every run writes only its own run and
+    prediction folders, so they cannot collide. Returns ``{name: result}``."""
+    from rigdata.errors import RigdataError
+
+    if jobs <= 1 or len(plan) <= 1:
+        res = {}
+        for name, cfg in plan:
+            res[name] = _train_and_evaluate(name, shards, out, cfg, progress)
+            _echo_run(echo, res[name])
+        return res
+    from distributed import wait
+    from tqdm import tqdm
+
+    from rigdata.runner import local_cluster
+
+    client, cluster, n, threads = local_cluster(min(jobs, len(plan)))
+    res: dict = {}
+    try:
+        futs = {
+            client.submit(_train_job, name, shards, out, cfg, threads, pure=False): name
+            for name, cfg in plan
+        }
+        deadline = max(RUN_DEADLINE_BASE_S + RUN_DEADLINE_PER_STEP_S * c.steps for _, c in plan)
+        pending = set(futs)
+        bar = tqdm(total=len(plan), desc="training runs", unit="run", disable=not progress)
+        while pending:  # no run finishing within one run's deadline: the cluster is stuck
+            done, pending = wait(pending, timeout=deadline, return_when="FIRST_COMPLETED")
+            if not done:
+                raise RigdataError(
+                    f"no training run finished within {deadline:.0f} s: stopped "
+                    f"{', '.join(sorted(futs[f] for f in pending))} (a rerun resumes them)"
+                )
+            for f in done:
+                try:
+                    r = f.result()
+                except RigdataError:
+                    raise
+                except Exception as e:  # a worker that died (memory) or a bug: name the run
+                    raise RigdataError(
+                        f"training run {futs[f]} failed: {type(e).__name__}: {e}"
+                    ) from e
+                res[futs[f]] = r
+                _echo_run(echo, r)
+                bar.update()
+        bar.close()
+    finally:
+        client.close()
+        cluster.close()
+    return res
+
+
 def constant_baseline(shards: Path, split: str = "test") -> dict:
     """The floor a trained model must beat: each test image predicted as one constant, the
     median of its own exact disparity (an oracle that knows the scene's depth scale and
@@ -189,12 +267,13 @@ def bench_train_value(
     eval_every: int | None = None,
     patience: int = 4,
     dc_cost: str = "cosine",
+    jobs: int = 1,
     progress: bool = True,
     echo=print,
 ) -> dict:
     """See the module docstring. ``calibration``: ``sfm`` (rigdata's whole pipeline) or
     ``truth`` (each capture's truth calibration: MVS and confidence alone). Returns the figures
-    (also in ``OUT/train-value.json``)."""
+    (also in ``OUT/train-value.json``). ``jobs``: training runs at once (:func:`_run_all`)."""
     from rigdata import runner
     from rigdata.errors import InputError
     from rigdata.io.atomic import claim_output_dir
@@ -278,22 +357,23 @@ def bench_train_value(
     )
 
     rows, vrows = [], []
-    jobs = [(rows, "source", src, f"{src}-s", {"labels": src}) for src in sources] + [
+    groups = [(rows, "source", src, f"{src}-s", {"labels": src}) for src in sources] + [
         (vrows, "variant", v, f"variant-{v}-s", {"variant": v}) for v in variants
     ]
-    for dest, group, value, prefix, kw in jobs:
+    plan = []  # (rows it goes to, group, value, seed, run name, config)
+    for dest, group, value, prefix, kw in groups:
         for seed in seeds:
-            cfg = replace(base, seed=seed, **kw)
             name = f"{prefix}{seed}"
             if group == "variant" and value == "du2net":  # the rigdata source's own training
                 name = f"rigdata-s{seed}"
-            r = _train_and_evaluate(name, shards, out, cfg, progress)
-            dest.append(r | {group: value, "seed": seed})
-            echo(
-                f"{r['run']}: all MAE {r['metrics']['all']['mae']:.3f} px, occluded MAE "
-                f"{r['metrics']['occ']['mae']:.3f} px (best of {r['steps_run']} steps at step "
-                f"{r['best_step']}; {r['train_seconds']} s)"
-            )
+            plan.append((dest, group, value, seed, name, replace(base, seed=seed, **kw)))
+    # a variant's du2net run is the rigdata source's: trained once, by whichever comes first
+    unique: dict = {}
+    for p in plan:
+        unique.setdefault(p[4], p[5])
+    done = _run_all(list(unique.items()), shards, out, jobs, progress, echo)
+    for dest, group, value, seed, name, _cfg in plan:
+        dest.append(done[name] | {group: value, "seed": seed})
     res = {
         "preset": preset,
         "captures": len(caps),
@@ -313,6 +393,7 @@ def bench_train_value(
             "detach_fit": True,
             "validation": "the val captures against each run's own labels; the best model "
             "is tested",
+            "jobs": jobs,
         },
         "data_seed": data_seed,
         "calibration": calibration,
@@ -448,6 +529,15 @@ def bench_train_value(
     'which learns no stereo at this size (README, "Training that learns stereo on a CPU").',
 )
 @click.option(
+    "--jobs",
+    type=click.IntRange(1, 64),
+    default=2,
+    show_default=True,
+    help="Training runs at once, each in its own process with the cores shared among them "
+    "(two single-threaded runs do more steps a second than one on two cores); 1 = one after "
+    "the other in this process.",
+)
+@click.option(
     "--quick",
     is_flag=True,
     help="A minute's check of the whole command: 3 tiny captures, truth calibration, 2 steps, one seed.",
@@ -478,6 +568,7 @@ def train_value_cmd(
     eval_every,
     patience,
     dc_cost,
+    jobs,
     quick,
     pipeline,
 ):
@@ -514,6 +605,7 @@ def train_value_cmd(
         eval_every=eval_every,
         patience=patience,
         dc_cost=dc_cost,
+        jobs=jobs,
     )
     if quick:  # no validation split: 3 captures make 2 train / 1 test
         kw |= dict(
