@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 pytest.importorskip("torch")
@@ -61,6 +62,24 @@ def test_quick_train_value_trains_every_source_and_evaluates_against_the_truth(t
     }
     assert cfgs["sgbm-s0"]["labels"] == "sgbm" and cfgs["truth-s0"]["labels"] == "truth"
     assert (out / "train-value.json").is_file()
+    # the error split by where rigdata's labels are confident: a prediction exact there and
+    # 3 px off elsewhere reads 0 and 3
+    from rigdata.bench.train_value import LABELLED_CONF, label_regions
+    from rigdata.io.images import write_exr
+    from rigdata.train.data import loader
+
+    shards, fake = out / "data" / "shards", tmp_path / "fake"
+    fake.mkdir()
+    for t, r in zip(loader(shards, "test", labels="truth"), loader(shards, "test")):
+        lab = r["conf"][0, 0].numpy() >= LABELLED_CONF
+        assert lab.any() and (~lab).any()
+        pred = t["disp"][0, 0].numpy() + 3.0 * ~lab
+        write_exr(fake / f"{t['key'][0]}.exr", pred.astype(np.float32))
+    reg = label_regions(shards, fake)
+    assert reg["labelled"]["mae"] == pytest.approx(0, abs=1e-6)
+    assert reg["unlabelled"]["mae"] == pytest.approx(3, abs=1e-4)
+    assert 0 < reg["labelled_share"] < 1
+    assert all(np.isfinite(r["metrics"]["labelled"]["mae"]) for r in res["runs"])
     # a rerun reuses every finished run (the first ran two at a time, this one in-process)
     again = CliRunner().invoke(
         main,

@@ -36,8 +36,19 @@ log = logging.getLogger(__name__)
 
 SOURCES = ("rigdata", "sgbm", "truth")
 VARIANTS = ("du2net", "dc-only", "rgb-refine")
-#: the figures of the table (all pixels and occluded pixels, plain and affine-fitted)
-COLUMNS = (("all", "mae"), ("all*", "mae"), ("all", "bad_2"), ("occ", "mae"), ("occ*", "mae"))
+#: the figures of the table (all pixels and occluded pixels, plain and affine-fitted; then the
+#: MAE where rigdata's labels are confident and where they are not, :func:`label_regions`)
+COLUMNS = (
+    ("all", "mae"),
+    ("all*", "mae"),
+    ("all", "bad_2"),
+    ("occ", "mae"),
+    ("occ*", "mae"),
+    ("labelled", "mae"),
+    ("unlabelled", "mae"),
+)
+#: C_gt from which a pixel counts as labelled by rigdata in :func:`label_regions`
+LABELLED_CONF = 0.5
 
 
 def _captures(root: Path, preset: str, count: int, seed: int) -> list[Path]:
@@ -103,7 +114,48 @@ def _train_and_evaluate(name: str, shards: Path, out: Path, cfg, progress: bool)
         "train_seconds": round(secs, 1),
         "steps_run": steps_run,
         "best_step": best_step,
-        "metrics": res["metrics"],
+        "metrics": res["metrics"] | label_regions(shards, out / "predictions" / name),
+    }
+
+
+def _nanmean(v: list[float]) -> float:
+    a = np.asarray(v, float)
+    return float(a[np.isfinite(a)].mean()) if np.isfinite(a).any() else float("nan")
+
+
+def label_regions(shards: Path, pred_dir: Path, split: str = "test") -> dict:
+    """Where a model's test error lies: its predictions (``pred_dir/<key>.exr``, as ``rigdata
+    evaluate --prediction-dir`` writes them) against the exact truth on the pixels rigdata's
+    labels hold confidently (``labelled``: C_gt >= ``LABELLED_CONF``, where those labels are
+    near exact, so a model's error there is its own, not its labels') and on the other pixels
+    with truth (``unlabelled``); ``labelled_share`` the fraction of the truth's pixels
+    labelled. Means over images: ``{"labelled": {"mae"}, "unlabelled": {"mae"},
+    "labelled_share": float}`` (px; NaN where a region is empty)."""
+    from rigdata.io.images import read_exr
+    from rigdata.io.ownership import child
+    from rigdata.train.data import loader
+    from rigdata.train.metrics import weighted_metrics
+
+    lab, unl, share = [], [], []
+    truth = loader(shards, split, 1, 0, labels="truth")
+    ours = loader(shards, split, 1, 0, labels="rigdata")
+    for t, r in zip(truth, ours, strict=True):
+        key = t["key"][0]
+        gt, valid = t["disp"][0, 0].numpy(), t["conf"][0, 0].numpy() > 0
+        conf = r["conf"][0, 0].numpy() >= LABELLED_CONF
+        pred = read_exr(child(pred_dir, key, "the sample key", ".exr"))
+        pred = pred[..., 0] if pred.ndim == 3 else pred
+        if pred.shape != gt.shape:
+            from rigdata.errors import InputError
+
+            raise InputError(f"prediction {pred.shape} for a {gt.shape} sample {key}", pred_dir)
+        lab.append(weighted_metrics(pred, gt, valid & conf)["mae"])
+        unl.append(weighted_metrics(pred, gt, valid & ~conf)["mae"])
+        share.append(float((valid & conf).sum() / max(valid.sum(), 1)))
+    return {
+        "labelled": {"mae": _nanmean(lab)},
+        "unlabelled": {"mae": _nanmean(unl)},
+        "labelled_share": float(np.mean(share)) if share else float("nan"),
     }
 
 
