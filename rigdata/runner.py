@@ -512,15 +512,26 @@ def local_cluster(n_workers: int, native_threads: int = 0):
         for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
     }
     env["NUMBA_THREADING_LAYER"] = "omp"
-    cluster = LocalCluster(
-        n_workers=n_workers,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=None,
-        silence_logs=logging.ERROR,
-        env=env,
-        memory_limit=0,
-    )
+    # Dask starts its workers with MALLOC_TRIM_THRESHOLD_=65536 (its config's
+    # distributed.nanny.pre-spawn-environ) to hand freed memory back at once. Setting that
+    # variable at all switches off glibc's dynamic mmap threshold (mallopt(3), M_MMAP_THRESHOLD):
+    # every array over 128 KiB is then mapped afresh and unmapped when freed, page faults
+    # included. A `small` training step took 0.70 s a step in such a worker against 0.34 s
+    # without (two thirds of the time in the kernel). Our workers keep glibc's defaults.
+    import dask
+
+    pre = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {})
+    pre.pop("MALLOC_TRIM_THRESHOLD_", None)
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": pre}):
+        cluster = LocalCluster(
+            n_workers=n_workers,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+            env=env,
+            memory_limit=0,
+        )
     client = Client(cluster)
     client.register_plugin(_die_with_parent_plugin())
     return client, cluster, n_workers, threads

@@ -72,6 +72,19 @@ def test_run_on_local_cluster(reference):
     assert html.count("data:image/png;base64,") == 4  # self-contained thumbnails
 
 
+def test_local_workers_keep_glibcs_dynamic_mmap_threshold():
+    # Dask's MALLOC_TRIM_THRESHOLD_ switches it off and doubles a training step (runner.py)
+    client, cluster, n, threads = runner.local_cluster(1, 1)
+    try:
+        env = client.run(
+            lambda: (os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ["OMP_NUM_THREADS"])
+        )
+        assert list(env.values()) == [(None, "1")]
+    finally:
+        client.close()
+        cluster.close()
+
+
 def test_rerun_skips_everything(reference, captures):
     r = runner.run(
         captures / "pipe.toml", [captures / "caps"], reference.out, workers=2, progress=False
