@@ -317,7 +317,7 @@ def bench_train_value(
     crop: tuple[int, int] = (96, 128),
     photometric: bool = True,
     eval_every: int | None = None,
-    patience: int = 4,
+    patience: int = 6,
     dc_cost: str = "cosine",
     jobs: int = 1,
     progress: bool = True,
@@ -568,9 +568,11 @@ def bench_train_value(
 @click.option(
     "--patience",
     type=click.IntRange(0),
-    default=4,
+    default=6,
     show_default=True,
-    help="Validations without a lower MAE before a run stops (0 = never stop early).",
+    help="Validations without a lower MAE before a run stops (0 = never stop early). At the "
+    "default 6 of 10 only a run stuck in its first 40 %% stops: at 1000 steps the models are "
+    "still learning, and three validation captures are noisy.",
 )
 @click.option(
     "--dc-cost",
