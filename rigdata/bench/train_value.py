@@ -571,7 +571,7 @@ def bench_train_value(
     default=6,
     show_default=True,
     help="Validations without a lower MAE before a run stops (0 = never stop early). At the "
-    "default 6 of 10 only a run stuck in its first 40 %% stops: at 1000 steps the models are "
+    "default 6 of 10 only a run stuck in its first 40 % stops: at 1000 steps the models are "
     "still learning, and three validation captures are noisy.",
 )
 @click.option(
