@@ -184,9 +184,10 @@ def _train_job(name: str, shards: Path, out: Path, cfg, threads: int) -> dict:
 def _run_all(plan: list, shards: Path, out: Path, jobs: int, progress: bool, echo) -> dict:
     """Every ``(name, config)`` of ``plan`` trained and tested (:func:`_train_and_evaluate`):
     one after the other in this process with ``jobs`` = 1; else ``jobs`` at once, each in a
-    worker process of an embedded Dask cluster with the cores shared among them (two runs on
-    one core each do 1.3-1.5x the steps a second of one run on two: a `small` model's
-    convolutions do not keep two threads busy). Every run writes only its own run and
+    worker process of an embedded Dask cluster with the cores shared among them (two `small`
+    runs on one core each took 0.32 and 0.39 s a step, one run on two 0.215 s: 1.2x the steps
+    a second; the model's convolutions do not keep two threads busy). Every run writes only
+    its own run and
     prediction folders, so they cannot collide. Returns ``{name: result}``."""
     from rigdata.errors import RigdataError
 
