@@ -202,8 +202,9 @@ def _run_all(plan: list, shards: Path, out: Path, jobs: int, progress: bool, ech
 
     from rigdata.runner import local_cluster
 
-    client, cluster, n, threads = local_cluster(min(jobs, len(plan)))
+    client, cluster, _, threads = local_cluster(min(jobs, len(plan)))
     res: dict = {}
+    bar = tqdm(total=len(plan), desc="training runs", unit="run", disable=not progress)
     try:
         futs = {
             client.submit(_train_job, name, shards, out, cfg, threads, pure=False): name
@@ -211,7 +212,6 @@ def _run_all(plan: list, shards: Path, out: Path, jobs: int, progress: bool, ech
         }
         deadline = max(RUN_DEADLINE_BASE_S + RUN_DEADLINE_PER_STEP_S * c.steps for _, c in plan)
         pending = set(futs)
-        bar = tqdm(total=len(plan), desc="training runs", unit="run", disable=not progress)
         while pending:  # no run finishing within one run's deadline: the cluster is stuck
             done, pending = wait(pending, timeout=deadline, return_when="FIRST_COMPLETED")
             if not done:
@@ -231,8 +231,8 @@ def _run_all(plan: list, shards: Path, out: Path, jobs: int, progress: bool, ech
                 res[futs[f]] = r
                 _echo_run(echo, r)
                 bar.update()
-        bar.close()
     finally:
+        bar.close()
         client.close()
         cluster.close()
     return res
