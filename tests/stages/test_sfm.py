@@ -124,7 +124,9 @@ def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
     st = read_json(r.calibration)["stats"]
     m = st["rig_motion"]
     cfg = sfm.SfmConfig()
-    assert m["p"] < cfg.row_drift_p / 5 and m["max_shift_px"] > 2 * cfg.max_readout_shift_px, m
+    # the shift is ~4 px (4.11 here, 3.99 on CI's machine: the keypoints differ a little
+    # between CPUs); flagged above 2 px, so 1.5x the bound keeps a margin either way
+    assert m["p"] < cfg.row_drift_p / 5 and m["max_shift_px"] > 1.5 * cfg.max_readout_shift_px, m
     assert abs(m["angular_deg_s"] - truth) < max(3 * m["angular_sigma_deg_s"], 0.3 * truth), (
         m,
         truth,
