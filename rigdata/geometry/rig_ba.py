@@ -44,7 +44,10 @@ import numpy as np
 from numba import njit
 from scipy.spatial.transform import Rotation
 
-__all__ = ["RigBAProblem", "RigBAResult", "rig_bundle_adjust", "project"]
+__all__ = ["LOSSES", "RigBAProblem", "RigBAResult", "rig_bundle_adjust", "project"]
+
+# the robust losses of the reprojection residuals (:meth:`_LM.rho`)
+LOSSES = ("soft_l1", "cauchy")
 
 
 @dataclass(frozen=True)
@@ -223,6 +226,7 @@ def rig_bundle_adjust(
     tol: float = 1e-9,
     refine_motion: bool = False,
     motion_sigma: tuple[float, float] = (math.radians(30.0), 0.3),
+    loss: str = "soft_l1",
 ) -> RigBAResult:
     """Minimise reprojection error + intrinsic priors over phone poses, intrinsics and points.
 
@@ -248,6 +252,7 @@ def rig_bundle_adjust(
         loss_scale_px,
         refine_motion,
         motion_sigma,
+        loss,
     )
     rig_R, rig_t = prob.rig_R.astype(float).copy(), prob.rig_t.astype(float).copy()
     intr, X = _pad5(prob.intr, 0.0), prob.points.astype(float).copy()
@@ -313,7 +318,11 @@ class _LM:
         loss_scale_px,
         refine_motion=False,
         motion_sigma=(math.radians(30.0), 0.3),
+        loss="soft_l1",
     ):
+        if loss not in LOSSES:
+            raise ValueError(f"unknown loss {loss!r} (known: {', '.join(LOSSES)})")
+        self.loss = loss
         self.prob = prob
         C, P, M, N = len(prob.intr), len(prob.rig_R), len(prob.points), len(prob.obs_cam)
         self.M, self.N = M, N
@@ -369,6 +378,22 @@ class _LM:
         self.o_aspect, self.o_p = aspect[self.oc], tang[self.oc]
         self.otau = np.zeros(N) if tau is None or not self.n_motion else tau[order]
 
+    def rho(self, s: np.ndarray) -> np.ndarray:
+        """The loss of squared residual norms ``s`` (px^2), scale ``s0 = loss_scale_px^2``:
+        soft-L1 ``2 s0 (sqrt(1 + s/s0) - 1)`` or Cauchy ``s0 log(1 + s/s0)`` (Ceres's
+        ``SoftLOneLoss`` and ``CauchyLoss``); both ~``s`` for small residuals."""
+        s0 = self.s0
+        if self.loss == "cauchy":
+            return s0 * np.log1p(s / s0)
+        return 2 * s0 * (np.sqrt(1 + s / s0) - 1)
+
+    def weight(self, s: np.ndarray) -> np.ndarray:
+        """IRLS weight ``rho'(s)`` of :meth:`rho` (soft-L1 ``1/sqrt(1 + s/s0)``, Cauchy
+        ``1/(1 + s/s0)``: a residual far beyond the scale pulls with a vanishing force)."""
+        if self.loss == "cauchy":
+            return 1 / (1 + s / self.s0)
+        return 1 / np.sqrt(1 + s / self.s0)
+
     def moved(self, X, motion):
         """The observations' points as their views' middle-row poses see them (N, 3):
         ``X - tau (omega x X + u)``; ``X[op]`` itself without the motion unknowns."""
@@ -399,7 +424,7 @@ class _LM:
     def evaluate(self, rig_R, rig_t, intr, X, motion=None):
         """The cost (soft-L1 of the reprojection errors + the priors) and what the next
         linearisation needs: residuals (N, 2), squared norms, rig- and camera-frame points."""
-        prob, ophone, oc, s0 = self.prob, self.ophone, self.oc, self.s0
+        prob, ophone, oc = self.prob, self.ophone, self.oc
         Y = np.einsum("nij,nj->ni", rig_R[ophone], self.moved(X, motion)) + rig_t[ophone]
         Xc = np.einsum("nij,nj->ni", prob.cam_from_rig_R[oc], Y) + prob.cam_from_rig_t[oc]
         z = Xc[:, 2]
@@ -410,7 +435,7 @@ class _LM:
         pr = (intr[self.use_prior] - self.prior_val) / self.prior_sig
         if self.n_motion:  # the motion's priors after the intrinsics'
             pr = np.concatenate([pr, motion / self.motion_sig])
-        cost = 0.5 * np.sum(2 * s0 * (np.sqrt(1 + s / s0) - 1)) + 0.5 * np.sum(pr * pr)
+        cost = 0.5 * np.sum(self.rho(s)) + 0.5 * np.sum(pr * pr)
         return cost, r, s, Y, Xc, zs, pr
 
     def normal_equations(
@@ -421,7 +446,7 @@ class _LM:
         ``X`` (M, 3) and ``motion`` (6,) are needed with the motion unknowns."""
         prob, oc, ophone, oslot, N = self.prob, self.oc, self.ophone, self.oslot, self.N
         o_p, o_aspect = self.o_p, self.o_aspect
-        w = 1 / np.sqrt(1 + s / self.s0)  # IRLS weight of soft-L1
+        w = self.weight(s)  # the loss's IRLS weight
         ic = intr[oc]
         f = ic[:, 0]
         iz = 1 / zs
@@ -493,7 +518,7 @@ class _LM:
         K, M, N = self.K, self.M, self.N
         P, C = len(self.prob.rig_R), len(self.prob.intr)
         pose_cov, intr_cov = np.zeros((P, 6, 6)), np.zeros((C, 5, C, 5))
-        w = 1 / np.sqrt(1 + s / self.s0)
+        w = self.weight(s)
         dof = max(1, 2 * N - K - 3 * M)
         sigma2 = max(float(np.sum(w * s) / dof), 1e-12)
         if not K:

@@ -267,6 +267,7 @@ def refine_with_priors(
     passes: int = 3,
     max_iterations: int | None = None,
     refiner=None,
+    loss: str | None = None,
 ) -> dict:
     """Final bundle adjustment with priors on the intrinsics (:mod:`rigdata.geometry.rig_ba`),
     with ``use_rig`` one pose per phone and the prior ``cam_from_rig`` held constant; written
@@ -279,7 +280,7 @@ def refine_with_priors(
     from rigdata.geometry.rig_ba import rig_bundle_adjust
 
     t0 = time.perf_counter()
-    iterations, removed, res, refined = 0, 0, None, None
+    iterations, removed, res, refined, first = 0, 0, None, None, None
     # the rolling-shutter readouts, modelled where the capture records them (README,
     # "Rolling-shutter adjustment")
     timing = row_timing(cap) if cfg.rolling_shutter else None
@@ -297,6 +298,7 @@ def refine_with_priors(
             max_iterations=iters,
             tol=cfg.ba_tolerance,
             refine_motion=prob.obs_time is not None,
+            loss=str(loss or cfg.loss),
         )
 
     for _ in range(passes):
@@ -314,6 +316,8 @@ def refine_with_priors(
             )
             prob = replace(prob, obs_uv=uv)
         res = adjust(prob)
+        if first is None:  # the first pass, before any point is dropped (for the drift test)
+            first = (prob, res)
         iterations += res.iterations
         for i, v in enumerate(vids):
             im = rec.image(iids[v])
@@ -355,6 +359,7 @@ def refine_with_priors(
         # the last adjustment, for the split check, and the rig's motion during the readouts
         # (popped by the stage, never written)
         "_adjustment": (prob, res, vids, cfr, adjust),
+        "_unfiltered": first,
         "_motion": res.motion,
         "bundle_adjustment": "rig, with priors on the intrinsics"
         if use_rig

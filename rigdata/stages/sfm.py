@@ -77,6 +77,16 @@ class FinalAdjustment(StrEnum):
     COLMAP = "colmap"
 
 
+class Loss(StrEnum):
+    """The robust loss of the rig adjustment's reprojection residuals
+    (:data:`rigdata.geometry.rig_ba.LOSSES`)."""
+
+    SOFT_L1 = (
+        "soft_l1"  # 2 s^2 (sqrt(1 + r^2/s^2) - 1): an outlier still pulls, with a bounded force
+    )
+    CAUCHY = "cauchy"  # s^2 log(1 + r^2/s^2): an outlier far beyond the scale stops pulling
+
+
 @dataclass(frozen=True, kw_only=True)
 class SfmConfig:
     """SfM settings (``[sfm]`` in a pipeline file)."""
@@ -154,10 +164,18 @@ class SfmConfig:
     # prior); refine_distortion = false holds all of it
     refine_distortion: bool = True
     prior_distortion_sigma: float = 0.01
-    # soft-L1 scale of the reprojection residuals (px); 1.0 left 2-3 mm centre errors on seeds 3, 4;
-    # 0.15 (nearer L1) lost a paper phone that started off (13200-0006: 2.4 m off; README,
-    # "A biased minimum")
-    loss_scale_px: float = 0.3
+    # the robust loss's scale of the reprojection residuals (px). Soft-L1: 1.0 left 2-3 mm centre
+    # errors on seeds 3, 4; 0.15 (nearer L1) lost a paper phone that started off (13200-0006:
+    # 2.4 m off; README, "A biased minimum"); 0.3 until issue 29's stop 45. Cauchy: 0.2, about
+    # twice the refined keypoints' noise (0.06-0.12 px median residual)
+    loss_scale_px: float = 0.2
+    # the robust loss of the adjustments after the first (the first, which brings the rig-free
+    # model's phones into place, is soft-L1 at loss_scale_px whenever retriangulation follows).
+    # Cauchy (since issue 29's stop 45): a few wrong tracks (1-5 % of the points, mostly
+    # two-view tracks of near phantom points) pulled whole phones 5-45 mm off under soft-L1,
+    # which still gives a far outlier a constant pull (README, "Wrong tracks and a redescending
+    # loss")
+    loss: Loss = Loss.CAUCHY
     # after the adjustment, points reprojecting worse are dropped: 2.0 (until issue 29's fourth
     # part) left 9 of 22 tuning small solutions (seed 6100) more than 5 mm or 0.1 deg off, 1.0
     # 5 of 22 (README, "A biased minimum")
@@ -952,7 +970,7 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
     if cfg.final_adjustment == FinalAdjustment.PRIORS and rec.num_reg_images() >= 2:
         # with re-triangulation to follow, the first adjustment only needs to bring the rig close:
         # one pass of a few iterations (the full passes run after every re-triangulation)
-        first = {"passes": 1, "max_iterations": 15} if cfg.retriangulate else {}
+        first = {"passes": 1, "max_iterations": 15, "loss": "soft_l1"} if cfg.retriangulate else {}
         extra |= rig.refine_with_priors(
             rec, cap, cfg, names, use_rig, refiner=ss.track_refiner(), **first
         )
@@ -980,10 +998,11 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
         extra["residuals"] = crosscheck.residual_profile(
             res.residuals_px, prob.obs_cam, vids, kinds=[cap.view(v).camera for v in vids]
         )
+        uprob, ures = extra.pop("_unfiltered")
         extra["rolling"] = crosscheck.row_drift(
-            res.residuals_uv,
-            prob.obs_uv,
-            prob.obs_cam,
+            ures.residuals_uv,
+            uprob.obs_uv,
+            uprob.obs_cam,
             vids,
             {v.id: v.height for v in cap.views},
             widths={v.id: v.width for v in cap.views},

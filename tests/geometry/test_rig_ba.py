@@ -122,6 +122,65 @@ def test_soft_l1_resists_gross_outliers():
     assert rot < 0.1 and centre < 2.0 and focal < 0.3, (rot, centre, focal, pp)
 
 
+def _with_wrong_tracks(seed: int, n_bad: int, shift_m: float, noise_px: float = 0.1):
+    """The truth problem plus ``n_bad`` two-view tracks of near points (0.3-0.6 m in front of
+    phone 1's wide) whose second observation, in phone 4's wide (3's when 4 is the gauge), is
+    seen from that phone moved ``shift_m`` along its optical axis: wrong matches that agree
+    with one wrong pose, as the phantom points of `small` captures did (README, "Wrong tracks
+    and a redescending loss")."""
+    truth, rng = _truth_problem(seed=seed, n_points=800, noise_px=noise_px)
+    g = 4 if truth.fixed_phone != 4 else 3
+    cw = int(np.flatnonzero(truth.cam_phone == g)[0])
+    ch = int(np.flatnonzero(truth.cam_phone == 1)[0])
+
+    def cam(c):
+        p = truth.cam_phone[c]
+        R = truth.cam_from_rig_R[c] @ truth.rig_R[p]
+        return R, truth.cam_from_rig_R[c] @ truth.rig_t[p] + truth.cam_from_rig_t[c]
+
+    def proj(R, t, c, X):
+        n = len(X)
+        return project(
+            np.repeat(R[None], n, 0),
+            np.repeat(t[None], n, 0),
+            np.repeat(truth.intr[c][None], n, 0),
+            X,
+        ) + rng.normal(0, noise_px, (n, 2))
+
+    (Rh, th), (Rg, tg) = cam(ch), cam(cw)
+    z = rng.uniform(0.3, 0.6, n_bad)
+    X = (np.column_stack([rng.uniform(-0.3, 0.3, (n_bad, 2)) * z[:, None], z]) - th) @ Rh
+    M = len(truth.points)
+    prob = dataclasses.replace(
+        truth,
+        obs_cam=np.concatenate([truth.obs_cam, [ch] * n_bad, [cw] * n_bad]),
+        obs_point=np.concatenate([truth.obs_point, np.tile(M + np.arange(n_bad), 2)]),
+        obs_uv=np.concatenate(
+            [truth.obs_uv, proj(Rh, th, ch, X), proj(Rg, tg + [0, 0, shift_m], cw, X)]
+        ),
+        points=np.concatenate([truth.points, X]),
+    )
+    return truth, _perturbed(prob, rng)
+
+
+def test_cauchy_is_not_pulled_by_wrong_tracks_that_agree():
+    """40 wrong two-view tracks (5 % of the points) that agree with a phone 30 mm off: soft-L1
+    (0.3 px) still gives each a constant pull and moves the rig 2-4 mm; Cauchy (0.2 px) lets
+    them go and stays at the noise's error (measured on seeds 0-2: 2.5-3.7 mm against 0.4-0.7)."""
+    truth, start = _with_wrong_tracks(seed=1, n_bad=40, shift_m=0.03)
+    kw = {"focal_sigma": 0.01, "principal_point_sigma_px": 4.0}
+    soft = rig_bundle_adjust(start, loss="soft_l1", loss_scale_px=0.3, **kw)
+    cauchy = rig_bundle_adjust(start, loss="cauchy", loss_scale_px=0.2, **kw)
+    c_soft, c_cauchy = _errors(soft, truth)[1], _errors(cauchy, truth)[1]
+    assert c_cauchy < 1.0 and c_soft > 2 * c_cauchy, (c_soft, c_cauchy)
+    # the wrong tracks are left unfitted: their residuals are those of the 30 mm
+    n = len(truth.obs_cam)
+    track = np.hypot(*cauchy.residuals_px[n:].reshape(2, -1))  # each wrong track's two views
+    assert np.median(track) > 5 * np.median(cauchy.residuals_px[:n]), np.median(track)
+    with pytest.raises(ValueError, match="unknown loss"):
+        rig_bundle_adjust(start, loss="huber", **kw)
+
+
 def test_tight_priors_hold_the_intrinsics():
     truth, rng = _truth_problem(seed=2)
     start = _perturbed(truth, rng)
