@@ -109,7 +109,8 @@ def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
     not flagged (its chi-square is that of noise)."""
     _, res = sfm_capture
     clean = read_json(res.calibration)["stats"]
-    assert clean["rolling"]["p"] > 1e-3 and "rig_motion" not in clean
+    # far above the bound (1e-6): 1.6e-3 with the Cauchy loss, 4.8e-3 with soft-L1
+    assert clean["rolling"]["p"] > 1e-4 and "rig_motion" not in clean
     cap = sim.run(
         tmp_path / "caps",
         count=1,
@@ -137,8 +138,9 @@ def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
     # the readouts not modelled: the global-shutter solution's residuals drift
     gs = dataclasses.replace(KEEP_FLAGGED, rolling_shutter=False)
     st = read_json(sfm.run(gs, tmp_path / "g", capture=cap).calibration)["stats"]
-    # below the bound with a margin (p ~ 1e-16 with the refined keypoints and the 0.03 px
-    # floor; 8.5e-8 with SIFT's keypoints and the 1 px point filter, < 1e-12 with 2 px)
+    # below the bound with a margin (p ~ 1e-62 from the residuals before the point filter with
+    # the Cauchy loss; from the filtered ones 8e-7, the drifting rows dropped as outliers; with
+    # soft-L1 4e-19)
     assert "rig_motion" not in st and st["rolling"]["worst_drift_px"] > 0.2
     assert st["rolling"]["p"] < sfm.SfmConfig().row_drift_p / 5
     assert any("sfm.row_drift_p" in f for f in st["timing_flags"])
