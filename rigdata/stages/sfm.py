@@ -208,9 +208,11 @@ class SfmConfig:
     max_centre_sigma_mm: float = 2.5
     max_rotation_sigma_deg: float = 0.075
     # a phone's metric-scale ratio (prior wide<->tele distance / the rig-free model's) off the
-    # phones' median by more than this (relative); on tuning captures good solutions reached 1.13
-    # (and ratios near 0), so only a ratio > 2.5 is flagged
-    max_scale_spread: float = 1.5
+    # phones' median by more than this (relative). Off since issue 29's stop 45 (was 1.5): with
+    # the Cauchy loss it flagged no wrong solution that another check missed, on any set, and
+    # good ones alone five times (ratios 6.2-10.7 and 1.7e9: a loose tele in the rig-free model,
+    # which the rig adjustment then fixes, as for max_rig_offset_mm); the figure is still recorded
+    max_scale_spread: float = 0.0
     # a phone's recovered wide<->tele offset (rig-free model, scaled) off its prior: off, since
     # good solutions showed anything up to metres (the rig-free model's tele is often loose)
     max_rig_offset_mm: float = 0.0
@@ -237,7 +239,7 @@ class SfmConfig:
     # reference at 2-3x its scale and it holds few tracks (33-270 on small): stop 41, small 6100 +
     # 19100, good solutions' teles reached 1.31-1.80 (2 of 60 flagged by a tele alone), their
     # wide views < 1.3, the one wrong minimum above 1.3 at 1.89 on its wide (its tele 1.46). So
-    # above the good teles' largest, as max_scale_spread is
+    # above the good teles' largest, as max_scale_spread was
     max_residual_ratio_tele: float = 2.0
     # --- the capture's timing (issue 26). Flagged in calibration.json, the stage record, every
     # packed sample's meta.json and the run's report, never a failure: a static scene is fine.
