@@ -281,6 +281,12 @@ def refine_with_priors(
 
     t0 = time.perf_counter()
     iterations, removed, res, refined, first = 0, 0, None, None, None
+    # tracks seen by fewer views than cfg.min_track_length are left out (a two-view track's
+    # wrong match can be explained by a point near the cameras: README, "Wrong tracks and a
+    # redescending loss")
+    short = [pid for pid, p in rec.points3D.items() if p.track.length() < cfg.min_track_length]
+    for pid in short:
+        rec.delete_point3D(pid)
     # the rolling-shutter readouts, modelled where the capture records them (README,
     # "Rolling-shutter adjustment")
     timing = row_timing(cap) if cfg.rolling_shutter else None
@@ -368,6 +374,7 @@ def refine_with_priors(
         "ba_seconds": round(dt, 2),
         "ba_message": res.message,
         "ba_points_dropped": int(removed),
+        "short_tracks_dropped": len(short),
         # the refined keypoints' median residual at the solution (the model's points2D keep
         # SIFT's keypoints: mean_reprojection_error_px is theirs)
         **(

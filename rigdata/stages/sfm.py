@@ -176,6 +176,12 @@ class SfmConfig:
     # which still gives a far outlier a constant pull (README, "Wrong tracks and a redescending
     # loss")
     loss: Loss = Loss.CAUCHY
+    # the rig adjustments leave out tracks seen by fewer views (2 = keep every track). 3 since
+    # issue 29's stop 45: under the Cauchy loss the wrong tracks left that still pulled phones
+    # 6-20 mm off were two-view tracks (often tele-only, of near phantom points), 4-36 a capture;
+    # tuning 19100 + 6100: off target 4 -> 1, good flagged 0 -> 0 (README, "Wrong tracks and a
+    # redescending loss")
+    min_track_length: int = 3
     # after the adjustment, points reprojecting worse are dropped: 2.0 (until issue 29's fourth
     # part) left 9 of 22 tuning small solutions (seed 6100) more than 5 mm or 0.1 deg off, 1.0
     # 5 of 22 (README, "A biased minimum")
@@ -309,6 +315,7 @@ class SfmConfig:
                 "sift_upsample_below_px": 0,
                 "split_max_iterations": 1,
                 "uncertain_retries": 0,
+                "min_track_length": 2,
                 "refine_patch_radius_px": 2,
             },
             non_negative=(
