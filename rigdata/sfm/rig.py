@@ -258,6 +258,26 @@ def _ba_problem(
     return prob, vids, iids, pids, cfr
 
 
+def short_tracks(rec, min_length: int, min_view_observations: int) -> list[int]:
+    """The ids of ``rec``'s points seen by fewer than ``min_length`` views, to leave out of the
+    rig adjustment; none (an empty list) where leaving them out would leave a registered view
+    with fewer than ``min_view_observations`` observations, or no point at all (a model made
+    of short tracks keeps them: the adjustment needs its views held)."""
+    short, kept = [], {iid: 0 for iid in rec.reg_image_ids()}
+    for pid, p in rec.points3D.items():
+        if p.track.length() < min_length:
+            short.append(pid)
+        else:
+            for el in p.track.elements:
+                if el.image_id in kept:
+                    kept[el.image_id] += 1
+    if not short or len(short) == rec.num_points3D():
+        return []
+    if min(kept.values(), default=0) < max(1, min_view_observations):
+        return []
+    return short
+
+
 def refine_with_priors(
     rec,
     cap: Capture,
@@ -284,7 +304,7 @@ def refine_with_priors(
     # tracks seen by fewer views than cfg.min_track_length are left out (a two-view track's
     # wrong match can be explained by a point near the cameras: README, "Wrong tracks and a
     # redescending loss")
-    short = [pid for pid, p in rec.points3D.items() if p.track.length() < cfg.min_track_length]
+    short = short_tracks(rec, cfg.min_track_length, cfg.min_rig_view_observations)
     for pid in short:
         rec.delete_point3D(pid)
     # the rolling-shutter readouts, modelled where the capture records them (README,

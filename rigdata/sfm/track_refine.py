@@ -141,6 +141,8 @@ class TrackRefiner:
         obs_cam, obs_point = np.asarray(obs_cam, int), np.asarray(obs_point, int)
         uv = np.asarray(obs_uv, float).copy()
         n = len(uv)
+        if n == 0:
+            return uv, np.zeros(0, bool), {"observations": 0, "aligned": 0, "moved": 0}
         # order: by track, a track's wide observations first (stable within)
         order = np.lexsort((np.arange(n), ~np.asarray(is_wide, bool)[obs_cam], obs_point))
         starts = np.flatnonzero(np.r_[True, np.diff(obs_point[order]) != 0])

@@ -109,3 +109,10 @@ def test_gray_float_of_8_and_16_bit_rgb():
     for img in (rgb8, rgb16, rgb8[..., 0]):
         g = gray_float(img)
         assert g.shape == (4, 5) and g.dtype == np.float32 and np.allclose(g, 1.0)
+
+
+def test_no_observations_is_not_an_error():
+    uv, isref, stats = TrackRefiner({}.__getitem__).refine(
+        np.zeros(0, int), np.zeros(0, int), np.zeros((0, 2)), [], np.zeros(0), np.zeros(0, bool)
+    )
+    assert uv.shape == (0, 2) and isref.shape == (0,) and stats["observations"] == 0
