@@ -16,7 +16,7 @@ coordinates): focal length, principal point and COLMAP's radial distortion
 (``x_d = x (1 + k1 r^2 + k2 r^4) + tangential``, on normalised coordinates); a camera's
 aspect ratio ``fy / fx`` and tangential terms ``p1, p2`` (COLMAP's OPENCV model) are held
 at their initial values, and a camera without distortion keeps ``k1 = k2 = 0``.
-Residuals: reprojection errors in pixels (soft-L1 robust loss, scale ``loss_scale_px``)
+Residuals: reprojection errors in pixels (a robust loss, soft-L1 or Cauchy, scale ``loss_scale_px``)
 and the priors ``(f - f0) / (sigma_f f0)``, ``(c - c0) / sigma_c``, ``(k - k0) / sigma_k``.
 The gauge is fixed by holding one phone's pose constant.
 
@@ -231,8 +231,9 @@ def rig_bundle_adjust(
     """Minimise reprojection error + intrinsic priors over phone poses, intrinsics and points.
 
     Levenberg-Marquardt with the points eliminated by the Schur complement (the reduced
-    camera system has at most 6 (P - 1) + 5 C unknowns, solved densely), and the soft-L1
-    loss by iteratively reweighted least squares. ``focal_sigma`` is relative
+    camera system has at most 6 (P - 1) + 5 C unknowns, solved densely), and the robust
+    ``loss`` (:data:`LOSSES`: ``"soft_l1"`` or ``"cauchy"``) by iteratively reweighted least
+    squares. ``focal_sigma`` is relative
     (0.01 = 1 %), ``principal_point_sigma_px`` in pixels, ``distortion_sigma`` absolute (on k1
     and k2 of the ``distorted`` cameras); ``inf`` (or ``<= 0``) switches that prior off.
     ``refine_poses = False`` (with every ``refine_*`` False) only re-triangulates the points.
@@ -422,7 +423,7 @@ class _LM:
         return xn, r2, radial, xd, pred
 
     def evaluate(self, rig_R, rig_t, intr, X, motion=None):
-        """The cost (soft-L1 of the reprojection errors + the priors) and what the next
+        """The cost (the robust loss of the reprojection errors + the priors) and what the next
         linearisation needs: residuals (N, 2), squared norms, rig- and camera-frame points."""
         prob, ophone, oc = self.prob, self.ophone, self.oc
         Y = np.einsum("nij,nj->ni", rig_R[ophone], self.moved(X, motion)) + rig_t[ophone]

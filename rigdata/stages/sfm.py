@@ -81,10 +81,10 @@ class Loss(StrEnum):
     """The robust loss of the rig adjustment's reprojection residuals
     (:data:`rigdata.geometry.rig_ba.LOSSES`)."""
 
-    SOFT_L1 = (
-        "soft_l1"  # 2 s^2 (sqrt(1 + r^2/s^2) - 1): an outlier still pulls, with a bounded force
-    )
-    CAUCHY = "cauchy"  # s^2 log(1 + r^2/s^2): an outlier far beyond the scale stops pulling
+    # 2 s^2 (sqrt(1 + r^2/s^2) - 1): an outlier still pulls, with a bounded force
+    SOFT_L1 = "soft_l1"
+    # s^2 log(1 + r^2/s^2): an outlier far beyond the scale stops pulling
+    CAUCHY = "cauchy"
 
 
 @dataclass(frozen=True, kw_only=True)
