@@ -271,9 +271,7 @@ def short_tracks(rec, min_length: int, min_view_observations: int) -> list[int]:
             for el in p.track.elements:
                 if el.image_id in kept:
                     kept[el.image_id] += 1
-    if not short or len(short) == rec.num_points3D():
-        return []
-    if min(kept.values(), default=0) < max(1, min_view_observations):
+    if not short or min(kept.values(), default=0) < max(1, min_view_observations):
         return []
     return short
 
@@ -300,7 +298,7 @@ def refine_with_priors(
     from rigdata.geometry.rig_ba import rig_bundle_adjust
 
     t0 = time.perf_counter()
-    iterations, removed, res, refined, first = 0, 0, None, None, None
+    iterations, removed, res, refined, unfiltered = 0, 0, None, None, None
     # tracks seen by fewer views than cfg.min_track_length are left out (a two-view track's
     # wrong match can be explained by a point near the cameras: README, "Wrong tracks and a
     # redescending loss")
@@ -342,8 +340,8 @@ def refine_with_priors(
             )
             prob = replace(prob, obs_uv=uv)
         res = adjust(prob)
-        if first is None:  # the first pass, before any point is dropped (for the drift test)
-            first = (prob, res)
+        if unfiltered is None:  # the first pass, before any point is dropped (the drift test)
+            unfiltered = (prob, res)
         iterations += res.iterations
         for i, v in enumerate(vids):
             im = rec.image(iids[v])
@@ -385,7 +383,7 @@ def refine_with_priors(
         # the last adjustment, for the split check, and the rig's motion during the readouts
         # (popped by the stage, never written)
         "_adjustment": (prob, res, vids, cfr, adjust),
-        "_unfiltered": first,
+        "_unfiltered": unfiltered,
         "_motion": res.motion,
         "bundle_adjustment": "rig, with priors on the intrinsics"
         if use_rig

@@ -979,7 +979,9 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
     if cfg.final_adjustment == FinalAdjustment.PRIORS and rec.num_reg_images() >= 2:
         # with re-triangulation to follow, the first adjustment only needs to bring the rig close:
         # one pass of a few iterations (the full passes run after every re-triangulation)
-        first = {"passes": 1, "max_iterations": 15, "loss": "soft_l1"} if cfg.retriangulate else {}
+        first = (
+            {"passes": 1, "max_iterations": 15, "loss": Loss.SOFT_L1} if cfg.retriangulate else {}
+        )
         extra |= rig.refine_with_priors(
             rec, cap, cfg, names, use_rig, refiner=ss.track_refiner(), **first
         )

@@ -518,3 +518,11 @@ def test_an_uncertain_solution_fails_or_is_kept_flagged(sfm_capture, tmp_path):
     assert set(st["split"]["views"]) == set(st["uncertainty"]["views"])
     assert set(st["rig_offsets"]) == {"p0", "p1", "p2", "p3", "p4"}
     assert st["residuals"]["worst_view"] in st["residuals"]["views"]
+
+
+def test_the_loss_choices_are_the_adjustments():
+    """`sfm.loss`'s choices are the rig adjustment's losses (two lists, one in each layer: the
+    config must not import numba to validate a value)."""
+    from rigdata.geometry.rig_ba import LOSSES
+
+    assert tuple(sfm.Loss) == LOSSES
