@@ -122,7 +122,8 @@ class SfmConfig:
     max_median_point_depth_m: float = 1000.0  # sparse points farther than this = degenerate
     # every camera centre closer than this to every other = degenerate
     min_baseline_m: float = 0.005
-    # mapping attempts (other seeds and initial pairs) when a solution fails a check
+    # mapping attempts (other seeds and initial pairs) when a solution fails a check; one more
+    # may follow to settle two solutions that disagree (a tie-break, `max_attempt_centre_mm`)
     attempts: int = 4
     max_attempt_seconds: float = 60.0  # one mapping attempt that runs longer is abandoned
     max_seconds: float = 110.0  # the whole solve (features, matching, every attempt); then it fails
@@ -744,7 +745,9 @@ class _Session:
         pairs = database.init_pairs(self.db_path, cap, self.names)
         # every attempt starts from a given pair of wide views of different phones, best matched
         # first: without rigs in COLMAP its own choice can be a phone's wide and tele, 1-2 cm apart
-        self.inits = pairs[: cfg.attempts] + [None] * max(0, cfg.attempts - len(pairs))
+        # (one more than sfm.attempts: a tie-break may follow the last, `_solve`)
+        n = cfg.attempts + 1
+        self.inits = pairs[:n] + [None] * max(0, n - len(pairs))
 
 
 def _solve(
@@ -767,9 +770,10 @@ def _solve(
     )
     ss.prepare()
     attempts: list[dict] = []
-    best, best_n, uncertain = None, 0, 0
+    best, best_n, uncertain, tiebreak = None, 0, 0, False
     solutions: list[tuple[int, dict]] = []  # (attempt, its views) of every attempt without problems
-    for k in range(cfg.attempts):
+    k = -1
+    while (k := k + 1) < cfg.attempts + tiebreak:  # a tie-break may go one beyond sfm.attempts
         left = deadline - time.perf_counter()
         if left < 5:
             attempts.append(
@@ -785,6 +789,8 @@ def _solve(
             "seed": cfg.seed + k,
             "init_pair": None if ss.inits[k] is None else list(map(int, ss.inits[k])),
         }
+        if tiebreak:
+            entry["tiebreak"] = True  # run to settle two attempts that disagree
         attempts.append(entry)
         got = _attempt(ss, k, left, entry)
         if got is None:
@@ -798,8 +804,16 @@ def _solve(
 
         if best is None or rank(got) < rank(best):
             best, best_n = got, k + 1
-        if not problems and not flags:
+        if tiebreak:
             break
+        if not problems and not flags:
+            # a solution that passes its own checks but disagrees with an earlier attempt's
+            # (that one flagged): one more attempt, from another initial pair, decides by
+            # majority (`_attempt_flags`) which of the two is the outlier
+            if not _attempt_disagreement(ss, k + 1, solutions):
+                break
+            tiebreak = True
+            continue
         # an uncertain solution (no hard problem) is retried at most this often: the bounds
         # flag a large share of low-resolution captures, and every retry costs a mapping
         uncertain += not problems
@@ -836,7 +850,7 @@ def _solve(
         if ss.use_rig
         else "none: no prior cam_from_rig, scale is arbitrary",
         reference_camera=ss.centre.id if ss.ref_cam is not None else None,
-        attempts=[f"attempt {a['attempt']}: {a['result']}" for a in attempts],
+        attempts=[_attempt_line(a) for a in attempts],
         num_attempts=len(attempts),
         # attempts whose outcome the time limits decided (mapping stopped at its limit, or not
         # started as sfm.max_seconds was reached): on another machine or load it may differ
@@ -856,35 +870,69 @@ def _solve(
     return convert.views_from_rec(rec, ss.names), stats
 
 
+def _attempt_beyond(cfg: SfmConfig, n: int, agree: dict) -> list[str]:
+    """The views of one :func:`crosscheck.attempt_agreement` (against attempt ``n``) beyond the
+    bounds ``sfm.max_attempt_centre_mm`` / ``max_attempt_rotation_deg``, as flags."""
+    out = []
+    for v, d in agree["views"].items():
+        for key, unit, bound in (
+            ("centre_mm", " mm apart", "max_attempt_centre_mm"),
+            ("rotation_deg", " deg apart", "max_attempt_rotation_deg"),
+        ):
+            b = getattr(cfg, bound)
+            if b > 0 and d[key] > b:
+                out.append(
+                    f"view {v} {key.split('_')[0]}, two mapping attempts (attempt {n}): "
+                    f"{d[key]:.3g}{unit} > {b:g} (sfm.{bound})"
+                )
+    return out
+
+
+def _attempt_disagreement(ss: _Session, kept_n: int, solutions: list[tuple[int, dict]]) -> bool:
+    """Whether attempt ``kept_n``'s solution disagrees beyond the bounds with another
+    attempt's (``solutions``: attempt number and views)."""
+    kept = dict(solutions).get(kept_n)
+    if kept is None or ss.centre is None:
+        return False
+    return any(
+        _attempt_beyond(ss.cfg, n, crosscheck.attempt_agreement(kept, views, ss.centre.id))
+        for n, views in solutions
+        if n != kept_n
+    )
+
+
 def _attempt_flags(
     ss: _Session, kept_n: int, stats: dict, solutions: list[tuple[int, dict]]
 ) -> list[str]:
     """The kept solution (attempt ``kept_n``) against every other attempt's (``solutions``:
     attempt number and views; more than one only where an uncertain attempt was retried): the
-    disagreement into ``stats["attempt_agreement"]`` and the views beyond the bounds as flags."""
+    disagreement into ``stats["attempt_agreement"]`` and the views beyond the bounds as flags,
+    unless a majority of the attempts agrees with the kept one (the kept and at least one other
+    within the bounds, against fewer that are not: the outlier is then the disagreeing attempt,
+    a wrong minimum from its initial pair; recorded as ``outvoted``)."""
     cfg = ss.cfg
     kept = dict(solutions).get(kept_n)
     if kept is None or len(solutions) < 2 or ss.centre is None:
         return []
-    out, rows = [], []
+    out, rows, agreeing = [], [], 1
     for n, views in solutions:
         if n == kept_n:
             continue
         agree = crosscheck.attempt_agreement(kept, views, ss.centre.id)
-        rows.append({"attempt": n} | agree)
-        for v, d in agree["views"].items():
-            for key, unit, bound in (
-                ("centre_mm", " mm apart", "max_attempt_centre_mm"),
-                ("rotation_deg", " deg apart", "max_attempt_rotation_deg"),
-            ):
-                b = getattr(cfg, bound)
-                if b > 0 and d[key] > b:
-                    out.append(
-                        f"view {v} {key.split('_')[0]}, two mapping attempts (attempt {n}): "
-                        f"{d[key]:.3g}{unit} > {b:g} (sfm.{bound})"
-                    )
+        beyond = _attempt_beyond(cfg, n, agree)
+        rows.append({"attempt": n, "within_bounds": not beyond} | agree)
+        agreeing += not beyond
+        out += beyond
+    disagreeing = len(rows) + 1 - agreeing
+    outvoted = bool(out) and agreeing > disagreeing
     stats["attempt_agreement"] = rows
-    return out
+    stats["attempt_vote"] = {"agreeing": agreeing, "disagreeing": disagreeing, "outvoted": outvoted}
+    return [] if outvoted else out
+
+
+def _attempt_line(a: dict) -> str:
+    """One attempt's summary line for the stage record and the failure message."""
+    return f"attempt {a['attempt']}{' (tie-break)' if a.get('tiebreak') else ''}: {a['result']}"
 
 
 def _failure(ss: _Session, work: WorkLayout, attempts: list[dict], t0: float, reason: str):
@@ -898,7 +946,7 @@ def _failure(ss: _Session, work: WorkLayout, attempts: list[dict], t0: float, re
     }
     write_json(work.sfm_attempts, summary)
     ss.clog.note(f"SfM failed: {reason}")
-    lines = [f"attempt {a['attempt']}: {a['result']}" for a in attempts]
+    lines = [_attempt_line(a) for a in attempts]
     return StageError(
         f"SfM failed: {reason}:\n  "
         + "\n  ".join(lines or ["no mapping attempt ran"])

@@ -199,6 +199,30 @@ def test_a_retried_attempt_that_disagrees_is_flagged_by_view_and_bound(tiny_capt
     assert _attempt_flags(off, 2, {}, sols) == []
 
 
+def test_a_third_attempt_outvotes_the_one_that_disagrees(tiny_capture):
+    from types import SimpleNamespace
+
+    from rigdata.stages.sfm import SfmConfig, _attempt_disagreement, _attempt_flags
+
+    views = calibration_views(read_json(tiny_capture / "truth/calibration.json"))
+    ss = SimpleNamespace(cfg=SfmConfig(), centre=SimpleNamespace(id="p2_wide"))
+    wrong = _moved(views, "p3_wide", dz_m=0.047, turn_deg=0.35)
+    assert _attempt_disagreement(ss, 2, [(1, wrong), (2, views)])
+    assert not _attempt_disagreement(ss, 2, [(1, _moved(views, "p3_wide", dz_m=0.002)), (2, views)])
+    # attempt 3 (a tie-break) lands where attempt 2 did: 2 against 1, the kept one passes
+    stats: dict = {}
+    third = _moved(views, "p1_wide", dz_m=0.001)
+    assert _attempt_flags(ss, 2, stats, [(1, wrong), (2, views), (3, third)]) == []
+    assert stats["attempt_vote"] == {"agreeing": 2, "disagreeing": 1, "outvoted": True}
+    assert [r["within_bounds"] for r in stats["attempt_agreement"]] == [False, True]
+    # it lands where attempt 1 did, or somewhere else: no majority for the kept one, flagged
+    for other in (wrong, _moved(views, "p4_wide", dz_m=0.03)):
+        stats = {}
+        flags = _attempt_flags(ss, 2, stats, [(1, wrong), (2, views), (3, other)])
+        assert flags and all("two mapping attempts" in f for f in flags)
+        assert stats["attempt_vote"]["outvoted"] is False
+
+
 def test_timing_flags_name_the_views_and_the_bound():
     from rigdata.stages.sfm import SfmConfig, timing_flags
 
@@ -257,3 +281,4 @@ def test_too_few_points_are_not_halved():
     sub = dataclasses.replace(truth)
     sp = split_agreement(sub, _adjust(sub), [], [], _adjust)
     assert sp["views"] == {} and "too few" in sp["note"]
+

@@ -526,3 +526,60 @@ def test_the_loss_choices_are_the_adjustments():
     from rigdata.geometry.rig_ba import LOSSES
 
     assert tuple(sfm.Loss) == LOSSES
+
+
+def test_the_stage_runs_one_tie_break_attempt_when_a_passing_solution_disagrees(
+    tiny_capture, tmp_path, monkeypatch
+):
+    """The attempt loop of ``_solve``, with scripted mapping attempts: attempt 1 flagged,
+    attempt 2 passes but lies 47 mm from it, so attempt 3 runs; where it agrees with attempt 2
+    the solution passes, where it agrees with attempt 1 SfM refuses it."""
+    from types import SimpleNamespace
+
+    from rigdata.io.capture import load_capture
+    from rigdata.audit.sfm import calibration_views
+
+    from ..sfm.test_crosscheck import _moved
+
+    views = calibration_views(read_json(tiny_capture / "truth/calibration.json"))
+    wrong = _moved(views, "p3_wide", dz_m=0.047, turn_deg=0.35)
+
+    def prepare(self):
+        self.names, self.centre, self.inits = {}, SimpleNamespace(id="p2_wide"), [None] * 4
+
+    class Rec:
+        def __init__(self, v):
+            self.views = v
+
+        def write(self, path):
+            pass
+
+    monkeypatch.setattr(sfm._Session, "prepare", prepare)
+    monkeypatch.setattr(sfm.convert, "views_from_rec", lambda rec, names: rec.views)
+    cap = load_capture(tiny_capture)
+    for third, passes in ((_moved(views, "p1_wide", dz_m=0.001), True), (wrong, False)):
+        script = [(wrong, ["view p3_wide centre sigma: 3 mm > 2.5"]), (views, []), (third, [])]
+        ran = []
+
+        def attempt(ss, k, left, entry, script=script, ran=ran):
+            ran.append(k + 1)
+            entry["result"] = "solved (scripted)"
+            v, flags = script[k]
+            return Rec(v), [], {"mean_reprojection_error_px": 0.3 + 0.01 * k}, list(flags)
+
+        monkeypatch.setattr(sfm, "_attempt", attempt)
+        work = WorkLayout(tmp_path / f"w{passes}")
+        (work.root / "sfm").mkdir(parents=True)
+        (work.root / "logs").mkdir()
+        model = work.root / "sfm" / "tmp" / "model"
+        model.parent.mkdir()
+        if passes:
+            got, stats = sfm._solve(cap, sfm.SfmConfig(), model, work)
+            assert got is views and stats["flags"] == [] and not stats["uncertain"]
+            assert stats["attempt_vote"]["outvoted"]
+        else:
+            with pytest.raises(StageError, match="two mapping attempts"):
+                sfm._solve(cap, sfm.SfmConfig(), model, work)
+        assert ran == [1, 2, 3]
+        if passes:
+            assert stats["attempts"][2] == "attempt 3 (tie-break): solved (scripted)"
