@@ -281,4 +281,3 @@ def test_too_few_points_are_not_halved():
     sub = dataclasses.replace(truth)
     sp = split_agreement(sub, _adjust(sub), [], [], _adjust)
     assert sp["views"] == {} and "too few" in sp["note"]
-

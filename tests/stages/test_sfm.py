@@ -536,8 +536,8 @@ def test_the_stage_runs_one_tie_break_attempt_when_a_passing_solution_disagrees(
     the solution passes, where it agrees with attempt 1 SfM refuses it."""
     from types import SimpleNamespace
 
-    from rigdata.io.capture import load_capture
     from rigdata.audit.sfm import calibration_views
+    from rigdata.io.capture import load_capture
 
     from ..sfm.test_crosscheck import _moved
 
