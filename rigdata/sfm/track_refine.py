@@ -27,6 +27,7 @@ one ``cv2.getRectSubPix`` uses."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
@@ -53,13 +54,15 @@ class TrackRefiner:
     ``image_of(view_id)`` gives a view's (H, W) float32 gray image (:func:`gray_float`);
     ``radius`` the reference patch's half size (px, the patch is 2 r + 1 square);
     ``min_zncc`` the least correlation of the aligned patches for a move; ``max_shift_px`` the
-    farthest move."""
+    farthest move; ``workers`` the threads that read the images and align (they share the
+    cache: a key two threads both fill gets the same value twice)."""
 
     image_of: Callable[[str], np.ndarray]
     radius: int = 7
     min_zncc: float = 0.8
     max_shift_px: float = 1.5
     max_iterations: int = 30
+    workers: int = 2
     _images: dict = field(default_factory=dict, repr=False)
     _cache: dict = field(default_factory=dict, repr=False)
 
@@ -76,6 +79,15 @@ class TrackRefiner:
                 img = cv2.GaussianBlur(img, (0, 0), 0.5 * np.sqrt(key[1] ** 2 - 1))
             self._images[key] = img
         return self._images[key]
+
+    def _load(self, wanted: set[tuple[str, float]], pool: ThreadPoolExecutor) -> None:
+        """Every (view, scale) image of ``wanted`` into the cache (:meth:`_image`), read and
+        filtered in ``pool``'s threads, so that the alignments' threads only read the cache."""
+        views = sorted({v for v, _ in wanted if (v, 0.0) not in self._images})
+        for v, img in zip(views, pool.map(self.image_of, views)):
+            self._images[(v, 0.0)] = img
+        todo = sorted(wanted)
+        list(pool.map(lambda vs: self._image(*vs), todo))
 
     def _align(self, ref_view, ref_uv, view, uv, scale) -> tuple[np.ndarray, float] | None:
         """Shift (2,) px that aligns ``view``'s patch at ``uv`` to the reference patch, and the
@@ -101,7 +113,7 @@ class TrackRefiner:
         # template pixel (x, y) -> patch pixel; starts as the focal ratio about the centres
         warp = np.array([[scale, 0, big - scale * r], [0, scale, big - scale * r]], np.float32)
         out = None
-        if float(tmpl.std()) > 1e-4:
+        if float(cv2.meanStdDev(tmpl)[1][0, 0]) > 1e-4:
             try:
                 rho, warp = cv2.findTransformECC(
                     tmpl,
@@ -147,7 +159,7 @@ class TrackRefiner:
         order = np.lexsort((np.arange(n), ~np.asarray(is_wide, bool)[obs_cam], obs_point))
         starts = np.flatnonzero(np.r_[True, np.diff(obs_point[order]) != 0])
         ends = np.r_[starts[1:], n]
-        shifts, tried = [], 0
+        jobs = []  # (observation, reference view, its uv, view, uv, scale)
         reference = np.zeros(n, bool)
         for s, e in zip(starts, ends):
             idx = order[s:e]
@@ -156,14 +168,31 @@ class TrackRefiner:
             rc = obs_cam[ref]
             for j in idx[1:]:
                 c = obs_cam[j]
-                tried += 1
-                got = self._align(views[rc], obs_uv[ref], views[c], obs_uv[j], focal[c] / focal[rc])
-                if got is None:
-                    continue
-                d, rho = got
-                if rho >= self.min_zncc and np.hypot(*d) <= self.max_shift_px:
-                    uv[j] = obs_uv[j] + d
-                    shifts.append(float(np.hypot(*d)))
+                jobs.append((j, views[rc], obs_uv[ref], views[c], obs_uv[j], focal[c] / focal[rc]))
+
+        def align(chunk):
+            return [self._align(*job[1:]) for job in chunk]
+
+        # the images and the alignments in `workers` threads (the alignments in contiguous
+        # shares): PNG decoding, the filters and findTransformECC release the GIL (a `paper`
+        # capture's 3 passes: 1.50 -> 0.93 s on 2 cores); the results are one thread's, in order
+        k = max(1, self.workers)
+        shares = [jobs[i * len(jobs) // k : (i + 1) * len(jobs) // k] for i in range(k)]
+        with ThreadPoolExecutor(k) as pool:
+            self._load({(rv, 1.0) for _, rv, *_ in jobs} | {(v, sc) for *_, v, _, sc in jobs}, pool)
+            if k == 1 or len(jobs) < 64:
+                got = align(jobs)
+            else:
+                got = [g for share in pool.map(align, shares) for g in share]
+        shifts = []
+        for job, g in zip(jobs, got):
+            if g is None:
+                continue
+            j, (d, rho) = job[0], g
+            if rho >= self.min_zncc and np.hypot(*d) <= self.max_shift_px:
+                uv[j] = obs_uv[j] + d
+                shifts.append(float(np.hypot(*d)))
+        tried = len(jobs)
         sh = np.asarray(shifts)
         return (
             uv,

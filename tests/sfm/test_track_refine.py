@@ -68,6 +68,10 @@ def test_observations_off_by_a_fraction_of_a_pixel_come_back():
     n = len(ref._cache)
     uv2, _, _ = ref.refine(*args, wide)
     assert len(ref._cache) == n and np.array_equal(uv, uv2)
+    # one thread or three: the same positions, the same figures (80 alignments: three shares)
+    for workers in (1, 3):
+        uv3, isref3, stats3 = TrackRefiner(lambda v: images[v], workers=workers).refine(*args, wide)
+        assert np.array_equal(uv, uv3) and np.array_equal(isref, isref3) and stats3 == stats
 
 
 def test_a_track_whose_patches_differ_keeps_its_keypoints():
