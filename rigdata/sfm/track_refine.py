@@ -66,10 +66,15 @@ class TrackRefiner:
     _images: dict = field(default_factory=dict, repr=False)
     _cache: dict = field(default_factory=dict, repr=False)
 
+    @staticmethod
+    def _key(view: str, scale: float) -> tuple[str, float]:
+        """The cache key of :meth:`_image`: scales to 0.1, 0 for the unfiltered image."""
+        return (view, 0.0 if scale <= 1.2 else round(scale, 1))
+
     def _image(self, view: str, scale: float) -> np.ndarray:
         """The view's image, low-pass filtered for sampling at 1 / ``scale`` of its pixels
         (a tele patch aligned to a wide reference); unfiltered below scale 1.2."""
-        key = (view, 0.0 if scale <= 1.2 else round(scale, 1))
+        key = self._key(view, scale)
         if key not in self._images:
             img = self._images.get((view, 0.0))
             if img is None:
@@ -86,7 +91,8 @@ class TrackRefiner:
         views = sorted({v for v, _ in wanted if (v, 0.0) not in self._images})
         for v, img in zip(views, pool.map(self.image_of, views)):
             self._images[(v, 0.0)] = img
-        todo = sorted(wanted)
+        # one task per filtered image (scales that round alike share it)
+        todo = sorted({self._key(*vs) for vs in wanted} - set(self._images))
         list(pool.map(lambda vs: self._image(*vs), todo))
 
     def _align(self, ref_view, ref_uv, view, uv, scale) -> tuple[np.ndarray, float] | None:
@@ -177,12 +183,12 @@ class TrackRefiner:
         # shares): PNG decoding, the filters and findTransformECC release the GIL (a `paper`
         # capture's 3 passes: 1.50 -> 0.93 s on 2 cores); the results are one thread's, in order
         k = max(1, self.workers)
-        shares = [jobs[i * len(jobs) // k : (i + 1) * len(jobs) // k] for i in range(k)]
         with ThreadPoolExecutor(k) as pool:
             self._load({(rv, 1.0) for _, rv, *_ in jobs} | {(v, sc) for *_, v, _, sc in jobs}, pool)
             if k == 1 or len(jobs) < 64:
                 got = align(jobs)
             else:
+                shares = [jobs[i * len(jobs) // k : (i + 1) * len(jobs) // k] for i in range(k)]
                 got = [g for share in pool.map(align, shares) for g in share]
         shifts = []
         for job, g in zip(jobs, got):
@@ -192,14 +198,13 @@ class TrackRefiner:
             if rho >= self.min_zncc and np.hypot(*d) <= self.max_shift_px:
                 uv[j] = obs_uv[j] + d
                 shifts.append(float(np.hypot(*d)))
-        tried = len(jobs)
         sh = np.asarray(shifts)
         return (
             uv,
             reference,
             {
                 "observations": int(n),
-                "aligned": int(tried),
+                "aligned": len(jobs),
                 "moved": int(len(sh)),
                 "median_shift_px": round(float(np.median(sh)), 3) if len(sh) else 0.0,
                 "p90_shift_px": round(float(np.percentile(sh, 90)), 3) if len(sh) else 0.0,

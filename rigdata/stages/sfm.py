@@ -889,16 +889,9 @@ def _attempt_beyond(cfg: SfmConfig, n: int, agree: dict) -> list[str]:
 
 
 def _attempt_disagreement(ss: _Session, kept_n: int, solutions: list[tuple[int, dict]]) -> bool:
-    """Whether attempt ``kept_n``'s solution disagrees beyond the bounds with another
-    attempt's (``solutions``: attempt number and views)."""
-    kept = dict(solutions).get(kept_n)
-    if kept is None or ss.centre is None:
-        return False
-    return any(
-        _attempt_beyond(ss.cfg, n, crosscheck.attempt_agreement(kept, views, ss.centre.id))
-        for n, views in solutions
-        if n != kept_n
-    )
+    """Whether attempt ``kept_n``'s solution would be flagged by :func:`_attempt_flags`: it
+    disagrees beyond the bounds with another attempt's, and no majority agrees with it."""
+    return bool(_attempt_flags(ss, kept_n, {}, solutions))
 
 
 def _attempt_flags(
