@@ -33,6 +33,16 @@ Forssen, Felsberg & Ringaby ("Rolling shutter bundle adjustment", CVPR 2012), wi
 for the rig instead of one per view (Hedborg's views are frames of one video; ours are ten
 cameras of one rigid rig read out at the same time). Weak zero-mean priors
 (``motion_sigma``) keep the six unknowns bounded where the rows do not determine them.
+
+Moving bodies (``point_body`` and ``obs_body_time`` given): a rig's phones are triggered a few
+milliseconds apart, so an object moving through the scene is in a different place in each
+phone's images. Points of body ``b`` (``point_body == b``) move at one constant velocity
+``v_b`` (m/s, world; three unknowns each, weak zero-mean priors of ``body_sigma``): an
+observation taken at ``t`` (``obs_body_time``, s, any common origin) sees ``X + t v_b``, then
+the rig's motion as above. The points and phone poses are adjusted jointly with the bodies'
+velocities: the multi-body bundle adjustment of Ozden, Schindler & Van Gool ("Multibody
+structure-from-motion in practice", PAMI 2010) with one linear motion per body over the
+instants of one capture, as the constant-velocity model of Hedborg et al. does for the rig.
 """
 
 from __future__ import annotations
@@ -64,7 +74,10 @@ class RigBAProblem:
     aspect (C,) fy / fx and tangential (C, 2) p1, p2, held (None = 1 and 0);
     obs_time (N,) s: each observation's instant relative to its view's middle row (rolling
     shutter; None = global shutter) and motion (6,) the initial (omega rad/s, u m/s), world
-    coordinates (None = zero): see the module docstring.
+    coordinates (None = zero): see the module docstring;
+    point_body (M,) int: each point's moving body (-1 = static; None = every point static) and
+    obs_body_time (N,) s: each observation's instant for the bodies' motion (any common origin);
+    body_velocity (B, 3) m/s the bodies' initial velocities (None = zero).
     """
 
     obs_cam: np.ndarray
@@ -84,6 +97,9 @@ class RigBAProblem:
     tangential: np.ndarray | None = None
     obs_time: np.ndarray | None = None
     motion: np.ndarray | None = None
+    point_body: np.ndarray | None = None
+    obs_body_time: np.ndarray | None = None
+    body_velocity: np.ndarray | None = None
 
 
 def _pad5(a: np.ndarray, fill: float) -> np.ndarray:
@@ -119,6 +135,10 @@ class RigBAResult:
     # coordinates and its (6, 6) covariance (formal, as pose_cov); None when not adjusted
     motion: np.ndarray | None = None
     motion_cov: np.ndarray | None = None
+    # the moving bodies' velocities (B, 3) m/s, world, and their joint covariance (B, 3, B, 3)
+    # (formal, as pose_cov: [b, :, c, :] body b's with body c's); None without bodies
+    body_velocity: np.ndarray | None = None
+    body_cov: np.ndarray | None = None
 
     @property
     def intr_cov(self) -> np.ndarray | None:
@@ -227,6 +247,7 @@ def rig_bundle_adjust(
     refine_motion: bool = False,
     motion_sigma: tuple[float, float] = (math.radians(30.0), 0.3),
     loss: str = "soft_l1",
+    body_sigma: float = 10.0,
 ) -> RigBAResult:
     """Minimise reprojection error + intrinsic priors over phone poses, intrinsics and points.
 
@@ -240,6 +261,8 @@ def rig_bundle_adjust(
     Stops when the relative cost decrease falls below ``tol``. ``refine_motion`` (with the
     problem's ``obs_time``): also the rig's motion during the rolling-shutter readouts, with
     zero-mean priors of ``motion_sigma`` = (angular rad/s, translational m/s) on each axis.
+    With the problem's ``point_body``: also each moving body's velocity, zero-mean priors of
+    ``body_sigma`` (m/s) on each axis.
     """
     lm = _LM(
         prob,
@@ -254,10 +277,16 @@ def rig_bundle_adjust(
         refine_motion,
         motion_sigma,
         loss,
+        body_sigma,
     )
     rig_R, rig_t = prob.rig_R.astype(float).copy(), prob.rig_t.astype(float).copy()
     intr, X = _pad5(prob.intr, 0.0), prob.points.astype(float).copy()
-    mo = np.zeros(6) if prob.motion is None or not lm.n_motion else np.asarray(prob.motion, float)
+    # the rig's motion (6) then the bodies' velocities (3 B): zeros where not adjusted
+    mo = np.zeros(6 + 3 * lm.B)
+    if prob.motion is not None and lm.n_motion:
+        mo[:6] = np.asarray(prob.motion, float)
+    if prob.body_velocity is not None and lm.B:
+        mo[6:] = np.asarray(prob.body_velocity, float).reshape(-1)[: 3 * lm.B]
     cost, r, s, Y, Xc, zs, pr = lm.evaluate(rig_R, rig_t, intr, X, mo)
     lam, it, success, message = 1e-4, 0, False, "max iterations reached"
     for it in range(1, max_iterations + 1):  # noqa: B007 - `it` is the count reported after the loop
@@ -273,7 +302,7 @@ def rig_bundle_adjust(
         if rel < tol:
             success, message = True, f"converged (relative decrease {rel:.1e})"
             break
-    pose_cov, intr_joint, sigma_px, motion_cov = lm.covariance(
+    pose_cov, intr_joint, sigma_px, motion_cov, body_cov = lm.covariance(
         s, r, intr, Xc, zs, Y, rig_R, rig_t, X, mo
     )
     res_px = np.empty(lm.N)
@@ -296,8 +325,10 @@ def rig_bundle_adjust(
         sigma_px,
         intr_joint,
         res_uv,
-        mo.copy() if lm.n_motion else None,
+        mo[:6].copy() if lm.n_motion else None,
         motion_cov,
+        mo[6:].reshape(lm.B, 3).copy() if lm.B else None,
+        body_cov,
     )
 
 
@@ -320,6 +351,7 @@ class _LM:
         refine_motion=False,
         motion_sigma=(math.radians(30.0), 0.3),
         loss="soft_l1",
+        body_sigma=10.0,
     ):
         if loss not in LOSSES:
             raise ValueError(f"unknown loss {loss!r} (known: {', '.join(LOSSES)})")
@@ -349,8 +381,15 @@ class _LM:
         tau = None if prob.obs_time is None else np.asarray(prob.obs_time, float)
         self.n_motion = 6 if (refine_motion and tau is not None and np.any(tau != 0)) else 0
         self.motion_col = n_pose + int(mask.sum())
-        self.K = self.motion_col + self.n_motion
         self.motion_sig = np.repeat(np.asarray(motion_sigma, float), 3)
+        # the moving bodies' velocities: three columns each after the motion's
+        pb = None if prob.point_body is None else np.asarray(prob.point_body, int)
+        tb = None if prob.obs_body_time is None else np.asarray(prob.obs_body_time, float)
+        self.B = int(pb.max()) + 1 if pb is not None and tb is not None and len(pb) else 0
+        self.B = max(self.B, 0)
+        self.body_col = self.motion_col + self.n_motion
+        self.K = self.body_col + 3 * self.B
+        self.body_sig = float(body_sigma)
         prior5 = _pad5(prob.prior, np.nan)
         sig = np.stack(
             [
@@ -378,6 +417,8 @@ class _LM:
         self.s0 = loss_scale_px**2
         self.o_aspect, self.o_p = aspect[self.oc], tang[self.oc]
         self.otau = np.zeros(N) if tau is None or not self.n_motion else tau[order]
+        self.obody = pb[op] if self.B else np.full(N, -1)
+        self.otb = np.where(self.obody >= 0, tb[order], 0.0) if self.B else np.zeros(N)
 
     def rho(self, s: np.ndarray) -> np.ndarray:
         """The loss of squared residual norms ``s`` (px^2), scale ``s0 = loss_scale_px^2``:
@@ -395,13 +436,23 @@ class _LM:
             return 1 / (1 + s / self.s0)
         return 1 / np.sqrt(1 + s / self.s0)
 
+    def body_moved(self, X, motion):
+        """The observations' points where their bodies are at the observations' instants
+        (N, 3): ``X + t v_b`` (``X[op]`` itself for a static point)."""
+        Xo = X[self.op]
+        if not self.B:
+            return Xo
+        V = np.vstack([motion[6:].reshape(self.B, 3), np.zeros((1, 3))])  # row -1: static
+        return Xo + self.otb[:, None] * V[self.obody]
+
     def moved(self, X, motion):
         """The observations' points as their views' middle-row poses see them (N, 3):
-        ``X - tau (omega x X + u)``; ``X[op]`` itself without the motion unknowns."""
-        Xo = X[self.op]
+        ``Xb - tau (omega x Xb + u)`` with ``Xb`` :meth:`body_moved`'s; ``Xb`` itself without
+        the motion unknowns."""
+        Xo = self.body_moved(X, motion)
         if not self.n_motion:
             return Xo
-        return Xo - self.otau[:, None] * (np.cross(motion[:3], Xo) + motion[3:])
+        return Xo - self.otau[:, None] * (np.cross(motion[:3], Xo) + motion[3:6])
 
     def lens(self, ic, Xc, zs):
         """Normalised xn, r2, distorted xd (N, 2) and the predicted pixels (N, 2)."""
@@ -434,8 +485,10 @@ class _LM:
         r[z <= 1e-6] = 1e3  # behind the camera: a large, bounded penalty
         s = np.sum(r * r, 1)
         pr = (intr[self.use_prior] - self.prior_val) / self.prior_sig
-        if self.n_motion:  # the motion's priors after the intrinsics'
-            pr = np.concatenate([pr, motion / self.motion_sig])
+        if self.n_motion:  # the motion's priors after the intrinsics', then the bodies'
+            pr = np.concatenate([pr, motion[:6] / self.motion_sig])
+        if self.B:
+            pr = np.concatenate([pr, motion[6:] / self.body_sig])
         cost = 0.5 * np.sum(self.rho(s)) + 0.5 * np.sum(pr * pr)
         return cost, r, s, Y, Xc, zs, pr
 
@@ -470,18 +523,27 @@ class _LM:
         AR = A @ prob.cam_from_rig_R[oc]  # (N, 2, 3) d r / d Y
         JX = AR @ rig_R[ophone]  # d r / d X (d r / d X_moved with the motion unknowns)
         # the camera-side Jacobian, compact: per observation its pose columns (6, none for
-        # the fixed phone), its camera's intrinsic columns (5, -1 where held) and the motion's (6)
-        L = 11 + self.n_motion
+        # the fixed phone), its camera's intrinsic columns (5, -1 where held), the motion's (6)
+        # and its point's body's velocity (3, -1 for a static point)
+        L = 11 + self.n_motion + (3 if self.B else 0)
         Jv = np.zeros((N, 2, L))
         Jcol = np.full((N, L), -1, np.int64)
         if self.n_motion:
             tau = self.otau[:, None, None]
-            # X_moved = X + tau [X]x omega - tau u: d / d omega = tau [X]x, d / d u = -tau I
-            Jv[:, :, 11:14] = JX @ (tau * _skew(X[self.op]))
+            Xb = self.body_moved(X, motion)
+            # X_moved = Xb + tau [Xb]x omega - tau u: d / d omega = tau [Xb]x, d / d u = -tau I
+            Jv[:, :, 11:14] = JX @ (tau * _skew(Xb))
             Jv[:, :, 14:17] = -tau * JX
-            Jcol[:, 11:] = self.motion_col + np.arange(6)
-            # d X_moved / d X = I - tau [omega]x
+            Jcol[:, 11:17] = self.motion_col + np.arange(6)
+            # d X_moved / d Xb = I - tau [omega]x
             JX = JX - tau * (JX @ _skew(np.broadcast_to(motion[:3], (N, 3))))
+        if self.B:
+            # Xb = X + t v_b: d r / d v_b = t d r / d Xb, d Xb / d X = I
+            b0, moving = 11 + self.n_motion, self.obody >= 0
+            Jv[:, :, b0 : b0 + 3] = self.otb[:, None, None] * JX
+            Jcol[moving, b0 : b0 + 3] = (
+                self.body_col + 3 * self.obody[moving, None] + np.arange(3)[None]
+            )
         if self.n_pose:
             Jv[:, :, 0:3] = AR @ (-_skew(Y - rig_t[ophone]))  # rotation: d r / d rotvec at R0 X
             Jv[:, :, 3:6] = AR
@@ -502,16 +564,19 @@ class _LM:
 
     def prior_columns(self) -> tuple[np.ndarray, np.ndarray]:
         """The columns with a prior and their sigmas, in the order of ``pr``."""
-        if not self.n_motion:
-            return self.prior_col, self.prior_sig
-        return (
-            np.concatenate([self.prior_col, self.motion_col + np.arange(6)]),
-            np.concatenate([self.prior_sig, self.motion_sig]),
-        )
+        cols, sig = [self.prior_col], [self.prior_sig]
+        if self.n_motion:
+            cols.append(self.motion_col + np.arange(6))
+            sig.append(self.motion_sig)
+        if self.B:
+            cols.append(self.body_col + np.arange(3 * self.B))
+            sig.append(np.full(3 * self.B, self.body_sig))
+        return np.concatenate(cols), np.concatenate(sig)
 
     def covariance(self, s, r, intr, Xc, zs, Y, rig_R, rig_t, X=None, motion=None):
         """The covariance of the camera unknowns at the solution, ``(pose_cov (P, 6, 6),
-        intr_cov (C, 5, C, 5) joint, sigma_px, motion_cov (6, 6) or None)``:
+        intr_cov (C, 5, C, 5) joint, sigma_px, motion_cov (6, 6) or None, body_cov (B, 3, B, 3)
+        joint or None)``:
         ``(S / sigma^2 + P)^-1`` with ``S`` the reduced camera system of the reprojection
         terms (IRLS-weighted, points eliminated), ``sigma^2`` their weighted residual
         variance over the degrees of freedom, ``P`` the priors' information.
@@ -523,7 +588,7 @@ class _LM:
         dof = max(1, 2 * N - K - 3 * M)
         sigma2 = max(float(np.sum(w * s) / dof), 1e-12)
         if not K:
-            return pose_cov, intr_cov, math.sqrt(sigma2), None
+            return pose_cov, intr_cov, math.sqrt(sigma2), None, None
         Hcc, _, Hpp, _, Hcp = self.normal_equations(
             s, r, intr, Xc, zs, Y, rig_R, rig_t, None, priors=False, X=X, motion=motion
         )
@@ -535,7 +600,7 @@ class _LM:
         try:
             cov = np.linalg.inv(S + 1e-12 * np.eye(K))
         except np.linalg.LinAlgError:
-            return None, None, math.sqrt(sigma2), None
+            return None, None, math.sqrt(sigma2), None, None
         for p in self.free:
             i = 6 * self.slot[p]
             pose_cov[p] = cov[i : i + 6, i : i + 6]
@@ -546,7 +611,13 @@ class _LM:
                 intr_cov[c, :, d][np.ix_(a, b)] = cov[np.ix_(ci[a], di[b])]
         m = self.motion_col
         motion_cov = cov[m : m + 6, m : m + 6].copy() if self.n_motion else None
-        return pose_cov, intr_cov, math.sqrt(sigma2), motion_cov
+        b = self.body_col
+        body_cov = (
+            cov[b : b + 3 * self.B, b : b + 3 * self.B].reshape(self.B, 3, self.B, 3).copy()
+            if self.B
+            else None
+        )
+        return pose_cov, intr_cov, math.sqrt(sigma2), motion_cov, body_cov
 
     def damped_step(self, eqs, lam, cost, rig_R, rig_t, intr, X, motion):
         """A Levenberg-Marquardt step: the reduced camera system (the points eliminated by the
@@ -580,7 +651,11 @@ class _LM:
                 nR[p] = Rotation.from_rotvec(d[:3]).as_matrix() @ rig_R[p]
                 nt[p] = rig_t[p] + d[3:]
             ni[self.mask] = intr[self.mask] + dc[self.n_pose : self.motion_col]
-            nm = motion + dc[self.motion_col : self.motion_col + 6] if self.n_motion else motion
+            nm = motion.copy()
+            if self.n_motion:
+                nm[:6] += dc[self.motion_col : self.motion_col + 6]
+            if self.B:
+                nm[6:] += dc[self.body_col : self.K]
             nX = X + dp
             ncost, nr, ns, nY, nXc, nzs, npr = self.evaluate(nR, nt, ni, nX, nm)
             if ncost < cost:

@@ -383,6 +383,8 @@ def refine_with_priors(
         # the last adjustment, for the split check, and the rig's motion during the readouts
         # (popped by the stage, never written)
         "_adjustment": (prob, res, vids, cfr, adjust),
+        # the model's point ids of the last adjustment's points (prob.points' order)
+        "_point_ids": pids,
         "_unfiltered": unfiltered,
         "_motion": res.motion,
         "bundle_adjustment": "rig, with priors on the intrinsics"

@@ -54,7 +54,7 @@ from rigdata.io.images import read_image, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import WorkLayout
 from rigdata.io.ownership import claim_work_dir
-from rigdata.sfm import convert, crosscheck, database, mapping, model, rig, track_refine
+from rigdata.sfm import convert, crosscheck, database, mapping, model, moving, rig, track_refine
 from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
 from rigdata.viz.sfm import sfm_preview
 
@@ -276,6 +276,18 @@ class SfmConfig:
     # a clean capture's residuals keep, visible once the keypoints are refined (README,
     # "Keypoints refined by patch alignment")
     row_drift_floor_px: float = 0.03
+    # moving objects (issue 26; rigdata.sfm.moving): where the capture records the views'
+    # instants (metadata.frames offset_ms, exposure_time_ns) and they differ, the final
+    # adjustment's points are clustered (k-means, moving_body_clusters) and adjusted once more
+    # with a velocity for every cluster (multi-body adjustment); a cluster whose velocity differs
+    # from the static scene's (chi-square on 3 dof with a chance below moving_body_p of two alike
+    # clusters, and by more than moving_body_min_speed_mps) moved: its points are left out and
+    # the adjustment repeated. In the record (stats.moving_bodies) and, where points moved, a
+    # timing warning (README, "Moving objects in SfM")
+    moving_bodies: bool = True
+    moving_body_clusters: int = 16
+    moving_body_p: float = 1e-9
+    moving_body_min_speed_mps: float = 0.1
     # a solution out of these bounds after every attempt: false = SfM fails (exit 2, naming the
     # view and the figure); true = it passes with a warning, flagged in calibration.json, the
     # stage record, every packed sample's meta.json and the run's report
@@ -318,6 +330,7 @@ class SfmConfig:
                 "uncertain_retries": 0,
                 "min_track_length": 2,
                 "refine_patch_radius_px": 2,
+                "moving_body_clusters": 2,
             },
             non_negative=(
                 "max_principal_point_deviation_deg",
@@ -344,6 +357,8 @@ class SfmConfig:
                 "row_drift_p",
                 "refine_max_shift_px",
                 "row_drift_floor_px",
+                "moving_body_p",
+                "moving_body_min_speed_mps",
             ),
             at_most={
                 "row_drift_p": 1,
@@ -363,6 +378,8 @@ class SfmConfig:
                 "split_max_iterations": 1_000,
                 "uncertain_retries": 32,
                 "uncertainty_inflation": 1_000,
+                "moving_body_clusters": 64,
+                "moving_body_p": 1,
             },
         )
         if self.max_image_size == 0 or self.max_image_size < -1:
@@ -675,6 +692,21 @@ def timing_flags(stats: dict, cfg: SfmConfig) -> list[str]:
             f"{motion['worst_view']} by {motion['max_shift_px']:.3g} px from its top row to its "
             f"bottom > {cfg.max_readout_shift_px:g} (sfm.max_readout_shift_px); the poses model "
             "it (sfm.rolling_shutter), the depth maps do not"
+        )
+    mov = stats.get("moving_bodies") or {}
+    if mov.get("moving"):
+        fast = max(mov["moving"], key=lambda m: m["speed_mps"])
+        n = sum(m["points"] for m in mov["moving"])
+        what = (
+            "left out of the adjustment, which was repeated without them"
+            if mov.get("points_left_out")
+            else f"kept ({mov.get('kept', 'not left out')})"
+        )
+        out.append(
+            f"moving objects: {n} points in {len(mov['moving'])} of {mov['clusters']} clusters "
+            f"moved between the views' instants (up to {fast['speed_mps']:.2g} m/s against the "
+            f"static scene, chi2 {fast['chi2']:.0f} > {mov['chi2_bound']:g}, sfm.moving_body_p): "
+            f"{what}; the depth maps there are the MVS's to refuse"
         )
     roll = stats.get("rolling") or {}
     worst = roll.get("worst_view")
@@ -1043,6 +1075,11 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
             "tracks_before_retriangulation": int(n0),
             "tracks_after_each_retriangulation": rounds,
         }
+        if cfg.moving_bodies:
+            t4 = time.perf_counter()
+            extra |= _leave_out_moving(ss, rec, extra)
+            phase["moving_bodies_s"] = round(time.perf_counter() - t4, 2)
+        extra.pop("_point_ids", None)
         prob, res, vids, cfr, adjust = extra.pop("_adjustment")
         # each view's median residual over the pooled median of its kind (wide, tele): the
         # refined keypoints are aligned to a wide reference, so a tele's residuals are larger
@@ -1071,6 +1108,57 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
         if use_rig:
             extra |= rig.scale_to_metric(rec, cap, names)
     return rec, extra
+
+
+def _leave_out_moving(ss: _Session, rec, extra: dict) -> dict:
+    """Moving objects among the final adjustment's points (``extra``'s ``_adjustment`` and
+    ``_point_ids``; :func:`rigdata.sfm.moving.moving_bodies`), left out of the model and the
+    adjustment repeated. Only where the capture records the views' instants and they differ by
+    more than 0.1 ms (one instant: nothing moved between the views). Returns the stats to
+    merge: ``moving_bodies`` (what was tested and found) and, where points were left out, the
+    repeated adjustment's."""
+    cap, cfg = ss.cap, ss.cfg
+    inst = moving.view_instants(cap)
+    if inst is None or max(inst.values()) - min(inst.values()) < 1e-4:
+        return {}
+    prob, res, vids, _, adjust = extra["_adjustment"]
+    pids = extra["_point_ids"]
+    found = moving.moving_bodies(
+        prob,
+        res,
+        np.array([inst[v] for v in vids])[prob.obs_cam],
+        adjust,
+        k=cfg.moving_body_clusters,
+        p=cfg.moving_body_p,
+        min_speed_mps=cfg.moving_body_min_speed_mps,
+        inflation=cfg.uncertainty_inflation,
+        seed=cfg.seed,
+    )
+    drop = {int(pids[j]) for j in found.pop("points")}
+    spread = 1e3 * (max(inst.values()) - min(inst.values()))
+    stats = found | {"points_left_out": 0, "instants_ms": round(spread, 3)}
+    if not drop:
+        return {"moving_bodies": stats}
+    # every view keeps enough observations without the moving points, or none is left out
+    kept = {iid: 0 for iid in rec.reg_image_ids()}
+    for pid, p in rec.points3D.items():
+        if pid not in drop:
+            for el in p.track.elements:
+                if el.image_id in kept:
+                    kept[el.image_id] += 1
+    if min(kept.values(), default=0) < max(1, cfg.min_rig_view_observations):
+        return {"moving_bodies": stats | {"kept": "a view would keep too few observations"}}
+    for pid in drop:
+        if rec.exists_point3D(pid):
+            rec.delete_point3D(pid)
+    stats["points_left_out"] = len(drop)
+    ss.clog.note(
+        f"moving objects: {len(drop)} points in {len(found['moving'])} clusters moved "
+        f"(up to {max(m['speed_mps'] for m in found['moving']):.2g} m/s against the static "
+        "scene): left out, the adjustment repeated"
+    )
+    again = rig.refine_with_priors(rec, cap, cfg, ss.names, ss.use_rig, refiner=ss.track_refiner())
+    return again | {"moving_bodies": stats}
 
 
 SPEC = Stage(STAGE, SfmConfig, run, ALGORITHM)

@@ -399,3 +399,60 @@ def test_rolling_shutter_motion_is_recovered():
     a = rig_bundle_adjust(plain, max_iterations=20)
     b = rig_bundle_adjust(plain, max_iterations=20, refine_motion=True)
     assert b.motion is None and np.array_equal(a.rig_R, b.rig_R) and a.cost == b.cost
+
+
+def _moving(truth: RigBAProblem, rng, speed: float, noise_px: float = 0.1, spread_ms: float = 8.0):
+    """The truth problem with an object moving: the points in one corner of the centre view
+    (x/z > 0.15, y/z > 0.15: about a tenth of them), brought along their rays to 3-3.5 m (an
+    object in front of the scene), move at ``speed`` m/s, and each phone's views are taken at
+    its own instant (uniform over ``spread_ms``). Returns (the problem, its points the static
+    ones at time 0, with ``obs_body_time`` and ``point_body`` 0 on the object, -1 elsewhere;
+    the velocity)."""
+    f = truth.fixed_phone
+    Xc = truth.points @ truth.rig_R[f].T + truth.rig_t[f]
+    obj = (Xc[:, 0] / Xc[:, 2] > 0.15) & (Xc[:, 1] / Xc[:, 2] > 0.15)
+    Xc[obj] *= (rng.uniform(3.0, 3.5, obj.sum()) / Xc[obj, 2])[:, None]
+    truth = dataclasses.replace(truth, points=(Xc - truth.rig_t[f]) @ truth.rig_R[f])
+    v = speed * np.array([1.0, 0.2, 0.5]) / np.linalg.norm([1.0, 0.2, 0.5])
+    t_phone = rng.uniform(-0.5, 0.5, len(truth.rig_R)) * spread_ms * 1e-3
+    tb = t_phone[truth.cam_phone[truth.obs_cam]]
+    oc = truth.obs_cam
+    R = np.einsum("nij,njk->nik", truth.cam_from_rig_R[oc], truth.rig_R[truth.cam_phone[oc]])
+    t = (
+        np.einsum("nij,nj->ni", truth.cam_from_rig_R[oc], truth.rig_t[truth.cam_phone[oc]])
+        + truth.cam_from_rig_t[oc]
+    )
+    X = truth.points[truth.obs_point] + np.where(obj[truth.obs_point, None], tb[:, None] * v, 0.0)
+    uv = project(R, t, truth.intr[oc], X) + rng.normal(0, noise_px, (len(oc), 2))
+    prob = dataclasses.replace(truth, obs_uv=uv, obs_body_time=tb, point_body=np.where(obj, 0, -1))
+    return prob, v
+
+
+def test_a_moving_bodys_velocity_is_recovered():
+    """An object moving at 1.5 m/s while the phones' instants spread over 8 ms: the static
+    adjustment is pulled off the truth; the multi-body one (the object's velocity as three more
+    unknowns) finds the velocity and the poses as if nothing had moved, and its velocity
+    covariance covers the error."""
+    truth, rng = _truth_problem(seed=5, n_points=2500, noise_px=0.0)
+    prob, v = _moving(truth, rng, 1.5)
+    start = _perturbed(prob, rng)
+    static = rig_bundle_adjust(dataclasses.replace(start, point_body=None), max_iterations=100)
+    multi = rig_bundle_adjust(start, max_iterations=100)
+    assert static.body_velocity is None and multi.body_velocity.shape == (1, 3)
+    rot_s, centre_s, *_ = _errors(static, truth)
+    rot_m, centre_m, *_ = _errors(multi, truth)
+    # (measured: static 0.66 mm / 0.094 deg off, multi-body 0.19 mm / 0.0075 deg; the velocity
+    # 0.04 m/s off at chi2 0.4; the still body's 0.08 m/s at chi2 1.6)
+    assert centre_m < 0.4 * centre_s and rot_m < 0.25 * rot_s, (centre_s, centre_m, rot_s, rot_m)
+    err = multi.body_velocity[0] - v
+    assert np.linalg.norm(err) < 0.1 * np.linalg.norm(v), (multi.body_velocity, v)
+    C = multi.body_cov[0, :, 0]
+    assert C.shape == (3, 3) and float(err @ np.linalg.solve(C, err)) < 16.3  # chi2(3) 0.1 %
+    # a body that did not move gets (about) no velocity
+    still, _ = _moving(truth, rng, 0.0)
+    calm = rig_bundle_adjust(_perturbed(still, rng), max_iterations=100)
+    w, Cw = calm.body_velocity[0], calm.body_cov[0, :, 0]
+    assert np.linalg.norm(w) < 0.2 and float(w @ np.linalg.solve(Cw, w)) < 16.3, (w, Cw)
+    # without instants the bodies are ignored
+    plain = rig_bundle_adjust(dataclasses.replace(start, obs_body_time=None), max_iterations=20)
+    assert plain.body_velocity is None

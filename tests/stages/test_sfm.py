@@ -99,6 +99,14 @@ def test_a_capture_whose_phones_shot_apart_is_flagged_not_failed(sfm_capture, tm
     assert any("10 ms apart" in f and "sfm.max_sync_spread_ms" in f for f in st["timing_flags"])
     assert read_json(WorkLayout(tmp_path / "w").record("sfm"))["stats"]["timing_flags"]
     assert not any("max_sync_spread_ms" in f for f in st["flags"])  # not an uncertain solution
+    # the views' instants differ, so the moving-object test ran (rigdata.sfm.moving): the scene
+    # is static, every cluster moved alike (chi-square 3.7 here, the bound 44.8) and no point
+    # was left out; the clean capture records no instants and was not tested
+    mb = st["moving_bodies"]
+    assert mb["moving"] == [] and mb["points_left_out"] == 0, mb
+    assert mb["static_clusters"] >= 10 and mb["max_static_chi2"] < 0.5 * mb["chi2_bound"], mb
+    assert mb["instants_ms"] == pytest.approx(10.0, abs=0.01)
+    assert "moving_bodies" not in st0 and not any("moving objects" in f for f in st["timing_flags"])
 
 
 def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
@@ -358,6 +366,30 @@ def test_sfm_paper_targets(tmp_path, seed):
     assert (
         s["max_rotation_deg"] <= 0.1 and s["max_centre_mm"] <= 2.0 and s["max_abs_focal_pct"] <= 0.5
     ), s
+
+
+@pytest.mark.slow
+def test_a_moving_object_is_left_out_of_the_adjustment(tmp_path):
+    """A realistic `paper` capture (seed 20700, capture 0000: issue 26's) whose moving object
+    holds a quarter of the tracks and, with the phones' exposures 4 ms apart, pulled the poses
+    9.3 mm / 0.135 deg off: the moving-object test finds it, its points are left out, and the
+    solution is within the paper targets, unflagged. Without the test (sfm.moving_bodies =
+    false) it is off and flagged."""
+    cap = sim.run(
+        tmp_path / "caps", count=1, seed=20700, preset="paper", progress=False, realism="phone"
+    )[0]
+    res = sfm.run(sfm.SfmConfig(), tmp_path / "work", capture=cap)
+    st = read_json(res.calibration)["stats"]
+    mb = st["moving_bodies"]
+    assert mb["points_left_out"] > 800 and all(0.5 < m["speed_mps"] < 3 for m in mb["moving"]), mb
+    assert any("moving objects" in f for f in st["timing_flags"]) and not st["flags"]
+    s = audit.run(res.work, cap / "truth").sections["sfm"]["summary"]
+    assert s["max_rotation_deg"] <= 0.1 and s["max_centre_mm"] <= 2.0, s
+    off = dataclasses.replace(KEEP_FLAGGED, moving_bodies=False)
+    r = sfm.run(off, tmp_path / "off", capture=cap)
+    assert read_json(r.calibration)["stats"]["flags"]
+    s = audit.run(r.work, cap / "truth").sections["sfm"]["summary"]
+    assert s["max_centre_mm"] > 2.0 or s["max_rotation_deg"] > 0.1, s
 
 
 def test_a_view_mapping_missed_is_registered_through_the_rig(sfm_capture, tmp_path):
