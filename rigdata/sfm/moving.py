@@ -10,27 +10,42 @@ motion), but a thousand of them pull the phones' poses together: measured on a r
 ``paper`` capture (20700-0000), 1,454 of 4,623 points on a moving object took the poses 9.3 mm
 and 0.135 deg off the truth (0.25 mm / 0.005 deg with them left out).
 
-What this module does (:func:`moving_bodies`): the points are clustered by where they are
-(:func:`clusters`: k-means on the image direction and log depth in the reference phone's frame;
-an object is compact there, and with enough clusters one rarely mixes it with what is behind
-it), and the rig adjustment is run once more with every cluster moving at a velocity of its own
-(:mod:`rigdata.geometry.rig_ba`'s moving bodies: the multi-body bundle adjustment of Ozden,
-Schindler & Van Gool, PAMI 2010, with one constant velocity per cluster). A velocity common
-to every cluster is a shift of each phone by its instant times it: the data cannot tell (the
-weak velocity prior holds it), but the differences between clusters are determined, and their
-chi-square (3 dof, from the joint covariance inflated as the poses') says whether two clusters
-moved alike. The static scene is the set of mutually consistent clusters holding the most
-points (the static majority, as in multi-body segmentation); a cluster whose velocity differs
-from the reference's beyond ``p`` and by more than ``min_speed_mps`` moved. The caller leaves
-its points out of the adjustment: the ground truth's poses come from the static scene alone.
-Measured on 20700-0000 (16 clusters): the four clusters on the moving object agree with one
-another within chi-square 30 and differ from every static one by >= 322; the static ones
-agree within 20.
+What this module does (:func:`moving_bodies`), in three steps:
+
+1. The points are clustered by where they are (:func:`clusters`: k-means on the image direction
+   and log depth in the reference phone's frame; an object is compact there, and with enough
+   clusters one rarely mixes it with what is behind it), and the rig adjustment is run once
+   more with every cluster moving at a velocity of its own (:mod:`rigdata.geometry.rig_ba`'s
+   moving bodies: the multi-body bundle adjustment of Ozden, Schindler & Van Gool, PAMI 2010,
+   with one constant velocity per cluster). A velocity common to every cluster is a shift of
+   each phone by its instant times it, which the data cannot tell (the weak velocity prior
+   holds it); the differences between clusters are determined, and their chi-square (3 dof,
+   the joint covariance inflated as the poses') says whether two clusters moved alike.
+2. Candidate bodies: each cluster with the clusters that moved alike with it, leaving out the
+   clusters alike with every other (far points: their velocity is nearly that of the phones
+   turning in proportion to their instants, so it tells nothing), and any candidate holding
+   more than ``max_fraction`` of the points (the static majority).
+3. The candidate that explains the joint fit best (the least Gauss-Markov misfit of "the
+   candidate at one velocity, every other cluster at another" on the joint estimate: Wald's
+   linearisation of refitting each) is fitted on its own, the rest static; it moved if its
+   velocity's chi-square is beyond ``p`` and it is faster than ``min_speed_mps``.
+
+The caller leaves its points out of the adjustment (the ground truth's poses come from the
+static scene alone) and searches again. Measured on 20700-0000 (16 clusters): the four clusters
+on the moving object agree with one another within chi-square 30 and differ from every static
+one by >= 322; the static ones agree within 20: one candidate, 1,056 points, chi-square 7,897.
+On 21000-0007 (an object at 1.6 m, the background at 5 m) nine far clusters were alike with
+every other, and both the object (420 points) and a group of near static points (272) moved
+against the rest; the object's candidate fits far better (misfit 127 against 465-1,399;
+refitted: a cost decrease of 872 sigma^2 against 420) and its velocity comes out within 0.05
+m/s of the simulator's.
 
 Tried and dropped (README, "Moving objects in SfM"): testing one cluster at a time (a velocity
 for it, the rest static) and keeping the most significant: while the moving object pulls the
 poses every cluster looks as if it moved, and a few near points, with the most leverage on the
-poses, outscored each part of a moving object split across clusters.
+poses, outscored each part of a moving object split across clusters. Taking as static the
+mutually alike clusters that hold the most points: on 21000-0007 the far clusters, alike with
+everything, made the object and the near points both "static".
 
 An observation's instant is its view's exposure middle (:func:`view_instants`: the phone's
 recorded start ``offset_ms`` plus half its ``exposure_time_ns``: where a moving object's blurred
@@ -113,19 +128,25 @@ def moving_bodies(
     p: float = 1e-9,
     min_speed_mps: float = 0.1,
     min_points: int = 10,
+    max_fraction: float = 0.5,
     inflation: float = 1.0,
     seed: int = 0,
 ) -> dict:
-    """The points of ``prob`` that moved, at the adjustment ``res`` (module docstring).
+    """The points of ``prob`` on the one body that moved most clearly, at the adjustment
+    ``res`` (module docstring).
 
     ``obs_instant`` (N,) s each observation's instant; ``adjust(problem)`` runs the rig
-    adjustment (as the caller's: its loss and priors). Clusters of fewer than
-    ``min_points`` points stay with the static scene, untested. Returns ``{"points": indices
-    into prob.points of the moving clusters' points, "moving": [{cluster, points, speed_mps
-    (relative to the static scene's), chi2}], "static_clusters": n, "static_points": n,
-    "clusters": k, "chi2_bound": the chi-square for p, "max_static_chi2": the largest among the
-    static clusters against the reference}``; ``points`` empty when nothing moved (or the
-    adjustment's covariance is singular: ``"singular": True``)."""
+    adjustment (as the caller's: its loss and priors). Clusters of fewer than ``min_points``
+    points stay with the static scene, untested; a candidate body holding more than
+    ``max_fraction`` of the points is not one (the static majority). Returns ``{"points":
+    indices into prob.points of the moving body's points (empty: none moved), "moving":
+    [{cluster, points, speed_mps, velocity_mps, chi2}] its clusters (each one's velocity against
+    the body's static rest, from the joint fit), "body": {clusters, points, speed_mps,
+    velocity_mps, chi2, cost_decrease} (the body fitted on its own: its velocity's chi-square
+    against none, and the cost it takes off in units of sigma^2), "candidates": [{clusters,
+    points, chi2, cost_decrease}], "clusters": k, "alike_with_all": n (clusters whose velocity
+    tells nothing), "max_alike_chi2": the largest chi-square between two alike clusters,
+    "chi2_bound"}``; ``"singular": True`` where the joint fit's covariance is singular."""
     from scipy.special import chdtri
 
     f = int(prob.fixed_phone)
@@ -133,24 +154,23 @@ def moving_bodies(
     sizes = np.bincount(lab)
     tested = np.flatnonzero(sizes >= min_points)
     bound = float(chdtri(3, p))  # the chi-square (3 dof) with chance p of two clusters alike
-    out = {"points": np.zeros(0, int), "moving": [], "clusters": int(len(sizes))}
+    out = {"points": np.zeros(0, int), "moving": [], "candidates": [], "clusters": int(len(sizes))}
     out["chi2_bound"] = round(bound, 1)
     if len(tested) < 2:
         return out
-    body = np.full(len(sizes), -1)  # the tested clusters are bodies 0..B-1
-    body[tested] = np.arange(len(tested))
-    r = adjust(
-        replace(
-            prob,
-            rig_R=res.rig_R,
-            rig_t=res.rig_t,
-            intr=res.intr,
-            points=res.points,
-            motion=res.motion,
-            point_body=body[lab],
-            obs_body_time=np.asarray(obs_instant, float),
-        )
+    base = replace(
+        prob,
+        rig_R=res.rig_R,
+        rig_t=res.rig_t,
+        intr=res.intr,
+        points=res.points,
+        motion=res.motion,
+        obs_body_time=np.asarray(obs_instant, float),
     )
+    # 1. every tested cluster at a velocity of its own: which clusters moved alike
+    body = np.full(len(sizes), -1)
+    body[tested] = np.arange(len(tested))
+    r = adjust(replace(base, point_body=body[lab]))
     if r.body_cov is None:
         return out | {"singular": True}
     V, C = r.body_velocity, r.body_cov * inflation**2
@@ -159,25 +179,78 @@ def moving_bodies(
         [[_difference_chi2(V, C, a, b) if a != b else 0.0 for b in range(B)] for a in range(B)]
     )
     alike = chi <= bound  # NaN: not alike
-    n = sizes[tested]
-    ref = int(np.argmax([n[alike[a]].sum() for a in range(B)]))
-    speed = np.linalg.norm(V - V[ref], axis=1)
-    moved = ~alike[ref] & (speed >= min_speed_mps)
-    static = ~moved
-    out |= {
-        "static_clusters": int(static.sum()),
-        "static_points": int(n[static].sum() + sizes[sizes < min_points].sum()),
-        "max_static_chi2": round(float(np.nanmax(np.where(static, chi[ref], np.nan))), 1),
-        "moving": [
-            {
-                "cluster": int(tested[a]),
-                "points": int(n[a]),
-                "speed_mps": round(float(speed[a]), 3),
-                "velocity_mps": [round(float(x), 3) for x in V[a] - V[ref]],
-                "chi2": round(float(chi[ref, a]), 1),
+    everyone = alike.all(axis=1)  # a velocity that tells nothing (far points: module docstring)
+    out["alike_with_all"] = int(everyone.sum())
+    out["max_alike_chi2"] = round(float(np.nanmax(np.where(alike, chi, np.nan))), 1)
+    # 2. the candidate bodies: each informative cluster with those that moved alike with it
+    cands = []
+    for a in np.flatnonzero(~everyone):
+        g = tuple(np.flatnonzero(alike[a] & ~everyone))
+        if g not in cands and sizes[tested[list(g)]].sum() <= max_fraction * len(lab):
+            cands.append(g)
+    # 3. the candidate that explains the joint fit best (the least misfit of "it moves at one
+    # velocity, the rest at another", Wald's linearisation of refitting each: Gauss-Markov on the
+    # joint estimate), then fitted on its own, the rest static, for its figures
+    Cflat = C.reshape(3 * B, 3 * B)
+    try:
+        W = np.linalg.inv(Cflat + 1e-12 * np.eye(3 * B))
+    except np.linalg.LinAlgError:
+        return out | {"singular": True}
+    x = V.reshape(-1)
+    misfit = {}
+    for g in cands:
+        A = np.zeros((3 * B, 6))
+        for b in range(B):
+            A[3 * b : 3 * b + 3, (3 if b in g else 0) : (6 if b in g else 3)] = np.eye(3)
+        theta = np.linalg.lstsq(A.T @ W @ A, A.T @ W @ x, rcond=None)[0]
+        e = x - A @ theta
+        misfit[g] = float(e @ W @ e)
+    best = None
+    if cands:
+        g = min(cands, key=misfit.get)
+        on = np.isin(lab, tested[list(g)])
+        r0 = adjust(base)
+        rb = adjust(replace(base, point_body=np.where(on, 0, -1)))
+        if rb.body_cov is not None:
+            vb, Cb = rb.body_velocity[0], rb.body_cov[0, :, 0] * inflation**2
+            try:
+                chi2 = float(vb @ np.linalg.solve(Cb, vb))
+            except np.linalg.LinAlgError:
+                chi2 = float("nan")
+            row = {
+                "clusters": [int(tested[a]) for a in g],
+                "points": int(on.sum()),
+                "speed_mps": round(float(np.linalg.norm(vb)), 3),
+                "velocity_mps": [round(float(x), 3) for x in vb],
+                "chi2": round(chi2, 1),
+                "cost_decrease": round(float((r0.cost - rb.cost) / max(r0.sigma_px, 1e-9) ** 2), 1),
             }
-            for a in np.flatnonzero(moved)
-        ],
-    }
-    out["points"] = np.flatnonzero(np.isin(lab, tested[moved]))
+            best = (row, g, on)
+    out["candidates"] = [
+        {
+            "clusters": [int(tested[a]) for a in g],
+            "points": int(sizes[tested[list(g)]].sum()),
+            "misfit": round(misfit[g], 1),
+        }
+        for g in cands
+    ]
+    if best is None or not best[0]["chi2"] > bound or best[0]["speed_mps"] < min_speed_mps:
+        return out
+    row, g, on = best
+    rest = [b for b in range(B) if b not in g and not everyone[b]] or [
+        b for b in range(B) if b not in g
+    ]
+    ref = max(rest, key=lambda b: sizes[tested[b]])
+    out["body"] = row
+    out["moving"] = [
+        {
+            "cluster": int(tested[a]),
+            "points": int(sizes[tested[a]]),
+            "speed_mps": round(float(np.linalg.norm(V[a] - V[ref])), 3),
+            "velocity_mps": [round(float(x), 3) for x in V[a] - V[ref]],
+            "chi2": round(float(chi[ref, a]), 1),
+        }
+        for a in g
+    ]
+    out["points"] = np.flatnonzero(on)
     return out

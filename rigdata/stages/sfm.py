@@ -279,15 +279,17 @@ class SfmConfig:
     # moving objects (issue 26; rigdata.sfm.moving): where the capture records the views'
     # instants (metadata.frames offset_ms, exposure_time_ns) and they differ, the final
     # adjustment's points are clustered (k-means, moving_body_clusters) and adjusted once more
-    # with a velocity for every cluster (multi-body adjustment); a cluster whose velocity differs
-    # from the static scene's (chi-square on 3 dof with a chance below moving_body_p of two alike
-    # clusters, and by more than moving_body_min_speed_mps) moved: its points are left out and
-    # the adjustment repeated. In the record (stats.moving_bodies) and, where points moved, a
+    # with a velocity for every cluster (multi-body adjustment); the group of clusters that moved
+    # alike and explains that best is fitted on its own, and where its velocity's chi-square (3
+    # dof) has a chance below moving_body_p without motion and it moved faster than
+    # moving_body_min_speed_mps, its points are left out and the adjustment repeated, up to
+    # max_moving_bodies bodies. In the record (stats.moving_bodies) and, where one is found, a
     # timing warning (README, "Moving objects in SfM")
     moving_bodies: bool = True
     moving_body_clusters: int = 16
     moving_body_p: float = 1e-9
     moving_body_min_speed_mps: float = 0.1
+    max_moving_bodies: int = 2
     # a solution out of these bounds after every attempt: false = SfM fails (exit 2, naming the
     # view and the figure); true = it passes with a warning, flagged in calibration.json, the
     # stage record, every packed sample's meta.json and the run's report
@@ -331,6 +333,7 @@ class SfmConfig:
                 "min_track_length": 2,
                 "refine_patch_radius_px": 2,
                 "moving_body_clusters": 2,
+                "max_moving_bodies": 0,
             },
             non_negative=(
                 "max_principal_point_deviation_deg",
@@ -379,6 +382,7 @@ class SfmConfig:
                 "uncertain_retries": 32,
                 "uncertainty_inflation": 1_000,
                 "moving_body_clusters": 64,
+                "max_moving_bodies": 16,
                 "moving_body_p": 1,
             },
         )
@@ -694,19 +698,17 @@ def timing_flags(stats: dict, cfg: SfmConfig) -> list[str]:
             "it (sfm.rolling_shutter), the depth maps do not"
         )
     mov = stats.get("moving_bodies") or {}
-    if mov.get("moving"):
-        fast = max(mov["moving"], key=lambda m: m["speed_mps"])
-        n = sum(m["points"] for m in mov["moving"])
+    for b in mov.get("bodies", []):
         what = (
-            "left out of the adjustment, which was repeated without them"
-            if mov.get("points_left_out")
-            else f"kept ({mov.get('kept', 'not left out')})"
+            f"kept ({b['kept']})"
+            if b.get("kept")
+            else "left out of the adjustment, which was repeated without them"
         )
         out.append(
-            f"moving objects: {n} points in {len(mov['moving'])} of {mov['clusters']} clusters "
-            f"moved between the views' instants (up to {fast['speed_mps']:.2g} m/s against the "
-            f"static scene, chi2 {fast['chi2']:.0f} > {mov['chi2_bound']:g}, sfm.moving_body_p): "
-            f"{what}; the depth maps there are the MVS's to refuse"
+            f"a moving object: {b['points']} points in {len(b['moving_clusters'])} clusters "
+            f"moved at {b['speed_mps']:.2g} m/s between the views' instants (chi2 "
+            f"{b['chi2']:.0f} > {mov['last']['chi2_bound']:g}, sfm.moving_body_p): {what}; "
+            "the depth maps there are the confidence's to refuse"
         )
     roll = stats.get("rolling") or {}
     worst = roll.get("worst_view")
@@ -1075,7 +1077,7 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
             "tracks_before_retriangulation": int(n0),
             "tracks_after_each_retriangulation": rounds,
         }
-        if cfg.moving_bodies:
+        if cfg.moving_bodies and cfg.max_moving_bodies:
             t4 = time.perf_counter()
             extra |= _leave_out_moving(ss, rec, extra)
             phase["moving_bodies_s"] = round(time.perf_counter() - t4, 2)
@@ -1112,52 +1114,63 @@ def _impose_rig(ss: _Session, rec, k: int, t1: float, phase: dict) -> tuple:
 
 def _leave_out_moving(ss: _Session, rec, extra: dict) -> dict:
     """Moving objects among the final adjustment's points (``extra``'s ``_adjustment`` and
-    ``_point_ids``; :func:`rigdata.sfm.moving.moving_bodies`), left out of the model and the
-    adjustment repeated. Only where the capture records the views' instants and they differ by
-    more than 0.1 ms (one instant: nothing moved between the views). Returns the stats to
-    merge: ``moving_bodies`` (what was tested and found) and, where points were left out, the
-    repeated adjustment's."""
+    ``_point_ids``; :func:`rigdata.sfm.moving.moving_bodies`): each body found is left out of
+    the model and the adjustment repeated, then the search runs again, up to
+    ``sfm.max_moving_bodies`` bodies. Only where the capture records the views' instants and
+    they differ by more than 0.1 ms (one instant: nothing moved between the views). Returns the
+    stats to merge: ``moving_bodies`` (what was tested and found) and, where points were left
+    out, the last repeated adjustment's."""
     cap, cfg = ss.cap, ss.cfg
     inst = moving.view_instants(cap)
     if inst is None or max(inst.values()) - min(inst.values()) < 1e-4:
         return {}
-    prob, res, vids, _, adjust = extra["_adjustment"]
-    pids = extra["_point_ids"]
-    found = moving.moving_bodies(
-        prob,
-        res,
-        np.array([inst[v] for v in vids])[prob.obs_cam],
-        adjust,
-        k=cfg.moving_body_clusters,
-        p=cfg.moving_body_p,
-        min_speed_mps=cfg.moving_body_min_speed_mps,
-        inflation=cfg.uncertainty_inflation,
-        seed=cfg.seed,
-    )
-    drop = {int(pids[j]) for j in found.pop("points")}
     spread = 1e3 * (max(inst.values()) - min(inst.values()))
-    stats = found | {"points_left_out": 0, "instants_ms": round(spread, 3)}
-    if not drop:
-        return {"moving_bodies": stats}
-    # every view keeps enough observations without the moving points, or none is left out
-    kept = {iid: 0 for iid in rec.reg_image_ids()}
-    for pid, p in rec.points3D.items():
-        if pid not in drop:
-            for el in p.track.elements:
-                if el.image_id in kept:
-                    kept[el.image_id] += 1
-    if min(kept.values(), default=0) < max(1, cfg.min_rig_view_observations):
-        return {"moving_bodies": stats | {"kept": "a view would keep too few observations"}}
-    for pid in drop:
-        if rec.exists_point3D(pid):
-            rec.delete_point3D(pid)
-    stats["points_left_out"] = len(drop)
-    ss.clog.note(
-        f"moving objects: {len(drop)} points in {len(found['moving'])} clusters moved "
-        f"(up to {max(m['speed_mps'] for m in found['moving']):.2g} m/s against the static "
-        "scene): left out, the adjustment repeated"
-    )
-    again = rig.refine_with_priors(rec, cap, cfg, ss.names, ss.use_rig, refiner=ss.track_refiner())
+    stats = {"instants_ms": round(spread, 3), "bodies": [], "points_left_out": 0, "rounds": 0}
+    cur, again = extra, {}
+    for _ in range(cfg.max_moving_bodies):
+        prob, res, vids, _, adjust = cur["_adjustment"]
+        pids = cur["_point_ids"]
+        found = moving.moving_bodies(
+            prob,
+            res,
+            np.array([inst[v] for v in vids])[prob.obs_cam],
+            adjust,
+            k=cfg.moving_body_clusters,
+            p=cfg.moving_body_p,
+            min_speed_mps=cfg.moving_body_min_speed_mps,
+            inflation=cfg.uncertainty_inflation,
+            seed=cfg.seed,
+        )
+        stats["rounds"] += 1
+        drop = {int(pids[j]) for j in found.pop("points")}
+        stats["last"] = {k: found[k] for k in found if k not in ("moving", "body")}
+        if not drop:
+            break
+        # every view keeps enough observations without the body's points, or none is left out
+        kept = {iid: 0 for iid in rec.reg_image_ids()}
+        for pid, p in rec.points3D.items():
+            if pid not in drop:
+                for el in p.track.elements:
+                    if el.image_id in kept:
+                        kept[el.image_id] += 1
+        body = found["body"] | {"moving_clusters": found["moving"]}
+        if min(kept.values(), default=0) < max(1, cfg.min_rig_view_observations):
+            stats["bodies"].append(body | {"kept": "a view would keep too few observations"})
+            break
+        for pid in drop:
+            if rec.exists_point3D(pid):
+                rec.delete_point3D(pid)
+        stats["bodies"].append(body)
+        stats["points_left_out"] += len(drop)
+        ss.clog.note(
+            f"moving object: {len(drop)} points in {len(found['moving'])} clusters moved at "
+            f"{body['speed_mps']:.2g} m/s (chi2 {body['chi2']:.0f}): left out, the adjustment "
+            "repeated"
+        )
+        again = rig.refine_with_priors(
+            rec, cap, cfg, ss.names, ss.use_rig, refiner=ss.track_refiner()
+        )
+        cur = again
     return again | {"moving_bodies": stats}
 
 

@@ -37,8 +37,9 @@ def test_the_moving_object_is_found_and_nothing_else():
     # the object's clusters, and (almost) only them: k-means may mix a few points in
     assert (moved & obj).sum() >= 0.9 * obj.sum(), ((moved & obj).sum(), obj.sum())
     assert (moved & ~obj).sum() <= 0.2 * moved.sum(), ((moved & ~obj).sum(), moved.sum())
-    assert found["moving"] and all(1.0 < m["speed_mps"] < 2.0 for m in found["moving"])
-    assert found["max_static_chi2"] < found["chi2_bound"]
+    # fitted on its own, the body's velocity is the object's (1.5 m/s) and beyond the bound
+    assert 1.2 < found["body"]["speed_mps"] < 1.8 and found["body"]["chi2"] > found["chi2_bound"]
+    assert found["moving"] and found["candidates"]
     # left out, the adjustment comes back to the truth
     kept = np.flatnonzero(~moved)
     keep = np.isin(prob.obs_point, kept)
@@ -58,8 +59,9 @@ def test_the_moving_object_is_found_and_nothing_else():
 def test_a_static_scene_with_unsynchronised_phones_moves_nowhere():
     _, prob, res, tb, _ = _solved(0.0, seed=7)
     found = moving_bodies(prob, res, tb, _adjust, k=16, inflation=1.0)
-    assert found["moving"] == [] and len(found["points"]) == 0
-    assert found["static_clusters"] == 16 and found["static_points"] == len(prob.points)
+    assert found["moving"] == [] and len(found["points"]) == 0 and "body" not in found
+    # every cluster moved alike with every other: no candidate body to fit
+    assert found["max_alike_chi2"] < found["chi2_bound"] and found["alike_with_all"] == 16
 
 
 def test_clusters_are_compact_and_deterministic():

@@ -100,13 +100,13 @@ def test_a_capture_whose_phones_shot_apart_is_flagged_not_failed(sfm_capture, tm
     assert read_json(WorkLayout(tmp_path / "w").record("sfm"))["stats"]["timing_flags"]
     assert not any("max_sync_spread_ms" in f for f in st["flags"])  # not an uncertain solution
     # the views' instants differ, so the moving-object test ran (rigdata.sfm.moving): the scene
-    # is static, every cluster moved alike (chi-square 3.7 here, the bound 44.8) and no point
-    # was left out; the clean capture records no instants and was not tested
+    # is static, every cluster moved alike with every other (chi-square <= 3.7 here, the bound
+    # 44.8) and no point was left out; the clean capture records no instants, was not tested
     mb = st["moving_bodies"]
-    assert mb["moving"] == [] and mb["points_left_out"] == 0, mb
-    assert mb["static_clusters"] >= 10 and mb["max_static_chi2"] < 0.5 * mb["chi2_bound"], mb
+    assert mb["bodies"] == [] and mb["points_left_out"] == 0 and mb["rounds"] == 1, mb
+    assert mb["last"]["max_alike_chi2"] < 0.5 * mb["last"]["chi2_bound"], mb
     assert mb["instants_ms"] == pytest.approx(10.0, abs=0.01)
-    assert "moving_bodies" not in st0 and not any("moving objects" in f for f in st["timing_flags"])
+    assert "moving_bodies" not in st0 and not any("moving object" in f for f in st["timing_flags"])
 
 
 def test_a_rig_shaken_during_the_readout_is_flagged(sfm_capture, tmp_path):
@@ -381,8 +381,9 @@ def test_a_moving_object_is_left_out_of_the_adjustment(tmp_path):
     res = sfm.run(sfm.SfmConfig(), tmp_path / "work", capture=cap)
     st = read_json(res.calibration)["stats"]
     mb = st["moving_bodies"]
-    assert mb["points_left_out"] > 800 and all(0.5 < m["speed_mps"] < 3 for m in mb["moving"]), mb
-    assert any("moving objects" in f for f in st["timing_flags"]) and not st["flags"]
+    assert mb["points_left_out"] > 800 and len(mb["bodies"]) == 1, mb
+    assert 1.0 < mb["bodies"][0]["speed_mps"] < 2.0, mb  # the simulator's object: 1.4 m/s
+    assert any("a moving object" in f for f in st["timing_flags"]) and not st["flags"]
     s = audit.run(res.work, cap / "truth").sections["sfm"]["summary"]
     assert s["max_rotation_deg"] <= 0.1 and s["max_centre_mm"] <= 2.0, s
     off = dataclasses.replace(KEEP_FLAGGED, moving_bodies=False)
