@@ -29,6 +29,9 @@ What this module does (:func:`moving_bodies`), in three steps:
    candidate at one velocity, every other cluster at another" on the joint estimate: Wald's
    linearisation of refitting each) is fitted on its own, the rest static; it moved if its
    velocity's chi-square is beyond ``p`` and it is faster than ``min_speed_mps``.
+4. The best candidate apart from it is fitted with it, both moving, the rest static: where it
+   moved too (beyond ``p``, faster than ``min_speed_mps``), the two groups moved against each
+   other and the rest cannot tell which one did, so both are left out.
 
 The caller leaves its points out of the adjustment (the ground truth's poses come from the
 static scene alone) and searches again. Measured on 20700-0000 (16 clusters): the four clusters
@@ -39,6 +42,12 @@ every other, and both the object (420 points) and a group of near static points 
 against the rest; the object's candidate fits far better (misfit 127 against 465-1,399;
 refitted: a cost decrease of 872 sigma^2 against 420) and its velocity comes out within 0.05
 m/s of the simulator's.
+On 21100-0003 (fresh for the test, seen since) a group of 76 static points (none on the
+object) and the object's 632 moved against each other, the twelve other clusters alike with
+both: the static group had the lower misfit (168 against 188) and, fitted alone, a velocity
+the object's negative (-0.20, 0.05, 0.47 against the truth's 0.19, -0.04, -0.44); fitted
+together both moved (chi-square 110 and 118), so step 4 leaves both out. On 21000-0007 the
+second group's chi-square together with the object is 1.2: kept.
 
 Tried and dropped (README, "Moving objects in SfM"): testing one cluster at a time (a velocity
 for it, the rest static) and keeping the most significant: while the moving object pulls the
@@ -146,7 +155,9 @@ def moving_bodies(
     against none, and the cost it takes off in units of sigma^2), "candidates": [{clusters,
     points, chi2, cost_decrease}], "clusters": k, "alike_with_all": n (clusters whose velocity
     tells nothing), "max_alike_chi2": the largest chi-square between two alike clusters,
-    "chi2_bound"}``; ``"singular": True`` where the joint fit's covariance is singular."""
+    "chi2_bound", "second": {clusters, points, speed_mps, velocity_mps, chi2, left_out} (step
+    4: the next candidate fitted with the body; ``left_out`` where it moved too, its points then
+    in ``points``)}``; ``"singular": True`` where the joint fit's covariance is singular."""
     from scipy.special import chdtri
 
     f = int(prob.fixed_phone)
@@ -253,4 +264,29 @@ def moving_bodies(
         for a in g
     ]
     out["points"] = np.flatnonzero(on)
+    # 4. the best candidate apart from it, both moving at once, the rest static: where that one
+    # moved too, the two moved against each other and the rest cannot tell which (far points
+    # alike with both): both are left out (module docstring, 21100-0003)
+    others = [h for h in cands if not set(h) & set(g)]
+    if others:
+        h = min(others, key=misfit.get)
+        on2 = np.isin(lab, tested[list(h)])
+        pb = np.where(on, 0, np.where(on2, 1, -1))
+        r2 = adjust(replace(base, point_body=pb))
+        if r2.body_cov is not None:
+            v2, C2 = r2.body_velocity[1], r2.body_cov[1, :, 1] * inflation**2
+            try:
+                chi2 = float(v2 @ np.linalg.solve(C2, v2))
+            except np.linalg.LinAlgError:
+                chi2 = float("nan")
+            out["second"] = {
+                "clusters": [int(tested[a]) for a in h],
+                "points": int(on2.sum()),
+                "speed_mps": round(float(np.linalg.norm(v2)), 3),
+                "velocity_mps": [round(float(x), 3) for x in v2],
+                "chi2": round(chi2, 1),
+            }
+            if chi2 > bound and np.linalg.norm(v2) >= min_speed_mps:
+                out["second"]["left_out"] = True
+                out["points"] = np.flatnonzero(on | on2)
     return out

@@ -704,11 +704,18 @@ def timing_flags(stats: dict, cfg: SfmConfig) -> list[str]:
             if b.get("kept")
             else "left out of the adjustment, which was repeated without them"
         )
+        pair = b.get("against")
+        also = (
+            f", and {pair['points']} points moved against them (chi2 {pair['chi2']:.0f}; the "
+            "rest of the scene cannot tell which group moved)"
+            if pair
+            else ""
+        )
         out.append(
             f"a moving object: {b['points']} points in {len(b['moving_clusters'])} clusters "
             f"moved at {b['speed_mps']:.2g} m/s between the views' instants (chi2 "
-            f"{b['chi2']:.0f} > {mov['last']['chi2_bound']:g}, sfm.moving_body_p): {what}; "
-            "the depth maps there are the confidence's to refuse"
+            f"{b['chi2']:.0f} > {mov['last']['chi2_bound']:g}, sfm.moving_body_p){also}: "
+            f"{what}; the depth maps there are the confidence's to refuse"
         )
     roll = stats.get("rolling") or {}
     worst = roll.get("worst_view")
@@ -1154,6 +1161,8 @@ def _leave_out_moving(ss: _Session, rec, extra: dict) -> dict:
                     if el.image_id in kept:
                         kept[el.image_id] += 1
         body = found["body"] | {"moving_clusters": found["moving"]}
+        if found.get("second", {}).get("left_out"):
+            body["against"] = found["second"]  # two groups moved against each other
         if min(kept.values(), default=0) < max(1, cfg.min_rig_view_observations):
             stats["bodies"].append(body | {"kept": "a view would keep too few observations"})
             break

@@ -40,6 +40,8 @@ def test_the_moving_object_is_found_and_nothing_else():
     # fitted on its own, the body's velocity is the object's (1.5 m/s) and beyond the bound
     assert 1.2 < found["body"]["speed_mps"] < 1.8 and found["body"]["chi2"] > found["chi2_bound"]
     assert found["moving"] and found["candidates"]
+    # the rest of the scene is informative: no second group moved against the object
+    assert not found.get("second", {}).get("left_out"), found.get("second")
     # left out, the adjustment comes back to the truth
     kept = np.flatnonzero(~moved)
     keep = np.isin(prob.obs_point, kept)
