@@ -40,7 +40,7 @@ one by >= 322; the static ones agree within 20: one candidate, 1,056 points, chi
 On 21000-0007 (an object at 1.6 m, the background at 5 m) nine far clusters were alike with
 every other, and both the object (420 points) and a group of near static points (272) moved
 against the rest; the object's candidate fits far better (misfit 127 against 465-1,399;
-refitted: a cost decrease of 872 sigma^2 against 420) and its velocity comes out within 0.05
+refitted: a cost decrease of 872 sigma^2 against 420) and its velocity comes out within 0.07
 m/s of the simulator's.
 On 21100-0003 (fresh for the test, seen since) a group of 76 static points (none on the
 object) and the object's 632 moved against each other, the twelve other clusters alike with
