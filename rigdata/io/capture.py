@@ -9,6 +9,7 @@ starts).
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,10 +31,23 @@ __all__ = [
     "load_capture",
     "check_capture",
     "capture_inputs",
+    "frame_number",
     "MANIFEST",
 ]
 
 MANIFEST = "capture.json"
+
+
+def frame_number(metadata: dict, view_id: str, key: str) -> float | None:
+    """``metadata.frames.<view_id>.<key>`` (a view's recorded timing: ``offset_ms``,
+    ``exposure_time_ns``, ``rolling_shutter_skew_ns``, as ``rigdata import`` and ``rigdata
+    simulate --realism`` write them) as a float where it is a finite number (not a bool), else
+    None: whatever a manifest holds there, never an exception."""
+    frames = metadata.get("frames") if isinstance(metadata, dict) else None
+    f = frames.get(view_id) if isinstance(frames, dict) else None
+    x = f.get(key) if isinstance(f, dict) else None
+    ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    return float(x) if ok else None
 
 
 @dataclass(frozen=True)

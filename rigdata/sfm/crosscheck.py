@@ -30,7 +30,7 @@ from dataclasses import replace
 import numpy as np
 
 from rigdata.geometry.camera import Camera, Pose, rotation_angle_deg
-from rigdata.io.capture import Capture
+from rigdata.io.capture import Capture, frame_number
 
 __all__ = [
     "attempt_agreement",
@@ -119,10 +119,9 @@ def capture_sync(metadata: dict) -> dict | None:
     if not isinstance(frames, dict):
         return None
     offs = {}
-    for v, f in frames.items():
-        o = f.get("offset_ms") if isinstance(f, dict) else None
-        if isinstance(o, (int, float)) and not isinstance(o, bool) and np.isfinite(o):
-            offs[str(v)] = float(o)
+    for v in frames:
+        if (o := frame_number(metadata, v, "offset_ms")) is not None:
+            offs[str(v)] = o
     if len(offs) < 2:
         return None
     lo, hi = min(offs, key=offs.get), max(offs, key=offs.get)

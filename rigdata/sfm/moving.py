@@ -67,13 +67,12 @@ Layer: ``sfm`` (numpy, scipy and the rig adjustment).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import replace
 
 import numpy as np
 
-from rigdata.io.capture import Capture
+from rigdata.io.capture import Capture, frame_number
 
 __all__ = ["clusters", "moving_bodies", "view_instants"]
 
@@ -83,21 +82,12 @@ def view_instants(cap: Capture) -> dict[str, float] | None:
     ``metadata.frames.<view>.offset_ms`` (the phone's sensor timestamp against the leader's)
     plus half its ``exposure_time_ns`` (0 where not recorded). None unless every view records
     a finite ``offset_ms`` (nothing to tell the views' instants apart)."""
-    frames = cap.metadata.get("frames") if isinstance(cap.metadata, dict) else None
-    if not isinstance(frames, dict):
-        return None
-
-    def number(x) -> float | None:
-        ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-        return float(x) if ok else None
-
     out = {}
     for v in cap.views:
-        f = frames.get(v.id)
-        off = number(f.get("offset_ms")) if isinstance(f, dict) else None
+        off = frame_number(cap.metadata, v.id, "offset_ms")
         if off is None or abs(off) > 1e4:
             return None
-        exp = number(f.get("exposure_time_ns"))
+        exp = frame_number(cap.metadata, v.id, "exposure_time_ns")
         out[v.id] = off * 1e-3 + (0.5e-9 * exp if exp is not None and 0 < exp < 1e10 else 0.0)
     return out
 
@@ -116,15 +106,34 @@ def clusters(points_cam: np.ndarray, k: int, seed: int = 0) -> np.ndarray:
     return lab.astype(int)
 
 
+def _chi2(d: np.ndarray, C: np.ndarray) -> float:
+    """``d' C^-1 d`` (NaN where ``C`` is singular)."""
+    try:
+        return float(d @ np.linalg.solve(C, d))
+    except np.linalg.LinAlgError:
+        return float("nan")
+
+
 def _difference_chi2(V: np.ndarray, C: np.ndarray, a: int, b: int) -> float:
     """Clusters ``a`` and ``b``'s velocity difference against none (3 dof): ``V`` (B, 3), ``C``
     (B, 3, B, 3) their joint covariance."""
-    d = V[a] - V[b]
-    Cd = C[a, :, a] + C[b, :, b] - C[a, :, b] - C[b, :, a]
-    try:
-        return float(d @ np.linalg.solve(Cd, d))
-    except np.linalg.LinAlgError:
-        return float("nan")
+    return _chi2(V[a] - V[b], C[a, :, a] + C[b, :, b] - C[a, :, b] - C[b, :, a])
+
+
+def _body_row(r, b: int, clusters: list[int], on: np.ndarray, inflation: float) -> dict | None:
+    """Body ``b`` of the adjustment ``r`` (its points ``on``, its clusters): points, speed,
+    velocity and the velocity's chi-square against none (the covariance inflated); None where
+    the covariance is singular."""
+    if r.body_cov is None:
+        return None
+    v = r.body_velocity[b]
+    return {
+        "clusters": clusters,
+        "points": int(on.sum()),
+        "speed_mps": round(float(np.linalg.norm(v)), 3),
+        "velocity_mps": [round(float(x), 3) for x in v],
+        "chi2": round(_chi2(v, r.body_cov[b, :, b] * inflation**2), 1),
+    }
 
 
 def moving_bodies(
@@ -222,20 +231,11 @@ def moving_bodies(
         on = np.isin(lab, tested[list(g)])
         r0 = adjust(base)
         rb = adjust(replace(base, point_body=np.where(on, 0, -1)))
-        if rb.body_cov is not None:
-            vb, Cb = rb.body_velocity[0], rb.body_cov[0, :, 0] * inflation**2
-            try:
-                chi2 = float(vb @ np.linalg.solve(Cb, vb))
-            except np.linalg.LinAlgError:
-                chi2 = float("nan")
-            row = {
-                "clusters": [int(tested[a]) for a in g],
-                "points": int(on.sum()),
-                "speed_mps": round(float(np.linalg.norm(vb)), 3),
-                "velocity_mps": [round(float(x), 3) for x in vb],
-                "chi2": round(chi2, 1),
-                "cost_decrease": round(float((r0.cost - rb.cost) / max(r0.sigma_px, 1e-9) ** 2), 1),
-            }
+        row = _body_row(rb, 0, [int(tested[a]) for a in g], on, inflation)
+        if row is not None:
+            row["cost_decrease"] = round(
+                float((r0.cost - rb.cost) / max(r0.sigma_px, 1e-9) ** 2), 1
+            )
             best = (row, g, on)
     out["candidates"] = [
         {
@@ -273,20 +273,10 @@ def moving_bodies(
         on2 = np.isin(lab, tested[list(h)])
         pb = np.where(on, 0, np.where(on2, 1, -1))
         r2 = adjust(replace(base, point_body=pb))
-        if r2.body_cov is not None:
-            v2, C2 = r2.body_velocity[1], r2.body_cov[1, :, 1] * inflation**2
-            try:
-                chi2 = float(v2 @ np.linalg.solve(C2, v2))
-            except np.linalg.LinAlgError:
-                chi2 = float("nan")
-            out["second"] = {
-                "clusters": [int(tested[a]) for a in h],
-                "points": int(on2.sum()),
-                "speed_mps": round(float(np.linalg.norm(v2)), 3),
-                "velocity_mps": [round(float(x), 3) for x in v2],
-                "chi2": round(chi2, 1),
-            }
-            if chi2 > bound and np.linalg.norm(v2) >= min_speed_mps:
-                out["second"]["left_out"] = True
+        second = _body_row(r2, 1, [int(tested[a]) for a in h], on2, inflation)
+        if second is not None:
+            out["second"] = second
+            if second["chi2"] > bound and second["speed_mps"] >= min_speed_mps:
+                second["left_out"] = True
                 out["points"] = np.flatnonzero(on | on2)
     return out

@@ -5,7 +5,6 @@ pose per phone (:mod:`rigdata.geometry.rig_ba`)."""
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -13,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from rigdata.geometry.camera import Camera, Pose
-from rigdata.io.capture import Capture, View
+from rigdata.io.capture import Capture, View, frame_number
 from rigdata.sfm.convert import _colmap_params, colmap_pixel, pose, rigid, views_from_rec
 
 log = logging.getLogger(__name__)
@@ -137,22 +136,13 @@ def row_timing(cap: Capture) -> dict[str, tuple[float, float]] | None:
     simulator's phones), so its middle row is taken 2.5 ms earlier, and a rig turning at 15
     deg/s has turned 0.04 deg in between: more than a pixel of a paper-size tele. Returns
     {view: (T, middle-row offset)}, or None unless every view has a positive, finite T."""
-    frames = cap.metadata.get("frames") if isinstance(cap.metadata, dict) else None
-    if not isinstance(frames, dict):
-        return None
-
-    def number(x) -> float | None:
-        ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-        return float(x) if ok else None
-
     T, start = {}, {}
     for v in cap.views:
-        f = frames.get(v.id)
-        ns = number(f.get("rolling_shutter_skew_ns")) if isinstance(f, dict) else None
+        ns = frame_number(cap.metadata, v.id, "rolling_shutter_skew_ns")
         if ns is None or not 0 < ns < 1e9:
             return None
         T[v.id] = ns * 1e-9
-        off = number(f.get("offset_ms"))
+        off = frame_number(cap.metadata, v.id, "offset_ms")
         start[v.id] = 0.0 if off is None else off * 1e-3
     out = {}
     for v in cap.views:
@@ -258,20 +248,26 @@ def _ba_problem(
     return prob, vids, iids, pids, cfr
 
 
+def holds_views(rec, drop, min_view_observations: int) -> bool:
+    """True when every registered view of ``rec`` keeps at least ``min_view_observations``
+    (and at least one) observations of the points not in ``drop`` (point ids): leaving those
+    out of the adjustment still holds every view."""
+    kept = {iid: 0 for iid in rec.reg_image_ids()}
+    for pid, p in rec.points3D.items():
+        if pid not in drop:
+            for el in p.track.elements:
+                if el.image_id in kept:
+                    kept[el.image_id] += 1
+    return min(kept.values(), default=0) >= max(1, min_view_observations)
+
+
 def short_tracks(rec, min_length: int, min_view_observations: int) -> list[int]:
     """The ids of ``rec``'s points seen by fewer than ``min_length`` views, to leave out of the
     rig adjustment; none (an empty list) where leaving them out would leave a registered view
     with fewer than ``min_view_observations`` observations, or no point at all (a model made
     of short tracks keeps them: the adjustment needs its views held)."""
-    short, kept = [], {iid: 0 for iid in rec.reg_image_ids()}
-    for pid, p in rec.points3D.items():
-        if p.track.length() < min_length:
-            short.append(pid)
-        else:
-            for el in p.track.elements:
-                if el.image_id in kept:
-                    kept[el.image_id] += 1
-    if not short or min(kept.values(), default=0) < max(1, min_view_observations):
+    short = [pid for pid, p in rec.points3D.items() if p.track.length() < min_length]
+    if not short or not holds_views(rec, set(short), min_view_observations):
         return []
     return short
 

@@ -1153,17 +1153,11 @@ def _leave_out_moving(ss: _Session, rec, extra: dict) -> dict:
         stats["last"] = {k: found[k] for k in found if k not in ("moving", "body")}
         if not drop:
             break
-        # every view keeps enough observations without the body's points, or none is left out
-        kept = {iid: 0 for iid in rec.reg_image_ids()}
-        for pid, p in rec.points3D.items():
-            if pid not in drop:
-                for el in p.track.elements:
-                    if el.image_id in kept:
-                        kept[el.image_id] += 1
         body = found["body"] | {"moving_clusters": found["moving"]}
         if found.get("second", {}).get("left_out"):
             body["against"] = found["second"]  # two groups moved against each other
-        if min(kept.values(), default=0) < max(1, cfg.min_rig_view_observations):
+        # every view keeps enough observations without the body's points, or none is left out
+        if not rig.holds_views(rec, drop, cfg.min_rig_view_observations):
             stats["bodies"].append(body | {"kept": "a view would keep too few observations"})
             break
         for pid in drop:
