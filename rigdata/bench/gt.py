@@ -240,6 +240,7 @@ def simulate_once(
     trigger_ms: float = 3.0,
     texture_masks: bool = False,
     shake_deg_s: float = 3.0,
+    unknown_masks: tuple[str, ...] = (),
 ) -> Path:
     """Capture 0 of ``seed`` under ``root`` (rendered once; reused afterwards)."""
     from rigdata.sim import isp
@@ -253,6 +254,7 @@ def simulate_once(
     if "rolling" in effects and shake_deg_s != 3.0:
         lens += f"-shake{shake_deg_s:g}degs"
     lens += "-texmasks" if texture_masks else ""
+    lens += ("-unknown-" + "+".join(unknown_masks)) if unknown_masks else ""
     dest = root / f"{preset}-{textures}{lens}-s{seed}"
     found = [p for p in dest.glob("*") if (p / "capture.json").is_file()] if dest.is_dir() else []
     if found:
@@ -266,6 +268,8 @@ def simulate_once(
         kw["shake_deg_s"] = shake_deg_s
     if texture_masks:
         kw["texture_masks"] = True
+    if unknown_masks:
+        kw["unknown_masks"] = tuple(unknown_masks)
     return sim.run(dest, count=1, seed=seed, preset=preset, progress=False, **kw)[0]
 
 
@@ -286,6 +290,7 @@ def bench_gt(
     trigger_ms: float = 3.0,
     texture_masks: bool = False,
     shake_deg_s: float = 3.0,
+    unknown_masks: tuple[str, ...] = (),
 ) -> dict:
     """Build and audit capture 0 of every seed of ``seeds`` (see the module docstring) into
     ``out/<label>/``; the captures are kept in ``out/captures/``. Returns the figures.
@@ -306,6 +311,9 @@ def bench_gt(
         from rigdata.errors import InputError
 
         raise InputError(str(e)) from None
+    from rigdata.sim.simulate import check_unknown_masks
+
+    check_unknown_masks(unknown_masks, effects)
     config.build(pipeline, overrides)  # configuration errors before any work
     if time_against:  # and those of the second build (an unknown backend, say)
         config.build(pipeline, tuple(overrides) + backend_overrides(time_against))
@@ -316,6 +324,7 @@ def bench_gt(
         f"{Path(pipeline).stem if pipeline else 'defaults'}-{calibration}-{textures}"
         + ("" if distortion == "none" else f"-{distortion}")
         + ("" if not effects else "-real")
+        + ("-unknown" if unknown_masks else "")
     )
     # the label names a folder inside out: one plain name, never a path out of it
     check_name(label, "the bench label (--label)")
@@ -333,6 +342,7 @@ def bench_gt(
             trigger_ms,
             texture_masks,
             shake_deg_s,
+            unknown_masks,
         )
         for s in seeds
     ]
@@ -358,6 +368,7 @@ def bench_gt(
         "realism": list(effects),
         "trigger_ms": trigger_ms if "motion" in effects else None,
         "shake_deg_s": shake_deg_s if "rolling" in effects else None,
+        "unknown_masks": list(unknown_masks),
         "overrides": list(overrides),
         "workers": workers,
         "built": len(ok),
@@ -625,6 +636,15 @@ def main_options(fn):
             "(rigdata simulate --texture-masks) and report every figure on them too.",
         ),
         click.option(
+            "--unknown-masks",
+            default="",
+            metavar="KINDS",
+            help="With --realism: the truth masks of these kinds (e.g. transparent,mirror) given "
+            "to the pipeline as the views' unknown masks, as a user who marked them by hand "
+            "would (rigdata simulate --unknown-masks); the figures on those masks then measure "
+            "the mask, not the confidence.",
+        ),
+        click.option(
             "--trigger-ms",
             default=3.0,
             show_default=True,
@@ -679,6 +699,7 @@ def gt_cmd(
     trigger_ms,
     shake_deg_s,
     texture_masks,
+    unknown_masks,
     overrides,
     time_against,
     label,
@@ -711,6 +732,7 @@ def gt_cmd(
             trigger_ms=trigger_ms,
             texture_masks=texture_masks,
             shake_deg_s=shake_deg_s,
+            unknown_masks=tuple(k.strip() for k in unknown_masks.split(",") if k.strip()),
         )
         for kind in kinds
     ]

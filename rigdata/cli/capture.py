@@ -120,6 +120,16 @@ from rigdata.options import out_dir_opt, preset_opt
     "surface wears a repeated (checker, dots), a stripe or no texture, so that the ground "
     "truth can be measured there (`rigdata bench gt --texture-masks`). The images do not change.",
 )
+@click.option(
+    "--unknown-masks",
+    default="",
+    metavar="KINDS",
+    help="A comma list of truth mask kinds (mirror, transparent, moving, blurred, specular, "
+    "rolling; each needs its --realism effect) whose union is also written as each view's "
+    "masks/unknown_<view>.png and named in capture.json as its unknown_mask: the pixels a "
+    "user marked by hand for the ground truth to leave unknown (what the confidence cannot "
+    "catch, e.g. glass). The images and the truth do not change. Not with --layout phones.",
+)
 @click.pass_obj
 def simulate(
     obj,
@@ -137,6 +147,7 @@ def simulate(
     image_format: str,
     sync_jitter_ms: float,
     texture_masks: bool,
+    unknown_masks: str,
 ) -> None:
     """Render synthetic rig captures with exact truth into OUT/<capture_id>/.
 
@@ -145,7 +156,12 @@ def simulate(
     pipeline stage reads. The same seed gives byte-identical output. With --layout phones the
     same captures are written as the phones' raw output instead (see `rigdata import`).
     """
+    kinds = tuple(k.strip() for k in unknown_masks.split(",") if k.strip())
     if layout == "phones":
+        if kinds:
+            raise click.UsageError(
+                "--unknown-masks writes capture folders: not with --layout phones"
+            )
         from rigdata.sim import phones
 
         raw, truth = phones.run(
@@ -179,6 +195,7 @@ def simulate(
         trigger_ms=trigger_ms,
         texture_masks=texture_masks,
         shake_deg_s=shake_deg_s,
+        unknown_masks=kinds,
     ):
         click.echo(str(p))
 

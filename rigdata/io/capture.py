@@ -86,6 +86,9 @@ class View:
     bit_depth: int | None = None
     dual_pixel: DualPixel | None = None
     prior: Camera | None = None
+    # a single-channel PNG of the image's size whose non-zero pixels the ground truth must
+    # leave unknown (glass, mirrors, screens: what the confidence cannot catch; issue 26)
+    unknown_mask: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -160,6 +163,7 @@ def _parse(root: Path, doc: dict) -> Capture:
                 v.get("bit_depth"),
                 dp,
                 prior,
+                root / v["unknown_mask"] if "unknown_mask" in v else None,
             )
         )
     cfr = {
@@ -236,6 +240,8 @@ def _file_ref_problems(root: Path, doc: dict) -> list[Problem]:
                 (v["dual_pixel"]["a"], f"dual-pixel half a of view {v['id']!r}"),
                 (v["dual_pixel"]["b"], f"dual-pixel half b of view {v['id']!r}"),
             ]
+        if "unknown_mask" in v:
+            refs.append((v["unknown_mask"], f"the unknown mask of view {v['id']!r}"))
         for rel, what in refs:
             p = root / rel
             try:
@@ -397,6 +403,8 @@ def _file_problems(cap: Capture, blank: list[str]) -> list[Problem]:
                     "warning",
                 )
             )
+        if v.unknown_mask is not None:
+            out += _mask_problems(v, check_png)
         if v.dual_pixel:
             dp = v.dual_pixel
             halves = []
@@ -430,6 +438,25 @@ def _file_problems(cap: Capture, blank: list[str]) -> list[Problem]:
                         f"dual-pixel halves a and b of view {v.id} are identical: no dual-pixel signal",
                     )
                 )
+    return out
+
+
+def _mask_problems(v: View, check_png) -> list[Problem]:
+    """A view's unknown mask: present, a single-channel 8-bit PNG of the image's size, not
+    covering the whole image (a warning: the view would give no ground truth)."""
+    p = v.unknown_mask
+    if not p.is_file():
+        return [Problem(str(p), f"the unknown mask of view {v.id} is declared but missing")]
+    out: list[Problem] = []
+    mask = check_png(p, v.width, v.height, f"unknown mask of view {v.id}", 8, True)
+    if mask is not None and mask.ndim == 2 and np.all(mask > 0):
+        out.append(
+            Problem(
+                str(p),
+                f"the unknown mask of view {v.id} covers every pixel: the view gets no ground truth",
+                "warning",
+            )
+        )
     return out
 
 
@@ -475,10 +502,13 @@ def load_capture(root: str | Path, check_files: bool = True) -> Capture:
 
 
 def capture_inputs(cap: Capture) -> dict[str, Path]:
-    """The capture files a stage depends on (for its record): the manifest and the RGB images."""
+    """The capture files a stage depends on (for its record): the manifest, the RGB images and
+    the unknown masks."""
     d = {"capture/capture.json": cap.manifest_path}
     for v in cap.views:
-        d[f"capture/{v.image.relative_to(cap.root).as_posix()}"] = v.image
+        for p in (v.image, v.unknown_mask):
+            if p is not None:
+                d[f"capture/{p.relative_to(cap.root).as_posix()}"] = p
     return d
 
 

@@ -10,7 +10,10 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
+
 from rigdata.io.capture import Capture
+from rigdata.io.images import read_png, write_png
 from rigdata.sfm.convert import camera_to_colmap, colmap_name, colmap_pixel
 
 log = logging.getLogger(__name__)
@@ -89,6 +92,8 @@ def prepare_database(
     )
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "SIMPLE_PINHOLE"
+    if any(v.unknown_mask is not None for v in cap.views):
+        reader.mask_path = str(_feature_masks(cap, tmp / "masks"))
     t0 = time.perf_counter()
     _register_images(db_path, cap, sorted(names))
     with clog.capture():
@@ -134,6 +139,23 @@ def prepare_database(
         "matching_s": round(time.perf_counter() - t1, 2),
     }
     return db_path, img_dir, names
+
+
+def _feature_masks(cap: Capture, out: Path) -> Path:
+    """COLMAP's feature masks (``ImageReaderOptions.mask_path``: ``<image name>.png``, no
+    features where 0) from the views' unknown masks (non-zero = unknown): a glass pane's or a
+    mirror's features would be matched at the depth of what shows through or in it. A view
+    without a mask gets an all-open one (COLMAP reads a mask for every image once a mask
+    folder is named)."""
+    for v in cap.views:
+        dst = out / f"{colmap_name(v)}.png"
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if v.unknown_mask is None:
+            keep = np.full((v.height, v.width), 255, np.uint8)
+        else:
+            keep = np.where(read_png(v.unknown_mask, expect=(v.width, v.height)) > 0, 0, 255)
+        write_png(dst, keep.astype(np.uint8))
+    return out
 
 
 def _register_images(db_path: Path, cap: Capture, names: list[str]) -> None:

@@ -28,7 +28,7 @@ from rigdata.errors import InputError
 from rigdata.geometry.camera import LensCamera
 from rigdata.io.atomic import clean_leftovers, tmp_path
 from rigdata.io.capture import MANIFEST
-from rigdata.io.images import write_exr, write_png
+from rigdata.io.images import read_png, write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import TruthLayout
 from rigdata.io.ownership import check_removable, replace_owned_dir
@@ -166,11 +166,15 @@ def simulate_capture(
     trigger_ms: float = 3.0,
     texture_masks: bool = False,
     shake_deg_s: float = 3.0,
+    unknown_masks: tuple[str, ...] = (),
 ) -> Path:
     """Render one capture into ``out/capture_id`` (written to a temp dir, then renamed).
     ``realism``: the effects of :mod:`rigdata.sim.isp` applied to the images and ``motion``
     (:mod:`rigdata.sim.motion`: a moving object, the phones' trigger offsets up to
-    ``trigger_ms``), none: the clean images, byte for byte as before."""
+    ``trigger_ms``), none: the clean images, byte for byte as before. ``unknown_masks``:
+    truth mask kinds (:data:`UNKNOWN_MASK_EFFECTS`) whose union becomes each view's
+    ``masks/unknown_<view>.png``, named in the manifest as its ``unknown_mask`` (what a user
+    who marked the glass and mirrors by hand would give)."""
     final = out / capture_id
     if final.exists() and not _is_simulated(final, capture_id):
         raise InputError(
@@ -366,6 +370,14 @@ def simulate_capture(
                 truth.mask("specular", rc.view_id),
                 (h > materials.MASK_RADIANCE).astype(np.uint8) * 255,
             )
+        if unknown_masks:  # the union of the named truth masks, as a user's mask
+            mk = np.zeros(depth.shape[:2], bool)
+            for kind in unknown_masks:
+                if truth.mask(kind, rc.view_id).is_file():
+                    mk |= read_png(truth.mask(kind, rc.view_id)) > 0
+            view["unknown_mask"] = f"masks/unknown_{rc.view_id}.png"
+            (tmp / "masks").mkdir(exist_ok=True)
+            write_png(tmp / view["unknown_mask"], mk.astype(np.uint8) * 255)
         if isp_effects:
             img = isp.apply(
                 lin,
@@ -426,6 +438,32 @@ def simulate_capture(
     write_png(truth.preview, capture_preview(capture_id, images, dps, depths, rig.center_phone))
     replace_owned_dir(tmp, final, f"the capture {capture_id}/")
     return final
+
+
+#: the truth mask kinds ``--unknown-masks`` takes, and the realism effect that makes each
+UNKNOWN_MASK_EFFECTS = {
+    "mirror": "mirror",
+    "transparent": "transparent",
+    "moving": "motion",
+    "blurred": "blur",
+    "specular": "specular",
+    "rolling": "rolling",
+}
+
+
+def check_unknown_masks(kinds, effects) -> None:
+    """Raise :class:`InputError` unless every kind of ``--unknown-masks`` is one of
+    :data:`UNKNOWN_MASK_EFFECTS` whose effect is among ``effects`` (parsed ``--realism``)."""
+    for kind in kinds:
+        if kind not in UNKNOWN_MASK_EFFECTS:
+            raise InputError(
+                f"unknown mask kind {kind!r}: one of {', '.join(sorted(UNKNOWN_MASK_EFFECTS))}"
+            )
+        if UNKNOWN_MASK_EFFECTS[kind] not in effects:
+            raise InputError(
+                f"an unknown mask of the {kind} pixels needs --realism with "
+                f"{UNKNOWN_MASK_EFFECTS[kind]} (phone includes it)"
+            )
 
 
 #: the sensor timestamp of a simulated capture's centre wide view (as a phone writes it), ns
@@ -722,6 +760,7 @@ def run(
     trigger_ms: float = 3.0,
     texture_masks: bool = False,
     shake_deg_s: float = 3.0,
+    unknown_masks: tuple[str, ...] = (),
 ) -> list[Path]:
     """Simulate ``count`` captures into ``out``; capture i uses seed ``(seed, i)``.
 
@@ -738,7 +777,9 @@ def run(
     readout while the rig shakes at up to ``shake_deg_s`` deg/s; ``truth/masks/rolling_<view>.png``.
     ``texture_masks``: also ``truth/masks/{repeated,stripes,textureless}_<view>.png``, the
     pixels whose surface wears a repeated, a stripe or no texture (the images do not change).
-    Returns the capture directories. Same seed -> byte-identical files.
+    ``unknown_masks``: the truth masks of these kinds (each needs its effect in ``realism``)
+    also written as the views' ``unknown_mask`` (:func:`simulate_capture`); the images and
+    the truth do not change. Returns the capture directories. Same seed -> byte-identical files.
     """
     if not 0 <= trigger_ms <= 100:
         raise InputError(f"trigger_ms must be within 0..100 ms, not {trigger_ms!r}")
@@ -757,6 +798,7 @@ def run(
             "--realism blur blurs the moving object within each exposure: it needs motion too "
             "(--realism motion,blur, or phone)"
         )
+    check_unknown_masks(unknown_masks, effects)
     preset = Preset(preset)
     cfg = PRESETS[preset]
     out = Path(out)
@@ -785,6 +827,7 @@ def run(
                 trigger_ms,
                 texture_masks,
                 shake_deg_s,
+                tuple(unknown_masks),
             )
         )
         log.info("simulated %s in %.1f s", paths[-1], time.perf_counter() - t0)

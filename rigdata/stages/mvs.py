@@ -17,6 +17,11 @@ plane; with ``subplane = true`` a parabola through the best cost and its two
 neighbours gives a fractional plane (not in the paper; off in
 ``pipelines/du2net.toml``). Slices are streamed: no cost volume is held.
 
+A view with an ``unknown_mask`` in the capture (glass, mirrors, screens a person or a
+segmentation model marked) gets no depth on the mask's pixels: the multi-view consistency
+cannot catch what every view sees alike (the glass's background, a mirror's reflection;
+docs/measurements.md, "Glass: no trace in the cost curve"), so the capture can say so.
+
 Outputs in ``WORK/mvs/``: ``depth_<view>.exr`` (z-depth, metres, 0 = unknown),
 ``cost_<view>.exr`` (the filtered best cost), ``cameras.json`` (intrinsics at
 the MVS resolution), ``preview.png``, ``stage.json``.
@@ -39,8 +44,8 @@ from rigdata.errors import InputError, StageError
 from rigdata.geometry.camera import Camera, PinholeCamera, Pose
 from rigdata.geometry.two_view_confidence import local_std
 from rigdata.io.calibration import load_calibration
-from rigdata.io.capture import Capture, capture_inputs, load_capture
-from rigdata.io.images import read_image, write_exr, write_png
+from rigdata.io.capture import Capture, View, capture_inputs, load_capture
+from rigdata.io.images import read_image, read_png, write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import WorkLayout
 from rigdata.mvs.options import CostFilter, MatchCost
@@ -318,6 +323,31 @@ def undistort_gray(gray: np.ndarray, xy: np.ndarray | None) -> np.ndarray:
     )
 
 
+def unknown_on_grid(view: View, cam: Camera, mvs_cam: PinholeCamera) -> np.ndarray | None:
+    """A view's unknown mask (``capture.json``'s ``unknown_mask``: non-zero = no ground truth)
+    on its MVS grid (H, W) bool, or None without one. Conservative: a grid pixel is unknown
+    where any part of it is (an area resize, then the lens remap, each kept where > 0)."""
+    if view.unknown_mask is None:
+        return None
+    m = (read_png(view.unknown_mask, expect=(view.width, view.height)) > 0).astype(np.float32)
+    if m.ndim != 2:
+        raise InputError("an unknown mask must be single-channel", view.unknown_mask)
+    size = (mvs_cam.width, mvs_cam.height)
+    if (m.shape[1], m.shape[0]) != size:
+        m = cv2.resize(m, size, interpolation=cv2.INTER_AREA)
+    xy = undistort_map(cam, mvs_cam)
+    if xy is not None:
+        m = cv2.remap(
+            m,
+            xy[..., 0],
+            xy[..., 1],
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
+    return m > 0
+
+
 def _preview(depths: dict[str, np.ndarray], capture_id: str) -> np.ndarray:
     from rigdata.viz.previews import colorize_depth, fit_width, label, tile_grid, titled
 
@@ -417,6 +447,12 @@ def _sweep_all(config: MvsConfig, cap: Capture, views, cams, calib, w, lay, prog
         depth, best, _ = sweep_view(
             gray[v.id], cams[v.id], calib[v.id][1], srcs, settings, extras=extras
         )
+        # what the capture says to leave unknown (glass, mirrors): no depth there, so no
+        # confidence, no disparity, and no support for another view's depth either
+        unknown = unknown_on_grid(v, calib[v.id][0], cams[v.id])
+        if unknown is not None:
+            depth[unknown] = 0.0
+            extras["unknown_fraction"] = float(unknown.mean())
         if maps:  # the two-view confidence's local texture
             extras["texture"] = local_std(gray[v.id], config.zncc_window)
         extras["finished"] = time.perf_counter() - t_start
@@ -447,6 +483,8 @@ def _sweep_all(config: MvsConfig, cap: Capture, views, cams, calib, w, lay, prog
             "known_fraction": float((depth > 0).mean()),
             "median_best_cost": float(np.median(best[depth > 0])) if (depth > 0).any() else None,
         }
+        if "unknown_fraction" in extras:  # the share of the view its unknown mask covers
+            per_view[v.id]["unknown_mask_fraction"] = round(extras["unknown_fraction"], 5)
     write_json(
         w.out(lay.mvs_cameras),
         {

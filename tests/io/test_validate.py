@@ -99,3 +99,47 @@ def test_several_problems_reported_together(tiny_copy):
 def test_not_a_directory(tmp_path):
     r = _cli(tmp_path / "nothing")
     assert r.exit_code == 2 and "not a directory" in r.output
+
+
+def _with_mask(cap, view: str, mask: np.ndarray, rel: str = "masks/unknown.png") -> None:
+    """Name ``rel`` (written from ``mask``) as ``view``'s unknown mask in the manifest."""
+    (cap / rel).parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(cap / rel), mask)
+    doc = json.loads((cap / "capture.json").read_text())
+    next(v for v in doc["views"] if v["id"] == view)["unknown_mask"] = rel
+    (cap / "capture.json").write_text(json.dumps(doc))
+
+
+def test_unknown_masks_are_checked(tiny_copy):
+    """A view's unknown mask: read, and each way it can be wrong named with its file (a
+    three-channel, a wrong-sized, a missing one, one outside the capture; one covering the
+    whole view is a warning)."""
+    from rigdata.io.capture import load_capture
+
+    m = np.zeros((120, 160), np.uint8)
+    m[:, :40] = 255
+    _with_mask(tiny_copy, "p0_wide", m)
+    rep = validate(tiny_copy)
+    assert rep.ok, rep.problems
+    assert load_capture(tiny_copy).view("p0_wide").unknown_mask == tiny_copy / "masks/unknown.png"
+    assert load_capture(tiny_copy).view("p1_wide").unknown_mask is None
+    bad = {
+        "three channels": (np.zeros((120, 160, 3), np.uint8), "single-channel"),
+        "wrong size": (np.zeros((60, 80), np.uint8), "80x60"),
+    }
+    for what, (img, want) in bad.items():
+        _with_mask(tiny_copy, "p0_wide", img)
+        errs = [e for e in validate(tiny_copy).errors if e.path.endswith("unknown.png")]
+        assert errs and want in errs[0].message, (what, errs)
+    _with_mask(tiny_copy, "p0_wide", np.full((120, 160), 255, np.uint8))
+    rep = validate(tiny_copy)
+    assert rep.ok and any("covers every pixel" in w.message for w in rep.problems)
+    (tiny_copy / "masks/unknown.png").unlink()
+    assert any("declared but missing" in e.message for e in validate(tiny_copy).errors)
+    outside = tiny_copy.parent / "outside.png"  # a link out of the capture ('..' is a schema error)
+    cv2.imwrite(str(outside), m)
+    (tiny_copy / "masks/unknown.png").symlink_to(outside)
+    rep = validate(tiny_copy)
+    assert any("outside the capture" in e.message for e in rep.errors), rep.errors
+    r = _cli(tiny_copy)
+    assert r.exit_code == 2 and "Traceback" not in r.output

@@ -297,3 +297,34 @@ def test_texture_masks_mark_the_surfaces_of_each_texture_kind(tiny_capture, tmp_
             assert (z[m] > 0).all()  # a surface, never the sky
             seen[k] += int(m.sum())
     assert all(n > 0 for n in seen.values()), seen
+
+
+def test_unknown_masks_are_the_union_of_the_named_truth_masks(tmp_path):
+    """--unknown-masks transparent,mirror: each view's masks/unknown_<view>.png is the union of
+    its glass and mirror truth masks, named in the manifest (which validates); the images and
+    the truth are those of the same seed without it; a kind whose effect is off is refused."""
+    from rigdata.errors import InputError
+    from rigdata.io.capture import validate
+
+    kw = dict(count=1, seed=11, preset="tiny", progress=False, realism="mirror,transparent")
+    plain = sim.run(tmp_path / "a", **kw)[0]
+    cap = sim.run(tmp_path / "b", unknown_masks=("transparent", "mirror"), **kw)[0]
+    assert validate(cap).ok
+    for f in plain.rglob("*"):
+        if f.is_file() and f.name != "capture.json":
+            assert filecmp.cmp(f, cap / f.relative_to(plain), shallow=False), f
+    doc = read_json(cap / "capture.json")
+    marked = 0
+    for v in doc["views"]:
+        assert v["unknown_mask"] == f"masks/unknown_{v['id']}.png"
+        want = (read_png(cap / f"truth/masks/transparent_{v['id']}.png") > 0) | (
+            read_png(cap / f"truth/masks/mirror_{v['id']}.png") > 0
+        )
+        got = read_png(cap / v["unknown_mask"]) > 0
+        assert np.array_equal(got, want)
+        marked += int(got.sum())
+    assert marked > 0
+    with pytest.raises(InputError, match="needs --realism with motion"):
+        sim.run(tmp_path / "c", unknown_masks=("moving",), **kw)
+    with pytest.raises(InputError, match="unknown mask kind 'glass'"):
+        sim.run(tmp_path / "c", unknown_masks=("glass",), **kw)

@@ -173,3 +173,37 @@ def test_pipeline_files_are_valid():
         100.0,
     )
     assert (paper.sigma_spatial, paper.sigma_range, paper.subplane) == (3.0, 12.5, False)
+
+
+def test_an_unknown_mask_leaves_its_pixels_unknown(built, tmp_path):
+    """A view's unknown mask (glass marked by hand): no depth and no confidence on its pixels,
+    the rest of the view as before, the fraction in the record; a changed mask redoes the MVS
+    (it is one of the stage's inputs)."""
+    cap0, work0, _ = built
+    cap = tmp_path / cap0.name
+    shutil.copytree(cap0, cap)
+    work = tmp_path / "w"
+    shutil.copytree(work0, work)
+    doc = read_json(cap / "capture.json")
+    v = next(x for x in doc["views"] if x["id"] == "p2_wide")
+    m = np.zeros((v["height"], v["width"]), np.uint8)
+    m[: v["height"] // 3, : v["width"] // 2] = 255
+    (cap / "masks").mkdir()
+    write_png(cap / "masks/p2_wide.png", m)
+    v["unknown_mask"] = "masks/p2_wide.png"
+    (cap / "capture.json").write_text(json.dumps(doc))
+    calib = cap / "truth/calibration.json"
+    r = build_gt.run(config.build(FAST), cap, work, calibration=calib, progress=False)
+    assert not r.mvs.reused and not r.confidence.reused
+    d, d0 = read_exr(work / "mvs/depth_p2_wide.exr"), read_exr(work0 / "mvs/depth_p2_wide.exr")
+    c = read_exr(work / "confidence/conf_p2_wide.exr")
+    on = m > 0  # fast.toml keeps the native size: the mask's grid is the depth's
+    assert not (d[on] > 0).any() and not (c[on] > 0).any()
+    assert np.array_equal(d[~on], d0[~on]) and (c[~on] >= 0.5).mean() > 0.3
+    st = read_json(work / "mvs/stage.json")["stats"]["per_view"]
+    assert abs(st["p2_wide"]["unknown_mask_fraction"] - on.mean()) < 1e-3
+    assert "unknown_mask_fraction" not in st["p1_wide"]
+    m[:] = 0
+    write_png(cap / "masks/p2_wide.png", m)
+    r = build_gt.run(config.build(FAST), cap, work, calibration=calib, progress=False)
+    assert not r.mvs.reused and (read_exr(work / "mvs/depth_p2_wide.exr")[on] > 0).mean() > 0.9

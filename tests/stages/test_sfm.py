@@ -616,3 +616,32 @@ def test_the_stage_runs_one_tie_break_attempt_when_a_passing_solution_disagrees(
         assert ran == [1, 2, 3]
         if passes:
             assert stats["attempts"][2] == "attempt 3 (tie-break): solved (scripted)"
+
+
+def test_no_features_are_taken_inside_an_unknown_mask(sfm_capture, tmp_path):
+    """COLMAP extracts no feature where a view's unknown mask is set (its ``mask_path``; a
+    glass pane's features sit at the depth of what shows through), and the other views keep
+    theirs there."""
+    import pycolmap
+
+    from rigdata.io.capture import load_capture
+    from rigdata.sfm import database
+
+    cap_dir = tmp_path / "cap"
+    shutil.copytree(sfm_capture[0], cap_dir)
+    doc = read_json(cap_dir / "capture.json")
+    v = next(x for x in doc["views"] if x["id"] == "p0_wide")
+    W, H = v["width"], v["height"]
+    m = np.zeros((H, W), np.uint8)
+    m[:, : W // 2] = 255
+    (cap_dir / "masks").mkdir()
+    write_png(cap_dir / "masks/p0_wide.png", m)
+    v["unknown_mask"] = "masks/p0_wide.png"
+    (cap_dir / "capture.json").write_text(json.dumps(doc))
+    cap = load_capture(cap_dir)
+    clog = database.ColmapLog(tmp_path / "log.txt", verbose=False)
+    db_path, _, names = database.prepare_database(cap, sfm.SfmConfig(), tmp_path / "db", clog)
+    with pycolmap.Database.open(db_path) as db:
+        xs = {names[im.name]: db.read_keypoints(im.image_id)[:, 0] for im in db.read_all_images()}
+    assert len(xs["p0_wide"]) > 100 and xs["p0_wide"].min() >= W / 2 - 1, xs["p0_wide"].min()
+    assert (xs["p1_wide"] < W / 2 - 1).sum() > 100
