@@ -45,7 +45,7 @@ import numpy as np
 from rigdata.errors import InputError
 from rigdata.io.atomic import claim_output_dir, clean_leftovers, tmp_path
 from rigdata.io.capture import check_capture
-from rigdata.io.images import check_pixels, image_size, write_png
+from rigdata.io.images import check_pixels, image_size, read_png, write_png
 from rigdata.io.jsonio import read_json, schema_errors, write_json
 from rigdata.io.ownership import check_name, child
 from rigdata.io.raw import (
@@ -76,6 +76,7 @@ class Frame:
     image: Path | None = None
     meta: Path | None = None
     dp: dict = field(default_factory=dict)  # "left"/"right" -> PGM
+    unknown: Path | None = None  # <ts>_unknown.png: the pixels to leave without ground truth
 
 
 @dataclass
@@ -111,6 +112,8 @@ def _scan(raw: Path) -> dict[tuple[str, str], list[Frame]]:
                 fr = frames.setdefault(ts, Frame(ts))
                 if kind == ".json":
                     fr.meta = f
+                elif kind == "_unknown.png":
+                    fr.unknown = f
                 elif kind.endswith(".pgm"):
                     fr.dp[kind[1:].removesuffix(".pgm")] = f
                 elif fr.image is not None:
@@ -281,6 +284,19 @@ def _dual_pixel(cam, fr: Frame, meta: dict, w: int, h: int) -> tuple[dict, dict]
     return block, {"a": halves["left"], "b": halves["right"]}
 
 
+def _unknown_mask(path: Path, w: int, h: int) -> Path:
+    """A frame's ``<ts>_unknown.png``, checked before anything is written: a single-channel
+    8-bit PNG of the frame's size (its bytes are copied as they are)."""
+    mask = read_png(path, expect=(w, h))
+    if mask.ndim != 2 or mask.dtype != np.uint8:
+        raise InputError(
+            f"an unknown mask must be a single-channel 8-bit PNG, not {mask.dtype} with shape "
+            f"{mask.shape}",
+            path,
+        )
+    return path
+
+
 def _plan(prefix: str, centre: str, lead: Frame, g: dict, times: dict, spread: int) -> dict:
     """Everything one capture needs, read and checked: manifest, files to copy or write."""
     cid = check_name(f"{prefix}-{lead.ts // 1_000_000}", "the capture id")
@@ -297,6 +313,9 @@ def _plan(prefix: str, centre: str, lead: Frame, g: dict, times: dict, spread: i
                 halves["a"],
                 halves["b"],
             )
+        if fr.unknown is not None:
+            view["unknown_mask"] = f"masks/{view['id']}.png"
+            files[view["unknown_mask"]] = _unknown_mask(fr.unknown, w, h)
         views.append(view)
         pose = camera2_pose(meta, fr.meta)
         if pose is not None:

@@ -314,12 +314,23 @@ def _bad(kind: str, r: Path) -> str:
         m["android.sensor.timestamp"] += 1
         p.write_text(json.dumps(m))
         return "SENSOR_TIMESTAMP"
+    if kind == "an unknown mask of the wrong size":
+        j = first(r, "p2", "wide", ".jpg")
+        cv2.imwrite(str(j.with_name(j.stem + "_unknown.png")), np.zeros((7, 9), np.uint8))
+        return "expected"
+    if kind == "an unknown mask in colour":
+        j = first(r, "p2", "tele", ".jpg")
+        h, w = cv2.imread(str(j)).shape[:2]
+        cv2.imwrite(str(j.with_name(j.stem + "_unknown.png")), np.zeros((h, w, 3), np.uint8))
+        return "single-channel"
     raise AssertionError(kind)
 
 
 @pytest.mark.parametrize(
     "kind",
     [
+        "an unknown mask of the wrong size",
+        "an unknown mask in colour",
         "a phone's camera missing",
         "a frame missing in one group",
         "a PGM of the wrong bit depth",
@@ -365,3 +376,25 @@ def test_without_metadata_the_exif_focal_is_the_prior(raw, tmp_path, caplog):
     assert v["prior_intrinsics"]["params"][0] == pytest.approx(
         f, rel=0.03
     )  # the 35 mm focal is an integer
+
+
+def test_a_frames_unknown_mask_becomes_its_views(raw, tmp_path):
+    """``<ts>_unknown.png`` beside a frame: copied as the view's ``masks/<view>.png`` and named
+    as its ``unknown_mask``; the other views have none."""
+    r = copy_raw(raw[0], tmp_path)
+    j = first(r, "p2", "wide", ".jpg")
+    h, w = cv2.imread(str(j)).shape[:2]
+    m = np.zeros((h, w), np.uint8)
+    m[: h // 2] = 255
+    src = j.with_name(j.stem + "_unknown.png")
+    cv2.imwrite(str(src), m)
+    res = cli("import", r, "-o", tmp_path / "caps")
+    assert res.exit_code == 0, res.output
+    caps = sorted(p for p in (tmp_path / "caps").iterdir() if p.is_dir())
+    views = {v["id"]: v for v in read_json(caps[0] / "capture.json")["views"]}
+    assert views["p2_wide"]["unknown_mask"] == "masks/p2_wide.png"
+    assert (caps[0] / "masks/p2_wide.png").read_bytes() == src.read_bytes()
+    assert all("unknown_mask" not in v for k, v in views.items() if k != "p2_wide")
+    assert all("unknown_mask" not in v for v in read_json(caps[1] / "capture.json")["views"])
+    cap, problems = check_capture(caps[0])
+    assert cap.view("p2_wide").unknown_mask is not None and not problems, problems

@@ -7,6 +7,9 @@ A phone's folder (``RAW/<phone>/<camera>/``, camera ``wide`` or ``tele``) holds,
 ``android.lens.intrinsicCalibration``, or their ``CaptureResult`` constant names, e.g.
 ``LENS_INTRINSIC_CALIBRATION``) and, for a wide camera with dual pixels, ``<ts>_left.pgm`` and
 ``<ts>_right.pgm`` (16-bit big-endian binary PGM). ``<ts>`` is the sensor timestamp in ns.
+An optional ``<ts>_unknown.png`` (single-channel 8-bit, the image's size; a person or a
+segmentation model wrote it) marks the frame's pixels that get no ground truth (glass,
+mirrors, screens): it becomes the view's ``unknown_mask``.
 
 camera2 conventions, converted by :func:`camera2_camera` and :func:`camera2_pose`:
 
@@ -56,7 +59,8 @@ __all__ = [
 
 #: a frame's file name: the sensor timestamp in ns, then what it is
 FRAME = re.compile(
-    r"^(?P<ts>\d{1,20})(?P<kind>\.jpg|\.jpeg|\.png|\.yuv|\.json|_left\.pgm|_right\.pgm)$"
+    r"^(?P<ts>\d{1,20})(?P<kind>\.jpg|\.jpeg|\.png|\.yuv|\.json|_left\.pgm|_right\.pgm"
+    r"|_unknown\.png)$"
 )
 
 
