@@ -20,7 +20,7 @@ neighbours gives a fractional plane (not in the paper; off in
 A view with an ``unknown_mask`` in the capture (glass, mirrors, screens a person or a
 segmentation model marked) gets no depth on the mask's pixels: the multi-view consistency
 cannot catch what every view sees alike (the glass's background, a mirror's reflection;
-docs/measurements.md, "Glass: no trace in the cost curve"), so the capture can say so.
+docs/measurements.md, "Glass leaves no trace in the cost curve"), so the capture can say so.
 
 Outputs in ``WORK/mvs/``: ``depth_<view>.exr`` (z-depth, metres, 0 = unknown),
 ``cost_<view>.exr`` (the filtered best cost), ``cameras.json`` (intrinsics at
