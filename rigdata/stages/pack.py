@@ -16,7 +16,8 @@ splits member names at the first dot). Members (``<key>.<ext>``):
 ``warp_right.npy``  float32 (H, W, 2): W_r, (x, y) in the wide image
 ``warp_right_dp.npy`` float32 (H, W, 2): W_r in the dual-pixel images' grid
 ``meta.json``       intrinsics, baseline, crop, split, SfM's flags and the rectification's
-                    expected vertical error, the sources' sha256
+                    expected vertical error, the sources' sha256; where the capture gave
+                    unknown masks, ``unknown_mask_fraction`` {view: share masked}
 ==================  ==========================================================
 
 Written with ``webdataset.TarWriter``. Reproducible: members carry a fixed mtime and owner; samples are
@@ -244,6 +245,17 @@ def _sources(work: Path) -> dict[str, str]:
     }
 
 
+def _unknown_fractions(work: Path, views: tuple[str, ...]) -> dict:
+    """``{view: share of its MVS grid its unknown mask covers}`` for those of ``views`` whose
+    capture gave an unknown mask (``mvs/stage.json``'s ``unknown_mask_fraction``)."""
+    per = read_json(WorkLayout(work).record("mvs")).get("stats", {}).get("per_view", {})
+    return {
+        v: per[v]["unknown_mask_fraction"]
+        for v in views
+        if isinstance(per.get(v), dict) and "unknown_mask_fraction" in per[v]
+    }
+
+
 def _sfm_flags(work: Path) -> dict:
     """SfM's verdict on the sample's calibration: ``uncertain`` (kept by ``sfm.accept_uncertain``
     although a figure was out of bounds), the ``flags`` naming those figures, the
@@ -349,6 +361,9 @@ def _sample(work: Path, split: str, truth: bool = False) -> tuple[str, dict[str,
         "sfm": _sfm_flags(work),
         "sources_sha256": sources,
     }
+    masked = _unknown_fractions(work, (doc["left"]["view"], doc["right"]["view"]))
+    if masked:  # only where the capture gave unknown masks: other samples' bytes unchanged
+        meta["unknown_mask_fraction"] = masked
     if truth:
         d, hashes = _truth_right(work, doc, cid)
         members["truth_disp_right.npy"] = _npy_bytes(d)
