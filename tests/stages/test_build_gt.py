@@ -207,3 +207,39 @@ def test_an_unknown_mask_leaves_its_pixels_unknown(built, tmp_path):
     write_png(cap / "masks/p2_wide.png", m)
     r = build_gt.run(config.build(FAST), cap, work, calibration=calib, progress=False)
     assert not r.mvs.reused and (read_exr(work / "mvs/depth_p2_wide.exr")[on] > 0).mean() > 0.9
+
+
+def test_an_unknown_mask_follows_the_lens_onto_the_mvs_grid(tmp_path):
+    """Through a distorted lens the mask lands where the audit's own lens mapping of it does,
+    and covers a little more (conservative: each grid pixel any part of which is masked), at
+    the native and at a doubled MVS size; a view without a mask has none."""
+    from rigdata.audit.mvs import truth_at_mvs
+    from rigdata.io.calibration import load_calibration
+    from rigdata.io.capture import load_capture
+    from rigdata.sim import simulate as sim
+
+    c = sim.run(
+        tmp_path,
+        count=1,
+        seed=4,
+        preset="tiny",
+        progress=False,
+        distortion="phone",
+        realism="mirror,transparent",
+        unknown_masks=("transparent", "mirror"),
+    )[0]
+    cap, calib = load_capture(c), load_calibration(c / "truth/calibration.json")
+    for size in (["mvs.width=0", "mvs.height=0"], ["mvs.width=320", "mvs.height=240"]):
+        cams = mvs.mvs_cameras(cap, calib, config.build(None, size)["mvs"])
+        for v in cap.views:
+            lens = calib[v.id][0]
+            assert lens.is_distorted
+            got = mvs.unknown_on_grid(v, lens, cams[v.id])
+            doc = cams[v.id].to_json() | {"undistorted_from": lens.to_json()}
+            mask = read_png(v.unknown_mask).astype(np.float32)
+            want = truth_at_mvs(mask, doc, got.shape) > 0
+            assert want.sum() > 100 and not (want & ~got).any(), v.id
+            assert got.sum() < 1.3 * want.sum() + 0.02 * got.size, (v.id, got.sum(), want.sum())
+    plain = sim.run(tmp_path / "p", count=1, seed=4, preset="tiny", progress=False)[0]
+    v = load_capture(plain).views[0]
+    assert mvs.unknown_on_grid(v, calib[v.id][0], cams[v.id]) is None
