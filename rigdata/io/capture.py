@@ -448,8 +448,10 @@ def _mask_problems(v: View, check_png) -> list[Problem]:
     if not p.is_file():
         return [Problem(str(p), f"the unknown mask of view {v.id} is declared but missing")]
     out: list[Problem] = []
-    mask = check_png(p, v.width, v.height, f"unknown mask of view {v.id}", 8, True)
-    if mask is not None and mask.ndim == 2 and np.all(mask > 0):
+    mask = check_png(p, v.width, v.height, f"unknown mask of view {v.id}", None, True)
+    if mask is not None and mask.dtype != np.uint8:
+        out.append(Problem(str(p), f"the unknown mask of view {v.id} must be 8-bit, not 16-bit"))
+    elif mask is not None and mask.ndim == 2 and np.all(mask > 0):
         out.append(
             Problem(
                 str(p),

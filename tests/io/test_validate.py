@@ -126,6 +126,7 @@ def test_unknown_masks_are_checked(tiny_copy):
     bad = {
         "three channels": (np.zeros((120, 160, 3), np.uint8), "single-channel"),
         "wrong size": (np.zeros((60, 80), np.uint8), "80x60"),
+        "16-bit": (np.zeros((120, 160), np.uint16), "must be 8-bit"),
     }
     for what, (img, want) in bad.items():
         _with_mask(tiny_copy, "p0_wide", img)
