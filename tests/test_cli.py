@@ -107,3 +107,33 @@ def test_simulate_and_sfm_take_lenses_and_colmap_models(tmp_path):
         main, ["sfm", str(cap), "-o", str(tmp_path / "w"), "--calibration", str(empty)]
     )
     assert r.exit_code == 2 and "not a COLMAP sparse model" in r.output and "empty" in r.output
+
+
+def test_dasks_chatter_stays_quiet_after_distributed_is_imported(tiny_capture):
+    """distributed sets its loggers from dask's config when it is first imported, after the
+    CLI set them: without -vv the config says ERROR too (a `run` logged every connection at
+    INFO, and a traceback at its cluster's close). In a fresh process, as a user's command."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import logging, sys\n"
+        "from rigdata.cli import main\n"
+        "try:\n"
+        "    main(['-q', 'validate', sys.argv[1]], standalone_mode=False)\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "import distributed\n"
+        "print(logging.getLogger('distributed').getEffectiveLevel())\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DASK_")}
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(tiny_capture)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    assert int(r.stdout.split()[-1]) == logging.ERROR, r.stdout

@@ -13,6 +13,7 @@ Layer: the top; it may import everything, nothing imports it.
 from __future__ import annotations
 
 import logging
+import os
 import sys
 
 import click
@@ -86,6 +87,11 @@ def main(ctx: click.Context, verbose: int, quiet: bool, debug: bool) -> None:
     logging.getLogger().setLevel(level)
     for noisy in ("distributed", "dask", "tornado", "bokeh"):  # Dask's chatter only with -vv
         logging.getLogger(noisy).setLevel(logging.DEBUG if verbose >= 2 else logging.ERROR)
+    if verbose < 2:
+        # distributed sets its loggers from dask's config ("logging") when it is first imported,
+        # after this (a run's every connection at INFO, and at a cluster's close a traceback
+        # logged at INFO): the config says the same as above
+        os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "error")
     ctx.obj = {"debug": debug, "progress": not quiet and sys.stderr.isatty()}
 
 
