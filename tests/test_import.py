@@ -398,3 +398,19 @@ def test_a_frames_unknown_mask_becomes_its_views(raw, tmp_path):
     assert all("unknown_mask" not in v for v in read_json(caps[1] / "capture.json")["views"])
     cap, problems = check_capture(caps[0])
     assert cap.view("p2_wide").unknown_mask is not None and not problems, problems
+
+
+def test_unknown_masks_go_through_the_phones_layout_unchanged(tmp_path):
+    """`simulate --layout phones --unknown-masks`: each frame's <ts>_unknown.png; imported, the
+    views' masks are the direct capture's, byte for byte."""
+    kw = dict(realism="mirror,transparent", unknown_masks=("transparent", "mirror"))
+    r, _ = phones.run(tmp_path / "ph", 1, 6, "tiny", sync_jitter_ms=0.2, **kw)
+    (direct,) = simulate.run(tmp_path / "d", count=1, seed=6, preset="tiny", progress=False, **kw)
+    assert len(list(r.glob("*/*/*_unknown.png"))) == 10
+    res = cli("import", r, "-o", tmp_path / "caps")
+    assert res.exit_code == 0, res.output
+    (imp,) = [p for p in (tmp_path / "caps").iterdir() if p.is_dir()]
+    dv = {v["id"]: v for v in read_json(direct / "capture.json")["views"]}
+    for v in read_json(imp / "capture.json")["views"]:
+        got = (imp / v["unknown_mask"]).read_bytes()
+        assert got == (direct / dv[v["id"]]["unknown_mask"]).read_bytes(), v["id"]

@@ -128,7 +128,8 @@ from rigdata.options import out_dir_opt, preset_opt
     "rolling; each needs its --realism effect) whose union is also written as each view's "
     "masks/unknown_<view>.png and named in capture.json as its unknown_mask: the pixels a "
     "user marked by hand for the ground truth to leave unknown (what the confidence cannot "
-    "catch, e.g. glass). The images and the truth do not change. Not with --layout phones.",
+    "catch, e.g. glass). The images and the truth do not change. With --layout phones: "
+    "each frame's <ts>_unknown.png, which `rigdata import` reads.",
 )
 @click.pass_obj
 def simulate(
@@ -158,10 +159,6 @@ def simulate(
     """
     kinds = tuple(k.strip() for k in unknown_masks.split(",") if k.strip())
     if layout == "phones":
-        if kinds:
-            raise click.UsageError(
-                "--unknown-masks writes capture folders: not with --layout phones"
-            )
         from rigdata.sim import phones
 
         raw, truth = phones.run(
@@ -178,6 +175,7 @@ def simulate(
             trigger_ms=trigger_ms,
             texture_masks=texture_masks,
             shake_deg_s=shake_deg_s,
+            unknown_masks=kinds,
         )
         click.echo(f"raw: {raw}\ntruth: {truth}")
         return

@@ -116,6 +116,8 @@ def _to_phones(
         (d / f"{ts}.json").write_text(
             json.dumps(_metadata(v, phones[v["phone"]], ts, rng, frame), indent=1)
         )
+        if "unknown_mask" in v:  # --unknown-masks: as a segmentation tool beside the frame
+            shutil.copyfile(cap / v["unknown_mask"], d / f"{ts}_unknown.png")
         if "dual_pixel" in v:
             for half, side in (("a", "left"), ("b", "right")):
                 lin = read_png(cap / v["dual_pixel"][half]).astype(np.float64)
@@ -140,11 +142,13 @@ def run(
     trigger_ms: float = 3.0,
     texture_masks: bool = False,
     shake_deg_s: float = 3.0,
+    unknown_masks: tuple[str, ...] = (),
 ) -> tuple[Path, Path]:
     """Simulate ``count`` captures as the phones' raw output. Returns ``(RAW, TRUTH)``: the
     folder to import and the folder of each capture's truth (by the id import gives it).
-    ``realism``, ``trigger_ms``, ``texture_masks`` and ``shake_deg_s`` are
-    :func:`rigdata.sim.simulate.run`'s."""
+    ``realism``, ``trigger_ms``, ``texture_masks``, ``shake_deg_s`` and ``unknown_masks`` are
+    :func:`rigdata.sim.simulate.run`'s (an unknown mask is written as the frame's
+    ``<ts>_unknown.png``)."""
     from rigdata.sim import simulate as sim
 
     if image_format not in ("jpeg", "nv21"):
@@ -165,6 +169,7 @@ def run(
             trigger_ms=trigger_ms,
             texture_masks=texture_masks,
             shake_deg_s=shake_deg_s,
+            unknown_masks=tuple(unknown_masks),
         )
         for i, cap in enumerate(caps):
             phones = [p["id"] for p in read_json(cap / "capture.json")["rig"]["phones"]]
