@@ -119,6 +119,21 @@ class ConfidenceConfig:
     # are mostly right (measured: 89 % of the confident far-side band pixels within one plane,
     # README "Denser ground truth"). Equal to edge_band_px = the band on both sides (issue 9).
     edge_band_far_px: int = 5
+    # edge_band_confirm: a pixel of the band keeps a confidence when the partners confirm it
+    # from *outside their own bands*: its confidence there is the lower of the usual one and
+    # the same rule computed with every partner's band pixels unknown. Fattening is a halo
+    # at the foreground's depth that every view has beside the same silhouette, so the
+    # partners' support for it comes from their own halos, which this leaves out (support
+    # from independent, reliable pixels only, as fusion counts consistent views: Merrell et
+    # al. 2007; Schoenberger et al. 2016). The pixels within edge_band_core_px of the jump
+    # (a (2r+1)^2 window's inverse-depth range above edge_jump_planes) stay unknown: the jump
+    # itself, where the window cost straddles both surfaces. False = the whole band unknown
+    # (issue 9; the du2net pipelines)
+    # edge_band_confirm_partners: how many partners must confirm a band pixel (the rule of
+    # min_partners, at least min_partners)
+    edge_band_confirm: bool = False
+    edge_band_core_px: int = 2
+    edge_band_confirm_partners: int = 2
     # a view with a single partner (a two-view capture) gets, instead of the square of its one
     # consistency cut to 0 in the edge band, the probability that its disparity is within 1 px
     # predicted from its left-right error, peak ratio, local texture and distance to a depth
@@ -149,6 +164,7 @@ class ConfidenceConfig:
                 "min_distinctiveness",
                 "edge_band_px",
                 "edge_band_far_px",
+                "edge_band_core_px",
                 "edge_jump_planes",
                 "free_space_violations",
                 "free_space_margin_planes",
@@ -156,7 +172,12 @@ class ConfidenceConfig:
                 "speckle_area",
                 "speckle_max_jump_planes",
             ),
-            at_least={"min_baseline_angle_deg": 0, "min_partners": 2, "min_partners_timing": 0},
+            at_least={
+                "min_baseline_angle_deg": 0,
+                "min_partners": 2,
+                "min_partners_timing": 0,
+                "edge_band_confirm_partners": 2,
+            },
             at_most={
                 "min_baseline_angle_deg": 90,
                 "sigma_px": 100,
@@ -164,9 +185,11 @@ class ConfidenceConfig:
                 "min_distinctiveness": 1,
                 "edge_band_px": 64,  # a band wider than this leaves no depth at all
                 "edge_band_far_px": 64,
+                "edge_band_core_px": 64,
                 "edge_jump_planes": 1024,
                 "min_partners": 16,
                 "min_partners_timing": 16,
+                "edge_band_confirm_partners": 16,
                 "free_space_violations": 16,
                 "free_space_margin_planes": 1024,
                 "speckle_area": 0.5,
@@ -246,13 +269,36 @@ def run(
 
         dev = torch.device(config.device)
         depth_t = {v: torch.as_tensor(d, device=dev) for v, d in depth.items()}
+    bands, outside, outside_t = None, None, None
+    if config.edge_band_px > 0 and config.edge_band_confirm:
+        # every view's band first: a view's band pixels are confirmed by its partners' depths
+        # outside their own bands
+        bands = {v: _band(config, v, depth, depth_t, mvs_cfg) for v in views}
+        outside = {v: np.where(bands[v], 0, depth[v]).astype(np.float32) for v in views}
+        if depth_t is not None:
+            outside_t = {v: torch.as_tensor(d, device=dev) for v, d in outside.items()}
     with StageWriter(SPEC, work, config, inputs) as w:
         out, per_view, partners = {}, {}, {}
         for v in tqdm(views, desc="confidence", unit="view", disable=not progress):
             others, conf, rule = _consistency(config, v, views, calib, cams, depth, depth_t, k)
+            confirmed = {}
             if model is not None and len(others) == 1 and v in maps:
                 conf, rule = _two_view(config, model, lay, w, v, conf, depth[v], mvs_cfg)
             else:
+                conf_x = None
+                if bands is not None and len(others) >= 2:
+                    _, conf_x, _ = _consistency(
+                        config,
+                        v,
+                        views,
+                        calib,
+                        cams,
+                        depth,
+                        depth_t,
+                        max(k, config.edge_band_confirm_partners),
+                        outside,
+                        outside_t,
+                    )
                 if model is not None and len(others) == 1:
                     log.warning(
                         "confidence: view %s has one partner but no distinctiveness and texture "
@@ -261,7 +307,18 @@ def run(
                         "rule, not confidence.two_view_model",
                         v,
                     )
-                conf = _gate(config, lay, w, v, conf, depth, depth_t, mvs_cfg)
+                conf, confirmed = _gate(
+                    config,
+                    lay,
+                    w,
+                    v,
+                    conf,
+                    depth,
+                    depth_t,
+                    mvs_cfg,
+                    bands[v] if bands is not None else None,
+                    conf_x,
+                )
             if len(others) < 2:
                 log.warning(
                     "confidence: view %s has %d partner view(s) (the paper's rule needs 2%s): %s",
@@ -272,7 +329,7 @@ def run(
                 )
             out[v] = conf
             partners[v] = others
-            per_view[v] = {"partners": len(others), "rule": rule}
+            per_view[v] = {"partners": len(others), "rule": rule} | confirmed
         spacing = plane_spacing(mvs_cfg)
         if config.free_space_violations > 0:
             margin = config.free_space_margin_planes * spacing
@@ -359,10 +416,25 @@ def partners_required(config: ConfidenceConfig, calibration: Path) -> tuple[int,
     return config.min_partners, timing
 
 
-def _consistency(config: ConfidenceConfig, v: str, views, calib, cams, depth, depth_t, k: int):
+def _consistency(
+    config: ConfidenceConfig,
+    v: str,
+    views,
+    calib,
+    cams,
+    depth,
+    depth_t,
+    k: int,
+    partner_depth=None,
+    partner_depth_t=None,
+):
     """View ``v``'s partners (the views at least ``min_baseline_m`` away), its confidence from
     their consistencies (numba, numpy or torch: ``depth_t`` holds the depth tensors with
-    torch) with ``k`` partners required, and the rule used."""
+    torch) with ``k`` partners required, and the rule used. ``partner_depth`` /
+    ``partner_depth_t`` (view -> depth; None = ``depth`` / ``depth_t``): the partners' depths
+    to check against (the edge band's confirmation: their band pixels unknown)."""
+    pd = depth if partner_depth is None else partner_depth
+    pd_t = depth_t if partner_depth_t is None else partner_depth_t
     c0 = calib[v][1].center
     others = [
         o
@@ -371,11 +443,13 @@ def _consistency(config: ConfidenceConfig, v: str, views, calib, cams, depth, de
     ]
     baselines = [calib[o][1].center - c0 for o in others]
     if depth_t is not None:
-        conf, rule = _view_confidence_torch(config, v, others, baselines, depth_t, cams, calib, k)
+        conf, rule = _view_confidence_torch(
+            config, v, others, baselines, depth_t, cams, calib, k, pd_t
+        )
     else:
         pair = pair_consistency if config.backend == "numba" else pair_consistency_numpy
         cs = [
-            pair(depth[v], cams[v], calib[v][1], depth[o], cams[o], calib[o][1], config.sigma_px)
+            pair(depth[v], cams[v], calib[v][1], pd[o], cams[o], calib[o][1], config.sigma_px)
             for o in others
         ]
         conf, rule = view_confidence(
@@ -384,36 +458,64 @@ def _consistency(config: ConfidenceConfig, v: str, views, calib, cams, depth, de
     return others, conf, rule
 
 
-def _gate(config: ConfidenceConfig, lay, w, v: str, conf, depth, depth_t, mvs_cfg: dict):
+def _band(config: ConfidenceConfig, v: str, depth, depth_t, mvs_cfg: dict, band_px=None):
+    """(H, W) bool: view ``v``'s band around depth edges (``edge_band_px`` wide, the far side
+    ``edge_band_far_px``; ``band_px`` given: that width on both sides), numpy or torch."""
+    px = config.edge_band_px if band_px is None else band_px
+    far = config.edge_band_far_px if band_px is None else None
+    if depth_t is not None:
+        from rigdata.geometry.torch_consistency import near_depth_edge_torch
+
+        edge = near_depth_edge_torch(depth_t[v], mvs_cfg, px, config.edge_jump_planes, far)
+        return edge.cpu().numpy()
+    return near_depth_edge(depth[v], mvs_cfg, px, config.edge_jump_planes, far)
+
+
+def _gate(
+    config: ConfidenceConfig,
+    lay,
+    w,
+    v: str,
+    conf,
+    depth,
+    depth_t,
+    mvs_cfg: dict,
+    edge=None,
+    conf_x=None,
+):
     """The confidence gated by the distinctiveness (``min_distinctiveness``) and cut to 0 in the
     band around depth edges (``edge_band_px``; the confidence before the band is written as
-    ``conf_preband_<view>.exr``)."""
+    ``conf_preband_<view>.exr``); with ``conf_x`` (the confidence from the partners' depths
+    outside their bands, ``edge_band_confirm``) the band outside its core keeps the lower of
+    the two. ``edge``: the view's band if already computed. Returns (confidence, stats: the
+    band's share of the view's pixels and the share of them confirmed at C >= 0.5)."""
+    gate = None
     if config.min_distinctiveness > 0:
         d = read_exr(lay.distinct(v))
-        conf = (conf * np.clip(d / config.min_distinctiveness, 0, 1)).astype(np.float32)
+        gate = np.clip(d / config.min_distinctiveness, 0, 1)
+        conf = (conf * gate).astype(np.float32)
+    stats = {}
     if config.edge_band_px > 0:
         write_exr(w.out(lay.conf_preband(v)), conf)
-        if depth_t is not None:
-            from rigdata.geometry.torch_consistency import near_depth_edge_torch
-
-            edge = near_depth_edge_torch(
-                depth_t[v],
-                mvs_cfg,
-                config.edge_band_px,
-                config.edge_jump_planes,
-                config.edge_band_far_px,
-            )
-            edge = edge.cpu().numpy()
-        else:
-            edge = near_depth_edge(
-                depth[v],
-                mvs_cfg,
-                config.edge_band_px,
-                config.edge_jump_planes,
-                config.edge_band_far_px,
-            )
-        conf = conf * ~edge
-    return conf
+        if edge is None:
+            edge = _band(config, v, depth, depth_t, mvs_cfg)
+        if conf_x is None:
+            return (conf * ~edge).astype(np.float32), stats
+        if gate is not None:
+            conf_x = conf_x * gate
+        core = (
+            _band(config, v, depth, depth_t, mvs_cfg, config.edge_band_core_px)
+            if config.edge_band_core_px > 0
+            else np.zeros_like(edge)
+        )
+        kept = np.where(core, 0, np.minimum(conf, conf_x))
+        n = int(edge.sum())
+        stats = {
+            "edge_band_fraction": n / edge.size,
+            "edge_band_confirmed": float((kept[edge] >= 0.5).sum() / n) if n else 0.0,
+        }
+        conf = np.where(edge, kept, conf).astype(np.float32)
+    return conf, stats
 
 
 def _load_model(name: str) -> tuple[dict, dict[str, Path]]:
@@ -504,10 +606,13 @@ RULES = (
 )
 
 
-def _view_confidence_torch(config, v, others, baselines, depth_t, cams, calib, k: int = 2):
+def _view_confidence_torch(
+    config, v, others, baselines, depth_t, cams, calib, k: int = 2, partner_t=None
+):
     """:func:`view_confidence` of view ``v`` from its partners ``others`` in torch on the
-    device of ``depth_t`` (view -> (H, W) float32 depth tensor); the confidence comes back as
-    a numpy array, with the rule."""
+    device of ``depth_t`` (view -> (H, W) float32 depth tensor; ``partner_t``: the partners'
+    depths, None = ``depth_t``); the confidence comes back as a numpy array, with the rule."""
+    partner_t = depth_t if partner_t is None else partner_t
     import torch
 
     from rigdata.geometry.torch_consistency import (
@@ -519,7 +624,7 @@ def _view_confidence_torch(config, v, others, baselines, depth_t, cams, calib, k
     d = depth_t[v]
     cs = [
         pair_consistency_torch(
-            d, cams[v], calib[v][1], depth_t[o], cams[o], calib[o][1], config.sigma_px
+            d, cams[v], calib[v][1], partner_t[o], cams[o], calib[o][1], config.sigma_px
         )
         for o in others
     ]

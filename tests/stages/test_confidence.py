@@ -226,7 +226,11 @@ def test_the_torch_backend_gives_the_numba_confidence(tiny_capture, tmp_path):
     lay = WorkLayout(tmp_path / "w")
     views = res.mvs.stats["views"]
     want = {v: read_exr(lay.conf(v)) for v in views}
-    for extra in ([], ["confidence.min_baseline_angle_deg=30"]):
+    for extra in (
+        [],
+        ["confidence.min_baseline_angle_deg=30"],
+        ["confidence.edge_band_confirm=true"],
+    ):
         cfg = config.build(None, SMALL + extra)["confidence"]
         ref = confidence.run(cfg, tmp_path / "w", force=True, progress=False)
         want = {v: read_exr(lay.conf(v)) for v in views}
@@ -461,3 +465,83 @@ def test_confident_speckles_become_unknown_by_default(tiny_capture, tmp_path):
         assert r == pytest.approx(float(gone.mean()))
         np.testing.assert_array_equal(on[v], np.where(gone, 0, plain))
     assert sum(removed) > 0
+
+
+def test_partners_outside_their_bands_confirm_an_edge_band_but_not_a_fattened_halo(
+    tiny_capture, tmp_path
+):
+    """confidence.edge_band_confirm: every view's MVS depth replaced by its exact truth with a
+    3 px halo of the nearer surface around every silhouette (the fattening a window cost makes,
+    in every view alike, so the partners' halos agree with one another). The band's pixels
+    whose partners confirm them from outside their own bands come back: more coverage than the
+    whole band cut, the pixels outside the band and inside its core as before. The halo does
+    not: its pixels are supported by the partners' halos only, which lie in their bands."""
+    import cv2
+
+    from rigdata.audit.mvs import truth_at_mvs
+    from rigdata.io.files import sha256_file
+    from rigdata.io.images import read_exr, write_exr
+    from rigdata.io.jsonio import read_json, write_json
+    from rigdata.stages import confidence
+    from rigdata.stages.confidence import near_depth_edge
+
+    res = _tiny_build(tiny_capture, tmp_path / "w")
+    lay, truth = WorkLayout(tmp_path / "w"), TruthLayout.of_capture(tiny_capture)
+    views = res.mvs.stats["views"]
+    mvs_cfg = read_json(lay.record("mvs"))["config"]
+    spacing = (1 / mvs_cfg["near_m"] - 1 / mvs_cfg["far_m"]) / (mvs_cfg["num_planes"] - 1)
+    cams = read_json(lay.mvs_cameras)
+    true, fat = {}, {}
+    for v in views:
+        shape = read_exr(lay.depth(v)).shape
+        true[v] = truth_at_mvs(read_exr(truth.depth(v)), cams[v], shape).astype(np.float32)
+        # the nearer depth spreads 3 px (a min filter over the known depths)
+        near = cv2.erode(np.where(true[v] > 0, true[v], 1e9).astype(np.float32), np.ones((7, 7)))
+        fat[v] = np.where(true[v] > 0, near, 0).astype(np.float32)
+        write_exr(lay.depth(v), fat[v])
+    # the MVS's record names the new maps, as if the MVS had made them
+    rec = read_json(lay.record("mvs"))
+    rec["outputs"] |= {lay.rel(lay.depth(v)): sha256_file(lay.depth(v)) for v in views}
+    write_json(lay.record("mvs"), rec)
+    wrong = {  # the halo: more than the band's jump off
+        v: (fat[v] > 0)
+        & (
+            np.abs(1 / np.where(fat[v] > 0, fat[v], 1) - 1 / np.where(true[v] > 0, true[v], 1))
+            > 4 * spacing
+        )
+        for v in views
+    }
+
+    def build(extra):
+        # no speckle filter: a speckle next to the band may join a confirmed segment
+        cfg = config.build(None, SMALL + ["confidence.speckle_area=0"] + extra)["confidence"]
+        got = confidence.run(cfg, lay.root, force=True, progress=False)
+        return got, {v: read_exr(lay.conf(v)) for v in views}
+
+    _, cut = build(["confidence.edge_band_confirm=false"])
+    on_res, on = build(["confidence.edge_band_confirm=true", "confidence.edge_band_core_px=2"])
+    _, none = build(["confidence.edge_band_px=0"])
+    _, core_only = build(["confidence.edge_band_px=2"])  # the core alone cut, no confirmation
+    gained = wrong_cut = wrong_on = wrong_none = wrong_core = 0
+    for v in views:
+        band = near_depth_edge(fat[v], mvs_cfg, 5, 4.0)
+        core = near_depth_edge(fat[v], mvs_cfg, 2, 4.0)
+        np.testing.assert_array_equal(on[v][~band], cut[v][~band])  # outside the band: as before
+        assert not (on[v][core] > 0).any() and not (cut[v][band] > 0).any()
+        assert (on[v] <= none[v] + 1e-6).all()  # never above the confidence before the band
+        gained += int(((on[v] >= 0.5) & band).sum())
+        wrong_cut += int(((cut[v] >= 0.5) & wrong[v]).sum())
+        wrong_on += int(((on[v] >= 0.5) & wrong[v]).sum())
+        wrong_none += int(((none[v] >= 0.5) & wrong[v]).sum())
+        wrong_core += int(((core_only[v] >= 0.5) & wrong[v]).sum())
+        stats = on_res.stats["per_view"][v]
+        assert stats["edge_band_fraction"] == pytest.approx(float(band.mean()))
+        assert 0 <= stats["edge_band_confirmed"] <= 1
+    halo = sum(int(w.sum()) for w in wrong.values())
+    n = sum(v.size for v in fat.values())
+    assert gained > 0.04 * n, gained / n  # the band comes back where the partners confirm it
+    assert wrong_none > 0.5 * halo  # without a band the views confirm one another's halos
+    # of the pixels the confirmation brings back, at most 3 % are the halo; cutting only the
+    # band's core instead lets ten times as many of the halo's pixels through
+    assert wrong_on - wrong_cut <= 0.03 * gained, (wrong_cut, wrong_on, gained)
+    assert wrong_on < 0.2 * wrong_core, (wrong_on, wrong_core)
