@@ -121,19 +121,21 @@ class ConfidenceConfig:
     edge_band_far_px: int = 5
     # edge_band_confirm: a pixel of the band keeps a confidence when the partners confirm it
     # from *outside their own bands*: its confidence there is the lower of the usual one and
-    # the same rule computed with every partner's band pixels unknown. Fattening is a halo
-    # at the foreground's depth that every view has beside the same silhouette, so the
+    # the same rule computed with every partner's band pixels unknown, with
+    # edge_band_confirm_partners partners required (at least min_partners). Fattening is a
+    # halo at the foreground's depth that every view has beside the same silhouette, so the
     # partners' support for it comes from their own halos, which this leaves out (support
     # from independent, reliable pixels only, as fusion counts consistent views: Merrell et
     # al. 2007; Schoenberger et al. 2016). The pixels within edge_band_core_px of the jump
     # (a (2r+1)^2 window's inverse-depth range above edge_jump_planes) stay unknown: the jump
-    # itself, where the window cost straddles both surfaces. False = the whole band unknown
-    # (issue 9; the du2net pipelines)
-    # edge_band_confirm_partners: how many partners must confirm a band pixel (the rule of
-    # min_partners, at least min_partners)
-    edge_band_confirm: bool = False
+    # itself, where the window cost straddles both surfaces. rigdata's default: on, core 2 px,
+    # 3 partners (issue 27, stop 49: +4.5 ... +5.2 points of all-view coverage and +4.8 ...
+    # +6.2 of the centre right view's on four tuning captures at the same exactness;
+    # docs/measurements.md, "Edge bands confirmed from outside"). False = the whole band
+    # unknown (issue 9)
+    edge_band_confirm: bool = True
     edge_band_core_px: int = 2
-    edge_band_confirm_partners: int = 2
+    edge_band_confirm_partners: int = 3
     # a view with a single partner (a two-view capture) gets, instead of the square of its one
     # consistency cut to 0 in the edge band, the probability that its disparity is within 1 px
     # predicted from its left-right error, peak ratio, local texture and distance to a depth
