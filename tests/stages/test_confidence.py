@@ -479,6 +479,7 @@ def test_partners_outside_their_bands_confirm_an_edge_band_but_not_a_fattened_ha
     import cv2
 
     from rigdata.audit.mvs import truth_at_mvs
+    from rigdata.geometry.depth_edges import plane_spacing
     from rigdata.io.files import sha256_file
     from rigdata.io.images import read_exr, write_exr
     from rigdata.io.jsonio import read_json, write_json
@@ -489,7 +490,7 @@ def test_partners_outside_their_bands_confirm_an_edge_band_but_not_a_fattened_ha
     lay, truth = WorkLayout(tmp_path / "w"), TruthLayout.of_capture(tiny_capture)
     views = res.mvs.stats["views"]
     mvs_cfg = read_json(lay.record("mvs"))["config"]
-    spacing = (1 / mvs_cfg["near_m"] - 1 / mvs_cfg["far_m"]) / (mvs_cfg["num_planes"] - 1)
+    spacing = plane_spacing(mvs_cfg)
     cams = read_json(lay.mvs_cameras)
     true, fat = {}, {}
     for v in views:
