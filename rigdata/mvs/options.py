@@ -46,6 +46,10 @@ class SweepSettings(Protocol):
     zncc_eps: float
     shiftable_window: bool
     distinctiveness: bool
+    sgm_paths: int
+    sgm_p1: float
+    sgm_p2: float
+    sgm_grad: float
     backend: Backend
     device: str
     torch_memory_gb: float

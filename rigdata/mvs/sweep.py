@@ -34,6 +34,7 @@ from rigdata.mvs.bilateral import (
     update_argmin,
 )
 from rigdata.mvs.options import CostFilter, MatchCost, SweepSettings
+from rigdata.mvs.sgm import SgmVolume
 from rigdata.mvs.sad import (
     accumulate_sad,
     best_fraction_cost,
@@ -105,7 +106,17 @@ def sweep_view(
     if extras is not None:
         extras["timings"] = sw.tm
     st = sw.state
-    depth, best, idx = _finish(cfg, st["best"], st["idx"], st["prev"], st["next"], sw.seen, (H, W))
+    if sw.sgm is not None:
+        t0 = time.perf_counter()
+        cost, sidx, smin, sprev, snext = sw.sgm.solve()
+        sw.tm["sgm"] = sw.tm.get("sgm", 0.0) + time.perf_counter() - t0
+        depth, _, idx = _finish(cfg, smin, sidx, sprev, snext, sw.seen, (H, W))
+        best = cost.reshape(H, W)
+        sw.sgm = None  # the volume's memory back before the next view
+    else:
+        depth, best, idx = _finish(
+            cfg, st["best"], st["idx"], st["prev"], st["next"], sw.seen, (H, W)
+        )
     if cfg.distinctiveness and extras is not None:
         extras["distinct"] = sw.distinctiveness()
     return depth, best, idx
@@ -164,6 +175,14 @@ class _Sweep:
         # the footprint's margin: the ZNCC window, and one pixel of bilinear blending at the edge
         self.margin = (cfg.zncc_window // 2 if self.zncc else 0) + 2
         self.full = (0, 0, W, H)
+        # semi-global aggregation (mvs.sgm_paths > 0): every filtered slice is also kept
+        self.sgm = (
+            SgmVolume(
+                self.guide, len(self.depths), cfg.sgm_p1, cfg.sgm_p2, cfg.sgm_grad, cfg.sgm_paths
+            )
+            if cfg.sgm_paths
+            else None
+        )
 
     def _warp(self, k: int, v: int):
         """Source ``v`` warped onto the reference by plane ``k``'s homography, over the box of
@@ -267,6 +286,8 @@ class _Sweep:
         """The streaming argmin (and the local minima) updated with plane ``k``'s slice."""
         t0 = time.perf_counter()
         update_argmin(f, self.prev, k, self.state)
+        if self.sgm is not None:
+            self.sgm.put(k, f)
         if self.cfg.distinctiveness:
             ff = np.ascontiguousarray(f, np.float32).ravel()
             update_local_minima(ff, self.prev.ravel(), self.prev2, self.m1, self.m2)

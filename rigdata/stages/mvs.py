@@ -49,6 +49,7 @@ from rigdata.io.images import read_image, read_png, write_exr, write_png
 from rigdata.io.jsonio import write_json
 from rigdata.io.layout import WorkLayout
 from rigdata.mvs.options import CostFilter, MatchCost
+from rigdata.mvs.sgm import volume_bytes
 from rigdata.mvs.sweep import scaled_window, sweep_view, sweep_views, sweep_work
 from rigdata.stages.common import Stage, StageResult, StageWriter, reuse
 
@@ -93,7 +94,8 @@ def estimate_memory_bytes(cfg: MvsConfig, n_views: int, width: int, height: int)
     and the bilateral grid of one slice, ``(W / s) (H / s) (256 / r)`` cells of 8 bytes with
     ``s = sigma_spatial / grid_oversample``, ``r = sigma_range / grid_oversample`` (the dense
     grid of the reference path; the row grid needs less); the exact filter's full-resolution
-    weights (``(6 sigma_spatial)^2`` a pixel, 4 bytes) when ``filter = exact``. The estimate is
+    weights (``(6 sigma_spatial)^2`` a pixel, 4 bytes) when ``filter = exact``; the cost volume
+    and its sums (6 bytes a pixel and plane) with ``sgm_paths``. The estimate is
     refused above :func:`memory_budget_gb` before any work."""
     px = width * height
     threads = max(1, min(cfg.view_threads or 2, 64))
@@ -102,7 +104,8 @@ def estimate_memory_bytes(cfg: MvsConfig, n_views: int, width: int, height: int)
     grid = (width / s + 3) * (height / s + 3) * (256 / r + 3) * 8
     exact = px * (6 * cfg.sigma_spatial) ** 2 * 4 if cfg.filter == CostFilter.EXACT else 0
     window = px * cfg.zncc_window * 4 if cfg.cost == MatchCost.ZNCC else 0
-    return int(n_views * px * 24 + threads * (px * 64 + grid + exact + window))
+    sgm = volume_bytes(width, height, cfg.num_planes) if cfg.sgm_paths else 0
+    return int(n_views * px * 24 + threads * (px * 64 + grid + exact + window + sgm))
 
 
 def check_memory(cfg: MvsConfig, n_views: int, width: int, height: int) -> None:
@@ -117,7 +120,7 @@ def check_memory(cfg: MvsConfig, n_views: int, width: int, height: int) -> None:
             cfg.width,
             f"with {n_views} views at {width}x{height} (W x H), sigma_spatial {cfg.sigma_spatial:g}, "
             f"sigma_range {cfg.sigma_range:g}, grid_oversample {cfg.grid_oversample} and filter "
-            f"{cfg.filter}, the MVS is estimated to need {est / 1e9:.1f} GB, over the budget of "
+            f"{cfg.filter}{', sgm_paths ' + str(cfg.sgm_paths) if cfg.sgm_paths else ''}, the MVS is estimated to need {est / 1e9:.1f} GB, over the budget of "
             f"{budget:g} GB ($RIGDATA_MEMORY_GB): lower the resolution or the oversampling, or "
             "raise the sigmas",
         )
@@ -173,6 +176,15 @@ class MvsConfig:
     # the reference's grey-level std over the ZNCC window (both inputs of the two-view
     # confidence, confidence.two_view_model; a view with a single source gets both anyway)
     distinctiveness: bool = False
+    # semi-global aggregation of the filtered cost volume along sgm_paths image directions (4 or
+    # 8; 0 = off, the streaming argmin, the paper's): Hirschmueller 2008 over the sweep's planes
+    # (rigdata.mvs.sgm). sgm_p1 charges a step of one plane, sgm_p2 a larger jump (cost units:
+    # 128 (1 - ZNCC)), divided by the grey-level step between neighbours beyond sgm_grad levels.
+    # Holds the view's cost volume (6 bytes a pixel and plane): numba or reference backend
+    sgm_paths: int = 0
+    sgm_p1: float = 2.0
+    sgm_p2: float = 16.0
+    sgm_grad: float = 8.0
     # how the sweep is computed: "numba" (the optimised CPU kernels), "reference" (the
     # unoptimised path, kept to measure against: `rigdata bench gt --time`), or "torch" on
     # ``device`` ("cpu" or "cuda"), batched over planes and chunked to ``torch_memory_gb``
@@ -196,8 +208,11 @@ class MvsConfig:
                 "invalid_cost",
                 "zncc_eps",
                 "torch_memory_gb",
+                "sgm_grad",
             ),
             at_least={
+                "sgm_p1": 0,
+                "sgm_p2": 0,
                 "num_planes": 2,
                 "grid_oversample": 1,
                 "min_views": 1,
@@ -230,6 +245,9 @@ class MvsConfig:
                 "torch_memory_gb": 1024,
                 "near_m": 1e4,
                 "far_m": 1e6,
+                "sgm_p1": 1024,
+                "sgm_p2": 1024,
+                "sgm_grad": 256,
             },
         )
         if not self.far_m > self.near_m:
@@ -242,11 +260,18 @@ class MvsConfig:
                 ("best_views_fraction", self.best_views_fraction < 1, "must be 1"),
                 ("distinctiveness", self.distinctiveness, "must be false"),
                 ("filter", self.filter == CostFilter.EXACT, 'must be "fast" or "none"'),
+                ("sgm_paths", self.sgm_paths != 0, "must be 0 (the aggregation runs on the CPU)"),
             ):
                 if bad:
                     raise config_error(
                         "mvs", key, getattr(self, key), f'{why} with mvs.backend = "torch"'
                     )
+        if self.sgm_paths not in (0, 4, 8):
+            raise config_error("mvs", "sgm_paths", self.sgm_paths, "must be 0 (off), 4 or 8")
+        if self.sgm_paths and self.sgm_p2 < self.sgm_p1:
+            raise config_error(
+                "mvs", "sgm_p2", self.sgm_p2, f"must be at least mvs.sgm_p1 = {self.sgm_p1:g}"
+            )
         if self.zncc_window % 2 == 0:
             raise config_error("mvs", "zncc_window", self.zncc_window, "must be odd")
         if self.shiftable_window and self.cost != MatchCost.ZNCC:
@@ -425,7 +450,7 @@ def _sweep_all(config: MvsConfig, cap: Capture, views, cams, calib, w, lay, prog
     }
     out, per_view = {}, {}
     t_prep = time.perf_counter() - t_start
-    profile = dict.fromkeys(("warp", "cost", "aggregate", "filter", "argmin"), 0.0)
+    profile = dict.fromkeys(("warp", "cost", "aggregate", "filter", "argmin", "sgm"), 0.0)
 
     def sources(v):
         srcs = [(gray[s.id], cams[s.id], calib[s.id][1]) for s in views if s.id != v.id]

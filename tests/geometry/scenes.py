@@ -7,13 +7,18 @@ import numpy as np
 from rigdata.geometry.camera import PinholeCamera, Pose
 
 
-def step_scene(seed: int = 0, H: int = 72, W: int = 96):
+def step_scene(seed: int = 0, H: int = 72, W: int = 96, flat: tuple | None = None):
     """A textured fronto-parallel step (near left, far right) seen by a reference camera and
-    three shifted sources, rendered by sampling one texture at each camera's ray hit."""
+    three shifted sources, rendered by sampling one texture at each camera's ray hit. ``flat``
+    = (u0, u1, v0, v1): that box of the 400 x 400 texture is a uniform grey (a textureless
+    patch on the surface; texture u = 120 X + 200, v = 120 Y + 200 for the world X, Y in m)."""
     import cv2
 
     rng = np.random.default_rng(seed)
     tex = cv2.GaussianBlur((rng.random((400, 400)) * 230 + 20).astype(np.float32), (0, 0), 1.2)
+    if flat is not None:
+        u0, u1, v0, v1 = flat
+        tex[v0:v1, u0:u1] = 128.0
     cam = PinholeCamera(W, H, 80.0, 80.0, (W - 1) / 2, (H - 1) / 2)
     z_of = lambda X: np.where(X < 0.0, 1.0, 2.0)  # noqa: E731
 
