@@ -34,7 +34,6 @@ from rigdata.mvs.bilateral import (
     update_argmin,
 )
 from rigdata.mvs.options import CostFilter, MatchCost, SweepSettings
-from rigdata.mvs.sgm import SgmVolume
 from rigdata.mvs.sad import (
     accumulate_sad,
     best_fraction_cost,
@@ -42,6 +41,7 @@ from rigdata.mvs.sad import (
     store_abs_diff,
     update_local_minima,
 )
+from rigdata.mvs.sgm import SgmVolume
 from rigdata.mvs.zncc import (
     ZnccReference,
     shiftable_min,

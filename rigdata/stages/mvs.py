@@ -113,6 +113,7 @@ def check_memory(cfg: MvsConfig, n_views: int, width: int, height: int) -> None:
     exceeds the budget."""
     est = estimate_memory_bytes(cfg, n_views, width, height)
     budget = memory_budget_gb()
+    sgm = f", sgm_paths {cfg.sgm_paths}" if cfg.sgm_paths else ""
     if est > budget * 1e9:
         raise config_error(
             "mvs",
@@ -120,7 +121,7 @@ def check_memory(cfg: MvsConfig, n_views: int, width: int, height: int) -> None:
             cfg.width,
             f"with {n_views} views at {width}x{height} (W x H), sigma_spatial {cfg.sigma_spatial:g}, "
             f"sigma_range {cfg.sigma_range:g}, grid_oversample {cfg.grid_oversample} and filter "
-            f"{cfg.filter}{', sgm_paths ' + str(cfg.sgm_paths) if cfg.sgm_paths else ''}, the MVS is estimated to need {est / 1e9:.1f} GB, over the budget of "
+            f"{cfg.filter}{sgm}, the MVS is estimated to need {est / 1e9:.1f} GB, over the budget of "
             f"{budget:g} GB ($RIGDATA_MEMORY_GB): lower the resolution or the oversampling, or "
             "raise the sigmas",
         )
