@@ -44,15 +44,17 @@ class SgmVolume:
     """One reference view's cost volume, filled a plane at a time (:meth:`put`), then aggregated
     (:meth:`solve`).
 
-    guide (H, W) float32 grey levels (the reference); p1, p2 in cost units (the filtered cost's,
-    128 (1 - ZNCC) for ZNCC); grad in grey levels; paths 4 or 8."""
+    guide (H, W) or (H, W, C) float32 levels (the reference, grey or colour: the step between
+    neighbours is the largest over the channels); p1, p2 in cost units (the filtered cost's,
+    128 (1 - ZNCC) for ZNCC); grad in levels; paths 4 or 8."""
 
     def __init__(
         self, guide: np.ndarray, planes: int, p1: float, p2: float, grad: float, paths: int
     ):
-        H, W = guide.shape
+        H, W = guide.shape[:2]
         self.shape, self.planes = (H, W), planes
-        self.guide = np.ascontiguousarray(guide, np.float32)
+        g = guide if guide.ndim == 3 else guide[:, :, None]
+        self.guide = np.ascontiguousarray(g, np.float32)
         self.p1, self.p2, self.grad, self.paths = float(p1), float(p2), float(grad), int(paths)
         self.cost = np.empty((H * W, planes), np.uint16)
 
@@ -62,8 +64,10 @@ class SgmVolume:
 
     def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The aggregated argmin: ``(cost, idx, s_min, s_prev, s_next)``, flat (H W,): the filtered
-        cost at the chosen plane (float32 cost units), the plane (int32), and the summed path
-        costs there and at the planes either side (inf at the ends), for the sub-plane parabola."""
+        cost at the chosen plane (float32 cost units), the plane (int32), and the three costs for
+        the sub-plane parabola there and at the planes either side (inf at the ends): the
+        pixel's own filtered costs where they have a local minimum at the plane, the summed
+        path costs elsewhere."""
         H, W = self.shape
         D = self.planes
         S = np.empty((H * W, D), np.float32)
@@ -130,6 +134,7 @@ def _scan(cost, H, W, D, guide, forward, npaths, p1, p2, grad, inv, S):
     dxs = np.array([sgn, 0, sgn, -sgn])
     dys = np.array([0, sgn, sgn, sgn])
     nd = 2 if npaths == 4 else 4
+    nc = guide.shape[2]
     prev = np.empty((nd, W, D), np.float32)
     cur = np.empty((nd, W, D), np.float32)
     pmin = np.empty((nd, W), np.float32)
@@ -157,7 +162,9 @@ def _scan(cost, H, W, D, guide, forward, npaths, p1, p2, grad, inv, S):
                         m = min(m, cf[d])
                     cmin[r, x] = m
                     continue
-                g = abs(guide[y, x] - guide[qy, qx])
+                g = np.float32(0.0)
+                for c in range(nc):
+                    g = max(g, abs(guide[y, x, c] - guide[qy, qx, c]))
                 pen = p2
                 if g > grad:
                     pen = p2 * grad / g
@@ -189,7 +196,15 @@ def _argmin(S, cost, inv, best, idx, smin, sprev, snext):
                 bv = S[p, d]
                 b = d
         idx[p] = b
-        smin[p] = bv
-        sprev[p] = S[p, b - 1] if b > 0 else inf
-        snext[p] = S[p, b + 1] if b < D - 1 else inf
         best[p] = cost[p, b] * inv
+        if 0 < b < D - 1 and cost[p, b - 1] > cost[p, b] < cost[p, b + 1]:
+            # the pixel's own filtered costs have their minimum at the chosen plane: the
+            # sub-plane parabola through them, as without the aggregation (the summed costs'
+            # curvature is mostly the penalties', which pull the parabola to the plane)
+            smin[p] = best[p]
+            sprev[p] = cost[p, b - 1] * inv
+            snext[p] = cost[p, b + 1] * inv
+        else:
+            smin[p] = bv
+            sprev[p] = S[p, b - 1] if b > 0 else inf
+            snext[p] = S[p, b + 1] if b < D - 1 else inf

@@ -76,6 +76,7 @@ def sweep_view(
     cfg: SweepSettings,
     slice_hook=None,
     extras: dict | None = None,
+    sgm_guide: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Plane sweep for one reference view.
 
@@ -85,17 +86,22 @@ def sweep_view(
     Returns depth (H, W) float32 m (0 = seen by no other view), best filtered cost
     (H, W) float32, fractional plane index (H, W) float32. With ``cfg.distinctiveness`` and an
     ``extras`` dict, ``extras["distinct"]`` is the (H, W) float32 distinctiveness (0..1);
-    ``extras["timings"]`` the seconds of each phase summed over the planes.
+    ``extras["timings"]`` the seconds of each phase summed over the planes. ``sgm_guide`` (H, W,
+    C) float32: the image whose steps lower the semi-global aggregation's P2 (the reference's
+    colours; default the grey reference).
     """
     H, W = ref.shape
     if cfg.backend == Backend.TORCH:
         from rigdata.mvs.torch_sweep import sweep_view_torch
 
+        vol = _sgm_volume(cfg, ref.astype(np.float32), sgm_guide)
         best, idx, c_prev, c_next, seen = sweep_view_torch(
-            ref, ref_cam, ref_pose, sources, cfg, extras
+            ref, ref_cam, ref_pose, sources, cfg, extras, volume=vol
         )
+        if vol is not None:  # the aggregation on the CPU
+            return _sgm_finish(cfg, vol, seen.reshape(H, W), (H, W), extras)
         return _finish(cfg, best, idx, c_prev, c_next, seen.reshape(H, W), (H, W))
-    sw = _Sweep(ref, ref_cam, ref_pose, sources, cfg)
+    sw = _Sweep(ref, ref_cam, ref_pose, sources, cfg, sgm_guide)
     for k in range(len(sw.depths)):
         for v in range(len(sw.rel)):
             sw.cost_of_source(k, v)
@@ -107,11 +113,7 @@ def sweep_view(
         extras["timings"] = sw.tm
     st = sw.state
     if sw.sgm is not None:
-        t0 = time.perf_counter()
-        cost, sidx, smin, sprev, snext = sw.sgm.solve()
-        sw.tm["sgm"] = sw.tm.get("sgm", 0.0) + time.perf_counter() - t0
-        depth, _, idx = _finish(cfg, smin, sidx, sprev, snext, sw.seen, (H, W))
-        best = cost.reshape(H, W)
+        depth, best, idx = _sgm_finish(cfg, sw.sgm, sw.seen, (H, W), {"timings": sw.tm})
         sw.sgm = None  # the volume's memory back before the next view
     else:
         depth, best, idx = _finish(
@@ -126,7 +128,7 @@ class _Sweep:
     """The state of one reference view's streaming sweep: buffers reused across planes, the
     running argmin, the local minima (``distinctiveness``) and the per-phase timings."""
 
-    def __init__(self, ref, ref_cam, ref_pose, sources, cfg: SweepSettings):
+    def __init__(self, ref, ref_cam, ref_pose, sources, cfg: SweepSettings, sgm_guide=None):
         H, W = ref.shape
         self.cfg, self.ref, self.shape = cfg, ref, (H, W)
         self.depths = inverse_depth_planes(cfg.num_planes, cfg.near_m, cfg.far_m)
@@ -176,13 +178,7 @@ class _Sweep:
         self.margin = (cfg.zncc_window // 2 if self.zncc else 0) + 2
         self.full = (0, 0, W, H)
         # semi-global aggregation (mvs.sgm_paths > 0): every filtered slice is also kept
-        self.sgm = (
-            SgmVolume(
-                self.guide, len(self.depths), cfg.sgm_p1, cfg.sgm_p2, cfg.sgm_grad, cfg.sgm_paths
-            )
-            if cfg.sgm_paths
-            else None
-        )
+        self.sgm = _sgm_volume(cfg, self.guide, sgm_guide)
 
     def _warp(self, k: int, v: int):
         """Source ``v`` warped onto the reference by plane ``k``'s homography, over the box of
@@ -313,6 +309,32 @@ class _Sweep:
         dist = np.clip(np.nan_to_num(dist, nan=0.0), 0, 1).astype(np.float32).reshape(H, W)
         dist[~self.seen] = 0.0
         return dist
+
+
+def _sgm_volume(cfg: SweepSettings, guide: np.ndarray, sgm_guide) -> SgmVolume | None:
+    """The semi-global aggregation's volume for one view (None with ``sgm_paths`` = 0)."""
+    if not cfg.sgm_paths:
+        return None
+    return SgmVolume(
+        guide if sgm_guide is None else sgm_guide,
+        cfg.num_planes,
+        cfg.sgm_p1,
+        cfg.sgm_p2,
+        cfg.sgm_grad,
+        cfg.sgm_paths,
+    )
+
+
+def _sgm_finish(cfg: SweepSettings, vol: SgmVolume, seen, shape, extras: dict | None) -> tuple:
+    """:func:`_finish` of the aggregated costs: the plane (and the sub-plane parabola) from the
+    summed path costs; the best cost returned is the filtered cost at that plane."""
+    H, W = shape
+    t0 = time.perf_counter()
+    cost, idx, smin, sprev, snext = vol.solve()
+    if extras is not None and "timings" in extras:
+        extras["timings"]["sgm"] = extras["timings"].get("sgm", 0.0) + time.perf_counter() - t0
+    depth, _, fidx = _finish(cfg, smin, idx, sprev, snext, seen, (H, W))
+    return depth, cost.reshape(H, W), fidx
 
 
 def _finish(cfg: SweepSettings, best, idx, c0, c2, seen, shape) -> tuple:

@@ -122,8 +122,11 @@ def sweep_view_torch(
     sources: list[tuple[np.ndarray, PinholeCamera, Pose]],
     cfg,
     extras: dict | None = None,
+    volume=None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The sweep of one reference view (arguments as :func:`rigdata.mvs.sweep.sweep_view`).
+    ``volume`` (a :class:`rigdata.mvs.sgm.SgmVolume`): every filtered slice is also copied into
+    it (to the host), for the semi-global aggregation on the CPU.
 
     Returns the streaming argmin's state as numpy arrays, flat (H * W,): best filtered cost,
     best plane index (int32, -1 = none), the costs of the planes before and after it (inf
@@ -198,6 +201,10 @@ def sweep_view_torch(
             t0 = clock()
             tm["filter"] += t0 - t1
             st.update(f, k0)
+            if volume is not None:
+                host = f.cpu().numpy()
+                for j in range(p):
+                    volume.put(k0 + j, host[j])
             del f
             sync()
             tm["argmin"] += clock() - t0

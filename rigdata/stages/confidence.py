@@ -84,7 +84,10 @@ class ConfidenceConfig:
     # phone's image, and two partners agree on a wrong depth there more often than three
     # (issue 26: on tuning captures with +-10 ms trigger offsets, the confident pixels more
     # than one plane off halved). 0 = min_partners for every capture. min_baseline_angle_deg
-    # applies to the two-partner rule only
+    # applies to the two-partner rule only. pipelines/rigdata-sgm.toml: 3, and 4 where the
+    # timing is flagged (issue 27, stop 50: with the semi-global aggregation, mvs.sgm_paths, a
+    # surface wrong alike in two views is not rare, 0.987 -> 0.990 of the confident pixels
+    # within one plane on the tuning captures)
     min_partners: int = 2
     min_partners_timing: int = 3
     # a pixel whose 3D point lies in space that at least this many partners saw through, each

@@ -180,12 +180,18 @@ class MvsConfig:
     # semi-global aggregation of the filtered cost volume along sgm_paths image directions (4 or
     # 8; 0 = off, the streaming argmin, the paper's): Hirschmueller 2008 over the sweep's planes
     # (rigdata.mvs.sgm). sgm_p1 charges a step of one plane, sgm_p2 a larger jump (cost units:
-    # 128 (1 - ZNCC)), divided by the grey-level step between neighbours beyond sgm_grad levels.
-    # Holds the view's cost volume (6 bytes a pixel and plane): numba or reference backend
+    # 128 (1 - ZNCC)), divided by the image's step between neighbours beyond sgm_grad levels.
+    # Holds the view's cost volume (6 bytes a pixel and plane; the torch backend copies its
+    # slices to the host and aggregates on the CPU). Off in rigdata.toml (the centre pair is
+    # less exact with it); pipelines/rigdata-sgm.toml: 8 paths, P1 16, P2 128 (issue 27, stop
+    # 50: measured against 8/64, 32/256 and 64/512 on the tuning captures)
     sgm_paths: int = 0
-    sgm_p1: float = 2.0
-    sgm_p2: float = 16.0
+    sgm_p1: float = 16.0
+    sgm_p2: float = 128.0
     sgm_grad: float = 8.0
+    # the steps that lower P2: the reference's colours (true; the largest step over R, G, B) or
+    # its grey (false)
+    sgm_color: bool = True
     # how the sweep is computed: "numba" (the optimised CPU kernels), "reference" (the
     # unoptimised path, kept to measure against: `rigdata bench gt --time`), or "torch" on
     # ``device`` ("cpu" or "cuda"), batched over planes and chunked to ``torch_memory_gb``
@@ -261,7 +267,6 @@ class MvsConfig:
                 ("best_views_fraction", self.best_views_fraction < 1, "must be 1"),
                 ("distinctiveness", self.distinctiveness, "must be false"),
                 ("filter", self.filter == CostFilter.EXACT, 'must be "fast" or "none"'),
-                ("sgm_paths", self.sgm_paths != 0, "must be 0 (the aggregation runs on the CPU)"),
             ):
                 if bad:
                     raise config_error(
@@ -347,6 +352,24 @@ def undistort_gray(gray: np.ndarray, xy: np.ndarray | None) -> np.ndarray:
         borderMode=cv2.BORDER_CONSTANT,
         borderValue=0,
     )
+
+
+def _color_guide(view: View, cam: Camera, mvs_cam: PinholeCamera) -> np.ndarray:
+    """The view's colours on the MVS grid (H, W, 3) float32 levels 0..255, undistorted as
+    :func:`undistort_gray` does the grey: the semi-global aggregation's edges."""
+    rgb = read_image(view.image)
+    if rgb.dtype == np.uint16:
+        rgb = (rgb / 257).astype(np.uint8)
+    size = (mvs_cam.width, mvs_cam.height)
+    if rgb.ndim == 2:
+        rgb = np.repeat(rgb[:, :, None], 3, axis=2)
+    img = cv2.resize(rgb[:, :, :3], size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    xy = undistort_map(cam, mvs_cam)
+    if xy is not None:
+        img = cv2.remap(
+            img, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+    return img
 
 
 def unknown_on_grid(view: View, cam: Camera, mvs_cam: PinholeCamera) -> np.ndarray | None:
@@ -470,8 +493,13 @@ def _sweep_all(config: MvsConfig, cap: Capture, views, cams, calib, w, lay, prog
         maps = config.distinctiveness or (len(srcs) == 1 and config.backend != Backend.TORCH)
         if maps and not settings.distinctiveness:
             settings = dataclasses.replace(settings, distinctiveness=True)
+        guide = (
+            _color_guide(v, calib[v.id][0], cams[v.id])
+            if config.sgm_paths and config.sgm_color
+            else None
+        )
         depth, best, _ = sweep_view(
-            gray[v.id], cams[v.id], calib[v.id][1], srcs, settings, extras=extras
+            gray[v.id], cams[v.id], calib[v.id][1], srcs, settings, extras=extras, sgm_guide=guide
         )
         # what the capture says to leave unknown (glass, mirrors): no depth there, so no
         # confidence, no disparity, and no support for another view's depth either

@@ -80,7 +80,35 @@ def test_code_defaults_are_rigdata_toml_and_du2net_toml_is_the_paper():
     assert not paper["mvs"].subplane and paper["mvs"].best_views_fraction == 1
     assert paper["confidence"].min_baseline_m == 0 and paper["confidence"].edge_band_px == 0
     assert paper["confidence"].min_distinctiveness == 0
+    assert paper["mvs"].sgm_paths == 0 and paper["confidence"].min_partners == 2
+    assert defaults["mvs"].sgm_paths == 0 and defaults["confidence"].min_partners == 2
     assert paper["occlusion"].occluder_margin_px == 0 and paper["occlusion"].delta_px == 1
+
+
+def test_sgm_pipeline_is_rigdata_toml_with_the_aggregation_and_three_partners_only():
+    """`pipelines/rigdata-sgm.toml` (issue 27, stop 50) departs from `rigdata.toml` in the
+    semi-global aggregation's keys and the partners that must agree only."""
+    import dataclasses
+
+    from rigdata.config import build
+
+    root = EXAMPLES.parents[1] / "pipelines"
+    quality, sgm = build(root / "rigdata.toml"), build(root / "rigdata-sgm.toml")
+    diff = {
+        (stage, f.name)
+        for stage in quality
+        if dataclasses.is_dataclass(quality[stage])
+        for f in dataclasses.fields(quality[stage])
+        if getattr(quality[stage], f.name) != getattr(sgm[stage], f.name)
+    }
+    assert diff == {
+        ("mvs", "sgm_paths"),
+        ("confidence", "min_partners"),
+        ("confidence", "min_partners_timing"),
+    }
+    assert sgm["mvs"].sgm_paths == 8 and (sgm["mvs"].sgm_p1, sgm["mvs"].sgm_p2) == (16, 128)
+    assert sgm["mvs"].sgm_color and sgm["confidence"].min_partners == 3
+    assert sgm["confidence"].min_partners_timing == 4
 
 
 def test_dense_pipeline_is_rigdata_toml_with_the_wider_filter_and_the_gate_only():

@@ -52,14 +52,25 @@ def test_the_aggregation_is_hirschmullers_recursion(paths):
     cost, idx, smin, sprev, snext = vol.solve()
     S = _reference_sum(C, guide, 3.0, 20.0, 8.0, paths).reshape(H * W, D)
     want = S.argmin(1)
-    np.testing.assert_allclose(smin, S.min(1), rtol=1e-4)
     assert np.array_equal(idx, want)
     np.testing.assert_allclose(cost, C.reshape(H * W, D)[np.arange(H * W), want], atol=1e-6)
+    # the parabola's three costs: the pixel's own where they have a minimum at the plane
+    flat, rows = C.reshape(H * W, D), np.arange(H * W)
     inner = (want > 0) & (want < D - 1)
-    rows = np.arange(H * W)[inner]
-    np.testing.assert_allclose(sprev[inner], S[rows, want[inner] - 1], rtol=1e-4)
-    np.testing.assert_allclose(snext[inner], S[rows, want[inner] + 1], rtol=1e-4)
+    q = np.round(flat * SCALE)
+    own = np.zeros(H * W, bool)
+    own[inner] = (q[rows[inner], want[inner] - 1] > q[rows[inner], want[inner]]) & (
+        q[rows[inner], want[inner] + 1] > q[rows[inner], want[inner]]
+    )
+    summed = inner & ~own
+    assert own.any()
+    np.testing.assert_allclose(smin[own], flat[rows[own], want[own]], atol=1e-6)
+    np.testing.assert_allclose(sprev[own], flat[rows[own], want[own] - 1], atol=1e-6)
+    np.testing.assert_allclose(snext[summed], S[rows[summed], want[summed] + 1], rtol=1e-4)
+    np.testing.assert_allclose(sprev[summed], S[rows[summed], want[summed] - 1], rtol=1e-4)
+    ends = ~inner & ~own
     assert np.isinf(sprev[want == 0]).all() and np.isinf(snext[want == D - 1]).all()
+    np.testing.assert_allclose(smin[ends], S.min(1)[ends], rtol=1e-4)
 
 
 def test_without_penalties_it_is_the_plain_argmin():
@@ -108,7 +119,64 @@ def test_settings_are_checked():
         MvsConfig(sgm_paths=6)
     with pytest.raises(InputError, match="sgm_p2"):
         MvsConfig(sgm_paths=8, sgm_p1=10.0, sgm_p2=5.0)
-    with pytest.raises(InputError, match="sgm_paths"):
-        MvsConfig(sgm_paths=8, backend="torch")
     with pytest.raises(InputError, match="sgm_p1"):
         MvsConfig(sgm_paths=8, sgm_p1=-1.0)
+
+
+def test_the_torch_sweep_aggregates_as_the_numba_one():
+    pytest.importorskip("torch")
+    import dataclasses
+
+    from tests.geometry.scenes import step_scene
+
+    cam, views, poses = step_scene(0, H=72, W=96, flat=(230, 320, 155, 245))
+    ref, _ = views[0]
+    srcs = [(img, cam, pose) for (img, _), pose in zip(views[1:], poses[1:], strict=True)]
+    cfg = MvsConfig(
+        width=0, height=0, num_planes=32, near_m=0.5, far_m=8.0, sgm_paths=8,
+        sgm_p1=16.0, sgm_p2=128.0,
+    )  # fmt: skip
+    d_n, c_n, i_n = mvs_sweep.sweep_view(ref, cam, poses[0], srcs, cfg)
+    tcfg = dataclasses.replace(cfg, backend="torch", device="cpu")
+    d_t, c_t, i_t = mvs_sweep.sweep_view(ref, cam, poses[0], srcs, tcfg)
+    known = (d_n > 0) & (d_t > 0)
+    assert known.mean() > 0.9
+    # the torch filter rounds differently: the same plane, the sub-plane offsets close
+    assert np.mean(np.abs(i_n - i_t)[known] <= 0.5) > 0.99
+    assert np.median(np.abs(i_n - i_t)[known]) < 0.02
+
+
+def test_the_stage_aggregates_with_the_views_colours(tiny_capture, tmp_path):
+    """`rigdata build-gt`'s MVS with mvs.sgm_paths = 8 on a `tiny` capture (truth calibration):
+    every view gets a depth, the profile counts the aggregation's seconds, and more pixels are
+    within one plane of the truth than with the streaming argmin."""
+    from rigdata import config
+    from rigdata.audit.mvs import truth_at_mvs
+    from rigdata.geometry.depth_edges import plane_spacing
+    from rigdata.io.images import read_exr
+    from rigdata.io.jsonio import read_json
+    from rigdata.io.layout import TruthLayout, WorkLayout
+    from rigdata.stages import build_gt
+
+    share = {}
+    for paths in (0, 8):
+        work = tmp_path / f"w{paths}"
+        cfgs = config.build(None, [f"mvs.sgm_paths={paths}", "mvs.num_planes=64"])
+        build_gt.run(
+            cfgs, tiny_capture, work, calibration=tiny_capture / "truth/calibration.json",
+            progress=False,
+        )  # fmt: skip
+        lay, truth = WorkLayout(work), TruthLayout(tiny_capture / "truth")
+        rec = read_json(lay.record("mvs"))
+        assert (rec["stats"]["profile_s"]["sgm"] > 0) == bool(paths)
+        sp = plane_spacing(rec["config"])
+        cams = read_json(lay.mvs_cameras)
+        ok = n = 0
+        for v in rec["stats"]["views"]:
+            d = read_exr(lay.depth(v))
+            t = truth_at_mvs(read_exr(truth.depth(v)), cams[v], d.shape)
+            m = (t > 0) & (d > 0)
+            ok += (np.abs(1 / d[m] - 1 / t[m]) / sp <= 1).sum()
+            n += (t > 0).sum()
+        share[paths] = ok / n
+    assert share[8] > share[0] + 0.02, share
