@@ -32,12 +32,14 @@ __all__ = ["SCALE", "SgmVolume", "volume_bytes"]
 
 #: the stored cost's scale: uint16 = round(cost * SCALE), cost in 0..1023
 SCALE = 64.0
+#: planes staged before they are written into the per-pixel volume
+BLOCK = 16
 
 
 def volume_bytes(width: int, height: int, planes: int) -> int:
     """Bytes one view's aggregation holds: the uint16 costs and the float32 sums, per pixel and
-    plane (6 bytes), plus a few rows of path buffers."""
-    return width * height * planes * 6 + 4 * width * planes * 4
+    plane (6 bytes), the staged slices and the scans' row buffers."""
+    return width * height * (planes * 6 + min(BLOCK, planes) * 4) + 16 * width * planes * 4
 
 
 class SgmVolume:
@@ -57,10 +59,28 @@ class SgmVolume:
         self.guide = np.ascontiguousarray(g, np.float32)
         self.p1, self.p2, self.grad, self.paths = float(p1), float(p2), float(grad), int(paths)
         self.cost = np.empty((H * W, planes), np.uint16)
+        # slices are staged BLOCK at a time and written per pixel in one contiguous run: a
+        # slice written straight into the per-pixel volume touches one cache line per pixel
+        # for 2 bytes (measured: 1.0 s a `paper` view against 0.2 s staged)
+        self._stage = np.empty((min(BLOCK, planes), H * W), np.float32)
+        self._k0, self._n = 0, 0
 
     def put(self, k: int, f: np.ndarray) -> None:
-        """Store plane ``k``'s filtered slice ``f`` (H, W) float32 cost units."""
-        _put(np.ascontiguousarray(f, np.float32).ravel(), k, np.float32(SCALE), self.cost)
+        """Store plane ``k``'s filtered slice ``f`` (H, W) float32 cost units (planes in any
+        order; in order they are staged and written a block at a time)."""
+        if self._n and k != self._k0 + self._n:
+            self._flush()
+        if not self._n:
+            self._k0 = k
+        self._stage[self._n] = np.ravel(f)
+        self._n += 1
+        if self._n == self._stage.shape[0] or self._k0 + self._n == self.planes:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._n:
+            _put_block(self._stage, self._n, self._k0, np.float32(SCALE), self.cost)
+            self._n = 0
 
     def solve(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The aggregated argmin: ``(cost, idx, s_min, s_prev, s_next)``, flat (H W,): the filtered
@@ -68,6 +88,7 @@ class SgmVolume:
         the sub-plane parabola there and at the planes either side (inf at the ends): the
         pixel's own filtered costs where they have a local minimum at the plane, the summed
         path costs elsewhere."""
+        self._flush()
         H, W = self.shape
         D = self.planes
         S = np.empty((H * W, D), np.float32)
@@ -90,35 +111,40 @@ class SgmVolume:
 
 
 @njit(nogil=True, cache=True)
-def _put(f, k, scale, cost):
-    for p in range(f.shape[0]):
-        v = f[p] * scale + np.float32(0.5)
-        if not v < 65535.0:  # also NaN
-            v = 65535.0
-        elif v < 0:
-            v = 0.0
-        cost[p, k] = np.uint16(v)
+def _put_block(stage, n, k0, scale, cost):
+    """Planes k0 .. k0 + n - 1 from ``stage`` (n rows of H W) into the per-pixel volume."""
+    for p in range(cost.shape[0]):
+        for j in range(n):
+            v = stage[j, p] * scale + np.float32(0.5)
+            if not v < 65535.0:  # also NaN
+                v = 65535.0
+            elif v < 0:
+                v = 0.0
+            cost[p, k0 + j] = np.uint16(v)
 
 
 @njit(nogil=True, cache=True, fastmath=True)
 def _step(cf, q_l, q_min, penalty2, p1, D, tmp, out, acc):
     """L at a pixel whose costs are ``cf`` (D,) from its predecessor's ``q_l`` (D,) and its
-    minimum: written to ``out`` (D,) and added to ``acc`` (D,); returns out's minimum. Written as
-    branch-free loops over the planes, which the compiler vectorises."""
+    minimum: written to ``out`` (D,) and added to ``acc`` (D,); returns out's minimum. One
+    branch-free pass over the inner planes, which the compiler vectorises (``tmp`` unused)."""
     big = q_min + penalty2
-    for d in range(D):
-        tmp[d] = min(q_l[d], big)
-    for d in range(1, D):
-        tmp[d] = min(tmp[d], q_l[d - 1] + p1)
-    for d in range(D - 1):
-        tmp[d] = min(tmp[d], q_l[d + 1] + p1)
-    m = np.float32(np.inf)
-    for d in range(D):
-        lv = cf[d] + tmp[d] - q_min
+    v = min(min(q_l[0], q_l[1] + p1), big)
+    lv = cf[0] + v - q_min
+    out[0] = lv
+    acc[0] += lv
+    m = lv
+    for d in range(1, D - 1):
+        v = min(min(q_l[d], min(q_l[d - 1], q_l[d + 1]) + p1), big)
+        lv = cf[d] + v - q_min
         out[d] = lv
         acc[d] += lv
         m = min(m, lv)
-    return m
+    v = min(min(q_l[D - 1], q_l[D - 2] + p1), big)
+    lv = cf[D - 1] + v - q_min
+    out[D - 1] = lv
+    acc[D - 1] += lv
+    return min(m, lv)
 
 
 @njit(nogil=True, cache=True, fastmath=True)
