@@ -108,6 +108,23 @@ def estimate_memory_bytes(cfg: MvsConfig, n_views: int, width: int, height: int)
     return int(n_views * px * 24 + threads * (px * 64 + grid + exact + window + sgm))
 
 
+def views_at_once(cfg: MvsConfig, cams: dict[str, PinholeCamera]) -> MvsConfig:
+    """``cfg`` with ``view_threads`` bounded so that the views swept at once hold their
+    semi-global aggregation's volumes (``sgm_paths``; 1.2 GB a `paper` view) within
+    :func:`memory_budget_gb` (three quarters of it; at least one view): on a machine with many
+    cores, as many views as numba has threads would otherwise each hold one. Unchanged
+    without the aggregation."""
+    if not cfg.sgm_paths or not cams:
+        return cfg
+    import numba
+
+    big = max(cams.values(), key=lambda c: c.width * c.height)
+    per = volume_bytes(big.width, big.height, cfg.num_planes)
+    cap = max(1, int(0.75 * memory_budget_gb() * 1e9 // per))
+    threads = cfg.view_threads or numba.get_num_threads()
+    return dataclasses.replace(cfg, view_threads=cap) if threads > cap else cfg
+
+
 def check_memory(cfg: MvsConfig, n_views: int, width: int, height: int) -> None:
     """Refuse (:class:`InputError` naming the keys) an MVS whose :func:`estimate_memory_bytes`
     exceeds the budget."""
@@ -518,7 +535,9 @@ def _sweep_all(config: MvsConfig, cap: Capture, views, cams, calib, w, lay, prog
         if config.backend == Backend.NUMBA
         else None
     )
-    for v, (depth, best, extras) in sweep_views(views, sweep, config, work_est):
+    for v, (depth, best, extras) in sweep_views(
+        views, sweep, views_at_once(config, cams), work_est
+    ):
         bar.update()
         # a sanity check of the result: never written, never packed
         if not np.all(np.isfinite(depth)):

@@ -4,6 +4,7 @@ plain-numpy one, what it does on a textureless patch, and its settings."""
 import numpy as np
 import pytest
 
+from rigdata.errors import InputError
 from rigdata.mvs import sweep as mvs_sweep
 from rigdata.mvs.sgm import SCALE, SgmVolume
 from rigdata.stages.mvs import MvsConfig
@@ -180,3 +181,27 @@ def test_the_stage_aggregates_with_the_views_colours(tiny_capture, tmp_path):
             n += (t > 0).sum()
         share[paths] = ok / n
     assert share[8] > share[0] + 0.02, share
+
+
+def test_views_swept_at_once_hold_their_volumes_within_the_budget(monkeypatch):
+    """With the aggregation, a many-core machine (16 numba threads here) sweeps only as many
+    views at once as their volumes fit in three quarters of the memory budget; without it, as
+    many as it has threads. An explicit mvs.view_threads is counted by the memory check
+    itself."""
+    import numba
+
+    from rigdata.geometry.camera import PinholeCamera
+    from rigdata.mvs.sgm import volume_bytes
+    from rigdata.stages.mvs import views_at_once
+
+    cams = {f"v{i}": PinholeCamera(1008, 756, 800.0, 800.0, 504.0, 378.0) for i in range(10)}
+    per = volume_bytes(1008, 756, 256)
+    monkeypatch.setattr(numba, "get_num_threads", lambda: 16)
+    monkeypatch.setenv("RIGDATA_MEMORY_GB", "4")
+    assert views_at_once(MvsConfig(sgm_paths=8), cams).view_threads == int(3e9 // per) == 2
+    assert views_at_once(MvsConfig(sgm_paths=8, view_threads=1), cams).view_threads == 1
+    assert views_at_once(MvsConfig(sgm_paths=0), cams).view_threads == 0  # all 16
+    with pytest.raises(InputError, match="sgm_paths 8"):
+        MvsConfig(sgm_paths=8, view_threads=16)  # 16 volumes: 21 GB against 4
+    monkeypatch.setenv("RIGDATA_MEMORY_GB", "40")
+    assert views_at_once(MvsConfig(sgm_paths=8), cams).view_threads == 0
