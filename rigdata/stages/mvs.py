@@ -140,7 +140,13 @@ def check_memory(cfg: MvsConfig, n_views: int, width: int, height: int) -> None:
             f"sigma_range {cfg.sigma_range:g}, grid_oversample {cfg.grid_oversample} and filter "
             f"{cfg.filter}{sgm}, the MVS is estimated to need {est / 1e9:.1f} GB, over the budget of "
             f"{budget:g} GB ($RIGDATA_MEMORY_GB): lower the resolution or the oversampling, or "
-            "raise the sigmas",
+            "raise the sigmas"
+            + (
+                "; the semi-global aggregation holds 6 bytes a pixel and plane for each view swept "
+                "at once: lower mvs.num_planes or mvs.view_threads, or set mvs.sgm_paths = 0"
+                if cfg.sgm_paths
+                else ""
+            ),
         )
 
 
