@@ -377,16 +377,21 @@ def undistort_gray(gray: np.ndarray, xy: np.ndarray | None) -> np.ndarray:
     )
 
 
-def _color_guide(view: View, cam: Camera, mvs_cam: PinholeCamera) -> np.ndarray:
-    """The view's colours on the MVS grid (H, W, 3) float32 levels 0..255, undistorted as
-    :func:`undistort_gray` does the grey: the semi-global aggregation's edges."""
-    rgb = read_image(view.image)
+def _color_small(rgb: np.ndarray, mvs_cam: PinholeCamera) -> np.ndarray:
+    """An image as read (``read_image``) resized to the MVS grid, (H, W, 3) uint8 colours: the
+    semi-global aggregation's edges before :func:`_color_guide`."""
     if rgb.dtype == np.uint16:
         rgb = (rgb / 257).astype(np.uint8)
-    size = (mvs_cam.width, mvs_cam.height)
     if rgb.ndim == 2:
         rgb = np.repeat(rgb[:, :, None], 3, axis=2)
-    img = cv2.resize(rgb[:, :, :3], size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    size = (mvs_cam.width, mvs_cam.height)
+    return cv2.resize(rgb[:, :, :3], size, interpolation=cv2.INTER_AREA)
+
+
+def _color_guide(small: np.ndarray, cam: Camera, mvs_cam: PinholeCamera) -> np.ndarray:
+    """:func:`_color_small`'s colours (H, W, 3) float32 levels 0..255, undistorted as
+    :func:`undistort_gray` does the grey: the semi-global aggregation's edges."""
+    img = small.astype(np.float32)
     xy = undistort_map(cam, mvs_cam)
     if xy is not None:
         img = cv2.remap(
@@ -488,13 +493,15 @@ def _sweep_all(config: MvsConfig, cap: Capture, views, cams, calib, w, lay, prog
     temporary folder: ``({view: depth (H, W) float32 m}, the stage's stats)``."""
     calib_path = lay.calibration
     t_start = time.perf_counter()
-    gray = {
-        v.id: undistort_gray(
-            prepare_gray(read_image(v.image), (cams[v.id].width, cams[v.id].height)),
+    gray, color = {}, {}
+    for v in views:  # each image read once: its grey, and its colours for the aggregation
+        rgb = read_image(v.image)
+        gray[v.id] = undistort_gray(
+            prepare_gray(rgb, (cams[v.id].width, cams[v.id].height)),
             undistort_map(calib[v.id][0], cams[v.id]),
         )
-        for v in views
-    }
+        if config.sgm_paths and config.sgm_color:
+            color[v.id] = _color_small(rgb, cams[v.id])
     out, per_view = {}, {}
     t_prep = time.perf_counter() - t_start
     profile = dict.fromkeys(("warp", "cost", "aggregate", "filter", "argmin", "sgm"), 0.0)
@@ -516,11 +523,7 @@ def _sweep_all(config: MvsConfig, cap: Capture, views, cams, calib, w, lay, prog
         maps = config.distinctiveness or (len(srcs) == 1 and config.backend != Backend.TORCH)
         if maps and not settings.distinctiveness:
             settings = dataclasses.replace(settings, distinctiveness=True)
-        guide = (
-            _color_guide(v, calib[v.id][0], cams[v.id])
-            if config.sgm_paths and config.sgm_color
-            else None
-        )
+        guide = _color_guide(color[v.id], calib[v.id][0], cams[v.id]) if v.id in color else None
         depth, best, _ = sweep_view(
             gray[v.id], cams[v.id], calib[v.id][1], srcs, settings, extras=extras, sgm_guide=guide
         )

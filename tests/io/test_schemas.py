@@ -85,22 +85,29 @@ def test_code_defaults_are_rigdata_toml_and_du2net_toml_is_the_paper():
     assert paper["occlusion"].occluder_margin_px == 0 and paper["occlusion"].delta_px == 1
 
 
-def test_sgm_pipeline_is_rigdata_toml_with_the_aggregation_and_three_partners_only():
-    """`pipelines/rigdata-sgm.toml` (issue 27, stop 50) departs from `rigdata.toml` in the
-    semi-global aggregation's keys and the partners that must agree only."""
+def _departures(name: str) -> tuple[set, dict]:
+    """The (stage, key) pairs in which `pipelines/<name>` departs from `rigdata.toml`, and its
+    built configs."""
     import dataclasses
 
     from rigdata.config import build
 
     root = EXAMPLES.parents[1] / "pipelines"
-    quality, sgm = build(root / "rigdata.toml"), build(root / "rigdata-sgm.toml")
+    quality, other = build(root / "rigdata.toml"), build(root / name)
     diff = {
         (stage, f.name)
         for stage in quality
         if dataclasses.is_dataclass(quality[stage])
         for f in dataclasses.fields(quality[stage])
-        if getattr(quality[stage], f.name) != getattr(sgm[stage], f.name)
+        if getattr(quality[stage], f.name) != getattr(other[stage], f.name)
     }
+    return diff, other
+
+
+def test_sgm_pipeline_is_rigdata_toml_with_the_aggregation_and_three_partners_only():
+    """`pipelines/rigdata-sgm.toml` (issue 27, stop 50) departs from `rigdata.toml` in the
+    semi-global aggregation's keys and the partners that must agree only."""
+    diff, sgm = _departures("rigdata-sgm.toml")
     assert diff == {
         ("mvs", "sgm_paths"),
         ("confidence", "min_partners"),
@@ -114,19 +121,7 @@ def test_sgm_pipeline_is_rigdata_toml_with_the_aggregation_and_three_partners_on
 def test_dense_pipeline_is_rigdata_toml_with_the_wider_filter_and_the_gate_only():
     """`pipelines/rigdata-dense.toml` (issue 27) departs from `rigdata.toml` in exactly the cost
     filter's two sigmas, the distinctiveness maps and their gate."""
-    import dataclasses
-
-    from rigdata.config import build
-
-    root = EXAMPLES.parents[1] / "pipelines"
-    quality, dense = build(root / "rigdata.toml"), build(root / "rigdata-dense.toml")
-    diff = {
-        (stage, f.name)
-        for stage in quality
-        if dataclasses.is_dataclass(quality[stage])
-        for f in dataclasses.fields(quality[stage])
-        if getattr(quality[stage], f.name) != getattr(dense[stage], f.name)
-    }
+    diff, dense = _departures("rigdata-dense.toml")
     assert diff == {
         ("mvs", "sigma_spatial"),
         ("mvs", "sigma_range"),
